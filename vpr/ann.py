@@ -1,0 +1,65 @@
+"""ANN search over global descriptors: faiss indexes chosen by factory string (inner product on unit vectors)."""
+
+from __future__ import annotations
+
+import faiss
+import numpy as np
+
+from .errors import ConfigError
+from .log import logger
+
+AUTO_FLAT_MAX = 50_000  # below this an exact Flat index is fast enough and costs no recall
+
+
+def resolve_factory(factory: str, n: int, d: int, pq_bytes: int = 64) -> str:
+    """'auto' -> Flat for small databases, IVF-PQ (pq_bytes a vector) above AUTO_FLAT_MAX."""
+    if factory != "auto":
+        return factory
+    if n < AUTO_FLAT_MAX:
+        return "Flat"
+    nlist = int(2 ** round(np.log2(4 * np.sqrt(n))))
+    m = pq_bytes if d % pq_bytes == 0 else next(m for m in range(pq_bytes, 0, -1) if d % m == 0)
+    return f"IVF{nlist},PQ{m}"
+
+
+def build(xb: np.ndarray, factory: str = "auto", nprobe: int = 32, train_max: int = 200_000,
+          seed: int = 0) -> faiss.Index:
+    """A trained faiss index holding xb [N, d] float32 (ids = row numbers)."""
+    xb = np.ascontiguousarray(xb, np.float32)
+    n, d = xb.shape
+    resolved = resolve_factory(factory, n, d)
+    try:
+        index = faiss.index_factory(d, resolved, faiss.METRIC_INNER_PRODUCT)
+    except RuntimeError as exc:
+        raise ConfigError(f"invalid faiss factory string {resolved!r}: {str(exc).splitlines()[0]}") from None
+    if not index.is_trained:
+        rng = np.random.default_rng(seed)
+        sample = xb if n <= train_max else xb[rng.choice(n, train_max, replace=False)]
+        logger.info("training faiss %s on %d vectors", resolved, len(sample))
+        index.train(sample)
+    index.add(xb)
+    set_nprobe(index, nprobe)
+    return index
+
+
+def set_nprobe(index: faiss.Index, nprobe: int) -> None:
+    """Set the probe count of an IVF index (no-op for other kinds)."""
+    try:
+        faiss.extract_index_ivf(index).nprobe = nprobe
+    except RuntimeError:
+        pass
+
+
+def search(index: faiss.Index, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(D [nq, k'], I [nq, k']) best first; k' = min(k, ntotal); -1 ids are dropped by the caller."""
+    k = min(k, index.ntotal)
+    if k <= 0:
+        return np.zeros((len(xq), 0), np.float32), np.zeros((len(xq), 0), np.int64)
+    return index.search(np.ascontiguousarray(xq, np.float32), k)
+
+
+def exact_search(xb: np.ndarray, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force inner-product search, the reference for the ANN index."""
+    flat = faiss.IndexFlatIP(xb.shape[1])
+    flat.add(np.ascontiguousarray(xb, np.float32))
+    return search(flat, xq, k)

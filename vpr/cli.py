@@ -1,0 +1,197 @@
+"""`vpr` command line: a thin layer over the stage functions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import VprError
+from .log import logger, setup_logging
+
+
+def _synth(args) -> None:
+    from .datasets.synth import SynthConfig, main
+
+    cfg = SynthConfig(places=args.places, seed=args.seed, origin_lat=args.origin_lat, origin_lon=args.origin_lon,
+                      spacing_m=args.spacing_m, viewpoint=args.viewpoint, appearance=args.appearance)
+    out = main(cfg, Path(args.out), args.workers)
+    print(f"wrote {args.places} places x 2 traverses to {out}/images/test/{{database,queries}}")
+
+
+def _dataset_options(args) -> dict:
+    return {"split": getattr(args, "split", None), "place_tolerance": getattr(args, "place_tolerance", None),
+            "images_root": getattr(args, "images_root", None), "utm_zone": getattr(args, "utm_zone", None),
+            "db_dir": getattr(args, "db_dir", None), "query_dir": getattr(args, "query_dir", None)}
+
+
+def _load(path, args):
+    from .datasets import load_dataset
+
+    return load_dataset(path, args.format, **_dataset_options(args))
+
+
+def _dataset_info(args) -> None:
+    from .datasets import ground_truth
+
+    ds = _load(args.path, args)
+    info = {"path": str(args.path), "format": ds.format, "name": ds.name, "database_images": len(ds.database),
+            "queries": len(ds.queries), "skipped": ds.skipped, "bbox": ds.bbox()}
+    if ds.queries:
+        try:
+            gt = ground_truth(ds, args.radius_m)
+            info["queries_with_positive"] = int(sum(len(g) > 0 for g in gt))
+            info["ground_truth"] = "place labels" if not all(im.has_position for im in ds.queries) \
+                else f"radius {args.radius_m:g} m"
+        except ValueError as exc:
+            info["ground_truth"] = f"unavailable: {exc}"
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return
+    for k, v in info.items():
+        if k == "bbox" and v:
+            v = f"lat {v[0]:.6f}..{v[2]:.6f}, lon {v[1]:.6f}..{v[3]:.6f}"
+        print(f"{k:>22}: {v}")
+
+
+def _index(args) -> None:
+    from . import config
+    from .index import build
+
+    conf = config.resolve(args.preset, json.loads(args.set) if args.set else None)
+    ds = _load(args.dataset, args)
+    version = build.main(conf, ds, Path(args.out), Path(args.vocabulary) if args.vocabulary else None,
+                         args.workers)
+    print(f"published {version}")
+
+
+def _query(args) -> None:
+    from .index import Index
+    from .images import read_gray
+    from .retrieval import Retriever
+    from .serialize import result_to_dict
+
+    index = Index.load(args.index)
+    retriever = Retriever(index, {"mode": args.verify_mode, "model": args.model})
+    gray = read_gray(args.image)
+    prior = (args.lat, args.lon, args.radius_m) if args.lat is not None and args.lon is not None else None
+    res = retriever.query(gray, args.method, args.top_k, args.shortlist, args.rerank, prior=prior,
+                          return_inliers=bool(args.show))
+    if args.show:
+        from .visualize import draw_result
+
+        draw_result(index, args.image, gray, res, Path(args.show), retriever.index.extractor)
+        logger.info("wrote %s", args.show)
+    out = result_to_dict(res, index)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return
+    print(f"{len(res.matches)} matches for {args.image} ({res.num_keypoints} keypoints, method {args.method}):")
+    for rank, m in enumerate(out["matches"], 1):
+        inl = "" if m["inliers"] is None else f"  inliers {m['inliers']:4d}"
+        pos = "" if m["lat"] is None else f"  ({m['lat']:.6f}, {m['lon']:.6f})"
+        print(f"{rank:3d}. #{m['id']:<6d} {m['name'][:60]:60s} score {m['score']:.4f}{inl}{pos}")
+    e = out["estimate"]
+    print("estimate: " + (f"{e['lat']:.6f}, {e['lon']:.6f} +- {e['uncertainty_m']:.0f} m "
+                          f"(confidence {e['confidence']:.2f})" if e else f"none ({res.abstain_reason})"))
+
+
+def _add_dataset_args(p) -> None:
+    from .datasets import FORMATS
+
+    p.add_argument("--format", choices=FORMATS, help="dataset format (default: detected)")
+    p.add_argument("--split", help="benchmark split to read (test, val, train; default: first present)")
+    p.add_argument("--place-tolerance", type=int, help="place-labelled sets: numeric labels within +-N match")
+    p.add_argument("--images-root", help=".mat files: folder the image paths are relative to")
+    p.add_argument("--utm-zone", help=".mat files: UTM zone of the positions, e.g. 17T")
+    p.add_argument("--db-dir", help="place-labelled folder pairs: database sub-folder")
+    p.add_argument("--query-dir", help="place-labelled folder pairs: query sub-folder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .config import PRESETS
+    from .retrieval import METHODS
+
+    parser = argparse.ArgumentParser(prog="vpr", description="Visual place recognition: index a geotagged image "
+                                     "database, find where a photo was taken, evaluate recall@N.")
+    parser.add_argument("--version", action="version", version=f"vpr {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="render a synthetic geotagged city (database + query traverse)",
+                       description="Render a synthetic city in the benchmark @UTM@ naming, deterministic per seed.")
+    p.add_argument("out", help="output folder (a benchmark root)")
+    p.add_argument("--places", type=int, default=50, help="number of places on the route (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--origin-lat", type=float, default=55.7047, help="latitude of the route start")
+    p.add_argument("--origin-lon", type=float, default=13.1910, help="longitude of the route start")
+    p.add_argument("--spacing-m", type=float, default=30.0, help="distance between places (default 30 m)")
+    p.add_argument("--viewpoint", type=float, default=1.0, help="scale of the query viewpoint change")
+    p.add_argument("--appearance", type=float, default=1.0, help="scale of the query appearance change")
+    p.add_argument("--workers", type=int, help="processes (default: all cores)")
+    p.set_defaults(func=_synth)
+
+    p = sub.add_parser("dataset", help="inspect a dataset", description="Inspect a geotagged image dataset.")
+    dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
+    p = dsub.add_parser("info", help="format, counts, bounding box, queries with positives",
+                        description="Detected format, numbers of database images and queries, bounding box, "
+                        "and how many queries have at least one positive.")
+    p.add_argument("path", help="dataset folder or file")
+    p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    _add_dataset_args(p)
+    p.set_defaults(func=_dataset_info)
+
+    p = sub.add_parser("index", help="build a versioned index from a dataset",
+                       description="Extract local features, train vocabularies, build the BoVW inverted file "
+                       "and VLAD + PCA-whitening + faiss, and publish a new index version. Resumable.")
+    p.add_argument("dataset", help="dataset folder or file (its database images are indexed)")
+    p.add_argument("--out", required=True, help="index directory (a new version is added)")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
+    p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
+    p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
+    p.add_argument("--workers", type=int, help="processes (default: all cores)")
+    _add_dataset_args(p)
+    p.set_defaults(func=_index)
+
+    p = sub.add_parser("query", help="find the places that match a photo",
+                       description="Rank database images for a query photo and estimate its position.")
+    p.add_argument("index", help="index directory")
+    p.add_argument("image", help="query image file")
+    p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
+    p.add_argument("--top-k", type=int, default=10, help="matches to print (default 10)")
+    p.add_argument("--shortlist", type=int, default=50, help="candidates to verify (default 50)")
+    p.add_argument("--rerank", action=argparse.BooleanOptionalAction, default=True,
+                   help="re-rank the shortlist by RANSAC inliers (default on)")
+    p.add_argument("--verify-mode", default="words", choices=("words", "descriptors"),
+                   help="tentative matches from shared visual words (fast) or descriptor matching")
+    p.add_argument("--model", default="homography", choices=("homography", "fundamental"),
+                   help="geometric model fitted by RANSAC")
+    p.add_argument("--lat", type=float, help="position prior: latitude")
+    p.add_argument("--lon", type=float, help="position prior: longitude")
+    p.add_argument("--radius-m", type=float, default=500.0, help="position prior radius (default 500 m)")
+    p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_query)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        args.func(args)
+    except VprError as exc:
+        print(f"vpr: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vpr: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""Named configuration presets for indexing; every component's defaults live here, in one place."""
+
+from __future__ import annotations
+
+import copy
+
+from .errors import ConfigError
+
+DEFAULT = {
+    "features": {"name": "rootsift", "resize_max": 640, "max_keypoints": 2000},
+    "bovw": {"words": 65536, "sqrt_tf": True, "stop_fraction": 0.0, "train_max_descriptors": 600_000},
+    "vlad": {"centroids": 64, "pca_dim": 256, "factory": "auto", "nprobe": 32,
+             "train_max_descriptors": 200_000},
+    "local": {"store_descriptors": True},
+    "seed": 0,
+}
+
+PRESETS = {
+    "default": {},
+    # quicker indexing of large databases: fewer, coarser features
+    "fast": {"features": {"resize_max": 480, "max_keypoints": 1000}},
+    # a tiny database (tens of images): a small vocabulary it can train itself
+    "small": {"bovw": {"words": 4096}, "vlad": {"centroids": 32}},
+}
+
+
+def merge(base: dict, override: dict) -> dict:
+    """Recursive dict merge; override's keys must exist in base (typos fail loudly)."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if key not in out:
+            raise ConfigError(f"unknown configuration key {key!r}; valid: {sorted(out)}")
+        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out[key], dict) else value
+    return out
+
+
+def resolve(preset: str = "default", overrides: dict | None = None) -> dict:
+    """The full configuration of a preset with overrides applied."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; valid presets: {{{','.join(PRESETS)}}}")
+    return merge(merge(DEFAULT, PRESETS[preset]), overrides or {})

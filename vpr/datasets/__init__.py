@@ -1,0 +1,51 @@
+"""Readers for geotagged image databases, looked up by name or detected from the path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+from ..errors import ConfigError, DatasetError
+from ..log import logger
+from . import csv_manifest, exif, mat, msls, paired, utm_names
+from .base import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth, make_image
+
+# Detection order matters: the specific layouts first, a plain folder of EXIF photos last.
+READERS: dict[str, ModuleType] = {
+    "mat": mat,
+    "csv": csv_manifest,
+    "msls": msls,
+    "benchmark": utm_names,
+    "places": paired,
+    "exif": exif,
+}
+FORMATS = tuple(READERS) + ("utm-names",)
+
+
+def detect_format(path: Path) -> str:
+    """The name of the first reader that recognises path."""
+    for name, reader in READERS.items():
+        if reader.detect(path):
+            return name
+    raise DatasetError(f"{path}: cannot tell the dataset format; pass --format one of {{{','.join(FORMATS)}}}")
+
+
+def load_dataset(path: str | Path, format: str | None = None, **options) -> Dataset:
+    """Read a dataset with the named reader, or the detected one; options go to the reader."""
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file or folder")
+    if path.is_dir() and not any(path.iterdir()):
+        raise DatasetError(f"{path}: the folder is empty")
+    name = format or detect_format(path)
+    if name == "utm-names":
+        name = "benchmark"
+    if name not in READERS:
+        raise ConfigError(f"unknown dataset format {name!r}; valid formats: {{{','.join(FORMATS)}}}")
+    dataset = READERS[name].read(path, **{k: v for k, v in options.items() if v is not None})
+    logger.info("loaded %r from %s (format %s)", dataset, path, name)
+    return dataset
+
+
+__all__ = ["DEFAULT_RADIUS_M", "Dataset", "FORMATS", "GeoImage", "detect_format", "ground_truth",
+           "load_dataset", "make_image"]

@@ -1,0 +1,68 @@
+"""A folder of photos with EXIF GPS tags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PIL import ExifTags, Image, UnidentifiedImageError
+
+from ..errors import DatasetError
+from ..log import logger
+from .base import IMAGE_EXTENSIONS, Dataset, GeoImage, make_image
+
+_GPS_IFD = 0x8825
+
+
+def list_images(folder: Path, recursive: bool = True) -> list[Path]:
+    """Image files below folder, sorted by path."""
+    pattern = "**/*" if recursive else "*"
+    return sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+
+
+def _dms(value, ref: str | None) -> float:
+    deg, minutes, seconds = (float(v) for v in value)
+    out = deg + minutes / 60.0 + seconds / 3600.0
+    return -out if ref in ("S", "W") else out
+
+
+def read_exif_gps(path: Path) -> GeoImage | None:
+    """The image's EXIF GPS position (and heading/time), or None when it has no GPS tags."""
+    with Image.open(path) as img:
+        exif = img.getexif()
+        gps = exif.get_ifd(_GPS_IFD) if exif else {}
+        stamp = exif.get_ifd(ExifTags.IFD.Exif).get(ExifTags.Base.DateTimeOriginal) if exif else None
+    tags = {ExifTags.GPSTAGS.get(k, k): v for k, v in gps.items()}
+    if "GPSLatitude" not in tags or "GPSLongitude" not in tags:
+        return None
+    lat = _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef"))
+    lon = _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef"))
+    heading = float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None
+    return make_image(path, lat=lat, lon=lon, heading=heading, timestamp=str(stamp) if stamp else None)
+
+
+def detect(path: Path) -> bool:
+    return path.is_dir() and bool(list_images(path))
+
+
+def read(path: Path, **_) -> Dataset:
+    """Every photo in the folder (recursively) that carries GPS; the others are counted and skipped."""
+    files = list_images(path)
+    if not files:
+        raise DatasetError(f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})")
+    images, no_gps, unreadable = [], [], []
+    for f in files:
+        try:
+            rec = read_exif_gps(f)
+        except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError) as exc:
+            unreadable.append(f"{f.name} ({type(exc).__name__})")
+            continue
+        (images.append(rec) if rec else no_gps.append(f.name))
+    if no_gps:
+        logger.warning("%s: skipped %d of %d images without EXIF GPS (e.g. %s)",
+                       path, len(no_gps), len(files), ", ".join(no_gps[:3]))
+    if unreadable:
+        logger.warning("%s: skipped %d unreadable images: %s", path, len(unreadable), ", ".join(unreadable[:5]))
+    if not images:
+        raise DatasetError(f"{path}: none of the {len(files)} images has EXIF GPS tags; "
+                           "give positions in a CSV manifest instead (see `vpr dataset --help`)")
+    return Dataset(path.name, "exif", path, images, [], skipped=len(no_gps) + len(unreadable))

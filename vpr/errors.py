@@ -1,0 +1,21 @@
+"""User-facing errors: each carries a message that says what is wrong and where."""
+
+
+class VprError(Exception):
+    """Base class of every error the CLI and the service report without a traceback."""
+
+
+class DatasetError(VprError):
+    """A dataset file or folder cannot be read (names the file and, where known, the line/field)."""
+
+
+class ImageError(VprError):
+    """An image cannot be decoded, is too large, or has an unsupported format."""
+
+
+class IndexError_(VprError):
+    """An index on disk is missing, corrupt or does not match this version of vpr."""
+
+
+class ConfigError(VprError):
+    """A configuration value or a registry name is invalid."""

@@ -1,0 +1,70 @@
+"""The extractor interface: defaults merged with the caller's configuration, features with checked shapes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..images import resize_max_side
+
+
+@dataclass
+class Features:
+    """Local features of one image: kpts [N, 4] float32 (x, y, scale, angle in degrees) in the resized
+    image's pixels, desc [N, D] float32, and the resized image size (width, height)."""
+
+    kpts: np.ndarray
+    desc: np.ndarray
+    size: tuple[int, int]
+
+    def __post_init__(self):
+        if self.kpts.ndim != 2 or self.kpts.shape[1] != 4 or self.desc.ndim != 2 \
+                or len(self.kpts) != len(self.desc):
+            raise ValueError(f"bad feature shapes kpts {self.kpts.shape}, desc {self.desc.shape}")
+
+    def __len__(self) -> int:
+        return len(self.kpts)
+
+
+class Extractor:
+    """Base class: subclasses set name, dim, default_conf and implement _extract(gray image)."""
+
+    name = "base"
+    dim = 0
+    default_conf: dict = {"resize_max": 640, "max_keypoints": 2000}
+
+    def __init__(self, conf: dict):
+        unknown = set(conf) - set(self.default_conf)
+        if unknown:
+            from ..errors import ConfigError
+
+            raise ConfigError(f"{self.name}: unknown options {sorted(unknown)}; valid: {sorted(self.default_conf)}")
+        self.conf = SimpleNamespace(**{**self.default_conf, **conf})
+
+    def __call__(self, gray: np.ndarray) -> Features:
+        """Features of a grayscale uint8 [H, W] image, after the resize policy."""
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"expected a grayscale uint8 image, got {gray.shape} {gray.dtype}")
+        img, _ = resize_max_side(gray, self.conf.resize_max)
+        kpts, desc = self._extract(img)
+        return Features(kpts.astype(np.float32), desc.astype(np.float32), (img.shape[1], img.shape[0]))
+
+    def _extract(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+
+# Descriptors are stored as uint8 (RootSIFT components are <= ~0.45, so x512 fits a byte). Queries go
+# through the same rounding so that database and query words are assigned from identical values.
+DESC_SCALE = 512.0
+
+
+def quantize_desc(desc: np.ndarray) -> np.ndarray:
+    """[N, D] float32 in [0, 0.5] -> uint8."""
+    return np.clip(np.rint(desc * DESC_SCALE), 0, 255).astype(np.uint8)
+
+
+def dequantize_desc(desc_u8: np.ndarray) -> np.ndarray:
+    """uint8 -> [N, D] float32."""
+    return desc_u8.astype(np.float32) / DESC_SCALE

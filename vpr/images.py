@@ -1,0 +1,73 @@
+"""Image decoding with limits (format from the bytes, pixel cap before a full decode) and resizing."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from .errors import ImageError
+
+DEFAULT_MAX_PIXELS = 50_000_000
+# magic bytes -> format name; the service accepts only these
+SIGNATURES = {b"\xff\xd8\xff": "jpeg", b"\x89PNG\r\n\x1a\n": "png"}
+ALLOWED_FORMATS = ("jpeg", "png", "webp")
+
+
+def sniff_format(data: bytes) -> str | None:
+    """The image format told by the leading bytes (jpeg, png, webp), or None."""
+    for magic, name in SIGNATURES.items():
+        if data.startswith(magic):
+            return name
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    return None
+
+
+def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
+    """(width, height) read from the header only, so a decompression bomb is never decoded."""
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
+        raise ImageError(f"{source}: not a readable image ({exc})") from None
+
+
+def decode_gray(data: bytes, source: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS,
+                allowed: tuple[str, ...] | None = None) -> np.ndarray:
+    """Decode bytes to a grayscale uint8 [H, W] image, refusing unknown formats and oversized images."""
+    if not data:
+        raise ImageError(f"{source}: empty file")
+    fmt = sniff_format(data)
+    if allowed is not None and fmt not in allowed:
+        raise ImageError(f"{source}: unsupported image format (accepted: {', '.join(allowed)})")
+    w, h = image_size(data, source)
+    if w * h > max_pixels:
+        raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.size == 0:
+        raise ImageError(f"{source}: image data is truncated or corrupt")
+    return img
+
+
+def read_gray(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Read an image file as grayscale uint8 [H, W]; a missing or broken file raises ImageError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ImageError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    return decode_gray(data, str(path), max_pixels)
+
+
+def resize_max_side(img: np.ndarray, max_side: int | None) -> tuple[np.ndarray, float]:
+    """Downscale so the longest side is at most max_side; returns the image and the scale applied."""
+    h, w = img.shape[:2]
+    if not max_side or max(h, w) <= max_side:
+        return img, 1.0
+    scale = max_side / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA), scale

@@ -1,0 +1,224 @@
+"""`vpr index`: dataset -> versioned index (features, vocabularies, BoVW inverted file, VLAD + PCA + faiss)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import faiss
+import numpy as np
+from tqdm import tqdm
+
+from .. import ann
+from ..bovw import InvertedFile
+from ..datasets import Dataset
+from ..errors import DatasetError, VprError
+from ..features.base import dequantize_desc
+from ..images import read_gray
+from ..log import logger
+from ..vlad import PCAWhitening
+from ..vocab import TreeVocabulary, kmeans, tree_shape
+from . import store
+from .encode import Codebooks, encode, extract, make_extractor
+
+CHUNK = 32
+_worker: dict = {}
+
+
+def _single_thread() -> None:
+    """One thread per worker process: OpenMP/OpenCV pools in every worker oversubscribe the cores."""
+    cv2.setNumThreads(1)
+    faiss.omp_set_num_threads(1)
+
+
+def _init_extract(features_conf: dict) -> None:
+    _single_thread()
+    _worker["extractor"] = make_extractor(features_conf)
+
+
+def _extract_chunk(paths: list[str]) -> list[tuple[np.ndarray, np.ndarray] | str]:
+    out = []
+    for p in paths:
+        try:
+            out.append(extract(_worker["extractor"], read_gray(p)))
+        except VprError as exc:
+            out.append(str(exc))
+    return out
+
+
+def _run_parallel(fn, init, init_args, jobs: list, workers: int, desc: str, unit_counts: list[int]):
+    """Yield fn(job) results in order, over a process pool (or inline for one worker), with a progress bar."""
+    bar = tqdm(total=sum(unit_counts), desc=desc, unit="img")
+    if workers <= 1:
+        init(*init_args)
+        for job, n in zip(jobs, unit_counts):
+            yield fn(job)
+            bar.update(n)
+    else:
+        with ProcessPoolExecutor(workers, initializer=init, initargs=init_args) as pool:
+            for res, n in zip(pool.map(fn, jobs), unit_counts):
+                yield res
+                bar.update(n)
+    bar.close()
+
+
+def extract_features(paths: list[Path], features_conf: dict, work: Path, workers: int) -> list:
+    """Per image (kpts, desc uint8) or an error string; chunks already in work/ are reused (resume)."""
+    work.mkdir(parents=True, exist_ok=True)
+    chunks = [paths[i:i + CHUNK] for i in range(0, len(paths), CHUNK)]
+    todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
+    if len(todo) < len(chunks):
+        logger.info("resuming: %d of %d feature chunks already extracted in %s", len(chunks) - len(todo),
+                    len(chunks), work)
+    jobs = [[str(p) for p in chunks[i]] for i in todo]
+    results = _run_parallel(_extract_chunk, _init_extract, (features_conf,), jobs, workers, "extract",
+                            [len(j) for j in jobs])
+    for i, res in zip(todo, results):
+        _save_chunk(work / f"chunk_{i:06d}.npz", res)
+    out = []
+    for i in range(len(chunks)):
+        out += _load_chunk(work / f"chunk_{i:06d}.npz")
+    return out
+
+
+def _save_chunk(path: Path, res: list) -> None:
+    ok = [r for r in res if not isinstance(r, str)]
+    counts = [len(r[0]) if not isinstance(r, str) else 0 for r in res]
+    errors = json.dumps([r if isinstance(r, str) else "" for r in res])
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, counts=np.array(counts, np.int64), errors=np.array(errors),
+             kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
+             desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8))
+    os.replace(tmp, path)
+
+
+def _load_chunk(path: Path) -> list:
+    with np.load(path, allow_pickle=False) as z:
+        counts, errors, kpts, desc = z["counts"], json.loads(str(z["errors"])), z["kpts"], z["desc"]
+    out, pos = [], 0
+    for n, err in zip(counts, errors):
+        out.append(err if err else (kpts[pos:pos + n], desc[pos:pos + n]))
+        pos += n
+    return out
+
+
+def _sample(descs: list[np.ndarray], n_max: int, seed: int) -> np.ndarray:
+    allx = np.concatenate(descs) if descs else np.zeros((0, 128), np.uint8)
+    if len(allx) > n_max:
+        allx = allx[np.random.default_rng(seed).choice(len(allx), n_max, replace=False)]
+    return dequantize_desc(allx)
+
+
+def train_codebooks(descs: list[np.ndarray], conf: dict) -> Codebooks:
+    """VLAD centroids and the BoVW tree from a sample of the database descriptors."""
+    total = sum(len(d) for d in descs)
+    vconf, bconf, seed = conf["vlad"], conf["bovw"], conf["seed"]
+    if total < vconf["centroids"] * 4:
+        raise DatasetError(f"only {total} local features in the database, too few to train "
+                           f"{vconf['centroids']} VLAD centroids; add images or pass --vocabulary")
+    centroids = kmeans(_sample(descs, vconf["train_max_descriptors"], seed), vconf["centroids"], 20, seed)
+    k1, k2 = tree_shape(bconf["words"], min(total, bconf["train_max_descriptors"]))
+    if k1 * k2 < bconf["words"]:
+        logger.warning("the database has %d features, too few for a %d-word vocabulary: training %d words "
+                       "instead; reuse a larger vocabulary with --vocabulary INDEX for better BoVW", total,
+                       bconf["words"], k1 * k2)
+    tree = TreeVocabulary.train(_sample(descs, bconf["train_max_descriptors"], seed + 1), k1, k2, seed=seed)
+    return Codebooks(tree, centroids)
+
+
+def _init_encode(arrays: dict) -> None:
+    _single_thread()
+    _worker["books"] = Codebooks.from_arrays(arrays)
+
+
+def _encode_chunk(items: list) -> list:
+    return [(e.words, e.vlad) for e in (encode(k, d, _worker["books"]) for k, d in items)]
+
+
+def load_vocabulary(path: Path) -> Codebooks:
+    """The codebooks of another index (its live version), to index a database too small to train its own."""
+    version = store.current_version(path)
+    store.load_manifest(version)
+    names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
+    arrays = {n: np.load(version / "vocab" / f"{n}.npy", allow_pickle=False)
+              for n in names if (version / "vocab" / f"{n}.npy").is_file()}
+    logger.info("reusing the vocabulary of %s (%d BoVW words, %d VLAD centroids)", version,
+                arrays["bovw_leaves"].shape[0] * arrays["bovw_leaves"].shape[1], len(arrays["vlad_centroids"]))
+    return Codebooks.from_arrays(arrays)
+
+
+def _work_dir(out: Path, paths: list[Path], features_conf: dict) -> Path:
+    key = hashlib.sha256(json.dumps([features_conf, [str(p) for p in paths]]).encode()).hexdigest()[:16]
+    return out / f".work-{key}"
+
+
+def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None,
+         workers: int | None = None) -> Path:
+    """Index dataset's database images into a new version of the index at out; returns the version dir."""
+    out = Path(out)
+    workers = workers or os.cpu_count() or 1
+    images = dataset.database
+    if not images:
+        raise DatasetError(f"{dataset.name}: no database images to index")
+    logger.info("indexing %r into %s with configuration %s", dataset, out, json.dumps(conf))
+    work = _work_dir(out, [im.path for im in images], conf["features"])
+    feats = extract_features([im.path for im in images], conf["features"], work, workers)
+    failed = [(im.path, f) for im, f in zip(images, feats) if isinstance(f, str)]
+    for path, err in failed[:10]:
+        logger.warning("skipped %s", err)
+    kept = [(im, f) for im, f in zip(images, feats) if not isinstance(f, str)]
+    if not kept:
+        raise DatasetError(f"{dataset.name}: none of the {len(images)} images could be read")
+    books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
+    items = [f for _, f in kept]
+    jobs = [items[i:i + CHUNK] for i in range(0, len(items), CHUNK)]
+    encoded = []
+    for res in _run_parallel(_encode_chunk, _init_encode, (books.arrays(),), jobs, workers, "encode",
+                             [len(j) for j in jobs]):
+        encoded += res
+    vlads = np.stack([v for _, v in encoded])
+    if books.pca is None:
+        books.pca = PCAWhitening.fit(vlads, conf["vlad"]["pca_dim"])
+    staging = store.staging_dir(out)
+    try:
+        _write(staging, conf, books, kept, [w for w, _ in encoded], books.pca(vlads))
+        manifest = {"config": conf, "dataset": {"name": dataset.name, "format": dataset.format,
+                                                "root": str(dataset.root)},
+                    "vocabulary_from": str(vocabulary) if vocabulary else None,
+                    "counts": {"images": len(kept), "skipped": len(failed),
+                               "keypoints": int(sum(len(f[0]) for _, f in kept)), "bovw_words": books.bovw.size,
+                               "vlad_dim": int(books.pca.dim)},
+                    "skipped": [str(p) for p, _ in failed]}
+        version = store.publish(out, staging, manifest)
+    except BaseException:
+        store.discard(staging)
+        raise
+    shutil.rmtree(work, ignore_errors=True)
+    logger.info("published %s: %d images, %d skipped", version, len(kept), len(failed))
+    return version
+
+
+def _write(d: Path, conf: dict, books: Codebooks, kept: list, words: list, vectors: np.ndarray) -> None:
+    for name, arr in books.arrays().items():
+        store.save_array(d / "vocab" / f"{name}.npy", arr)
+    ivf = InvertedFile.build(words, books.bovw.size, conf["bovw"]["sqrt_tf"], conf["bovw"]["stop_fraction"])
+    for name, arr in ivf.arrays().items():
+        store.save_array(d / "bovw" / f"{name}.npy", arr)
+    store.save_array(d / "vlad" / "vectors.npy", vectors)
+    faiss.write_index(ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"]),
+                      str(d / "vlad" / "ann.faiss"))
+    counts = np.array([len(f[0]) for _, f in kept], np.int64)
+    store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
+    store.save_array(d / "local" / "kpts.npy", np.concatenate([f[0] for _, f in kept]).astype(np.float32))
+    store.save_array(d / "local" / "words.npy", np.concatenate(words).astype(np.int32))
+    if conf["local"]["store_descriptors"]:
+        store.save_array(d / "local" / "desc.npy", np.concatenate([f[1] for _, f in kept]))
+    rows = [{"id": i, **{k: v for k, v in asdict(im).items() if k != "path"}, "path": str(im.path),
+             "name": im.name} for i, (im, _) in enumerate(kept)]
+    store.write_images_db(d / "images.sqlite", rows)

@@ -1,0 +1,142 @@
+"""Versioned on-disk index: one immutable directory per version, published atomically, checksummed.
+
+Layout: INDEX/CURRENT names the live version; INDEX/vNNNN/ holds manifest.json (configuration,
+package versions, counts, creation time, sha256 and size of every file), images.sqlite and arrays.
+A version is written into INDEX/.tmp-*/ and renamed into place, then CURRENT is replaced atomically,
+so a reader sees either the old or the new version, never a half-written one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sqlite3
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import IndexError_
+
+FORMAT = "vpr-index"
+FORMAT_VERSION = 1
+PACKAGES = ("vpr", "numpy", "faiss-cpu", "opencv-python-headless", "onnxruntime")
+IMAGE_COLUMNS = ("id", "path", "name", "lat", "lon", "easting", "northing", "zone", "heading", "timestamp", "place")
+
+
+def sha256(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def save_array(path: Path, arr: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, np.ascontiguousarray(arr), allow_pickle=False)
+
+
+def write_images_db(path: Path, rows: list[dict]) -> None:
+    """SQLite table `images` with one row per database image."""
+    con = sqlite3.connect(path)
+    with con:
+        con.execute("CREATE TABLE images (id INTEGER PRIMARY KEY, path TEXT NOT NULL, name TEXT NOT NULL, "
+                    "lat REAL, lon REAL, easting REAL, northing REAL, zone TEXT, heading REAL, timestamp TEXT, "
+                    "place TEXT)")
+        con.executemany(f"INSERT INTO images VALUES ({','.join('?' * len(IMAGE_COLUMNS))})",
+                        [tuple(r.get(c) for c in IMAGE_COLUMNS) for r in rows])
+    con.close()
+
+
+def read_images_db(path: Path) -> list[dict]:
+    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        rows = con.execute(f"SELECT {','.join(IMAGE_COLUMNS)} FROM images ORDER BY id").fetchall()
+    except sqlite3.DatabaseError as exc:
+        raise IndexError_(f"{path}: unreadable image table ({exc})") from None
+    finally:
+        con.close()
+    return [dict(zip(IMAGE_COLUMNS, r)) for r in rows]
+
+
+def _next_version(index_dir: Path) -> str:
+    nums = [int(p.name[1:]) for p in index_dir.glob("v[0-9][0-9][0-9][0-9]") if p.is_dir()]
+    return f"v{max(nums, default=0) + 1:04d}"
+
+
+def publish(index_dir: Path, staging: Path, manifest: dict) -> Path:
+    """Checksum staging's files, write its manifest, move it to the next version and point CURRENT at it."""
+    files = {}
+    for p in sorted(staging.rglob("*")):
+        if p.is_file() and p.name != "manifest.json":
+            files[p.relative_to(staging).as_posix()] = {"sha256": sha256(p), "bytes": p.stat().st_size}
+    version = _next_version(index_dir)
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "version": version,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "packages": package_versions(),
+                **manifest, "files": files}
+    (staging / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    target = index_dir / version
+    os.replace(staging, target)
+    tmp = index_dir / f".CURRENT.{os.getpid()}"
+    tmp.write_text(version + "\n")
+    with tmp.open("rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, index_dir / "CURRENT")
+    return target
+
+
+def staging_dir(index_dir: Path) -> Path:
+    index_dir.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=".tmp-", dir=index_dir))
+
+
+def discard(staging: Path) -> None:
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def current_version(index_dir: Path) -> Path:
+    """The live version directory of an index (or the directory itself when it is a version)."""
+    index_dir = Path(index_dir)
+    if (index_dir / "manifest.json").is_file():
+        return index_dir
+    current = index_dir / "CURRENT"
+    if not current.is_file():
+        raise IndexError_(f"{index_dir}: not a vpr index (no CURRENT file); build one with `vpr index`")
+    version = index_dir / current.read_text().strip()
+    if not (version / "manifest.json").is_file():
+        raise IndexError_(f"{current}: names {version.name}, which has no manifest.json")
+    return version
+
+
+def load_manifest(version_dir: Path, verify: bool = True) -> dict:
+    """The manifest of a version, after checking format and (by default) every file's size and sha256."""
+    path = version_dir / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise IndexError_(f"{path}: unreadable manifest ({exc})") from None
+    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+        raise IndexError_(f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
+                          f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr")
+    for rel, info in manifest.get("files", {}).items():
+        f = version_dir / rel
+        if not f.is_file():
+            raise IndexError_(f"{f}: file listed in the manifest is missing")
+        if f.stat().st_size != info["bytes"] or (verify and sha256(f) != info["sha256"]):
+            raise IndexError_(f"{f}: checksum mismatch, the index is corrupt; rebuild it or restore the file")
+    return manifest

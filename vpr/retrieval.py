@@ -1,0 +1,223 @@
+"""The one query pipeline shared by the CLI, the evaluator and the service:
+decode -> extract -> encode -> shortlist (BoVW / VLAD ANN / fused) -> RANSAC re-rank -> position estimate."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import numpy as np
+
+from . import ann, geo
+from .errors import ConfigError
+from .images import DEFAULT_MAX_PIXELS, decode_gray
+from .index import Index
+from .index.encode import encode, extract
+from .verify import Verification, verify_conf, verify_pair
+
+METHODS = ("bovw", "vlad", "fused")
+STAGES = ("exact", "ann")
+RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
+CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
+
+
+@dataclass
+class QueryFeatures:
+    kpts: np.ndarray
+    desc: np.ndarray
+    words: np.ndarray
+    vlad: np.ndarray  # PCA-whitened [dim]
+
+
+@dataclass
+class Match:
+    id: int
+    name: str
+    lat: float | None
+    lon: float | None
+    score: float
+    inliers: int | None = None
+    verification: Verification | None = None
+
+
+@dataclass
+class Estimate:
+    lat: float
+    lon: float
+    uncertainty_m: float
+    confidence: float
+    support: int  # number of verified database images behind it
+
+
+@dataclass
+class QueryResult:
+    matches: list[Match]
+    estimate: Estimate | None
+    num_keypoints: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    abstain_reason: str | None = None
+
+
+def rrf(rankings: list[np.ndarray], k: int = RRF_K) -> tuple[np.ndarray, np.ndarray]:
+    """Reciprocal-rank fusion: score(id) = sum over rankings of 1 / (k + rank), rank from 1; best first."""
+    scores: dict[int, float] = {}
+    for ids in rankings:
+        for rank, i in enumerate(ids.tolist(), start=1):
+            scores[i] = scores.get(i, 0.0) + 1.0 / (k + rank)
+    if not scores:
+        return np.zeros(0, np.float32), np.zeros(0, np.int64)
+    ids = np.array(list(scores), np.int64)
+    s = np.array(list(scores.values()), np.float32)
+    order = np.lexsort((ids, -s))
+    return s[order], ids[order]
+
+
+class Retriever:
+    """Answers queries against one loaded index."""
+
+    def __init__(self, index: Index, verify: dict | None = None, time_budget_ms: float = 5000.0):
+        self.index = index
+        self.verify_conf = verify_conf(verify)
+        self.time_budget_ms = time_budget_ms
+        self._exact = None
+
+    def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
+        t0 = time.perf_counter()
+        kpts, desc = extract(self.index.extractor, gray)
+        t1 = time.perf_counter()
+        e = encode(kpts, desc, self.index.books)
+        v = self.index.books.pca(e.vlad) if len(kpts) else np.zeros(self.index.books.pca.dim, np.float32)
+        t2 = time.perf_counter()
+        return QueryFeatures(kpts, desc, e.words, v), {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
+
+    def _allowed(self, prior: tuple[float, float, float] | None) -> np.ndarray | None:
+        if prior is None:
+            return None
+        lat, lon, radius_m = prior
+        pos = self.index.positions
+        d = geo.haversine_m(lat, lon, pos[:, 0], pos[:, 1])
+        return np.nonzero(np.nan_to_num(d, nan=np.inf) <= radius_m)[0]
+
+    def _vlad(self, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
+        if len(qf.kpts) == 0:
+            return np.zeros(0, np.float32), np.zeros(0, np.int64)
+        if allowed is not None:
+            s = np.asarray(self.index.vlad_vectors[allowed]) @ qf.vlad
+            order = np.argsort(-s, kind="stable")[:k]
+            return s[order], allowed[order]
+        if stage == "ann":
+            D, I = ann.search(self.index.ann, qf.vlad[None], k)
+        else:
+            if self._exact is None:  # built once: the exact reference for the `exact` evaluation stage
+                self._exact = ann.build(np.asarray(self.index.vlad_vectors), "Flat")
+            D, I = ann.search(self._exact, qf.vlad[None], k)
+        keep = I[0] >= 0
+        return D[0][keep], I[0][keep].astype(np.int64)
+
+    def _bovw(self, qf: QueryFeatures, k: int, allowed: np.ndarray | None):
+        if allowed is None:
+            return self.index.ivf.search(qf.words, k)
+        s = self.index.ivf.scores(qf.words)[allowed]
+        order = np.argsort(-s, kind="stable")[:k]
+        keep = s[order] > 0
+        return s[order][keep], allowed[order][keep]
+
+    def shortlist(self, qf: QueryFeatures, method: str, k: int, stage: str = "ann",
+                  prior: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, ids) of the k best database images by one retrieval method, best first."""
+        if method not in METHODS:
+            raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
+        if stage not in STAGES:
+            raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
+        allowed = self._allowed(prior)
+        if method == "vlad":
+            return self._vlad(qf, k, stage, allowed)
+        if method == "bovw":
+            return self._bovw(qf, k, allowed)
+        _, ids_b = self._bovw(qf, k, allowed)
+        _, ids_v = self._vlad(qf, k, stage, allowed)
+        s, ids = rrf([ids_b, ids_v])
+        return s[:k], ids[:k]
+
+    def verify(self, qf: QueryFeatures, ids: np.ndarray) -> list[Verification | None]:
+        """RANSAC for each candidate until the time budget runs out (None = not verified in time)."""
+        out: list[Verification | None] = []
+        t0 = time.perf_counter()
+        desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
+        for i in ids.tolist():
+            if (time.perf_counter() - t0) * 1e3 > self.time_budget_ms:
+                out.append(None)
+                continue
+            kpts, words, desc = self.index.local.get(i)
+            if self.verify_conf.mode == "descriptors" and desc is None:
+                raise ConfigError("this index stores no descriptors; use verification mode 'words'")
+            out.append(verify_pair(qf.kpts, kpts, self.verify_conf, desc_q,
+                                   None if desc is None else np.asarray(desc, np.float32), qf.words, words))
+        return out
+
+    def query(self, gray: np.ndarray, method: str = "fused", top_k: int = 10, shortlist: int = 50,
+              rerank: bool = True, stage: str = "ann", prior: tuple[float, float, float] | None = None,
+              return_inliers: bool = False) -> QueryResult:
+        """The full pipeline for one grayscale image."""
+        if top_k < 1 or shortlist < 1:
+            raise ConfigError("top_k and shortlist must be >= 1")
+        qf, timings = self.encode(gray)
+        t0 = time.perf_counter()
+        scores, ids = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
+        timings["shortlist"] = (time.perf_counter() - t0) * 1e3
+        matches = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())]
+        estimate, reason = None, "re-ranking disabled" if rerank is False else None
+        if rerank and matches:
+            t0 = time.perf_counter()
+            for m, v in zip(matches, self.verify(qf, ids[:shortlist])):
+                m.verification, m.inliers = v, (None if v is None else v.num_inliers)
+            matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
+            estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
+            timings["rerank"] = (time.perf_counter() - t0) * 1e3
+        elif not matches:
+            reason = "no candidates (no features or an empty shortlist)"
+        if not return_inliers:
+            for m in matches:
+                if m.verification is not None:
+                    m.verification.matches = m.verification.matches[:0]
+                    m.verification.inliers = m.verification.inliers[:0]
+        timings["total"] = sum(timings.values())
+        return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason)
+
+    def query_bytes(self, data: bytes, source: str = "upload", max_pixels: int = DEFAULT_MAX_PIXELS,
+                    allowed: tuple[str, ...] | None = None, **kw) -> QueryResult:
+        t0 = time.perf_counter()
+        gray = decode_gray(data, source, max_pixels, allowed)
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        res = self.query(gray, **kw)
+        res.timings_ms = {"decode": decode_ms, **res.timings_ms}
+        res.timings_ms["total"] += decode_ms
+        return res
+
+    def _rank_inliers(self, m: Match) -> int:
+        return m.inliers if m.inliers is not None and m.inliers >= self.verify_conf.min_inliers else 0
+
+    def _match(self, i: int, score: float) -> Match:
+        row = self.index.images[i]
+        return Match(i, row["name"], row["lat"], row["lon"], float(score))
+
+
+def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
+    """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
+    verified = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers and m.lat is not None]
+    if not verified:
+        return None, f"no candidate verified with >= {min_inliers} inliers"
+    best = max(verified, key=lambda m: m.inliers)
+    lat = np.array([m.lat for m in verified])
+    lon = np.array([m.lon for m in verified])
+    w = np.array([m.inliers for m in verified], float)
+    d_best = geo.haversine_m(best.lat, best.lon, lat, lon)
+    agree = d_best <= CONSISTENT_M
+    rival = float(w[~agree].max()) if (~agree).any() else 0.0
+    wa = w[agree]
+    est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())
+    spread = geo.haversine_m(est_lat, est_lon, lat[agree], lon[agree])
+    uncertainty = float(max(np.sqrt((wa * spread ** 2).sum() / wa.sum()), 5.0) + 5.0)
+    confidence = float(best.inliers / (best.inliers + rival + min_inliers))
+    return Estimate(est_lat, est_lon, uncertainty, confidence, int(agree.sum())), None

@@ -1,0 +1,28 @@
+"""JSON views of query results, shared by `vpr query --json`, the evaluator and the service."""
+
+from __future__ import annotations
+
+from . import geo
+from .retrieval import QueryResult
+
+
+def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
+    est = res.estimate
+    matches = []
+    for m in res.matches:
+        d = {"id": m.id, "name": m.name, "lat": m.lat, "lon": m.lon, "score": round(m.score, 6),
+             "inliers": m.inliers}
+        if est is not None and m.lat is not None:
+            d["distance_m"] = round(float(geo.haversine_m(est.lat, est.lon, m.lat, m.lon)), 2)
+        if m.verification is not None and m.verification.model is not None:
+            d["model"] = m.verification.model.round(6).tolist()
+            if with_inliers:
+                v = m.verification
+                d["inlier_matches"] = v.matches[v.inliers].tolist()
+        matches.append(d)
+    return {"matches": matches, "index_version": index.version, "num_keypoints": res.num_keypoints,
+            "estimate": None if est is None else {"lat": est.lat, "lon": est.lon,
+                                                  "uncertainty_m": round(est.uncertainty_m, 2),
+                                                  "confidence": round(est.confidence, 4), "support": est.support},
+            "abstain_reason": res.abstain_reason,
+            "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()}}

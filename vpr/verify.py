@@ -1,0 +1,110 @@
+"""Tentative correspondences (descriptor MNN + ratio test, or shared visual words) and RANSAC verification."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError
+
+MIN_MATCHES = {"homography": 4, "fundamental": 8}
+default_conf = {"model": "homography", "threshold_px": 6.0, "max_iters": 2000, "confidence": 0.999,
+                "ratio": 0.85, "mode": "words", "min_inliers": 12}
+
+
+def verify_conf(conf: dict | None = None) -> SimpleNamespace:
+    """Defaults merged with conf; unknown keys or values fail with the valid ones."""
+    conf = {**default_conf, **(conf or {})}
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise ConfigError(f"unknown verification options {sorted(unknown)}; valid: {sorted(default_conf)}")
+    if conf["model"] not in MIN_MATCHES:
+        raise ConfigError(f"unsupported model {conf['model']!r} not in {{{','.join(MIN_MATCHES)}}}")
+    if conf["mode"] not in MATCHERS:
+        raise ConfigError(f"unsupported matching mode {conf['mode']!r} not in {{{','.join(MATCHERS)}}}")
+    return SimpleNamespace(**conf)
+
+
+def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -> np.ndarray:
+    """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1)."""
+    if len(desc0) < 1 or len(desc1) < 2:
+        return np.zeros((0, 2), np.int64)
+    d0, d1 = desc0.astype(np.float32), desc1.astype(np.float32)
+    sq = (d0 * d0).sum(1)[:, None] + (d1 * d1).sum(1)[None] - 2 * d0 @ d1.T
+    nn2 = np.argpartition(sq, 1, axis=1)[:, :2]
+    dist2 = np.take_along_axis(sq, nn2, axis=1)
+    order = np.argsort(dist2, axis=1)
+    nn2, dist2 = np.take_along_axis(nn2, order, 1), np.take_along_axis(dist2, order, 1)
+    best = nn2[:, 0]
+    ok = np.maximum(dist2[:, 0], 0) <= (ratio ** 2) * np.maximum(dist2[:, 1], 0)
+    mutual = np.argmin(sq, axis=0)[best] == np.arange(len(d0))
+    keep = np.nonzero(ok & mutual)[0]
+    return np.stack([keep, best[keep]], axis=1).astype(np.int64)
+
+
+def match_words(words0: np.ndarray, words1: np.ndarray) -> np.ndarray:
+    """Correspondences from visual words that occur exactly once in each image (Philbin et al. 2007).
+
+    With a large vocabulary most words are unique per image, so this costs a sort instead of a
+    descriptor match; repeated words (bursty texture) are left out since they give ambiguous pairs.
+    """
+    if len(words0) == 0 or len(words1) == 0:
+        return np.zeros((0, 2), np.int64)
+
+    def unique_once(words):
+        w, idx, counts = np.unique(words, return_index=True, return_counts=True)
+        return w[counts == 1], idx[counts == 1]
+
+    w0, i0 = unique_once(words0)
+    w1, i1 = unique_once(words1)
+    _, a, b = np.intersect1d(w0, w1, assume_unique=True, return_indices=True)
+    return np.stack([i0[a], i1[b]], axis=1).astype(np.int64)
+
+
+MATCHERS = {"descriptors": match_mnn_ratio, "words": match_words}
+
+
+@dataclass
+class Verification:
+    """The outcome of RANSAC for one image pair: inliers [M] bool over matches [M, 2], the model 3x3."""
+
+    num_inliers: int
+    num_matches: int
+    model: np.ndarray | None = None
+    matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+
+def ransac(pts0: np.ndarray, pts1: np.ndarray, matches: np.ndarray, conf: SimpleNamespace) -> Verification:
+    """Fit a homography or fundamental matrix with MAGSAC++ (OpenCV USAC) within a bounded budget."""
+    need = MIN_MATCHES[conf.model]
+    if len(matches) < need:
+        return Verification(0, len(matches), None, matches, np.zeros(len(matches), bool))
+    p0 = np.ascontiguousarray(pts0[matches[:, 0], :2], np.float64)
+    p1 = np.ascontiguousarray(pts1[matches[:, 1], :2], np.float64)
+    try:
+        if conf.model == "homography":
+            model, mask = cv2.findHomography(p0, p1, cv2.USAC_MAGSAC, conf.threshold_px,
+                                             maxIters=int(conf.max_iters), confidence=conf.confidence)
+        else:
+            model, mask = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, conf.threshold_px,
+                                                 conf.confidence, int(conf.max_iters))
+    except cv2.error:  # degenerate configurations (all points collinear or identical)
+        model, mask = None, None
+    if model is None or mask is None or model.shape != (3, 3):
+        return Verification(0, len(matches), None, matches, np.zeros(len(matches), bool))
+    inliers = mask.ravel().astype(bool)
+    return Verification(int(inliers.sum()), len(matches), model, matches, inliers)
+
+
+def verify_pair(kpts0, kpts1, conf: SimpleNamespace, desc0=None, desc1=None, words0=None, words1=None
+                ) -> Verification:
+    """Tentative matches in conf.mode, then RANSAC; the single entry point of geometric verification."""
+    if conf.mode == "words":
+        matches = match_words(words0, words1)
+    else:
+        matches = match_mnn_ratio(desc0, desc1, conf.ratio)
+    return ransac(kpts0, kpts1, matches, conf)

@@ -1,0 +1,89 @@
+"""Visual vocabularies trained with faiss k-means: flat (VLAD, 64 words) or a two-level tree (BoVW, 65,536).
+
+The tree (Nister & Stewenius 2006) quantises in two steps of K1 and K2 distances instead of K1*K2,
+which keeps training and assignment of a 65k-word vocabulary practical on two cores.
+"""
+
+from __future__ import annotations
+
+import faiss
+import numpy as np
+
+from .log import logger
+
+FAR = 1e6  # coordinate of padding leaves that can never be the nearest
+
+
+def kmeans(x: np.ndarray, k: int, niter: int = 20, seed: int = 0) -> np.ndarray:
+    """[k, d] centroids of x [n, d] float32 (faiss k-means; n >= k)."""
+    x = np.ascontiguousarray(x, np.float32)
+    if len(x) < k:
+        raise ValueError(f"k-means needs at least {k} points, got {len(x)}")
+    km = faiss.Kmeans(x.shape[1], k, niter=niter, seed=seed, verbose=False, max_points_per_centroid=256,
+                      min_points_per_centroid=1)
+    km.train(x)
+    return km.centroids.copy()
+
+
+def nearest(x: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """Index [n] of the nearest centroid for each row of x (exact L2)."""
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    index = faiss.IndexFlatL2(centroids.shape[1])
+    index.add(np.ascontiguousarray(centroids, np.float32))
+    return index.search(np.ascontiguousarray(x, np.float32), 1)[1][:, 0]
+
+
+class TreeVocabulary:
+    """K1 x K2 words: top [K1, D] centroids and leaves [K1, K2, D]; word id = top * K2 + leaf."""
+
+    def __init__(self, top: np.ndarray, leaves: np.ndarray):
+        if top.ndim != 2 or leaves.ndim != 3 or leaves.shape[0] != top.shape[0] or leaves.shape[2] != top.shape[1]:
+            raise ValueError(f"bad vocabulary shapes top {top.shape}, leaves {leaves.shape}")
+        self.top = np.ascontiguousarray(top, np.float32)
+        self.leaves = np.ascontiguousarray(leaves, np.float32)
+        self._top_index = faiss.IndexFlatL2(top.shape[1])
+        self._top_index.add(self.top)
+        self._leaf_sq = (self.leaves ** 2).sum(-1)  # [K1, K2]
+
+    @property
+    def size(self) -> int:
+        return self.leaves.shape[0] * self.leaves.shape[1]
+
+    @classmethod
+    def train(cls, x: np.ndarray, k1: int, k2: int, niter: int = 15, seed: int = 0) -> TreeVocabulary:
+        """Train on descriptors x [n, D]; top clusters with fewer points than k2 get padding leaves."""
+        top = kmeans(x, k1, niter, seed)
+        assign = nearest(x, top)
+        leaves = np.full((k1, k2, x.shape[1]), FAR, np.float32)
+        for c in range(k1):
+            pts = x[assign == c]
+            k = min(k2, len(pts))
+            if k == 0:
+                continue
+            leaves[c, :k] = pts[:k] if k == len(pts) else kmeans(pts, k, niter, seed + c + 1)
+        logger.info("trained a %dx%d = %d-word vocabulary on %d descriptors", k1, k2, k1 * k2, len(x))
+        return cls(top, leaves)
+
+    def assign(self, x: np.ndarray) -> np.ndarray:
+        """Word id [n] int32 of each descriptor of x [n, D]."""
+        if len(x) == 0:
+            return np.zeros(0, np.int32)
+        x = np.ascontiguousarray(x, np.float32)
+        top = self._top_index.search(x, 1)[1][:, 0]
+        words = np.empty(len(x), np.int32)
+        k2 = self.leaves.shape[1]
+        order = np.argsort(top, kind="stable")
+        bounds = np.searchsorted(top[order], np.arange(self.top.shape[0] + 1))
+        for c in np.unique(top):
+            rows = order[bounds[c]:bounds[c + 1]]
+            d = self._leaf_sq[c][None] - 2.0 * x[rows] @ self.leaves[c].T
+            words[rows] = c * k2 + np.argmin(d, axis=1)
+        return words
+
+
+def tree_shape(num_words: int, num_descriptors: int, min_points_per_word: int = 10) -> tuple[int, int]:
+    """(K1, K2) for about num_words words, shrunk when there are too few descriptors to train them."""
+    words = min(num_words, max(16, num_descriptors // min_points_per_word))
+    k1 = max(4, int(round(np.sqrt(words))))
+    return k1, max(1, words // k1)
