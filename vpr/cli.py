@@ -98,6 +98,18 @@ def _query(args) -> None:
                           f"(confidence {e['confidence']:.2f})" if e else f"none ({res.abstain_reason})"))
 
 
+def _eval(args) -> None:
+    from . import evaluate
+    from .report import markdown_table
+
+    ds = _load(args.queries, args)
+    report = evaluate.main(Path(args.index), ds, Path(args.out), tuple(args.methods.split(",")),
+                           tuple(int(n) for n in args.recall.split(",")), args.radius_m, args.shortlist, args.rerank,
+                           args.limit, {"mode": args.verify_mode})
+    print(markdown_table(report))
+    print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
+
+
 def _add_dataset_args(p) -> None:
     from .datasets import FORMATS
 
@@ -175,6 +187,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_query)
+
+    p = sub.add_parser("eval", help="recall@N, PR and latency of a query set against an index",
+                       description="Evaluate a query set (any dataset the readers accept: its queries, or all its "
+                       "images when it has no query split) against an index, per method and stage.")
+    p.add_argument("index", help="index directory")
+    p.add_argument("queries", help="query dataset (folder or file)")
+    p.add_argument("--out", required=True, help="output folder for the report")
+    p.add_argument("--methods", default="bovw,vlad,fused", help="comma-separated methods (default all)")
+    p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
+    p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
+    p.add_argument("--shortlist", type=int, default=50, help="candidates re-ranked (default 50)")
+    p.add_argument("--rerank", action=argparse.BooleanOptionalAction, default=True, help="evaluate re-ranking")
+    p.add_argument("--verify-mode", default="words", choices=("words", "descriptors"), help="tentative matches")
+    p.add_argument("--limit", type=int, help="evaluate only the first N queries")
+    _add_dataset_args(p)
+    p.set_defaults(func=_eval)
     return parser
 
 

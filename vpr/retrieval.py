@@ -81,6 +81,7 @@ class Retriever:
         self.verify_conf = verify_conf(verify)
         self.time_budget_ms = time_budget_ms
         self._exact = None
+        self.last_verify_ms = 0.0
 
     def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
         t0 = time.perf_counter()
@@ -140,21 +141,44 @@ class Retriever:
         s, ids = rrf([ids_b, ids_v])
         return s[:k], ids[:k]
 
-    def verify(self, qf: QueryFeatures, ids: np.ndarray) -> list[Verification | None]:
-        """RANSAC for each candidate until the time budget runs out (None = not verified in time)."""
+    def verify(self, qf: QueryFeatures, ids: np.ndarray, cache: dict | None = None) -> list[Verification | None]:
+        """RANSAC for each candidate until the time budget runs out (None = not verified in time).
+
+        cache (database id -> Verification) lets several shortlists of one query share the work."""
         out: list[Verification | None] = []
         t0 = time.perf_counter()
+        self.last_verify_ms = 0.0  # includes the cost of cached verifications, for honest latencies
         desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
         for i in ids.tolist():
+            if cache is not None and i in cache:
+                out.append(cache[i][0])
+                self.last_verify_ms += cache[i][1]
+                continue
             if (time.perf_counter() - t0) * 1e3 > self.time_budget_ms:
                 out.append(None)
                 continue
+            t_pair = time.perf_counter()
             kpts, words, desc = self.index.local.get(i)
             if self.verify_conf.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
-            out.append(verify_pair(qf.kpts, kpts, self.verify_conf, desc_q,
-                                   None if desc is None else np.asarray(desc, np.float32), qf.words, words))
+            v = verify_pair(qf.kpts, kpts, self.verify_conf, desc_q,
+                            None if desc is None else np.asarray(desc, np.float32), qf.words, words)
+            out.append(v)
+            pair_ms = (time.perf_counter() - t_pair) * 1e3
+            self.last_verify_ms += pair_ms
+            if cache is not None:
+                cache[i] = (v, pair_ms)
         return out
+
+    def rerank(self, qf: QueryFeatures, scores: np.ndarray, ids: np.ndarray, shortlist: int,
+               cache: dict | None = None) -> list[Match]:
+        """The candidates as matches ordered by verified inliers (>= min_inliers), ties by retrieval score;
+        candidates beyond the shortlist keep their retrieval order after the verified ones."""
+        matches = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())]
+        for m, v in zip(matches, self.verify(qf, ids[:shortlist], cache)):
+            m.verification, m.inliers = v, (None if v is None else v.num_inliers)
+        matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
+        return matches
 
     def query(self, gray: np.ndarray, method: str = "fused", top_k: int = 10, shortlist: int = 50,
               rerank: bool = True, stage: str = "ann", prior: tuple[float, float, float] | None = None,
@@ -166,17 +190,17 @@ class Retriever:
         t0 = time.perf_counter()
         scores, ids = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
         timings["shortlist"] = (time.perf_counter() - t0) * 1e3
-        matches = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())]
-        estimate, reason = None, "re-ranking disabled" if rerank is False else None
-        if rerank and matches:
+        estimate, reason = None, None
+        if len(ids) == 0:
+            matches, reason = [], "no candidates (no features or an empty shortlist)"
+        elif rerank:
             t0 = time.perf_counter()
-            for m, v in zip(matches, self.verify(qf, ids[:shortlist])):
-                m.verification, m.inliers = v, (None if v is None else v.num_inliers)
-            matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
+            matches = self.rerank(qf, scores, ids, shortlist)
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
-        elif not matches:
-            reason = "no candidates (no features or an empty shortlist)"
+        else:
+            matches, reason = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())], \
+                "re-ranking disabled"
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:

@@ -93,33 +93,31 @@ def coords(images: list[GeoImage]) -> dict[str, object]:
             "zones": [im.zone for im in images]}
 
 
-def _place_key(place: str) -> tuple[bool, float | str]:
+def _place_number(place: str) -> float | None:
     try:
-        return True, float(place)
+        return float(place)
     except ValueError:
-        return False, place
+        return None
 
 
 def positives_by_place(db: list[GeoImage], queries: list[GeoImage], tolerance: int = 0) -> list[np.ndarray]:
-    """Positives by shared place label; numeric labels within +-tolerance also count (Nordland style)."""
-    numeric = {}
+    """Positives by shared place label. With numeric labels, tolerance counts neighbouring places in the
+    sorted list of database labels (so frames sampled every 10th, labelled 10, 20, ..., are +-1 apart)."""
     by_label: dict[str, list[int]] = {}
     for i, im in enumerate(db):
         by_label.setdefault(im.place, []).append(i)
-        is_num, key = _place_key(im.place)
-        if is_num:
-            numeric[i] = key
-    num_ids = np.array(list(numeric.keys()), np.int64)
-    num_vals = np.array(list(numeric.values()), float)
-    order = np.argsort(num_vals)
-    num_ids, num_vals = num_ids[order], num_vals[order]
+    numbers = {lab: _place_number(lab) for lab in by_label}
+    ordered = sorted((v, lab) for lab, v in numbers.items() if v is not None)
+    values = np.array([v for v, _ in ordered], float)
     out = []
     for q in queries:
-        is_num, key = _place_key(q.place)
-        if is_num and tolerance > 0:
-            lo = np.searchsorted(num_vals, key - tolerance, side="left")
-            hi = np.searchsorted(num_vals, key + tolerance, side="right")
-            out.append(np.sort(num_ids[lo:hi]))
+        key = _place_number(q.place)
+        if tolerance > 0 and key is not None and len(values):
+            pos = int(np.searchsorted(values, key))
+            exact = pos < len(values) and values[pos] == key
+            lo, hi = max(0, pos - tolerance), min(len(values), pos + tolerance + (1 if exact else 0))
+            ids = [i for _, lab in ordered[lo:hi] for i in by_label[lab]]
+            out.append(np.array(sorted(ids), np.int64))
         else:
             out.append(np.array(by_label.get(q.place, []), np.int64))
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from ..errors import DatasetError
@@ -14,9 +15,10 @@ KNOWN_PAIRS = (("database", "queries"), ("database", "query"), ("db", "query"), 
 
 
 def place_label(path: Path) -> str:
-    """The place of an image: its file stem, numbers normalised so '0007' and '7' agree."""
-    stem = path.stem
-    return str(int(stem)) if stem.isdigit() else stem
+    """The place of an image: the number its file stem ends with ('images-00010' -> '10', '0007' -> '7'),
+    else the whole stem."""
+    m = re.search(r"(\d+)$", path.stem)
+    return str(int(m.group(1))) if m else path.stem
 
 
 def _pair(path: Path, db_dir: str | None, query_dir: str | None) -> tuple[Path, Path] | None:

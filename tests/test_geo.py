@@ -1,0 +1,44 @@
+import numpy as np
+import pytest
+
+from vpr import geo
+from vpr.datasets import ground_truth, make_image
+from vpr.datasets.base import Dataset, positives_by_radius
+from vpr.errors import DatasetError
+
+
+def test_zone_and_round_trip():
+    assert geo.zone_of(55.7047, 13.1910) == "33U"
+    assert geo.zone_of(60.0, 5.0) == "32V"  # the Norway exception
+    e, n, z = geo.latlon_to_utm(40.4406, -79.9959)  # Pittsburgh
+    assert z == "17T" and 580_000 < e < 590_000
+    lat, lon = geo.utm_to_latlon(e, n, z)
+    assert lat == pytest.approx(40.4406, abs=1e-7) and lon == pytest.approx(-79.9959, abs=1e-7)
+
+
+def test_bad_zone():
+    with pytest.raises(DatasetError, match="invalid UTM zone"):
+        geo.parse_zone("99Q")
+
+
+def test_positives_across_a_zone_boundary():
+    # 12 E is the 32/33 boundary: points 10 m apart on either side are in different zones
+    lat = 50.0
+    dlon = 10.0 / (111_320 * np.cos(np.radians(lat)))
+    db = [make_image("a.jpg", lat=lat, lon=12.0 - dlon / 2), make_image("far.jpg", lat=lat, lon=12.01)]
+    q = [make_image("q.jpg", lat=lat, lon=12.0 + dlon / 2)]
+    assert db[0].zone != q[0].zone
+    assert [p.tolist() for p in positives_by_radius(db, q, 25.0)] == [[0]]
+
+
+def test_radius_ground_truth_matches_brute_force():
+    rng = np.random.default_rng(0)
+    lat0, lon0 = 55.70, 13.19
+    pts = rng.uniform(-0.002, 0.002, (300, 2))
+    db = [make_image(f"d{i}.jpg", lat=lat0 + a, lon=lon0 + b) for i, (a, b) in enumerate(pts[:200])]
+    q = [make_image(f"q{i}.jpg", lat=lat0 + a, lon=lon0 + b) for i, (a, b) in enumerate(pts[200:])]
+    gt = ground_truth(Dataset("t", "csv", None, db, q), 25.0)
+    xy_db = np.array([[d.easting, d.northing] for d in db])
+    for qi, qq in enumerate(q):
+        d = np.hypot(xy_db[:, 0] - qq.easting, xy_db[:, 1] - qq.northing)
+        assert gt[qi].tolist() == np.nonzero(d <= 25.0)[0].tolist()

@@ -1,0 +1,158 @@
+"""`vpr eval`: recall@N per method and stage (exact, ann, rerank), PR/AUC, latency, memory, plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import geo
+from .datasets import Dataset, GeoImage, ground_truth
+from .errors import ConfigError, VprError
+from .evaluation import (RECALL_VALUES, auc_pr, correct_at, latency_summary, precision_recall,
+                         recall_at_full_precision, recall_at_n)
+from .images import read_gray
+from .index import Index
+from .log import logger
+from .retrieval import METHODS, Retriever
+
+STAGE_NAMES = ("exact", "ann", "rerank")
+
+
+@dataclass
+class Run:
+    """Per (method, stage): the ranked ids, top-1 confidence and latency of every query."""
+
+    method: str
+    stage: str
+    ranked: list[np.ndarray] = field(default_factory=list)
+    confidence: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+
+
+def index_images(index: Index) -> list[GeoImage]:
+    return [GeoImage(Path(r["path"]), r["lat"], r["lon"], r["easting"], r["northing"], r["zone"], r["heading"],
+                     r["timestamp"], r["place"]) for r in index.images]
+
+
+def memory_report(index: Index) -> dict:
+    """Bytes on disk per database image for each index component, and the total size."""
+    groups: dict[str, int] = {}
+    for rel, info in index.manifest["files"].items():
+        key = {"vlad/ann.faiss": "ann_index", "vlad/vectors.npy": "vlad_vectors"}.get(rel, rel.split("/")[0])
+        groups[key] = groups.get(key, 0) + info["bytes"]
+    n = max(len(index), 1)
+    return {"index_bytes": sum(groups.values()),
+            "bytes_per_image": {k: round(v / n, 1) for k, v in sorted(groups.items())}}
+
+
+def _evaluate_query(retriever: Retriever, gray, runs: dict, methods, depth: int, shortlist: int, rerank: bool):
+    t0 = time.perf_counter()
+    qf, _ = retriever.encode(gray)
+    encode_ms = (time.perf_counter() - t0) * 1e3
+    cache: dict = {}
+    for method in methods:
+        for stage in ("exact", "ann"):
+            t0 = time.perf_counter()
+            scores, ids = retriever.shortlist(qf, method, max(depth, shortlist), stage)
+            run = runs[(method, stage)]
+            run.latency_ms.append(encode_ms + (time.perf_counter() - t0) * 1e3)
+            run.ranked.append(ids[:depth])
+            run.confidence.append(float(scores[0]) if len(scores) else -math.inf)
+        if rerank:
+            matches = retriever.rerank(qf, scores, ids, shortlist, cache)
+            run = runs[(method, "rerank")]
+            run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
+            run.ranked.append(np.array([m.id for m in matches[:depth]], np.int64))
+            run.confidence.append(float(matches[0].inliers or 0) if matches else -math.inf)
+
+
+def main(index_path: Path, queries: Dataset, out: Path, methods=("bovw", "vlad", "fused"),
+         recall_values=RECALL_VALUES, radius_m: float = 25.0, shortlist: int = 50, rerank: bool = True,
+         limit: int | None = None, verify: dict | None = None) -> dict:
+    """Evaluate the queries of a dataset against an index; writes the report files into out."""
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
+    index = Index.load(index_path)
+    retriever = Retriever(index, verify)
+    qims = (queries.queries or queries.database)[:limit]
+    if not qims:
+        raise VprError(f"{queries.name}: no query images")
+    gt_set = Dataset(queries.name, queries.format, queries.root, index_images(index), qims, queries.place_tolerance)
+    try:
+        positives = ground_truth(gt_set, radius_m)
+    except ValueError as exc:
+        raise VprError(f"cannot compute ground truth: {exc}") from None
+    depth = max(recall_values)
+    stages = STAGE_NAMES if rerank else STAGE_NAMES[:2]
+    runs = {(m, s): Run(m, s) for m in methods for s in stages}
+    failed = []
+    t_start = time.perf_counter()
+    for q in tqdm(qims, desc="eval", unit="query"):
+        try:
+            gray = read_gray(q.path)
+        except VprError as exc:
+            failed.append(str(exc))
+            gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer
+        _evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank)
+    wall_s = time.perf_counter() - t_start
+    has_pos = np.array([len(p) > 0 for p in positives])
+    results = []
+    for (method, stage), run in runs.items():
+        hits = correct_at(run.ranked, positives)
+        top1 = hits[:, 0] if hits.shape[1] else np.zeros(len(qims), bool)
+        p, r = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
+        results.append({"method": method, "stage": stage,
+                        "recall": {str(n): round(v, 4) for n, v in recall_at_n(run.ranked, positives, recall_values).items()},
+                        "auc_pr": round(auc_pr(p, r), 4), "recall_at_100p": round(recall_at_full_precision(p, r), 4),
+                        "latency_ms": latency_summary(run.latency_ms)})
+    report = {"index": str(index.dir), "index_version": index.version, "queries": queries.name,
+              "radius_m": radius_m, "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
+              "num_queries": len(qims), "num_queries_without_positives": int((~has_pos).sum()),
+              "unreadable_queries": failed, "shortlist": shortlist,
+              "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
+                            "or sharing a place label; ties by lower database id; PR confidence = top-1 score "
+                            "(rerank: top-1 inliers), recall over all queries with positives",
+              "throughput_qps": round(len(qims) / wall_s, 3), "memory": memory_report(index), "results": results}
+    _write_outputs(out, report, runs, positives, qims, index)
+    logger.info("wrote evaluation of %d queries to %s", len(qims), out)
+    return report
+
+
+def _write_outputs(out: Path, report: dict, runs: dict, positives, qims, index: Index) -> None:
+    from . import report as rep
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    (out / "results.md").write_text(rep.markdown_table(report))
+    rep.plot_recall(report, out / "recall.png")
+    rep.plot_pr(runs, positives, out / "pr.png")
+    last = list(runs.values())[-1]
+    _per_query_csv(out / "per_query.csv", runs, positives, qims, index)
+    rep.failure_thumbnails(out / "failures", last, positives, qims, index)
+
+
+def _per_query_csv(path: Path, runs: dict, positives, qims, index: Index, n: int = 5) -> None:
+    pos = index.positions
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["query", "method", "stage", "num_positives", "top_ids", "top_distances_m", "correct_at_1",
+                    f"correct_at_{n}"])
+        for run in runs.values():
+            for q, ranked, p in zip(qims, run.ranked, positives):
+                ids = ranked[:n]
+                if q.lat is not None and len(ids):
+                    dist = geo.haversine_m(q.lat, q.lon, pos[ids, 0], pos[ids, 1])
+                    dists = " ".join(f"{d:.1f}" for d in dist)
+                else:
+                    dists = ""
+                hit = np.isin(ids, p)
+                w.writerow([q.name, run.method, run.stage, len(p), " ".join(map(str, ids.tolist())), dists,
+                            bool(hit[:1].any()), bool(hit.any())])

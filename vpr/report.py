@@ -1,0 +1,88 @@
+"""Evaluation report files: markdown table, recall@N and PR plots, thumbnails of the worst failures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .evaluation import precision_recall
+
+
+def markdown_table(report: dict) -> str:
+    ns = list(report["results"][0]["recall"]) if report["results"] else []
+    head = "| method | stage | " + " | ".join(f"R@{n}" for n in ns) + " | AUC-PR | R@100%P | p50 ms | p95 ms |"
+    rows = [head, "|" + "---|" * (len(ns) + 6)]
+    for r in report["results"]:
+        rows.append(f"| {r['method']} | {r['stage']} | " + " | ".join(f"{r['recall'][n] * 100:.1f}" for n in ns)
+                    + f" | {r['auc_pr']:.3f} | {r['recall_at_100p']:.3f} | {r['latency_ms']['p50']:.0f} | "
+                    f"{r['latency_ms']['p95']:.0f} |")
+    notes = (f"\n{report['num_queries']} queries ({report['num_queries_without_positives']} without positives, "
+             f"excluded), ground truth by {report['ground_truth']}"
+             + (f" (radius {report['radius_m']:g} m)" if report["ground_truth"] == "radius" else "")
+             + f", shortlist {report['shortlist']}, index {report['index_version']}.\n")
+    return "\n".join(rows) + "\n" + notes
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_recall(report: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in report["results"]:
+        ns = [int(n) for n in r["recall"]]
+        ax.plot(ns, [r["recall"][str(n)] * 100 for n in ns], marker="o", label=f"{r['method']} / {r['stage']}")
+    ax.set(xlabel="N", ylabel="recall@N (%)", title=f"{report['queries']}: recall@N", ylim=(0, 101))
+    ax.set_xscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_pr(runs: dict, positives, path: Path) -> None:
+    plt = _plt()
+    has_pos = np.array([len(p) > 0 for p in positives])
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for (method, stage), run in runs.items():
+        top1 = np.array([len(r) > 0 and bool(np.isin(r[0], p)) for r, p in zip(run.ranked, positives)])
+        p, r = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
+        ax.step(r, p, where="post", label=f"{method} / {stage}")
+    ax.set(xlabel="recall", ylabel="precision", title="precision-recall (top-1)", xlim=(0, 1), ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _thumb(path, h: int = 160) -> np.ndarray:
+    img = cv2.imread(str(path))
+    if img is None:
+        return np.zeros((h, h, 3), np.uint8)
+    return cv2.resize(img, (max(1, int(img.shape[1] * h / img.shape[0])), h))
+
+
+def failure_thumbnails(folder: Path, run, positives, qims, index, n: int = 8) -> None:
+    """Query | wrong top-1 | a true positive, for the n most confident wrong answers."""
+    folder.mkdir(parents=True, exist_ok=True)
+    wrong = [q for q, (r, p) in enumerate(zip(run.ranked, positives)) if len(p) and (not len(r) or r[0] not in p)]
+    wrong.sort(key=lambda q: -run.confidence[q])
+    for k, q in enumerate(wrong[:n]):
+        tiles = [_thumb(qims[q].path)]
+        if len(run.ranked[q]):
+            tiles.append(_thumb(index.images[int(run.ranked[q][0])]["path"]))
+        tiles.append(_thumb(index.images[int(positives[q][0])]["path"]))
+        strip = np.hstack(tiles)
+        cv2.putText(strip, "query | top-1 (wrong) | a positive", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 255, 255), 1, cv2.LINE_AA)
+        cv2.imwrite(str(folder / f"{k:02d}_{Path(qims[q].name).stem[:40]}.jpg"), strip)

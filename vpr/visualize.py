@@ -1,0 +1,58 @@
+"""`vpr query --show`: the query beside its top matches, with RANSAC inlier lines and distances."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geo
+from .images import read_gray, resize_max_side
+
+TILE_H = 320
+
+
+def _tile(gray: np.ndarray, resize_max: int) -> tuple[np.ndarray, float]:
+    """Colour tile of an image and the factor from feature coordinates to tile pixels."""
+    img, _ = resize_max_side(gray, resize_max)
+    f = TILE_H / img.shape[0]
+    return cv2.cvtColor(cv2.resize(img, (int(img.shape[1] * f), TILE_H)), cv2.COLOR_GRAY2BGR), f
+
+
+def draw_result(index, query_path, gray: np.ndarray, res, out: Path, extractor, top: int = 3,
+                query_latlon: tuple[float, float] | None = None) -> Path:
+    """Write a PNG with one row per top match: query | match, inlier correspondences in green."""
+    rmax = extractor.conf.resize_max
+    qtile, qf = _tile(gray, rmax)
+    qkpts, _ = extractor(gray).kpts, None
+    rows = []
+    for rank, m in enumerate(res.matches[:top], 1):
+        row = index.images[m.id]
+        try:
+            dtile, df = _tile(read_gray(row["path"]), rmax)
+        except Exception:  # the database image may have moved: draw a blank tile
+            dtile, df = np.zeros_like(qtile), 1.0
+        canvas = np.hstack([qtile, dtile])
+        v = m.verification
+        if v is not None and len(v.matches):
+            dk = index.local.get(m.id)[0]
+            for (a, b), inl in zip(v.matches, v.inliers):
+                if not inl:
+                    continue
+                p0 = tuple(int(c) for c in qkpts[a, :2] * qf)
+                p1 = (int(dk[b, 0] * df) + qtile.shape[1], int(dk[b, 1] * df))
+                cv2.line(canvas, p0, p1, (0, 220, 0), 1, cv2.LINE_AA)
+        text = f"#{rank} id {m.id} score {m.score:.3f} inliers {m.inliers}"
+        if query_latlon and m.lat is not None:
+            text += f" {float(geo.haversine_m(*query_latlon, m.lat, m.lon)):.0f} m away"
+        cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2, cv2.LINE_AA)
+        rows.append(canvas)
+    if not rows:
+        rows = [np.hstack([qtile, np.zeros_like(qtile)])]
+        cv2.putText(rows[0], "no match", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
+    width = max(r.shape[1] for r in rows)
+    img = np.vstack([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), img)
+    return out
