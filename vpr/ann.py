@@ -32,6 +32,11 @@ def build(xb: np.ndarray, factory: str = "auto", nprobe: int = 32, train_max: in
         index = faiss.index_factory(d, resolved, faiss.METRIC_INNER_PRODUCT)
     except RuntimeError as exc:
         raise ConfigError(f"invalid faiss factory string {resolved!r}: {str(exc).splitlines()[0]}") from None
+    ivf = faiss.try_extract_index_ivf(index)
+    ivf = faiss.downcast_index(ivf) if ivf is not None else None
+    if isinstance(ivf, faiss.IndexIVFPQ):
+        # polysemous codes are unused by our search and make training ~20x slower
+        ivf.do_polysemous_training = False
     if not index.is_trained:
         rng = np.random.default_rng(seed)
         sample = xb if n <= train_max else xb[rng.choice(n, train_max, replace=False)]
@@ -56,6 +61,26 @@ def search(index: faiss.Index, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.n
     if k <= 0:
         return np.zeros((len(xq), 0), np.float32), np.zeros((len(xq), 0), np.int64)
     return index.search(np.ascontiguousarray(xq, np.float32), k)
+
+
+def search_refined(index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 4
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """ANN candidates (k * factor), re-scored exactly against the stored vectors xb (may be a memmap).
+
+    A compressed index (64 B/vector) keeps the search in memory; reading a few hundred full vectors
+    per query from disk restores the ranking of exact search at a small cost.
+    """
+    D, I = search(index, xq, k * factor if not isinstance(index, faiss.IndexFlat) else k)
+    if isinstance(index, faiss.IndexFlat):
+        return D, I
+    outD, outI = np.full((len(xq), min(k, I.shape[1])), -np.inf, np.float32), np.full((len(xq), min(k, I.shape[1])), -1)
+    for q in range(len(xq)):
+        cand = I[q][I[q] >= 0]
+        s = np.asarray(xb[np.sort(cand)]) @ xq[q]
+        cand = np.sort(cand)
+        order = np.lexsort((cand, -s))[: outI.shape[1]]
+        outD[q, : len(order)], outI[q, : len(order)] = s[order], cand[order]
+    return outD, outI
 
 
 def exact_search(xb: np.ndarray, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

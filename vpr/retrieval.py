@@ -108,7 +108,7 @@ class Retriever:
             order = np.argsort(-s, kind="stable")[:k]
             return s[order], allowed[order]
         if stage == "ann":
-            D, I = ann.search(self.index.ann, qf.vlad[None], k)
+            D, I = ann.search_refined(self.index.ann, self.index.vlad_vectors, qf.vlad[None], k)
         else:
             if self._exact is None:  # built once: the exact reference for the `exact` evaluation stage
                 self._exact = ann.build(np.asarray(self.index.vlad_vectors), "Flat")
