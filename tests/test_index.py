@@ -1,0 +1,152 @@
+"""Index build, load, query; recall on a synthetic city; corrupt files, resume, vocabulary reuse, CLI."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.errors import ConfigError, DatasetError, IndexError_, ImageError
+from vpr.evaluate import main as evaluate
+from vpr.features import get_extractor
+from vpr.index import Index, build
+from vpr.index.store import current_version
+from vpr.retrieval import Retriever
+
+
+def test_recall_on_synthetic_city(city_index, city, tmp_path):
+    report = evaluate(city_index, load_dataset(city), tmp_path / "eval", recall_values=(1, 5), rerank=False)
+    recall = {(r["method"], r["stage"]): r["recall"]["1"] for r in report["results"]}
+    for method in ("bovw", "vlad", "fused"):
+        assert recall[(method, "ann")] >= 0.90, recall
+        assert recall[(method, "exact")] >= 0.90, recall
+
+
+def test_manifest_and_layout(city_index):
+    version = current_version(city_index)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["version"] == "v0001" and manifest["counts"]["images"] == 40
+    assert manifest["config"]["features"]["name"] == "rootsift" and "numpy" in manifest["packages"]
+    for rel in ("images.sqlite", "bovw/ptr.npy", "vlad/ann.faiss", "local/kpts.npy", "local/words.npy"):
+        assert len(manifest["files"][rel]["sha256"]) == 64
+    assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
+
+
+def test_round_trip_and_query(city_index, city):
+    index = Index.load(city_index)
+    ds = load_dataset(city)
+    retriever = Retriever(index)
+    from vpr.images import read_gray
+
+    res = retriever.query(read_gray(ds.queries[12].path), method="fused", top_k=5)
+    assert res.matches[0].id == 12 and res.matches[0].inliers >= 30
+    assert res.estimate is not None and res.estimate.confidence > 0.5
+    assert abs(res.estimate.lat - ds.queries[12].lat) < 2e-4
+
+
+def test_zero_keypoint_query_answers_empty(city_index):
+    retriever = Retriever(Index.load(city_index))
+    for method in ("bovw", "vlad", "fused"):
+        res = retriever.query(np.full((480, 640), 127, np.uint8), method=method)
+        assert res.matches == [] and res.estimate is None and res.num_keypoints == 0
+
+
+def test_corrupt_file_is_refused(city_index, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(city_index, copy)
+    target = current_version(copy) / "vlad" / "vectors.npy"
+    data = bytearray(target.read_bytes())
+    data[-10] ^= 0xFF
+    target.write_bytes(bytes(data))
+    with pytest.raises(IndexError_, match=r"vectors.npy: checksum mismatch"):
+        Index.load(copy)
+    (current_version(copy) / "bovw" / "ptr.npy").unlink()
+    with pytest.raises(IndexError_, match="ptr.npy: file listed in the manifest is missing"):
+        Index.load(copy)
+    with pytest.raises(IndexError_, match="not a vpr index"):
+        Index.load(tmp_path)
+
+
+def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
+    ds = load_dataset(city)
+    ds.database = ds.database[:12]
+    out = tmp_path / "small"
+    version = build.main(config.resolve("default"), ds, out, vocabulary=city_index, workers=1)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["vocabulary_from"] == str(city_index)
+    assert manifest["counts"]["bovw_words"] == Index.load(city_index).books.bovw.size
+    # a second build of the same data reuses cached features when the first was interrupted
+    calls = []
+    real = build._extract_chunk
+    monkeypatch.setattr(build, "_extract_chunk", lambda paths: calls.append(len(paths)) or real(paths))
+    work = build._work_dir(out, [im.path for im in ds.database], config.resolve("default")["features"])
+    build.extract_features([im.path for im in ds.database], config.resolve("default")["features"], work, 1)
+    assert calls == [12]
+    build.extract_features([im.path for im in ds.database], config.resolve("default")["features"], work, 1)
+    assert calls == [12]  # nothing extracted twice
+    v2 = build.main(config.resolve("default"), ds, out, vocabulary=city_index, workers=1)
+    assert v2.name == "v0002" and current_version(out) == v2 and calls == [12]
+
+
+def test_unreadable_images_are_skipped(city, tmp_path):
+    ds = load_dataset(city)
+    ds.database = ds.database[:10]
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\xff\xd8\xff garbage")
+    ds.database.append(type(ds.database[0])(bad, 55.7, 13.19))
+    version = build.main(config.resolve("default"), ds, tmp_path / "idx", workers=1)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["counts"]["images"] == 10 and manifest["skipped"] == [str(bad)]
+
+
+def test_too_small_database(city, tmp_path):
+    ds = load_dataset(city)
+    ds.database = ds.database[:0]
+    with pytest.raises(DatasetError, match="no database images"):
+        build.main(config.resolve("default"), ds, tmp_path / "idx")
+
+
+def test_registry_errors():
+    with pytest.raises(ConfigError, match=r"unsupported features: 'surf' not in \{rootsift"):
+        get_extractor("surf")
+    with pytest.raises(ConfigError, match="unknown preset"):
+        config.resolve("huge")
+    with pytest.raises(ConfigError, match="unknown configuration key 'vald'"):
+        config.resolve("default", {"vald": {}})
+
+
+def test_cli_query_json(city_index, city, capsys, tmp_path):
+    q = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[3]
+    assert cli(["query", str(city_index), str(q), "--method", "vlad", "--top-k", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["matches"]) == 3 and {"id", "name", "lat", "lon", "score"} <= set(out["matches"][0])
+    assert out["matches"][0]["id"] == 3 and out["estimate"]["uncertainty_m"] > 0
+    assert cli(["query", str(city_index), str(q), "--no-rerank", "--show", str(tmp_path / "s.png")]) == 0
+    assert (tmp_path / "s.png").stat().st_size > 10_000
+    not_image = tmp_path / "x.jpg"
+    not_image.write_text("hello")
+    assert cli(["query", str(city_index), str(not_image)]) == 2
+    assert "not a readable image" in capsys.readouterr().err
+    assert cli(["query", str(tmp_path), str(q)]) == 2
+    assert "not a vpr index" in capsys.readouterr().err
+
+
+def test_image_errors(tmp_path):
+    from vpr.images import decode_gray, read_gray
+
+    with pytest.raises(ImageError, match="empty file"):
+        decode_gray(b"")
+    with pytest.raises(ImageError, match="cannot read"):
+        read_gray(tmp_path / "missing.jpg")
+    import cv2
+
+    ok, png = cv2.imencode(".png", np.zeros((100, 100), np.uint8))
+    with pytest.raises(ImageError, match="exceeds the limit"):
+        decode_gray(png.tobytes(), max_pixels=5000)
+    with pytest.raises(ImageError, match="unsupported image format"):
+        decode_gray(b"GIF89a" + bytes(100), allowed=("jpeg", "png"))
+    with pytest.raises(ImageError, match="truncated or corrupt"):
+        decode_gray(png.tobytes()[:60])
