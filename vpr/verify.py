@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 import cv2
+import faiss
 import numpy as np
 
 from .errors import ConfigError
@@ -28,19 +29,23 @@ def verify_conf(conf: dict | None = None) -> SimpleNamespace:
     return SimpleNamespace(**conf)
 
 
+def _knn(xq: np.ndarray, xb: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    index = faiss.IndexFlatL2(xb.shape[1])
+    index.add(xb)
+    return index.search(xq, k)
+
+
 def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -> np.ndarray:
     """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1)."""
     if len(desc0) < 1 or len(desc1) < 2:
         return np.zeros((0, 2), np.int64)
-    d0, d1 = desc0.astype(np.float32), desc1.astype(np.float32)
-    sq = (d0 * d0).sum(1)[:, None] + (d1 * d1).sum(1)[None] - 2 * d0 @ d1.T
-    nn2 = np.argpartition(sq, 1, axis=1)[:, :2]
-    dist2 = np.take_along_axis(sq, nn2, axis=1)
-    order = np.argsort(dist2, axis=1)
-    nn2, dist2 = np.take_along_axis(nn2, order, 1), np.take_along_axis(dist2, order, 1)
-    best = nn2[:, 0]
+    d0 = np.ascontiguousarray(desc0, np.float32)
+    d1 = np.ascontiguousarray(desc1, np.float32)
+    dist2, nn = _knn(d0, d1, 2)  # squared L2
+    _, back = _knn(d1, d0, 1)
+    best = nn[:, 0]
     ok = np.maximum(dist2[:, 0], 0) <= (ratio ** 2) * np.maximum(dist2[:, 1], 0)
-    mutual = np.argmin(sq, axis=0)[best] == np.arange(len(d0))
+    mutual = back[best, 0] == np.arange(len(d0))
     keep = np.nonzero(ok & mutual)[0]
     return np.stack([keep, best[keep]], axis=1).astype(np.int64)
 

@@ -14,7 +14,6 @@ import math
 import os
 import string
 from functools import lru_cache
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from tqdm import tqdm
 
 from .. import geo
 from ..log import logger
+from ..parallel import process_pool
 from .utm_names import format_name
 
 TEX_W, TEX_H = 1200, 600  # facade texture size in pixels, FACADE_M wide
@@ -234,6 +234,6 @@ def main(cfg: SynthConfig, out: Path, workers: int | None = None) -> Path:
         for job in tqdm(jobs, desc="synth", unit="place"):
             _write_place(job)
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        with process_pool(workers) as pool:
             list(tqdm(pool.map(_write_place, jobs, chunksize=4), total=len(jobs), desc="synth", unit="place"))
     return out

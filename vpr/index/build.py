@@ -6,7 +6,6 @@ import hashlib
 import json
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from ..errors import DatasetError, VprError
 from ..features.base import dequantize_desc
 from ..images import read_gray
 from ..log import logger
+from ..parallel import process_pool
 from ..vlad import PCAWhitening
 from ..vocab import TreeVocabulary, kmeans, tree_shape
 from . import store
@@ -61,7 +61,7 @@ def _run_parallel(fn, init, init_args, jobs: list, workers: int, desc: str, unit
             yield fn(job)
             bar.update(n)
     else:
-        with ProcessPoolExecutor(workers, initializer=init, initargs=init_args) as pool:
+        with process_pool(workers, init, init_args) as pool:
             for res, n in zip(pool.map(fn, jobs), unit_counts):
                 yield res
                 bar.update(n)

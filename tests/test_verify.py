@@ -1,0 +1,88 @@
+"""Geometric verification: real overlapping photos vs unrelated ones, both matching modes, degenerate input,
+and re-ranking gains on a synthetic city with strong viewpoint change."""
+
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.datasets import load_dataset
+from vpr.datasets.exif import list_images
+from vpr.datasets.synth import SynthConfig
+from vpr.datasets.synth import main as synth_main
+from vpr.errors import ConfigError
+from vpr.evaluate import main as evaluate
+from vpr.features import get_extractor
+from vpr.images import read_gray
+from vpr.index import Index, build
+from vpr.retrieval import Retriever, estimate_position, Match
+from vpr.verify import match_mnn_ratio, match_words, ransac, verify_conf, verify_pair
+from vpr.vocab import TreeVocabulary
+
+from .conftest import shared
+
+OVERLAPPING = [(0, 5), (2, 7), (3, 9), (6, 8), (8, 9), (0, 8)]
+
+
+@pytest.fixture(scope="module")
+def real_features():
+    sc, lund = list_images(shared("sacre_coeur")), list_images(shared("lund"))[:4]
+    ex = get_extractor("rootsift")
+    feats = [ex(read_gray(p)) for p in sc + lund]
+    voc = TreeVocabulary.train(np.concatenate([f.desc for f in feats]), 128, 128)
+    return feats, [voc.assign(f.desc) for f in feats], len(sc)
+
+
+@pytest.mark.parametrize("mode, overlap_min, overlap_median", [("descriptors", 40, 80), ("words", 12, 40)])
+def test_sacre_coeur_vs_unrelated(real_features, mode, overlap_min, overlap_median):
+    feats, words, n_sc = real_features
+    conf = verify_conf({"mode": mode})
+
+    def inliers(i, j):
+        return verify_pair(feats[i].kpts, feats[j].kpts, conf, feats[i].desc, feats[j].desc, words[i], words[j]).num_inliers
+
+    same = [inliers(i, j) for i, j in OVERLAPPING]
+    unrelated = [inliers(i, j) for i in range(n_sc) for j in range(n_sc, len(feats))]
+    assert min(same) >= overlap_min and np.median(same) >= overlap_median, same
+    assert max(unrelated) < conf.min_inliers, unrelated
+    assert np.median(same) > 5 * np.median(unrelated)
+
+
+def test_degenerate_inputs():
+    conf = verify_conf({"mode": "descriptors"})
+    empty_k, empty_d = np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32)
+    k = np.random.default_rng(0).random((50, 4)).astype(np.float32) * 100
+    d = np.random.default_rng(1).random((50, 128)).astype(np.float32)
+    assert match_mnn_ratio(empty_d, d).shape == (0, 2) and match_mnn_ratio(d, empty_d).shape == (0, 2)
+    assert match_words(np.zeros(0, np.int32), np.arange(5)).shape == (0, 2)
+    v = verify_pair(empty_k, k, conf, empty_d, d)
+    assert v.num_inliers == 0 and v.model is None
+    three = np.array([[0, 0], [1, 1], [2, 2]])
+    assert ransac(k, k, three, conf).num_inliers == 0  # fewer than the 4 a homography needs
+    fconf = verify_conf({"model": "fundamental"})
+    assert ransac(k, k, np.stack([np.arange(7)] * 2, 1), fconf).num_inliers == 0  # F needs 8
+    same_point = np.zeros((20, 4), np.float32)
+    assert ransac(same_point, same_point, np.stack([np.arange(20)] * 2, 1), conf).num_inliers == 0
+    with pytest.raises(ConfigError, match="unsupported model"):
+        verify_conf({"model": "affine"})
+    assert estimate_position([], 12) == (None, "no candidate verified with >= 12 inliers")
+    weak = [Match(0, "a", 55.0, 13.0, 0.9, inliers=5)]
+    assert estimate_position(weak, 12)[0] is None  # abstains instead of a confident wrong place
+
+
+def test_empty_shortlist_and_fundamental(city_index, city):
+    retriever = Retriever(Index.load(city_index), {"model": "fundamental"})
+    qf, _ = retriever.encode(read_gray(load_dataset(city).queries[5].path))
+    assert retriever.rerank(qf, np.zeros(0), np.zeros(0, np.int64), 50) == []
+    res = retriever.query(read_gray(load_dataset(city).queries[5].path), return_inliers=True)
+    best = res.matches[0]
+    assert best.id == 5 and best.verification.model.shape == (3, 3)
+    assert best.verification.inliers.sum() == best.inliers >= 30 and len(best.verification.matches) >= best.inliers
+
+
+def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
+    city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
+    build.main(config.resolve("default"), load_dataset(city), tmp_path / "idx")
+    report = evaluate(tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",),
+                      recall_values=(1, 5))
+    r1 = {r["stage"]: r["recall"]["1"] for r in report["results"]}
+    assert r1["rerank"] > r1["ann"] and r1["rerank"] >= 0.95, r1
