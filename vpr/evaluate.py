@@ -37,8 +37,10 @@ class Run:
 
 
 def index_images(index: Index) -> list[GeoImage]:
-    return [GeoImage(Path(r["path"]), r["lat"], r["lon"], r["easting"], r["northing"], r["zone"], r["heading"],
-                     r["timestamp"], r["place"]) for r in index.images]
+    """Every image of the index (live additions included) in position order."""
+    rows = [index.row(p) for p in range(len(index.alive))]
+    return [GeoImage(Path(r["path"]), r["lat"], r["lon"], r.get("easting"), r.get("northing"), r.get("zone"),
+                     r.get("heading"), r.get("timestamp"), r.get("place")) for r in rows]
 
 
 def memory_report(index: Index) -> dict:
@@ -69,7 +71,7 @@ def _evaluate_query(retriever: Retriever, gray, runs: dict, methods, depth: int,
             matches = retriever.rerank(qf, scores, ids, shortlist, cache)
             run = runs[(method, "rerank")]
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
-            run.ranked.append(np.array([m.id for m in matches[:depth]], np.int64))
+            run.ranked.append(np.array([m.pos for m in matches[:depth]], np.int64))
             run.confidence.append(float(matches[0].inliers or 0) if matches else -math.inf)
 
 

@@ -80,8 +80,8 @@ def failure_thumbnails(folder: Path, run, positives, qims, index, n: int = 8) ->
     for k, q in enumerate(wrong[:n]):
         tiles = [_thumb(qims[q].path)]
         if len(run.ranked[q]):
-            tiles.append(_thumb(index.images[int(run.ranked[q][0])]["path"]))
-        tiles.append(_thumb(index.images[int(positives[q][0])]["path"]))
+            tiles.append(_thumb(index.row(int(run.ranked[q][0]))["path"]))
+        tiles.append(_thumb(index.row(int(positives[q][0]))["path"]))
         strip = np.hstack(tiles)
         cv2.putText(strip, "query | top-1 (wrong) | a positive", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     (0, 255, 255), 1, cv2.LINE_AA)

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from . import ann, geo
+from . import geo
 from .errors import ConfigError
 from .images import DEFAULT_MAX_PIXELS, decode_gray
 from .index import Index
@@ -39,6 +39,7 @@ class Match:
     score: float
     inliers: int | None = None
     verification: Verification | None = None
+    pos: int = -1  # position in the index arrays (equals id in a freshly built index)
 
 
 @dataclass
@@ -80,7 +81,6 @@ class Retriever:
         self.index = index
         self.verify_conf = verify_conf(verify)
         self.time_budget_ms = time_budget_ms
-        self._exact = None
         self.last_verify_ms = 0.0
 
     def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
@@ -98,31 +98,18 @@ class Retriever:
         lat, lon, radius_m = prior
         pos = self.index.positions
         d = geo.haversine_m(lat, lon, pos[:, 0], pos[:, 1])
-        return np.nonzero(np.nan_to_num(d, nan=np.inf) <= radius_m)[0]
+        return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & self.index.alive)[0]
 
     def _vlad(self, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
         if len(qf.kpts) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
-        if allowed is not None:
-            s = np.asarray(self.index.vlad_vectors[allowed]) @ qf.vlad
-            order = np.argsort(-s, kind="stable")[:k]
-            return s[order], allowed[order]
-        if stage == "ann":
-            D, I = ann.search_refined(self.index.ann, self.index.vlad_vectors, qf.vlad[None], k)
-        else:
-            if self._exact is None:  # built once: the exact reference for the `exact` evaluation stage
-                self._exact = ann.build(np.asarray(self.index.vlad_vectors), "Flat")
-            D, I = ann.search(self._exact, qf.vlad[None], k)
-        keep = I[0] >= 0
-        return D[0][keep], I[0][keep].astype(np.int64)
+        return self.index.vlad_search(qf.vlad, k, stage, allowed)
 
     def _bovw(self, qf: QueryFeatures, k: int, allowed: np.ndarray | None):
-        if allowed is None:
-            return self.index.ivf.search(qf.words, k)
-        s = self.index.ivf.scores(qf.words)[allowed]
-        order = np.argsort(-s, kind="stable")[:k]
-        keep = s[order] > 0
-        return s[order][keep], allowed[order][keep]
+        s = self.index.bovw_scores(qf.words)
+        cand = np.nonzero(s > 0)[0] if allowed is None else allowed[s[allowed] > 0]
+        order = np.lexsort((cand, -s[cand]))[:k]
+        return s[cand[order]], cand[order].astype(np.int64)
 
     def shortlist(self, qf: QueryFeatures, method: str, k: int, stage: str = "ann",
                   prior: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +145,7 @@ class Retriever:
                 out.append(None)
                 continue
             t_pair = time.perf_counter()
-            kpts, words, desc = self.index.local.get(i)
+            kpts, words, desc = self.index.features(i)
             if self.verify_conf.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
             v = verify_pair(qf.kpts, kpts, self.verify_conf, desc_q,
@@ -222,9 +209,9 @@ class Retriever:
     def _rank_inliers(self, m: Match) -> int:
         return m.inliers if m.inliers is not None and m.inliers >= self.verify_conf.min_inliers else 0
 
-    def _match(self, i: int, score: float) -> Match:
-        row = self.index.images[i]
-        return Match(i, row["name"], row["lat"], row["lon"], float(score))
+    def _match(self, pos: int, score: float) -> Match:
+        row = self.index.row(pos)
+        return Match(row["id"], row["name"], row["lat"], row["lon"], float(score), pos=pos)
 
 
 def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:

@@ -28,7 +28,7 @@ def draw_result(index, query_path, gray: np.ndarray, res, out: Path, extractor, 
     qkpts, _ = extractor(gray).kpts, None
     rows = []
     for rank, m in enumerate(res.matches[:top], 1):
-        row = index.images[m.id]
+        row = index.row(m.pos)
         try:
             dtile, df = _tile(read_gray(row["path"]), rmax)
         except Exception:  # the database image may have moved: draw a blank tile
@@ -36,7 +36,7 @@ def draw_result(index, query_path, gray: np.ndarray, res, out: Path, extractor, 
         canvas = np.hstack([qtile, dtile])
         v = m.verification
         if v is not None and len(v.matches):
-            dk = index.local.get(m.id)[0]
+            dk = index.features(m.pos)[0]
             for (a, b), inl in zip(v.matches, v.inliers):
                 if not inl:
                     continue

@@ -82,8 +82,8 @@ class TreeVocabulary:
         return words
 
 
-def tree_shape(num_words: int, num_descriptors: int, min_points_per_word: int = 10) -> tuple[int, int]:
-    """(K1, K2) for about num_words words, shrunk when there are too few descriptors to train them."""
+def tree_shape(num_words: int, num_descriptors: int, min_points_per_word: int = 8) -> tuple[int, int]:
+    """(K1, K2) with K1 * K2 close to num_words, shrunk when there are too few descriptors to train them."""
     words = min(num_words, max(16, num_descriptors // min_points_per_word))
-    k1 = max(4, int(round(np.sqrt(words))))
+    k1 = max(4, int(np.sqrt(words)))
     return k1, max(1, words // k1)

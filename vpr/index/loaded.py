@@ -1,4 +1,8 @@
-"""A loaded index version: metadata, codebooks, inverted file, VLAD vectors + faiss, local features (mmap)."""
+"""A loaded index version plus its live additions/removals: the search primitives of the query path.
+
+Positions (`pos`) index the arrays: 0..N-1 are the version's images, N.. the live additions. Image ids
+are the stable external names (equal to positions in a freshly built index, kept across compaction).
+"""
 
 from __future__ import annotations
 
@@ -8,11 +12,13 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from .. import ann
 from ..bovw import InvertedFile
 from ..errors import IndexError_
 from ..log import logger
 from . import store
 from .encode import Codebooks, make_extractor
+from .live import LiveLog, LiveSegment, bovw_vector
 
 
 def _load(path: Path, mmap: bool = False) -> np.ndarray:
@@ -37,10 +43,10 @@ class LocalFeatures:
 
 
 class Index:
-    """Everything a query needs, loaded from one verified version directory."""
+    """Everything a query needs, loaded from one verified version directory (+ its live log)."""
 
-    def __init__(self, version_dir: Path, manifest: dict):
-        self.dir, self.manifest = version_dir, manifest
+    def __init__(self, index_dir: Path, version_dir: Path, manifest: dict, live: bool = True):
+        self.root, self.dir, self.manifest = index_dir, version_dir, manifest
         self.conf: dict = manifest["config"]
         self.version: str = manifest["version"]
         self.images = store.read_images_db(version_dir / "images.sqlite")
@@ -59,22 +65,131 @@ class Index:
         self.local = LocalFeatures(_load(loc / "offsets.npy"), _load(loc / "kpts.npy", True),
                                    _load(loc / "words.npy", True), _load(desc_path, True) if desc_path.is_file() else None)
         self.extractor = make_extractor(self.conf["features"])
-        self.positions = np.array([[np.nan if r["lat"] is None else r["lat"], np.nan if r["lon"] is None else r["lon"]]
-                                   for r in self.images], float).reshape(-1, 2)
-        if not (len(self.images) == self.ivf.num_images == len(self.vlad_vectors) == self.ann.ntotal
+        self.num_base = len(self.images)
+        if not (self.num_base == self.ivf.num_images == len(self.vlad_vectors) == self.ann.ntotal
                 == len(self.local.offsets) - 1):
             raise IndexError_(f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it")
+        self._exact: faiss.Index | None = None
+        self.live = LiveSegment()
+        self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
+        self._refresh()
+        if live:
+            for op in self.log.replay():
+                self._apply(op)
 
     @classmethod
-    def load(cls, path: str | Path, verify: bool = True) -> Index:
+    def load(cls, path: str | Path, verify: bool = True, live: bool = True) -> Index:
         """Load the live version of an index directory (or a version directory) after checking its files."""
         version_dir = store.current_version(Path(path))
         manifest = store.load_manifest(version_dir, verify=verify)
-        index = cls(version_dir, manifest)
-        logger.info("loaded index %s (%d images, %d BoVW words, VLAD %d-d, ANN %s) from %s", index.version,
-                    len(index), index.books.bovw.size, index.vlad_vectors.shape[1], type(index.ann).__name__,
-                    version_dir)
+        root = Path(path) if (Path(path) / "CURRENT").is_file() else version_dir.parent
+        index = cls(root, version_dir, manifest, live)
+        logger.info("loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, ANN %s) from %s",
+                    index.version, index.num_base, len(index.live.rows), len(index.live.removed),
+                    index.books.bovw.size, index.vlad_vectors.shape[1], type(index.ann).__name__, version_dir)
         return index
 
+    # --- metadata ---------------------------------------------------------------------------------
+    def _refresh(self) -> None:
+        rows = self.images + self.live.rows
+        self.positions = np.array([[np.nan if r["lat"] is None else r["lat"], np.nan if r["lon"] is None else r["lon"]]
+                                   for r in rows], float).reshape(-1, 2)
+        self.pos_of = {r["id"]: p for p, r in enumerate(rows)}
+        alive = np.ones(len(rows), bool)
+        alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
+        self.alive = alive
+        self._live_vlad = np.stack(self.live.vlad) if self.live.vlad else np.zeros((0, self.books.pca.dim), np.float32)
+
     def __len__(self) -> int:
-        return len(self.images)
+        return int(self.alive.sum())
+
+    def row(self, pos: int) -> dict:
+        return self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
+
+    def next_id(self) -> int:
+        return max(self.pos_of, default=-1) + 1
+
+    # --- search primitives (positions, best first) ----------------------------------------------
+    def bovw_scores(self, words: np.ndarray) -> np.ndarray:
+        """Cosine similarity [N + live] of a query's words to every image (removed ones score 0)."""
+        s = self.ivf.scores(words)
+        if self.live.bovw:
+            qw, qv = self.ivf.query_vector(words)
+            lookup = dict(zip(qw.tolist(), qv.tolist()))
+            extra = [sum(lookup.get(w, 0.0) * v for w, v in zip(lw.tolist(), lv.tolist())) for lw, lv in self.live.bovw]
+            s = np.concatenate([s, np.array(extra, np.float32)])
+        return np.where(self.alive, s, 0).astype(np.float32)
+
+    def vlad_search(self, v: np.ndarray, k: int, stage: str = "ann", allowed: np.ndarray | None = None):
+        """(scores, positions) of the k nearest global descriptors: the ANN index (refined) or exact."""
+        if allowed is not None:
+            base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
+            s = np.concatenate([np.asarray(self.vlad_vectors[base]) @ v, self._live_vlad[extra - self.num_base] @ v])
+            cand = np.concatenate([base, extra])
+        else:
+            fetch = k + len(self.live.removed)
+            if stage == "ann":
+                D, I = ann.search_refined(self.ann, self.vlad_vectors, v[None], fetch)
+            else:
+                if self._exact is None:  # built once: the exact reference of the `exact` evaluation stage
+                    self._exact = ann.build(np.asarray(self.vlad_vectors), "Flat")
+                D, I = ann.search(self._exact, v[None], fetch)
+            keep = I[0] >= 0
+            s = np.concatenate([D[0][keep], self._live_vlad @ v])
+            cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(self.live.vlad))])
+        ok = self.alive[cand]
+        s, cand = s[ok], cand[ok].astype(np.int64)
+        order = np.lexsort((cand, -s))[:k]
+        return s[order].astype(np.float32), cand[order]
+
+    def features(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(kpts [n, 4], words [n], desc [n, D] uint8 or None) of the image at pos."""
+        if pos < self.num_base:
+            return self.local.get(pos)
+        j = pos - self.num_base
+        return self.live.kpts[j], self.live.words[j], self.live.desc[j]
+
+    # --- live updates -----------------------------------------------------------------------------
+    def _apply(self, op: dict) -> None:
+        if op["op"] == "add":
+            f = self.log.load_features(op["id"])
+            self.live.rows.append(op["row"])
+            self.live.kpts.append(f["kpts"])
+            self.live.desc.append(f["desc"])
+            self.live.words.append(f["words"])
+            self.live.vlad.append(f["vlad"].astype(np.float32))
+            self.live.bovw.append(bovw_vector(f["words"], np.asarray(self.ivf.idf), self.ivf.sqrt_tf))
+        elif op["op"] == "remove":
+            self.live.removed.add(int(op["id"]))
+        self.live.seq = max(self.live.seq, int(op["seq"]))
+        self._refresh()
+
+    def add(self, row: dict, kpts, desc, words, vlad, image_bytes: bytes | None = None, ext: str = "jpg") -> int:
+        """Add an image durably (features and bytes first, then the log line); returns its id."""
+        image_id = self.next_id()
+        row = {**row, "id": image_id}
+        if image_bytes is not None:
+            path = self.log.image_path(image_id, ext)
+            from .live import write_durable
+
+            write_durable(path, image_bytes)
+            row["path"] = str(path)
+        self.log.save_features(image_id, kpts, desc, words, vlad)
+        op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
+        self.log.append(op)
+        self._apply(op)
+        return image_id
+
+    def remove(self, image_id: int) -> bool:
+        """Remove an image durably; False when there is no such (live) image."""
+        if image_id not in self.pos_of or image_id in self.live.removed:
+            return False
+        op = {"seq": self.live.seq + 1, "op": "remove", "id": int(image_id)}
+        self.log.append(op)
+        self._apply(op)
+        return True
+
+    def get(self, image_id: int) -> dict | None:
+        """The metadata row of a live image id, or None."""
+        pos = self.pos_of.get(image_id)
+        return None if pos is None or not self.alive[pos] else self.row(pos)

@@ -1,0 +1,128 @@
+"""Additions and removals on top of a published version, durable before they are acknowledged.
+
+INDEX/live/ holds a write-ahead log (wal.log, one JSON line per operation, fsync'd) and, per added
+image, its features (feats/ID.npz) and uploaded bytes (images/ID.EXT), written and fsync'd before the
+log line that refers to them. Replaying the log on load restores every acknowledged operation; a torn
+last line (a crash mid-write, never acknowledged) is ignored. `vpr compact` folds the log into a new
+version and records the last folded sequence number, so a crash between publishing and truncating
+the log cannot apply an operation twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..bovw import term_counts, tf_weight
+from ..errors import IndexError_
+from ..log import logger
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_durable(path: Path, data: bytes) -> None:
+    """Write a file so that it survives a crash once this returns (tmp + fsync + rename + dir fsync)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+@dataclass
+class LiveSegment:
+    """Images added since the version was built (features in memory) and removed ids."""
+
+    rows: list[dict] = field(default_factory=list)
+    kpts: list[np.ndarray] = field(default_factory=list)
+    words: list[np.ndarray] = field(default_factory=list)
+    desc: list[np.ndarray] = field(default_factory=list)
+    vlad: list[np.ndarray] = field(default_factory=list)
+    bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
+    removed: set[int] = field(default_factory=set)
+    seq: int = 0
+
+
+class LiveLog:
+    """The write-ahead log of one index directory."""
+
+    def __init__(self, index_dir: Path, folded_seq: int = 0):
+        self.dir = Path(index_dir) / "live"
+        self.path = self.dir / "wal.log"
+        self.folded_seq = folded_seq
+
+    def replay(self) -> list[dict]:
+        """The operations not yet folded into the version, in order; a torn last line is dropped."""
+        if not self.path.is_file():
+            return []
+        ops, lines = [], self.path.read_bytes().split(b"\n")
+        for n, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                op = json.loads(line)
+            except json.JSONDecodeError:
+                if n >= len(lines) - 2:  # only the last line can be torn by a crash
+                    logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
+                    continue
+                raise IndexError_(f"{self.path}: line {n + 1} is corrupt") from None
+            if op["seq"] > self.folded_seq:
+                ops.append(op)
+        return ops
+
+    def append(self, op: dict) -> None:
+        """Append one operation and fsync before returning (the acknowledgement point)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        with self.path.open("ab") as f:
+            f.write(json.dumps(op, separators=(",", ":")).encode() + b"\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def features_path(self, image_id: int) -> Path:
+        return self.dir / "feats" / f"{image_id}.npz"
+
+    def image_path(self, image_id: int, ext: str) -> Path:
+        return self.dir / "images" / f"{image_id}.{ext}"
+
+    def save_features(self, image_id: int, kpts, desc, words, vlad) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, kpts=kpts, desc=desc, words=words, vlad=vlad)
+        write_durable(self.features_path(image_id), buf.getvalue())
+
+    def load_features(self, image_id: int) -> dict[str, np.ndarray]:
+        path = self.features_path(image_id)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in ("kpts", "desc", "words", "vlad")}
+        except (OSError, ValueError, KeyError) as exc:
+            raise IndexError_(f"{path}: features of added image {image_id} unreadable ({exc})") from None
+
+    def reset(self) -> None:
+        """Empty the log after compaction (the folded sequence number guards against a crash before this)."""
+        if self.path.is_file():
+            write_durable(self.path, b"")
+
+
+def bovw_vector(words: np.ndarray, idf: np.ndarray, sqrt_tf: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(unique words, L2-normalised tf-idf weights) of one image, as the inverted file weights it."""
+    w, c = term_counts(words)
+    weight = tf_weight(c, sqrt_tf) * idf[w]
+    keep = weight > 0
+    w, weight = w[keep], weight[keep]
+    norm = np.linalg.norm(weight)
+    return w, (weight / norm if norm > 0 else weight).astype(np.float32)
