@@ -110,6 +110,27 @@ def _eval(args) -> None:
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
 
 
+def _serve(args) -> None:
+    import uvicorn
+
+    from service.config import Settings
+    from service.main import create_app
+    from .index import Index
+
+    Index.load(args.index)  # fail here, with a clear message, rather than inside the server
+    overrides = {k: v for k, v in {"max_upload_bytes": args.max_upload_bytes, "max_pixels": args.max_pixels,
+                                   "max_concurrency": args.max_concurrency}.items() if v is not None}
+    settings = Settings(index=str(args.index), **overrides)
+    print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+
+
+def _compact(args) -> None:
+    from .index import compact
+
+    print(f"current version: {compact.main(Path(args.index))}")
+
+
 def _add_dataset_args(p) -> None:
     from .datasets import FORMATS
 
@@ -203,6 +224,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="evaluate only the first N queries")
     _add_dataset_args(p)
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("serve", help="serve an index over HTTP (API + web page)",
+                       description="Start the HTTP service: POST /v1/query, /v1/images, GET /v1/index, /metrics, "
+                       "a web page at /. Limits also come from VPR_* environment variables.")
+    p.add_argument("index", help="index directory")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument("--max-upload-bytes", type=int, help="upload size cap (default 20 MiB)")
+    p.add_argument("--max-pixels", type=int, help="decoded-pixel cap (default 40 Mpx)")
+    p.add_argument("--max-concurrency", type=int, help="queries in flight before 503 (default 4)")
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("compact", help="fold added/removed images into a new index version",
+                       description="Write a new version holding the index's images after the additions and "
+                       "removals made through the service, keeping image ids, and empty the log.")
+    p.add_argument("index", help="index directory")
+    p.set_defaults(func=_compact)
     return parser
 
 

@@ -10,7 +10,11 @@ class DatasetError(VprError):
 
 
 class ImageError(VprError):
-    """An image cannot be decoded, is too large, or has an unsupported format."""
+    """An image cannot be decoded, is too large, or has an unsupported format; `status` is the HTTP code."""
+
+    def __init__(self, message: str, status: int = 400):
+        super().__init__(message)
+        self.status = status
 
 
 class IndexError_(VprError):

@@ -32,7 +32,9 @@ def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
     try:
         with Image.open(io.BytesIO(data)) as im:
             return im.size
-    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
+    except Image.DecompressionBombError as exc:
+        raise ImageError(f"{source}: refused as a decompression bomb ({exc})", 413) from None
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
         raise ImageError(f"{source}: not a readable image ({exc})") from None
 
 
@@ -43,10 +45,10 @@ def decode_gray(data: bytes, source: str = "image", max_pixels: int = DEFAULT_MA
         raise ImageError(f"{source}: empty file")
     fmt = sniff_format(data)
     if allowed is not None and fmt not in allowed:
-        raise ImageError(f"{source}: unsupported image format (accepted: {', '.join(allowed)})")
+        raise ImageError(f"{source}: unsupported image format (accepted: {', '.join(allowed)})", 415)
     w, h = image_size(data, source)
     if w * h > max_pixels:
-        raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
+        raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     if img is None or img.size == 0:
         raise ImageError(f"{source}: image data is truncated or corrupt")

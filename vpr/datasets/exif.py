@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 from PIL import ExifTags, Image, UnidentifiedImageError
@@ -25,19 +26,35 @@ def _dms(value, ref: str | None) -> float:
     return -out if ref in ("S", "W") else out
 
 
-def read_exif_gps(path: Path) -> GeoImage | None:
-    """The image's EXIF GPS position (and heading/time), or None when it has no GPS tags."""
-    with Image.open(path) as img:
-        exif = img.getexif()
-        gps = exif.get_ifd(_GPS_IFD) if exif else {}
-        stamp = exif.get_ifd(ExifTags.IFD.Exif).get(ExifTags.Base.DateTimeOriginal) if exif else None
+def _gps(img: Image.Image) -> dict | None:
+    """lat, lon, heading, timestamp from an opened image's EXIF, or None without GPS tags."""
+    exif = img.getexif()
+    gps = exif.get_ifd(_GPS_IFD) if exif else {}
+    stamp = exif.get_ifd(ExifTags.IFD.Exif).get(ExifTags.Base.DateTimeOriginal) if exif else None
     tags = {ExifTags.GPSTAGS.get(k, k): v for k, v in gps.items()}
     if "GPSLatitude" not in tags or "GPSLongitude" not in tags:
         return None
-    lat = _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef"))
-    lon = _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef"))
-    heading = float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None
-    return make_image(path, lat=lat, lon=lon, heading=heading, timestamp=str(stamp) if stamp else None)
+    return {"lat": _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef")),
+            "lon": _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef")),
+            "heading": float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None,
+            "timestamp": str(stamp) if stamp else None}
+
+
+def read_exif_gps(path: Path) -> GeoImage | None:
+    """The image's EXIF GPS position (and heading/time), or None when it has no GPS tags."""
+    with Image.open(path) as img:
+        fields = _gps(img)
+    return None if fields is None else make_image(path, **fields)
+
+
+def gps_from_bytes(data: bytes) -> tuple[float, float] | None:
+    """(lat, lon) from the EXIF of encoded image bytes, or None (no GPS, or unreadable EXIF)."""
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            fields = _gps(img)
+    except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError):
+        return None
+    return None if fields is None else (fields["lat"], fields["lon"])
 
 
 def detect(path: Path) -> bool:

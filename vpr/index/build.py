@@ -187,7 +187,8 @@ def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None
         books.pca = PCAWhitening.fit(vlads, conf["vlad"]["pca_dim"])
     staging = store.staging_dir(out)
     try:
-        _write(staging, conf, books, kept, [w for w, _ in encoded], books.pca(vlads))
+        write_arrays(staging, conf, books, image_rows([im for im, _ in kept]), [f[0] for _, f in kept],
+                     [f[1] for _, f in kept], [w for w, _ in encoded], books.pca(vlads))
         manifest = {"config": conf, "dataset": {"name": dataset.name, "format": dataset.format,
                                                 "root": str(dataset.root)},
                     "vocabulary_from": str(vocabulary) if vocabulary else None,
@@ -204,7 +205,15 @@ def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None
     return version
 
 
-def _write(d: Path, conf: dict, books: Codebooks, kept: list, words: list, vectors: np.ndarray) -> None:
+def image_rows(images) -> list[dict]:
+    """SQLite rows of GeoImages, ids = positions (a fresh index)."""
+    return [{"id": i, **{k: v for k, v in asdict(im).items() if k != "path"}, "path": str(im.path), "name": im.name}
+            for i, im in enumerate(images)]
+
+
+def write_arrays(d: Path, conf: dict, books: Codebooks, rows: list[dict], kpts: list, desc: list | None,
+                 words: list, vectors: np.ndarray) -> None:
+    """Every file of a version but the manifest: codebooks, inverted file, VLAD + faiss, local features, rows."""
     for name, arr in books.arrays().items():
         store.save_array(d / "vocab" / f"{name}.npy", arr)
     ivf = InvertedFile.build(words, books.bovw.size, conf["bovw"]["sqrt_tf"], conf["bovw"]["stop_fraction"])
@@ -213,12 +222,10 @@ def _write(d: Path, conf: dict, books: Codebooks, kept: list, words: list, vecto
     store.save_array(d / "vlad" / "vectors.npy", vectors)
     faiss.write_index(ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"]),
                       str(d / "vlad" / "ann.faiss"))
-    counts = np.array([len(f[0]) for _, f in kept], np.int64)
+    counts = np.array([len(k) for k in kpts], np.int64)
     store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
-    store.save_array(d / "local" / "kpts.npy", np.concatenate([f[0] for _, f in kept]).astype(np.float32))
+    store.save_array(d / "local" / "kpts.npy", np.concatenate(kpts).astype(np.float32))
     store.save_array(d / "local" / "words.npy", np.concatenate(words).astype(np.int32))
-    if conf["local"]["store_descriptors"]:
-        store.save_array(d / "local" / "desc.npy", np.concatenate([f[1] for _, f in kept]))
-    rows = [{"id": i, **{k: v for k, v in asdict(im).items() if k != "path"}, "path": str(im.path),
-             "name": im.name} for i, (im, _) in enumerate(kept)]
+    if conf["local"]["store_descriptors"] and desc is not None:
+        store.save_array(d / "local" / "desc.npy", np.concatenate(desc))
     store.write_images_db(d / "images.sqlite", rows)

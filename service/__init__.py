@@ -1,0 +1,1 @@
+"""The HTTP retrieval service (FastAPI): `vpr serve INDEX`."""

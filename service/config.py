@@ -1,0 +1,17 @@
+"""Service settings, from the environment (prefix VPR_) or `vpr serve` options."""
+
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VPR_")
+
+    index: str = "index"
+    max_upload_bytes: int = 20 * 1024 * 1024  # refused with 413 while streaming
+    max_pixels: int = 40_000_000  # decoded-pixel cap, checked from the header before decoding
+    max_concurrency: int = 2  # queries computed at once (one per core is the sweet spot)
+    max_queue: int = 64  # queries waiting for a slot; beyond this they are answered 503 at once
+    request_timeout_s: float = 30.0  # per-request budget; over it the answer is 504
+    verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
+    allowed_formats: tuple[str, ...] = ("jpeg", "png", "webp")
+    thumbnail_px: int = 200

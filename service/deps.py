@@ -1,0 +1,26 @@
+"""Dependencies: the shared state, and the body of an uploaded image read within the limits."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, UploadFile
+
+from .state import State
+
+
+def get_state(request: Request) -> State:
+    return request.app.state.vpr
+
+
+StateDep = Annotated[State, Depends(get_state)]
+
+
+async def read_upload(image: UploadFile | None, state: State) -> bytes:
+    """The uploaded bytes; a missing or empty field is a clear 400."""
+    if image is None:
+        raise HTTPException(400, "missing the multipart field 'image'")
+    data = await image.read()
+    if not data:
+        raise HTTPException(400, "the uploaded image is empty")
+    return data

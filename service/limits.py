@@ -1,0 +1,44 @@
+"""Request-body cap enforced while streaming: 413 before the whole upload is read."""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import HTTPException
+
+
+class BodyLimitMiddleware:
+    """Pure ASGI middleware: refuses by Content-Length at once, and counts streamed bytes otherwise."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope.get("headers", [])).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.max_bytes:
+            return await self._too_large(send)
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    # raised inside the route's body parsing, so FastAPI answers it as a 413
+                    raise HTTPException(413, self._detail())
+            return message
+
+        await self.app(scope, limited_receive, send)
+
+    def _detail(self) -> str:
+        return f"upload larger than the limit of {self.max_bytes} bytes"
+
+    async def _too_large(self, send):
+        body = json.dumps({"detail": self._detail()}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,68 @@
+"""The FastAPI app: `create_app(settings)`; the index is loaded in the lifespan, not at import."""
+
+from __future__ import annotations
+
+import asyncio
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from vpr.errors import ImageError, VprError
+from vpr.index import Index
+from vpr.log import logger
+from vpr.retrieval import Retriever
+
+from .config import Settings
+from .limits import BodyLimitMiddleware
+from .routers import images, query, system
+from .state import State
+
+STATIC = Path(__file__).parent / "static"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        index = Index.load(settings.index)
+        state = State(settings, index, Retriever(index, time_budget_ms=settings.verify_budget_ms))
+        state.slots = asyncio.Semaphore(settings.max_concurrency)
+        app.state.vpr = state
+        logger.info("serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
+                    index.version, len(index), settings.max_upload_bytes, settings.max_pixels, settings.max_concurrency)
+        yield
+        app.state.vpr = None
+
+    app = FastAPI(title="vpr", description="Visual place recognition: where was this photo taken?",
+                  version=__import__("vpr").__version__, lifespan=lifespan)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    for router in (query.router, images.router, system.router):
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    @app.exception_handler(ImageError)
+    async def image_error(request: Request, exc: ImageError):
+        return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+
+    @app.exception_handler(VprError)
+    async def vpr_error(request: Request, exc: VprError):
+        return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    @app.middleware("http")
+    async def count_requests(request: Request, call_next):
+        response = await call_next(request)
+        route = request.scope.get("route")
+        state = getattr(request.app.state, "vpr", None)
+        if state is not None:
+            state.metrics.count(request.method, getattr(route, "path", "unmatched"), response.status_code)
+        return response
+
+    return app

@@ -1,0 +1,94 @@
+"""Add, inspect and remove database images without a rebuild (durable before acknowledged)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, File, Form, HTTPException, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import Response
+
+from vpr import geo
+from vpr.datasets.exif import gps_from_bytes
+from vpr.images import decode_gray, resize_max_side, sniff_format
+
+from ..deps import StateDep, read_upload
+from ..schemas import AddedOut, ImageOut
+
+router = APIRouter(prefix="/v1", tags=["images"])
+
+
+@router.post("/images", response_model=AddedOut, status_code=201)
+async def add_image(
+    state: StateDep,
+    image: Annotated[UploadFile | None, File(description="geotagged photo")] = None,
+    lat: Annotated[float | None, Form(ge=-90, le=90)] = None,
+    lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
+    heading: Annotated[float | None, Form(ge=0, le=360)] = None,
+    name: Annotated[str | None, Form(max_length=255)] = None,
+) -> dict:
+    data = await read_upload(image, state)
+    if (lat is None) != (lon is None):
+        raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
+
+    def run() -> dict:
+        gray = decode_gray(data, image.filename or "upload", state.settings.max_pixels, state.settings.allowed_formats)
+        pos = (lat, lon) if lat is not None else gps_from_bytes(data)
+        if pos is None:
+            raise HTTPException(422, "the image has no EXIF GPS position; send lat and lon")
+        qf, _ = state.retriever.encode(gray)
+        if len(qf.kpts) == 0:
+            raise HTTPException(422, "the image has no local features, so it could never be matched")
+        east, north, zone = geo.latlon_to_utm(*pos)
+        row = {"name": name or image.filename or "upload", "lat": pos[0], "lon": pos[1], "easting": east,
+               "northing": north, "zone": zone, "heading": heading, "timestamp": None, "place": None, "path": ""}
+        ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
+        with state.lock.write():
+            image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext)
+        return {"id": image_id, "num_keypoints": int(len(qf.kpts))}
+
+    return await run_in_threadpool(run)
+
+
+def _row(state, image_id: int) -> dict:
+    row = state.index.get(image_id)
+    if row is None:
+        raise HTTPException(404, f"no image with id {image_id}")
+    return row
+
+
+@router.get("/images/{image_id}", response_model=ImageOut)
+def get_image(state: StateDep, image_id: int) -> dict:
+    row = _row(state, image_id)
+    return {**row, "added": state.index.pos_of[image_id] >= state.index.num_base}
+
+
+@router.get("/images/{image_id}/thumbnail", responses={200: {"content": {"image/jpeg": {}}}})
+def thumbnail(state: StateDep, image_id: int) -> Response:
+    row = _row(state, image_id)
+    img = cv2.imread(row["path"])
+    if img is None:
+        raise HTTPException(404, f"the file of image {image_id} is not available on the server")
+    img, _ = resize_max_side(img, state.settings.thumbnail_px)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return Response(buf.tobytes(), media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+
+@router.delete("/images/{image_id}")
+def remove_image(state: StateDep, image_id: int) -> dict:
+    with state.lock.write():
+        if not state.index.remove(image_id):
+            raise HTTPException(404, f"no image with id {image_id}")
+    return {"id": image_id, "removed": True}
+
+
+@router.get("/positions")
+def positions(state: StateDep, limit: int = 5000) -> dict:
+    """Database positions for the page's map: [[id, lat, lon], ...] (evenly subsampled to limit)."""
+    idx = state.index
+    pos = np.nonzero(idx.alive & ~np.isnan(idx.positions[:, 0]))[0]
+    if len(pos) > limit:
+        pos = pos[np.linspace(0, len(pos) - 1, limit).astype(int)]
+    return {"positions": [[idx.row(int(p))["id"], float(idx.positions[p, 0]), float(idx.positions[p, 1])] for p in pos]}

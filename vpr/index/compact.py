@@ -1,0 +1,49 @@
+"""`vpr compact`: fold live additions and removals into a new version (no feature re-extraction)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import VprError
+from ..log import logger
+from . import store
+from .build import write_arrays
+from .loaded import Index
+
+
+def main(index_dir: Path) -> Path:
+    """Publish a version holding the live images of index_dir (ids kept), then empty its log."""
+    index = Index.load(index_dir)
+    keep = np.nonzero(index.alive)[0]
+    if len(keep) == 0:
+        raise VprError(f"{index_dir}: every image was removed; nothing to compact")
+    folded = index.live.seq
+    if folded == 0:
+        logger.info("%s: no additions or removals to fold", index_dir)
+        return index.dir
+    feats = [index.features(int(p)) for p in keep]
+    vectors = np.concatenate([np.asarray(index.vlad_vectors), index._live_vlad])[keep]
+    rows = [index.row(int(p)) for p in keep]
+    has_desc = all(d is not None for _, _, d in feats)
+    staging = store.staging_dir(Path(index_dir))
+    try:
+        write_arrays(staging, index.conf, index.books, rows, [np.asarray(k) for k, _, _ in feats],
+                     [np.asarray(d) for _, _, d in feats] if has_desc else None, [np.asarray(w) for _, w, _ in feats],
+                     vectors)
+        m = index.manifest
+        counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
+        version = store.publish(Path(index_dir), staging, {
+            "config": m["config"], "dataset": m.get("dataset"), "vocabulary_from": m.get("vocabulary_from"),
+            "counts": counts, "skipped": m.get("skipped", []), "compacted_from": index.version, "folded_seq": folded})
+    except BaseException:
+        store.discard(staging)
+        raise
+    # the new manifest's folded_seq already makes the old log lines inert; now drop them
+    index.log.reset()
+    shutil.rmtree(index.log.dir / "feats", ignore_errors=True)
+    logger.info("compacted %s into %s: %d images (%d added, %d removed since %s)", index_dir, version.name,
+                len(rows), len(index.live.rows), len(index.live.removed), index.version)
+    return version
