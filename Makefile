@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 VPR := $(VENV)/bin/vpr
 DEMO ?= demo
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench browser clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,15 +15,24 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-## Install, render a sample city, index it, query it and evaluate it.
+## Install, render a sample city, index it, query and evaluate it, then serve it on http://127.0.0.1:8000/.
 demo: setup
-	$(VPR) synth $(DEMO)/city --places 60 --seed 1
-	$(VPR) index $(DEMO)/city --out $(DEMO)/index
+	test -f $(DEMO)/city/.done || ($(VPR) synth $(DEMO)/city --places 60 --seed 1 && touch $(DEMO)/city/.done)
+	test -f $(DEMO)/index/CURRENT || $(VPR) index $(DEMO)/city --out $(DEMO)/index
 	$(VPR) query $(DEMO)/index "$$(ls $(DEMO)/city/images/test/queries/*.jpg | head -n 1)" --top-k 5 --show $(DEMO)/query.png
 	$(VPR) eval $(DEMO)/index $(DEMO)/city --out $(DEMO)/eval
+	@echo "open http://127.0.0.1:8000/ (Ctrl-C to stop)"
+	$(VPR) serve $(DEMO)/index --host 127.0.0.1 --port 8000
+
+## Debian's chromium + chromedriver for the web-page test (installed when missing and we are root).
+browser:
+	@if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; \
+	  else echo "chromium not installed: the browser test will be skipped"; fi; fi
 
 ## Install the test dependencies and run the whole suite.
-test: setup
+test: setup browser
 	$(PY) -m pytest -q tests
 
 ## Benchmarks (numbers, not pass/fail): indexing throughput, bytes per image, latency, ANN at 1M.

@@ -93,6 +93,13 @@ def bench_query(args) -> dict:
     return out
 
 
+def faiss_nprobe(index) -> int:
+    import faiss
+
+    ivf = faiss.try_extract_index_ivf(index)
+    return int(ivf.nprobe) if ivf is not None else 0
+
+
 def bench_ann(args) -> dict:
     rng = np.random.default_rng(0)
     d, rank = 256, 32
@@ -109,11 +116,11 @@ def bench_ann(args) -> dict:
     xb, xq = vectors(args.n), vectors(args.nq)
     t0 = time.perf_counter()
     index = ann.build(xb, ann.resolve_factory("auto", args.n, d) if args.factory == "auto" else args.factory,
-                      nprobe=args.nprobe, train_max=100_000)
+                      nprobe=args.nprobe if args.nprobe == "auto" else int(args.nprobe), train_max=160_000)
     build_s = time.perf_counter() - t0
     _, Iref = ann.exact_search(xb, xq, 10)
     res = {"n": args.n, "d": d, "factory": args.factory if args.factory != "auto" else ann.resolve_factory("auto", args.n, d),
-           "nprobe": args.nprobe, "build_s": round(build_s, 1), "bytes_per_vector": index.sa_code_size()}
+           "nprobe": faiss_nprobe(index), "build_s": round(build_s, 1), "bytes_per_vector": index.sa_code_size()}
     for name, fn in (("pq_only", lambda q: ann.search(index, q, 10)),
                      ("pq_refined", lambda q: ann.search_refined(index, xb, q, 10))):
         lat, found = [], []
@@ -143,14 +150,14 @@ def main() -> None:
     p.add_argument("--n", type=int, default=1_000_000)
     p.add_argument("--nq", type=int, default=200)
     p.add_argument("--factory", default="auto")
-    p.add_argument("--nprobe", type=int, default=32)
+    p.add_argument("--nprobe", default="auto", help="IVF lists probed (default auto: 1/16 of them)")
     p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     args = parser.parse_args()
     setup_logging()
     Path(args.work).mkdir(parents=True, exist_ok=True)
     if args.what == "all":
         for what, extra in (("index", {"places": 1000, "seed": 100, "preset": "default"}),
-                            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": 32})):
+                            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": "auto"})):
             ns = argparse.Namespace(work=args.work, **extra)
             res = {"index": bench_index, "ann": bench_ann}[what](ns)
             print(json.dumps({what: res}, indent=2), flush=True)

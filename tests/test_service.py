@@ -182,3 +182,17 @@ def test_bad_input_never_corrupts_the_index(client, index_copy, city):
     client.post("/v1/query", files={"image": ("x.png", b"junk")})
     index = Index.load(index_copy)
     assert len(index) == 40 and index.live.seq == 0
+
+
+def test_serving_path_does_not_import_torch(index_copy, city):
+    import subprocess
+    import sys
+
+    code = ("import sys; from fastapi.testclient import TestClient; from service.main import create_app; "
+            "from service.config import Settings; "
+            f"c = TestClient(create_app(Settings(index={str(index_copy)!r}))); c.__enter__(); "
+            f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(sorted((city / 'images' / 'test' / 'queries').glob('*.jpg'))[0])!r}, 'rb').read())}}); "
+            "assert r.status_code == 200; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"

@@ -22,9 +22,12 @@ def resolve_factory(factory: str, n: int, d: int, pq_bytes: int = 64) -> str:
     return f"IVF{nlist},PQ{m}"
 
 
-def build(xb: np.ndarray, factory: str = "auto", nprobe: int = 32, train_max: int = 200_000,
+def build(xb: np.ndarray, factory: str = "auto", nprobe: int | str = "auto", train_max: int = 200_000,
           seed: int = 0) -> faiss.Index:
-    """A trained faiss index holding xb [N, d] float32 (ids = row numbers)."""
+    """A trained faiss index holding xb [N, d] float32 (ids = row numbers).
+
+    nprobe 'auto' probes 1/16 of the inverted lists: at 1M vectors (4096 lists) that is 256 lists,
+    about 2 ms a query on 2 cores, where 32 lists lost half of the exact top-10 in the benchmark."""
     xb = np.ascontiguousarray(xb, np.float32)
     n, d = xb.shape
     resolved = resolve_factory(factory, n, d)
@@ -43,7 +46,10 @@ def build(xb: np.ndarray, factory: str = "auto", nprobe: int = 32, train_max: in
         logger.info("training faiss %s on %d vectors", resolved, len(sample))
         index.train(sample)
     index.add(xb)
-    set_nprobe(index, nprobe)
+    ivf = faiss.try_extract_index_ivf(index)
+    if nprobe == "auto":
+        nprobe = max(16, ivf.nlist // 16) if ivf is not None else 1
+    set_nprobe(index, int(nprobe))
     return index
 
 
@@ -63,7 +69,7 @@ def search(index: faiss.Index, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.n
     return index.search(np.ascontiguousarray(xq, np.float32), k)
 
 
-def search_refined(index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 4
+def search_refined(index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 10
                    ) -> tuple[np.ndarray, np.ndarray]:
     """ANN candidates (k * factor), re-scored exactly against the stored vectors xb (may be a memmap).
 

@@ -1,0 +1,134 @@
+"""`vpr serve` as a real process on loopback: concurrency, overload, SIGKILL durability, compaction."""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from vpr.cli import main as cli
+from vpr.index import Index
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, index: Path, *args: str, env: dict | None = None):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc = subprocess.Popen([sys.executable, "-m", "vpr.cli", "serve", str(index), "--port", str(self.port),
+                                      *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     env={**os.environ, **(env or {})})
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.proc.stderr.read().decode()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        raise RuntimeError("server did not become ready")
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=20)
+
+
+@pytest.fixture()
+def index_copy(city_index, tmp_path):
+    dst = tmp_path / "index"
+    shutil.copytree(city_index, dst)
+    return dst
+
+
+def _queries(city):
+    return sorted((city / "images" / "test" / "queries").glob("*.jpg"))
+
+
+def test_32_concurrent_queries_all_answered(index_copy, city):
+    server = Server(index_copy)
+    try:
+        paths = _queries(city)[:32]
+
+        def ask(i):
+            r = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", paths[i].read_bytes())}, timeout=120)
+            return r.status_code, r.json()["matches"][0]["id"] if r.status_code == 200 else None
+
+        with ThreadPoolExecutor(32) as pool:
+            results = list(pool.map(ask, range(32)))
+        assert all(status == 200 for status, _ in results), results
+        assert sum(top == i for i, (_, top) in enumerate(results)) >= 30
+    finally:
+        server.stop()
+
+
+def test_overload_answers_503_not_a_collapse(index_copy, city):
+    server = Server(index_copy, "--max-concurrency", "1", env={"VPR_MAX_QUEUE": "0"})
+    try:
+        data = _queries(city)[0].read_bytes()
+        with ThreadPoolExecutor(8) as pool:
+            codes = list(pool.map(lambda _: httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", data)},
+                                                       timeout=120).status_code, range(8)))
+        assert 200 in codes and 503 in codes and set(codes) <= {200, 503}, codes
+        assert httpx.get(server.url + "/healthz").status_code == 200
+    finally:
+        server.stop()
+
+
+def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
+    server = Server(index_copy)
+    added = {}
+    try:
+        for i, path in enumerate(_queries(city)[:5]):
+            img = cv2.flip(cv2.imread(str(path)), 1)
+            r = httpx.post(server.url + "/v1/images", files={"image": (f"new{i}.jpg", cv2.imencode(".jpg", img)[1].tobytes())},
+                           data={"lat": str(55.8 + i * 1e-3), "lon": "13.3"}, timeout=60)
+            assert r.status_code == 201
+            added[r.json()["id"]] = img
+        assert httpx.delete(server.url + "/v1/images/0").status_code == 200
+    finally:
+        server.kill()  # no shutdown hook runs
+    server = Server(index_copy)
+    try:
+        for image_id, img in added.items():
+            assert httpx.get(f"{server.url}/v1/images/{image_id}").status_code == 200
+        assert httpx.get(f"{server.url}/v1/images/0").status_code == 404
+        first = next(iter(added))
+        r = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", cv2.imencode(".jpg", added[first])[1].tobytes())},
+                       timeout=60)
+        assert r.json()["matches"][0]["id"] == first
+    finally:
+        server.stop()
+    # fold the log into a new version: same ids, same answers, empty log
+    assert cli(["compact", str(index_copy)]) == 0
+    index = Index.load(index_copy)
+    assert index.version == "v0002" and index.num_base == 44 and not index.live.rows and not index.live.removed
+    assert index.get(0) is None and index.get(first)["name"] == "new0.jpg"
+    assert (index_copy / "live" / "wal.log").read_bytes() == b""
+
+
+def test_torn_log_line_is_ignored(index_copy):
+    log = index_copy / "live" / "wal.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_bytes(b'{"seq":1,"op":"remove","id":2}\n{"seq":2,"op":"rem')
+    index = Index.load(index_copy)
+    assert index.live.removed == {2} and len(index) == 39

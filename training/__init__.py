@@ -1,0 +1,1 @@
+"""NetVLAD training and export (torch; the `train` extra). Not imported by the serving path."""
