@@ -9,8 +9,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -36,13 +34,19 @@ async def _run(url: str, files: list[bytes], clients: int, total: int) -> dict:
         await asyncio.gather(*(worker(client) for _ in range(clients)))
         wall = time.perf_counter() - t0
     a = np.array(lat)
-    return {"clients": clients, "requests": total, "status": codes, "throughput_qps": round(total / wall, 2),
-            "latency_ms": {p: round(float(np.percentile(a, int(p[1:]))), 1) for p in ("p50", "p95", "p99")}}
+    return {
+        "clients": clients,
+        "requests": total,
+        "status": codes,
+        "throughput_qps": round(total / wall, 2),
+        "latency_ms": {p: round(float(np.percentile(a, int(p[1:]))), 1) for p in ("p50", "p95", "p99")},
+    }
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.load", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.load", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("index")
     parser.add_argument("queries", help="folder of query images")
     parser.add_argument("--clients", default="1,8,32")
@@ -51,7 +55,10 @@ def main() -> None:
     files = [p.read_bytes() for p in sorted(Path(args.queries).rglob("*.jpg"))[:200]]
     server = Server(Path(args.index), env={"VPR_MAX_QUEUE": "256"})
     try:
-        out = [asyncio.run(_run(server.url, files, int(c), max(args.requests, int(c)))) for c in args.clients.split(",")]
+        out = [
+            asyncio.run(_run(server.url, files, int(c), max(args.requests, int(c))))
+            for c in args.clients.split(",")
+        ]
     finally:
         server.stop()
     print(json.dumps({"load": out}, indent=2))

@@ -21,7 +21,6 @@ from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.evaluate import memory_report
-from vpr.images import read_gray
 from vpr.index import Index, build
 from vpr.log import setup_logging
 from vpr.retrieval import Retriever
@@ -30,8 +29,10 @@ from vpr.vlad import l2n
 
 def _city(places: int, seed: int, root: Path) -> Path:
     city = root / f"city_{places}_{seed}"
-    if not (city / "images" / "test" / "queries").is_dir() or \
-            len(list((city / "images" / "test" / "queries").glob("*.jpg"))) < places:
+    if (
+        not (city / "images" / "test" / "queries").is_dir()
+        or len(list((city / "images" / "test" / "queries").glob("*.jpg"))) < places
+    ):
         synth_main(SynthConfig(places=places, seed=seed), city)
     return city
 
@@ -46,10 +47,20 @@ def bench_index(args) -> dict:
     version = build.main(config.resolve(args.preset), db, out)
     wall = time.perf_counter() - t0
     index = Index.load(out)
-    res = {"images": len(db.database), "wall_s": round(wall, 1), "images_per_s": round(len(db.database) / wall, 2),
-           "cores": os.cpu_count(), "version": str(version), **memory_report(index)}
-    res["bytes_per_image"]["ann_index"] = round(index.ann.sa_code_size() if hasattr(index.ann, "sa_code_size")
-                                               else res["bytes_per_image"]["ann_index"], 1)
+    res = {
+        "images": len(db.database),
+        "wall_s": round(wall, 1),
+        "images_per_s": round(len(db.database) / wall, 2),
+        "cores": os.cpu_count(),
+        "version": str(version),
+        **memory_report(index),
+    }
+    res["bytes_per_image"]["ann_index"] = round(
+        index.ann.sa_code_size()
+        if hasattr(index.ann, "sa_code_size")
+        else res["bytes_per_image"]["ann_index"],
+        1,
+    )
     return res
 
 
@@ -73,23 +84,34 @@ def bench_query(args) -> dict:
             t_dec = (time.perf_counter() - t0) * 1e3
             qf, tim = r.encode(gray)
             t1 = time.perf_counter()
-            sb, ib = r.shortlist(qf, "bovw", 50)
+            r.shortlist(qf, "bovw", 50)
             t2 = time.perf_counter()
-            sv, iv = r.shortlist(qf, "vlad", 50)
+            r.shortlist(qf, "vlad", 50)
             t3 = time.perf_counter()
             s, ids = r.shortlist(qf, "fused", 50)
             t4 = time.perf_counter()
             r.rerank(qf, s, ids, 50)
             t5 = time.perf_counter()
-            row = {"decode+extract": t_dec + tim["extract"], "encode": tim["encode"], "bovw": (t2 - t1) * 1e3,
-                   "vlad_ann": (t3 - t2) * 1e3, "fused_shortlist": (t4 - t3) * 1e3, "rerank_50": (t5 - t4) * 1e3}
-            row["total_fused_rerank"] = row["decode+extract"] + row["encode"] + row["fused_shortlist"] + row["rerank_50"]
+            row = {
+                "decode+extract": t_dec + tim["extract"],
+                "encode": tim["encode"],
+                "bovw": (t2 - t1) * 1e3,
+                "vlad_ann": (t3 - t2) * 1e3,
+                "fused_shortlist": (t4 - t3) * 1e3,
+                "rerank_50": (t5 - t4) * 1e3,
+            }
+            row["total_fused_rerank"] = (
+                row["decode+extract"] + row["encode"] + row["fused_shortlist"] + row["rerank_50"]
+            )
             for k, v in row.items():
                 stages.setdefault(k, []).append(v)
             per_candidate.append((t5 - t4) * 1e3 / max(len(ids), 1))
-        out[mode] = {"images": len(index), "queries": len(queries),
-                     "stages_ms": {k: _pcts(v) for k, v in stages.items()},
-                     "verify_ms_per_candidate": _pcts(per_candidate)}
+        out[mode] = {
+            "images": len(index),
+            "queries": len(queries),
+            "stages_ms": {k: _pcts(v) for k, v in stages.items()},
+            "verify_ms_per_candidate": _pcts(per_candidate),
+        }
     return out
 
 
@@ -109,24 +131,38 @@ def bench_ann(args) -> dict:
         out = np.empty((n, d), np.float32)
         for i in range(0, n, 100_000):
             m = min(100_000, n - i)
-            out[i:i + m] = l2n(rng.normal(size=(m, rank)).astype(np.float32) @ basis
-                               + 0.05 * rng.normal(size=(m, d)).astype(np.float32))
+            out[i : i + m] = l2n(
+                rng.normal(size=(m, rank)).astype(np.float32) @ basis
+                + 0.05 * rng.normal(size=(m, d)).astype(np.float32)
+            )
         return out
 
     xb, xq = vectors(args.n), vectors(args.nq)
     t0 = time.perf_counter()
-    index = ann.build(xb, ann.resolve_factory("auto", args.n, d) if args.factory == "auto" else args.factory,
-                      nprobe=args.nprobe if args.nprobe == "auto" else int(args.nprobe), train_max=160_000)
+    index = ann.build(
+        xb,
+        ann.resolve_factory("auto", args.n, d) if args.factory == "auto" else args.factory,
+        nprobe=args.nprobe if args.nprobe == "auto" else int(args.nprobe),
+        train_max=160_000,
+    )
     build_s = time.perf_counter() - t0
     _, Iref = ann.exact_search(xb, xq, 10)
-    res = {"n": args.n, "d": d, "factory": args.factory if args.factory != "auto" else ann.resolve_factory("auto", args.n, d),
-           "nprobe": faiss_nprobe(index), "build_s": round(build_s, 1), "bytes_per_vector": index.sa_code_size()}
-    for name, fn in (("pq_only", lambda q: ann.search(index, q, 10)),
-                     ("pq_refined", lambda q: ann.search_refined(index, xb, q, 10))):
+    res = {
+        "n": args.n,
+        "d": d,
+        "factory": args.factory if args.factory != "auto" else ann.resolve_factory("auto", args.n, d),
+        "nprobe": faiss_nprobe(index),
+        "build_s": round(build_s, 1),
+        "bytes_per_vector": index.sa_code_size(),
+    }
+    for name, fn in (
+        ("pq_only", lambda q: ann.search(index, q, 10)),
+        ("pq_refined", lambda q: ann.search_refined(index, xb, q, 10)),
+    ):
         lat, found = [], []
         for q in range(args.nq):
             t0 = time.perf_counter()
-            _, I = fn(xq[q:q + 1])
+            _, I = fn(xq[q : q + 1])
             lat.append((time.perf_counter() - t0) * 1e3)
             found.append(len(set(I[0]) & set(Iref[q])) / 10)
         res[name] = {"latency_ms": _pcts(lat), "recall10_vs_exact": round(float(np.mean(found)), 4)}
@@ -134,9 +170,12 @@ def bench_ann(args) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--work", default="build/bench", help="working folder (cities and indexes are cached)")
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--work", default="build/bench", help="working folder (cities and indexes are cached)"
+    )
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("index", help="indexing throughput and bytes per image")
     p.add_argument("--places", type=int, default=1000, help="places (x2 images indexed, default 1000)")
@@ -156,14 +195,19 @@ def main() -> None:
     setup_logging()
     Path(args.work).mkdir(parents=True, exist_ok=True)
     if args.what == "all":
-        for what, extra in (("index", {"places": 1000, "seed": 100, "preset": "default"}),
-                            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": "auto"})):
+        for what, extra in (
+            ("index", {"places": 1000, "seed": 100, "preset": "default"}),
+            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": "auto"}),
+        ):
             ns = argparse.Namespace(work=args.work, **extra)
             res = {"index": bench_index, "ann": bench_ann}[what](ns)
             print(json.dumps({what: res}, indent=2), flush=True)
             if what == "index":
-                q = argparse.Namespace(index=Path(args.work) / f"index_{res['images']}",
-                                       queries=Path(args.work) / "city_1000_100" / "images" / "test" / "queries", n=100)
+                q = argparse.Namespace(
+                    index=Path(args.work) / f"index_{res['images']}",
+                    queries=Path(args.work) / "city_1000_100" / "images" / "test" / "queries",
+                    n=100,
+                )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
         return
     res = {"index": bench_index, "query": bench_query, "ann": bench_ann}[args.what](args)

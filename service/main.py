@@ -32,13 +32,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state = State(settings, index, Retriever(index, time_budget_ms=settings.verify_budget_ms))
         state.slots = asyncio.Semaphore(settings.max_concurrency)
         app.state.vpr = state
-        logger.info("serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
-                    index.version, len(index), settings.max_upload_bytes, settings.max_pixels, settings.max_concurrency)
+        logger.info(
+            "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
+            index.version,
+            len(index),
+            settings.max_upload_bytes,
+            settings.max_pixels,
+            settings.max_concurrency,
+        )
         yield
         app.state.vpr = None
 
-    app = FastAPI(title="vpr", description="Visual place recognition: where was this photo taken?",
-                  version=__import__("vpr").__version__, lifespan=lifespan)
+    app = FastAPI(
+        title="vpr",
+        description="Visual place recognition: where was this photo taken?",
+        version=__import__("vpr").__version__,
+        lifespan=lifespan,
+    )
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     for router in (query.router, images.router, system.router):
         app.include_router(router)

@@ -31,13 +31,17 @@ class Metrics:
             self.sums[stage] += ms
 
     def render(self, gauges: dict[str, float]) -> str:
-        lines = ["# HELP vpr_requests_total HTTP requests by method, route and status.",
-                 "# TYPE vpr_requests_total counter"]
+        lines = [
+            "# HELP vpr_requests_total HTTP requests by method, route and status.",
+            "# TYPE vpr_requests_total counter",
+        ]
         with self._lock:
             for (method, route, status), n in sorted(self.requests.items()):
                 lines.append(f'vpr_requests_total{{method="{method}",route="{route}",status="{status}"}} {n}')
-            lines += ["# HELP vpr_stage_latency_ms Query latency per pipeline stage in milliseconds.",
-                      "# TYPE vpr_stage_latency_ms histogram"]
+            lines += [
+                "# HELP vpr_stage_latency_ms Query latency per pipeline stage in milliseconds.",
+                "# TYPE vpr_stage_latency_ms histogram",
+            ]
             for stage, h in sorted(self.hist.items()):
                 cum = 0
                 for b, n in zip(BUCKETS_MS, h):

@@ -39,7 +39,9 @@ def test_exif_folder_reads_gps_and_skips_the_rest(tmp_path, caplog):
     (tmp_path / "broken.jpg").write_bytes(b"not an image at all")
     ds = load_dataset(tmp_path)
     assert ds.format == "exif" and len(ds.database) == 3 and ds.skipped == 2
-    assert ds.database[0].lat == pytest.approx(55.7, abs=1e-6) and ds.database[0].lon == pytest.approx(-13.19, abs=1e-6)
+    assert ds.database[0].lat == pytest.approx(55.7, abs=1e-6) and ds.database[0].lon == pytest.approx(
+        -13.19, abs=1e-6
+    )
     assert ds.database[0].heading == 90.0 and ds.database[0].zone == "28U"
     assert "without EXIF GPS" in caplog.text and "broken.jpg" in caplog.text
 
@@ -63,8 +65,10 @@ def test_lund_real_photos():
 
 
 def test_csv_latlon_with_roles(tmp_path):
-    (tmp_path / "m.csv").write_text("path,lat,lon,heading,timestamp,role\n"
-                                    "a.jpg,55.7,13.19,10,2020-01-01,database\nb.jpg,55.7001,13.19,,,query\n")
+    (tmp_path / "m.csv").write_text(
+        "path,lat,lon,heading,timestamp,role\n"
+        "a.jpg,55.7,13.19,10,2020-01-01,database\nb.jpg,55.7001,13.19,,,query\n"
+    )
     ds = load_dataset(tmp_path / "m.csv")
     assert ds.format == "csv" and len(ds.database) == 1 and len(ds.queries) == 1
     assert ds.database[0].path == tmp_path / "a.jpg" and ds.database[0].heading == 10.0
@@ -84,13 +88,16 @@ def test_csv_place_labels_with_tolerance(tmp_path):
     assert ground_truth(load_dataset(tmp_path / "m.csv", place_tolerance=1), 25)[0].tolist() == [3, 4, 5]
 
 
-@pytest.mark.parametrize("text, message", [
-    ("path,lat\na.jpg,55\n", "lacks required columns"),
-    ("path,lat,lon\na.jpg,55.7,east\n", "line 2: field 'lon' is not a number"),
-    ("path,lat,lon\na.jpg,95,13\n", "line 2: lat/lon out of range"),
-    ("path,lat,lon,role\na.jpg,55,13,sideways\n", "line 2: field 'role'"),
-    ("path,lat,lon\n", "no database rows"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("path,lat\na.jpg,55\n", "lacks required columns"),
+        ("path,lat,lon\na.jpg,55.7,east\n", "line 2: field 'lon' is not a number"),
+        ("path,lat,lon\na.jpg,95,13\n", "line 2: lat/lon out of range"),
+        ("path,lat,lon,role\na.jpg,55,13,sideways\n", "line 2: field 'role'"),
+        ("path,lat,lon\n", "no database rows"),
+    ],
+)
 def test_csv_errors_name_file_and_line(tmp_path, text, message):
     (tmp_path / "m.csv").write_text(text)
     with pytest.raises(DatasetError, match=message) as exc:
@@ -104,8 +111,13 @@ def test_utm_names_round_trip_and_benchmark_tree(tmp_path):
     assert im.zone == "33U" and im.heading == 45.0 and im.lat == pytest.approx(55.7047)
     root = tmp_path / "bench"
     for sub, north in (("database", 0.0), ("database", 100.0), ("queries", 5.0)):
-        _jpg(root / "images" / "test" / sub / format_name(386324.75, 6174697.04 + north, 33, "U", 0, 0,
-                                                          pano_id=f"{sub}{north}"))
+        _jpg(
+            root
+            / "images"
+            / "test"
+            / sub
+            / format_name(386324.75, 6174697.04 + north, 33, "U", 0, 0, pano_id=f"{sub}{north}")
+        )
     ds = load_dataset(root)
     assert ds.format == "benchmark" and len(ds.database) == 2 and len(ds.queries) == 1
     assert [g.tolist() for g in ground_truth(ds, 25)] == [[0]]
@@ -119,10 +131,18 @@ def test_utm_name_bad_field(tmp_path):
 
 
 def _dbstruct(path, utm_db, utm_q):
-    s = {"whichSet": "test", "dbImage": np.array([f"db/{i:03d}.jpg" for i in range(utm_db.shape[1])], dtype=object),
-         "utmDb": utm_db, "qImage": np.array([f"q/{i:03d}.jpg" for i in range(utm_q.shape[1])], dtype=object),
-         "utmQ": utm_q, "numDb": utm_db.shape[1], "numQ": utm_q.shape[1], "posDistThr": 25.0,
-         "posDistSqThr": 625.0, "nonTrivPosDistSqThr": 100.0}
+    s = {
+        "whichSet": "test",
+        "dbImage": np.array([f"db/{i:03d}.jpg" for i in range(utm_db.shape[1])], dtype=object),
+        "utmDb": utm_db,
+        "qImage": np.array([f"q/{i:03d}.jpg" for i in range(utm_q.shape[1])], dtype=object),
+        "utmQ": utm_q,
+        "numDb": utm_db.shape[1],
+        "numQ": utm_q.shape[1],
+        "posDistThr": 25.0,
+        "posDistSqThr": 625.0,
+        "nonTrivPosDistSqThr": 100.0,
+    }
     scipy.io.savemat(path, {"dbStruct": s})
 
 
@@ -152,8 +172,9 @@ def test_msls_city(tmp_path):
     for part, keys in (("database", ["k1", "k2"]), ("query", ["k3"])):
         d = tmp_path / "melbourne" / part
         d.mkdir(parents=True)
-        post = ["key,easting,northing,night,view_direction"] + \
-            [f"{k},{320000 + i * 50},{5810000},0,Forward" for i, k in enumerate(keys)]
+        post = ["key,easting,northing,night,view_direction"] + [
+            f"{k},{320000 + i * 50},{5810000},0,Forward" for i, k in enumerate(keys)
+        ]
         raw = ["key,lon,lat,ca,captured_at,pano"] + [f"{k},144.9,-37.8,90,1500000000,False" for k in keys]
         (d / "postprocessed.csv").write_text("\n".join(post) + "\n")
         (d / "raw.csv").write_text("\n".join(raw) + "\n")

@@ -9,7 +9,7 @@ import pytest
 from vpr import config
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
-from vpr.errors import ConfigError, DatasetError, IndexError_, ImageError
+from vpr.errors import ConfigError, DatasetError, ImageError, IndexError_
 from vpr.evaluate import main as evaluate
 from vpr.features import get_extractor
 from vpr.index import Index, build
@@ -124,6 +124,9 @@ def test_cli_query_json(city_index, city, capsys, tmp_path):
     out = json.loads(capsys.readouterr().out)
     assert len(out["matches"]) == 3 and {"id", "name", "lat", "lon", "score"} <= set(out["matches"][0])
     assert out["matches"][0]["id"] == 3 and out["estimate"]["uncertainty_m"] > 0
+    assert cli(["query", str(city_index), str(q), "--top-k", "1", "--json", "--inliers"]) == 0
+    best = json.loads(capsys.readouterr().out)["matches"][0]
+    assert len(best["inlier_matches"]) == best["inliers"] and len(best["model"]) == 3
     assert cli(["query", str(city_index), str(q), "--no-rerank", "--show", str(tmp_path / "s.png")]) == 0
     assert (tmp_path / "s.png").stat().st_size > 10_000
     not_image = tmp_path / "x.jpg"

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import cv2
 import httpx
-import numpy as np
 import pytest
 
 from vpr.cli import main as cli
@@ -29,9 +28,12 @@ class Server:
     def __init__(self, index: Path, *args: str, env: dict | None = None):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.proc = subprocess.Popen([sys.executable, "-m", "vpr.cli", "serve", str(index), "--port", str(self.port),
-                                      *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     env={**os.environ, **(env or {})})
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "vpr.cli", "serve", str(index), "--port", str(self.port), *args],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env={**os.environ, **(env or {})},
+        )
         deadline = time.time() + 60
         while time.time() < deadline:
             if self.proc.poll() is not None:
@@ -70,7 +72,9 @@ def test_32_concurrent_queries_all_answered(index_copy, city):
         paths = _queries(city)[:32]
 
         def ask(i):
-            r = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", paths[i].read_bytes())}, timeout=120)
+            r = httpx.post(
+                server.url + "/v1/query", files={"image": ("q.jpg", paths[i].read_bytes())}, timeout=120
+            )
             return r.status_code, r.json()["matches"][0]["id"] if r.status_code == 200 else None
 
         with ThreadPoolExecutor(32) as pool:
@@ -86,8 +90,16 @@ def test_overload_answers_503_not_a_collapse(index_copy, city):
     try:
         data = _queries(city)[0].read_bytes()
         with ThreadPoolExecutor(8) as pool:
-            codes = list(pool.map(lambda _: httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", data)},
-                                                       timeout=120).status_code, range(8)))
+            codes = list(
+                pool.map(
+                    lambda _: (
+                        httpx.post(
+                            server.url + "/v1/query", files={"image": ("q.jpg", data)}, timeout=120
+                        ).status_code
+                    ),
+                    range(8),
+                )
+            )
         assert 200 in codes and 503 in codes and set(codes) <= {200, 503}, codes
         assert httpx.get(server.url + "/healthz").status_code == 200
     finally:
@@ -100,8 +112,12 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
     try:
         for i, path in enumerate(_queries(city)[:5]):
             img = cv2.flip(cv2.imread(str(path)), 1)
-            r = httpx.post(server.url + "/v1/images", files={"image": (f"new{i}.jpg", cv2.imencode(".jpg", img)[1].tobytes())},
-                           data={"lat": str(55.8 + i * 1e-3), "lon": "13.3"}, timeout=60)
+            r = httpx.post(
+                server.url + "/v1/images",
+                files={"image": (f"new{i}.jpg", cv2.imencode(".jpg", img)[1].tobytes())},
+                data={"lat": str(55.8 + i * 1e-3), "lon": "13.3"},
+                timeout=60,
+            )
             assert r.status_code == 201
             added[r.json()["id"]] = img
         assert httpx.delete(server.url + "/v1/images/0").status_code == 200
@@ -113,15 +129,20 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
             assert httpx.get(f"{server.url}/v1/images/{image_id}").status_code == 200
         assert httpx.get(f"{server.url}/v1/images/0").status_code == 404
         first = next(iter(added))
-        r = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", cv2.imencode(".jpg", added[first])[1].tobytes())},
-                       timeout=60)
+        r = httpx.post(
+            server.url + "/v1/query",
+            files={"image": ("q.jpg", cv2.imencode(".jpg", added[first])[1].tobytes())},
+            timeout=60,
+        )
         assert r.json()["matches"][0]["id"] == first
     finally:
         server.stop()
     # fold the log into a new version: same ids, same answers, empty log
     assert cli(["compact", str(index_copy)]) == 0
     index = Index.load(index_copy)
-    assert index.version == "v0002" and index.num_base == 44 and not index.live.rows and not index.live.removed
+    assert (
+        index.version == "v0002" and index.num_base == 44 and not index.live.rows and not index.live.removed
+    )
     assert index.get(0) is None and index.get(first)["name"] == "new0.jpg"
     assert (index_copy / "live" / "wal.log").read_bytes() == b""
 

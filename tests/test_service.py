@@ -2,8 +2,8 @@
 
 import io
 import shutil
-import zlib
 import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -25,8 +25,9 @@ def index_copy(city_index, tmp_path):
 
 @pytest.fixture()
 def client(index_copy):
-    with TestClient(create_app(Settings(index=str(index_copy), max_upload_bytes=2_000_000,
-                                        max_pixels=5_000_000))) as c:
+    with TestClient(
+        create_app(Settings(index=str(index_copy), max_upload_bytes=2_000_000, max_pixels=5_000_000))
+    ) as c:
         yield c
 
 
@@ -35,47 +36,73 @@ def _query_bytes(city, i):
 
 
 def test_query(client, city):
-    r = client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 7), "image/jpeg")},
-                    data={"top_k": "3", "method": "fused"})
+    r = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", _query_bytes(city, 7), "image/jpeg")},
+        data={"top_k": "3", "method": "fused"},
+    )
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["matches"][0]["id"] == 7 and out["matches"][0]["inliers"] >= 30 and len(out["matches"]) == 3
     assert out["estimate"]["confidence"] > 0.5 and out["matches"][0]["distance_m"] < 15
     assert out["index_version"] == "v0001" and out["timings_ms"]["extract"] > 0
     for method in ("bovw", "vlad"):
-        r = client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 7))},
-                        data={"method": method, "rerank": "false"})
+        r = client.post(
+            "/v1/query",
+            files={"image": ("q.jpg", _query_bytes(city, 7))},
+            data={"method": method, "rerank": "false"},
+        )
         assert r.status_code == 200 and r.json()["matches"][0]["id"] == 7 and r.json()["estimate"] is None
 
 
 def test_position_prior_restricts_candidates(client, city):
-    far = client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 7))},
-                      data={"lat": "10", "lon": "10", "radius_m": "100"})
+    far = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", _query_bytes(city, 7))},
+        data={"lat": "10", "lon": "10", "radius_m": "100"},
+    )
     assert far.status_code == 200 and far.json()["matches"] == []
     row = client.get("/v1/images/7").json()
-    near = client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 7))},
-                       data={"lat": str(row["lat"]), "lon": str(row["lon"]), "radius_m": "40"})
+    near = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", _query_bytes(city, 7))},
+        data={"lat": str(row["lat"]), "lon": str(row["lon"]), "radius_m": "40"},
+    )
     ids = [m["id"] for m in near.json()["matches"]]
     assert ids[0] == 7 and len(ids) <= 3
 
 
 def _png_header_bomb(w=8000, h=8000) -> bytes:
     """A small PNG whose header claims 64 Mpx: must be refused before decoding."""
+
     def chunk(kind, data):
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
+
     raw = zlib.compress(b"\x00" * (w // 8 + 1) * 64)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0)) + \
-        chunk(b"IDAT", raw) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0))
+        + chunk(b"IDAT", raw)
+        + chunk(b"IEND", b"")
+    )
 
 
-@pytest.mark.parametrize("payload, status, message", [
-    (None, 400, "missing the multipart field 'image'"),
-    (b"", 400, "empty"),
-    (b"this is plain text, not a picture", 415, "unsupported image format"),
-    (b"GIF89a" + bytes(64), 415, "unsupported image format"),
-    ("truncated", 400, "not a readable image|truncated or corrupt"),
-    ("bomb", 413, "exceeds the limit"),
-])
+@pytest.mark.parametrize(
+    "payload, status, message",
+    [
+        (None, 400, "missing the multipart field 'image'"),
+        (b"", 400, "empty"),
+        (b"this is plain text, not a picture", 415, "unsupported image format"),
+        (b"GIF89a" + bytes(64), 415, "unsupported image format"),
+        ("truncated", 400, "not a readable image|truncated or corrupt"),
+        ("bomb", 413, "exceeds the limit"),
+    ],
+)
 def test_bad_uploads(client, city, payload, status, message):
     import re
 
@@ -94,15 +121,28 @@ def test_upload_size_cap(client):
     assert r.status_code == 413 and "larger than the limit" in r.json()["detail"]
 
     def chunks():  # no Content-Length: the cap is enforced while streaming
-        yield b"--b\r\nContent-Disposition: form-data; name=\"image\"; filename=\"a.jpg\"\r\n\r\n"
+        yield b'--b\r\nContent-Disposition: form-data; name="image"; filename="a.jpg"\r\n\r\n'
         for _ in range(40):
             yield bytes(100_000)
-    r = client.post("/v1/query", content=chunks(), headers={"content-type": "multipart/form-data; boundary=b"})
+
+    r = client.post(
+        "/v1/query", content=chunks(), headers={"content-type": "multipart/form-data; boundary=b"}
+    )
     assert r.status_code == 413
 
 
-@pytest.mark.parametrize("data", [{"top_k": "0"}, {"top_k": "abc"}, {"method": "magic"}, {"shortlist": "9999"},
-                                  {"lat": "100", "lon": "0"}, {"lat": "55.7"}, {"radius_m": "-5", "lat": "1", "lon": "1"}])
+@pytest.mark.parametrize(
+    "data",
+    [
+        {"top_k": "0"},
+        {"top_k": "abc"},
+        {"method": "magic"},
+        {"shortlist": "9999"},
+        {"lat": "100", "lon": "0"},
+        {"lat": "55.7"},
+        {"radius_m": "-5", "lat": "1", "lon": "1"},
+    ],
+)
 def test_out_of_range_parameters(client, city, data):
     r = client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 0))}, data=data)
     assert r.status_code == 422, (data, r.text)
@@ -111,8 +151,12 @@ def test_out_of_range_parameters(client, city, data):
 def _jpeg_with_gps(img: np.ndarray, lat: float, lon: float) -> bytes:
     pil = Image.fromarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     exif = pil.getexif()
+
     def dms(x):
-        d = int(x); m = int((x - d) * 60); return (float(d), float(m), round(((x - d) * 60 - m) * 60, 3))
+        d = int(x)
+        m = int((x - d) * 60)
+        return (float(d), float(m), round(((x - d) * 60 - m) * 60, 3))
+
     exif.get_ifd(ExifTags.IFD.GPSInfo).update({1: "N", 2: dms(lat), 3: "E", 4: dms(lon)})
     buf = io.BytesIO()
     pil.save(buf, "JPEG", exif=exif, quality=92)
@@ -123,7 +167,9 @@ def test_add_get_thumbnail_delete(client, city):
     q = _query_bytes(city, 3)
     new = cv2.flip(cv2.imdecode(np.frombuffer(q, np.uint8), cv2.IMREAD_COLOR), 1)  # a place not in the index
     ok, enc = cv2.imencode(".png", new)
-    r = client.post("/v1/images", files={"image": ("new.png", enc.tobytes())}, data={"lat": "55.71", "lon": "13.2"})
+    r = client.post(
+        "/v1/images", files={"image": ("new.png", enc.tobytes())}, data={"lat": "55.71", "lon": "13.2"}
+    )
     assert r.status_code == 201, r.text
     new_id = r.json()["id"]
     assert new_id == 40
@@ -137,23 +183,37 @@ def test_add_get_thumbnail_delete(client, city):
     assert client.get("/v1/index").json()["added"] == 1
     # EXIF GPS instead of form fields
     r = client.post("/v1/images", files={"image": ("g.jpg", _jpeg_with_gps(new, 55.72, 13.21))})
-    assert r.status_code == 201 and client.get(f"/v1/images/{r.json()['id']}").json()["lat"] == pytest.approx(55.72, abs=1e-4)
+    assert r.status_code == 201 and client.get(f"/v1/images/{r.json()['id']}").json()["lat"] == pytest.approx(
+        55.72, abs=1e-4
+    )
     assert client.delete(f"/v1/images/{new_id}").json() == {"id": new_id, "removed": True}
     assert client.get(f"/v1/images/{new_id}").status_code == 404
     assert client.delete(f"/v1/images/{new_id}").status_code == 404
     after = client.post("/v1/query", files={"image": ("q.jpg", flipped_query)}).json()
     assert all(m["id"] != new_id for m in after["matches"])
     assert client.delete("/v1/images/3").status_code == 200  # a base image can be removed too
-    assert 3 not in [m["id"] for m in client.post("/v1/query", files={"image": ("q.jpg", q)}).json()["matches"]]
+    assert 3 not in [
+        m["id"] for m in client.post("/v1/query", files={"image": ("q.jpg", q)}).json()["matches"]
+    ]
 
 
 def test_add_errors(client, city):
     blank = cv2.imencode(".png", np.full((100, 100), 128, np.uint8))[1].tobytes()
-    assert client.post("/v1/images", files={"image": ("b.png", blank)}, data={"lat": "1", "lon": "1"}).status_code == 422
+    assert (
+        client.post(
+            "/v1/images", files={"image": ("b.png", blank)}, data={"lat": "1", "lon": "1"}
+        ).status_code
+        == 422
+    )
     nogps = cv2.imencode(".jpg", cv2.imdecode(np.frombuffer(_query_bytes(city, 1), np.uint8), 1))[1].tobytes()
     r = client.post("/v1/images", files={"image": ("n.jpg", nogps)})
     assert r.status_code == 422 and "no EXIF GPS" in r.json()["detail"]
-    assert client.post("/v1/images", files={"image": ("n.jpg", b"junk")}, data={"lat": "1", "lon": "1"}).status_code == 415
+    assert (
+        client.post(
+            "/v1/images", files={"image": ("n.jpg", b"junk")}, data={"lat": "1", "lon": "1"}
+        ).status_code
+        == 415
+    )
     assert client.post("/v1/images", files={"image": ("n.jpg", nogps)}, data={"lat": "1"}).status_code == 422
     assert client.get("/v1/images/99999").status_code == 404
     assert client.get("/v1/images/abc").status_code == 422
@@ -163,11 +223,17 @@ def test_system_endpoints(client, city):
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json()["status"] == "ready"
     info = client.get("/v1/index").json()
-    assert info["images"] == 40 and "fused" in info["methods"] and info["configuration"]["features"]["name"] == "rootsift"
+    assert (
+        info["images"] == 40
+        and "fused" in info["methods"]
+        and info["configuration"]["features"]["name"] == "rootsift"
+    )
     client.post("/v1/query", files={"image": ("q.jpg", _query_bytes(city, 2))})
     text = client.get("/metrics").text
     assert 'vpr_requests_total{method="POST",route="/v1/query",status="200"} 1' in text
-    assert 'vpr_stage_latency_ms_bucket{stage="extract",le="+Inf"} 1' in text and "vpr_index_images 40" in text
+    assert (
+        'vpr_stage_latency_ms_bucket{stage="extract",le="+Inf"} 1' in text and "vpr_index_images 40" in text
+    )
     assert client.get("/docs").status_code == 200 and "/v1/query" in client.get("/openapi.json").text
     page = client.get("/")
     assert page.status_code == 200 and "Drop a photo" in page.text
@@ -188,11 +254,13 @@ def test_serving_path_does_not_import_torch(index_copy, city):
     import subprocess
     import sys
 
-    code = ("import sys; from fastapi.testclient import TestClient; from service.main import create_app; "
-            "from service.config import Settings; "
-            f"c = TestClient(create_app(Settings(index={str(index_copy)!r}))); c.__enter__(); "
-            f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(sorted((city / 'images' / 'test' / 'queries').glob('*.jpg'))[0])!r}, 'rb').read())}}); "
-            "assert r.status_code == 200; print('torch' in sys.modules)")
+    code = (
+        "import sys; from fastapi.testclient import TestClient; from service.main import create_app; "
+        "from service.config import Settings; "
+        f"c = TestClient(create_app(Settings(index={str(index_copy)!r}))); c.__enter__(); "
+        f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(sorted((city / 'images' / 'test' / 'queries').glob('*.jpg'))[0])!r}, 'rb').read())}}); "
+        "assert r.status_code == 200; print('torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "False"

@@ -14,7 +14,7 @@ from vpr.evaluate import main as evaluate
 from vpr.features import get_extractor
 from vpr.images import read_gray
 from vpr.index import Index, build
-from vpr.retrieval import Retriever, estimate_position, Match
+from vpr.retrieval import Match, Retriever, estimate_position
 from vpr.verify import match_mnn_ratio, match_words, ransac, verify_conf, verify_pair
 from vpr.vocab import TreeVocabulary
 
@@ -38,7 +38,9 @@ def test_sacre_coeur_vs_unrelated(real_features, mode, overlap_min, overlap_medi
     conf = verify_conf({"mode": mode})
 
     def inliers(i, j):
-        return verify_pair(feats[i].kpts, feats[j].kpts, conf, feats[i].desc, feats[j].desc, words[i], words[j]).num_inliers
+        return verify_pair(
+            feats[i].kpts, feats[j].kpts, conf, feats[i].desc, feats[j].desc, words[i], words[j]
+        ).num_inliers
 
     same = [inliers(i, j) for i, j in OVERLAPPING]
     unrelated = [inliers(i, j) for i in range(n_sc) for j in range(n_sc, len(feats))]
@@ -76,13 +78,17 @@ def test_empty_shortlist_and_fundamental(city_index, city):
     res = retriever.query(read_gray(load_dataset(city).queries[5].path), return_inliers=True)
     best = res.matches[0]
     assert best.id == 5 and best.verification.model.shape == (3, 3)
-    assert best.verification.inliers.sum() == best.inliers >= 30 and len(best.verification.matches) >= best.inliers
+    assert (
+        best.verification.inliers.sum() == best.inliers >= 30
+        and len(best.verification.matches) >= best.inliers
+    )
 
 
 def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
     city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
     build.main(config.resolve("default"), load_dataset(city), tmp_path / "idx")
-    report = evaluate(tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",),
-                      recall_values=(1, 5))
+    report = evaluate(
+        tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",), recall_values=(1, 5)
+    )
     r1 = {r["stage"]: r["recall"]["1"] for r in report["results"]}
     assert r1["rerank"] > r1["ann"] and r1["rerank"] >= 0.95, r1

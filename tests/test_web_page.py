@@ -18,9 +18,18 @@ def browser():
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--disable-dev-shm-usage", "--window-size=1200,900"):
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1200,900",
+    ):
         opts.add_argument(flag)
     driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
     yield driver
@@ -43,10 +52,17 @@ def test_upload_through_the_page_shows_matches(browser, city_index, city, tmp_pa
         browser.find_element(By.ID, "file").send_keys(str(photo))
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
         first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
-        assert first.text.startswith("#9 ") and "inliers" in first.text and "verified" in first.get_attribute("class")
+        assert (
+            first.text.startswith("#9 ")
+            and "inliers" in first.text
+            and "verified" in first.get_attribute("class")
+        )
         assert "estimate:" in browser.find_element(By.ID, "estimate").text
-        wait.until(lambda d: d.execute_script(
-            "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"))
+        wait.until(
+            lambda d: d.execute_script(
+                "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"
+            )
+        )
         browser.save_screenshot(str(tmp_path / "page.png"))
     finally:
         server.stop()

@@ -22,8 +22,9 @@ def resolve_factory(factory: str, n: int, d: int, pq_bytes: int = 64) -> str:
     return f"IVF{nlist},PQ{m}"
 
 
-def build(xb: np.ndarray, factory: str = "auto", nprobe: int | str = "auto", train_max: int = 200_000,
-          seed: int = 0) -> faiss.Index:
+def build(
+    xb: np.ndarray, factory: str = "auto", nprobe: int | str = "auto", train_max: int = 200_000, seed: int = 0
+) -> faiss.Index:
     """A trained faiss index holding xb [N, d] float32 (ids = row numbers).
 
     nprobe 'auto' probes 1/16 of the inverted lists: at 1M vectors (4096 lists) that is 256 lists,
@@ -69,8 +70,9 @@ def search(index: faiss.Index, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.n
     return index.search(np.ascontiguousarray(xq, np.float32), k)
 
 
-def search_refined(index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 10
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def search_refined(
+    index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
     """ANN candidates (k * factor), re-scored exactly against the stored vectors xb (may be a memmap).
 
     A compressed index (64 B/vector) keeps the search in memory; reading a few hundred full vectors
@@ -79,7 +81,10 @@ def search_refined(index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, f
     D, I = search(index, xq, k * factor if not isinstance(index, faiss.IndexFlat) else k)
     if isinstance(index, faiss.IndexFlat):
         return D, I
-    outD, outI = np.full((len(xq), min(k, I.shape[1])), -np.inf, np.float32), np.full((len(xq), min(k, I.shape[1])), -1)
+    outD, outI = (
+        np.full((len(xq), min(k, I.shape[1])), -np.inf, np.float32),
+        np.full((len(xq), min(k, I.shape[1])), -1),
+    )
     for q in range(len(xq)):
         cand = I[q][I[q] >= 0]
         s = np.asarray(xb[np.sort(cand)]) @ xq[q]

@@ -41,8 +41,13 @@ class InvertedFile:
         return len(self.norms)
 
     @classmethod
-    def build(cls, words_per_image: list[np.ndarray], vocab_size: int, sqrt_tf: bool = False,
-              stop_fraction: float = 0.0) -> InvertedFile:
+    def build(
+        cls,
+        words_per_image: list[np.ndarray],
+        vocab_size: int,
+        sqrt_tf: bool = False,
+        stop_fraction: float = 0.0,
+    ) -> InvertedFile:
         """Index images given their word arrays; the stop_fraction most frequent words are dropped."""
         n = len(words_per_image)
         counted = [term_counts(w) for w in words_per_image]
@@ -61,7 +66,7 @@ class InvertedFile:
         ptr = np.zeros(vocab_size + 1, np.int64)
         ptr[1:] = np.cumsum(np.bincount(all_w, minlength=vocab_size))
         weights = tf_weight(all_c, sqrt_tf) * idf[all_w]
-        norms = np.sqrt(np.bincount(all_i, weights=weights ** 2, minlength=n)).astype(np.float32)
+        norms = np.sqrt(np.bincount(all_i, weights=weights**2, minlength=n)).astype(np.float32)
         return cls(ptr, all_i[order].astype(np.int32), all_c[order].astype(np.uint8), idf, norms, sqrt_tf)
 
     def query_vector(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

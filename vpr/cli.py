@@ -15,16 +15,28 @@ from .log import logger, setup_logging
 def _synth(args) -> None:
     from .datasets.synth import SynthConfig, main
 
-    cfg = SynthConfig(places=args.places, seed=args.seed, origin_lat=args.origin_lat, origin_lon=args.origin_lon,
-                      spacing_m=args.spacing_m, viewpoint=args.viewpoint, appearance=args.appearance)
+    cfg = SynthConfig(
+        places=args.places,
+        seed=args.seed,
+        origin_lat=args.origin_lat,
+        origin_lon=args.origin_lon,
+        spacing_m=args.spacing_m,
+        viewpoint=args.viewpoint,
+        appearance=args.appearance,
+    )
     out = main(cfg, Path(args.out), args.workers)
     print(f"wrote {args.places} places x 2 traverses to {out}/images/test/{{database,queries}}")
 
 
 def _dataset_options(args) -> dict:
-    return {"split": getattr(args, "split", None), "place_tolerance": getattr(args, "place_tolerance", None),
-            "images_root": getattr(args, "images_root", None), "utm_zone": getattr(args, "utm_zone", None),
-            "db_dir": getattr(args, "db_dir", None), "query_dir": getattr(args, "query_dir", None)}
+    return {
+        "split": getattr(args, "split", None),
+        "place_tolerance": getattr(args, "place_tolerance", None),
+        "images_root": getattr(args, "images_root", None),
+        "utm_zone": getattr(args, "utm_zone", None),
+        "db_dir": getattr(args, "db_dir", None),
+        "query_dir": getattr(args, "query_dir", None),
+    }
 
 
 def _load(path, args):
@@ -37,14 +49,24 @@ def _dataset_info(args) -> None:
     from .datasets import ground_truth
 
     ds = _load(args.path, args)
-    info = {"path": str(args.path), "format": ds.format, "name": ds.name, "database_images": len(ds.database),
-            "queries": len(ds.queries), "skipped": ds.skipped, "bbox": ds.bbox()}
+    info = {
+        "path": str(args.path),
+        "format": ds.format,
+        "name": ds.name,
+        "database_images": len(ds.database),
+        "queries": len(ds.queries),
+        "skipped": ds.skipped,
+        "bbox": ds.bbox(),
+    }
     if ds.queries:
         try:
             gt = ground_truth(ds, args.radius_m)
             info["queries_with_positive"] = int(sum(len(g) > 0 for g in gt))
-            info["ground_truth"] = "place labels" if not all(im.has_position for im in ds.queries) \
+            info["ground_truth"] = (
+                "place labels"
+                if not all(im.has_position for im in ds.queries)
                 else f"radius {args.radius_m:g} m"
+            )
         except ValueError as exc:
             info["ground_truth"] = f"unavailable: {exc}"
     if args.json:
@@ -62,14 +84,15 @@ def _index(args) -> None:
 
     conf = config.resolve(args.preset, json.loads(args.set) if args.set else None)
     ds = _load(args.dataset, args)
-    version = build.main(conf, ds, Path(args.out), Path(args.vocabulary) if args.vocabulary else None,
-                         args.workers)
+    version = build.main(
+        conf, ds, Path(args.out), Path(args.vocabulary) if args.vocabulary else None, args.workers
+    )
     print(f"published {version}")
 
 
 def _query(args) -> None:
-    from .index import Index
     from .images import read_gray
+    from .index import Index
     from .retrieval import Retriever
     from .serialize import result_to_dict
 
@@ -77,25 +100,48 @@ def _query(args) -> None:
     retriever = Retriever(index, {"mode": args.verify_mode, "model": args.model})
     gray = read_gray(args.image)
     prior = (args.lat, args.lon, args.radius_m) if args.lat is not None and args.lon is not None else None
-    res = retriever.query(gray, args.method, args.top_k, args.shortlist, args.rerank, prior=prior,
-                          return_inliers=bool(args.show))
+    res = retriever.query(
+        gray,
+        args.method,
+        args.top_k,
+        args.shortlist,
+        args.rerank,
+        prior=prior,
+        return_inliers=bool(args.show) or args.inliers,
+    )
     if args.show:
         from .visualize import draw_result
 
-        draw_result(index, args.image, gray, res, Path(args.show), retriever.index.extractor)
+        draw_result(
+            index,
+            args.image,
+            gray,
+            res,
+            Path(args.show),
+            retriever.index.extractor,
+            query_latlon=_known_position(Path(args.image)),
+        )
         logger.info("wrote %s", args.show)
-    out = result_to_dict(res, index)
+    out = result_to_dict(res, index, with_inliers=args.inliers)
     if args.json:
         print(json.dumps(out, indent=2))
         return
-    print(f"{len(res.matches)} matches for {args.image} ({res.num_keypoints} keypoints, method {args.method}):")
+    print(
+        f"{len(res.matches)} matches for {args.image} ({res.num_keypoints} keypoints, method {args.method}):"
+    )
     for rank, m in enumerate(out["matches"], 1):
         inl = "" if m["inliers"] is None else f"  inliers {m['inliers']:4d}"
         pos = "" if m["lat"] is None else f"  ({m['lat']:.6f}, {m['lon']:.6f})"
         print(f"{rank:3d}. #{m['id']:<6d} {m['name'][:60]:60s} score {m['score']:.4f}{inl}{pos}")
     e = out["estimate"]
-    print("estimate: " + (f"{e['lat']:.6f}, {e['lon']:.6f} +- {e['uncertainty_m']:.0f} m "
-                          f"(confidence {e['confidence']:.2f})" if e else f"none ({res.abstain_reason})"))
+    print(
+        "estimate: "
+        + (
+            f"{e['lat']:.6f}, {e['lon']:.6f} +- {e['uncertainty_m']:.0f} m (confidence {e['confidence']:.2f})"
+            if e
+            else f"none ({res.abstain_reason})"
+        )
+    )
 
 
 def _eval(args) -> None:
@@ -103,9 +149,18 @@ def _eval(args) -> None:
     from .report import markdown_table
 
     ds = _load(args.queries, args)
-    report = evaluate.main(Path(args.index), ds, Path(args.out), tuple(args.methods.split(",")),
-                           tuple(int(n) for n in args.recall.split(",")), args.radius_m, args.shortlist, args.rerank,
-                           args.limit, {"mode": args.verify_mode})
+    report = evaluate.main(
+        Path(args.index),
+        ds,
+        Path(args.out),
+        tuple(args.methods.split(",")),
+        tuple(int(n) for n in args.recall.split(",")),
+        args.radius_m,
+        args.shortlist,
+        args.rerank,
+        args.limit,
+        {"mode": args.verify_mode},
+    )
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
 
@@ -115,11 +170,19 @@ def _serve(args) -> None:
 
     from service.config import Settings
     from service.main import create_app
+
     from .index import Index
 
     Index.load(args.index)  # fail here, with a clear message, rather than inside the server
-    overrides = {k: v for k, v in {"max_upload_bytes": args.max_upload_bytes, "max_pixels": args.max_pixels,
-                                   "max_concurrency": args.max_concurrency}.items() if v is not None}
+    overrides = {
+        k: v
+        for k, v in {
+            "max_upload_bytes": args.max_upload_bytes,
+            "max_pixels": args.max_pixels,
+            "max_concurrency": args.max_concurrency,
+        }.items()
+        if v is not None
+    }
     settings = Settings(index=str(args.index), **overrides)
     print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
@@ -129,6 +192,18 @@ def _compact(args) -> None:
     from .index import compact
 
     print(f"current version: {compact.main(Path(args.index))}")
+
+
+def _known_position(path: Path) -> tuple[float, float] | None:
+    """The query's own position when its file tells it (benchmark @UTM@ name or EXIF GPS), for --show."""
+    from .datasets.exif import read_exif_gps
+    from .datasets.utm_names import parse_name
+
+    try:
+        rec = parse_name(path) if path.name.startswith("@") else read_exif_gps(path)
+    except (VprError, OSError, ValueError):
+        return None
+    return (rec.lat, rec.lon) if rec is not None and rec.lat is not None else None
 
 
 def _add_dataset_args(p) -> None:
@@ -147,14 +222,20 @@ def build_parser() -> argparse.ArgumentParser:
     from .config import PRESETS
     from .retrieval import METHODS
 
-    parser = argparse.ArgumentParser(prog="vpr", description="Visual place recognition: index a geotagged image "
-                                     "database, find where a photo was taken, evaluate recall@N.")
+    parser = argparse.ArgumentParser(
+        prog="vpr",
+        description="Visual place recognition: index a geotagged image "
+        "database, find where a photo was taken, evaluate recall@N.",
+    )
     parser.add_argument("--version", action="version", version=f"vpr {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("synth", help="render a synthetic geotagged city (database + query traverse)",
-                       description="Render a synthetic city in the benchmark @UTM@ naming, deterministic per seed.")
+    p = sub.add_parser(
+        "synth",
+        help="render a synthetic geotagged city (database + query traverse)",
+        description="Render a synthetic city in the benchmark @UTM@ naming, deterministic per seed.",
+    )
     p.add_argument("out", help="output folder (a benchmark root)")
     p.add_argument("--places", type=int, default=50, help="number of places on the route (default 50)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -168,18 +249,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dataset", help="inspect a dataset", description="Inspect a geotagged image dataset.")
     dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
-    p = dsub.add_parser("info", help="format, counts, bounding box, queries with positives",
-                        description="Detected format, numbers of database images and queries, bounding box, "
-                        "and how many queries have at least one positive.")
+    p = dsub.add_parser(
+        "info",
+        help="format, counts, bounding box, queries with positives",
+        description="Detected format, numbers of database images and queries, bounding box, "
+        "and how many queries have at least one positive.",
+    )
     p.add_argument("path", help="dataset folder or file")
     p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
     p.add_argument("--json", action="store_true", help="print JSON")
     _add_dataset_args(p)
     p.set_defaults(func=_dataset_info)
 
-    p = sub.add_parser("index", help="build a versioned index from a dataset",
-                       description="Extract local features, train vocabularies, build the BoVW inverted file "
-                       "and VLAD + PCA-whitening + faiss, and publish a new index version. Resumable.")
+    p = sub.add_parser(
+        "index",
+        help="build a versioned index from a dataset",
+        description="Extract local features, train vocabularies, build the BoVW inverted file "
+        "and VLAD + PCA-whitening + faiss, and publish a new index version. Resumable.",
+    )
     p.add_argument("dataset", help="dataset folder or file (its database images are indexed)")
     p.add_argument("--out", required=True, help="index directory (a new version is added)")
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
@@ -189,29 +276,48 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_args(p)
     p.set_defaults(func=_index)
 
-    p = sub.add_parser("query", help="find the places that match a photo",
-                       description="Rank database images for a query photo and estimate its position.")
+    p = sub.add_parser(
+        "query",
+        help="find the places that match a photo",
+        description="Rank database images for a query photo and estimate its position.",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument("image", help="query image file")
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
     p.add_argument("--top-k", type=int, default=10, help="matches to print (default 10)")
     p.add_argument("--shortlist", type=int, default=50, help="candidates to verify (default 50)")
-    p.add_argument("--rerank", action=argparse.BooleanOptionalAction, default=True,
-                   help="re-rank the shortlist by RANSAC inliers (default on)")
-    p.add_argument("--verify-mode", default="words", choices=("words", "descriptors"),
-                   help="tentative matches from shared visual words (fast) or descriptor matching")
-    p.add_argument("--model", default="homography", choices=("homography", "fundamental"),
-                   help="geometric model fitted by RANSAC")
+    p.add_argument(
+        "--rerank",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="re-rank the shortlist by RANSAC inliers (default on)",
+    )
+    p.add_argument(
+        "--verify-mode",
+        default="words",
+        choices=("words", "descriptors"),
+        help="tentative matches from shared visual words (fast) or descriptor matching",
+    )
+    p.add_argument(
+        "--model",
+        default="homography",
+        choices=("homography", "fundamental"),
+        help="geometric model fitted by RANSAC",
+    )
     p.add_argument("--lat", type=float, help="position prior: latitude")
     p.add_argument("--lon", type=float, help="position prior: longitude")
     p.add_argument("--radius-m", type=float, default=500.0, help="position prior radius (default 500 m)")
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
     p.set_defaults(func=_query)
 
-    p = sub.add_parser("eval", help="recall@N, PR and latency of a query set against an index",
-                       description="Evaluate a query set (any dataset the readers accept: its queries, or all its "
-                       "images when it has no query split) against an index, per method and stage.")
+    p = sub.add_parser(
+        "eval",
+        help="recall@N, PR and latency of a query set against an index",
+        description="Evaluate a query set (any dataset the readers accept: its queries, or all its "
+        "images when it has no query split) against an index, per method and stage.",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument("queries", help="query dataset (folder or file)")
     p.add_argument("--out", required=True, help="output folder for the report")
@@ -219,15 +325,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
     p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
     p.add_argument("--shortlist", type=int, default=50, help="candidates re-ranked (default 50)")
-    p.add_argument("--rerank", action=argparse.BooleanOptionalAction, default=True, help="evaluate re-ranking")
-    p.add_argument("--verify-mode", default="words", choices=("words", "descriptors"), help="tentative matches")
+    p.add_argument(
+        "--rerank", action=argparse.BooleanOptionalAction, default=True, help="evaluate re-ranking"
+    )
+    p.add_argument(
+        "--verify-mode", default="words", choices=("words", "descriptors"), help="tentative matches"
+    )
     p.add_argument("--limit", type=int, help="evaluate only the first N queries")
     _add_dataset_args(p)
     p.set_defaults(func=_eval)
 
-    p = sub.add_parser("serve", help="serve an index over HTTP (API + web page)",
-                       description="Start the HTTP service: POST /v1/query, /v1/images, GET /v1/index, /metrics, "
-                       "a web page at /. Limits also come from VPR_* environment variables.")
+    p = sub.add_parser(
+        "serve",
+        help="serve an index over HTTP (API + web page)",
+        description="Start the HTTP service: POST /v1/query, /v1/images, GET /v1/index, /metrics, "
+        "a web page at /. Limits also come from VPR_* environment variables.",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
@@ -236,9 +349,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-concurrency", type=int, help="queries in flight before 503 (default 4)")
     p.set_defaults(func=_serve)
 
-    p = sub.add_parser("compact", help="fold added/removed images into a new index version",
-                       description="Write a new version holding the index's images after the additions and "
-                       "removals made through the service, keeping image ids, and empty the log.")
+    p = sub.add_parser(
+        "compact",
+        help="fold added/removed images into a new index version",
+        description="Write a new version holding the index's images after the additions and "
+        "removals made through the service, keeping image ids, and empty the log.",
+    )
     p.add_argument("index", help="index directory")
     p.set_defaults(func=_compact)
     return parser

@@ -9,8 +9,13 @@ from .errors import ConfigError
 DEFAULT = {
     "features": {"name": "rootsift", "resize_max": 640, "max_keypoints": 2000},
     "bovw": {"words": 65536, "sqrt_tf": True, "stop_fraction": 0.0, "train_max_descriptors": 600_000},
-    "vlad": {"centroids": 64, "pca_dim": 256, "factory": "auto", "nprobe": "auto",
-             "train_max_descriptors": 200_000},
+    "vlad": {
+        "centroids": 64,
+        "pca_dim": 256,
+        "factory": "auto",
+        "nprobe": "auto",
+        "train_max_descriptors": 200_000,
+    },
     "local": {"store_descriptors": True},
     "seed": 0,
 }

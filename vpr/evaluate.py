@@ -15,8 +15,15 @@ from tqdm import tqdm
 from . import geo
 from .datasets import Dataset, GeoImage, ground_truth
 from .errors import ConfigError, VprError
-from .evaluation import (RECALL_VALUES, auc_pr, correct_at, latency_summary, precision_recall,
-                         recall_at_full_precision, recall_at_n)
+from .evaluation import (
+    RECALL_VALUES,
+    auc_pr,
+    correct_at,
+    latency_summary,
+    precision_recall,
+    recall_at_full_precision,
+    recall_at_n,
+)
 from .images import read_gray
 from .index import Index
 from .log import logger
@@ -39,8 +46,20 @@ class Run:
 def index_images(index: Index) -> list[GeoImage]:
     """Every image of the index (live additions included) in position order."""
     rows = [index.row(p) for p in range(len(index.alive))]
-    return [GeoImage(Path(r["path"]), r["lat"], r["lon"], r.get("easting"), r.get("northing"), r.get("zone"),
-                     r.get("heading"), r.get("timestamp"), r.get("place")) for r in rows]
+    return [
+        GeoImage(
+            Path(r["path"]),
+            r["lat"],
+            r["lon"],
+            r.get("easting"),
+            r.get("northing"),
+            r.get("zone"),
+            r.get("heading"),
+            r.get("timestamp"),
+            r.get("place"),
+        )
+        for r in rows
+    ]
 
 
 def memory_report(index: Index) -> dict:
@@ -50,11 +69,15 @@ def memory_report(index: Index) -> dict:
         key = {"vlad/ann.faiss": "ann_index", "vlad/vectors.npy": "vlad_vectors"}.get(rel, rel.split("/")[0])
         groups[key] = groups.get(key, 0) + info["bytes"]
     n = max(len(index), 1)
-    return {"index_bytes": sum(groups.values()),
-            "bytes_per_image": {k: round(v / n, 1) for k, v in sorted(groups.items())}}
+    return {
+        "index_bytes": sum(groups.values()),
+        "bytes_per_image": {k: round(v / n, 1) for k, v in sorted(groups.items())},
+    }
 
 
-def _evaluate_query(retriever: Retriever, gray, runs: dict, methods, depth: int, shortlist: int, rerank: bool):
+def _evaluate_query(
+    retriever: Retriever, gray, runs: dict, methods, depth: int, shortlist: int, rerank: bool
+):
     t0 = time.perf_counter()
     qf, _ = retriever.encode(gray)
     encode_ms = (time.perf_counter() - t0) * 1e3
@@ -75,9 +98,18 @@ def _evaluate_query(retriever: Retriever, gray, runs: dict, methods, depth: int,
             run.confidence.append(float(matches[0].inliers or 0) if matches else -math.inf)
 
 
-def main(index_path: Path, queries: Dataset, out: Path, methods=("bovw", "vlad", "fused"),
-         recall_values=RECALL_VALUES, radius_m: float = 25.0, shortlist: int = 50, rerank: bool = True,
-         limit: int | None = None, verify: dict | None = None) -> dict:
+def main(
+    index_path: Path,
+    queries: Dataset,
+    out: Path,
+    methods=("bovw", "vlad", "fused"),
+    recall_values=RECALL_VALUES,
+    radius_m: float = 25.0,
+    shortlist: int = 50,
+    rerank: bool = True,
+    limit: int | None = None,
+    verify: dict | None = None,
+) -> dict:
     """Evaluate the queries of a dataset against an index; writes the report files into out."""
     bad = [m for m in methods if m not in METHODS]
     if bad:
@@ -87,7 +119,9 @@ def main(index_path: Path, queries: Dataset, out: Path, methods=("bovw", "vlad",
     qims = (queries.queries or queries.database)[:limit]
     if not qims:
         raise VprError(f"{queries.name}: no query images")
-    gt_set = Dataset(queries.name, queries.format, queries.root, index_images(index), qims, queries.place_tolerance)
+    gt_set = Dataset(
+        queries.name, queries.format, queries.root, index_images(index), qims, queries.place_tolerance
+    )
     try:
         positives = ground_truth(gt_set, radius_m)
     except ValueError as exc:
@@ -111,18 +145,35 @@ def main(index_path: Path, queries: Dataset, out: Path, methods=("bovw", "vlad",
         hits = correct_at(run.ranked, positives)
         top1 = hits[:, 0] if hits.shape[1] else np.zeros(len(qims), bool)
         p, r = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
-        results.append({"method": method, "stage": stage,
-                        "recall": {str(n): round(v, 4) for n, v in recall_at_n(run.ranked, positives, recall_values).items()},
-                        "auc_pr": round(auc_pr(p, r), 4), "recall_at_100p": round(recall_at_full_precision(p, r), 4),
-                        "latency_ms": latency_summary(run.latency_ms)})
-    report = {"index": str(index.dir), "index_version": index.version, "queries": queries.name,
-              "radius_m": radius_m, "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
-              "num_queries": len(qims), "num_queries_without_positives": int((~has_pos).sum()),
-              "unreadable_queries": failed, "shortlist": shortlist,
-              "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
-                            "or sharing a place label; ties by lower database id; PR confidence = top-1 score "
-                            "(rerank: top-1 inliers), recall over all queries with positives",
-              "throughput_qps": round(len(qims) / wall_s, 3), "memory": memory_report(index), "results": results}
+        results.append(
+            {
+                "method": method,
+                "stage": stage,
+                "recall": {
+                    str(n): round(v, 4) for n, v in recall_at_n(run.ranked, positives, recall_values).items()
+                },
+                "auc_pr": round(auc_pr(p, r), 4),
+                "recall_at_100p": round(recall_at_full_precision(p, r), 4),
+                "latency_ms": latency_summary(run.latency_ms),
+            }
+        )
+    report = {
+        "index": str(index.dir),
+        "index_version": index.version,
+        "queries": queries.name,
+        "radius_m": radius_m,
+        "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
+        "num_queries": len(qims),
+        "num_queries_without_positives": int((~has_pos).sum()),
+        "unreadable_queries": failed,
+        "shortlist": shortlist,
+        "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
+        "or sharing a place label; ties by lower database id; PR confidence = top-1 score "
+        "(rerank: top-1 inliers), recall over all queries with positives",
+        "throughput_qps": round(len(qims) / wall_s, 3),
+        "memory": memory_report(index),
+        "results": results,
+    }
     _write_outputs(out, report, runs, positives, qims, index)
     logger.info("wrote evaluation of %d queries to %s", len(qims), out)
     return report
@@ -145,8 +196,18 @@ def _per_query_csv(path: Path, runs: dict, positives, qims, index: Index, n: int
     pos = index.positions
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["query", "method", "stage", "num_positives", "top_ids", "top_distances_m", "correct_at_1",
-                    f"correct_at_{n}"])
+        w.writerow(
+            [
+                "query",
+                "method",
+                "stage",
+                "num_positives",
+                "top_ids",
+                "top_distances_m",
+                "correct_at_1",
+                f"correct_at_{n}",
+            ]
+        )
         for run in runs.values():
             for q, ranked, p in zip(qims, run.ranked, positives):
                 ids = ranked[:n]
@@ -156,5 +217,15 @@ def _per_query_csv(path: Path, runs: dict, positives, qims, index: Index, n: int
                 else:
                     dists = ""
                 hit = np.isin(ids, p)
-                w.writerow([q.name, run.method, run.stage, len(p), " ".join(map(str, ids.tolist())), dists,
-                            bool(hit[:1].any()), bool(hit.any())])
+                w.writerow(
+                    [
+                        q.name,
+                        run.method,
+                        run.stage,
+                        len(p),
+                        " ".join(map(str, ids.tolist())),
+                        dists,
+                        bool(hit[:1].any()),
+                        bool(hit.any()),
+                    ]
+                )

@@ -64,5 +64,8 @@ def latency_summary(ms: list[float]) -> dict[str, float]:
     if not ms:
         return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
     a = np.asarray(ms, float)
-    return {"p50": round(float(np.percentile(a, 50)), 2), "p95": round(float(np.percentile(a, 95)), 2),
-            "max": round(float(a.max()), 2)}
+    return {
+        "p50": round(float(np.percentile(a, 50)), 2),
+        "p95": round(float(np.percentile(a, 95)), 2),
+        "max": round(float(a.max()), 2),
+    }

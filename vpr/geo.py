@@ -32,7 +32,7 @@ def parse_zone(zone: str | int) -> tuple[int, bool]:
     """(zone number, northern hemisphere?) from '33U', '33', 33 or '33N'."""
     text = str(zone).strip().upper()
     digits = "".join(ch for ch in text if ch.isdigit())
-    letter = text[len(digits):]
+    letter = text[len(digits) :]
     if not digits or not 1 <= int(digits) <= 60 or len(letter) > 1:
         raise DatasetError(f"invalid UTM zone {zone!r} (expected e.g. '33U' or '33')")
     # A bare number means the northern hemisphere; 'S' alone is ambiguous, MGRS letters < 'N' are south.

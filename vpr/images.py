@@ -38,8 +38,12 @@ def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
         raise ImageError(f"{source}: not a readable image ({exc})") from None
 
 
-def decode_gray(data: bytes, source: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS,
-                allowed: tuple[str, ...] | None = None) -> np.ndarray:
+def decode_gray(
+    data: bytes,
+    source: str = "image",
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    allowed: tuple[str, ...] | None = None,
+) -> np.ndarray:
     """Decode bytes to a grayscale uint8 [H, W] image, refusing unknown formats and oversized images."""
     if not data:
         raise ImageError(f"{source}: empty file")

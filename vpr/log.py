@@ -11,7 +11,9 @@ def setup_logging(verbose: bool = False) -> None:
     level = os.environ.get("VPR_LOG_LEVEL", "DEBUG" if verbose else "INFO").upper()
     if not logger.handlers:
         handler = logging.StreamHandler()
-        handler.setFormatter(logging.Formatter("[%(asctime)s %(name)s %(levelname)s] %(message)s", "%H:%M:%S"))
+        handler.setFormatter(
+            logging.Formatter("[%(asctime)s %(name)s %(levelname)s] %(message)s", "%H:%M:%S")
+        )
         logger.addHandler(handler)
     logger.setLevel(level)
     logger.propagate = False

@@ -17,5 +17,9 @@ def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExec
     """A pool of single-threaded workers: one BLAS/OpenMP thread each, so N workers use N cores."""
     for var in THREAD_VARS:  # read by the workers' numpy/faiss at import; the parent's are loaded already
         os.environ[var] = "1"
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver"),
-                               initializer=initializer, initargs=initargs)
+    return ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("forkserver"),
+        initializer=initializer,
+        initargs=initargs,
+    )

@@ -12,16 +12,23 @@ from .evaluation import precision_recall
 
 def markdown_table(report: dict) -> str:
     ns = list(report["results"][0]["recall"]) if report["results"] else []
-    head = "| method | stage | " + " | ".join(f"R@{n}" for n in ns) + " | AUC-PR | R@100%P | p50 ms | p95 ms |"
+    head = (
+        "| method | stage | " + " | ".join(f"R@{n}" for n in ns) + " | AUC-PR | R@100%P | p50 ms | p95 ms |"
+    )
     rows = [head, "|" + "---|" * (len(ns) + 6)]
     for r in report["results"]:
-        rows.append(f"| {r['method']} | {r['stage']} | " + " | ".join(f"{r['recall'][n] * 100:.1f}" for n in ns)
-                    + f" | {r['auc_pr']:.3f} | {r['recall_at_100p']:.3f} | {r['latency_ms']['p50']:.0f} | "
-                    f"{r['latency_ms']['p95']:.0f} |")
-    notes = (f"\n{report['num_queries']} queries ({report['num_queries_without_positives']} without positives, "
-             f"excluded), ground truth by {report['ground_truth']}"
-             + (f" (radius {report['radius_m']:g} m)" if report["ground_truth"] == "radius" else "")
-             + f", shortlist {report['shortlist']}, index {report['index_version']}.\n")
+        rows.append(
+            f"| {r['method']} | {r['stage']} | "
+            + " | ".join(f"{r['recall'][n] * 100:.1f}" for n in ns)
+            + f" | {r['auc_pr']:.3f} | {r['recall_at_100p']:.3f} | {r['latency_ms']['p50']:.0f} | "
+            f"{r['latency_ms']['p95']:.0f} |"
+        )
+    notes = (
+        f"\n{report['num_queries']} queries ({report['num_queries_without_positives']} without positives, "
+        f"excluded), ground truth by {report['ground_truth']}"
+        + (f" (radius {report['radius_m']:g} m)" if report["ground_truth"] == "radius" else "")
+        + f", shortlist {report['shortlist']}, index {report['index_version']}.\n"
+    )
     return "\n".join(rows) + "\n" + notes
 
 
@@ -39,7 +46,9 @@ def plot_recall(report: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for r in report["results"]:
         ns = [int(n) for n in r["recall"]]
-        ax.plot(ns, [r["recall"][str(n)] * 100 for n in ns], marker="o", label=f"{r['method']} / {r['stage']}")
+        ax.plot(
+            ns, [r["recall"][str(n)] * 100 for n in ns], marker="o", label=f"{r['method']} / {r['stage']}"
+        )
     ax.set(xlabel="N", ylabel="recall@N (%)", title=f"{report['queries']}: recall@N", ylim=(0, 101))
     ax.set_xscale("log")
     ax.grid(alpha=0.3)
@@ -75,7 +84,9 @@ def _thumb(path, h: int = 160) -> np.ndarray:
 def failure_thumbnails(folder: Path, run, positives, qims, index, n: int = 8) -> None:
     """Query | wrong top-1 | a true positive, for the n most confident wrong answers."""
     folder.mkdir(parents=True, exist_ok=True)
-    wrong = [q for q, (r, p) in enumerate(zip(run.ranked, positives)) if len(p) and (not len(r) or r[0] not in p)]
+    wrong = [
+        q for q, (r, p) in enumerate(zip(run.ranked, positives)) if len(p) and (not len(r) or r[0] not in p)
+    ]
     wrong.sort(key=lambda q: -run.confidence[q])
     for k, q in enumerate(wrong[:n]):
         tiles = [_thumb(qims[q].path)]
@@ -83,6 +94,14 @@ def failure_thumbnails(folder: Path, run, positives, qims, index, n: int = 8) ->
             tiles.append(_thumb(index.row(int(run.ranked[q][0]))["path"]))
         tiles.append(_thumb(index.row(int(positives[q][0]))["path"]))
         strip = np.hstack(tiles)
-        cv2.putText(strip, "query | top-1 (wrong) | a positive", (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (0, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            strip,
+            "query | top-1 (wrong) | a positive",
+            (5, 15),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            (0, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
         cv2.imwrite(str(folder / f"{k:02d}_{Path(qims[q].name).stem[:40]}.jpg"), strip)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -111,8 +110,14 @@ class Retriever:
         order = np.lexsort((cand, -s[cand]))[:k]
         return s[cand[order]], cand[order].astype(np.int64)
 
-    def shortlist(self, qf: QueryFeatures, method: str, k: int, stage: str = "ann",
-                  prior: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def shortlist(
+        self,
+        qf: QueryFeatures,
+        method: str,
+        k: int,
+        stage: str = "ann",
+        prior: tuple[float, float, float] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(scores, ids) of the k best database images by one retrieval method, best first."""
         if method not in METHODS:
             raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
@@ -128,7 +133,9 @@ class Retriever:
         s, ids = rrf([ids_b, ids_v])
         return s[:k], ids[:k]
 
-    def verify(self, qf: QueryFeatures, ids: np.ndarray, cache: dict | None = None) -> list[Verification | None]:
+    def verify(
+        self, qf: QueryFeatures, ids: np.ndarray, cache: dict | None = None
+    ) -> list[Verification | None]:
         """RANSAC for each candidate until the time budget runs out (None = not verified in time).
 
         cache (database id -> Verification) lets several shortlists of one query share the work."""
@@ -148,8 +155,15 @@ class Retriever:
             kpts, words, desc = self.index.features(i)
             if self.verify_conf.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
-            v = verify_pair(qf.kpts, kpts, self.verify_conf, desc_q,
-                            None if desc is None else np.asarray(desc, np.float32), qf.words, words)
+            v = verify_pair(
+                qf.kpts,
+                kpts,
+                self.verify_conf,
+                desc_q,
+                None if desc is None else np.asarray(desc, np.float32),
+                qf.words,
+                words,
+            )
             out.append(v)
             pair_ms = (time.perf_counter() - t_pair) * 1e3
             self.last_verify_ms += pair_ms
@@ -157,8 +171,14 @@ class Retriever:
                 cache[i] = (v, pair_ms)
         return out
 
-    def rerank(self, qf: QueryFeatures, scores: np.ndarray, ids: np.ndarray, shortlist: int,
-               cache: dict | None = None) -> list[Match]:
+    def rerank(
+        self,
+        qf: QueryFeatures,
+        scores: np.ndarray,
+        ids: np.ndarray,
+        shortlist: int,
+        cache: dict | None = None,
+    ) -> list[Match]:
         """The candidates as matches ordered by verified inliers (>= min_inliers), ties by retrieval score;
         candidates beyond the shortlist keep their retrieval order after the verified ones."""
         matches = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())]
@@ -167,9 +187,17 @@ class Retriever:
         matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
         return matches
 
-    def query(self, gray: np.ndarray, method: str = "fused", top_k: int = 10, shortlist: int = 50,
-              rerank: bool = True, stage: str = "ann", prior: tuple[float, float, float] | None = None,
-              return_inliers: bool = False) -> QueryResult:
+    def query(
+        self,
+        gray: np.ndarray,
+        method: str = "fused",
+        top_k: int = 10,
+        shortlist: int = 50,
+        rerank: bool = True,
+        stage: str = "ann",
+        prior: tuple[float, float, float] | None = None,
+        return_inliers: bool = False,
+    ) -> QueryResult:
         """The full pipeline for one grayscale image."""
         if top_k < 1 or shortlist < 1:
             raise ConfigError("top_k and shortlist must be >= 1")
@@ -186,8 +214,10 @@ class Retriever:
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
-            matches, reason = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())], \
-                "re-ranking disabled"
+            matches, reason = (
+                [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())],
+                "re-ranking disabled",
+            )
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
@@ -196,8 +226,14 @@ class Retriever:
         timings["total"] = sum(timings.values())
         return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason)
 
-    def query_bytes(self, data: bytes, source: str = "upload", max_pixels: int = DEFAULT_MAX_PIXELS,
-                    allowed: tuple[str, ...] | None = None, **kw) -> QueryResult:
+    def query_bytes(
+        self,
+        data: bytes,
+        source: str = "upload",
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+        allowed: tuple[str, ...] | None = None,
+        **kw,
+    ) -> QueryResult:
         t0 = time.perf_counter()
         gray = decode_gray(data, source, max_pixels, allowed)
         decode_ms = (time.perf_counter() - t0) * 1e3
@@ -216,7 +252,9 @@ class Retriever:
 
 def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
     """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
-    verified = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers and m.lat is not None]
+    verified = [
+        m for m in matches if m.inliers is not None and m.inliers >= min_inliers and m.lat is not None
+    ]
     if not verified:
         return None, f"no candidate verified with >= {min_inliers} inliers"
     best = max(verified, key=lambda m: m.inliers)
@@ -229,6 +267,6 @@ def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate 
     wa = w[agree]
     est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())
     spread = geo.haversine_m(est_lat, est_lon, lat[agree], lon[agree])
-    uncertainty = float(max(np.sqrt((wa * spread ** 2).sum() / wa.sum()), 5.0) + 5.0)
+    uncertainty = float(max(np.sqrt((wa * spread**2).sum() / wa.sum()), 5.0) + 5.0)
     confidence = float(best.inliers / (best.inliers + rival + min_inliers))
     return Estimate(est_lat, est_lon, uncertainty, confidence, int(agree.sum())), None

@@ -10,8 +10,14 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
     est = res.estimate
     matches = []
     for m in res.matches:
-        d = {"id": m.id, "name": m.name, "lat": m.lat, "lon": m.lon, "score": round(m.score, 6),
-             "inliers": m.inliers}
+        d = {
+            "id": m.id,
+            "name": m.name,
+            "lat": m.lat,
+            "lon": m.lon,
+            "score": round(m.score, 6),
+            "inliers": m.inliers,
+        }
         if est is not None and m.lat is not None:
             d["distance_m"] = round(float(geo.haversine_m(est.lat, est.lon, m.lat, m.lon)), 2)
         if m.verification is not None and m.verification.model is not None:
@@ -20,9 +26,19 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
                 v = m.verification
                 d["inlier_matches"] = v.matches[v.inliers].tolist()
         matches.append(d)
-    return {"matches": matches, "index_version": index.version, "num_keypoints": res.num_keypoints,
-            "estimate": None if est is None else {"lat": est.lat, "lon": est.lon,
-                                                  "uncertainty_m": round(est.uncertainty_m, 2),
-                                                  "confidence": round(est.confidence, 4), "support": est.support},
-            "abstain_reason": res.abstain_reason,
-            "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()}}
+    return {
+        "matches": matches,
+        "index_version": index.version,
+        "num_keypoints": res.num_keypoints,
+        "estimate": None
+        if est is None
+        else {
+            "lat": est.lat,
+            "lon": est.lon,
+            "uncertainty_m": round(est.uncertainty_m, 2),
+            "confidence": round(est.confidence, 4),
+            "support": est.support,
+        },
+        "abstain_reason": res.abstain_reason,
+        "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()},
+    }

@@ -12,8 +12,15 @@ import numpy as np
 from .errors import ConfigError
 
 MIN_MATCHES = {"homography": 4, "fundamental": 8}
-default_conf = {"model": "homography", "threshold_px": 6.0, "max_iters": 2000, "confidence": 0.999,
-                "ratio": 0.85, "mode": "words", "min_inliers": 12}
+default_conf = {
+    "model": "homography",
+    "threshold_px": 6.0,
+    "max_iters": 2000,
+    "confidence": 0.999,
+    "ratio": 0.85,
+    "mode": "words",
+    "min_inliers": 12,
+}
 
 
 def verify_conf(conf: dict | None = None) -> SimpleNamespace:
@@ -44,7 +51,7 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     dist2, nn = _knn(d0, d1, 2)  # squared L2
     _, back = _knn(d1, d0, 1)
     best = nn[:, 0]
-    ok = np.maximum(dist2[:, 0], 0) <= (ratio ** 2) * np.maximum(dist2[:, 1], 0)
+    ok = np.maximum(dist2[:, 0], 0) <= (ratio**2) * np.maximum(dist2[:, 1], 0)
     mutual = back[best, 0] == np.arange(len(d0))
     keep = np.nonzero(ok & mutual)[0]
     return np.stack([keep, best[keep]], axis=1).astype(np.int64)
@@ -92,11 +99,18 @@ def ransac(pts0: np.ndarray, pts1: np.ndarray, matches: np.ndarray, conf: Simple
     p1 = np.ascontiguousarray(pts1[matches[:, 1], :2], np.float64)
     try:
         if conf.model == "homography":
-            model, mask = cv2.findHomography(p0, p1, cv2.USAC_MAGSAC, conf.threshold_px,
-                                             maxIters=int(conf.max_iters), confidence=conf.confidence)
+            model, mask = cv2.findHomography(
+                p0,
+                p1,
+                cv2.USAC_MAGSAC,
+                conf.threshold_px,
+                maxIters=int(conf.max_iters),
+                confidence=conf.confidence,
+            )
         else:
-            model, mask = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, conf.threshold_px,
-                                                 conf.confidence, int(conf.max_iters))
+            model, mask = cv2.findFundamentalMat(
+                p0, p1, cv2.USAC_MAGSAC, conf.threshold_px, conf.confidence, int(conf.max_iters)
+            )
     except cv2.error:  # degenerate configurations (all points collinear or identical)
         model, mask = None, None
     if model is None or mask is None or model.shape != (3, 3):
@@ -105,8 +119,9 @@ def ransac(pts0: np.ndarray, pts1: np.ndarray, matches: np.ndarray, conf: Simple
     return Verification(int(inliers.sum()), len(matches), model, matches, inliers)
 
 
-def verify_pair(kpts0, kpts1, conf: SimpleNamespace, desc0=None, desc1=None, words0=None, words1=None
-                ) -> Verification:
+def verify_pair(
+    kpts0, kpts1, conf: SimpleNamespace, desc0=None, desc1=None, words0=None, words1=None
+) -> Verification:
     """Tentative matches in conf.mode, then RANSAC; the single entry point of geometric verification."""
     if conf.mode == "words":
         matches = match_words(words0, words1)

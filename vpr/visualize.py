@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from . import geo
+from .errors import VprError
 from .images import read_gray, resize_max_side
 
 TILE_H = 320
@@ -20,8 +21,16 @@ def _tile(gray: np.ndarray, resize_max: int) -> tuple[np.ndarray, float]:
     return cv2.cvtColor(cv2.resize(img, (int(img.shape[1] * f), TILE_H)), cv2.COLOR_GRAY2BGR), f
 
 
-def draw_result(index, query_path, gray: np.ndarray, res, out: Path, extractor, top: int = 3,
-                query_latlon: tuple[float, float] | None = None) -> Path:
+def draw_result(
+    index,
+    query_path,
+    gray: np.ndarray,
+    res,
+    out: Path,
+    extractor,
+    top: int = 3,
+    query_latlon: tuple[float, float] | None = None,
+) -> Path:
     """Write a PNG with one row per top match: query | match, inlier correspondences in green."""
     rmax = extractor.conf.resize_max
     qtile, qf = _tile(gray, rmax)
@@ -31,7 +40,7 @@ def draw_result(index, query_path, gray: np.ndarray, res, out: Path, extractor, 
         row = index.row(m.pos)
         try:
             dtile, df = _tile(read_gray(row["path"]), rmax)
-        except Exception:  # the database image may have moved: draw a blank tile
+        except VprError:  # the database image may have moved: draw a blank tile
             dtile, df = np.zeros_like(qtile), 1.0
         canvas = np.hstack([qtile, dtile])
         v = m.verification

@@ -19,8 +19,15 @@ def kmeans(x: np.ndarray, k: int, niter: int = 20, seed: int = 0) -> np.ndarray:
     x = np.ascontiguousarray(x, np.float32)
     if len(x) < k:
         raise ValueError(f"k-means needs at least {k} points, got {len(x)}")
-    km = faiss.Kmeans(x.shape[1], k, niter=niter, seed=seed, verbose=False, max_points_per_centroid=256,
-                      min_points_per_centroid=1)
+    km = faiss.Kmeans(
+        x.shape[1],
+        k,
+        niter=niter,
+        seed=seed,
+        verbose=False,
+        max_points_per_centroid=256,
+        min_points_per_centroid=1,
+    )
     km.train(x)
     return km.centroids.copy()
 
@@ -38,13 +45,18 @@ class TreeVocabulary:
     """K1 x K2 words: top [K1, D] centroids and leaves [K1, K2, D]; word id = top * K2 + leaf."""
 
     def __init__(self, top: np.ndarray, leaves: np.ndarray):
-        if top.ndim != 2 or leaves.ndim != 3 or leaves.shape[0] != top.shape[0] or leaves.shape[2] != top.shape[1]:
+        if (
+            top.ndim != 2
+            or leaves.ndim != 3
+            or leaves.shape[0] != top.shape[0]
+            or leaves.shape[2] != top.shape[1]
+        ):
             raise ValueError(f"bad vocabulary shapes top {top.shape}, leaves {leaves.shape}")
         self.top = np.ascontiguousarray(top, np.float32)
         self.leaves = np.ascontiguousarray(leaves, np.float32)
         self._top_index = faiss.IndexFlatL2(top.shape[1])
         self._top_index.add(self.top)
-        self._leaf_sq = (self.leaves ** 2).sum(-1)  # [K1, K2]
+        self._leaf_sq = (self.leaves**2).sum(-1)  # [K1, K2]
 
     @property
     def size(self) -> int:
@@ -76,7 +88,7 @@ class TreeVocabulary:
         order = np.argsort(top, kind="stable")
         bounds = np.searchsorted(top[order], np.arange(self.top.shape[0] + 1))
         for c in np.unique(top):
-            rows = order[bounds[c]:bounds[c + 1]]
+            rows = order[bounds[c] : bounds[c + 1]]
             d = self._leaf_sq[c][None] - 2.0 * x[rows] @ self.leaves[c].T
             words[rows] = c * k2 + np.argmin(d, axis=1)
         return words

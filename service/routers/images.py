@@ -34,7 +34,9 @@ async def add_image(
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
 
     def run() -> dict:
-        gray = decode_gray(data, image.filename or "upload", state.settings.max_pixels, state.settings.allowed_formats)
+        gray = decode_gray(
+            data, image.filename or "upload", state.settings.max_pixels, state.settings.allowed_formats
+        )
         pos = (lat, lon) if lat is not None else gps_from_bytes(data)
         if pos is None:
             raise HTTPException(422, "the image has no EXIF GPS position; send lat and lon")
@@ -42,12 +44,22 @@ async def add_image(
         if len(qf.kpts) == 0:
             raise HTTPException(422, "the image has no local features, so it could never be matched")
         east, north, zone = geo.latlon_to_utm(*pos)
-        row = {"name": name or image.filename or "upload", "lat": pos[0], "lon": pos[1], "easting": east,
-               "northing": north, "zone": zone, "heading": heading, "timestamp": None, "place": None, "path": ""}
+        row = {
+            "name": name or image.filename or "upload",
+            "lat": pos[0],
+            "lon": pos[1],
+            "easting": east,
+            "northing": north,
+            "zone": zone,
+            "heading": heading,
+            "timestamp": None,
+            "place": None,
+            "path": "",
+        }
         ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
             image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext)
-        return {"id": image_id, "num_keypoints": int(len(qf.kpts))}
+        return {"id": image_id, "num_keypoints": len(qf.kpts)}
 
     return await run_in_threadpool(run)
 
@@ -72,7 +84,7 @@ def thumbnail(state: StateDep, image_id: int) -> Response:
     if img is None:
         raise HTTPException(404, f"the file of image {image_id} is not available on the server")
     img, _ = resize_max_side(img, state.settings.thumbnail_px)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
     return Response(buf.tobytes(), media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 
@@ -91,4 +103,8 @@ def positions(state: StateDep, limit: int = 5000) -> dict:
     pos = np.nonzero(idx.alive & ~np.isnan(idx.positions[:, 0]))[0]
     if len(pos) > limit:
         pos = pos[np.linspace(0, len(pos) - 1, limit).astype(int)]
-    return {"positions": [[idx.row(int(p))["id"], float(idx.positions[p, 0]), float(idx.positions[p, 1])] for p in pos]}
+    return {
+        "positions": [
+            [idx.row(int(p))["id"], float(idx.positions[p, 0]), float(idx.positions[p, 1])] for p in pos
+        ]
+    }

@@ -29,15 +29,27 @@ def readyz(request: Request):
 @router.get("/v1/index", response_model=IndexOut)
 def index_info(state: StateDep) -> dict:
     idx = state.index
-    return {"version": idx.version, "images": len(idx), "base_images": idx.num_base, "added": len(idx.live.rows),
-            "removed": len(idx.live.removed), "methods": list(METHODS), "configuration": idx.conf,
-            "created": idx.manifest.get("created", "")}
+    return {
+        "version": idx.version,
+        "images": len(idx),
+        "base_images": idx.num_base,
+        "added": len(idx.live.rows),
+        "removed": len(idx.live.removed),
+        "methods": list(METHODS),
+        "configuration": idx.conf,
+        "created": idx.manifest.get("created", ""),
+    }
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
 def metrics(state: StateDep) -> str:
     idx = state.index
     size = sum(f["bytes"] for f in idx.manifest["files"].values())
-    return state.metrics.render({"vpr_index_images": len(idx), "vpr_index_bytes": size,
-                                 "vpr_index_added_images": len(idx.live.rows),
-                                 "vpr_index_removed_images": len(idx.live.removed)})
+    return state.metrics.render(
+        {
+            "vpr_index_images": len(idx),
+            "vpr_index_bytes": size,
+            "vpr_index_added_images": len(idx.live.rows),
+            "vpr_index_removed_images": len(idx.live.removed),
+        }
+    )

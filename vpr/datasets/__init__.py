@@ -27,7 +27,9 @@ def detect_format(path: Path) -> str:
     for name, reader in READERS.items():
         if reader.detect(path):
             return name
-    raise DatasetError(f"{path}: cannot tell the dataset format; pass --format one of {{{','.join(FORMATS)}}}")
+    raise DatasetError(
+        f"{path}: cannot tell the dataset format; pass --format one of {{{','.join(FORMATS)}}}"
+    )
 
 
 def load_dataset(path: str | Path, format: str | None = None, **options) -> Dataset:
@@ -47,5 +49,13 @@ def load_dataset(path: str | Path, format: str | None = None, **options) -> Data
     return dataset
 
 
-__all__ = ["DEFAULT_RADIUS_M", "Dataset", "FORMATS", "GeoImage", "detect_format", "ground_truth",
-           "load_dataset", "make_image"]
+__all__ = [
+    "DEFAULT_RADIUS_M",
+    "FORMATS",
+    "Dataset",
+    "GeoImage",
+    "detect_format",
+    "ground_truth",
+    "load_dataset",
+    "make_image",
+]

@@ -86,11 +86,17 @@ class Dataset:
 
 def coords(images: list[GeoImage]) -> dict[str, object]:
     """Column arrays (lat, lon, east, north, zones) of a list of images; missing values are NaN."""
+
     def col(name):
         return np.array([np.nan if getattr(im, name) is None else getattr(im, name) for im in images], float)
 
-    return {"lat": col("lat"), "lon": col("lon"), "east": col("easting"), "north": col("northing"),
-            "zones": [im.zone for im in images]}
+    return {
+        "lat": col("lat"),
+        "lon": col("lon"),
+        "east": col("easting"),
+        "north": col("northing"),
+        "zones": [im.zone for im in images],
+    }
 
 
 def _place_number(place: str) -> float | None:
@@ -130,7 +136,7 @@ def positives_by_radius(db: list[GeoImage], queries: list[GeoImage], radius_m: f
         raise ValueError("every image needs a position for radius ground truth")
     c = coords(both)
     xy = geo.metric_coords(c["lat"], c["lon"], c["east"], c["north"], c["zones"])
-    return geo.radius_neighbours(xy[: len(db)], xy[len(db):], radius_m)
+    return geo.radius_neighbours(xy[: len(db)], xy[len(db) :], radius_m)
 
 
 def ground_truth(dataset: Dataset, radius_m: float = DEFAULT_RADIUS_M) -> list[np.ndarray]:

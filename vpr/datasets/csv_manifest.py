@@ -63,7 +63,8 @@ def read(path: Path, place_tolerance: int = 0, **_) -> Dataset:
     if "path" not in columns or not any(all(c in columns for c in s) for s in _POSITION_SETS):
         raise DatasetError(
             f"{path}: line 1: header {columns} lacks required columns; expected 'path' and one of "
-            + ", ".join("+".join(s) for s in _POSITION_SETS))
+            + ", ".join("+".join(s) for s in _POSITION_SETS)
+        )
     db, queries = [], []
     for lineno, row in enumerate(reader, start=2):
         where = f"{path}: line {lineno}"

@@ -34,10 +34,12 @@ def _gps(img: Image.Image) -> dict | None:
     tags = {ExifTags.GPSTAGS.get(k, k): v for k, v in gps.items()}
     if "GPSLatitude" not in tags or "GPSLongitude" not in tags:
         return None
-    return {"lat": _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef")),
-            "lon": _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef")),
-            "heading": float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None,
-            "timestamp": str(stamp) if stamp else None}
+    return {
+        "lat": _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef")),
+        "lon": _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef")),
+        "heading": float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None,
+        "timestamp": str(stamp) if stamp else None,
+    }
 
 
 def read_exif_gps(path: Path) -> GeoImage | None:
@@ -75,11 +77,20 @@ def read(path: Path, **_) -> Dataset:
             continue
         (images.append(rec) if rec else no_gps.append(f.name))
     if no_gps:
-        logger.warning("%s: skipped %d of %d images without EXIF GPS (e.g. %s)",
-                       path, len(no_gps), len(files), ", ".join(no_gps[:3]))
+        logger.warning(
+            "%s: skipped %d of %d images without EXIF GPS (e.g. %s)",
+            path,
+            len(no_gps),
+            len(files),
+            ", ".join(no_gps[:3]),
+        )
     if unreadable:
-        logger.warning("%s: skipped %d unreadable images: %s", path, len(unreadable), ", ".join(unreadable[:5]))
+        logger.warning(
+            "%s: skipped %d unreadable images: %s", path, len(unreadable), ", ".join(unreadable[:5])
+        )
     if not images:
-        raise DatasetError(f"{path}: none of the {len(files)} images has EXIF GPS tags; "
-                           "give positions in a CSV manifest instead (see `vpr dataset --help`)")
+        raise DatasetError(
+            f"{path}: none of the {len(files)} images has EXIF GPS tags; "
+            "give positions in a CSV manifest instead (see `vpr dataset --help`)"
+        )
     return Dataset(path.name, "exif", path, images, [], skipped=len(no_gps) + len(unreadable))

@@ -46,15 +46,22 @@ def _zone(path: Path, which: str, utm_zone: str | None) -> str | None:
     return next((z for prefix, z in KNOWN_ZONES.items() if prefix in key), None)
 
 
-def read(path: Path, images_root: str | Path | None = None, queries_root: str | Path | None = None,
-         utm_zone: str | None = None, **_) -> Dataset:
+def read(
+    path: Path,
+    images_root: str | Path | None = None,
+    queries_root: str | Path | None = None,
+    utm_zone: str | None = None,
+    **_,
+) -> Dataset:
     """Read a dbStruct; database paths are relative to images_root (default: the .mat's folder)."""
     try:
         mat = scipy.io.loadmat(str(path), squeeze_me=True, struct_as_record=False)
     except Exception as exc:  # scipy raises many types (ValueError, TypeError, MatReadError) on bad files
         raise DatasetError(f"{path}: not a readable MATLAB file ({type(exc).__name__}: {exc})") from None
     if "dbStruct" not in mat:
-        raise DatasetError(f"{path}: no 'dbStruct' variable (found: {sorted(k for k in mat if not k.startswith('__'))})")
+        raise DatasetError(
+            f"{path}: no 'dbStruct' variable (found: {sorted(k for k in mat if not k.startswith('__'))})"
+        )
     s = mat["dbStruct"]
     missing = [f for f in REQUIRED if not hasattr(s, f)]
     if missing:
@@ -63,11 +70,23 @@ def read(path: Path, images_root: str | Path | None = None, queries_root: str | 
     db_names, q_names = _strings(s.dbImage, "dbImage", path), _strings(s.qImage, "qImage", path)
     utm_db, utm_q = _utm(s.utmDb, len(db_names), "utmDb", path), _utm(s.utmQ, len(q_names), "utmQ", path)
     root = Path(images_root) if images_root else path.parent
-    q_root = Path(queries_root) if queries_root else (root / "queries_real" if (root / "queries_real").is_dir() else root)
+    q_root = (
+        Path(queries_root)
+        if queries_root
+        else (root / "queries_real" if (root / "queries_real").is_dir() else root)
+    )
     zone = _zone(path, which, utm_zone)
 
     def records(names, utm, base):
-        return [make_image(base / n, easting=float(e), northing=float(nn), zone=zone) for n, (e, nn) in zip(names, utm)]
+        return [
+            make_image(base / n, easting=float(e), northing=float(nn), zone=zone)
+            for n, (e, nn) in zip(names, utm)
+        ]
 
-    return Dataset(f"{path.stem}" + (f" ({which})" if which else ""), "mat", root,
-                   records(db_names, utm_db, root), records(q_names, utm_q, q_root))
+    return Dataset(
+        f"{path.stem}" + (f" ({which})" if which else ""),
+        "mat",
+        root,
+        records(db_names, utm_db, root),
+        records(q_names, utm_q, q_root),
+    )

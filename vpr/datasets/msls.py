@@ -12,7 +12,9 @@ PARTS = {"database": "db", "query": "q"}
 
 
 def detect(path: Path) -> bool:
-    return path.is_dir() and any((path / p / f).is_file() for p in PARTS for f in ("postprocessed.csv", "raw.csv"))
+    return path.is_dir() and any(
+        (path / p / f).is_file() for p in PARTS for f in ("postprocessed.csv", "raw.csv")
+    )
 
 
 def _rows(path: Path) -> dict[str, dict]:
@@ -48,8 +50,17 @@ def _part(folder: Path) -> list:
         east, north = _num(p, "easting", where), _num(p, "northing", where)
         if lat is None and east is None:
             raise DatasetError(f"{where}: no easting/northing nor lat/lon")
-        out.append(make_image(folder / "images" / f"{key}.jpg", lat=lat, lon=lon, easting=east, northing=north,
-                              heading=_num(r, "ca", where), timestamp=r.get("captured_at") or None))
+        out.append(
+            make_image(
+                folder / "images" / f"{key}.jpg",
+                lat=lat,
+                lon=lon,
+                easting=east,
+                northing=north,
+                heading=_num(r, "ca", where),
+                timestamp=r.get("captured_at") or None,
+            )
+        )
     return out
 
 

@@ -10,8 +10,16 @@ from .base import Dataset, make_image
 from .exif import list_images
 
 # (database, query) folder names commonly used by place-labelled sets.
-KNOWN_PAIRS = (("database", "queries"), ("database", "query"), ("db", "query"), ("ref", "query"),
-               ("reference", "query"), ("summer", "winter"), ("day", "night"), ("day_left", "night_right"))
+KNOWN_PAIRS = (
+    ("database", "queries"),
+    ("database", "query"),
+    ("db", "query"),
+    ("ref", "query"),
+    ("reference", "query"),
+    ("summer", "winter"),
+    ("day", "night"),
+    ("day_left", "night_right"),
+)
 
 
 def place_label(path: Path) -> str:
@@ -24,7 +32,9 @@ def place_label(path: Path) -> str:
 def _pair(path: Path, db_dir: str | None, query_dir: str | None) -> tuple[Path, Path] | None:
     if db_dir and query_dir:
         return path / db_dir, path / query_dir
-    return next(((path / d, path / q) for d, q in KNOWN_PAIRS if (path / d).is_dir() and (path / q).is_dir()), None)
+    return next(
+        ((path / d, path / q) for d, q in KNOWN_PAIRS if (path / d).is_dir() and (path / q).is_dir()), None
+    )
 
 
 def detect(path: Path) -> bool:
@@ -36,12 +46,16 @@ def detect(path: Path) -> bool:
     return bool(names_db & names_q) and not any(n.startswith("@") for n in names_db)
 
 
-def read(path: Path, db_dir: str | None = None, query_dir: str | None = None, place_tolerance: int = 0,
-         **_) -> Dataset:
+def read(
+    path: Path, db_dir: str | None = None, query_dir: str | None = None, place_tolerance: int = 0, **_
+) -> Dataset:
     pair = _pair(path, db_dir, query_dir)
     if pair is None or not pair[0].is_dir() or not pair[1].is_dir():
-        raise DatasetError(f"{path}: no database/query folder pair (known pairs: "
-                           + ", ".join(f"{d}/{q}" for d, q in KNOWN_PAIRS) + "; or pass db_dir/query_dir)")
+        raise DatasetError(
+            f"{path}: no database/query folder pair (known pairs: "
+            + ", ".join(f"{d}/{q}" for d, q in KNOWN_PAIRS)
+            + "; or pass db_dir/query_dir)"
+        )
     db = [make_image(p, place=place_label(p)) for p in list_images(pair[0])]
     q = [make_image(p, place=place_label(p)) for p in list_images(pair[1])]
     if not db:

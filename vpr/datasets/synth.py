@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 import os
 import string
-from functools import lru_cache
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -29,8 +29,13 @@ from .utm_names import format_name
 TEX_W, TEX_H = 1200, 600  # facade texture size in pixels, FACADE_M wide
 FACADE_M, FACADE_H_M = 30.0, 15.0
 PITCH_DEG = -12.0  # cameras look slightly up at the facades
-FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
-         cv2.FONT_HERSHEY_TRIPLEX, cv2.FONT_HERSHEY_PLAIN)
+FONTS = (
+    cv2.FONT_HERSHEY_SIMPLEX,
+    cv2.FONT_HERSHEY_DUPLEX,
+    cv2.FONT_HERSHEY_COMPLEX,
+    cv2.FONT_HERSHEY_TRIPLEX,
+    cv2.FONT_HERSHEY_PLAIN,
+)
 
 
 @dataclass(frozen=True)
@@ -100,8 +105,9 @@ def _draw_building(rng, img, x0, x1) -> None:
     for _ in range(int(rng.integers(4, 10))):  # graffiti, pipes, stains
         centre = rng.integers([x0, top], [x1, h])
         pts = (centre + rng.integers(-60, 61, size=(int(rng.integers(3, 6)), 2))).astype(np.int32)
-        cv2.fillPoly(img, [pts], _colour(rng)) if rng.random() < 0.5 else \
-            cv2.polylines(img, [pts], False, _colour(rng), int(rng.integers(2, 6)))
+        cv2.fillPoly(img, [pts], _colour(rng)) if rng.random() < 0.5 else cv2.polylines(
+            img, [pts], False, _colour(rng), int(rng.integers(2, 6))
+        )
 
 
 @lru_cache(maxsize=8)
@@ -122,19 +128,30 @@ def facade(seed: int, place: int) -> tuple[np.ndarray, np.ndarray, list[tuple[in
 
 
 def _rotation(yaw, pitch, roll) -> np.ndarray:
-    return (cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0] @ cv2.Rodrigues(np.array([pitch, 0.0, 0.0]))[0]
-            @ cv2.Rodrigues(np.array([0.0, 0.0, roll]))[0])
+    return (
+        cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0]
+        @ cv2.Rodrigues(np.array([pitch, 0.0, 0.0]))[0]
+        @ cv2.Rodrigues(np.array([0.0, 0.0, roll]))[0]
+    )
 
 
 def _background(rng, w, h) -> np.ndarray:
     sky = np.linspace(1.0, 0.6, h)[:, None, None] * np.array(_colour(rng, 150, 255), np.float32)
     img = np.broadcast_to(sky, (h, w, 3)).copy()
-    img[h // 2 + 40:] = np.array(_colour(rng, 60, 120), np.float32)  # road
+    img[h // 2 + 40 :] = np.array(_colour(rng, 60, 120), np.float32)  # road
     return img
 
 
-def render_view(cfg: SynthConfig, place: int, offset_m: float, forward_m: float, yaw: float, pitch: float,
-                roll: float, rng: np.random.Generator) -> np.ndarray:
+def render_view(
+    cfg: SynthConfig,
+    place: int,
+    offset_m: float,
+    forward_m: float,
+    yaw: float,
+    pitch: float,
+    roll: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """A pinhole view [H, W, 3] float32 of place's facade and its neighbours from a displaced camera."""
     w, h = cfg.width, cfg.height
     f = 0.8 * w
@@ -192,8 +209,11 @@ def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
     rng = _rng(cfg.seed, place, 2 if query else 1)
     v = cfg.viewpoint if query else 0.25
     offset, forward = rng.uniform(-2.5, 2.5) * v, rng.uniform(-1.5, 1.5) * v
-    yaw, pitch, roll = (math.radians(rng.uniform(-12, 12) * v), math.radians(PITCH_DEG + rng.uniform(-3, 3) * v),
-                        math.radians(rng.uniform(-2, 2) * v))
+    yaw, pitch, roll = (
+        math.radians(rng.uniform(-12, 12) * v),
+        math.radians(PITCH_DEG + rng.uniform(-3, 3) * v),
+        math.radians(rng.uniform(-2, 2) * v),
+    )
     img = render_view(cfg, place, offset, forward, yaw, pitch, roll, rng)
     img = _photometric(img, rng, cfg.appearance if query else 0.3)
     e0, n0, zone = geo.latlon_to_utm(cfg.origin_lat, cfg.origin_lon)
@@ -203,8 +223,14 @@ def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
     east = e0 + de + offset * math.sin(heading) + rng.normal(0, 1.0)
     north = n0 + dn + offset * math.cos(heading) + rng.normal(0, 1.0)
     lat, lon = geo.utm_to_latlon(east, north, zone)
-    meta = {"east": east, "north": north, "zone": zone, "lat": lat, "lon": lon,
-            "heading": (cfg.heading_deg + 90 + math.degrees(yaw)) % 360}
+    meta = {
+        "east": east,
+        "north": north,
+        "zone": zone,
+        "lat": lat,
+        "lon": lon,
+        "heading": (cfg.heading_deg + 90 + math.degrees(yaw)) % 360,
+    }
     return img, meta
 
 
@@ -215,8 +241,17 @@ def _write_place(args) -> int:
     for query, sub in ((False, "database"), (True, "queries")):
         img, m = _view(cfg, place, query)
         zone_number, zone_letter = int(m["zone"][:-1]), m["zone"][-1]
-        name = format_name(m["east"], m["north"], zone_number, zone_letter, m["lat"], m["lon"],
-                           pano_id=f"s{cfg.seed}p{place:06d}", heading=m["heading"], note=sub[0])
+        name = format_name(
+            m["east"],
+            m["north"],
+            zone_number,
+            zone_letter,
+            m["lat"],
+            m["lon"],
+            pano_id=f"s{cfg.seed}p{place:06d}",
+            heading=m["heading"],
+            note=sub[0],
+        )
         cv2.imwrite(str(Path(out) / "images" / "test" / sub / name), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
     return place
 

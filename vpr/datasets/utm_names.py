@@ -11,18 +11,56 @@ from ..errors import DatasetError
 from .base import Dataset, GeoImage, make_image
 from .exif import list_images
 
-FIELDS = ("utm_east", "utm_north", "zone_number", "zone_letter", "lat", "lon", "pano_id", "tile_num",
-          "heading", "pitch", "roll", "height", "timestamp", "note")
+FIELDS = (
+    "utm_east",
+    "utm_north",
+    "zone_number",
+    "zone_letter",
+    "lat",
+    "lon",
+    "pano_id",
+    "tile_num",
+    "heading",
+    "pitch",
+    "roll",
+    "height",
+    "timestamp",
+    "note",
+)
 SPLITS = ("test", "val", "train")
 DB_DIRS, Q_DIRS = ("database",), ("queries", "query")
 
 
-def format_name(east: float, north: float, zone_number: int, zone_letter: str, lat: float, lon: float,
-                pano_id: str = "", heading: float | None = None, timestamp: str = "", note: str = "",
-                ext: str = ".jpg") -> str:
+def format_name(
+    east: float,
+    north: float,
+    zone_number: int,
+    zone_letter: str,
+    lat: float,
+    lon: float,
+    pano_id: str = "",
+    heading: float | None = None,
+    timestamp: str = "",
+    note: str = "",
+    ext: str = ".jpg",
+) -> str:
     """The benchmark file name for one image (empty fields stay empty)."""
-    values = [f"{east:.2f}", f"{north:.2f}", str(zone_number), zone_letter, f"{lat:.7f}", f"{lon:.7f}",
-              pano_id, "", "" if heading is None else f"{heading:.1f}", "", "", "", timestamp, note]
+    values = [
+        f"{east:.2f}",
+        f"{north:.2f}",
+        str(zone_number),
+        zone_letter,
+        f"{lat:.7f}",
+        f"{lon:.7f}",
+        pano_id,
+        "",
+        "" if heading is None else f"{heading:.1f}",
+        "",
+        "",
+        "",
+        timestamp,
+        note,
+    ]
     return "@" + "@".join(values) + "@" + ext
 
 
@@ -48,8 +86,16 @@ def parse_name(path: Path) -> GeoImage:
     east, north, lat, lon = num("utm_east"), num("utm_north"), num("lat"), num("lon")
     if east is None and lat is None:
         raise DatasetError(f"{path}: file name has neither UTM nor lat/lon")
-    return make_image(path, easting=east, northing=north, zone=zone, lat=lat, lon=lon,
-                      heading=num("heading"), timestamp=values.get("timestamp") or None)
+    return make_image(
+        path,
+        easting=east,
+        northing=north,
+        zone=zone,
+        lat=lat,
+        lon=lon,
+        heading=num("heading"),
+        timestamp=values.get("timestamp") or None,
+    )
 
 
 def _is_named(files: list[Path]) -> bool:
@@ -96,4 +142,6 @@ def read(path: Path, split: str | None = None, **_) -> Dataset:
     if not db_files:
         raise DatasetError(f"{split_dir / 'database'}: no images")
     name = path.name if split_dir == path else f"{path.name}/{split_dir.relative_to(path)}"
-    return Dataset(name, "benchmark", path, [parse_name(f) for f in db_files], [parse_name(f) for f in q_files])
+    return Dataset(
+        name, "benchmark", path, [parse_name(f) for f in db_files], [parse_name(f) for f in q_files]
+    )

@@ -20,8 +20,12 @@ class Features:
     size: tuple[int, int]
 
     def __post_init__(self):
-        if self.kpts.ndim != 2 or self.kpts.shape[1] != 4 or self.desc.ndim != 2 \
-                or len(self.kpts) != len(self.desc):
+        if (
+            self.kpts.ndim != 2
+            or self.kpts.shape[1] != 4
+            or self.desc.ndim != 2
+            or len(self.kpts) != len(self.desc)
+        ):
             raise ValueError(f"bad feature shapes kpts {self.kpts.shape}, desc {self.desc.shape}")
 
     def __len__(self) -> int:
@@ -40,7 +44,9 @@ class Extractor:
         if unknown:
             from ..errors import ConfigError
 
-            raise ConfigError(f"{self.name}: unknown options {sorted(unknown)}; valid: {sorted(self.default_conf)}")
+            raise ConfigError(
+                f"{self.name}: unknown options {sorted(unknown)}; valid: {sorted(self.default_conf)}"
+            )
         self.conf = SimpleNamespace(**{**self.default_conf, **conf})
 
     def __call__(self, gray: np.ndarray) -> Features:

@@ -21,8 +21,9 @@ class RootSIFT(Extractor):
 
     def __init__(self, conf: dict):
         super().__init__(conf)
-        self._sift = cv2.SIFT_create(nfeatures=int(self.conf.max_keypoints),
-                                     contrastThreshold=float(self.conf.contrast_threshold))
+        self._sift = cv2.SIFT_create(
+            nfeatures=int(self.conf.max_keypoints), contrastThreshold=float(self.conf.contrast_threshold)
+        )
 
     def _extract(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         kps, desc = self._sift.detectAndCompute(img, None)

@@ -71,14 +71,19 @@ def _run_parallel(fn, init, init_args, jobs: list, workers: int, desc: str, unit
 def extract_features(paths: list[Path], features_conf: dict, work: Path, workers: int) -> list:
     """Per image (kpts, desc uint8) or an error string; chunks already in work/ are reused (resume)."""
     work.mkdir(parents=True, exist_ok=True)
-    chunks = [paths[i:i + CHUNK] for i in range(0, len(paths), CHUNK)]
+    chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
     todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
     if len(todo) < len(chunks):
-        logger.info("resuming: %d of %d feature chunks already extracted in %s", len(chunks) - len(todo),
-                    len(chunks), work)
+        logger.info(
+            "resuming: %d of %d feature chunks already extracted in %s",
+            len(chunks) - len(todo),
+            len(chunks),
+            work,
+        )
     jobs = [[str(p) for p in chunks[i]] for i in todo]
-    results = _run_parallel(_extract_chunk, _init_extract, (features_conf,), jobs, workers, "extract",
-                            [len(j) for j in jobs])
+    results = _run_parallel(
+        _extract_chunk, _init_extract, (features_conf,), jobs, workers, "extract", [len(j) for j in jobs]
+    )
     for i, res in zip(todo, results):
         _save_chunk(work / f"chunk_{i:06d}.npz", res)
     out = []
@@ -92,9 +97,13 @@ def _save_chunk(path: Path, res: list) -> None:
     counts = [len(r[0]) if not isinstance(r, str) else 0 for r in res]
     errors = json.dumps([r if isinstance(r, str) else "" for r in res])
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, counts=np.array(counts, np.int64), errors=np.array(errors),
-             kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
-             desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8))
+    np.savez(
+        tmp,
+        counts=np.array(counts, np.int64),
+        errors=np.array(errors),
+        kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
+        desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8),
+    )
     os.replace(tmp, path)
 
 
@@ -103,7 +112,7 @@ def _load_chunk(path: Path) -> list:
         counts, errors, kpts, desc = z["counts"], json.loads(str(z["errors"])), z["kpts"], z["desc"]
     out, pos = [], 0
     for n, err in zip(counts, errors):
-        out.append(err if err else (kpts[pos:pos + n], desc[pos:pos + n]))
+        out.append(err if err else (kpts[pos : pos + n], desc[pos : pos + n]))
         pos += n
     return out
 
@@ -120,14 +129,20 @@ def train_codebooks(descs: list[np.ndarray], conf: dict) -> Codebooks:
     total = sum(len(d) for d in descs)
     vconf, bconf, seed = conf["vlad"], conf["bovw"], conf["seed"]
     if total < vconf["centroids"] * 4:
-        raise DatasetError(f"only {total} local features in the database, too few to train "
-                           f"{vconf['centroids']} VLAD centroids; add images or pass --vocabulary")
+        raise DatasetError(
+            f"only {total} local features in the database, too few to train "
+            f"{vconf['centroids']} VLAD centroids; add images or pass --vocabulary"
+        )
     centroids = kmeans(_sample(descs, vconf["train_max_descriptors"], seed), vconf["centroids"], 20, seed)
     k1, k2 = tree_shape(bconf["words"], min(total, bconf["train_max_descriptors"]))
     if k1 * k2 < bconf["words"]:
-        logger.warning("the database has %d features, too few for a %d-word vocabulary: training %d words "
-                       "instead; reuse a larger vocabulary with --vocabulary INDEX for better BoVW", total,
-                       bconf["words"], k1 * k2)
+        logger.warning(
+            "the database has %d features, too few for a %d-word vocabulary: training %d words "
+            "instead; reuse a larger vocabulary with --vocabulary INDEX for better BoVW",
+            total,
+            bconf["words"],
+            k1 * k2,
+        )
     tree = TreeVocabulary.train(_sample(descs, bconf["train_max_descriptors"], seed + 1), k1, k2, seed=seed)
     return Codebooks(tree, centroids)
 
@@ -146,10 +161,17 @@ def load_vocabulary(path: Path) -> Codebooks:
     version = store.current_version(path)
     store.load_manifest(version)
     names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
-    arrays = {n: np.load(version / "vocab" / f"{n}.npy", allow_pickle=False)
-              for n in names if (version / "vocab" / f"{n}.npy").is_file()}
-    logger.info("reusing the vocabulary of %s (%d BoVW words, %d VLAD centroids)", version,
-                arrays["bovw_leaves"].shape[0] * arrays["bovw_leaves"].shape[1], len(arrays["vlad_centroids"]))
+    arrays = {
+        n: np.load(version / "vocab" / f"{n}.npy", allow_pickle=False)
+        for n in names
+        if (version / "vocab" / f"{n}.npy").is_file()
+    }
+    logger.info(
+        "reusing the vocabulary of %s (%d BoVW words, %d VLAD centroids)",
+        version,
+        arrays["bovw_leaves"].shape[0] * arrays["bovw_leaves"].shape[1],
+        len(arrays["vlad_centroids"]),
+    )
     return Codebooks.from_arrays(arrays)
 
 
@@ -158,8 +180,9 @@ def _work_dir(out: Path, paths: list[Path], features_conf: dict) -> Path:
     return out / f".work-{key}"
 
 
-def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None,
-         workers: int | None = None) -> Path:
+def main(
+    conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None, workers: int | None = None
+) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir."""
     out = Path(out)
     workers = workers or os.cpu_count() or 1
@@ -177,25 +200,40 @@ def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None
         raise DatasetError(f"{dataset.name}: none of the {len(images)} images could be read")
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
     items = [f for _, f in kept]
-    jobs = [items[i:i + CHUNK] for i in range(0, len(items), CHUNK)]
+    jobs = [items[i : i + CHUNK] for i in range(0, len(items), CHUNK)]
     encoded = []
-    for res in _run_parallel(_encode_chunk, _init_encode, (books.arrays(),), jobs, workers, "encode",
-                             [len(j) for j in jobs]):
+    for res in _run_parallel(
+        _encode_chunk, _init_encode, (books.arrays(),), jobs, workers, "encode", [len(j) for j in jobs]
+    ):
         encoded += res
     vlads = np.stack([v for _, v in encoded])
     if books.pca is None:
         books.pca = PCAWhitening.fit(vlads, conf["vlad"]["pca_dim"])
     staging = store.staging_dir(out)
     try:
-        write_arrays(staging, conf, books, image_rows([im for im, _ in kept]), [f[0] for _, f in kept],
-                     [f[1] for _, f in kept], [w for w, _ in encoded], books.pca(vlads))
-        manifest = {"config": conf, "dataset": {"name": dataset.name, "format": dataset.format,
-                                                "root": str(dataset.root)},
-                    "vocabulary_from": str(vocabulary) if vocabulary else None,
-                    "counts": {"images": len(kept), "skipped": len(failed),
-                               "keypoints": int(sum(len(f[0]) for _, f in kept)), "bovw_words": books.bovw.size,
-                               "vlad_dim": int(books.pca.dim)},
-                    "skipped": [str(p) for p, _ in failed]}
+        write_arrays(
+            staging,
+            conf,
+            books,
+            image_rows([im for im, _ in kept]),
+            [f[0] for _, f in kept],
+            [f[1] for _, f in kept],
+            [w for w, _ in encoded],
+            books.pca(vlads),
+        )
+        manifest = {
+            "config": conf,
+            "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
+            "vocabulary_from": str(vocabulary) if vocabulary else None,
+            "counts": {
+                "images": len(kept),
+                "skipped": len(failed),
+                "keypoints": int(sum(len(f[0]) for _, f in kept)),
+                "bovw_words": books.bovw.size,
+                "vlad_dim": int(books.pca.dim),
+            },
+            "skipped": [str(p) for p, _ in failed],
+        }
         version = store.publish(out, staging, manifest)
     except BaseException:
         store.discard(staging)
@@ -207,12 +245,27 @@ def main(conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None
 
 def image_rows(images) -> list[dict]:
     """SQLite rows of GeoImages, ids = positions (a fresh index)."""
-    return [{"id": i, **{k: v for k, v in asdict(im).items() if k != "path"}, "path": str(im.path), "name": im.name}
-            for i, im in enumerate(images)]
+    return [
+        {
+            "id": i,
+            **{k: v for k, v in asdict(im).items() if k != "path"},
+            "path": str(im.path),
+            "name": im.name,
+        }
+        for i, im in enumerate(images)
+    ]
 
 
-def write_arrays(d: Path, conf: dict, books: Codebooks, rows: list[dict], kpts: list, desc: list | None,
-                 words: list, vectors: np.ndarray) -> None:
+def write_arrays(
+    d: Path,
+    conf: dict,
+    books: Codebooks,
+    rows: list[dict],
+    kpts: list,
+    desc: list | None,
+    words: list,
+    vectors: np.ndarray,
+) -> None:
     """Every file of a version but the manifest: codebooks, inverted file, VLAD + faiss, local features, rows."""
     for name, arr in books.arrays().items():
         store.save_array(d / "vocab" / f"{name}.npy", arr)
@@ -220,8 +273,10 @@ def write_arrays(d: Path, conf: dict, books: Codebooks, rows: list[dict], kpts: 
     for name, arr in ivf.arrays().items():
         store.save_array(d / "bovw" / f"{name}.npy", arr)
     store.save_array(d / "vlad" / "vectors.npy", vectors)
-    faiss.write_index(ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"]),
-                      str(d / "vlad" / "ann.faiss"))
+    faiss.write_index(
+        ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"]),
+        str(d / "vlad" / "ann.faiss"),
+    )
     counts = np.array([len(k) for k in kpts], np.int64)
     store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
     store.save_array(d / "local" / "kpts.npy", np.concatenate(kpts).astype(np.float32))

@@ -30,20 +30,44 @@ def main(index_dir: Path) -> Path:
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
     try:
-        write_arrays(staging, index.conf, index.books, rows, [np.asarray(k) for k, _, _ in feats],
-                     [np.asarray(d) for _, _, d in feats] if has_desc else None, [np.asarray(w) for _, w, _ in feats],
-                     vectors)
+        write_arrays(
+            staging,
+            index.conf,
+            index.books,
+            rows,
+            [np.asarray(k) for k, _, _ in feats],
+            [np.asarray(d) for _, _, d in feats] if has_desc else None,
+            [np.asarray(w) for _, w, _ in feats],
+            vectors,
+        )
         m = index.manifest
         counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
-        version = store.publish(Path(index_dir), staging, {
-            "config": m["config"], "dataset": m.get("dataset"), "vocabulary_from": m.get("vocabulary_from"),
-            "counts": counts, "skipped": m.get("skipped", []), "compacted_from": index.version, "folded_seq": folded})
+        version = store.publish(
+            Path(index_dir),
+            staging,
+            {
+                "config": m["config"],
+                "dataset": m.get("dataset"),
+                "vocabulary_from": m.get("vocabulary_from"),
+                "counts": counts,
+                "skipped": m.get("skipped", []),
+                "compacted_from": index.version,
+                "folded_seq": folded,
+            },
+        )
     except BaseException:
         store.discard(staging)
         raise
     # the new manifest's folded_seq already makes the old log lines inert; now drop them
     index.log.reset()
     shutil.rmtree(index.log.dir / "feats", ignore_errors=True)
-    logger.info("compacted %s into %s: %d images (%d added, %d removed since %s)", index_dir, version.name,
-                len(rows), len(index.live.rows), len(index.live.removed), index.version)
+    logger.info(
+        "compacted %s into %s: %d images (%d added, %d removed since %s)",
+        index_dir,
+        version.name,
+        len(rows),
+        len(index.live.rows),
+        len(index.live.removed),
+        index.version,
+    )
     return version

@@ -21,7 +21,11 @@ class Codebooks:
     pca: PCAWhitening | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {"bovw_top": self.bovw.top, "bovw_leaves": self.bovw.leaves, "vlad_centroids": self.vlad_centroids}
+        out = {
+            "bovw_top": self.bovw.top,
+            "bovw_leaves": self.bovw.leaves,
+            "vlad_centroids": self.vlad_centroids,
+        }
         if self.pca is not None:
             out |= {"pca_mean": self.pca.mean, "pca_proj": self.pca.proj}
         return out

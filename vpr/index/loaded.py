@@ -53,22 +53,37 @@ class Index:
         names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
         self.books = Codebooks.from_arrays({n: _load(version_dir / "vocab" / f"{n}.npy") for n in names})
         b = version_dir / "bovw"
-        self.ivf = InvertedFile(*(_load(b / f"{n}.npy", mmap=True) for n in ("ptr", "ids", "tf", "idf", "norms")),
-                                sqrt_tf=self.conf["bovw"]["sqrt_tf"])
+        self.ivf = InvertedFile(
+            *(_load(b / f"{n}.npy", mmap=True) for n in ("ptr", "ids", "tf", "idf", "norms")),
+            sqrt_tf=self.conf["bovw"]["sqrt_tf"],
+        )
         self.vlad_vectors = _load(version_dir / "vlad" / "vectors.npy", mmap=True)
         try:
             self.ann = faiss.read_index(str(version_dir / "vlad" / "ann.faiss"))
         except RuntimeError as exc:
-            raise IndexError_(f"{version_dir / 'vlad' / 'ann.faiss'}: unreadable faiss index ({exc})") from None
+            raise IndexError_(
+                f"{version_dir / 'vlad' / 'ann.faiss'}: unreadable faiss index ({exc})"
+            ) from None
         loc = version_dir / "local"
         desc_path = loc / "desc.npy"
-        self.local = LocalFeatures(_load(loc / "offsets.npy"), _load(loc / "kpts.npy", True),
-                                   _load(loc / "words.npy", True), _load(desc_path, True) if desc_path.is_file() else None)
+        self.local = LocalFeatures(
+            _load(loc / "offsets.npy"),
+            _load(loc / "kpts.npy", True),
+            _load(loc / "words.npy", True),
+            _load(desc_path, True) if desc_path.is_file() else None,
+        )
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
-        if not (self.num_base == self.ivf.num_images == len(self.vlad_vectors) == self.ann.ntotal
-                == len(self.local.offsets) - 1):
-            raise IndexError_(f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it")
+        if not (
+            self.num_base
+            == self.ivf.num_images
+            == len(self.vlad_vectors)
+            == self.ann.ntotal
+            == len(self.local.offsets) - 1
+        ):
+            raise IndexError_(
+                f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
+            )
         self._exact: faiss.Index | None = None
         self.live = LiveSegment()
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
@@ -84,21 +99,36 @@ class Index:
         manifest = store.load_manifest(version_dir, verify=verify)
         root = Path(path) if (Path(path) / "CURRENT").is_file() else version_dir.parent
         index = cls(root, version_dir, manifest, live)
-        logger.info("loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, ANN %s) from %s",
-                    index.version, index.num_base, len(index.live.rows), len(index.live.removed),
-                    index.books.bovw.size, index.vlad_vectors.shape[1], type(index.ann).__name__, version_dir)
+        logger.info(
+            "loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, ANN %s) from %s",
+            index.version,
+            index.num_base,
+            len(index.live.rows),
+            len(index.live.removed),
+            index.books.bovw.size,
+            index.vlad_vectors.shape[1],
+            type(index.ann).__name__,
+            version_dir,
+        )
         return index
 
     # --- metadata ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
         rows = self.images + self.live.rows
-        self.positions = np.array([[np.nan if r["lat"] is None else r["lat"], np.nan if r["lon"] is None else r["lon"]]
-                                   for r in rows], float).reshape(-1, 2)
+        self.positions = np.array(
+            [
+                [np.nan if r["lat"] is None else r["lat"], np.nan if r["lon"] is None else r["lon"]]
+                for r in rows
+            ],
+            float,
+        ).reshape(-1, 2)
         self.pos_of = {r["id"]: p for p, r in enumerate(rows)}
         alive = np.ones(len(rows), bool)
         alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
         self.alive = alive
-        self._live_vlad = np.stack(self.live.vlad) if self.live.vlad else np.zeros((0, self.books.pca.dim), np.float32)
+        self._live_vlad = (
+            np.stack(self.live.vlad) if self.live.vlad else np.zeros((0, self.books.pca.dim), np.float32)
+        )
 
     def __len__(self) -> int:
         return int(self.alive.sum())
@@ -116,7 +146,10 @@ class Index:
         if self.live.bovw:
             qw, qv = self.ivf.query_vector(words)
             lookup = dict(zip(qw.tolist(), qv.tolist()))
-            extra = [sum(lookup.get(w, 0.0) * v for w, v in zip(lw.tolist(), lv.tolist())) for lw, lv in self.live.bovw]
+            extra = [
+                sum(lookup.get(w, 0.0) * v for w, v in zip(lw.tolist(), lv.tolist()))
+                for lw, lv in self.live.bovw
+            ]
             s = np.concatenate([s, np.array(extra, np.float32)])
         return np.where(self.alive, s, 0).astype(np.float32)
 
@@ -124,7 +157,9 @@ class Index:
         """(scores, positions) of the k nearest global descriptors: the ANN index (refined) or exact."""
         if allowed is not None:
             base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
-            s = np.concatenate([np.asarray(self.vlad_vectors[base]) @ v, self._live_vlad[extra - self.num_base] @ v])
+            s = np.concatenate(
+                [np.asarray(self.vlad_vectors[base]) @ v, self._live_vlad[extra - self.num_base] @ v]
+            )
             cand = np.concatenate([base, extra])
         else:
             fetch = k + len(self.live.removed)
@@ -164,7 +199,9 @@ class Index:
         self.live.seq = max(self.live.seq, int(op["seq"]))
         self._refresh()
 
-    def add(self, row: dict, kpts, desc, words, vlad, image_bytes: bytes | None = None, ext: str = "jpg") -> int:
+    def add(
+        self, row: dict, kpts, desc, words, vlad, image_bytes: bytes | None = None, ext: str = "jpg"
+    ) -> int:
         """Add an image durably (features and bytes first, then the log line); returns its id."""
         image_id = self.next_id()
         row = {**row, "id": image_id}

@@ -25,7 +25,19 @@ from ..errors import IndexError_
 FORMAT = "vpr-index"
 FORMAT_VERSION = 1
 PACKAGES = ("vpr", "numpy", "faiss-cpu", "opencv-python-headless", "onnxruntime")
-IMAGE_COLUMNS = ("id", "path", "name", "lat", "lon", "easting", "northing", "zone", "heading", "timestamp", "place")
+IMAGE_COLUMNS = (
+    "id",
+    "path",
+    "name",
+    "lat",
+    "lon",
+    "easting",
+    "northing",
+    "zone",
+    "heading",
+    "timestamp",
+    "place",
+)
 
 
 def sha256(path: Path, chunk: int = 1 << 22) -> str:
@@ -55,11 +67,15 @@ def write_images_db(path: Path, rows: list[dict]) -> None:
     """SQLite table `images` with one row per database image."""
     con = sqlite3.connect(path)
     with con:
-        con.execute("CREATE TABLE images (id INTEGER PRIMARY KEY, path TEXT NOT NULL, name TEXT NOT NULL, "
-                    "lat REAL, lon REAL, easting REAL, northing REAL, zone TEXT, heading REAL, timestamp TEXT, "
-                    "place TEXT)")
-        con.executemany(f"INSERT INTO images VALUES ({','.join('?' * len(IMAGE_COLUMNS))})",
-                        [tuple(r.get(c) for c in IMAGE_COLUMNS) for r in rows])
+        con.execute(
+            "CREATE TABLE images (id INTEGER PRIMARY KEY, path TEXT NOT NULL, name TEXT NOT NULL, "
+            "lat REAL, lon REAL, easting REAL, northing REAL, zone TEXT, heading REAL, timestamp TEXT, "
+            "place TEXT)"
+        )
+        con.executemany(
+            f"INSERT INTO images VALUES ({','.join('?' * len(IMAGE_COLUMNS))})",
+            [tuple(r.get(c) for c in IMAGE_COLUMNS) for r in rows],
+        )
     con.close()
 
 
@@ -86,9 +102,15 @@ def publish(index_dir: Path, staging: Path, manifest: dict) -> Path:
         if p.is_file() and p.name != "manifest.json":
             files[p.relative_to(staging).as_posix()] = {"sha256": sha256(p), "bytes": p.stat().st_size}
     version = _next_version(index_dir)
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "version": version,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "packages": package_versions(),
-                **manifest, "files": files}
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "version": version,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "packages": package_versions(),
+        **manifest,
+        "files": files,
+    }
     (staging / "manifest.json").write_text(json.dumps(manifest, indent=2))
     target = index_dir / version
     os.replace(staging, target)
@@ -131,8 +153,10 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
     except (OSError, json.JSONDecodeError) as exc:
         raise IndexError_(f"{path}: unreadable manifest ({exc})") from None
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise IndexError_(f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
-                          f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr")
+        raise IndexError_(
+            f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
+            f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr"
+        )
     for rel, info in manifest.get("files", {}).items():
         f = version_dir / rel
         if not f.is_file():
