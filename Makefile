@@ -17,7 +17,7 @@ setup: $(VENV)/.installed
 
 ## Install, render a sample city, index it, query and evaluate it, then serve it on http://127.0.0.1:8000/.
 demo: setup
-	test -f $(DEMO)/city/.done || ($(VPR) synth $(DEMO)/city --places 60 --seed 1 && touch $(DEMO)/city/.done)
+	test -f $(DEMO)/city/.done || ($(VPR) synth $(DEMO)/city --places 60 --seed 1 --viewpoint 2.5 --appearance 1.5 && touch $(DEMO)/city/.done)
 	test -f $(DEMO)/index/CURRENT || $(VPR) index $(DEMO)/city --out $(DEMO)/index
 	$(VPR) query $(DEMO)/index "$$(ls $(DEMO)/city/images/test/queries/*.jpg | head -n 1)" --top-k 5 --show $(DEMO)/query.png
 	$(VPR) eval $(DEMO)/index $(DEMO)/city --out $(DEMO)/eval
