@@ -12,6 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 from vpr.errors import ImageError, VprError
 from vpr.index import Index
+from vpr.index.live import writer_lock
 from vpr.log import logger
 from vpr.retrieval import Retriever
 
@@ -28,20 +29,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        index = Index.load(settings.index)
-        state = State(settings, index, Retriever(index, time_budget_ms=settings.verify_budget_ms))
-        state.slots = asyncio.Semaphore(settings.max_concurrency)
-        app.state.vpr = state
-        logger.info(
-            "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
-            index.version,
-            len(index),
-            settings.max_upload_bytes,
-            settings.max_pixels,
-            settings.max_concurrency,
-        )
-        yield
-        app.state.vpr = None
+        # the server is the only writer of the index's live log while it runs (compaction refuses)
+        with writer_lock(Path(settings.index), "vpr serve"):
+            index = Index.load(settings.index)
+            state = State(settings, index, Retriever(index, time_budget_ms=settings.verify_budget_ms))
+            state.slots = asyncio.Semaphore(settings.max_concurrency)
+            app.state.vpr = state
+            logger.info(
+                "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
+                index.version,
+                len(index),
+                settings.max_upload_bytes,
+                settings.max_pixels,
+                settings.max_concurrency,
+            )
+            yield
+            app.state.vpr = None
 
     app = FastAPI(
         title="vpr",

@@ -135,6 +135,7 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
             timeout=60,
         )
         assert r.json()["matches"][0]["id"] == first
+        assert cli(["compact", str(index_copy)]) == 2  # refused while the server owns the live log
     finally:
         server.stop()
     # fold the log into a new version: same ids, same answers, empty log
@@ -145,6 +146,7 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
     )
     assert index.get(0) is None and index.get(first)["name"] == "new0.jpg"
     assert (index_copy / "live" / "wal.log").read_bytes() == b""
+    assert index.next_id() == 45  # the removed id 0 and the added 40..44 are never handed out again
 
 
 def test_torn_log_line_is_ignored(index_copy):

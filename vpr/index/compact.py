@@ -11,11 +11,17 @@ from ..errors import VprError
 from ..log import logger
 from . import store
 from .build import write_arrays
+from .live import writer_lock
 from .loaded import Index
 
 
 def main(index_dir: Path) -> Path:
     """Publish a version holding the live images of index_dir (ids kept), then empty its log."""
+    with writer_lock(Path(index_dir), "vpr compact"):
+        return _compact(Path(index_dir))
+
+
+def _compact(index_dir: Path) -> Path:
     index = Index.load(index_dir)
     keep = np.nonzero(index.alive)[0]
     if len(keep) == 0:
@@ -53,6 +59,7 @@ def main(index_dir: Path) -> Path:
                 "skipped": m.get("skipped", []),
                 "compacted_from": index.version,
                 "folded_seq": folded,
+                "next_id": index.next_id(),
             },
         )
     except BaseException:

@@ -10,8 +10,10 @@ the log cannot apply an operation twice.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +42,28 @@ def write_durable(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
     os.replace(tmp, path)
     _fsync_dir(path.parent)
+
+
+@contextmanager
+def writer_lock(index_dir: Path, who: str):
+    """Exclusive right to change INDEX/live and publish versions: one `vpr serve` or one `vpr compact`."""
+    path = Path(index_dir) / "live" / ".writer.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise IndexError_(f"{index_dir} is in use by {holder}; stop it first") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{who} (pid {os.getpid()})")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 @dataclass

@@ -137,7 +137,8 @@ class Index:
         return self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
 
     def next_id(self) -> int:
-        return max(self.pos_of, default=-1) + 1
+        """A fresh id: never one handed out before, even if that image was removed and compacted away."""
+        return max(max(self.pos_of, default=-1) + 1, int(self.manifest.get("next_id", 0)))
 
     # --- search primitives (positions, best first) ----------------------------------------------
     def bovw_scores(self, words: np.ndarray) -> np.ndarray:
