@@ -173,13 +173,14 @@ def _serve(args) -> None:
 
     from .index import Index
 
-    Index.load(args.index)  # fail here, with a clear message, rather than inside the server
+    Index.load(args.index, verify=False)  # fail here, with a clear message, rather than inside the server
     overrides = {
         k: v
         for k, v in {
             "max_upload_bytes": args.max_upload_bytes,
             "max_pixels": args.max_pixels,
             "max_concurrency": args.max_concurrency,
+            "max_queue": args.max_queue,
         }.items()
         if v is not None
     }
@@ -346,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     p.add_argument("--max-upload-bytes", type=int, help="upload size cap (default 20 MiB)")
     p.add_argument("--max-pixels", type=int, help="decoded-pixel cap (default 40 Mpx)")
-    p.add_argument("--max-concurrency", type=int, help="queries in flight before 503 (default 4)")
+    p.add_argument("--max-concurrency", type=int, help="queries computed at once (default 2)")
+    p.add_argument("--max-queue", type=int, help="queries waiting for a slot before 503 (default 64)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser(
