@@ -15,7 +15,7 @@ from .index import Index
 from .index.encode import encode, extract
 from .verify import Verification, verify_conf, verify_pair
 
-METHODS = ("bovw", "vlad", "fused")
+METHODS = ("bovw", "vlad", "netvlad", "fused")
 STAGES = ("exact", "ann")
 RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
 CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
@@ -27,6 +27,7 @@ class QueryFeatures:
     desc: np.ndarray
     words: np.ndarray
     vlad: np.ndarray  # PCA-whitened [dim]
+    netvlad: np.ndarray | None = None  # [dim'] when the index has NetVLAD descriptors
 
 
 @dataclass
@@ -89,7 +90,12 @@ class Retriever:
         e = encode(kpts, desc, self.index.books)
         v = self.index.books.pca(e.vlad) if len(kpts) else np.zeros(self.index.books.pca.dim, np.float32)
         t2 = time.perf_counter()
-        return QueryFeatures(kpts, desc, e.words, v), {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
+        timings = {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
+        nv = None
+        if self.index.netvlad is not None:  # the CNN does not need keypoints: a blank wall still gets one
+            nv = self.index.netvlad([gray])[0]
+            timings["netvlad"] = (time.perf_counter() - t2) * 1e3
+        return QueryFeatures(kpts, desc, e.words, v, nv), timings
 
     def _allowed(self, prior: tuple[float, float, float] | None) -> np.ndarray | None:
         if prior is None:
@@ -99,10 +105,12 @@ class Retriever:
         d = geo.haversine_m(lat, lon, pos[:, 0], pos[:, 1])
         return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & self.index.alive)[0]
 
-    def _vlad(self, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
-        if len(qf.kpts) == 0:
+    def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
+        if kind == "netvlad" and qf.netvlad is None:
+            raise ConfigError("this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`")
+        if kind == "vlad" and len(qf.kpts) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
-        return self.index.vlad_search(qf.vlad, k, stage, allowed)
+        return self.index.global_search(kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, allowed)
 
     def _bovw(self, qf: QueryFeatures, k: int, allowed: np.ndarray | None):
         s = self.index.bovw_scores(qf.words)
@@ -124,13 +132,15 @@ class Retriever:
         if stage not in STAGES:
             raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
         allowed = self._allowed(prior)
-        if method == "vlad":
-            return self._vlad(qf, k, stage, allowed)
+        if method in ("vlad", "netvlad"):
+            return self._global(method, qf, k, stage, allowed)
         if method == "bovw":
             return self._bovw(qf, k, allowed)
-        _, ids_b = self._bovw(qf, k, allowed)
-        _, ids_v = self._vlad(qf, k, stage, allowed)
-        s, ids = rrf([ids_b, ids_v])
+        # fused: BoVW + VLAD, + NetVLAD when the index has it
+        rankings = [self._bovw(qf, k, allowed)[1], self._global("vlad", qf, k, stage, allowed)[1]]
+        if qf.netvlad is not None:
+            rankings.append(self._global("netvlad", qf, k, stage, allowed)[1])
+        s, ids = rrf(rankings)
         return s[:k], ids[:k]
 
     def verify(

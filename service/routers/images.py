@@ -58,7 +58,7 @@ async def add_image(
         }
         ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
-            image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext)
+            image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
         return {"id": image_id, "num_keypoints": len(qf.kpts)}
 
     return await run_in_threadpool(run)

@@ -21,7 +21,7 @@ async def query(
     state: StateDep,
     image: Annotated[UploadFile | None, File(description="query photo (JPEG, PNG or WebP)")] = None,
     top_k: Annotated[int, Form(ge=1, le=100)] = 10,
-    method: Annotated[Literal["bovw", "vlad", "fused"], Form()] = "fused",
+    method: Annotated[Literal["bovw", "vlad", "netvlad", "fused"], Form()] = "fused",
     shortlist: Annotated[int, Form(ge=1, le=500)] = 50,
     rerank: Annotated[bool, Form()] = True,
     lat: Annotated[float | None, Form(ge=-90, le=90)] = None,

@@ -181,9 +181,15 @@ def _work_dir(out: Path, paths: list[Path], features_conf: dict) -> Path:
 
 
 def main(
-    conf: dict, dataset: Dataset, out: Path, vocabulary: Path | None = None, workers: int | None = None
+    conf: dict,
+    dataset: Dataset,
+    out: Path,
+    vocabulary: Path | None = None,
+    workers: int | None = None,
+    netvlad: Path | None = None,
 ) -> Path:
-    """Index dataset's database images into a new version of the index at out; returns the version dir."""
+    """Index dataset's database images into a new version of the index at out; returns the version dir.
+    With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors."""
     out = Path(out)
     workers = workers or os.cpu_count() or 1
     images = dataset.database
@@ -221,10 +227,14 @@ def main(
             [w for w, _ in encoded],
             books.pca(vlads),
         )
+        if netvlad is not None:
+            vectors = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept])
+            write_global(staging, "netvlad", vectors, conf, Path(netvlad))
         manifest = {
             "config": conf,
             "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
             "vocabulary_from": str(vocabulary) if vocabulary else None,
+            "netvlad_from": str(netvlad) if netvlad else None,
             "counts": {
                 "images": len(kept),
                 "skipped": len(failed),
@@ -272,11 +282,7 @@ def write_arrays(
     ivf = InvertedFile.build(words, books.bovw.size, conf["bovw"]["sqrt_tf"], conf["bovw"]["stop_fraction"])
     for name, arr in ivf.arrays().items():
         store.save_array(d / "bovw" / f"{name}.npy", arr)
-    store.save_array(d / "vlad" / "vectors.npy", vectors)
-    faiss.write_index(
-        ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"]),
-        str(d / "vlad" / "ann.faiss"),
-    )
+    write_global(d, "vlad", vectors, conf)
     counts = np.array([len(k) for k in kpts], np.int64)
     store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
     store.save_array(d / "local" / "kpts.npy", np.concatenate(kpts).astype(np.float32))
@@ -284,3 +290,24 @@ def write_arrays(
     if conf["local"]["store_descriptors"] and desc is not None:
         store.save_array(d / "local" / "desc.npy", np.concatenate(desc))
     store.write_images_db(d / "images.sqlite", rows)
+
+
+def write_global(d: Path, kind: str, vectors: np.ndarray, conf: dict, model: Path | None = None) -> None:
+    """kind/vectors.npy and kind/ann.faiss (and the ONNX model that makes the vectors, for netvlad)."""
+    store.save_array(d / kind / "vectors.npy", vectors)
+    index = ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"])
+    faiss.write_index(index, str(d / kind / "ann.faiss"))
+    if model is not None:
+        shutil.copyfile(model, d / kind / "model.onnx")
+
+
+def netvlad_vectors(model: Path, paths: list[Path], batch: int = 16) -> np.ndarray:
+    """[N, dim] NetVLAD descriptors of image files (onnxruntime, batched, progress bar)."""
+    from ..netvlad import NetVLADEncoder
+
+    enc = NetVLADEncoder(model)
+    logger.info("computing NetVLAD descriptors with %s (%d-d, input %dx%d)", model, enc.dim, *enc.size)
+    out = []
+    for i in tqdm(range(0, len(paths), batch), desc="netvlad", unit="batch"):
+        out.append(enc([read_gray(p) for p in paths[i : i + batch]], batch))
+    return np.concatenate(out)

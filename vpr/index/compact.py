@@ -10,7 +10,7 @@ import numpy as np
 from ..errors import VprError
 from ..log import logger
 from . import store
-from .build import write_arrays
+from .build import write_arrays, write_global
 from .live import writer_lock
 from .loaded import Index
 
@@ -31,7 +31,7 @@ def _compact(index_dir: Path) -> Path:
         logger.info("%s: no additions or removals to fold", index_dir)
         return index.dir
     feats = [index.features(int(p)) for p in keep]
-    vectors = np.concatenate([np.asarray(index.vlad_vectors), index._live_vlad])[keep]
+    vectors = {kind: np.concatenate([np.asarray(g.vectors), g.live_matrix()])[keep] for kind, g in index.globals.items()}
     rows = [index.row(int(p)) for p in keep]
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
@@ -44,8 +44,10 @@ def _compact(index_dir: Path) -> Path:
             [np.asarray(k) for k, _, _ in feats],
             [np.asarray(d) for _, _, d in feats] if has_desc else None,
             [np.asarray(w) for _, w, _ in feats],
-            vectors,
+            vectors["vlad"],
         )
+        if "netvlad" in vectors:
+            write_global(staging, "netvlad", vectors["netvlad"], index.conf, index.dir / "netvlad" / "model.onnx")
         m = index.manifest
         counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
         version = store.publish(
@@ -55,6 +57,7 @@ def _compact(index_dir: Path) -> Path:
                 "config": m["config"],
                 "dataset": m.get("dataset"),
                 "vocabulary_from": m.get("vocabulary_from"),
+                "netvlad_from": m.get("netvlad_from"),
                 "counts": counts,
                 "skipped": m.get("skipped", []),
                 "compacted_from": index.version,

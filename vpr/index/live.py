@@ -74,7 +74,6 @@ class LiveSegment:
     kpts: list[np.ndarray] = field(default_factory=list)
     words: list[np.ndarray] = field(default_factory=list)
     desc: list[np.ndarray] = field(default_factory=list)
-    vlad: list[np.ndarray] = field(default_factory=list)
     bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
     removed: set[int] = field(default_factory=set)
     seq: int = 0
@@ -121,18 +120,19 @@ class LiveLog:
     def image_path(self, image_id: int, ext: str) -> Path:
         return self.dir / "images" / f"{image_id}.{ext}"
 
-    def save_features(self, image_id: int, kpts, desc, words, vlad) -> None:
+    def save_features(self, image_id: int, kpts, desc, words, vlad, netvlad=None) -> None:
         import io
 
         buf = io.BytesIO()
-        np.savez(buf, kpts=kpts, desc=desc, words=words, vlad=vlad)
+        extra = {} if netvlad is None else {"netvlad": netvlad}
+        np.savez(buf, kpts=kpts, desc=desc, words=words, vlad=vlad, **extra)
         write_durable(self.features_path(image_id), buf.getvalue())
 
     def load_features(self, image_id: int) -> dict[str, np.ndarray]:
         path = self.features_path(image_id)
         try:
             with np.load(path, allow_pickle=False) as z:
-                return {k: z[k] for k in ("kpts", "desc", "words", "vlad")}
+                return {k: z[k] for k in z.files}
         except (OSError, ValueError, KeyError) as exc:
             raise IndexError_(f"{path}: features of added image {image_id} unreadable ({exc})") from None
 

@@ -6,7 +6,7 @@ are the stable external names (equal to positions in a freshly built index, kept
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import faiss
@@ -42,6 +42,28 @@ class LocalFeatures:
         return self.kpts[a:b], self.words[a:b], None if self.desc is None else self.desc[a:b]
 
 
+@dataclass
+class GlobalDescriptors:
+    """One kind of global descriptor (vlad, netvlad): stored vectors [N, d] (mmap), their faiss index,
+    and the vectors of live additions."""
+
+    vectors: np.ndarray
+    ann: faiss.Index
+    live: list = field(default_factory=list)
+    exact: faiss.Index | None = None
+
+    @classmethod
+    def load(cls, folder: Path) -> GlobalDescriptors:
+        try:
+            index = faiss.read_index(str(folder / "ann.faiss"))
+        except RuntimeError as exc:
+            raise IndexError_(f"{folder / 'ann.faiss'}: unreadable faiss index ({exc})") from None
+        return cls(_load(folder / "vectors.npy", mmap=True), index)
+
+    def live_matrix(self) -> np.ndarray:
+        return np.stack(self.live) if self.live else np.zeros((0, self.vectors.shape[1]), np.float32)
+
+
 class Index:
     """Everything a query needs, loaded from one verified version directory (+ its live log)."""
 
@@ -57,13 +79,15 @@ class Index:
             *(_load(b / f"{n}.npy", mmap=True) for n in ("ptr", "ids", "tf", "idf", "norms")),
             sqrt_tf=self.conf["bovw"]["sqrt_tf"],
         )
-        self.vlad_vectors = _load(version_dir / "vlad" / "vectors.npy", mmap=True)
-        try:
-            self.ann = faiss.read_index(str(version_dir / "vlad" / "ann.faiss"))
-        except RuntimeError as exc:
-            raise IndexError_(
-                f"{version_dir / 'vlad' / 'ann.faiss'}: unreadable faiss index ({exc})"
-            ) from None
+        self.globals = {"vlad": GlobalDescriptors.load(version_dir / "vlad")}
+        self.netvlad = None
+        if (version_dir / "netvlad").is_dir():
+            from ..netvlad import NetVLADEncoder
+
+            self.globals["netvlad"] = GlobalDescriptors.load(version_dir / "netvlad")
+            self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx")
+        self.vlad_vectors = self.globals["vlad"].vectors
+        self.ann = self.globals["vlad"].ann
         loc = version_dir / "local"
         desc_path = loc / "desc.npy"
         self.local = LocalFeatures(
@@ -84,7 +108,6 @@ class Index:
             raise IndexError_(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
             )
-        self._exact: faiss.Index | None = None
         self.live = LiveSegment()
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
         self._refresh()
@@ -126,9 +149,7 @@ class Index:
         alive = np.ones(len(rows), bool)
         alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
         self.alive = alive
-        self._live_vlad = (
-            np.stack(self.live.vlad) if self.live.vlad else np.zeros((0, self.books.pca.dim), np.float32)
-        )
+        self._live = {kind: g.live_matrix() for kind, g in self.globals.items()}
 
     def __len__(self) -> int:
         return int(self.alive.sum())
@@ -154,25 +175,27 @@ class Index:
             s = np.concatenate([s, np.array(extra, np.float32)])
         return np.where(self.alive, s, 0).astype(np.float32)
 
-    def vlad_search(self, v: np.ndarray, k: int, stage: str = "ann", allowed: np.ndarray | None = None):
-        """(scores, positions) of the k nearest global descriptors: the ANN index (refined) or exact."""
+    def global_search(
+        self, kind: str, v: np.ndarray, k: int, stage: str = "ann", allowed: np.ndarray | None = None
+    ):
+        """(scores, positions) of the k nearest global descriptors of a kind (vlad, netvlad): through the
+        ANN index (refined with the stored vectors) or exactly; live additions are searched exactly."""
+        g, live = self.globals[kind], self._live[kind]
         if allowed is not None:
             base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
-            s = np.concatenate(
-                [np.asarray(self.vlad_vectors[base]) @ v, self._live_vlad[extra - self.num_base] @ v]
-            )
+            s = np.concatenate([np.asarray(g.vectors[base]) @ v, live[extra - self.num_base] @ v])
             cand = np.concatenate([base, extra])
         else:
             fetch = k + len(self.live.removed)
             if stage == "ann":
-                D, I = ann.search_refined(self.ann, self.vlad_vectors, v[None], fetch)
+                D, I = ann.search_refined(g.ann, g.vectors, v[None], fetch)
             else:
-                if self._exact is None:  # built once: the exact reference of the `exact` evaluation stage
-                    self._exact = ann.build(np.asarray(self.vlad_vectors), "Flat")
-                D, I = ann.search(self._exact, v[None], fetch)
+                if g.exact is None:  # built once: the exact reference of the `exact` evaluation stage
+                    g.exact = ann.build(np.asarray(g.vectors), "Flat")
+                D, I = ann.search(g.exact, v[None], fetch)
             keep = I[0] >= 0
-            s = np.concatenate([D[0][keep], self._live_vlad @ v])
-            cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(self.live.vlad))])
+            s = np.concatenate([D[0][keep], live @ v])
+            cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(live))])
         ok = self.alive[cand]
         s, cand = s[ok], cand[ok].astype(np.int64)
         order = np.lexsort((cand, -s))[:k]
@@ -193,7 +216,11 @@ class Index:
             self.live.kpts.append(f["kpts"])
             self.live.desc.append(f["desc"])
             self.live.words.append(f["words"])
-            self.live.vlad.append(f["vlad"].astype(np.float32))
+            self.globals["vlad"].live.append(f["vlad"].astype(np.float32))
+            if "netvlad" in self.globals:
+                if "netvlad" not in f:
+                    raise IndexError_(f"added image {op['id']} has no NetVLAD descriptor; re-add it")
+                self.globals["netvlad"].live.append(f["netvlad"].astype(np.float32))
             self.live.bovw.append(bovw_vector(f["words"], np.asarray(self.ivf.idf), self.ivf.sqrt_tf))
         elif op["op"] == "remove":
             self.live.removed.add(int(op["id"]))
@@ -201,7 +228,15 @@ class Index:
         self._refresh()
 
     def add(
-        self, row: dict, kpts, desc, words, vlad, image_bytes: bytes | None = None, ext: str = "jpg"
+        self,
+        row: dict,
+        kpts,
+        desc,
+        words,
+        vlad,
+        image_bytes: bytes | None = None,
+        ext: str = "jpg",
+        netvlad: np.ndarray | None = None,
     ) -> int:
         """Add an image durably (features and bytes first, then the log line); returns its id."""
         image_id = self.next_id()
@@ -212,7 +247,7 @@ class Index:
 
             write_durable(path, image_bytes)
             row["path"] = str(path)
-        self.log.save_features(image_id, kpts, desc, words, vlad)
+        self.log.save_features(image_id, kpts, desc, words, vlad, netvlad)
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
         self._apply(op)

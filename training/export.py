@@ -1,0 +1,66 @@
+"""`vpr export`: a trained (or k-means-initialised) NetVLAD, PCA-whitening included, as one ONNX file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from vpr.datasets import Dataset
+from vpr.log import logger
+
+from .data import load_inputs
+from .model import NetVLADModel
+from .train import backbone_features, default_conf, fit_whitening, init_netvlad
+
+
+def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tuple[NetVLADModel, list[Path]]:
+    """The model of a run (best checkpoint) or, with dataset and no run, the k-means initialised one."""
+    model = NetVLADModel(conf["clusters"]).eval()
+    if run_dir is not None:
+        model.pool.load_state_dict(load_file(run_dir / "best.safetensors"))
+        db_paths = [Path(p) for p in json.loads((run_dir / "run.json").read_text())["database"]]
+    else:
+        db_paths = [im.path for im in dataset.database]
+        init_netvlad(model, backbone_features(model, db_paths, tuple(conf["input_size"])), conf["seed"])
+    return model, db_paths
+
+
+@torch.no_grad()
+def main(out: Path, run_dir: Path | None = None, dataset: Dataset | None = None, pca_dim: int | None = None) -> Path:
+    """Fit the whitening on the database descriptors and write a single-file ONNX model to out."""
+    import onnx
+
+    conf = {**default_conf, **(json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {})}
+    model, db_paths = build_model(run_dir, dataset, conf)
+    size = tuple(conf["input_size"])
+    feats = backbone_features(model, db_paths, size)
+    fit_whitening(model, model.pool(feats).numpy(), pca_dim or conf["pca_dim"])
+    dim = model.whiten.out_features
+    example = torch.from_numpy(load_inputs(db_paths[:1], size))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(model, (example,), str(out), input_names=["image"], output_names=["descriptor"],
+                      dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}}, opset_version=17,
+                      dynamo=False)
+    proto = onnx.load(str(out))
+    meta = {"input_size": list(size), "normalisation": "grayscale x3, /255, ImageNet mean/std", "dim": dim,
+            "clusters": conf["clusters"], "trained": run_dir is not None}
+    proto.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(meta)))
+    onnx.save_model(proto, str(out), save_as_external_data=False)
+    logger.info("exported %s NetVLAD (%d-d, input %dx%d) to %s", "trained" if run_dir else "k-means-initialised",
+                dim, size[0], size[1], out)
+    return out
+
+
+@torch.no_grad()
+def parity(model_path: Path, torch_model: NetVLADModel, grays: list[np.ndarray]) -> float:
+    """Smallest cosine between onnxruntime and torch descriptors on the given images."""
+    from vpr.netvlad import NetVLADEncoder, preprocess
+
+    enc = NetVLADEncoder(model_path)
+    a = enc(grays)
+    b = torch_model(torch.from_numpy(np.stack([preprocess(g, enc.size) for g in grays]))).numpy()
+    return float(((a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))).min())

@@ -1,0 +1,162 @@
+"""`vpr train`: weakly supervised NetVLAD training from GPS (positives <= 10 m, negatives > 25 m).
+
+On CPU the backbone is frozen by default (`train_blocks: 0`) and its feature maps are computed once,
+so an epoch only runs the NetVLAD layer; `train_blocks: N` also fine-tunes the last N backbone
+blocks with a full forward pass per step (the paper's setting, for a GPU).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from vpr import ann
+from vpr.datasets import Dataset
+from vpr.datasets.base import coords
+from vpr.errors import DatasetError
+from vpr.geo import metric_coords
+from vpr.log import logger
+from vpr.vlad import PCAWhitening
+from vpr.vocab import kmeans
+
+from .data import load_inputs
+from .loss import ranking_loss
+from .mining import GPSMiner, needs_refresh
+from .model import NetVLADModel
+
+default_conf = {"input_size": [320, 240], "clusters": 64, "epochs": 8, "lr": 1e-2, "margin": 0.1,
+                "pos_radius_m": 10.0, "neg_radius_m": 25.0, "num_candidates": 1000, "num_hard": 10,
+                "cache_refresh": 200, "queries_per_step": 4, "val_fraction": 0.2, "patience": 3,
+                "pca_dim": 256, "train_blocks": 0, "seed": 0}
+
+
+def _positions(images) -> np.ndarray:
+    c = coords(images)
+    return metric_coords(c["lat"], c["lon"], c["east"], c["north"], c["zones"])
+
+
+@torch.no_grad()
+def backbone_features(model: NetVLADModel, paths, size, batch: int = 16) -> torch.Tensor:
+    """[N, 112, h, w] frozen backbone features, with a progress bar."""
+    out = []
+    for i in tqdm(range(0, len(paths), batch), desc="backbone", unit="batch"):
+        out.append(model.backbone(torch.from_numpy(load_inputs(paths[i : i + batch], size))))
+    return torch.cat(out)
+
+
+def init_netvlad(model: NetVLADModel, feats: torch.Tensor, seed: int) -> None:
+    """Centroids and assignment from k-means on L2-normalised local features of the database."""
+    local = torch.nn.functional.normalize(feats, dim=1).permute(0, 2, 3, 1).reshape(-1, feats.shape[1]).numpy()
+    rng = np.random.default_rng(seed)
+    sample = local[rng.choice(len(local), min(len(local), 50_000), replace=False)]
+    centroids = kmeans(sample, model.pool.centroids.shape[0], 20, seed)
+    model.pool.init_from_kmeans(centroids, sample)
+
+
+def _split(dataset: Dataset, val_fraction: float):
+    """Training queries and validation queries (the validation ones are the last along northing, so the
+    two sets share no place); without queries, the database images serve as queries."""
+    queries = dataset.queries or dataset.database
+    xq = _positions(queries)
+    order = np.argsort(xq[:, 1], kind="stable")
+    n_val = int(len(queries) * val_fraction)
+    return [queries[i] for i in order[: len(order) - n_val]], [queries[i] for i in order[len(order) - n_val :]]
+
+
+def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarray], n: int = 5) -> float:
+    """recall@n of descriptor search (queries without positives excluded)."""
+    _, I = ann.exact_search(db_desc, q_desc, n)
+    hits = [np.isin(I[i], p).any() for i, p in enumerate(positives) if len(p)]
+    return float(np.mean(hits)) if hits else float("nan")
+
+
+def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
+    """Train (or resume) a NetVLAD model on dataset; returns the path of the best checkpoint."""
+    conf = {**default_conf, **(conf or {})}
+    torch.manual_seed(conf["seed"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if any(not im.has_position for im in dataset.database + dataset.queries):
+        raise DatasetError(f"{dataset.name}: NetVLAD training needs positions (GPS/UTM) for every image")
+    size = tuple(conf["input_size"])
+    train_q, val_q = _split(dataset, conf["val_fraction"])
+    xb = _positions(dataset.database)
+    miner = GPSMiner(xb, _positions(train_q), conf["pos_radius_m"], conf["neg_radius_m"], conf["num_candidates"],
+                     conf["num_hard"], conf["seed"])
+    val_pos = GPSMiner(xb, _positions(val_q), 25.0, 25.0).positives
+    trainable = miner.trainable()
+    if len(trainable) == 0:
+        raise DatasetError(f"{dataset.name}: no query has a database image within {conf['pos_radius_m']} m")
+    logger.info("training NetVLAD on %r: %d training queries (%d usable), %d validation queries; conf %s",
+                dataset, len(train_q), len(trainable), len(val_q), json.dumps(conf))
+    model = NetVLADModel(conf["clusters"])
+    for p in model.backbone.parameters():
+        p.requires_grad = False
+    f_db = backbone_features(model, [im.path for im in dataset.database], size)
+    f_q = backbone_features(model, [im.path for im in train_q], size)
+    f_val = backbone_features(model, [im.path for im in val_q], size)
+    state_path, ckpt = run_dir / "state.json", run_dir / "last.safetensors"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {"epoch": 0, "best": -1.0, "history": []}
+    if ckpt.is_file():
+        model.pool.load_state_dict(load_file(ckpt))
+        logger.info("resuming from %s at epoch %d", ckpt, state["epoch"])
+    else:
+        init_netvlad(model, f_db, conf["seed"])
+        save_file(model.pool.state_dict(), run_dir / "init.safetensors")
+    opt = torch.optim.Adam(model.pool.parameters(), lr=conf["lr"])
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, conf["epochs"] // 2), gamma=0.5)
+    for _ in range(state["epoch"]):
+        sched.step()
+    rng = np.random.default_rng(conf["seed"] + state["epoch"])
+    stale = 0
+    for epoch in range(state["epoch"], conf["epochs"]):
+        t0 = time.perf_counter()
+        losses, order = [], rng.permutation(trainable)
+        opt.zero_grad()
+        for step, q in enumerate(tqdm(order, desc=f"epoch {epoch + 1}", unit="query")):
+            if needs_refresh(step, conf["cache_refresh"]):
+                with torch.no_grad():
+                    db_cache = model.pool(f_db).numpy()
+            with torch.no_grad():
+                dq = model.pool(f_q[q : q + 1]).numpy()[0]
+            p = miner.best_positive(q, dq, db_cache)
+            negs = miner.hard_negatives(q, dq, db_cache)
+            vecs = model.pool(torch.cat([f_q[q : q + 1], f_db[[p]], f_db[negs]]))
+            loss = ranking_loss(vecs[0], vecs[1:2], vecs[2:], conf["margin"]) / conf["queries_per_step"]
+            loss.backward()
+            losses.append(float(loss) * conf["queries_per_step"])
+            if (step + 1) % conf["queries_per_step"] == 0:
+                opt.step()
+                opt.zero_grad()
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            r5 = recall_at(model.pool(f_db).numpy(), model.pool(f_val).numpy(), val_pos)
+        state["history"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "val_recall@5": r5,
+                                 "seconds": round(time.perf_counter() - t0, 1)})
+        logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, np.mean(losses), r5)
+        save_file(model.pool.state_dict(), ckpt)
+        if r5 > state["best"]:
+            state["best"], stale = r5, 0
+            save_file(model.pool.state_dict(), run_dir / "best.safetensors")
+        else:
+            stale += 1
+        state["epoch"] = epoch + 1
+        state_path.write_text(json.dumps({**state, "conf": conf}, indent=2))
+        if stale >= conf["patience"]:
+            logger.info("early stopping: no validation gain for %d epochs", stale)
+            break
+    (run_dir / "run.json").write_text(json.dumps({"conf": conf, "dataset": dataset.name,
+                                                  "database": [str(im.path) for im in dataset.database]}, indent=2))
+    return run_dir / "best.safetensors"
+
+
+def fit_whitening(model: NetVLADModel, db_desc: np.ndarray, dim: int) -> None:
+    """PCA-whitening of the trained descriptors, folded into the model as a linear layer."""
+    pca = PCAWhitening.fit(db_desc, dim)
+    model.set_whitening(pca.mean, pca.proj)
