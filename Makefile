@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 VPR := $(VENV)/bin/vpr
 DEMO ?= demo
 
-.PHONY: setup demo test bench browser clean
+.PHONY: setup setup-train demo test bench browser clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,7 +13,14 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $@
 
+# torch is pinned and installed first, so the train extra never pulls another build
+$(VENV)/.installed-train: $(VENV)/.installed
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e ".[dev,train]"
+	touch $@
+
 setup: $(VENV)/.installed
+setup-train: $(VENV)/.installed-train
 
 ## Install, render a sample city, index it, query and evaluate it, then serve it on http://127.0.0.1:8000/.
 demo: setup
@@ -32,7 +39,7 @@ browser:
 	  else echo "chromium not installed: the browser test will be skipped"; fi; fi
 
 ## Install the test dependencies and run the whole suite.
-test: setup browser
+test: setup-train browser
 	$(PY) -m pytest -q tests
 
 ## Benchmarks (numbers, not pass/fail): indexing throughput, bytes per image, latency, ANN at 1M.

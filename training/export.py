@@ -30,7 +30,9 @@ def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tu
 
 
 @torch.no_grad()
-def main(out: Path, run_dir: Path | None = None, dataset: Dataset | None = None, pca_dim: int | None = None) -> Path:
+def main(
+    out: Path, run_dir: Path | None = None, dataset: Dataset | None = None, pca_dim: int | None = None
+) -> Path:
     """Fit the whitening on the database descriptors and write a single-file ONNX model to out."""
     import onnx
 
@@ -42,16 +44,34 @@ def main(out: Path, run_dir: Path | None = None, dataset: Dataset | None = None,
     dim = model.whiten.out_features
     example = torch.from_numpy(load_inputs(db_paths[:1], size))
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(model, (example,), str(out), input_names=["image"], output_names=["descriptor"],
-                      dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}}, opset_version=17,
-                      dynamo=False)
+    torch.onnx.export(
+        model,
+        (example,),
+        str(out),
+        input_names=["image"],
+        output_names=["descriptor"],
+        dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}},
+        opset_version=17,
+        dynamo=False,
+    )
     proto = onnx.load(str(out))
-    meta = {"input_size": list(size), "normalisation": "grayscale x3, /255, ImageNet mean/std", "dim": dim,
-            "clusters": conf["clusters"], "trained": run_dir is not None}
+    meta = {
+        "input_size": list(size),
+        "normalisation": "grayscale x3, /255, ImageNet mean/std",
+        "dim": dim,
+        "clusters": conf["clusters"],
+        "trained": run_dir is not None,
+    }
     proto.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(meta)))
     onnx.save_model(proto, str(out), save_as_external_data=False)
-    logger.info("exported %s NetVLAD (%d-d, input %dx%d) to %s", "trained" if run_dir else "k-means-initialised",
-                dim, size[0], size[1], out)
+    logger.info(
+        "exported %s NetVLAD (%d-d, input %dx%d) to %s",
+        "trained" if run_dir else "k-means-initialised",
+        dim,
+        size[0],
+        size[1],
+        out,
+    )
     return out
 
 

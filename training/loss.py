@@ -11,7 +11,9 @@ from __future__ import annotations
 import torch
 
 
-def ranking_loss(q: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor, margin: float = 0.1) -> torch.Tensor:
+def ranking_loss(
+    q: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor, margin: float = 0.1
+) -> torch.Tensor:
     """q [D], positives [P, D], negatives [N, D] -> scalar loss of one training tuple."""
     d_pos = ((positives - q) ** 2).sum(1).min()
     d_neg = ((negatives - q) ** 2).sum(1)

@@ -24,14 +24,18 @@ class GPSMiner:
 
     def __post_init__(self):
         tree = cKDTree(self.xb)
-        self.positives = [np.array(sorted(p), np.int64) for p in tree.query_ball_point(self.xq, self.pos_radius_m)]
+        self.positives = [
+            np.array(sorted(p), np.int64) for p in tree.query_ball_point(self.xq, self.pos_radius_m)
+        ]
         self._not_negative = [set(p) for p in tree.query_ball_point(self.xq, self.neg_radius_m)]
         self.rng = np.random.default_rng(self.seed)
 
     def trainable(self) -> np.ndarray:
         """Queries with at least one potential positive and at least one definite negative."""
         n = len(self.xb)
-        return np.array([q for q in range(len(self.xq)) if len(self.positives[q]) and len(self._not_negative[q]) < n])
+        return np.array(
+            [q for q in range(len(self.xq)) if len(self.positives[q]) and len(self._not_negative[q]) < n]
+        )
 
     def negatives(self, q: int) -> np.ndarray:
         """All definite negatives of query q (database ids beyond neg_radius_m)."""
@@ -47,7 +51,11 @@ class GPSMiner:
     def hard_negatives(self, q: int, dq: np.ndarray, db_cache: np.ndarray) -> np.ndarray:
         """The num_hard negatives closest to the query among ~num_candidates sampled plus the previous hardest."""
         neg = self.negatives(q)
-        cand = neg if len(neg) <= self.num_candidates else self.rng.choice(neg, self.num_candidates, replace=False)
+        cand = (
+            neg
+            if len(neg) <= self.num_candidates
+            else self.rng.choice(neg, self.num_candidates, replace=False)
+        )
         cand = np.unique(np.concatenate([cand, self.previous_hard.get(q, np.zeros(0, np.int64))]))
         d2 = ((db_cache[cand] - dq) ** 2).sum(1)
         hard = cand[np.argsort(d2, kind="stable")[: self.num_hard]]

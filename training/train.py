@@ -30,10 +30,24 @@ from .loss import ranking_loss
 from .mining import GPSMiner, needs_refresh
 from .model import NetVLADModel
 
-default_conf = {"input_size": [320, 240], "clusters": 64, "epochs": 8, "lr": 1e-2, "margin": 0.1,
-                "pos_radius_m": 10.0, "neg_radius_m": 25.0, "num_candidates": 1000, "num_hard": 10,
-                "cache_refresh": 200, "queries_per_step": 4, "val_fraction": 0.2, "patience": 3,
-                "pca_dim": 256, "train_blocks": 0, "seed": 0}
+default_conf = {
+    "input_size": [320, 240],
+    "clusters": 64,
+    "epochs": 8,
+    "lr": 1e-2,
+    "margin": 0.1,
+    "pos_radius_m": 10.0,
+    "neg_radius_m": 25.0,
+    "num_candidates": 1000,
+    "num_hard": 10,
+    "cache_refresh": 200,
+    "queries_per_step": 4,
+    "val_fraction": 0.2,
+    "patience": 3,
+    "pca_dim": 256,
+    "train_blocks": 0,
+    "seed": 0,
+}
 
 
 def _positions(images) -> np.ndarray:
@@ -52,7 +66,9 @@ def backbone_features(model: NetVLADModel, paths, size, batch: int = 16) -> torc
 
 def init_netvlad(model: NetVLADModel, feats: torch.Tensor, seed: int) -> None:
     """Centroids and assignment from k-means on L2-normalised local features of the database."""
-    local = torch.nn.functional.normalize(feats, dim=1).permute(0, 2, 3, 1).reshape(-1, feats.shape[1]).numpy()
+    local = (
+        torch.nn.functional.normalize(feats, dim=1).permute(0, 2, 3, 1).reshape(-1, feats.shape[1]).numpy()
+    )
     rng = np.random.default_rng(seed)
     sample = local[rng.choice(len(local), min(len(local), 50_000), replace=False)]
     centroids = kmeans(sample, model.pool.centroids.shape[0], 20, seed)
@@ -66,7 +82,9 @@ def _split(dataset: Dataset, val_fraction: float):
     xq = _positions(queries)
     order = np.argsort(xq[:, 1], kind="stable")
     n_val = int(len(queries) * val_fraction)
-    return [queries[i] for i in order[: len(order) - n_val]], [queries[i] for i in order[len(order) - n_val :]]
+    return [queries[i] for i in order[: len(order) - n_val]], [
+        queries[i] for i in order[len(order) - n_val :]
+    ]
 
 
 def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarray], n: int = 5) -> float:
@@ -78,7 +96,9 @@ def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarra
 
 def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     """Train (or resume) a NetVLAD model on dataset; returns the path of the best checkpoint."""
-    conf = {**default_conf, **(conf or {})}
+    saved = run_dir / "state.json"
+    previous = json.loads(saved.read_text()).get("conf", {}) if saved.is_file() else {}
+    conf = {**default_conf, **previous, **(conf or {})}  # a resumed run keeps its own settings
     torch.manual_seed(conf["seed"])
     run_dir.mkdir(parents=True, exist_ok=True)
     if any(not im.has_position for im in dataset.database + dataset.queries):
@@ -86,14 +106,27 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     size = tuple(conf["input_size"])
     train_q, val_q = _split(dataset, conf["val_fraction"])
     xb = _positions(dataset.database)
-    miner = GPSMiner(xb, _positions(train_q), conf["pos_radius_m"], conf["neg_radius_m"], conf["num_candidates"],
-                     conf["num_hard"], conf["seed"])
+    miner = GPSMiner(
+        xb,
+        _positions(train_q),
+        conf["pos_radius_m"],
+        conf["neg_radius_m"],
+        conf["num_candidates"],
+        conf["num_hard"],
+        conf["seed"],
+    )
     val_pos = GPSMiner(xb, _positions(val_q), 25.0, 25.0).positives
     trainable = miner.trainable()
     if len(trainable) == 0:
         raise DatasetError(f"{dataset.name}: no query has a database image within {conf['pos_radius_m']} m")
-    logger.info("training NetVLAD on %r: %d training queries (%d usable), %d validation queries; conf %s",
-                dataset, len(train_q), len(trainable), len(val_q), json.dumps(conf))
+    logger.info(
+        "training NetVLAD on %r: %d training queries (%d usable), %d validation queries; conf %s",
+        dataset,
+        len(train_q),
+        len(trainable),
+        len(val_q),
+        json.dumps(conf),
+    )
     model = NetVLADModel(conf["clusters"])
     for p in model.backbone.parameters():
         p.requires_grad = False
@@ -101,7 +134,11 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     f_q = backbone_features(model, [im.path for im in train_q], size)
     f_val = backbone_features(model, [im.path for im in val_q], size)
     state_path, ckpt = run_dir / "state.json", run_dir / "last.safetensors"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {"epoch": 0, "best": -1.0, "history": []}
+    state = (
+        json.loads(state_path.read_text())
+        if state_path.is_file()
+        else {"epoch": 0, "best": -1.0, "history": []}
+    )
     if ckpt.is_file():
         model.pool.load_state_dict(load_file(ckpt))
         logger.info("resuming from %s at epoch %d", ckpt, state["epoch"])
@@ -114,6 +151,13 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         sched.step()
     rng = np.random.default_rng(conf["seed"] + state["epoch"])
     stale = 0
+    if state["epoch"] == 0:  # the k-means-initialised model is the baseline to beat
+        with torch.no_grad():
+            r5 = recall_at(model.pool(f_db).numpy(), model.pool(f_val).numpy(), val_pos)
+        state["history"].append({"epoch": 0, "loss": None, "val_recall@5": r5, "seconds": 0.0})
+        state["best"] = r5
+        save_file(model.pool.state_dict(), run_dir / "best.safetensors")
+        logger.info("k-means initialisation: validation recall@5 %.3f", r5)
     for epoch in range(state["epoch"], conf["epochs"]):
         t0 = time.perf_counter()
         losses, order = [], rng.permutation(trainable)
@@ -129,7 +173,7 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
             vecs = model.pool(torch.cat([f_q[q : q + 1], f_db[[p]], f_db[negs]]))
             loss = ranking_loss(vecs[0], vecs[1:2], vecs[2:], conf["margin"]) / conf["queries_per_step"]
             loss.backward()
-            losses.append(float(loss) * conf["queries_per_step"])
+            losses.append(float(loss.detach()) * conf["queries_per_step"])
             if (step + 1) % conf["queries_per_step"] == 0:
                 opt.step()
                 opt.zero_grad()
@@ -137,8 +181,14 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         sched.step()
         with torch.no_grad():
             r5 = recall_at(model.pool(f_db).numpy(), model.pool(f_val).numpy(), val_pos)
-        state["history"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "val_recall@5": r5,
-                                 "seconds": round(time.perf_counter() - t0, 1)})
+        state["history"].append(
+            {
+                "epoch": epoch + 1,
+                "loss": float(np.mean(losses)),
+                "val_recall@5": r5,
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+        )
         logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, np.mean(losses), r5)
         save_file(model.pool.state_dict(), ckpt)
         if r5 > state["best"]:
@@ -151,8 +201,12 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         if stale >= conf["patience"]:
             logger.info("early stopping: no validation gain for %d epochs", stale)
             break
-    (run_dir / "run.json").write_text(json.dumps({"conf": conf, "dataset": dataset.name,
-                                                  "database": [str(im.path) for im in dataset.database]}, indent=2))
+    (run_dir / "run.json").write_text(
+        json.dumps(
+            {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]},
+            indent=2,
+        )
+    )
     return run_dir / "best.safetensors"
 
 

@@ -85,7 +85,12 @@ def _index(args) -> None:
     conf = config.resolve(args.preset, json.loads(args.set) if args.set else None)
     ds = _load(args.dataset, args)
     version = build.main(
-        conf, ds, Path(args.out), Path(args.vocabulary) if args.vocabulary else None, args.workers
+        conf,
+        ds,
+        Path(args.out),
+        Path(args.vocabulary) if args.vocabulary else None,
+        args.workers,
+        Path(args.netvlad) if args.netvlad else None,
     )
     print(f"published {version}")
 
@@ -163,6 +168,43 @@ def _eval(args) -> None:
     )
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
+
+
+def _train(args) -> None:
+    try:
+        from training import train
+    except ImportError as exc:
+        raise VprError(
+            f"training needs the train extra (torch): pip install torch==2.13.0 -e '.[train]' ({exc})"
+        ) from None
+    conf = json.loads(args.set) if args.set else {}
+    if args.epochs is not None:
+        conf["epochs"] = args.epochs
+    unknown = set(conf) - set(train.default_conf)
+    if unknown:
+        raise VprError(f"unknown training options {sorted(unknown)}; valid: {sorted(train.default_conf)}")
+    best = train.main(_load(args.db, args), Path(args.out), conf)
+    print(f"best checkpoint: {best}")
+
+
+def _export(args) -> None:
+    try:
+        from training import export
+    except ImportError as exc:
+        raise VprError(
+            f"export needs the train extra (torch): pip install torch==2.13.0 -e '.[train]' ({exc})"
+        ) from None
+    if args.init_only:
+        if not args.db:
+            raise VprError("--init-only needs --db DATASET (the database to initialise the centroids on)")
+        out = export.main(Path(args.out), dataset=_load(args.db, args), pca_dim=args.pca_dim)
+    else:
+        if not args.run_dir or not (Path(args.run_dir) / "best.safetensors").is_file():
+            raise VprError(
+                f"{args.run_dir}: not a training run (no best.safetensors); train with `vpr train`"
+            )
+        out = export.main(Path(args.out), run_dir=Path(args.run_dir), pca_dim=args.pca_dim)
+    print(f"wrote {out}")
 
 
 def _serve(args) -> None:
@@ -273,6 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
     p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
+    p.add_argument(
+        "--netvlad", metavar="MODEL.onnx", help="also index NetVLAD descriptors (from `vpr export`)"
+    )
     p.add_argument("--workers", type=int, help="processes (default: all cores)")
     _add_dataset_args(p)
     p.set_defaults(func=_index)
@@ -335,6 +380,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="evaluate only the first N queries")
     _add_dataset_args(p)
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser(
+        "train",
+        help="train NetVLAD with the weakly supervised GPS triplet loss (needs torch)",
+        description="Train NetVLAD on a geotagged dataset: positives within 10 m, negatives beyond 25 m, "
+        "hard negatives mined from a refreshed descriptor cache. Resumes from RUN_DIR.",
+    )
+    p.add_argument("--db", required=True, help="training dataset (database + queries, with positions)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, state, history)")
+    p.add_argument("--epochs", type=int, help="epochs (default 8)")
+    p.add_argument("--set", help='JSON training options, e.g. \'{"lr": 0.01, "input_size": [320, 240]}\'')
+    _add_dataset_args(p)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser(
+        "export",
+        help="export NetVLAD (with PCA-whitening) to a single ONNX file",
+        description="Export the best checkpoint of a training run, or with --init-only the k-means-"
+        "initialised NetVLAD of a database, to one ONNX file for `vpr index --netvlad`.",
+    )
+    p.add_argument("run_dir", nargs="?", help="training run directory")
+    p.add_argument("--out", required=True, help="output .onnx file")
+    p.add_argument("--init-only", action="store_true", help="no training: k-means initialisation on --db")
+    p.add_argument("--db", help="dataset for --init-only")
+    p.add_argument("--pca-dim", type=int, help="whitened output dimension (default 256)")
+    _add_dataset_args(p)
+    p.set_defaults(func=_export)
 
     p = sub.add_parser(
         "serve",

@@ -107,7 +107,9 @@ class Retriever:
 
     def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
         if kind == "netvlad" and qf.netvlad is None:
-            raise ConfigError("this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`")
+            raise ConfigError(
+                "this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`"
+            )
         if kind == "vlad" and len(qf.kpts) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
         return self.index.global_search(kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, allowed)

@@ -31,7 +31,10 @@ def _compact(index_dir: Path) -> Path:
         logger.info("%s: no additions or removals to fold", index_dir)
         return index.dir
     feats = [index.features(int(p)) for p in keep]
-    vectors = {kind: np.concatenate([np.asarray(g.vectors), g.live_matrix()])[keep] for kind, g in index.globals.items()}
+    vectors = {
+        kind: np.concatenate([np.asarray(g.vectors), g.live_matrix()])[keep]
+        for kind, g in index.globals.items()
+    }
     rows = [index.row(int(p)) for p in keep]
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
@@ -47,7 +50,9 @@ def _compact(index_dir: Path) -> Path:
             vectors["vlad"],
         )
         if "netvlad" in vectors:
-            write_global(staging, "netvlad", vectors["netvlad"], index.conf, index.dir / "netvlad" / "model.onnx")
+            write_global(
+                staging, "netvlad", vectors["netvlad"], index.conf, index.dir / "netvlad" / "model.onnx"
+            )
         m = index.manifest
         counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
         version = store.publish(
