@@ -131,3 +131,15 @@ def test_export_errors(tmp_path, capsys):
     assert "not a training run" in capsys.readouterr().err
     assert cli(["export", "--init-only", "--out", str(tmp_path / "m.onnx")]) == 2
     assert "--init-only needs --db" in capsys.readouterr().err
+
+
+def test_fine_tuning_backbone_blocks_runs(city, tmp_path):
+    """train_blocks > 0 (the GPU setting) trains through the backbone without a feature cache."""
+    from training import train
+
+    ds = load_dataset(city)
+    ds.database, ds.queries = ds.database[:12], ds.queries[:12]
+    conf = {"input_size": [96, 64], "epochs": 1, "train_blocks": 1, "cache_refresh": 4, "num_hard": 3}
+    best = train.main(ds, tmp_path / "run", conf)
+    state = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert best.is_file() and state["epoch"] == 1 and state["history"][1]["loss"] is not None

@@ -21,7 +21,7 @@ def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tu
     """The model of a run (best checkpoint) or, with dataset and no run, the k-means initialised one."""
     model = NetVLADModel(conf["clusters"]).eval()
     if run_dir is not None:
-        model.pool.load_state_dict(load_file(run_dir / "best.safetensors"))
+        model.load_state_dict(load_file(run_dir / "best.safetensors"))
         db_paths = [Path(p) for p in json.loads((run_dir / "run.json").read_text())["database"]]
     else:
         db_paths = [im.path for im in dataset.database]

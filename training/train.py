@@ -46,6 +46,7 @@ default_conf = {
     "patience": 3,
     "pca_dim": 256,
     "train_blocks": 0,
+    "device": "auto",
     "seed": 0,
 }
 
@@ -94,6 +95,58 @@ def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarra
     return float(np.mean(hits)) if hits else float("nan")
 
 
+class Describer:
+    """NetVLAD descriptors of the database, training and validation images.
+
+    train_blocks 0: the backbone is frozen and its feature maps are computed once (CPU-friendly).
+    train_blocks N: the last N backbone blocks are trained too, images go through the whole network
+    at every step and nothing is cached (memory stays flat at Pittsburgh scale; meant for a GPU).
+    """
+
+    def __init__(self, model: NetVLADModel, paths: dict[str, list[Path]], size, train_blocks: int, device):
+        self.model, self.paths, self.size, self.device = model.to(device), paths, size, device
+        self.train_blocks = train_blocks
+        for p in model.backbone.parameters():
+            p.requires_grad = False
+        for block in (
+            model.backbone.blocks[len(model.backbone.blocks) - train_blocks :] if train_blocks else []
+        ):
+            for p in block.parameters():
+                p.requires_grad = True
+        self.cache = {}
+        if train_blocks == 0:
+            self.cache = {k: backbone_features(model, v, size).to(device) for k, v in paths.items()}
+
+    def parameters(self) -> list:
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def sample_features(self, n: int = 500) -> torch.Tensor:
+        """Backbone features of (up to n) database images, for the k-means initialisation."""
+        if self.cache:
+            return self.cache["db"].cpu()
+        return backbone_features(self.model, self.paths["db"][:n], self.size).cpu()
+
+    def __call__(self, name: str, idx) -> torch.Tensor:
+        """Descriptors [len(idx), D] of images idx of a set, with gradients when training."""
+        if self.cache:
+            return self.model.pool(self.cache[name][idx])
+        x = torch.from_numpy(load_inputs([self.paths[name][i] for i in idx], self.size)).to(self.device)
+        return self.model(x)
+
+    @torch.no_grad()
+    def all(self, name: str, batch: int = 64) -> np.ndarray:
+        n = len(self.paths[name])
+        return (
+            torch.cat([self(name, list(range(i, min(n, i + batch)))) for i in range(0, n, batch)])
+            .cpu()
+            .numpy()
+        )
+
+
+def _device(name: str) -> torch.device:
+    return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
+
+
 def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     """Train (or resume) a NetVLAD model on dataset; returns the path of the best checkpoint."""
     saved = run_dir / "state.json"
@@ -103,7 +156,6 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     if any(not im.has_position for im in dataset.database + dataset.queries):
         raise DatasetError(f"{dataset.name}: NetVLAD training needs positions (GPS/UTM) for every image")
-    size = tuple(conf["input_size"])
     train_q, val_q = _split(dataset, conf["val_fraction"])
     xb = _positions(dataset.database)
     miner = GPSMiner(
@@ -119,20 +171,23 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     trainable = miner.trainable()
     if len(trainable) == 0:
         raise DatasetError(f"{dataset.name}: no query has a database image within {conf['pos_radius_m']} m")
+    device = _device(conf["device"])
     logger.info(
-        "training NetVLAD on %r: %d training queries (%d usable), %d validation queries; conf %s",
+        "training NetVLAD on %r (%s): %d training queries (%d usable), %d validation queries; conf %s",
         dataset,
+        device,
         len(train_q),
         len(trainable),
         len(val_q),
         json.dumps(conf),
     )
     model = NetVLADModel(conf["clusters"])
-    for p in model.backbone.parameters():
-        p.requires_grad = False
-    f_db = backbone_features(model, [im.path for im in dataset.database], size)
-    f_q = backbone_features(model, [im.path for im in train_q], size)
-    f_val = backbone_features(model, [im.path for im in val_q], size)
+    paths = {
+        "db": [im.path for im in dataset.database],
+        "q": [im.path for im in train_q],
+        "val": [im.path for im in val_q],
+    }
+    desc = Describer(model, paths, tuple(conf["input_size"]), conf["train_blocks"], device)
     state_path, ckpt = run_dir / "state.json", run_dir / "last.safetensors"
     state = (
         json.loads(state_path.read_text())
@@ -140,38 +195,35 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         else {"epoch": 0, "best": -1.0, "history": []}
     )
     if ckpt.is_file():
-        model.pool.load_state_dict(load_file(ckpt))
+        model.load_state_dict(load_file(ckpt))
         logger.info("resuming from %s at epoch %d", ckpt, state["epoch"])
     else:
-        init_netvlad(model, f_db, conf["seed"])
-        save_file(model.pool.state_dict(), run_dir / "init.safetensors")
-    opt = torch.optim.Adam(model.pool.parameters(), lr=conf["lr"])
+        init_netvlad(model, desc.sample_features(), conf["seed"])
+        model.to(device)
+    opt = torch.optim.Adam(desc.parameters(), lr=conf["lr"])
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, conf["epochs"] // 2), gamma=0.5)
     for _ in range(state["epoch"]):
         sched.step()
     rng = np.random.default_rng(conf["seed"] + state["epoch"])
     stale = 0
     if state["epoch"] == 0:  # the k-means-initialised model is the baseline to beat
-        with torch.no_grad():
-            r5 = recall_at(model.pool(f_db).numpy(), model.pool(f_val).numpy(), val_pos)
-        state["history"].append({"epoch": 0, "loss": None, "val_recall@5": r5, "seconds": 0.0})
-        state["best"] = r5
-        save_file(model.pool.state_dict(), run_dir / "best.safetensors")
-        logger.info("k-means initialisation: validation recall@5 %.3f", r5)
+        state["best"] = recall_at(desc.all("db"), desc.all("val"), val_pos)
+        state["history"].append({"epoch": 0, "loss": None, "val_recall@5": state["best"], "seconds": 0.0})
+        save_file(model.state_dict(), run_dir / "best.safetensors")
+        logger.info("k-means initialisation: validation recall@5 %.3f", state["best"])
     for epoch in range(state["epoch"], conf["epochs"]):
         t0 = time.perf_counter()
         losses, order = [], rng.permutation(trainable)
         opt.zero_grad()
         for step, q in enumerate(tqdm(order, desc=f"epoch {epoch + 1}", unit="query")):
             if needs_refresh(step, conf["cache_refresh"]):
-                with torch.no_grad():
-                    db_cache = model.pool(f_db).numpy()
+                db_cache = desc.all("db")
             with torch.no_grad():
-                dq = model.pool(f_q[q : q + 1]).numpy()[0]
+                dq = desc("q", [q]).cpu().numpy()[0]
             p = miner.best_positive(q, dq, db_cache)
             negs = miner.hard_negatives(q, dq, db_cache)
-            vecs = model.pool(torch.cat([f_q[q : q + 1], f_db[[p]], f_db[negs]]))
-            loss = ranking_loss(vecs[0], vecs[1:2], vecs[2:], conf["margin"]) / conf["queries_per_step"]
+            vq, vdb = desc("q", [q]), desc("db", [p, *negs.tolist()])
+            loss = ranking_loss(vq[0], vdb[:1], vdb[1:], conf["margin"]) / conf["queries_per_step"]
             loss.backward()
             losses.append(float(loss.detach()) * conf["queries_per_step"])
             if (step + 1) % conf["queries_per_step"] == 0:
@@ -179,8 +231,7 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
                 opt.zero_grad()
         opt.step()
         sched.step()
-        with torch.no_grad():
-            r5 = recall_at(model.pool(f_db).numpy(), model.pool(f_val).numpy(), val_pos)
+        r5 = recall_at(desc.all("db"), desc.all("val"), val_pos)
         state["history"].append(
             {
                 "epoch": epoch + 1,
@@ -190,10 +241,10 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
             }
         )
         logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, np.mean(losses), r5)
-        save_file(model.pool.state_dict(), ckpt)
+        save_file(model.state_dict(), ckpt)
         if r5 > state["best"]:
             state["best"], stale = r5, 0
-            save_file(model.pool.state_dict(), run_dir / "best.safetensors")
+            save_file(model.state_dict(), run_dir / "best.safetensors")
         else:
             stale += 1
         state["epoch"] = epoch + 1
@@ -201,12 +252,9 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         if stale >= conf["patience"]:
             logger.info("early stopping: no validation gain for %d epochs", stale)
             break
-    (run_dir / "run.json").write_text(
-        json.dumps(
-            {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]},
-            indent=2,
-        )
-    )
+    state_path.write_text(json.dumps({**state, "conf": conf}, indent=2))
+    run = {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]}
+    (run_dir / "run.json").write_text(json.dumps(run, indent=2))
     return run_dir / "best.safetensors"
 
 
