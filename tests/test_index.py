@@ -109,6 +109,13 @@ def test_too_small_database(city, tmp_path):
         build.main(config.resolve("default"), ds, tmp_path / "idx")
 
 
+def test_bad_set_option(city, tmp_path, capsys):
+    assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", "{vlad: 1"]) == 2
+    assert "--set: not valid JSON" in capsys.readouterr().err
+    assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", '{"vald": {}}']) == 2
+    assert "unknown configuration key 'vald'" in capsys.readouterr().err
+
+
 def test_registry_errors():
     with pytest.raises(ConfigError, match=r"unsupported features: 'surf' not in \{rootsift"):
         get_extractor("surf")

@@ -82,7 +82,7 @@ def _index(args) -> None:
     from . import config
     from .index import build
 
-    conf = config.resolve(args.preset, json.loads(args.set) if args.set else None)
+    conf = config.resolve(args.preset, _json_option(args.set, "--set"))
     ds = _load(args.dataset, args)
     version = build.main(
         conf,
@@ -170,14 +170,33 @@ def _eval(args) -> None:
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
 
 
-def _train(args) -> None:
+def _training_module(name: str):
+    """training.<name>, or a clear error when the train extra (torch) is not installed."""
+    import importlib
+
     try:
-        from training import train
+        return importlib.import_module(f"training.{name}")
     except ImportError as exc:
         raise VprError(
-            f"training needs the train extra (torch): pip install torch==2.13.0 -e '.[train]' ({exc})"
+            f"`vpr {name}` needs the train extra: pip install torch==2.13.0 && pip install -e '.[train]' ({exc})"
         ) from None
-    conf = json.loads(args.set) if args.set else {}
+
+
+def _json_option(text: str | None, flag: str) -> dict:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise VprError(f"{flag}: not valid JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise VprError(f"{flag}: expected a JSON object, e.g. '{{\"epochs\": 4}}'")
+    return value
+
+
+def _train(args) -> None:
+    train = _training_module("train")
+    conf = _json_option(args.set, "--set")
     if args.epochs is not None:
         conf["epochs"] = args.epochs
     unknown = set(conf) - set(train.default_conf)
@@ -188,12 +207,7 @@ def _train(args) -> None:
 
 
 def _export(args) -> None:
-    try:
-        from training import export
-    except ImportError as exc:
-        raise VprError(
-            f"export needs the train extra (torch): pip install torch==2.13.0 -e '.[train]' ({exc})"
-        ) from None
+    export = _training_module("export")
     if args.init_only:
         if not args.db:
             raise VprError("--init-only needs --db DATASET (the database to initialise the centroids on)")
@@ -249,6 +263,17 @@ def _known_position(path: Path) -> tuple[float, float] | None:
     return (rec.lat, rec.lon) if rec is not None and rec.lat is not None else None
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
 def _add_dataset_args(p) -> None:
     from .datasets import FORMATS
 
@@ -280,14 +305,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="Render a synthetic city in the benchmark @UTM@ naming, deterministic per seed.",
     )
     p.add_argument("out", help="output folder (a benchmark root)")
-    p.add_argument("--places", type=int, default=50, help="number of places on the route (default 50)")
+    p.add_argument(
+        "--places", type=positive_int, default=50, help="number of places on the route (default 50)"
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--origin-lat", type=float, default=55.7047, help="latitude of the route start")
     p.add_argument("--origin-lon", type=float, default=13.1910, help="longitude of the route start")
     p.add_argument("--spacing-m", type=float, default=30.0, help="distance between places (default 30 m)")
     p.add_argument("--viewpoint", type=float, default=1.0, help="scale of the query viewpoint change")
     p.add_argument("--appearance", type=float, default=1.0, help="scale of the query appearance change")
-    p.add_argument("--workers", type=int, help="processes (default: all cores)")
+    p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.set_defaults(func=_synth)
 
     p = sub.add_parser("dataset", help="inspect a dataset", description="Inspect a geotagged image dataset.")
@@ -318,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--netvlad", metavar="MODEL.onnx", help="also index NetVLAD descriptors (from `vpr export`)"
     )
-    p.add_argument("--workers", type=int, help="processes (default: all cores)")
+    p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     _add_dataset_args(p)
     p.set_defaults(func=_index)
 
@@ -330,8 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("index", help="index directory")
     p.add_argument("image", help="query image file")
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
-    p.add_argument("--top-k", type=int, default=10, help="matches to print (default 10)")
-    p.add_argument("--shortlist", type=int, default=50, help="candidates to verify (default 50)")
+    p.add_argument("--top-k", type=positive_int, default=10, help="matches to print (default 10)")
+    p.add_argument("--shortlist", type=positive_int, default=50, help="candidates to verify (default 50)")
     p.add_argument(
         "--rerank",
         action=argparse.BooleanOptionalAction,
@@ -370,14 +397,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="bovw,vlad,fused", help="comma-separated methods (default all)")
     p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
     p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
-    p.add_argument("--shortlist", type=int, default=50, help="candidates re-ranked (default 50)")
+    p.add_argument("--shortlist", type=positive_int, default=50, help="candidates re-ranked (default 50)")
     p.add_argument(
         "--rerank", action=argparse.BooleanOptionalAction, default=True, help="evaluate re-ranking"
     )
     p.add_argument(
         "--verify-mode", default="words", choices=("words", "descriptors"), help="tentative matches"
     )
-    p.add_argument("--limit", type=int, help="evaluate only the first N queries")
+    p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
     _add_dataset_args(p)
     p.set_defaults(func=_eval)
 
@@ -389,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--db", required=True, help="training dataset (database + queries, with positions)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, state, history)")
-    p.add_argument("--epochs", type=int, help="epochs (default 8)")
+    p.add_argument("--epochs", type=positive_int, help="epochs (default 8)")
     p.add_argument("--set", help='JSON training options, e.g. \'{"lr": 0.01, "input_size": [320, 240]}\'')
     _add_dataset_args(p)
     p.set_defaults(func=_train)
@@ -404,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .onnx file")
     p.add_argument("--init-only", action="store_true", help="no training: k-means initialisation on --db")
     p.add_argument("--db", help="dataset for --init-only")
-    p.add_argument("--pca-dim", type=int, help="whitened output dimension (default 256)")
+    p.add_argument("--pca-dim", type=positive_int, help="whitened output dimension (default 256)")
     _add_dataset_args(p)
     p.set_defaults(func=_export)
 
@@ -417,9 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("index", help="index directory")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
-    p.add_argument("--max-upload-bytes", type=int, help="upload size cap (default 20 MiB)")
-    p.add_argument("--max-pixels", type=int, help="decoded-pixel cap (default 40 Mpx)")
-    p.add_argument("--max-concurrency", type=int, help="queries computed at once (default 2)")
+    p.add_argument("--max-upload-bytes", type=positive_int, help="upload size cap (default 20 MiB)")
+    p.add_argument("--max-pixels", type=positive_int, help="decoded-pixel cap (default 40 Mpx)")
+    p.add_argument("--max-concurrency", type=positive_int, help="queries computed at once (default 2)")
     p.add_argument("--max-queue", type=int, help="queries waiting for a slot before 503 (default 64)")
     p.set_defaults(func=_serve)
 

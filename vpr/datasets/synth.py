@@ -259,7 +259,9 @@ def _write_place(args) -> int:
 def main(cfg: SynthConfig, out: Path, workers: int | None = None) -> Path:
     """Write the city to out (a benchmark root) and return it."""
     if cfg.places < 1:
-        raise ValueError("places must be >= 1")
+        from ..errors import ConfigError
+
+        raise ConfigError("places must be >= 1")
     for sub in ("database", "queries"):
         (out / "images" / "test" / sub).mkdir(parents=True, exist_ok=True)
     workers = workers or os.cpu_count() or 1
