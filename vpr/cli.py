@@ -229,7 +229,11 @@ def _serve(args) -> None:
 
     from .index import Index
 
+    from .index.live import writer_lock
+
     Index.load(args.index, verify=False)  # fail here, with a clear message, rather than inside the server
+    with writer_lock(Path(args.index), "a start-up check"):
+        pass  # another `vpr serve` (or a compaction) on this index is refused here, not in uvicorn
     overrides = {
         k: v
         for k, v in {

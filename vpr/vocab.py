@@ -65,7 +65,8 @@ class TreeVocabulary:
     @classmethod
     def train(cls, x: np.ndarray, k1: int, k2: int, niter: int = 15, seed: int = 0) -> TreeVocabulary:
         """Train on descriptors x [n, D]; top clusters with fewer points than k2 get padding leaves."""
-        top = kmeans(x, k1, niter, seed)
+        # ~800 points per top centroid are plenty; the leaves below use every descriptor
+        top = kmeans(x[: max(k1 * 800, 1)], k1, niter, seed)
         assign = nearest(x, top)
         leaves = np.full((k1, k2, x.shape[1]), FAR, np.float32)
         for c in range(k1):

@@ -119,8 +119,8 @@ def _load_chunk(path: Path) -> list:
 
 def _sample(descs: list[np.ndarray], n_max: int, seed: int) -> np.ndarray:
     allx = np.concatenate(descs) if descs else np.zeros((0, 128), np.uint8)
-    if len(allx) > n_max:
-        allx = allx[np.random.default_rng(seed).choice(len(allx), n_max, replace=False)]
+    # a random subset in random order, so any prefix of it is a fair sample too
+    allx = allx[np.random.default_rng(seed).permutation(len(allx))[:n_max]]
     return dequantize_desc(allx)
 
 
