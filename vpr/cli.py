@@ -158,7 +158,7 @@ def _eval(args) -> None:
         Path(args.index),
         ds,
         Path(args.out),
-        tuple(args.methods.split(",")),
+        tuple(args.methods.split(",")) if args.methods else None,
         tuple(int(n) for n in args.recall.split(",")),
         args.radius_m,
         args.shortlist,
@@ -398,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("index", help="index directory")
     p.add_argument("queries", help="query dataset (folder or file)")
     p.add_argument("--out", required=True, help="output folder for the report")
-    p.add_argument("--methods", default="bovw,vlad,fused", help="comma-separated methods (default all)")
+    p.add_argument("--methods", help="comma-separated methods (default: all the index supports)")
     p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
     p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
     p.add_argument("--shortlist", type=positive_int, default=50, help="candidates re-ranked (default 50)")

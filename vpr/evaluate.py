@@ -102,7 +102,7 @@ def main(
     index_path: Path,
     queries: Dataset,
     out: Path,
-    methods=("bovw", "vlad", "fused"),
+    methods: tuple[str, ...] | None = None,
     recall_values=RECALL_VALUES,
     radius_m: float = 25.0,
     shortlist: int = 50,
@@ -110,11 +110,13 @@ def main(
     limit: int | None = None,
     verify: dict | None = None,
 ) -> dict:
-    """Evaluate the queries of a dataset against an index; writes the report files into out."""
-    bad = [m for m in methods if m not in METHODS]
+    """Evaluate the queries of a dataset against an index; writes the report files into out.
+    methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors)."""
+    bad = [m for m in methods or () if m not in METHODS]
     if bad:
         raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
     index = Index.load(index_path)
+    methods = methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
     retriever = Retriever(index, verify)
     qims = (queries.queries or queries.database)[:limit]
     if not qims:
