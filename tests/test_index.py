@@ -33,6 +33,7 @@ def test_manifest_and_layout(city_index):
     for rel in ("images.sqlite", "bovw/ptr.npy", "vlad/ann.faiss", "local/kpts.npy", "local/words.npy"):
         assert len(manifest["files"][rel]["sha256"]) == 64
     assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
+    assert all(r["path"].startswith("/") for r in Index.load(city_index).images)  # usable from any cwd
 
 
 def test_round_trip_and_query(city_index, city):

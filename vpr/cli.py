@@ -125,6 +125,7 @@ def _query(args) -> None:
             Path(args.show),
             retriever.index.extractor,
             query_latlon=_known_position(Path(args.image)),
+            min_inliers=retriever.verify_conf.min_inliers,
         )
         logger.info("wrote %s", args.show)
     out = result_to_dict(res, index, with_inliers=args.inliers)

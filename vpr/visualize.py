@@ -30,8 +30,10 @@ def draw_result(
     extractor,
     top: int = 3,
     query_latlon: tuple[float, float] | None = None,
+    min_inliers: int = 12,
 ) -> Path:
-    """Write a PNG with one row per top match: query | match, inlier correspondences in green."""
+    """Write a PNG with one row per top match: query | match, with the RANSAC inliers drawn as lines
+    (green for a verified candidate, red below min_inliers) and the distance to the query's position."""
     rmax = extractor.conf.resize_max
     qtile, qf = _tile(gray, rmax)
     qkpts, _ = extractor(gray).kpts, None
@@ -44,6 +46,8 @@ def draw_result(
             dtile, df = np.zeros_like(qtile), 1.0
         canvas = np.hstack([qtile, dtile])
         v = m.verification
+        # green when the candidate verified (counts for re-ranking), red when RANSAC's inliers are too few
+        colour = (0, 220, 0) if m.inliers is not None and m.inliers >= min_inliers else (0, 0, 230)
         if v is not None and len(v.matches):
             dk = index.features(m.pos)[0]
             for (a, b), inl in zip(v.matches, v.inliers):
@@ -51,7 +55,7 @@ def draw_result(
                     continue
                 p0 = tuple(int(c) for c in qkpts[a, :2] * qf)
                 p1 = (int(dk[b, 0] * df) + qtile.shape[1], int(dk[b, 1] * df))
-                cv2.line(canvas, p0, p1, (0, 220, 0), 1, cv2.LINE_AA)
+                cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
         text = f"#{rank} id {m.id} score {m.score:.3f} inliers {m.inliers}"
         if query_latlon and m.lat is not None:
             text += f" {float(geo.haversine_m(*query_latlon, m.lat, m.lon)):.0f} m away"

@@ -254,12 +254,13 @@ def main(
 
 
 def image_rows(images) -> list[dict]:
-    """SQLite rows of GeoImages, ids = positions (a fresh index)."""
+    """SQLite rows of GeoImages, ids = positions (a fresh index); absolute paths, so thumbnails and
+    drawings work from any working directory."""
     return [
         {
             "id": i,
             **{k: v for k, v in asdict(im).items() if k != "path"},
-            "path": str(im.path),
+            "path": str(im.path.resolve()),
             "name": im.name,
         }
         for i, im in enumerate(images)

@@ -246,7 +246,7 @@ class Index:
             from .live import write_durable
 
             write_durable(path, image_bytes)
-            row["path"] = str(path)
+            row["path"] = str(path.resolve())
         self.log.save_features(image_id, kpts, desc, words, vlad, netvlad)
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
