@@ -16,7 +16,7 @@ def get_state(request: Request) -> State:
 StateDep = Annotated[State, Depends(get_state)]
 
 
-async def read_upload(image: UploadFile | None, state: State) -> bytes:
+async def read_upload(image: UploadFile | None) -> bytes:
     """The uploaded bytes; a missing or empty field is a clear 400."""
     if image is None:
         raise HTTPException(400, "missing the multipart field 'image'")

@@ -29,7 +29,7 @@ async def add_image(
     heading: Annotated[float | None, Form(ge=0, le=360)] = None,
     name: Annotated[str | None, Form(max_length=255)] = None,
 ) -> dict:
-    data = await read_upload(image, state)
+    data = await read_upload(image)
     if (lat is None) != (lon is None):
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
 

@@ -48,7 +48,7 @@ async def query(
 
 async def _run_query(state, image, method, top_k, shortlist, rerank, prior) -> dict:
     async with state.slots:
-        data = await read_upload(image, state)
+        data = await read_upload(image)
 
         def run() -> dict:
             with state.lock.read():
