@@ -21,6 +21,7 @@ from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.evaluate import memory_report
+from vpr.images import decode_gray
 from vpr.index import Index, build
 from vpr.log import setup_logging
 from vpr.retrieval import Retriever
@@ -55,12 +56,6 @@ def bench_index(args) -> dict:
         "version": str(version),
         **memory_report(index),
     }
-    res["bytes_per_image"]["ann_index"] = round(
-        index.ann.sa_code_size()
-        if hasattr(index.ann, "sa_code_size")
-        else res["bytes_per_image"]["ann_index"],
-        1,
-    )
     return res
 
 
@@ -80,7 +75,7 @@ def bench_query(args) -> dict:
         for q in queries:
             data = q.read_bytes()
             t0 = time.perf_counter()
-            gray = __import__("vpr.images", fromlist=["decode_gray"]).decode_gray(data)
+            gray = decode_gray(data)
             t_dec = (time.perf_counter() - t0) * 1e3
             qf, tim = r.encode(gray)
             t1 = time.perf_counter()

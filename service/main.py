@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, nullcontext
 from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from vpr import __version__
 from vpr.errors import ImageError, VprError
 from vpr.index import Index
 from vpr.index.live import writer_lock
@@ -24,21 +25,22 @@ from .state import State
 STATIC = Path(__file__).parent / "static"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, index: Index | None = None) -> FastAPI:
+    """The app; with index given, the caller has loaded it and holds the index's writer lock."""
     settings = settings or Settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         # the server is the only writer of the index's live log while it runs (compaction refuses)
-        with writer_lock(Path(settings.index), "vpr serve"):
-            index = Index.load(settings.index)
-            state = State(settings, index, Retriever(index, time_budget_ms=settings.verify_budget_ms))
+        with nullcontext() if index is not None else writer_lock(Path(settings.index), "vpr serve"):
+            served = index if index is not None else Index.load(settings.index)
+            state = State(settings, served, Retriever(served, time_budget_ms=settings.verify_budget_ms))
             state.slots = asyncio.Semaphore(settings.max_concurrency)
             app.state.vpr = state
             logger.info(
                 "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
-                index.version,
-                len(index),
+                served.version,
+                len(served),
                 settings.max_upload_bytes,
                 settings.max_pixels,
                 settings.max_concurrency,
@@ -49,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(
         title="vpr",
         description="Visual place recognition: where was this photo taken?",
-        version=__import__("vpr").__version__,
+        version=__version__,
         lifespan=lifespan,
     )
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)

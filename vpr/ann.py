@@ -54,6 +54,12 @@ def build(
     return index
 
 
+def top_k(scores: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k best (scores, ids), best first, ties broken by the lower id (the evaluation convention)."""
+    order = np.lexsort((ids, -scores))[:k]
+    return scores[order].astype(np.float32), ids[order].astype(np.int64)
+
+
 def set_nprobe(index: faiss.Index, nprobe: int) -> None:
     """Set the probe count of an IVF index (no-op for other kinds)."""
     try:

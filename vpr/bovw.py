@@ -98,12 +98,11 @@ class InvertedFile:
 
     def search(self, words: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores [k'], ids [k']) of the k best images with a non-zero score, best first."""
+        from .ann import top_k
+
         s = self.scores(words)
         cand = np.nonzero(s > 0)[0]
-        if len(cand) > k:
-            cand = cand[np.argpartition(-s[cand], k - 1)[:k]]
-        cand = cand[np.lexsort((cand, -s[cand]))]
-        return s[cand], cand.astype(np.int64)
+        return top_k(s[cand], cand, k)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"ptr": self.ptr, "ids": self.ids, "tf": self.tf, "idf": self.idf, "norms": self.norms}

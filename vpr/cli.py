@@ -102,7 +102,7 @@ def _query(args) -> None:
     from .serialize import result_to_dict
 
     index = Index.load(args.index)
-    retriever = Retriever(index, {"mode": args.verify_mode, "model": args.model})
+    retriever = Retriever(index, _verify_conf(args))
     gray = read_gray(args.image)
     prior = (args.lat, args.lon, args.radius_m) if args.lat is not None and args.lon is not None else None
     res = retriever.query(
@@ -165,7 +165,7 @@ def _eval(args) -> None:
         args.shortlist,
         args.rerank,
         args.limit,
-        {"mode": args.verify_mode},
+        _verify_conf(args),
     )
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
@@ -229,12 +229,8 @@ def _serve(args) -> None:
     from service.main import create_app
 
     from .index import Index
-
     from .index.live import writer_lock
 
-    Index.load(args.index, verify=False)  # fail here, with a clear message, rather than inside the server
-    with writer_lock(Path(args.index), "a start-up check"):
-        pass  # another `vpr serve` (or a compaction) on this index is refused here, not in uvicorn
     overrides = {
         k: v
         for k, v in {
@@ -246,8 +242,11 @@ def _serve(args) -> None:
         if v is not None
     }
     settings = Settings(index=str(args.index), **overrides)
-    print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    # lock and load here, once: a busy or broken index is a one-line error, not a uvicorn traceback
+    with writer_lock(Path(args.index), "vpr serve"):
+        index = Index.load(args.index)
+        print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
+        uvicorn.run(create_app(settings, index), host=args.host, port=args.port, log_level="info")
 
 
 def _compact(args) -> None:
@@ -277,6 +276,33 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} must be >= 1")
     return value
+
+
+def _add_verify_args(p) -> None:
+    """Shortlist and geometric re-ranking options, shared by `query` and `eval`."""
+    p.add_argument("--shortlist", type=positive_int, default=50, help="candidates to verify (default 50)")
+    p.add_argument(
+        "--rerank",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="re-rank the shortlist by RANSAC inliers (default on)",
+    )
+    p.add_argument(
+        "--verify-mode",
+        default="words",
+        choices=("words", "descriptors"),
+        help="tentative matches from shared visual words (fast) or descriptor matching",
+    )
+    p.add_argument(
+        "--model",
+        default="homography",
+        choices=("homography", "fundamental"),
+        help="geometric model fitted by RANSAC",
+    )
+
+
+def _verify_conf(args) -> dict:
+    return {"mode": args.verify_mode, "model": args.model}
 
 
 def _add_dataset_args(p) -> None:
@@ -363,25 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image", help="query image file")
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
     p.add_argument("--top-k", type=positive_int, default=10, help="matches to print (default 10)")
-    p.add_argument("--shortlist", type=positive_int, default=50, help="candidates to verify (default 50)")
-    p.add_argument(
-        "--rerank",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="re-rank the shortlist by RANSAC inliers (default on)",
-    )
-    p.add_argument(
-        "--verify-mode",
-        default="words",
-        choices=("words", "descriptors"),
-        help="tentative matches from shared visual words (fast) or descriptor matching",
-    )
-    p.add_argument(
-        "--model",
-        default="homography",
-        choices=("homography", "fundamental"),
-        help="geometric model fitted by RANSAC",
-    )
+    _add_verify_args(p)
     p.add_argument("--lat", type=float, help="position prior: latitude")
     p.add_argument("--lon", type=float, help="position prior: longitude")
     p.add_argument("--radius-m", type=float, default=500.0, help="position prior radius (default 500 m)")
@@ -402,13 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", help="comma-separated methods (default: all the index supports)")
     p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
     p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
-    p.add_argument("--shortlist", type=positive_int, default=50, help="candidates re-ranked (default 50)")
-    p.add_argument(
-        "--rerank", action=argparse.BooleanOptionalAction, default=True, help="evaluate re-ranking"
-    )
-    p.add_argument(
-        "--verify-mode", default="words", choices=("words", "descriptors"), help="tentative matches"
-    )
+    _add_verify_args(p)
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
     _add_dataset_args(p)
     p.set_defaults(func=_eval)

@@ -143,10 +143,11 @@ def main(
     wall_s = time.perf_counter() - t_start
     has_pos = np.array([len(p) > 0 for p in positives])
     results = []
+    curves = {}
     for (method, stage), run in runs.items():
         hits = correct_at(run.ranked, positives)
         top1 = hits[:, 0] if hits.shape[1] else np.zeros(len(qims), bool)
-        p, r = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
+        p, r = curves[(method, stage)] = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
         results.append(
             {
                 "method": method,
@@ -176,19 +177,19 @@ def main(
         "memory": memory_report(index),
         "results": results,
     }
-    _write_outputs(out, report, runs, positives, qims, index)
+    _write_outputs(out, report, runs, curves, positives, qims, index)
     logger.info("wrote evaluation of %d queries to %s", len(qims), out)
     return report
 
 
-def _write_outputs(out: Path, report: dict, runs: dict, positives, qims, index: Index) -> None:
+def _write_outputs(out: Path, report: dict, runs: dict, curves: dict, positives, qims, index: Index) -> None:
     from . import report as rep
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
     (out / "results.md").write_text(rep.markdown_table(report))
     rep.plot_recall(report, out / "recall.png")
-    rep.plot_pr(runs, positives, out / "pr.png")
+    rep.plot_pr(curves, out / "pr.png")
     last = list(runs.values())[-1]
     _per_query_csv(out / "per_query.csv", runs, positives, qims, index)
     rep.failure_thumbnails(out / "failures", last, positives, qims, index)

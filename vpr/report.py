@@ -7,8 +7,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .evaluation import precision_recall
-
 
 def markdown_table(report: dict) -> str:
     ns = list(report["results"][0]["recall"]) if report["results"] else []
@@ -58,13 +56,11 @@ def plot_recall(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_pr(runs: dict, positives, path: Path) -> None:
+def plot_pr(curves: dict, path: Path) -> None:
+    """curves: (method, stage) -> (precision, recall) as the evaluation computed them."""
     plt = _plt()
-    has_pos = np.array([len(p) > 0 for p in positives])
     fig, ax = plt.subplots(figsize=(5, 4))
-    for (method, stage), run in runs.items():
-        top1 = np.array([len(r) > 0 and bool(np.isin(r[0], p)) for r, p in zip(run.ranked, positives)])
-        p, r = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
+    for (method, stage), (p, r) in curves.items():
         ax.step(r, p, where="post", label=f"{method} / {stage}")
     ax.set(xlabel="recall", ylabel="precision", title="precision-recall (top-1)", xlim=(0, 1), ylim=(0, 1.02))
     ax.grid(alpha=0.3)

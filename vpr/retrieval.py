@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import geo
+from . import ann, geo
 from .errors import ConfigError
 from .images import DEFAULT_MAX_PIXELS, decode_gray
 from .index import Index
@@ -58,6 +58,7 @@ class QueryResult:
     num_keypoints: int
     timings_ms: dict[str, float] = field(default_factory=dict)
     abstain_reason: str | None = None
+    query_kpts: np.ndarray | None = None  # [N, 4], what the inlier correspondences index into
 
 
 def rrf(rankings: list[np.ndarray], k: int = RRF_K) -> tuple[np.ndarray, np.ndarray]:
@@ -117,8 +118,7 @@ class Retriever:
     def _bovw(self, qf: QueryFeatures, k: int, allowed: np.ndarray | None):
         s = self.index.bovw_scores(qf.words)
         cand = np.nonzero(s > 0)[0] if allowed is None else allowed[s[allowed] > 0]
-        order = np.lexsort((cand, -s[cand]))[:k]
-        return s[cand[order]], cand[order].astype(np.int64)
+        return ann.top_k(s[cand], cand, k)
 
     def shortlist(
         self,
@@ -236,7 +236,7 @@ class Retriever:
                     m.verification.matches = m.verification.matches[:0]
                     m.verification.inliers = m.verification.inliers[:0]
         timings["total"] = sum(timings.values())
-        return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason)
+        return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts)
 
     def query_bytes(
         self,

@@ -36,7 +36,7 @@ def draw_result(
     (green for a verified candidate, red below min_inliers) and the distance to the query's position."""
     rmax = extractor.conf.resize_max
     qtile, qf = _tile(gray, rmax)
-    qkpts, _ = extractor(gray).kpts, None
+    qkpts = res.query_kpts
     rows = []
     for rank, m in enumerate(res.matches[:top], 1):
         row = index.row(m.pos)

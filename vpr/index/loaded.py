@@ -86,8 +86,6 @@ class Index:
 
             self.globals["netvlad"] = GlobalDescriptors.load(version_dir / "netvlad")
             self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx")
-        self.vlad_vectors = self.globals["vlad"].vectors
-        self.ann = self.globals["vlad"].ann
         loc = version_dir / "local"
         desc_path = loc / "desc.npy"
         self.local = LocalFeatures(
@@ -101,8 +99,8 @@ class Index:
         if not (
             self.num_base
             == self.ivf.num_images
-            == len(self.vlad_vectors)
-            == self.ann.ntotal
+            == len(self.globals["vlad"].vectors)
+            == self.globals["vlad"].ann.ntotal
             == len(self.local.offsets) - 1
         ):
             raise IndexError_(
@@ -129,8 +127,8 @@ class Index:
             len(index.live.rows),
             len(index.live.removed),
             index.books.bovw.size,
-            index.vlad_vectors.shape[1],
-            type(index.ann).__name__,
+            index.globals["vlad"].vectors.shape[1],
+            type(index.globals["vlad"].ann).__name__,
             version_dir,
         )
         return index
@@ -197,9 +195,7 @@ class Index:
             s = np.concatenate([D[0][keep], live @ v])
             cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(live))])
         ok = self.alive[cand]
-        s, cand = s[ok], cand[ok].astype(np.int64)
-        order = np.lexsort((cand, -s))[:k]
-        return s[order].astype(np.float32), cand[order]
+        return ann.top_k(s[ok], cand[ok], k)
 
     def features(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(kpts [n, 4], words [n], desc [n, D] uint8 or None) of the image at pos."""
