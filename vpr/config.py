@@ -17,6 +17,17 @@ DEFAULT = {
         "train_max_descriptors": 200_000,
     },
     "local": {"store_descriptors": True},
+    # where global descriptors and BoVW vectors are searched: "faiss" (embedded, the default) or "milvus"
+    "backend": "faiss",
+    "milvus": {
+        "uri": None,  # None: a Milvus Lite file INDEX/milvus.db; or http://host:19530 for a server
+        "collection": None,  # None: derived from the index directory name
+        "index": "auto",  # dense index: FLAT, HNSW, or auto (FLAT below 50k images, HNSW above)
+        "hnsw_m": 32,
+        "ef_construction": 200,
+        "ef": 256,  # HNSW search breadth (>= the number of candidates asked for)
+        "batch": 256,  # rows per insert call
+    },
     "seed": 0,
 }
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import ann, geo
+from . import geo
 from .errors import ConfigError
 from .images import DEFAULT_MAX_PIXELS, decode_gray
 from .index import Index
@@ -98,27 +98,14 @@ class Retriever:
             timings["netvlad"] = (time.perf_counter() - t2) * 1e3
         return QueryFeatures(kpts, desc, e.words, v, nv), timings
 
-    def _allowed(self, prior: tuple[float, float, float] | None) -> np.ndarray | None:
-        if prior is None:
-            return None
-        lat, lon, radius_m = prior
-        pos = self.index.positions
-        d = geo.haversine_m(lat, lon, pos[:, 0], pos[:, 1])
-        return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & self.index.alive)[0]
-
-    def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, allowed: np.ndarray | None):
+    def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior):
         if kind == "netvlad" and qf.netvlad is None:
             raise ConfigError(
                 "this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`"
             )
         if kind == "vlad" and len(qf.kpts) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
-        return self.index.global_search(kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, allowed)
-
-    def _bovw(self, qf: QueryFeatures, k: int, allowed: np.ndarray | None):
-        s = self.index.bovw_scores(qf.words)
-        cand = np.nonzero(s > 0)[0] if allowed is None else allowed[s[allowed] > 0]
-        return ann.top_k(s[cand], cand, k)
+        return self.index.global_search(kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, prior)
 
     def shortlist(
         self,
@@ -133,15 +120,17 @@ class Retriever:
             raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
         if stage not in STAGES:
             raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
-        allowed = self._allowed(prior)
         if method in ("vlad", "netvlad"):
-            return self._global(method, qf, k, stage, allowed)
+            return self._global(method, qf, k, stage, prior)
         if method == "bovw":
-            return self._bovw(qf, k, allowed)
+            return self.index.bovw_search(qf.words, k, prior)
         # fused: BoVW + VLAD, + NetVLAD when the index has it
-        rankings = [self._bovw(qf, k, allowed)[1], self._global("vlad", qf, k, stage, allowed)[1]]
+        rankings = [
+            self.index.bovw_search(qf.words, k, prior)[1],
+            self._global("vlad", qf, k, stage, prior)[1],
+        ]
         if qf.netvlad is not None:
-            rankings.append(self._global("netvlad", qf, k, stage, allowed)[1])
+            rankings.append(self._global("netvlad", qf, k, stage, prior)[1])
         s, ids = rrf(rankings)
         return s[:k], ids[:k]
 

@@ -22,8 +22,14 @@ def vlad(desc: np.ndarray, centroids: np.ndarray, assign: np.ndarray | None = No
     if len(desc) == 0:
         return np.zeros(k * d, np.float32)
     assign = nearest(desc, centroids) if assign is None else assign
+    # residual sums per centroid: sum(x) - count * centroid, summed over descriptors sorted by centroid
+    counts = np.bincount(assign, minlength=k)
+    order = np.argsort(assign, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     v = np.zeros((k, d), np.float32)
-    np.add.at(v, assign, desc.astype(np.float32) - centroids[assign])
+    used = counts > 0
+    v[used] = np.add.reduceat(desc[order].astype(np.float32), starts[used], axis=0)
+    v -= counts[:, None].astype(np.float32) * centroids
     v = l2n(v, axis=1)
     v = np.sign(v) * np.sqrt(np.abs(v))
     return l2n(v.ravel()).astype(np.float32)

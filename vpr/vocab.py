@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import faiss
 import numpy as np
+from faiss.contrib.ivf_tools import add_preassigned
 
 from .log import logger
 
@@ -54,9 +55,7 @@ class TreeVocabulary:
             raise ValueError(f"bad vocabulary shapes top {top.shape}, leaves {leaves.shape}")
         self.top = np.ascontiguousarray(top, np.float32)
         self.leaves = np.ascontiguousarray(leaves, np.float32)
-        self._top_index = faiss.IndexFlatL2(top.shape[1])
-        self._top_index.add(self.top)
-        self._leaf_sq = (self.leaves**2).sum(-1)  # [K1, K2]
+        self._index = self._tree_index()
 
     @property
     def size(self) -> int:
@@ -78,21 +77,26 @@ class TreeVocabulary:
         logger.info("trained a %dx%d = %d-word vocabulary on %d descriptors", k1, k2, k1 * k2, len(x))
         return cls(top, leaves)
 
+    def _tree_index(self) -> faiss.IndexIVFFlat:
+        """The tree as a faiss IVF index: the top level is the coarse quantizer, each inverted list holds
+        its cluster's leaves with their word ids, so a search with nprobe 1 is the tree descent."""
+        k1, k2, d = self.leaves.shape
+        quantizer = faiss.IndexFlatL2(d)
+        quantizer.add(self.top)
+        index = faiss.IndexIVFFlat(quantizer, d, k1, faiss.METRIC_L2)
+        index.is_trained = True
+        real = (self.leaves[..., 0] < FAR / 2).ravel()  # padding leaves are left out
+        ids = np.nonzero(real)[0].astype(np.int64)
+        add_preassigned(index, self.leaves.reshape(-1, d)[ids], ids // k2, ids)
+        index.nprobe = 1
+        self._quantizer = quantizer  # the index does not own it: keep it alive
+        return index
+
     def assign(self, x: np.ndarray) -> np.ndarray:
-        """Word id [n] int32 of each descriptor of x [n, D]."""
+        """Word id [n] int32 of each descriptor of x [n, D]: nearest top centroid, then its nearest leaf."""
         if len(x) == 0:
             return np.zeros(0, np.int32)
-        x = np.ascontiguousarray(x, np.float32)
-        top = self._top_index.search(x, 1)[1][:, 0]
-        words = np.empty(len(x), np.int32)
-        k2 = self.leaves.shape[1]
-        order = np.argsort(top, kind="stable")
-        bounds = np.searchsorted(top[order], np.arange(self.top.shape[0] + 1))
-        for c in np.unique(top):
-            rows = order[bounds[c] : bounds[c + 1]]
-            d = self._leaf_sq[c][None] - 2.0 * x[rows] @ self.leaves[c].T
-            words[rows] = c * k2 + np.argmin(d, axis=1)
-        return words
+        return self._index.search(np.ascontiguousarray(x, np.float32), 1)[1][:, 0].astype(np.int32)
 
 
 def tree_shape(num_words: int, num_descriptors: int, min_points_per_word: int = 8) -> tuple[int, int]:

@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
-from .. import ann
+from ..backends import get_backend
 from ..bovw import InvertedFile
 from ..datasets import Dataset
 from ..errors import DatasetError, VprError
@@ -26,6 +27,7 @@ from ..vlad import PCAWhitening
 from ..vocab import TreeVocabulary, kmeans, tree_shape
 from . import store
 from .encode import Codebooks, encode, extract, make_extractor
+from .live import bovw_vector
 
 CHUNK = 32
 _worker: dict = {}
@@ -195,9 +197,12 @@ def main(
     images = dataset.database
     if not images:
         raise DatasetError(f"{dataset.name}: no database images to index")
+    backend = get_backend(conf["backend"])  # an unknown name fails before any work
     logger.info("indexing %r into %s with configuration %s", dataset, out, json.dumps(conf))
     work = _work_dir(out, [im.path for im in images], conf["features"])
+    clock = _Stages()
     feats = extract_features([im.path for im in images], conf["features"], work, workers)
+    clock("extract")
     failed = [(im.path, f) for im, f in zip(images, feats) if isinstance(f, str)]
     for path, err in failed[:10]:
         logger.warning("skipped %s", err)
@@ -205,6 +210,7 @@ def main(
     if not kept:
         raise DatasetError(f"{dataset.name}: none of the {len(images)} images could be read")
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
+    clock("vocabulary")
     items = [f for _, f in kept]
     jobs = [items[i : i + CHUNK] for i in range(0, len(items), CHUNK)]
     encoded = []
@@ -215,21 +221,29 @@ def main(
     vlads = np.stack([v for _, v in encoded])
     if books.pca is None:
         books.pca = PCAWhitening.fit(vlads, conf["vlad"]["pca_dim"])
+    clock("encode + PCA")
     staging = store.staging_dir(out)
     try:
-        write_arrays(
+        rows = image_rows([im for im, _ in kept])
+        words = [w for w, _ in encoded]
+        vectors = {"vlad": books.pca(vlads)}
+        ivf = write_arrays(
             staging,
             conf,
             books,
-            image_rows([im for im, _ in kept]),
+            rows,
             [f[0] for _, f in kept],
             [f[1] for _, f in kept],
-            [w for w, _ in encoded],
-            books.pca(vlads),
+            words,
+            vectors["vlad"],
         )
         if netvlad is not None:
-            vectors = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept])
-            write_global(staging, "netvlad", vectors, conf, Path(netvlad))
+            vectors["netvlad"] = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept])
+            write_global(staging, "netvlad", vectors["netvlad"], Path(netvlad))
+        clock("write")
+        ids, positions, bovw = search_vectors(rows, words, ivf)
+        section = backend.create(conf, out, staging, ids, positions, vectors, bovw)
+        clock(f"{backend.name} index")
         manifest = {
             "config": conf,
             "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
@@ -243,14 +257,43 @@ def main(
                 "vlad_dim": int(books.pca.dim),
             },
             "skipped": [str(p) for p, _ in failed],
+            "backend": section,
         }
         version = store.publish(out, staging, manifest)
     except BaseException:
         store.discard(staging)
         raise
     shutil.rmtree(work, ignore_errors=True)
-    logger.info("published %s: %d images, %d skipped", version, len(kept), len(failed))
+    logger.info(
+        "published %s: %d images, %d skipped, in %.1f s (%.1f images/s; %s)",
+        version,
+        len(kept),
+        len(failed),
+        clock.total,
+        len(images) / max(clock.total, 1e-9),
+        clock.summary(),
+    )
     return version
+
+
+class _Stages:
+    """Wall time per build stage, for the log."""
+
+    def __init__(self):
+        self.t0 = self.last = time.perf_counter()
+        self.times: dict[str, float] = {}
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.times[stage] = now - self.last
+        self.last = now
+
+    @property
+    def total(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def summary(self) -> str:
+        return ", ".join(f"{k} {v:.1f} s" for k, v in self.times.items())
 
 
 def image_rows(images) -> list[dict]:
@@ -276,14 +319,15 @@ def write_arrays(
     desc: list | None,
     words: list,
     vectors: np.ndarray,
-) -> None:
-    """Every file of a version but the manifest: codebooks, inverted file, VLAD + faiss, local features, rows."""
+) -> InvertedFile:
+    """Every file of a version but the manifest and the backend's: codebooks, inverted file, VLAD vectors,
+    local features, rows. Returns the inverted file."""
     for name, arr in books.arrays().items():
         store.save_array(d / "vocab" / f"{name}.npy", arr)
     ivf = InvertedFile.build(words, books.bovw.size, conf["bovw"]["sqrt_tf"], conf["bovw"]["stop_fraction"])
     for name, arr in ivf.arrays().items():
         store.save_array(d / "bovw" / f"{name}.npy", arr)
-    write_global(d, "vlad", vectors, conf)
+    write_global(d, "vlad", vectors)
     counts = np.array([len(k) for k in kpts], np.int64)
     store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
     store.save_array(d / "local" / "kpts.npy", np.concatenate(kpts).astype(np.float32))
@@ -291,15 +335,22 @@ def write_arrays(
     if conf["local"]["store_descriptors"] and desc is not None:
         store.save_array(d / "local" / "desc.npy", np.concatenate(desc))
     store.write_images_db(d / "images.sqlite", rows)
+    return ivf
 
 
-def write_global(d: Path, kind: str, vectors: np.ndarray, conf: dict, model: Path | None = None) -> None:
-    """kind/vectors.npy and kind/ann.faiss (and the ONNX model that makes the vectors, for netvlad)."""
+def write_global(d: Path, kind: str, vectors: np.ndarray, model: Path | None = None) -> None:
+    """kind/vectors.npy (and the ONNX model that makes the vectors, for netvlad); the backend indexes them."""
     store.save_array(d / kind / "vectors.npy", vectors)
-    index = ann.build(vectors, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"])
-    faiss.write_index(index, str(d / kind / "ann.faiss"))
     if model is not None:
         shutil.copyfile(model, d / kind / "model.onnx")
+
+
+def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile):
+    """(ids, lat/lon [N, 2] NaN where unknown, lazy BoVW (words, unit weights) per image) for a backend."""
+    ids = np.array([r["id"] for r in rows], np.int64)
+    pos = np.array([[np.nan if r[c] is None else r[c] for c in ("lat", "lon")] for r in rows], float)
+    bovw = (bovw_vector(w, np.asarray(ivf.idf), ivf.sqrt_tf) for w in words)
+    return ids, pos.reshape(-1, 2), bovw
 
 
 def netvlad_vectors(model: Path, paths: list[Path], batch: int = 16) -> np.ndarray:

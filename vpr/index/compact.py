@@ -10,7 +10,7 @@ import numpy as np
 from ..errors import VprError
 from ..log import logger
 from . import store
-from .build import write_arrays, write_global
+from .build import search_vectors, write_arrays, write_global
 from .live import writer_lock
 from .loaded import Index
 
@@ -39,20 +39,21 @@ def _compact(index_dir: Path) -> Path:
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
     try:
-        write_arrays(
+        words = [np.asarray(w) for _, w, _ in feats]
+        ivf = write_arrays(
             staging,
             index.conf,
             index.books,
             rows,
             [np.asarray(k) for k, _, _ in feats],
             [np.asarray(d) for _, _, d in feats] if has_desc else None,
-            [np.asarray(w) for _, w, _ in feats],
+            words,
             vectors["vlad"],
         )
         if "netvlad" in vectors:
-            write_global(
-                staging, "netvlad", vectors["netvlad"], index.conf, index.dir / "netvlad" / "model.onnx"
-            )
+            write_global(staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx")
+        ids, positions, bovw = search_vectors(rows, words, ivf)
+        section = index.backend.fold(staging, ids, positions, vectors, bovw)
         m = index.manifest
         counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
         version = store.publish(
@@ -68,6 +69,7 @@ def _compact(index_dir: Path) -> Path:
                 "compacted_from": index.version,
                 "folded_seq": folded,
                 "next_id": index.next_id(),
+                "backend": section,
             },
         )
     except BaseException:

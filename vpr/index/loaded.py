@@ -12,7 +12,8 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from .. import ann
+from .. import ann, geo
+from ..backends import Prior, SearchBackend, get_backend
 from ..bovw import InvertedFile
 from ..errors import IndexError_
 from ..log import logger
@@ -44,21 +45,16 @@ class LocalFeatures:
 
 @dataclass
 class GlobalDescriptors:
-    """One kind of global descriptor (vlad, netvlad): stored vectors [N, d] (mmap), their faiss index,
-    and the vectors of live additions."""
+    """One kind of global descriptor (vlad, netvlad): stored vectors [N, d] (mmap) and the vectors of live
+    additions; the search structure over them belongs to the backend."""
 
     vectors: np.ndarray
-    ann: faiss.Index
     live: list = field(default_factory=list)
     exact: faiss.Index | None = None
 
     @classmethod
     def load(cls, folder: Path) -> GlobalDescriptors:
-        try:
-            index = faiss.read_index(str(folder / "ann.faiss"))
-        except RuntimeError as exc:
-            raise IndexError_(f"{folder / 'ann.faiss'}: unreadable faiss index ({exc})") from None
-        return cls(_load(folder / "vectors.npy", mmap=True), index)
+        return cls(_load(folder / "vectors.npy", mmap=True))
 
     def live_matrix(self) -> np.ndarray:
         return np.stack(self.live) if self.live else np.zeros((0, self.vectors.shape[1]), np.float32)
@@ -100,7 +96,6 @@ class Index:
             self.num_base
             == self.ivf.num_images
             == len(self.globals["vlad"].vectors)
-            == self.globals["vlad"].ann.ntotal
             == len(self.local.offsets) - 1
         ):
             raise IndexError_(
@@ -112,6 +107,10 @@ class Index:
         if live:
             for op in self.log.replay():
                 self._apply(op)
+        section = manifest.get("backend", {"name": "faiss"})
+        self.backend: SearchBackend = get_backend(section["name"])(self, section)
+        if live:
+            self.backend.sync()
 
     @classmethod
     def load(cls, path: str | Path, verify: bool = True, live: bool = True) -> Index:
@@ -121,14 +120,14 @@ class Index:
         root = Path(path) if (Path(path) / "CURRENT").is_file() else version_dir.parent
         index = cls(root, version_dir, manifest, live)
         logger.info(
-            "loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, ANN %s) from %s",
+            "loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, search: %s) from %s",
             index.version,
             index.num_base,
             len(index.live.rows),
             len(index.live.removed),
             index.books.bovw.size,
             index.globals["vlad"].vectors.shape[1],
-            type(index.globals["vlad"].ann).__name__,
+            index.backend.describe(),
             version_dir,
         )
         return index
@@ -160,42 +159,45 @@ class Index:
         return max(max(self.pos_of, default=-1) + 1, int(self.manifest.get("next_id", 0)))
 
     # --- search primitives (positions, best first) ----------------------------------------------
-    def bovw_scores(self, words: np.ndarray) -> np.ndarray:
-        """Cosine similarity [N + live] of a query's words to every image (removed ones score 0)."""
-        s = self.ivf.scores(words)
-        if self.live.bovw:
-            qw, qv = self.ivf.query_vector(words)
-            lookup = dict(zip(qw.tolist(), qv.tolist()))
-            extra = [
-                sum(lookup.get(w, 0.0) * v for w, v in zip(lw.tolist(), lv.tolist()))
-                for lw, lv in self.live.bovw
-            ]
-            s = np.concatenate([s, np.array(extra, np.float32)])
-        return np.where(self.alive, s, 0).astype(np.float32)
+    def live_vectors(self, kind: str) -> np.ndarray:
+        """[live additions, d] global descriptors of a kind."""
+        return self._live[kind]
 
-    def global_search(
-        self, kind: str, v: np.ndarray, k: int, stage: str = "ann", allowed: np.ndarray | None = None
-    ):
-        """(scores, positions) of the k nearest global descriptors of a kind (vlad, netvlad): through the
-        ANN index (refined with the stored vectors) or exactly; live additions are searched exactly."""
+    def within(self, prior: Prior) -> np.ndarray:
+        """Positions of the live images within a (lat, lon, radius_m) prior."""
+        lat, lon, radius_m = prior
+        d = geo.haversine_m(lat, lon, self.positions[:, 0], self.positions[:, 1])
+        return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & self.alive)[0]
+
+    def scan(self, kind: str, v: np.ndarray, k: int, allowed: np.ndarray):
+        """Exact (scores, positions) of the k best among the allowed positions."""
         g, live = self.globals[kind], self._live[kind]
-        if allowed is not None:
-            base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
-            s = np.concatenate([np.asarray(g.vectors[base]) @ v, live[extra - self.num_base] @ v])
-            cand = np.concatenate([base, extra])
-        else:
-            fetch = k + len(self.live.removed)
-            if stage == "ann":
-                D, I = ann.search_refined(g.ann, g.vectors, v[None], fetch)
-            else:
-                if g.exact is None:  # built once: the exact reference of the `exact` evaluation stage
-                    g.exact = ann.build(np.asarray(g.vectors), "Flat")
-                D, I = ann.search(g.exact, v[None], fetch)
-            keep = I[0] >= 0
-            s = np.concatenate([D[0][keep], live @ v])
-            cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(live))])
+        base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
+        s = np.concatenate([np.asarray(g.vectors[base]) @ v, live[extra - self.num_base] @ v])
+        cand = np.concatenate([base, extra])
         ok = self.alive[cand]
         return ann.top_k(s[ok], cand[ok], k)
+
+    def global_search(self, kind: str, v: np.ndarray, k: int, stage: str = "ann", prior: Prior | None = None):
+        """(scores, positions) of the k nearest global descriptors of a kind (vlad, netvlad): through the
+        backend (stage `ann`) or by brute force over the stored vectors (stage `exact`, the reference)."""
+        if stage == "ann":
+            return self.backend.global_search(kind, v, k, prior)
+        if prior is not None:
+            return self.scan(kind, v, k, self.within(prior))
+        g, live = self.globals[kind], self._live[kind]
+        if g.exact is None:  # built once: the exact reference of the `exact` evaluation stage
+            g.exact = ann.build(np.asarray(g.vectors), "Flat")
+        D, I = ann.search(g.exact, v[None], k + len(self.live.removed))
+        keep = I[0] >= 0
+        s = np.concatenate([D[0][keep], live @ v])
+        cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(live))])
+        ok = self.alive[cand]
+        return ann.top_k(s[ok], cand[ok], k)
+
+    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None = None):
+        """(scores, positions) of the k images of highest BoVW cosine similarity (> 0)."""
+        return self.backend.bovw_search(words, k, prior)
 
     def features(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(kpts [n, 4], words [n], desc [n, D] uint8 or None) of the image at pos."""
@@ -247,6 +249,7 @@ class Index:
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
         self._apply(op)
+        self.backend.add(self.pos_of[image_id])
         return image_id
 
     def remove(self, image_id: int) -> bool:
@@ -256,6 +259,7 @@ class Index:
         op = {"seq": self.live.seq + 1, "op": "remove", "id": int(image_id)}
         self.log.append(op)
         self._apply(op)
+        self.backend.remove(int(image_id))
         return True
 
     def get(self, image_id: int) -> dict | None:
