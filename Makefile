@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 # torch is pinned and installed first, so the train extra never pulls another build
 $(VENV)/.installed-train: $(VENV)/.installed
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev,train]"
+	$(PY) -m pip install -q -e ".[dev,train,scale]"
 	touch $@
 
 setup: $(VENV)/.installed

@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from vpr import __version__
-from vpr.errors import ImageError, VprError
+from vpr.errors import BackendError, ImageError, VprError
 from vpr.index import Index
 from vpr.index.live import writer_lock
 from vpr.log import logger
@@ -45,8 +45,12 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
                 settings.max_pixels,
                 settings.max_concurrency,
             )
-            yield
-            app.state.vpr = None
+            try:
+                yield
+            finally:
+                app.state.vpr = None
+                if index is None:  # ours to release (a Milvus Lite folder is then free again)
+                    served.close()
 
     app = FastAPI(
         title="vpr",
@@ -66,6 +70,11 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     @app.exception_handler(ImageError)
     async def image_error(request: Request, exc: ImageError):
         return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+
+    @app.exception_handler(BackendError)
+    async def backend_error(request: Request, exc: BackendError):
+        logger.error("search backend: %s", exc)
+        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "5"})
 
     @app.exception_handler(VprError)
     async def vpr_error(request: Request, exc: VprError):

@@ -12,6 +12,7 @@ from vpr.datasets import load_dataset
 from vpr.errors import ConfigError, DatasetError, ImageError, IndexError_
 from vpr.evaluate import main as evaluate
 from vpr.features import get_extractor
+from vpr.parallel import LocalEngine
 from vpr.index import Index, build
 from vpr.index.store import current_version
 from vpr.retrieval import Retriever
@@ -84,9 +85,14 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     real = build._extract_chunk
     monkeypatch.setattr(build, "_extract_chunk", lambda paths: calls.append(len(paths)) or real(paths))
     work = build._work_dir(out, [im.path for im in ds.database], config.resolve("default")["features"])
-    build.extract_features([im.path for im in ds.database], config.resolve("default")["features"], work, 1)
+    inline = LocalEngine(1)
+    build.extract_features(
+        [im.path for im in ds.database], config.resolve("default")["features"], work, inline
+    )
     assert calls == [12]
-    build.extract_features([im.path for im in ds.database], config.resolve("default")["features"], work, 1)
+    build.extract_features(
+        [im.path for im in ds.database], config.resolve("default")["features"], work, inline
+    )
     assert calls == [12]  # nothing extracted twice
     v2 = build.main(config.resolve("default"), ds, out, vocabulary=city_index, workers=1)
     assert v2.name == "v0002" and current_version(out) == v2 and calls == [12]

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .errors import VprError
+from .errors import ConfigError, VprError
 from .log import logger, setup_logging
 
 
@@ -82,7 +82,17 @@ def _index(args) -> None:
     from . import config
     from .index import build
 
-    conf = config.resolve(args.preset, _json_option(args.set, "--set"))
+    overrides = _json_option(args.set, "--set") or {}
+    if args.backend:
+        overrides["backend"] = args.backend
+    milvus = {k: v for k, v in (("uri", args.milvus_uri), ("collection", args.milvus_collection)) if v}
+    if milvus:
+        if (args.backend or overrides.get("backend")) != "milvus":
+            raise ConfigError("--milvus-uri and --milvus-collection need --backend milvus")
+        overrides["milvus"] = {**overrides.get("milvus", {}), **milvus}
+    if args.address and args.engine != "ray":
+        raise ConfigError("--address needs --engine ray")
+    conf = config.resolve(args.preset, overrides)
     ds = _load(args.dataset, args)
     version = build.main(
         conf,
@@ -91,6 +101,8 @@ def _index(args) -> None:
         Path(args.vocabulary) if args.vocabulary else None,
         args.workers,
         Path(args.netvlad) if args.netvlad else None,
+        engine=args.engine,
+        address=args.address,
     )
     print(f"published {version}")
 
@@ -318,7 +330,9 @@ def _add_dataset_args(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .backends import BACKENDS
     from .config import PRESETS
+    from .parallel import ENGINES
     from .retrieval import METHODS
 
     parser = argparse.ArgumentParser(
@@ -377,6 +391,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--netvlad", metavar="MODEL.onnx", help="also index NetVLAD descriptors (from `vpr export`)"
     )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    p.add_argument(
+        "--backend",
+        choices=sorted(BACKENDS),
+        help="where descriptors are searched: faiss (embedded, default) or milvus (Lite file or server)",
+    )
+    p.add_argument(
+        "--milvus-uri",
+        metavar="URI",
+        help="Milvus Lite folder (default INDEX/milvus.db) or server, e.g. http://host:19530 "
+        "(token in VPR_MILVUS_TOKEN)",
+    )
+    p.add_argument("--milvus-collection", metavar="NAME", help="collection name (default: from --out)")
+    p.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="local",
+        help="local: a process pool on this machine (default); ray: Ray tasks over a cluster",
+    )
+    p.add_argument(
+        "--address", help="Ray cluster address (e.g. ray://head:10001 or auto; default: start Ray locally)"
+    )
     _add_dataset_args(p)
     p.set_defaults(func=_index)
 

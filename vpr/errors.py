@@ -23,3 +23,7 @@ class IndexError_(VprError):
 
 class ConfigError(VprError):
     """A configuration value or a registry name is invalid."""
+
+
+class BackendError(VprError):
+    """The search backend (e.g. a Milvus server) failed or is unreachable; the service answers 503."""

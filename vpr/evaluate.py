@@ -115,7 +115,15 @@ def main(
     bad = [m for m in methods or () if m not in METHODS]
     if bad:
         raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
-    index = Index.load(index_path)
+    with Index.load(index_path) as index:
+        return _evaluate(
+            index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify
+        )
+
+
+def _evaluate(
+    index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify
+) -> dict:
     methods = methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
     retriever = Retriever(index, verify)
     qims = (queries.queries or queries.database)[:limit]

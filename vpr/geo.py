@@ -69,9 +69,12 @@ def latlon_to_ecef(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+EARTH_RADIUS_M = 6371008.8  # mean Earth radius
+
+
 def haversine_m(lat0, lon0, lat1, lon1) -> np.ndarray:
     """Great-circle distance in metres (vectorised)."""
-    r = 6371008.8
+    r = EARTH_RADIUS_M
     p0, p1 = np.radians(lat0), np.radians(lat1)
     dlat, dlon = p1 - p0, np.radians(np.asarray(lon1) - np.asarray(lon0))
     a = np.sin(dlat / 2) ** 2 + np.cos(p0) * np.cos(p1) * np.sin(dlon / 2) ** 2

@@ -10,6 +10,9 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 
+from .errors import ConfigError, VprError
+from .log import logger
+
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -23,3 +26,95 @@ def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExec
         initializer=initializer,
         initargs=initargs,
     )
+
+
+ENGINES = ("local", "ray")
+
+
+class LocalEngine:
+    """Jobs over a pool of single-threaded processes on this machine (inline for one worker)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers or os.cpu_count() or 1
+
+    def map(self, fn, init, init_args: tuple, jobs: list):
+        """fn(job) for each job, in order; init(*init_args) runs once in every worker first."""
+        if self.workers <= 1 or len(jobs) <= 1:
+            init(*init_args)
+            yield from map(fn, jobs)
+            return
+        with process_pool(min(self.workers, len(jobs)), init, init_args) as pool:
+            yield from pool.map(fn, jobs)
+
+    def close(self) -> None:
+        pass
+
+
+class _RayWorker:
+    """A Ray actor: runs init once, then jobs (the actor process keeps what init prepared)."""
+
+    def __init__(self, init, init_args):
+        init(*init_args)
+
+    def run(self, fn, job):
+        return fn(job)
+
+
+class RayEngine:
+    """Jobs as Ray actor calls over a cluster (address) or a Ray instance started on this machine.
+
+    Every node needs this vpr installed and the dataset's image paths readable (a shared filesystem):
+    jobs carry paths, not pixels. Results come back to the driver, which writes the index."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("--engine ray needs Ray: pip install 'vpr[scale]'") from None
+        self.ray, self._owner = ray, False
+        if not ray.is_initialized():
+            kw = {"num_cpus": workers or os.cpu_count()} if address is None else {"address": address}
+            try:
+                ray.init(**kw, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                raise ConfigError(f"cannot start or reach Ray ({address or 'local'}): {exc}") from None
+            self._owner = True
+            logger.info(
+                "Ray %s: %s",
+                "cluster at " + address if address else "local instance",
+                ray.cluster_resources(),
+            )
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.workers = min(workers, cpus) if workers and address is None else cpus
+
+    def map(self, fn, init, init_args: tuple, jobs: list):
+        ray = self.ray
+        from ray.util import ActorPool
+
+        actor = ray.remote(num_cpus=1)(_RayWorker)
+        args = ray.put(init_args)  # shipped once to the object store, not once per actor
+        actors = [actor.remote(init, args) for _ in range(max(1, min(self.workers, len(jobs))))]
+        try:
+            yield from ActorPool(actors).map(lambda a, job: a.run.remote(fn, job), jobs)
+        except ray.exceptions.RayError as exc:
+            raise VprError(f"a Ray worker failed: {str(exc).strip().splitlines()[-1]}") from None
+        finally:
+            for a in actors:
+                ray.kill(a)
+
+    def close(self) -> None:
+        if self._owner:
+            self.ray.shutdown()
+
+
+def make_engine(name: str, workers: int | None = None, address: str | None = None):
+    """The engine that runs indexing jobs: `local` (process pool) or `ray`."""
+    if name == "local":
+        return LocalEngine(workers)
+    if name == "ray":
+        return RayEngine(workers, address)
+    raise ConfigError(f"unknown engine {name!r}; valid: {{{','.join(ENGINES)}}}")

@@ -28,6 +28,10 @@ class SearchBackend(ABC):
         self.index, self.section = index, section
 
     @classmethod
+    def preflight(cls, conf: dict, index_dir: Path) -> None:
+        """Fail early (before any extraction) when the backend cannot be used with this configuration."""
+
+    @classmethod
     @abstractmethod
     def create(
         cls,

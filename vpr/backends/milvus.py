@@ -10,18 +10,20 @@ override the URI recorded in the manifest and supply credentials.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import os
 import re
 import uuid
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from .. import ann, geo
-from ..errors import ConfigError, IndexError_
+from ..errors import BackendError, ConfigError, IndexError_, VprError
 from ..log import logger
 from .base import Prior, SearchBackend
 
@@ -38,8 +40,9 @@ def _pymilvus():
         raise ConfigError(
             "the milvus backend needs pymilvus and milvus-lite: pip install 'vpr[scale]'"
         ) from None
-    # milvus-lite logs a traceback of its own before pymilvus raises; we report the error ourselves
-    logging.getLogger("milvus_lite").setLevel(logging.CRITICAL)
+    # milvus-lite and pymilvus log tracebacks of their own before raising; we report errors ourselves
+    for name in ("milvus_lite", "pymilvus"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     return pymilvus
 
 
@@ -55,20 +58,57 @@ def resolve_uri(uri: str | None, index_dir: Path) -> str:
     return uri if is_remote(uri) else str(Path(uri).resolve())
 
 
+_lite_users: Counter = Counter()  # open clients per Milvus Lite folder in this process
+
+
 def connect(uri: str):
-    """A MilvusClient, or an error that says what to do."""
+    """A MilvusClient, or an error that says what to do. Close it with `disconnect`."""
     pymilvus = _pymilvus()
     token = os.environ.get("VPR_MILVUS_TOKEN", "")
     try:
-        return pymilvus.MilvusClient(uri=uri, token=token) if token else pymilvus.MilvusClient(uri=uri)
-    except pymilvus.exceptions.MilvusException as exc:
+        client = pymilvus.MilvusClient(uri=uri, token=token) if token else pymilvus.MilvusClient(uri=uri)
         if not is_remote(uri):
+            _lite_users[uri] += 1
+        return client
+    except pymilvus.exceptions.MilvusException as exc:
+        if is_remote(uri):
+            raise IndexError_(f"cannot reach Milvus at {uri}: {exc.message}") from None
+        if _locked(Path(uri)):
             raise IndexError_(
-                f"cannot open the Milvus Lite database {uri}: {exc.message}. Milvus Lite allows one "
+                f"the Milvus Lite database {uri} is in use by another process. Milvus Lite allows one "
                 "process at a time: stop the other one (a running `vpr serve` on this index?) or use a "
                 "Milvus server (--milvus-uri http://host:19530)"
             ) from None
-        raise IndexError_(f"cannot reach Milvus at {uri}: {exc.message}") from None
+        raise IndexError_(f"cannot open the Milvus Lite database {uri}: {exc.message}") from None
+
+
+def _locked(folder: Path) -> bool:
+    """Whether another process holds the lock of a Milvus Lite folder."""
+    try:
+        with (folder / "LOCK").open("a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(f, fcntl.LOCK_UN)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
+def disconnect(client, uri: str) -> None:
+    """Close a client; the last one on a Milvus Lite folder stops its embedded server, which frees the
+    folder for another process."""
+    client.close()
+    if not is_remote(uri):
+        _lite_users[uri] -= 1
+        if _lite_users[uri] <= 0:
+            from milvus_lite.server_manager import server_manager_instance
+
+            server_manager_instance.release_server(uri)
+
+
+def _reason(exc: Exception) -> str:
+    return getattr(exc, "message", None) or str(exc).strip().splitlines()[-1]
 
 
 def _collection_name(index_dir: Path) -> str:
@@ -112,14 +152,28 @@ class MilvusBackend(SearchBackend):
         if not is_remote(uri) and not Path(uri).is_absolute():
             uri = str((index.root / uri).resolve())  # a Lite database inside the index directory
         self.uri, self.collection = uri, section["collection"]
+        self._pending = False  # a logged change that has not reached Milvus yet
         self.conf = {**section.get("params", {})}
         self.client = connect(uri)
+        try:
+            self._check()
+        except VprError:
+            self.close()
+            raise
+        except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
+            self.close()
+            raise IndexError_(f"Milvus at {uri}: {_reason(exc)}") from None
+
+    def _check(self) -> None:
+        """The collection exists, is loaded and holds this index's descriptor kinds and dimensions."""
+        index, uri = self.index, self.uri
         if not self.client.has_collection(self.collection):
             raise IndexError_(
                 f"Milvus at {uri} has no collection {self.collection!r} for index {index.dir}: it was "
                 "dropped, or VPR_MILVUS_URI points at another Milvus; rebuild with "
                 "`vpr index ... --backend milvus`"
             )
+        self._call("load", self.client.load_collection)
         fields = {f["name"]: f for f in self.client.describe_collection(self.collection)["fields"]}
         for kind, g in index.globals.items():
             dim = fields.get(kind, {}).get("params", {}).get("dim")
@@ -131,6 +185,16 @@ class MilvusBackend(SearchBackend):
 
     # --- build -------------------------------------------------------------------------------------
     @classmethod
+    def preflight(cls, conf, index_dir) -> None:
+        mconf = conf["milvus"]
+        if mconf["index"] not in ("auto", "FLAT", "HNSW"):
+            raise ConfigError(f"milvus.index {mconf['index']!r} not in {{auto,FLAT,HNSW}}")
+        uri = resolve_uri(mconf["uri"], index_dir)
+        if not is_remote(uri):
+            Path(uri).parent.mkdir(parents=True, exist_ok=True)
+        disconnect(connect(uri), uri)
+
+    @classmethod
     def create(cls, conf, index_dir, staging, ids, positions, vectors, bovw) -> dict:
         pymilvus = _pymilvus()
         mconf = conf["milvus"]
@@ -138,8 +202,6 @@ class MilvusBackend(SearchBackend):
         name = mconf["collection"] or _collection_name(index_dir)
         n = len(ids)
         kind_index = mconf["index"] if mconf["index"] != "auto" else ("FLAT" if n < FLAT_MAX else "HNSW")
-        if kind_index not in ("FLAT", "HNSW"):
-            raise ConfigError(f"milvus.index {mconf['index']!r} not in {{auto,FLAT,HNSW}}")
         client = connect(uri)
         try:
             if client.has_collection(name):
@@ -168,8 +230,11 @@ class MilvusBackend(SearchBackend):
             batch, rows = int(mconf["batch"]), []
             with tqdm(total=n, desc="milvus insert", unit="img") as bar:
                 for i, (words, weights) in enumerate(bovw):
-                    rows.append(cls._row(int(ids[i]), positions[i], {k: x[i] for k, x in vectors.items()},
-                                         words, weights))
+                    rows.append(
+                        cls._row(
+                            int(ids[i]), positions[i], {k: x[i] for k, x in vectors.items()}, words, weights
+                        )
+                    )
                     if len(rows) == batch or i == n - 1:
                         client.insert(name, rows)
                         bar.update(len(rows))
@@ -178,7 +243,7 @@ class MilvusBackend(SearchBackend):
         except pymilvus.exceptions.MilvusException as exc:
             raise IndexError_(f"Milvus at {uri}: {exc.message}") from None
         finally:
-            client.close()
+            disconnect(client, uri)
         inside = not is_remote(uri) and Path(uri).is_relative_to(Path(index_dir).resolve())
         return {
             "name": cls.name,
@@ -218,7 +283,9 @@ class MilvusBackend(SearchBackend):
                     output_fields=["id"],
                 )[0]
             except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
-                raise IndexError_(f"Milvus search on {self.collection!r} at {self.uri} failed: {exc}") from None
+                raise BackendError(
+                    f"Milvus search on {self.collection!r} at {self.uri} failed: {_reason(exc)}"
+                ) from None
             ids = np.array([h["id"] for h in hits], np.int64)
             scores = np.array([h["distance"] for h in hits], np.float32)
             pos = np.array([idx.pos_of.get(int(i), -1) for i in ids], np.int64)
@@ -254,16 +321,30 @@ class MilvusBackend(SearchBackend):
         try:
             return fn(self.collection, *args, **kw)
         except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
-            raise IndexError_(
-                f"Milvus {what} on {self.collection!r} at {self.uri} failed: {exc}; the change is in the "
-                "index's log and reaches Milvus at the next start"
+            raise BackendError(
+                f"Milvus {what} on {self.collection!r} at {self.uri} failed: {_reason(exc)}"
+            ) from None
+
+    def _write(self, what: str, fn, *args, **kw) -> None:
+        """An upsert/delete after the log made the change durable; if Milvus fails, the change is kept
+        and the whole live segment is synced again before the next write."""
+        try:
+            if self._pending:
+                self.sync()
+                self._pending = False
+            self._call(what, fn, *args, **kw)
+        except BackendError as exc:
+            self._pending = True
+            raise BackendError(
+                f"{exc}; the change is recorded in the index's log and reaches Milvus with the next "
+                "change or at the next start"
             ) from None
 
     def add(self, pos: int) -> None:
-        self._call("upsert", self.client.upsert, [self._live_row(pos)])
+        self._write("upsert", self.client.upsert, [self._live_row(pos)])
 
     def remove(self, image_id: int) -> None:
-        self._call("delete", self.client.delete, ids=[int(image_id)])
+        self._write("delete", self.client.delete, ids=[int(image_id)])
 
     def sync(self) -> None:
         """Upsert every live addition and delete every removal again: both are idempotent, so an
@@ -288,7 +369,9 @@ class MilvusBackend(SearchBackend):
         return int(res[0]["count(*)"])
 
     def close(self) -> None:
-        self.client.close()
+        if self.client is not None:
+            disconnect(self.client, self.uri)
+            self.client = None
 
     def describe(self) -> str:
         return f"milvus {self.uri} collection {self.collection} ({self.conf.get('index')})"

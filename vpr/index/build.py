@@ -18,11 +18,11 @@ from tqdm import tqdm
 from ..backends import get_backend
 from ..bovw import InvertedFile
 from ..datasets import Dataset
-from ..errors import DatasetError, VprError
+from ..errors import ConfigError, DatasetError, VprError
 from ..features.base import dequantize_desc
 from ..images import read_gray
 from ..log import logger
-from ..parallel import process_pool
+from ..parallel import ENGINES, make_engine
 from ..vlad import PCAWhitening
 from ..vocab import TreeVocabulary, kmeans, tree_shape
 from . import store
@@ -54,23 +54,15 @@ def _extract_chunk(paths: list[str]) -> list[tuple[np.ndarray, np.ndarray] | str
     return out
 
 
-def _run_parallel(fn, init, init_args, jobs: list, workers: int, desc: str, unit_counts: list[int]):
-    """Yield fn(job) results in order, over a process pool (or inline for one worker), with a progress bar."""
-    bar = tqdm(total=sum(unit_counts), desc=desc, unit="img")
-    if workers <= 1:
-        init(*init_args)
-        for job, n in zip(jobs, unit_counts):
-            yield fn(job)
+def _run(engine, fn, init, init_args, jobs: list, desc: str, unit_counts: list[int]):
+    """Yield fn(job) results in order on the engine, with a progress bar."""
+    with tqdm(total=sum(unit_counts), desc=desc, unit="img") as bar:
+        for res, n in zip(engine.map(fn, init, init_args, jobs), unit_counts):
+            yield res
             bar.update(n)
-    else:
-        with process_pool(workers, init, init_args) as pool:
-            for res, n in zip(pool.map(fn, jobs), unit_counts):
-                yield res
-                bar.update(n)
-    bar.close()
 
 
-def extract_features(paths: list[Path], features_conf: dict, work: Path, workers: int) -> list:
+def extract_features(paths: list[Path], features_conf: dict, work: Path, engine) -> list:
     """Per image (kpts, desc uint8) or an error string; chunks already in work/ are reused (resume)."""
     work.mkdir(parents=True, exist_ok=True)
     chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
@@ -83,8 +75,8 @@ def extract_features(paths: list[Path], features_conf: dict, work: Path, workers
             work,
         )
     jobs = [[str(p) for p in chunks[i]] for i in todo]
-    results = _run_parallel(
-        _extract_chunk, _init_extract, (features_conf,), jobs, workers, "extract", [len(j) for j in jobs]
+    results = _run(
+        engine, _extract_chunk, _init_extract, (features_conf,), jobs, "extract", [len(j) for j in jobs]
     )
     for i, res in zip(todo, results):
         _save_chunk(work / f"chunk_{i:06d}.npz", res)
@@ -189,19 +181,39 @@ def main(
     vocabulary: Path | None = None,
     workers: int | None = None,
     netvlad: Path | None = None,
+    engine: str = "local",
+    address: str | None = None,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
-    With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors."""
-    out = Path(out)
-    workers = workers or os.cpu_count() or 1
-    images = dataset.database
-    if not images:
+    With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors. engine `local` runs
+    the per-image work (extraction, encoding, NetVLAD) on a process pool, `ray` as Ray actor calls on a
+    cluster (address) or a local Ray instance; both write the same index."""
+    if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
-    backend = get_backend(conf["backend"])  # an unknown name fails before any work
-    logger.info("indexing %r into %s with configuration %s", dataset, out, json.dumps(conf))
+    backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
+    backend.preflight(conf, Path(out))
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine {engine!r}; valid: {{{','.join(ENGINES)}}}")
+    runner = make_engine(engine, workers, address)
+    try:
+        return _build(conf, dataset, Path(out), vocabulary, netvlad, backend, runner)
+    finally:
+        runner.close()
+
+
+def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Path:
+    images = dataset.database
+    logger.info(
+        "indexing %r into %s with configuration %s (engine %s, %d workers)",
+        dataset,
+        out,
+        json.dumps(conf),
+        engine.name,
+        engine.workers,
+    )
     work = _work_dir(out, [im.path for im in images], conf["features"])
     clock = _Stages()
-    feats = extract_features([im.path for im in images], conf["features"], work, workers)
+    feats = extract_features([im.path for im in images], conf["features"], work, engine)
     clock("extract")
     failed = [(im.path, f) for im, f in zip(images, feats) if isinstance(f, str)]
     for path, err in failed[:10]:
@@ -214,8 +226,8 @@ def main(
     items = [f for _, f in kept]
     jobs = [items[i : i + CHUNK] for i in range(0, len(items), CHUNK)]
     encoded = []
-    for res in _run_parallel(
-        _encode_chunk, _init_encode, (books.arrays(),), jobs, workers, "encode", [len(j) for j in jobs]
+    for res in _run(
+        engine, _encode_chunk, _init_encode, (books.arrays(),), jobs, "encode", [len(j) for j in jobs]
     ):
         encoded += res
     vlads = np.stack([v for _, v in encoded])
@@ -238,7 +250,7 @@ def main(
             vectors["vlad"],
         )
         if netvlad is not None:
-            vectors["netvlad"] = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept])
+            vectors["netvlad"] = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept], engine)
             write_global(staging, "netvlad", vectors["netvlad"], Path(netvlad))
         clock("write")
         ids, positions, bovw = search_vectors(rows, words, ivf)
@@ -353,13 +365,26 @@ def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile)
     return ids, pos.reshape(-1, 2), bovw
 
 
-def netvlad_vectors(model: Path, paths: list[Path], batch: int = 16) -> np.ndarray:
-    """[N, dim] NetVLAD descriptors of image files (onnxruntime, batched, progress bar)."""
+def _init_netvlad(model: str) -> None:
+    from ..netvlad import NetVLADEncoder
+
+    _single_thread()
+    _worker["netvlad"] = NetVLADEncoder(model, threads=1)
+
+
+def _netvlad_chunk(paths: list[str]) -> np.ndarray:
+    return _worker["netvlad"]([read_gray(p) for p in paths])
+
+
+def netvlad_vectors(model: Path, paths: list[Path], engine=None) -> np.ndarray:
+    """[N, dim] NetVLAD descriptors of image files (onnxruntime, one thread per worker, progress bar)."""
     from ..netvlad import NetVLADEncoder
 
     enc = NetVLADEncoder(model)
     logger.info("computing NetVLAD descriptors with %s (%d-d, input %dx%d)", model, enc.dim, *enc.size)
-    out = []
-    for i in tqdm(range(0, len(paths), batch), desc="netvlad", unit="batch"):
-        out.append(enc([read_gray(p) for p in paths[i : i + batch]], batch))
-    return np.concatenate(out)
+    engine = engine or make_engine("local")
+    jobs = [[str(p) for p in paths[i : i + CHUNK]] for i in range(0, len(paths), CHUNK)]
+    out = list(
+        _run(engine, _netvlad_chunk, _init_netvlad, (str(model),), jobs, "netvlad", [len(j) for j in jobs])
+    )
+    return np.concatenate(out) if out else np.zeros((0, enc.dim), np.float32)

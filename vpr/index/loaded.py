@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Self
 
 import faiss
 import numpy as np
@@ -110,7 +111,11 @@ class Index:
         section = manifest.get("backend", {"name": "faiss"})
         self.backend: SearchBackend = get_backend(section["name"])(self, section)
         if live:
-            self.backend.sync()
+            try:
+                self.backend.sync()
+            except BaseException:
+                self.backend.close()
+                raise
 
     @classmethod
     def load(cls, path: str | Path, verify: bool = True, live: bool = True) -> Index:
@@ -147,6 +152,16 @@ class Index:
         alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
         self.alive = alive
         self._live = {kind: g.live_matrix() for kind, g in self.globals.items()}
+
+    def close(self) -> None:
+        """Release the backend's connections (a Milvus Lite folder becomes free for another process)."""
+        self.backend.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def __len__(self) -> int:
         return int(self.alive.sum())

@@ -1,0 +1,225 @@
+"""Scale-out: the Milvus backend (through Milvus Lite here) and indexing on Ray (a local Ray instance)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.backends.milvus import connect, disconnect
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.evaluate import main as evaluate
+from vpr.images import read_gray
+from vpr.index import Index, build
+from vpr.index.compact import main as compact
+from vpr.retrieval import Retriever
+
+from .test_live_server import Server
+
+
+@pytest.fixture(scope="module")
+def milvus_index(city, tmp_path_factory):
+    """The city of `city_index`, indexed through the CLI into Milvus Lite (INDEX/milvus.db)."""
+    out = tmp_path_factory.mktemp("milvus") / "index"
+    assert cli(["index", str(city), "--out", str(out), "--backend", "milvus"]) == 0
+    return out
+
+
+def _queries(city):
+    return sorted((city / "images" / "test" / "queries").glob("*.jpg"))
+
+
+def _same_up_to_ties(a, b, atol=1e-5):
+    """Two (scores, ids) rankings agree: equal scores, and equal id sets within each run of tied scores
+    (the last run may be cut differently by k)."""
+    (sa, ia), (sb, ib) = a, b
+    assert len(ia) == len(ib) and np.allclose(sa, sb, atol=atol), (a, b)
+    start = 0
+    for i in range(1, len(sa) + 1):
+        if i == len(sa) or abs(sa[i] - sa[start]) > atol:
+            if i < len(sa):
+                assert set(ia[start:i].tolist()) == set(ib[start:i].tolist()), (a, b)
+            start = i
+
+
+def test_milvus_gives_the_faiss_top10(city_index, milvus_index, city):
+    manifest = json.loads((milvus_index / "v0001" / "manifest.json").read_text())
+    assert manifest["backend"]["name"] == "milvus" and manifest["backend"]["uri"] == "milvus.db"
+    assert not (milvus_index / "v0001" / "vlad" / "ann.faiss").exists()  # Milvus does the searching
+    with Index.load(city_index) as fa, Index.load(milvus_index) as mi:
+        assert mi.backend.name == "milvus" and fa.backend.name == "faiss"
+        rf, rm = Retriever(fa), Retriever(mi)
+        for q in _queries(city)[::2]:
+            gray = read_gray(q)
+            qa, qb = rf.encode(gray)[0], rm.encode(gray)[0]
+            for method in ("bovw", "vlad", "fused"):
+                _same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
+            # a position prior is a filtered Milvus search: same answer as the faiss path, all inside
+            row = fa.row(5)
+            prior = (row["lat"], row["lon"], 80.0)
+            s, ids = rm.shortlist(qb, "vlad", 10, prior=prior)
+            _same_up_to_ties(rf.shortlist(qa, "vlad", 10, prior=prior), (s, ids))
+            assert 0 < len(ids) < len(fa) and set(ids.tolist()) <= set(fa.within(prior).tolist())
+
+
+def test_milvus_recall_equals_faiss_through_vpr_eval(city_index, milvus_index, city, tmp_path):
+    kw = {"methods": ("bovw", "vlad", "fused"), "limit": 20}
+    ds = load_dataset(city)
+    fa = evaluate(city_index, ds, tmp_path / "faiss", **kw)
+    mi = evaluate(milvus_index, ds, tmp_path / "milvus", **kw)
+    for a, b in zip(fa["results"], mi["results"]):
+        assert (a["method"], a["stage"]) == (b["method"], b["stage"])
+        for n in a["recall"]:
+            assert abs(a["recall"][n] - b["recall"][n]) <= 0.01, (a, b)
+    assert {r["recall"]["1"] for r in mi["results"] if r["stage"] == "rerank"} == {1.0}
+
+
+def _milvus_rows(index_dir, ids):
+    manifest = json.loads((index_dir / "v0001" / "manifest.json").read_text())
+    uri = str(index_dir / manifest["backend"]["uri"])
+    name = manifest["backend"]["collection"]
+    client = connect(uri)
+    try:
+        client.load_collection(name)
+        return {r["id"] for r in client.query(name, ids=ids, output_fields=["id"])}
+    finally:
+        disconnect(client, uri)
+
+
+def test_service_add_and_delete_reach_milvus_and_survive_restart(milvus_index, city, tmp_path):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    img = cv2.imencode(".jpg", cv2.flip(cv2.imread(str(_queries(city)[7])), 1))[1].tobytes()
+    server = Server(idx)
+    try:
+        r = httpx.post(
+            server.url + "/v1/images",
+            files={"image": ("new.jpg", img)},
+            data={"lat": "55.8", "lon": "13.3"},
+            timeout=60,
+        )
+        assert r.status_code == 201, r.text
+        new_id = r.json()["id"]
+        assert httpx.delete(server.url + "/v1/images/3", timeout=30).status_code == 200
+        top = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", img)}, timeout=60).json()
+        assert top["matches"][0]["id"] == new_id
+    finally:
+        server.stop()
+    # the collection itself holds the addition and not the deleted image
+    assert _milvus_rows(idx, [new_id, 3, 4]) == {new_id, 4}
+    server = Server(idx)
+    try:
+        top = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", img)}, timeout=60).json()
+        assert top["matches"][0]["id"] == new_id
+        assert httpx.get(server.url + "/v1/images/3", timeout=30).status_code == 404
+        q3 = _queries(city)[3].read_bytes()
+        ids = [
+            m["id"]
+            for m in httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", q3)}).json()["matches"]
+        ]
+        assert 3 not in ids
+    finally:
+        server.stop()
+
+
+def test_a_change_cut_short_before_milvus_reaches_it_at_the_next_load(milvus_index, city, tmp_path):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    gray = cv2.flip(read_gray(_queries(city)[4]), 1)
+    with Index.load(idx) as index:
+        qf, _ = Retriever(index).encode(gray)
+
+        def crash(*_):
+            raise KeyboardInterrupt  # the process dies after the log line, before Milvus heard of it
+
+        index.backend.add = index.backend.remove = crash
+        with pytest.raises(KeyboardInterrupt):
+            index.add(
+                {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
+            )
+        with pytest.raises(KeyboardInterrupt):
+            index.remove(6)
+        new_id = index.next_id() - 1
+    assert _milvus_rows(idx, [new_id, 6]) == {6}
+    Index.load(idx).close()  # loading replays the log into Milvus
+    assert _milvus_rows(idx, [new_id, 6]) == {new_id}
+
+
+def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_path):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    gray = cv2.flip(read_gray(_queries(city)[2]), 1)
+    with Index.load(idx) as index:
+        r = Retriever(index)
+        qf, _ = r.encode(gray)
+        new_id = index.add(
+            {"name": "flipped", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
+        )
+        assert index.remove(0)
+    version = compact(idx)
+    assert version.name == "v0002"
+    with Index.load(idx) as index:
+        assert index.backend.name == "milvus" and index.backend.count() == len(index) == 40
+        r = Retriever(index)
+        qf, _ = r.encode(gray)
+        assert r.shortlist(qf, "vlad", 1)[1].tolist() == [index.pos_of[new_id]]
+        assert 0 not in index.pos_of
+        assert index.row(int(r.shortlist(qf, "fused", 40)[1].max()))["id"] != 0
+
+
+def test_milvus_errors_are_clear(milvus_index, city, tmp_path, capsys):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    q = str(_queries(city)[0])
+    # Milvus Lite admits one process: a second one is told what to do
+    code = f"import time; from pymilvus import MilvusClient; MilvusClient({str(idx / 'milvus.db')!r}); "
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code + "print('ready', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        assert holder.stdout.readline().strip() == b"ready"
+        assert cli(["query", str(idx), q]) != 0
+        err = capsys.readouterr().err
+        assert "in use by another process" in err and "Traceback" not in err
+    finally:
+        holder.kill()
+        holder.wait()
+    # a dropped collection
+    manifest = json.loads((idx / "v0001" / "manifest.json").read_text())
+    client = connect(str(idx / "milvus.db"))
+    client.drop_collection(manifest["backend"]["collection"])
+    disconnect(client, str(idx / "milvus.db"))
+    assert cli(["query", str(idx), q]) != 0
+    assert "has no collection" in capsys.readouterr().err
+    # options that do not go together, and unknown names
+    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--milvus-uri", "m.db"]) == 2
+    assert "need --backend milvus" in capsys.readouterr().err
+    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--set", '{"backend": "qdrant"}']) == 2
+    assert "unknown search backend 'qdrant'; valid: {faiss,milvus}" in capsys.readouterr().err
+
+
+def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
+    out = tmp_path / "ray"
+    build.main(config.resolve("default"), load_dataset(city), out, workers=2, engine="ray")
+    with Index.load(city_index) as a, Index.load(out) as b:
+        assert a.images == b.images  # same ids, names, paths, positions
+        np.testing.assert_allclose(
+            np.asarray(a.globals["vlad"].vectors), np.asarray(b.globals["vlad"].vectors), atol=1e-5
+        )
+        for x, y in zip(a.ivf.arrays().values(), b.ivf.arrays().values()):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        for name in ("offsets", "kpts", "words", "desc"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(a.local, name)), np.asarray(getattr(b.local, name))
+            )
+        assert a.manifest["config"] == b.manifest["config"] and a.manifest["counts"] == b.manifest["counts"]
