@@ -5,7 +5,9 @@ COPY pyproject.toml README.md ./
 COPY vpr ./vpr
 COPY service ./service
 COPY training ./training
-RUN pip install --no-cache-dir . && useradd --create-home vpr
+# --build-arg EXTRAS="[milvus]" for an index on Milvus (VPR_MILVUS_URI, VPR_MILVUS_TOKEN at run time)
+ARG EXTRAS=""
+RUN pip install --no-cache-dir ".${EXTRAS}" && useradd --create-home vpr
 USER vpr
 # limits of the service (see service/config.py); the index is mounted at /index
 ENV VPR_INDEX=/index \

@@ -3,6 +3,7 @@
 index: indexing throughput and bytes per database image on a synthetic city (both traverses indexed).
 query: per-stage query latency (decode+extract, encode, BoVW, VLAD ANN, re-rank) and verification cost.
 ann:   faiss IVF-PQ at N synthetic VLAD-like vectors: bytes/vector, latency, recall@10 vs exact.
+scale: indexing on the local engine vs Ray, faiss vs Milvus Lite search latency, sizing for 10M/100M.
 """
 
 from __future__ import annotations
@@ -185,6 +186,11 @@ def main() -> None:
     p.add_argument("--nq", type=int, default=200)
     p.add_argument("--factory", default="auto")
     p.add_argument("--nprobe", default="auto", help="IVF lists probed (default auto: 1/16 of them)")
+    p = sub.add_parser("scale", help="local vs Ray indexing, faiss vs Milvus Lite search, sizing")
+    p.add_argument("--places", type=int, default=250, help="places (x2 images indexed, default 250)")
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--queries", type=int, default=50, help="queries timed per backend")
+    p.add_argument("--cores", type=int, default=0, help="cores of this machine (default: all)")
     p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     args = parser.parse_args()
     setup_logging()
@@ -204,6 +210,12 @@ def main() -> None:
                     n=100,
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
+        return
+    if args.what == "scale":
+        from .scale import bench_scale
+
+        args.cores = args.cores or os.cpu_count()
+        print(json.dumps({"scale": bench_scale(args)}, indent=2))
         return
     res = {"index": bench_index, "query": bench_query, "ann": bench_ann}[args.what](args)
     print(json.dumps({args.what: res}, indent=2))

@@ -55,5 +55,6 @@ class IndexOut(BaseModel):
     added: int
     removed: int
     methods: list[str]
+    backend: str  # where descriptors are searched, e.g. "faiss vlad IndexFlatIP" or "milvus URI collection"
     configuration: dict
     created: str

@@ -16,6 +16,7 @@ from vpr import config
 from vpr.backends.milvus import connect, disconnect
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
+from vpr.errors import IndexError_
 from vpr.evaluate import main as evaluate
 from vpr.images import read_gray
 from vpr.index import Index, build
@@ -70,6 +71,26 @@ def test_milvus_gives_the_faiss_top10(city_index, milvus_index, city):
             assert 0 < len(ids) < len(fa) and set(ids.tolist()) <= set(fa.within(prior).tolist())
 
 
+def test_milvus_hnsw_index(city, city_index, tmp_path):
+    out = tmp_path / "hnsw"
+    conf = config.resolve(
+        "default", {"backend": "milvus", "milvus": {"index": "HNSW", "collection": "city_hnsw"}}
+    )
+    build.main(conf, load_dataset(city), out)
+    with Index.load(city_index) as fa, Index.load(out) as mi:
+        assert mi.manifest["backend"]["params"]["index"] == "HNSW" and mi.backend.collection == "city_hnsw"
+        assert mi.backend.client.describe_index("city_hnsw", "vlad")["index_type"] == "HNSW"
+        rf, rm = Retriever(fa), Retriever(mi)
+        for q in _queries(city)[:10]:
+            gray = read_gray(q)
+            _same_up_to_ties(
+                rf.shortlist(rf.encode(gray)[0], "vlad", 10), rm.shortlist(rm.encode(gray)[0], "vlad", 10)
+            )
+    # a collection name that is taken is refused, not overwritten
+    with pytest.raises(IndexError_, match="already has a collection 'city_hnsw'"):
+        build.main(conf, load_dataset(city), out)
+
+
 def test_milvus_recall_equals_faiss_through_vpr_eval(city_index, milvus_index, city, tmp_path):
     kw = {"methods": ("bovw", "vlad", "fused"), "limit": 20}
     ds = load_dataset(city)
@@ -111,6 +132,7 @@ def test_service_add_and_delete_reach_milvus_and_survive_restart(milvus_index, c
         assert httpx.delete(server.url + "/v1/images/3", timeout=30).status_code == 200
         top = httpx.post(server.url + "/v1/query", files={"image": ("q.jpg", img)}, timeout=60).json()
         assert top["matches"][0]["id"] == new_id
+        assert httpx.get(server.url + "/v1/index").json()["backend"].startswith("milvus ")
     finally:
         server.stop()
     # the collection itself holds the addition and not the deleted image

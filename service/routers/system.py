@@ -35,7 +35,8 @@ def index_info(state: StateDep) -> dict:
         "base_images": idx.num_base,
         "added": len(idx.live.rows),
         "removed": len(idx.live.removed),
-        "methods": list(METHODS),
+        "methods": [m for m in METHODS if m != "netvlad" or idx.netvlad is not None],
+        "backend": idx.backend.describe(),
         "configuration": idx.conf,
         "created": idx.manifest.get("created", ""),
     }

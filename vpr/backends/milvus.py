@@ -192,7 +192,15 @@ class MilvusBackend(SearchBackend):
         uri = resolve_uri(mconf["uri"], index_dir)
         if not is_remote(uri):
             Path(uri).parent.mkdir(parents=True, exist_ok=True)
-        disconnect(connect(uri), uri)
+        client = connect(uri)
+        try:
+            if mconf["collection"] and client.has_collection(mconf["collection"]):
+                raise IndexError_(
+                    f"Milvus at {uri} already has a collection {mconf['collection']!r}; choose another "
+                    "milvus.collection (or leave it unset for a fresh name)"
+                )
+        finally:
+            disconnect(client, uri)
 
     @classmethod
     def create(cls, conf, index_dir, staging, ids, positions, vectors, bovw) -> dict:

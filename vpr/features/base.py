@@ -72,5 +72,7 @@ def quantize_desc(desc: np.ndarray) -> np.ndarray:
 
 
 def dequantize_desc(desc_u8: np.ndarray) -> np.ndarray:
-    """uint8 -> [N, D] float32."""
-    return desc_u8.astype(np.float32) / DESC_SCALE
+    """uint8 -> [N, D] float32 (one allocation: scaling in place by the exact 1/512)."""
+    out = np.asarray(desc_u8).astype(np.float32)
+    out *= 1.0 / DESC_SCALE
+    return out

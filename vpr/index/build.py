@@ -112,10 +112,18 @@ def _load_chunk(path: Path) -> list:
 
 
 def _sample(descs: list[np.ndarray], n_max: int, seed: int) -> np.ndarray:
-    allx = np.concatenate(descs) if descs else np.zeros((0, 128), np.uint8)
-    # a random subset in random order, so any prefix of it is a fair sample too
-    allx = allx[np.random.default_rng(seed).permutation(len(allx))[:n_max]]
-    return dequantize_desc(allx)
+    """n_max descriptors drawn at random (in random order, so any prefix is a fair sample too), gathered
+    image by image: the database's descriptors are never concatenated."""
+    offs = np.concatenate([[0], np.cumsum([len(d) for d in descs], dtype=np.int64)])
+    pick = np.random.default_rng(seed).permutation(int(offs[-1]))[:n_max]
+    owner = np.searchsorted(offs, pick, side="right") - 1
+    out = np.empty((len(pick), descs[0].shape[1] if descs else 128), np.uint8)
+    order = np.argsort(owner, kind="stable")
+    bounds = np.searchsorted(owner[order], np.arange(len(descs) + 1))
+    for i in np.nonzero(np.diff(bounds))[0]:
+        rows = order[bounds[i] : bounds[i + 1]]
+        out[rows] = descs[i][pick[rows] - offs[i]]
+    return dequantize_desc(out)
 
 
 def train_codebooks(descs: list[np.ndarray], conf: dict) -> Codebooks:
