@@ -81,6 +81,19 @@ def test_vlad_properties_and_whitening():
     assert pca.dim == 49 and pca(x).shape == (50, 49)
 
 
+def test_randomized_pca_whitens_like_the_exact_one(monkeypatch):
+    rng = np.random.default_rng(4)
+    # VLAD-like: a decaying spectrum in 3000 dimensions
+    x = (rng.normal(size=(2500, 300)) * np.linspace(3, 0.2, 300)) @ rng.normal(size=(300, 3000))
+    x = l2n(x.astype(np.float32) + 0.01 * rng.normal(size=x.shape).astype(np.float32), axis=1)
+    exact = PCAWhitening.fit(x, 64)
+    monkeypatch.setattr("vpr.vlad.EXACT_MAX", 1000)
+    fast = PCAWhitening.fit(x, 64)
+    a, b = exact(x[:200]), fast(x[:200])
+    # axes may flip sign: compare the whitened vectors' similarity structure
+    np.testing.assert_allclose(a @ a.T, b @ b.T, atol=0.02)
+
+
 def test_tree_vocabulary_assigns_like_brute_force_within_a_cluster():
     rng = np.random.default_rng(3)
     x = rng.random((5000, 32)).astype(np.float32)

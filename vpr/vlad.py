@@ -35,6 +35,21 @@ def vlad(desc: np.ndarray, centroids: np.ndarray, assign: np.ndarray | None = No
     return l2n(v.ravel()).astype(np.float32)
 
 
+EXACT_MAX = 2048  # above this many samples and dimensions PCA is randomized
+
+
+def _randomized_pca(xc: np.ndarray, dim: int, seed: int, oversample: int = 32, power_iters: int = 4):
+    """(top dim eigenvalues of xc^T xc, their unit axes [D, dim]) by a randomized range finder with
+    power iterations (Halko, Martinsson & Tropp 2011), in float32."""
+    k = min(dim + oversample, *xc.shape)
+    q = np.linalg.qr(xc @ np.random.default_rng(seed).standard_normal((xc.shape[1], k)).astype(np.float32))[0]
+    for _ in range(power_iters):  # each pass sharpens the separation of the leading directions
+        q = np.linalg.qr(xc.T @ q)[0]
+        q = np.linalg.qr(xc @ q)[0]
+    _, sv, vt = np.linalg.svd(q.T @ xc, full_matrices=False)
+    return np.maximum(sv[:dim].astype(np.float64) ** 2, 1e-12), vt[:dim].T.astype(np.float64)
+
+
 @dataclass
 class PCAWhitening:
     """y = l2n(P (x - mean)): P [dim, D] holds the principal axes scaled by (eigenvalue + eps)^-1/2."""
@@ -43,10 +58,22 @@ class PCAWhitening:
     proj: np.ndarray
 
     @classmethod
-    def fit(cls, x: np.ndarray, dim: int, eps_fraction: float = 0.05) -> PCAWhitening:
-        """Fit on x [N, D]; dim is capped at N - 1; eps regularises the smallest eigenvalues."""
+    def fit(cls, x: np.ndarray, dim: int, eps_fraction: float = 0.05, seed: int = 0) -> PCAWhitening:
+        """Fit on x [N, D]; dim is capped at N - 1; eps regularises the smallest eigenvalues.
+
+        Exact (an eigendecomposition of the smaller of the two Gram matrices) while min(N, D) <=
+        EXACT_MAX; above, a randomized range finder computes only the top dim axes: an exact 8192 x 8192
+        eigendecomposition (64 x 128 VLAD at 10k+ images) alone takes ~75 s on 2 cores."""
+        n, d = x.shape
+        dim = max(1, min(dim, n - 1, d))
+        if min(n, d) > EXACT_MAX:
+            x = np.asarray(x, np.float32)
+            mean = x.mean(0, dtype=np.float64).astype(np.float32)
+            evals, axes = _randomized_pca(x - mean, dim, seed)
+            evals = evals / max(n - 1, 1)
+            scale = 1.0 / np.sqrt(evals + eps_fraction * evals.mean())
+            return cls(mean, (axes * scale).T.astype(np.float32))
         x = np.asarray(x, np.float64)
-        dim = max(1, min(dim, x.shape[0] - 1, x.shape[1]))
         mean = x.mean(0)
         xc = x - mean
         if x.shape[0] < x.shape[1]:  # Gram trick: eigenvectors of the N x N matrix
