@@ -143,3 +143,21 @@ def test_fine_tuning_backbone_blocks_runs(city, tmp_path):
     best = train.main(ds, tmp_path / "run", conf)
     state = json.loads((tmp_path / "run" / "state.json").read_text())
     assert best.is_file() and state["epoch"] == 1 and state["history"][1]["loss"] is not None
+
+
+def test_netvlad_on_milvus_matches_exact_search(trained_model, city, tmp_path):
+    from vpr.images import read_gray
+    from vpr.index import Index
+    from vpr.retrieval import Retriever
+
+    from .test_scale import _same_up_to_ties
+
+    _, model = trained_model
+    out = tmp_path / "index"
+    assert cli(["index", str(city), "--out", str(out), "--netvlad", str(model), "--backend", "milvus"]) == 0
+    with Index.load(out) as index:
+        assert index.backend.name == "milvus" and "netvlad" in index.globals
+        r = Retriever(index)
+        for q in sorted((city / "images" / "test" / "queries").glob("*.jpg"))[:8]:
+            qf, _ = r.encode(read_gray(q))
+            _same_up_to_ties(r.shortlist(qf, "netvlad", 10), r.shortlist(qf, "netvlad", 10, stage="exact"))
