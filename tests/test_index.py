@@ -12,9 +12,9 @@ from vpr.datasets import load_dataset
 from vpr.errors import ConfigError, DatasetError, ImageError, IndexError_
 from vpr.evaluate import main as evaluate
 from vpr.features import get_extractor
-from vpr.parallel import LocalEngine
 from vpr.index import Index, build
 from vpr.index.store import current_version
+from vpr.parallel import LocalEngine
 from vpr.retrieval import Retriever
 
 

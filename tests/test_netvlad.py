@@ -8,14 +8,13 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the train extra (torch) is not installed")
 
-from vpr.cli import main as cli  # noqa: E402
-from vpr.datasets import load_dataset  # noqa: E402
-from vpr.images import read_gray  # noqa: E402
+from training.loss import ranking_loss
+from training.mining import GPSMiner, needs_refresh
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.images import read_gray
 
-from training.loss import ranking_loss  # noqa: E402
-from training.mining import GPSMiner, needs_refresh  # noqa: E402
-
-from .conftest import shared  # noqa: E402
+from .conftest import shared
 
 
 def test_mining_respects_the_gps_radii():

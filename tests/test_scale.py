@@ -228,6 +228,13 @@ def test_milvus_errors_are_clear(milvus_index, city, tmp_path, capsys):
     assert "need --backend milvus" in capsys.readouterr().err
     assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--set", '{"backend": "qdrant"}']) == 2
     assert "unknown search backend 'qdrant'; valid: {faiss,milvus}" in capsys.readouterr().err
+    assert (
+        cli(["index", str(city), "--out", str(tmp_path / "x"), "--engine", "ray", "--address", "127.0.0.1:1"])
+        == 2
+    )
+    assert "no Ray cluster answers at 127.0.0.1:1" in capsys.readouterr().err
+    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--address", "auto"]) == 2
+    assert "--address needs --engine ray" in capsys.readouterr().err
 
 
 def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
@@ -245,3 +252,22 @@ def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
                 np.asarray(getattr(a.local, name)), np.asarray(getattr(b.local, name))
             )
         assert a.manifest["config"] == b.manifest["config"] and a.manifest["counts"] == b.manifest["counts"]
+
+
+def test_an_interrupted_milvus_build_leaves_no_collection(city, tmp_path, monkeypatch):
+    from vpr.backends.milvus import MilvusBackend
+
+    def interrupted(*_):
+        raise KeyboardInterrupt  # Ctrl-C while the rows are being inserted
+
+    monkeypatch.setattr(MilvusBackend, "_row", staticmethod(interrupted))
+    conf = config.resolve("small", {"backend": "milvus", "milvus": {"collection": "unfinished"}})
+    with pytest.raises(KeyboardInterrupt):
+        build.main(conf, load_dataset(city), tmp_path / "index")
+    uri = str(tmp_path / "index" / "milvus.db")
+    client = connect(uri)
+    try:
+        assert not client.has_collection("unfinished")
+    finally:
+        disconnect(client, uri)
+    assert not (tmp_path / "index" / "CURRENT").exists()

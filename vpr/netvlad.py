@@ -36,7 +36,7 @@ class NetVLADEncoder:
             opts.intra_op_num_threads = threads
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for bad files
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
             raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         if "vpr" not in meta:

@@ -41,11 +41,11 @@ class LocalEngine:
 
     def map(self, fn, init, init_args: tuple, jobs: list):
         """fn(job) for each job, in order; init(*init_args) runs once in every worker first."""
-        if self.workers <= 1 or len(jobs) <= 1:
+        if self.workers <= 1:
             init(*init_args)
             yield from map(fn, jobs)
             return
-        with process_pool(min(self.workers, len(jobs)), init, init_args) as pool:
+        with process_pool(max(1, min(self.workers, len(jobs))), init, init_args) as pool:
             yield from pool.map(fn, jobs)
 
     def close(self) -> None:
@@ -76,6 +76,8 @@ class RayEngine:
         except ImportError:
             raise ConfigError("--engine ray needs Ray: pip install 'vpr[scale]'") from None
         self.ray, self._owner = ray, False
+        if address not in (None, "auto", "local"):
+            _check_reachable(address)
         if not ray.is_initialized():
             kw = {"num_cpus": workers or os.cpu_count()} if address is None else {"address": address}
             try:
@@ -109,6 +111,20 @@ class RayEngine:
     def close(self) -> None:
         if self._owner:
             self.ray.shutdown()
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast on a Ray address nobody answers at (ray.init itself retries for minutes)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"Ray address {address!r} is not host:port, ray://host:port or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConfigError(f"no Ray cluster answers at {address} ({exc.strerror or exc})") from None
 
 
 def make_engine(name: str, workers: int | None = None, address: str | None = None):

@@ -211,6 +211,7 @@ class MilvusBackend(SearchBackend):
         n = len(ids)
         kind_index = mconf["index"] if mconf["index"] != "auto" else ("FLAT" if n < FLAT_MAX else "HNSW")
         client = connect(uri)
+        created = False
         try:
             if client.has_collection(name):
                 raise IndexError_(
@@ -234,6 +235,7 @@ class MilvusBackend(SearchBackend):
                 params.add_index(kind, index_type=kind_index, metric_type="IP", params=extra)
             params.add_index("bovw", index_type="SPARSE_INVERTED_INDEX", metric_type="IP")
             client.create_collection(name, schema=schema, index_params=params, consistency_level="Session")
+            created = True
             logger.info("created Milvus collection %r at %s (%s, %d images)", name, uri, kind_index, n)
             batch, rows = int(mconf["batch"]), []
             with tqdm(total=n, desc="milvus insert", unit="img") as bar:
@@ -248,8 +250,15 @@ class MilvusBackend(SearchBackend):
                         bar.update(len(rows))
                         rows = []
             client.flush(name)
-        except pymilvus.exceptions.MilvusException as exc:
-            raise IndexError_(f"Milvus at {uri}: {exc.message}") from None
+        except BaseException as exc:
+            if created:  # no version will refer to a half-filled collection
+                try:
+                    client.drop_collection(name)
+                except Exception:  # noqa: BLE001 - best effort; the original error is what matters
+                    logger.warning("could not drop the unfinished Milvus collection %r at %s", name, uri)
+            if isinstance(exc, pymilvus.exceptions.MilvusException):
+                raise IndexError_(f"Milvus at {uri}: {exc.message}") from None
+            raise
         finally:
             disconnect(client, uri)
         inside = not is_remote(uri) and Path(uri).is_relative_to(Path(index_dir).resolve())

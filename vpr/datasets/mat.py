@@ -56,7 +56,7 @@ def read(
     """Read a dbStruct; database paths are relative to images_root (default: the .mat's folder)."""
     try:
         mat = scipy.io.loadmat(str(path), squeeze_me=True, struct_as_record=False)
-    except Exception as exc:  # scipy raises many types (ValueError, TypeError, MatReadError) on bad files
+    except Exception as exc:  # noqa: BLE001 - scipy raises many types (ValueError, TypeError, MatReadError) on bad files
         raise DatasetError(f"{path}: not a readable MATLAB file ({type(exc).__name__}: {exc})") from None
     if "dbStruct" not in mat:
         raise DatasetError(

@@ -10,6 +10,7 @@ treats the city like a downloaded benchmark. Output is a pure function of the se
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import string
@@ -119,7 +120,7 @@ def facade(seed: int, place: int) -> tuple[np.ndarray, np.ndarray, list[tuple[in
     cuts = np.sort(rng.choice(np.arange(200, TEX_W - 200, 50), int(rng.integers(1, 4)), replace=False))
     edges = [0, *cuts.tolist(), TEX_W]
     blocks = []
-    for x0, x1 in zip(edges[:-1], edges[1:]):
+    for x0, x1 in itertools.pairwise(edges):
         _draw_building(rng, img, x0, x1)
         blocks.append((x0, x1, float(rng.uniform(-2.0, 3.0))))
     wall = (img.max(axis=2) > 0).astype(np.uint8) * 255

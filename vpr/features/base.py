@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from types import SimpleNamespace
+from typing import ClassVar
 
 import numpy as np
 
@@ -37,7 +38,7 @@ class Extractor:
 
     name = "base"
     dim = 0
-    default_conf: dict = {"resize_max": 640, "max_keypoints": 2000}
+    default_conf: ClassVar[dict] = {"resize_max": 640, "max_keypoints": 2000}
 
     def __init__(self, conf: dict):
         unknown = set(conf) - set(self.default_conf)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import cv2
 import numpy as np
 
@@ -17,7 +19,7 @@ def rootsift(desc: np.ndarray, eps: float = 1e-7) -> np.ndarray:
 class RootSIFT(Extractor):
     name = "rootsift"
     dim = 128
-    default_conf = {"resize_max": 640, "max_keypoints": 2000, "contrast_threshold": 0.02}
+    default_conf: ClassVar[dict] = {"resize_max": 640, "max_keypoints": 2000, "contrast_threshold": 0.02}
 
     def __init__(self, conf: dict):
         super().__init__(conf)
