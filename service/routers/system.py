@@ -23,6 +23,9 @@ def readyz(request: Request):
     state = getattr(request.app.state, "vpr", None)
     if state is None:
         return JSONResponse({"status": "loading"}, status_code=503)
+    problem = state.index.backend.problem()
+    if problem is not None:  # e.g. the Milvus server is unreachable: take this replica out of rotation
+        return JSONResponse({"status": "backend unavailable", "detail": problem}, status_code=503)
     return {"status": "ready", "index_version": state.index.version, "images": len(state.index)}
 
 

@@ -70,6 +70,10 @@ class SearchBackend(ABC):
     def sync(self) -> None:
         """Re-apply the live additions and removals (after loading)."""
 
+    def problem(self) -> str | None:
+        """Why searches would fail right now (for readiness probes), or None."""
+        return None
+
     def close(self) -> None:
         """Release connections."""
 

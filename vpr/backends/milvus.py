@@ -380,6 +380,14 @@ class MilvusBackend(SearchBackend):
                 self.collection,
             )
 
+    def problem(self) -> str | None:
+        try:
+            state = self.client.get_load_state(self.collection, timeout=3)
+        except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
+            return f"Milvus at {self.uri}: {_reason(exc)}"
+        loaded = str(state.get("state", "")).endswith("Loaded")
+        return None if loaded else f"Milvus collection {self.collection!r} is not loaded ({state})"
+
     def count(self) -> int:
         """Rows in the collection (removed ones excluded)."""
         res = self._call("count", self.client.query, filter="", output_fields=["count(*)"])
