@@ -271,3 +271,32 @@ def test_an_interrupted_milvus_build_leaves_no_collection(city, tmp_path, monkey
     finally:
         disconnect(client, uri)
     assert not (tmp_path / "index" / "CURRENT").exists()
+
+
+def test_a_change_milvus_refuses_stands_and_is_sent_again(milvus_index, city, tmp_path, caplog):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    gray = cv2.flip(read_gray(_queries(city)[9]), 1)
+    with Index.load(idx) as index:
+        r = Retriever(index)
+        qf, _ = r.encode(gray)
+        real = index.backend.client.upsert
+
+        def down(*a, **k):
+            raise ConnectionError("Milvus is down")
+
+        index.backend.client.upsert = down
+        new_id = index.add(
+            {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
+        )
+        assert "will be sent again" in caplog.text and index.get(new_id) is not None  # acknowledged
+        assert _live_ids(index, [new_id]) == set()
+        index.backend.client.upsert = real
+        # the next search sends it first, and finds it
+        assert index.row(int(r.shortlist(qf, "vlad", 1)[1][0]))["id"] == new_id
+        assert _live_ids(index, [new_id]) == {new_id}
+
+
+def _live_ids(index, ids):
+    res = index.backend.client.query(index.backend.collection, ids=ids, output_fields=["id"])
+    return {row["id"] for row in res}

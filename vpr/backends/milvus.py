@@ -287,6 +287,11 @@ class MilvusBackend(SearchBackend):
     # --- search ------------------------------------------------------------------------------------
     def _search(self, field: str, data, k: int, prior: Prior | None, params: dict):
         idx = self.index
+        if self._pending:
+            try:
+                self._catch_up()
+            except BackendError:
+                pass  # the search below reports the outage
         limit = min(MAX_TOPK, k if prior is None else 2 * k + 16)
         while True:
             try:
@@ -343,19 +348,21 @@ class MilvusBackend(SearchBackend):
             ) from None
 
     def _write(self, what: str, fn, *args, **kw) -> None:
-        """An upsert/delete after the log made the change durable; if Milvus fails, the change is kept
-        and the whole live segment is synced again before the next write."""
+        """An upsert/delete after the log made the change durable, so the change stands even when Milvus
+        fails: it is then logged as pending and the whole live segment is synced again at the next
+        write or search (both idempotent), or at the next start."""
         try:
-            if self._pending:
-                self.sync()
-                self._pending = False
+            self._catch_up()
             self._call(what, fn, *args, **kw)
         except BackendError as exc:
             self._pending = True
-            raise BackendError(
-                f"{exc}; the change is recorded in the index's log and reaches Milvus with the next "
-                "change or at the next start"
-            ) from None
+            logger.warning("%s; the change is in the index's log and will be sent again", exc)
+
+    def _catch_up(self) -> None:
+        if self._pending:
+            self.sync()
+            self._pending = False
+            logger.info("Milvus collection %r caught up with the index's log", self.collection)
 
     def add(self, pos: int) -> None:
         self._write("upsert", self.client.upsert, [self._live_row(pos)])
