@@ -144,7 +144,7 @@ def test_fine_tuning_backbone_blocks_runs(city, tmp_path):
     assert best.is_file() and state["epoch"] == 1 and state["history"][1]["loss"] is not None
 
 
-def test_netvlad_on_milvus_matches_exact_search(trained_model, city, tmp_path):
+def test_netvlad_indexed_on_ray_into_milvus_matches_exact_search(trained_model, city, tmp_path):
     from vpr.images import read_gray
     from vpr.index import Index
     from vpr.retrieval import Retriever
@@ -153,7 +153,8 @@ def test_netvlad_on_milvus_matches_exact_search(trained_model, city, tmp_path):
 
     _, model = trained_model
     out = tmp_path / "index"
-    assert cli(["index", str(city), "--out", str(out), "--netvlad", str(model), "--backend", "milvus"]) == 0
+    args = ["--netvlad", str(model), "--backend", "milvus", "--engine", "ray"]
+    assert cli(["index", str(city), "--out", str(out), *args]) == 0
     with Index.load(out) as index:
         assert index.backend.name == "milvus" and "netvlad" in index.globals
         r = Retriever(index)
