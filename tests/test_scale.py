@@ -103,6 +103,23 @@ def test_milvus_recall_equals_faiss_through_vpr_eval(city_index, milvus_index, c
     assert {r["recall"]["1"] for r in mi["results"] if r["stage"] == "rerank"} == {1.0}
 
 
+def _copy(milvus_index, tmp_path):
+    idx = tmp_path / "index"
+    shutil.copytree(milvus_index, idx)
+    return idx
+
+
+def _flipped(city, i):
+    """A query mirrored: a place the index does not hold."""
+    return cv2.flip(read_gray(_queries(city)[i]), 1)
+
+
+def _add(index, qf) -> int:
+    return index.add(
+        {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
+    )
+
+
 def _milvus_rows(index_dir, ids):
     manifest = json.loads((index_dir / "v0001" / "manifest.json").read_text())
     uri = str(index_dir / manifest["backend"]["uri"])
@@ -116,8 +133,7 @@ def _milvus_rows(index_dir, ids):
 
 
 def test_service_add_and_delete_reach_milvus_and_survive_restart(milvus_index, city, tmp_path):
-    idx = tmp_path / "index"
-    shutil.copytree(milvus_index, idx)
+    idx = _copy(milvus_index, tmp_path)
     img = cv2.imencode(".jpg", cv2.flip(cv2.imread(str(_queries(city)[7])), 1))[1].tobytes()
     server = Server(idx)
     try:
@@ -153,9 +169,7 @@ def test_service_add_and_delete_reach_milvus_and_survive_restart(milvus_index, c
 
 
 def test_a_change_cut_short_before_milvus_reaches_it_at_the_next_load(milvus_index, city, tmp_path):
-    idx = tmp_path / "index"
-    shutil.copytree(milvus_index, idx)
-    gray = cv2.flip(read_gray(_queries(city)[4]), 1)
+    idx, gray = _copy(milvus_index, tmp_path), _flipped(city, 4)
     with Index.load(idx) as index:
         qf, _ = Retriever(index).encode(gray)
 
@@ -164,9 +178,7 @@ def test_a_change_cut_short_before_milvus_reaches_it_at_the_next_load(milvus_ind
 
         index.backend.add = index.backend.remove = crash
         with pytest.raises(KeyboardInterrupt):
-            index.add(
-                {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
-            )
+            _add(index, qf)
         with pytest.raises(KeyboardInterrupt):
             index.remove(6)
         new_id = index.next_id() - 1
@@ -176,15 +188,11 @@ def test_a_change_cut_short_before_milvus_reaches_it_at_the_next_load(milvus_ind
 
 
 def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_path):
-    idx = tmp_path / "index"
-    shutil.copytree(milvus_index, idx)
-    gray = cv2.flip(read_gray(_queries(city)[2]), 1)
+    idx, gray = _copy(milvus_index, tmp_path), _flipped(city, 2)
     with Index.load(idx) as index:
         r = Retriever(index)
         qf, _ = r.encode(gray)
-        new_id = index.add(
-            {"name": "flipped", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
-        )
+        new_id = _add(index, qf)
         assert index.remove(0)
     version = compact(idx)
     assert version.name == "v0002"
@@ -198,8 +206,7 @@ def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_
 
 
 def test_milvus_errors_are_clear(milvus_index, city, tmp_path, capsys):
-    idx = tmp_path / "index"
-    shutil.copytree(milvus_index, idx)
+    idx = _copy(milvus_index, tmp_path)
     q = str(_queries(city)[0])
     # Milvus Lite admits one process: a second one is told what to do
     code = f"import time; from pymilvus import MilvusClient; MilvusClient({str(idx / 'milvus.db')!r}); "
@@ -274,9 +281,7 @@ def test_an_interrupted_milvus_build_leaves_no_collection(city, tmp_path, monkey
 
 
 def test_a_change_milvus_refuses_stands_and_is_sent_again(milvus_index, city, tmp_path, caplog):
-    idx = tmp_path / "index"
-    shutil.copytree(milvus_index, idx)
-    gray = cv2.flip(read_gray(_queries(city)[9]), 1)
+    idx, gray = _copy(milvus_index, tmp_path), _flipped(city, 9)
     with Index.load(idx) as index:
         r = Retriever(index)
         qf, _ = r.encode(gray)
@@ -286,9 +291,7 @@ def test_a_change_milvus_refuses_stands_and_is_sent_again(milvus_index, city, tm
             raise ConnectionError("Milvus is down")
 
         index.backend.client.upsert = down
-        new_id = index.add(
-            {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
-        )
+        new_id = _add(index, qf)
         assert "will be sent again" in caplog.text and index.get(new_id) is not None  # acknowledged
         assert _live_ids(index, [new_id]) == set()
         index.backend.client.upsert = real
