@@ -40,13 +40,10 @@ class FaissBackend(SearchBackend):
         idx = self.index
         if prior is not None:  # few images near a prior: score them exactly
             return idx.scan(kind, v, k, idx.within(prior))
-        g, live = idx.globals[kind], idx.live_vectors(kind)
-        D, I = ann.search_refined(self.ann[kind], g.vectors, v[None], k + len(idx.live.removed))
-        keep = I[0] >= 0
-        s = np.concatenate([D[0][keep], live @ v])
-        cand = np.concatenate([I[0][keep], np.arange(idx.num_base, idx.num_base + len(live))])
-        ok = idx.alive[cand]
-        return ann.top_k(s[ok], cand[ok], k)
+        D, I = ann.search_refined(
+            self.ann[kind], idx.globals[kind].vectors, v[None], k + len(idx.live.removed)
+        )
+        return idx.merge_live(kind, v, D[0], I[0], k)
 
     def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
         s = self.bovw_scores(words)

@@ -293,6 +293,7 @@ class MilvusBackend(SearchBackend):
             except BackendError:
                 pass  # the search below reports the outage
         limit = min(MAX_TOPK, k if prior is None else 2 * k + 16)
+        inside = None if prior is None else idx.within(prior)
         while True:
             try:
                 hits = self.client.search(
@@ -313,8 +314,8 @@ class MilvusBackend(SearchBackend):
             pos = np.array([idx.pos_of.get(int(i), -1) for i in ids], np.int64)
             ok = pos >= 0
             ok[ok] = idx.alive[pos[ok]]
-            if prior is not None:  # the box is wider than the circle
-                ok[ok] = np.isin(pos[ok], idx.within(prior))
+            if inside is not None:  # the box is wider than the circle
+                ok[ok] = np.isin(pos[ok], inside)
             if prior is None or ok.sum() >= k or len(hits) < limit or limit == MAX_TOPK:
                 return ann.top_k(scores[ok], pos[ok], k)
             limit = min(MAX_TOPK, limit * 4)

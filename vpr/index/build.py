@@ -18,11 +18,11 @@ from tqdm import tqdm
 from ..backends import get_backend
 from ..bovw import InvertedFile
 from ..datasets import Dataset
-from ..errors import ConfigError, DatasetError, VprError
+from ..errors import DatasetError, VprError
 from ..features.base import dequantize_desc
 from ..images import read_gray
 from ..log import logger
-from ..parallel import ENGINES, make_engine
+from ..parallel import make_engine
 from ..vlad import PCAWhitening
 from ..vocab import TreeVocabulary, kmeans, tree_shape
 from . import store
@@ -200,8 +200,6 @@ def main(
         raise DatasetError(f"{dataset.name}: no database images to index")
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, Path(out))
-    if engine not in ENGINES:
-        raise ConfigError(f"unknown engine {engine!r}; valid: {{{','.join(ENGINES)}}}")
     runner = make_engine(engine, workers, address)
     try:
         return _build(conf, dataset, Path(out), vocabulary, netvlad, backend, runner)
@@ -368,9 +366,8 @@ def write_global(d: Path, kind: str, vectors: np.ndarray, model: Path | None = N
 def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile):
     """(ids, lat/lon [N, 2] NaN where unknown, lazy BoVW (words, unit weights) per image) for a backend."""
     ids = np.array([r["id"] for r in rows], np.int64)
-    pos = np.array([[np.nan if r[c] is None else r[c] for c in ("lat", "lon")] for r in rows], float)
     bovw = (bovw_vector(w, np.asarray(ivf.idf), ivf.sqrt_tf) for w in words)
-    return ids, pos.reshape(-1, 2), bovw
+    return ids, store.row_positions(rows), bovw
 
 
 def _init_netvlad(model: str) -> None:
@@ -384,13 +381,12 @@ def _netvlad_chunk(paths: list[str]) -> np.ndarray:
     return _worker["netvlad"]([read_gray(p) for p in paths])
 
 
-def netvlad_vectors(model: Path, paths: list[Path], engine=None) -> np.ndarray:
+def netvlad_vectors(model: Path, paths: list[Path], engine) -> np.ndarray:
     """[N, dim] NetVLAD descriptors of image files (onnxruntime, one thread per worker, progress bar)."""
     from ..netvlad import NetVLADEncoder
 
     enc = NetVLADEncoder(model)
     logger.info("computing NetVLAD descriptors with %s (%d-d, input %dx%d)", model, enc.dim, *enc.size)
-    engine = engine or make_engine("local")
     jobs = [[str(p) for p in paths[i : i + CHUNK]] for i in range(0, len(paths), CHUNK)]
     out = list(
         _run(engine, _netvlad_chunk, _init_netvlad, (str(model),), jobs, "netvlad", [len(j) for j in jobs])

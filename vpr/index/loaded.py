@@ -140,13 +140,7 @@ class Index:
     # --- metadata ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
         rows = self.images + self.live.rows
-        self.positions = np.array(
-            [
-                [np.nan if r["lat"] is None else r["lat"], np.nan if r["lon"] is None else r["lon"]]
-                for r in rows
-            ],
-            float,
-        ).reshape(-1, 2)
+        self.positions = store.row_positions(rows)
         self.pos_of = {r["id"]: p for p, r in enumerate(rows)}
         alive = np.ones(len(rows), bool)
         alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
@@ -200,13 +194,19 @@ class Index:
             return self.backend.global_search(kind, v, k, prior)
         if prior is not None:
             return self.scan(kind, v, k, self.within(prior))
-        g, live = self.globals[kind], self._live[kind]
+        g = self.globals[kind]
         if g.exact is None:  # built once: the exact reference of the `exact` evaluation stage
             g.exact = ann.build(np.asarray(g.vectors), "Flat")
         D, I = ann.search(g.exact, v[None], k + len(self.live.removed))
-        keep = I[0] >= 0
-        s = np.concatenate([D[0][keep], live @ v])
-        cand = np.concatenate([I[0][keep], np.arange(self.num_base, self.num_base + len(live))])
+        return self.merge_live(kind, v, D[0], I[0], k)
+
+    def merge_live(self, kind: str, v: np.ndarray, scores, positions, k: int):
+        """The k best of a base-version search (scores, positions; -1 = none) and an exact scan of the
+        live additions, removed images left out."""
+        live = self._live[kind]
+        keep = positions >= 0
+        s = np.concatenate([scores[keep], live @ v])
+        cand = np.concatenate([positions[keep], np.arange(self.num_base, self.num_base + len(live))])
         ok = self.alive[cand]
         return ann.top_k(s[ok], cand[ok], k)
 

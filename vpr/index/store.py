@@ -90,6 +90,12 @@ def read_images_db(path: Path) -> list[dict]:
     return [dict(zip(IMAGE_COLUMNS, r)) for r in rows]
 
 
+def row_positions(rows: list[dict]) -> np.ndarray:
+    """[N, 2] lat/lon of metadata rows, NaN where unknown."""
+    pos = [[np.nan if r[c] is None else r[c] for c in ("lat", "lon")] for r in rows]
+    return np.array(pos, float).reshape(-1, 2)
+
+
 def _next_version(index_dir: Path) -> str:
     nums = [int(p.name[1:]) for p in index_dir.glob("v[0-9][0-9][0-9][0-9]") if p.is_dir()]
     return f"v{max(nums, default=0) + 1:04d}"
