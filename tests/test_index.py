@@ -132,6 +132,47 @@ def test_registry_errors():
         config.resolve("default", {"vald": {}})
 
 
+def test_first_octave_zero_finds_blobs_where_they_are(city):
+    """Gaussian blobs at known sub-pixel centres: keypoints of the halved-input scale space land on them
+    (OpenCV's own doubled octave is 0.25 px off; the mapping back corrects it)."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    centres = np.array(
+        [
+            (40 + 80 * i + rng.uniform(-5, 5), 40 + 80 * j + rng.uniform(-5, 5))
+            for j in range(6)
+            for i in range(8)
+        ]
+    )
+    img = sum(np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * rng.uniform(3, 6) ** 2)) for x, y in centres)
+    f = get_extractor("rootsift")(np.clip(img * 200 + 20, 0, 255).astype(np.uint8))
+    d = np.linalg.norm(f.kpts[:, None, :2] - centres[None], axis=2)
+    on_blob = d.min(axis=1) < 3
+    err = f.kpts[on_blob, :2] - centres[d.argmin(axis=1)[on_blob]]
+    assert len(np.unique(d.argmin(axis=1)[on_blob])) >= 0.9 * len(centres), "nearly every blob is found"
+    assert np.abs(err.mean(axis=0)).max() < 0.05 and np.median(np.linalg.norm(err, axis=1)) < 0.1, err
+    # the full scale space finds the same image's keypoints, and more of them
+    from vpr.images import read_gray
+
+    gray = read_gray(load_dataset(city).database[3].path)
+    ours, doubled = get_extractor("rootsift")(gray), get_extractor("rootsift", {"first_octave": -1})(gray)
+    assert ours.size == doubled.size == (640, 480) and 200 < len(ours) < len(doubled)
+    with pytest.raises(ConfigError, match="first_octave must be -1 or 0"):
+        get_extractor("rootsift", {"first_octave": 1})
+
+
+def test_index_from_before_the_recorded_sift_options_queries_as_built(city_index, tmp_path):
+    copy = tmp_path / "old"
+    shutil.copytree(city_index, copy)
+    path = current_version(copy) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["config"]["features"] = {"name": "rootsift", "resize_max": 640, "max_keypoints": 2000}
+    path.write_text(json.dumps(manifest))
+    extractor = Index.load(copy).extractor
+    assert (extractor.conf.first_octave, extractor.conf.contrast_threshold) == (-1, 0.02)
+    assert Index.load(city_index).extractor.conf.first_octave == 0
+
+
 def test_cli_query_json(city_index, city, capsys, tmp_path):
     q = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[3]
     assert cli(["query", str(city_index), str(q), "--method", "vlad", "--top-k", "3", "--json"]) == 0
@@ -160,7 +201,7 @@ def test_image_errors(tmp_path):
         read_gray(tmp_path / "missing.jpg")
     import cv2
 
-    ok, png = cv2.imencode(".png", np.zeros((100, 100), np.uint8))
+    _ok, png = cv2.imencode(".png", np.zeros((100, 100), np.uint8))
     with pytest.raises(ImageError, match="exceeds the limit"):
         decode_gray(png.tobytes(), max_pixels=5000)
     with pytest.raises(ImageError, match="unsupported image format"):

@@ -23,19 +23,38 @@ from .conftest import shared
 OVERLAPPING = [(0, 5), (2, 7), (3, 9), (6, 8), (8, 9), (0, 8)]
 
 
-@pytest.fixture(scope="module")
-def real_features():
+@pytest.fixture(scope="module", params=["default", "accurate"])
+def real_features(request):
+    """Features of the 10 Sacre Coeur photos + 4 unrelated Lund frames with a preset's extractor, and words
+    from a vocabulary trained on them (64^2 words for default's ~900 keypoints per image, 128^2 for
+    accurate's 2000)."""
     sc, lund = list_images(shared("sacre_coeur")), list_images(shared("lund"))[:4]
-    ex = get_extractor("rootsift")
+    fconf = config.resolve(request.param)["features"]
+    ex = get_extractor(fconf["name"], {k: v for k, v in fconf.items() if k != "name"})
     feats = [ex(read_gray(p)) for p in sc + lund]
-    voc = TreeVocabulary.train(np.concatenate([f.desc for f in feats]), 128, 128)
-    return feats, [voc.assign(f.desc) for f in feats], len(sc)
+    k = 64 if request.param == "default" else 128
+    voc = TreeVocabulary.train(np.concatenate([f.desc for f in feats]), k, k)
+    return request.param, feats, [voc.assign(f.desc) for f in feats], len(sc)
 
 
-@pytest.mark.parametrize("mode, overlap_min, overlap_median", [("descriptors", 40, 80), ("words", 12, 40)])
-def test_sacre_coeur_vs_unrelated(real_features, mode, overlap_min, overlap_median):
-    feats, words, n_sc = real_features
+# (preset, matching mode) -> (how many of the 6 overlapping pairs verify, median inliers of those 6).
+# Wide-baseline tourist photos are where the accurate preset's smallest-scale keypoints pay: about 2x
+# the inliers, and words mode verifies every pair, while default's halved keypoints leave 2 hard pairs
+# below min_inliers in words mode (measured default: descriptors median 95-98, words [7, 67, 35, 46, 77, 6];
+# accurate: descriptors median 220, words median 74).
+EXPECTED = {
+    ("default", "descriptors"): (6, 60),
+    ("default", "words"): (4, 30),
+    ("accurate", "descriptors"): (6, 150),
+    ("accurate", "words"): (6, 50),
+}
+
+
+@pytest.mark.parametrize("mode", ["descriptors", "words"])
+def test_sacre_coeur_vs_unrelated(real_features, mode):
+    preset, feats, words, n_sc = real_features
     conf = verify_conf({"mode": mode})
+    verified_min, median_min = EXPECTED[(preset, mode)]
 
     def inliers(i, j):
         return verify_pair(
@@ -44,7 +63,7 @@ def test_sacre_coeur_vs_unrelated(real_features, mode, overlap_min, overlap_medi
 
     same = [inliers(i, j) for i, j in OVERLAPPING]
     unrelated = [inliers(i, j) for i in range(n_sc) for j in range(n_sc, len(feats))]
-    assert min(same) >= overlap_min and np.median(same) >= overlap_median, same
+    assert sum(n >= conf.min_inliers for n in same) >= verified_min and np.median(same) >= median_min, same
     assert max(unrelated) < conf.min_inliers, unrelated
     assert np.median(same) > 5 * np.median(unrelated)
 

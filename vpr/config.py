@@ -5,9 +5,11 @@ from __future__ import annotations
 import copy
 
 from .errors import ConfigError
+from .features import RootSIFT
 
 DEFAULT = {
-    "features": {"name": "rootsift", "resize_max": 640, "max_keypoints": 2000},
+    # resize_max 640, max_keypoints 2000, contrast_threshold 0.01, first_octave 0 (see RootSIFT)
+    "features": {"name": "rootsift", **RootSIFT.default_conf},
     "bovw": {"words": 65536, "sqrt_tf": True, "stop_fraction": 0.0, "train_max_descriptors": 600_000},
     "vlad": {
         "centroids": 64,
@@ -35,6 +37,9 @@ PRESETS = {
     "default": {},
     # quicker indexing of large databases: fewer, coarser features
     "fast": {"features": {"resize_max": 480, "max_keypoints": 1000}},
+    # wide-baseline photo collections (tourist photos, large viewpoint change): SIFT's doubled first
+    # octave keeps the smallest-scale keypoints, 2-3x the RANSAC inliers for ~4x the extraction time
+    "accurate": {"features": {"first_octave": -1, "contrast_threshold": 0.02}},
     # a tiny database (tens of images): a small vocabulary it can train itself
     "small": {"bovw": {"words": 4096}, "vlad": {"centroids": 32}},
 }
@@ -48,6 +53,17 @@ def merge(base: dict, override: dict) -> dict:
             raise ConfigError(f"unknown configuration key {key!r}; valid: {sorted(out)}")
         out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out[key], dict) else value
     return out
+
+
+# what builds made before these options were recorded in the manifest used (OpenCV's doubled octave)
+LEGACY_FEATURES = {"rootsift": {"contrast_threshold": 0.02, "first_octave": -1}}
+
+
+def upgrade(conf: dict) -> dict:
+    """An index manifest's configuration with the options older versions did not record filled in
+    with the values those versions used, so their queries are extracted the way the index was."""
+    legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
+    return {**conf, "features": {**legacy, **conf["features"]}}
 
 
 def resolve(preset: str = "default", overrides: dict | None = None) -> dict:

@@ -17,21 +17,48 @@ def rootsift(desc: np.ndarray, eps: float = 1e-7) -> np.ndarray:
 
 
 class RootSIFT(Extractor):
+    """OpenCV SIFT + RootSIFT. first_octave 0 (VLFeat's default, ours) starts the scale space at the
+    image's own resolution; -1 (OpenCV's and COLMAP's choice) starts from the image doubled in size,
+    which adds the smallest-scale keypoints (about twice as many) at about four times the cost."""
+
     name = "rootsift"
     dim = 128
-    default_conf: ClassVar[dict] = {"resize_max": 640, "max_keypoints": 2000, "contrast_threshold": 0.02}
+    default_conf: ClassVar[dict] = {
+        "resize_max": 640,
+        "max_keypoints": 2000,
+        "contrast_threshold": 0.01,
+        "first_octave": 0,
+    }
 
     def __init__(self, conf: dict):
         super().__init__(conf)
+        if self.conf.first_octave not in (-1, 0):
+            from ..errors import ConfigError
+
+            raise ConfigError(f"rootsift: first_octave must be -1 or 0, got {self.conf.first_octave!r}")
         self._sift = cv2.SIFT_create(
             nfeatures=int(self.conf.max_keypoints), contrastThreshold=float(self.conf.contrast_threshold)
         )
 
     def _extract(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        kps, desc = self._sift.detectAndCompute(img, None)
+        h, w = img.shape
+        if self.conf.first_octave == 0 and min(h, w) >= 2:
+            # OpenCV always doubles its input first: giving it the image halved (pixel areas averaged)
+            # makes its first octave the image's own resolution, blur ~1.6 px as SIFT expects there
+            small = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            sx, sy = w / (w // 2), h / (h // 2)
+        else:
+            small, sx, sy = img, 1.0, 1.0
+        kps, desc = self._sift.detectAndCompute(small, None)
         if not kps or desc is None:
             return np.zeros((0, 4), np.float32), np.zeros((0, self.dim), np.float32)
         # OpenCV may return a few more than nfeatures (ties in response); keep the cap exact
         kps, desc = kps[: self.conf.max_keypoints], desc[: self.conf.max_keypoints]
         kpts = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float32)
+        if small is not img:
+            # back to the input's pixels: OpenCV's doubling puts the halved image's pixel i at 2i + 0.5
+            # and reports x / 2, i.e. 0.25 px too far; the halved pixel i is centred on (i + 0.5) s - 0.5
+            kpts[:, 0] = (kpts[:, 0] + 0.25) * sx - 0.5
+            kpts[:, 1] = (kpts[:, 1] + 0.25) * sy - 0.5
+            kpts[:, 2] *= (sx + sy) / 2
         return kpts, rootsift(desc)

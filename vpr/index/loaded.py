@@ -13,7 +13,7 @@ from typing import Self
 import faiss
 import numpy as np
 
-from .. import ann, geo
+from .. import ann, config, geo
 from ..backends import Prior, SearchBackend, get_backend
 from ..bovw import InvertedFile
 from ..errors import IndexError_
@@ -66,7 +66,7 @@ class Index:
 
     def __init__(self, index_dir: Path, version_dir: Path, manifest: dict, live: bool = True):
         self.root, self.dir, self.manifest = index_dir, version_dir, manifest
-        self.conf: dict = manifest["config"]
+        self.conf: dict = config.upgrade(manifest["config"])
         self.version: str = manifest["version"]
         self.images = store.read_images_db(version_dir / "images.sqlite")
         names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
