@@ -45,9 +45,10 @@ def bench_index(args) -> dict:
     # both traverses form the database: 2 images per place
     db = Dataset(ds.name, ds.format, ds.root, ds.database + ds.queries)
     out = Path(args.work) / f"index_{len(db.database)}"
-    calibration = sift_ms_per_image([im.path for im in db.database[:20]])
+    conf = config.resolve(args.preset)
+    calibration = sift_ms_per_image([im.path for im in db.database[:20]], conf["features"])
     t0 = time.perf_counter()
-    version = build.main(config.resolve(args.preset), db, out)
+    version = build.main(conf, db, out)
     wall = time.perf_counter() - t0
     index = Index.load(out)
     res = {
@@ -55,8 +56,8 @@ def bench_index(args) -> dict:
         "wall_s": round(wall, 1),
         "images_per_s": round(len(db.database) / wall, 2),
         "cores": os.cpu_count(),
-        # this machine's speed while the benchmark ran: one core's RootSIFT time per image (it has
-        # varied from 97 to 131 ms on the same machine), to compare runs made at different times
+        # this machine's speed while the benchmark ran: one core's RootSIFT time per image with the
+        # preset's features (it varies by up to a third on the same machine), to compare runs
         "sift_ms_per_image_one_core": round(calibration, 1),
         "version": str(version),
         **memory_report(index),
@@ -64,8 +65,8 @@ def bench_index(args) -> dict:
     return res
 
 
-def sift_ms_per_image(paths: list[Path]) -> float:
-    """Mean single-threaded extraction time of the default RootSIFT over some images (calibration)."""
+def sift_ms_per_image(paths: list[Path], features_conf: dict) -> float:
+    """Mean single-threaded extraction time of an extractor over some images (calibration)."""
     import cv2
 
     from vpr.images import read_gray
@@ -74,7 +75,7 @@ def sift_ms_per_image(paths: list[Path]) -> float:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        ex = make_extractor(config.resolve("default")["features"])
+        ex = make_extractor(features_conf)
         grays = [read_gray(p) for p in paths]
         ex(grays[0])
         t0 = time.perf_counter()

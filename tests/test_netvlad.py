@@ -116,11 +116,11 @@ def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
         )
         assert new.status_code == 201
     assert cli(["compact", str(tmp_path / "served")]) == 0
-    assert (sorted((tmp_path / "served").glob("v0002"))[0] / "netvlad" / "model.onnx").is_file()
+    assert (min((tmp_path / "served").glob("v0002")) / "netvlad" / "model.onnx").is_file()
 
 
 def test_netvlad_on_an_index_without_it(city_index, city, capsys):
-    q = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[0]
+    q = min((city / "images" / "test" / "queries").glob("*.jpg"))
     assert cli(["query", str(city_index), str(q), "--method", "netvlad"]) == 2
     assert "no NetVLAD descriptors" in capsys.readouterr().err
 

@@ -166,7 +166,7 @@ def _jpeg_with_gps(img: np.ndarray, lat: float, lon: float) -> bytes:
 def test_add_get_thumbnail_delete(client, city):
     q = _query_bytes(city, 3)
     new = cv2.flip(cv2.imdecode(np.frombuffer(q, np.uint8), cv2.IMREAD_COLOR), 1)  # a place not in the index
-    ok, enc = cv2.imencode(".png", new)
+    _ok, enc = cv2.imencode(".png", new)
     r = client.post(
         "/v1/images", files={"image": ("new.png", enc.tobytes())}, data={"lat": "55.71", "lon": "13.2"}
     )
@@ -258,9 +258,11 @@ def test_serving_path_does_not_import_torch(index_copy, city):
         "import sys; from fastapi.testclient import TestClient; from service.main import create_app; "
         "from service.config import Settings; "
         f"c = TestClient(create_app(Settings(index={str(index_copy)!r}))); c.__enter__(); "
-        f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(sorted((city / 'images' / 'test' / 'queries').glob('*.jpg'))[0])!r}, 'rb').read())}}); "
+        f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(min((city / 'images' / 'test' / 'queries').glob('*.jpg')))!r}, 'rb').read())}}); "
         "assert r.status_code == 200; print('torch' in sys.modules)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "False"

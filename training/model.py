@@ -63,7 +63,7 @@ class NetVLAD(nn.Module):
         self.assign.bias.data = torch.from_numpy((-alpha * (c**2).sum(1)).astype(np.float32))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, d = x.shape[:2]
+        b, _d = x.shape[:2]
         x = F.normalize(x, p=2, dim=1)
         a = F.softmax(self.assign(x).flatten(2), dim=1)  # [B, K, N]
         xf = x.flatten(2)  # [B, D, N]

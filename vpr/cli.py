@@ -384,7 +384,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("dataset", help="dataset folder or file (its database images are indexed)")
     p.add_argument("--out", required=True, help="index directory (a new version is added)")
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
+    p.add_argument(
+        "--preset",
+        default="default",
+        choices=sorted(PRESETS),
+        help="configuration preset: default; fast (480 px, 1000 keypoints); accurate (SIFT from the doubled "
+        "image: 2-3x the RANSAC inliers on wide-baseline photos, ~4x the extraction time); small (a "
+        "database of tens of images)",
+    )
     p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
     p.add_argument(
