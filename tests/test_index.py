@@ -152,11 +152,17 @@ def test_first_octave_zero_finds_blobs_where_they_are(city):
     assert len(np.unique(d.argmin(axis=1)[on_blob])) >= 0.9 * len(centres), "nearly every blob is found"
     assert np.abs(err.mean(axis=0)).max() < 0.05 and np.median(np.linalg.norm(err, axis=1)) < 0.1, err
     # the full scale space finds the same image's keypoints, and more of them
+    import cv2
+
     from vpr.images import read_gray
 
     gray = read_gray(load_dataset(city).database[3].path)
     ours, doubled = get_extractor("rootsift")(gray), get_extractor("rootsift", {"first_octave": -1})(gray)
     assert ours.size == doubled.size == (640, 480) and 200 < len(ours) < len(doubled)
+    # a small image (a 64 x 32 frame) is doubled anyway: the same keypoints as the full scale space
+    tiny = cv2.resize(gray, (64, 32), interpolation=cv2.INTER_AREA)
+    a, b = get_extractor("rootsift")(tiny), get_extractor("rootsift", {"first_octave": -1})(tiny)
+    assert len(a) > 5 and np.array_equal(a.kpts, b.kpts)
     with pytest.raises(ConfigError, match="first_octave must be -1 or 0"):
         get_extractor("rootsift", {"first_octave": 1})
 

@@ -8,7 +8,8 @@ from .errors import ConfigError
 from .features import RootSIFT
 
 DEFAULT = {
-    # resize_max 640, max_keypoints 2000, contrast_threshold 0.01, first_octave 0 (see RootSIFT)
+    # resize_max 640, max_keypoints 2000, contrast_threshold 0.01, first_octave 0, double_below 320 px
+    # (see RootSIFT)
     "features": {"name": "rootsift", **RootSIFT.default_conf},
     "bovw": {"words": 65536, "sqrt_tf": True, "stop_fraction": 0.0, "train_max_descriptors": 600_000},
     "vlad": {

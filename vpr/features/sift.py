@@ -19,7 +19,9 @@ def rootsift(desc: np.ndarray, eps: float = 1e-7) -> np.ndarray:
 class RootSIFT(Extractor):
     """OpenCV SIFT + RootSIFT. first_octave 0 (VLFeat's default, ours) starts the scale space at the
     image's own resolution; -1 (OpenCV's and COLMAP's choice) starts from the image doubled in size,
-    which adds the smallest-scale keypoints (about twice as many) at about four times the cost."""
+    which adds the smallest-scale keypoints (about twice as many) at about four times the cost. Images
+    whose longer side is below double_below pixels are doubled anyway: the cost is small there and the
+    image's own resolution would leave few keypoints (a 64 x 32 frame: ~4 instead of ~19)."""
 
     name = "rootsift"
     dim = 128
@@ -28,6 +30,7 @@ class RootSIFT(Extractor):
         "max_keypoints": 2000,
         "contrast_threshold": 0.01,
         "first_octave": 0,
+        "double_below": 320,
     }
 
     def __init__(self, conf: dict):
@@ -42,7 +45,7 @@ class RootSIFT(Extractor):
 
     def _extract(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, w = img.shape
-        if self.conf.first_octave == 0 and min(h, w) >= 2:
+        if self.conf.first_octave == 0 and max(h, w) >= self.conf.double_below and min(h, w) >= 2:
             # OpenCV always doubles its input first: giving it the image halved (pixel areas averaged)
             # makes its first octave the image's own resolution, blur ~1.6 px as SIFT expects there
             small = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
