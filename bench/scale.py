@@ -81,7 +81,7 @@ def bench_scale(args) -> dict:
         "local_milvus": _build(db, work / "milvus", backend="milvus"),
     }
     with Index.load(work / "local") as a, Index.load(work / "ray") as b:
-        same = a.images == b.images and np.allclose(
+        same = list(a.images) == list(b.images) and np.allclose(
             np.asarray(a.globals["vlad"].vectors), np.asarray(b.globals["vlad"].vectors), atol=1e-5
         )
         mem = memory_report(a)["bytes_per_image"]

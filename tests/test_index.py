@@ -72,6 +72,32 @@ def test_corrupt_file_is_refused(city_index, tmp_path):
         Index.load(tmp_path)
 
 
+def test_image_table_reads_rows_on_demand(city_index, tmp_path):
+    from vpr.index.store import ImageTable, write_images_db
+
+    # ids with gaps (as after compaction), unknown positions, more rows than one page of iteration
+    rows = [
+        {"id": 3 * i, "path": f"/x/{i}.jpg", "name": f"{i}.jpg", "lat": None if i % 7 else 55.0 + i * 1e-6}
+        for i in range(25_000)
+    ]
+    write_images_db(tmp_path / "images.sqlite", rows)
+    table = ImageTable(tmp_path / "images.sqlite")
+    assert len(table) == 25_000 and table.ids[:3].tolist() == [0, 3, 6]
+    assert table[2]["id"] == 6 and table[2]["path"] == "/x/2.jpg" and table[7]["lat"] == 55.0 + 7e-6
+    assert np.isnan(table.latlon[1]).all() and table.latlon[7, 0] == 55.0 + 7e-6
+    assert table.position(9) == 3 and table.position(10) is None and table.position(10**9) is None
+    assert [r["id"] for r in table] == [r["id"] for r in rows]  # iterated across pages, in order
+    picked = [24_999, 0, 7, *range(100, 1300)]  # more than one IN (...) query, in the order asked
+    assert [r["id"] for r in table.rows(picked)] == [3 * p for p in picked]
+    table.close()
+    (tmp_path / "bad.sqlite").write_bytes(b"not a database")
+    with pytest.raises(IndexError_, match="bad.sqlite: unreadable image table"):
+        ImageTable(tmp_path / "bad.sqlite")
+    index = Index.load(city_index)
+    assert index.positions_of(np.array([0, 3, 10**9])).tolist() == [0, 3, -1]
+    assert index.row(3)["id"] == 3 and index.get(10**9) is None
+
+
 def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     ds = load_dataset(city)
     ds.database = ds.database[:12]

@@ -200,8 +200,8 @@ def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_
         assert index.backend.name == "milvus" and index.backend.count() == len(index) == 40
         r = Retriever(index)
         qf, _ = r.encode(gray)
-        assert r.shortlist(qf, "vlad", 1)[1].tolist() == [index.pos_of[new_id]]
-        assert 0 not in index.pos_of
+        assert r.shortlist(qf, "vlad", 1)[1].tolist() == [index.position(new_id)]
+        assert index.position(0) is None
         assert index.row(int(r.shortlist(qf, "fused", 40)[1].max()))["id"] != 0
 
 
@@ -248,7 +248,7 @@ def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
     out = tmp_path / "ray"
     build.main(config.resolve("default"), load_dataset(city), out, workers=2, engine="ray")
     with Index.load(city_index) as a, Index.load(out) as b:
-        assert a.images == b.images  # same ids, names, paths, positions
+        assert list(a.images) == list(b.images)  # same ids, names, paths, positions
         np.testing.assert_allclose(
             np.asarray(a.globals["vlad"].vectors), np.asarray(b.globals["vlad"].vectors), atol=1e-5
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import time
@@ -45,7 +46,7 @@ class Run:
 
 def index_images(index: Index) -> list[GeoImage]:
     """Every image of the index (live additions included) in position order."""
-    rows = [index.row(p) for p in range(len(index.alive))]
+    rows = itertools.chain(index.images, index.live.rows)  # the base version's read in pages
     return [
         GeoImage(
             Path(r["path"]),

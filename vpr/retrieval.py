@@ -182,7 +182,7 @@ class Retriever:
     ) -> list[Match]:
         """The candidates as matches ordered by verified inliers (>= min_inliers), ties by retrieval score;
         candidates beyond the shortlist keep their retrieval order after the verified ones."""
-        matches = [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())]
+        matches = self._matches(ids, scores)
         for m, v in zip(matches, self.verify(qf, ids[:shortlist], cache)):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
         matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
@@ -215,10 +215,7 @@ class Retriever:
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
-            matches, reason = (
-                [self._match(i, s) for i, s in zip(ids.tolist(), scores.tolist())],
-                "re-ranking disabled",
-            )
+            matches, reason = self._matches(ids, scores), "re-ranking disabled"
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
@@ -246,9 +243,12 @@ class Retriever:
     def _rank_inliers(self, m: Match) -> int:
         return m.inliers if m.inliers is not None and m.inliers >= self.verify_conf.min_inliers else 0
 
-    def _match(self, pos: int, score: float) -> Match:
-        row = self.index.row(pos)
-        return Match(row["id"], row["name"], row["lat"], row["lon"], float(score), pos=pos)
+    def _matches(self, positions: np.ndarray, scores: np.ndarray) -> list[Match]:
+        rows = self.index.rows(positions.tolist())
+        return [
+            Match(r["id"], r["name"], r["lat"], r["lon"], float(s), pos=p)
+            for r, s, p in zip(rows, scores.tolist(), positions.tolist())
+        ]
 
 
 def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:

@@ -74,7 +74,7 @@ def _row(state, image_id: int) -> dict:
 @router.get("/images/{image_id}", response_model=ImageOut)
 def get_image(state: StateDep, image_id: int) -> dict:
     row = _row(state, image_id)
-    return {**row, "added": state.index.pos_of[image_id] >= state.index.num_base}
+    return {**row, "added": state.index.position(image_id) >= state.index.num_base}
 
 
 @router.get("/images/{image_id}/thumbnail", responses={200: {"content": {"image/jpeg": {}}}})

@@ -311,7 +311,7 @@ class MilvusBackend(SearchBackend):
                 ) from None
             ids = np.array([h["id"] for h in hits], np.int64)
             scores = np.array([h["distance"] for h in hits], np.float32)
-            pos = np.array([idx.pos_of.get(int(i), -1) for i in ids], np.int64)
+            pos = idx.positions_of(ids)
             ok = pos >= 0
             ok[ok] = idx.alive[pos[ok]]
             if inside is not None:  # the box is wider than the circle

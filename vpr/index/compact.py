@@ -35,7 +35,7 @@ def _compact(index_dir: Path) -> Path:
         kind: np.concatenate([np.asarray(g.vectors), g.live_matrix()])[keep]
         for kind, g in index.globals.items()
     }
-    rows = [index.row(int(p)) for p in keep]
+    rows = index.rows([int(p) for p in keep])
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
     try:

@@ -68,7 +68,7 @@ class Index:
         self.root, self.dir, self.manifest = index_dir, version_dir, manifest
         self.conf: dict = config.upgrade(manifest["config"])
         self.version: str = manifest["version"]
-        self.images = store.read_images_db(version_dir / "images.sqlite")
+        self.images = store.ImageTable(version_dir / "images.sqlite")
         names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
         self.books = Codebooks.from_arrays({n: _load(version_dir / "vocab" / f"{n}.npy") for n in names})
         b = version_dir / "bovw"
@@ -104,10 +104,10 @@ class Index:
             )
         self.live = LiveSegment()
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
-        self._refresh()
         if live:
             for op in self.log.replay():
-                self._apply(op)
+                self._apply(op, refresh=False)
+        self._refresh()
         section = manifest.get("backend", {"name": "faiss"})
         self.backend: SearchBackend = get_backend(section["name"])(self, section)
         if live:
@@ -139,17 +139,18 @@ class Index:
 
     # --- metadata ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
-        rows = self.images + self.live.rows
-        self.positions = store.row_positions(rows)
-        self.pos_of = {r["id"]: p for p, r in enumerate(rows)}
-        alive = np.ones(len(rows), bool)
-        alive[[self.pos_of[i] for i in self.live.removed if i in self.pos_of]] = False
+        self.positions = np.concatenate([self.images.latlon, store.row_positions(self.live.rows)])
+        self._live_pos = {r["id"]: self.num_base + j for j, r in enumerate(self.live.rows)}
+        alive = np.ones(len(self.positions), bool)
+        removed = [self.position(i) for i in self.live.removed]
+        alive[[p for p in removed if p is not None]] = False
         self.alive = alive
         self._live = {kind: g.live_matrix() for kind, g in self.globals.items()}
 
     def close(self) -> None:
         """Release the backend's connections (a Milvus Lite folder becomes free for another process)."""
         self.backend.close()
+        self.images.close()
 
     def __enter__(self) -> Self:
         return self
@@ -163,9 +164,32 @@ class Index:
     def row(self, pos: int) -> dict:
         return self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
 
+    def rows(self, positions: list[int]) -> list[dict]:
+        """The metadata rows of many positions (one SQLite query for the base version's)."""
+        base = iter(self.images.rows([p for p in positions if p < self.num_base]))
+        return [next(base) if p < self.num_base else self.live.rows[p - self.num_base] for p in positions]
+
+    def position(self, image_id: int) -> int | None:
+        """The position of an image id (base version or live addition, removed or not), or None."""
+        pos = self.images.position(image_id)
+        return self._live_pos.get(image_id) if pos is None else pos
+
+    def positions_of(self, ids: np.ndarray) -> np.ndarray:
+        """Positions of many image ids, -1 for an id the index does not hold."""
+        ids = np.asarray(ids, np.int64)
+        base = self.images.ids
+        p = np.minimum(np.searchsorted(base, ids), max(len(base) - 1, 0))
+        found = (base[p] == ids) if len(base) else np.zeros(len(ids), bool)
+        live = np.array([self._live_pos.get(int(i), -1) for i in ids[~found]], np.int64)
+        out = np.full(len(ids), -1, np.int64)
+        out[found] = p[found]
+        out[~found] = live
+        return out
+
     def next_id(self) -> int:
         """A fresh id: never one handed out before, even if that image was removed and compacted away."""
-        return max(max(self.pos_of, default=-1) + 1, int(self.manifest.get("next_id", 0)))
+        top = max(int(self.images.ids[-1]) if len(self.images) else -1, max(self._live_pos, default=-1))
+        return max(top + 1, int(self.manifest.get("next_id", 0)))
 
     # --- search primitives (positions, best first) ----------------------------------------------
     def live_vectors(self, kind: str) -> np.ndarray:
@@ -222,7 +246,7 @@ class Index:
         return self.live.kpts[j], self.live.words[j], self.live.desc[j]
 
     # --- live updates -----------------------------------------------------------------------------
-    def _apply(self, op: dict) -> None:
+    def _apply(self, op: dict, refresh: bool = True) -> None:
         if op["op"] == "add":
             f = self.log.load_features(op["id"])
             self.live.rows.append(op["row"])
@@ -238,7 +262,8 @@ class Index:
         elif op["op"] == "remove":
             self.live.removed.add(int(op["id"]))
         self.live.seq = max(self.live.seq, int(op["seq"]))
-        self._refresh()
+        if refresh:
+            self._refresh()
 
     def add(
         self,
@@ -264,12 +289,12 @@ class Index:
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
         self._apply(op)
-        self.backend.add(self.pos_of[image_id])
+        self.backend.add(self.position(image_id))
         return image_id
 
     def remove(self, image_id: int) -> bool:
         """Remove an image durably; False when there is no such (live) image."""
-        if image_id not in self.pos_of or image_id in self.live.removed:
+        if self.position(image_id) is None or image_id in self.live.removed:
             return False
         op = {"seq": self.live.seq + 1, "op": "remove", "id": int(image_id)}
         self.log.append(op)
@@ -279,5 +304,5 @@ class Index:
 
     def get(self, image_id: int) -> dict | None:
         """The metadata row of a live image id, or None."""
-        pos = self.pos_of.get(image_id)
+        pos = self.position(image_id)
         return None if pos is None or not self.alive[pos] else self.row(pos)

@@ -14,6 +14,7 @@ import os
 import shutil
 import sqlite3
 import tempfile
+import threading
 import time
 from importlib import metadata
 from pathlib import Path
@@ -79,15 +80,68 @@ def write_images_db(path: Path, rows: list[dict]) -> None:
     con.close()
 
 
-def read_images_db(path: Path) -> list[dict]:
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    try:
-        rows = con.execute(f"SELECT {','.join(IMAGE_COLUMNS)} FROM images ORDER BY id").fetchall()
-    except sqlite3.DatabaseError as exc:
-        raise IndexError_(f"{path}: unreadable image table ({exc})") from None
-    finally:
-        con.close()
-    return [dict(zip(IMAGE_COLUMNS, r)) for r in rows]
+class ImageTable:
+    """A version's image metadata, read from its SQLite table on demand: only the ids and lat/lon stay
+    in memory (24 bytes per image, not a ~1 KB Python dict), a row is a primary-key lookup. Position
+    p is the p-th image in id order, as in every other array of the version."""
+
+    def __init__(self, path: Path, chunk: int = 100_000):
+        self.path = path
+        try:
+            self._con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, check_same_thread=False)
+            cur = self._con.execute("SELECT id, lat, lon FROM images ORDER BY id")
+            ids, latlon = [], []
+            while batch := cur.fetchmany(chunk):
+                ids.append(np.array([r[0] for r in batch], np.int64))
+                latlon.append(np.array([r[1:] for r in batch], float).reshape(-1, 2))  # None -> NaN
+        except sqlite3.DatabaseError as exc:
+            raise IndexError_(f"{path}: unreadable image table ({exc})") from None
+        self.ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+        self.latlon = np.concatenate(latlon) if latlon else np.zeros((0, 2))
+        self._lock = threading.Lock()  # one connection shared by the service's worker threads
+        self._select = f"SELECT {','.join(IMAGE_COLUMNS)} FROM images"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, pos: int) -> dict:
+        with self._lock:
+            r = self._con.execute(f"{self._select} WHERE id = ?", (int(self.ids[pos]),)).fetchone()
+        return dict(zip(IMAGE_COLUMNS, r))
+
+    def rows(self, positions) -> list[dict]:
+        """The rows at many positions, in that order (one query per 500, under SQLite's variable limit)."""
+        ids = [int(self.ids[p]) for p in positions]
+        by_id = {}
+        for i in range(0, len(ids), 500):
+            part = ids[i : i + 500]
+            with self._lock:
+                found = self._con.execute(
+                    f"{self._select} WHERE id IN ({','.join('?' * len(part))})", part
+                ).fetchall()
+            by_id |= {r[0]: dict(zip(IMAGE_COLUMNS, r)) for r in found}
+        return [by_id[i] for i in ids]
+
+    def __iter__(self):
+        """Every row in position order (read in pages, not held)."""
+        last = None
+        while True:
+            with self._lock:
+                where = "" if last is None else "WHERE id > ? "
+                page = self._con.execute(
+                    f"{self._select} {where}ORDER BY id LIMIT 10000", () if last is None else (last,)
+                ).fetchall()
+            if not page:
+                return
+            yield from (dict(zip(IMAGE_COLUMNS, r)) for r in page)
+            last = page[-1][0]
+
+    def position(self, image_id: int) -> int | None:
+        p = int(np.searchsorted(self.ids, image_id))
+        return p if p < len(self.ids) and self.ids[p] == image_id else None
+
+    def close(self) -> None:
+        self._con.close()
 
 
 def row_positions(rows: list[dict]) -> np.ndarray:
