@@ -22,6 +22,15 @@ def resolve_factory(factory: str, n: int, d: int, pq_bytes: int = 64) -> str:
     return f"IVF{nlist},PQ{m}"
 
 
+def make_index(factory: str, d: int) -> faiss.Index:
+    """An empty inner-product faiss index from a factory string; a bad string is a ConfigError."""
+    try:
+        return faiss.index_factory(d, factory, faiss.METRIC_INNER_PRODUCT)
+    except RuntimeError as exc:
+        reason = str(exc).splitlines()[0].rsplit(": ", 1)[-1]  # faiss prefixes its C++ function and file
+        raise ConfigError(f"invalid faiss factory string {factory!r}: {reason}") from None
+
+
 def build(
     xb: np.ndarray, factory: str = "auto", nprobe: int | str = "auto", train_max: int = 200_000, seed: int = 0
 ) -> faiss.Index:
@@ -32,10 +41,7 @@ def build(
     xb = np.ascontiguousarray(xb, np.float32)
     n, d = xb.shape
     resolved = resolve_factory(factory, n, d)
-    try:
-        index = faiss.index_factory(d, resolved, faiss.METRIC_INNER_PRODUCT)
-    except RuntimeError as exc:
-        raise ConfigError(f"invalid faiss factory string {resolved!r}: {str(exc).splitlines()[0]}") from None
+    index = make_index(resolved, d)
     ivf = faiss.try_extract_index_ivf(index)
     ivf = faiss.downcast_index(ivf) if ivf is not None else None
     if isinstance(ivf, faiss.IndexIVFPQ):

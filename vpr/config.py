@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import copy
 
-from .errors import ConfigError
-from .features import RootSIFT
+from .errors import ConfigError, is_int, is_number, require
+from .features import RootSIFT, get_extractor
 
 DEFAULT = {
     # resize_max 640, max_keypoints 2000, contrast_threshold 0.01, first_octave 0, double_below 320 px
@@ -67,8 +67,63 @@ def upgrade(conf: dict) -> dict:
     return {**conf, "features": {**legacy, **conf["features"]}}
 
 
+def _count(lo: int):
+    return lambda v: is_int(v, lo), f"an integer >= {lo}"
+
+
+def _flag():
+    return lambda v: isinstance(v, bool), "true or false"
+
+
+def _text_or_null(what: str):
+    return lambda v: v is None or (isinstance(v, str) and v != ""), f"{what} or null"
+
+
+# what each value may be (features are checked by their extractor, the backend name by the registry)
+RULES = {
+    "bovw.words": _count(2),
+    "bovw.sqrt_tf": _flag(),
+    "bovw.stop_fraction": (lambda v: is_number(v, 0) and v < 1, "a number in [0, 1)"),
+    "bovw.train_max_descriptors": _count(1),
+    "vlad.centroids": _count(2),
+    "vlad.pca_dim": _count(1),
+    "vlad.factory": (lambda v: isinstance(v, str) and v != "", "a faiss factory string or auto"),
+    "vlad.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
+    "vlad.train_max_descriptors": _count(1),
+    "local.store_descriptors": _flag(),
+    "backend": (lambda v: isinstance(v, str), "a backend name"),
+    "milvus.uri": _text_or_null("a URI or a file path"),
+    "milvus.collection": _text_or_null("a collection name"),
+    "milvus.index": (lambda v: v in ("auto", "FLAT", "HNSW"), "auto, FLAT or HNSW"),
+    "milvus.hnsw_m": _count(2),
+    "milvus.ef_construction": _count(1),
+    "milvus.ef": _count(1),
+    "milvus.batch": _count(1),
+    "seed": _count(0),
+}
+
+
+def validate(conf: dict) -> dict:
+    """conf itself, once every value is one its component accepts (ConfigError naming the key otherwise):
+    checked before any work starts, not deep inside a worker process."""
+    for key, (ok, what) in RULES.items():
+        value = conf
+        for part in key.split("."):
+            value = value[part]
+        require(ok(value), key, value, what)
+    features = conf["features"]
+    if not isinstance(features, dict) or "name" not in features:
+        raise ConfigError(f"features must be an object with a name, got {features!r}")
+    get_extractor(features["name"], {k: v for k, v in features.items() if k != "name"})
+    if conf["vlad"]["factory"] != "auto":
+        from .ann import make_index
+
+        make_index(conf["vlad"]["factory"], conf["vlad"]["pca_dim"])
+    return conf
+
+
 def resolve(preset: str = "default", overrides: dict | None = None) -> dict:
-    """The full configuration of a preset with overrides applied."""
+    """The full, validated configuration of a preset with overrides applied."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; valid presets: {{{','.join(PRESETS)}}}")
-    return merge(merge(DEFAULT, PRESETS[preset]), overrides or {})
+    return validate(merge(merge(DEFAULT, PRESETS[preset]), overrides or {}))

@@ -25,5 +25,21 @@ class ConfigError(VprError):
     """A configuration value or a registry name is invalid."""
 
 
+def is_int(v, lo: int) -> bool:
+    """v is an integer (not a bool) >= lo."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+def is_number(v, lo: float) -> bool:
+    """v is a number (not a bool) >= lo."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v >= lo
+
+
+def require(ok: bool, key: str, value, what: str) -> None:
+    """ConfigError `key must be what, got value` unless ok."""
+    if not ok:
+        raise ConfigError(f"{key} must be {what}, got {value!r}")
+
+
 class BackendError(VprError):
     """The search backend (e.g. a Milvus server) failed or is unreachable; the service answers 503."""

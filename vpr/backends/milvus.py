@@ -186,9 +186,7 @@ class MilvusBackend(SearchBackend):
     # --- build -------------------------------------------------------------------------------------
     @classmethod
     def preflight(cls, conf, index_dir) -> None:
-        mconf = conf["milvus"]
-        if mconf["index"] not in ("auto", "FLAT", "HNSW"):
-            raise ConfigError(f"milvus.index {mconf['index']!r} not in {{auto,FLAT,HNSW}}")
+        mconf = conf["milvus"]  # values checked by config.validate
         uri = resolve_uri(mconf["uri"], index_dir)
         if not is_remote(uri):
             Path(uri).parent.mkdir(parents=True, exist_ok=True)

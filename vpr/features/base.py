@@ -8,6 +8,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..errors import is_int, require
 from ..images import resize_max_side
 
 
@@ -49,6 +50,14 @@ class Extractor:
                 f"{self.name}: unknown options {sorted(unknown)}; valid: {sorted(self.default_conf)}"
             )
         self.conf = SimpleNamespace(**{**self.default_conf, **conf})
+        c = self.conf
+        require(
+            c.resize_max is None or is_int(c.resize_max, 32),
+            "features.resize_max",
+            c.resize_max,
+            "an integer >= 32 or null",
+        )
+        require(is_int(c.max_keypoints, 1), "features.max_keypoints", c.max_keypoints, "an integer >= 1")
 
     def __call__(self, gray: np.ndarray) -> Features:
         """Features of a grayscale uint8 [H, W] image, after the resize policy."""

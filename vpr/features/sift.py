@@ -7,6 +7,7 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
+from ..errors import is_int, is_number, require
 from .base import Extractor
 
 
@@ -35,10 +36,18 @@ class RootSIFT(Extractor):
 
     def __init__(self, conf: dict):
         super().__init__(conf)
-        if self.conf.first_octave not in (-1, 0):
-            from ..errors import ConfigError
-
-            raise ConfigError(f"rootsift: first_octave must be -1 or 0, got {self.conf.first_octave!r}")
+        c = self.conf
+        fo = c.first_octave
+        require(fo in (-1, 0) and not isinstance(fo, bool), "features.first_octave", fo, "-1 or 0")
+        require(
+            is_number(c.contrast_threshold, 0),
+            "features.contrast_threshold",
+            c.contrast_threshold,
+            "a number >= 0",
+        )
+        require(
+            is_int(c.double_below, 0), "features.double_below", c.double_below, "an integer >= 0 (pixels)"
+        )
         self._sift = cv2.SIFT_create(
             nfeatures=int(self.conf.max_keypoints), contrastThreshold=float(self.conf.contrast_threshold)
         )

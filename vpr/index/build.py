@@ -15,6 +15,7 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
+from .. import config
 from ..backends import get_backend
 from ..bovw import InvertedFile
 from ..datasets import Dataset
@@ -198,6 +199,7 @@ def main(
     cluster (address) or a local Ray instance; both write the same index."""
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
+    config.validate(conf)
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, Path(out))
     runner = make_engine(engine, workers, address)
