@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -172,7 +173,7 @@ def _eval(args) -> None:
         ds,
         Path(args.out),
         tuple(args.methods.split(",")) if args.methods else None,
-        tuple(int(n) for n in args.recall.split(",")),
+        args.recall,
         args.radius_m,
         args.shortlist,
         args.rerank,
@@ -279,15 +280,35 @@ def _known_position(path: Path) -> tuple[float, float] | None:
     return (rec.lat, rec.lon) if rec is not None and rec.lat is not None else None
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
+def bounded(cast, lo: float | None = None, hi: float | None = None, open_lo: bool = False):
+    """argparse type: cast(text), finite, within [lo, hi] (lo itself excluded with open_lo)."""
+
+    def parse(text: str):
+        try:
+            value = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not {'an integer' if cast is int else 'a number'}"
+            ) from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if lo is not None and (value <= lo if open_lo else value < lo):
+            raise argparse.ArgumentTypeError(f"{value} must be {'>' if open_lo else '>='} {lo}")
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"{value} must be <= {hi}")
+        return value
+
+    return parse
+
+
+positive_int = bounded(int, 1)
+positive_float = bounded(float, 0, open_lo=True)
+latitude, longitude = bounded(float, -90, 90), bounded(float, -180, 180)
+
+
+def recall_list(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated N >= 1 of recall@N, sorted, duplicates dropped."""
+    return tuple(sorted({positive_int(n.strip()) for n in text.split(",") if n.strip()})) or (1,)
 
 
 def _add_verify_args(p) -> None:
@@ -322,7 +343,9 @@ def _add_dataset_args(p) -> None:
 
     p.add_argument("--format", choices=FORMATS, help="dataset format (default: detected)")
     p.add_argument("--split", help="benchmark split to read (test, val, train; default: first present)")
-    p.add_argument("--place-tolerance", type=int, help="place-labelled sets: numeric labels within +-N match")
+    p.add_argument(
+        "--place-tolerance", type=bounded(int, 0), help="place-labelled sets: numeric labels within +-N match"
+    )
     p.add_argument("--images-root", help=".mat files: folder the image paths are relative to")
     p.add_argument("--utm-zone", help=".mat files: UTM zone of the positions, e.g. 17T")
     p.add_argument("--db-dir", help="place-labelled folder pairs: database sub-folder")
@@ -354,11 +377,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--places", type=positive_int, default=50, help="number of places on the route (default 50)"
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--origin-lat", type=float, default=55.7047, help="latitude of the route start")
-    p.add_argument("--origin-lon", type=float, default=13.1910, help="longitude of the route start")
-    p.add_argument("--spacing-m", type=float, default=30.0, help="distance between places (default 30 m)")
-    p.add_argument("--viewpoint", type=float, default=1.0, help="scale of the query viewpoint change")
-    p.add_argument("--appearance", type=float, default=1.0, help="scale of the query appearance change")
+    p.add_argument("--origin-lat", type=latitude, default=55.7047, help="latitude of the route start")
+    p.add_argument("--origin-lon", type=longitude, default=13.1910, help="longitude of the route start")
+    p.add_argument(
+        "--spacing-m", type=positive_float, default=30.0, help="distance between places (default 30 m)"
+    )
+    p.add_argument(
+        "--viewpoint", type=bounded(float, 0), default=1.0, help="scale of the query viewpoint change"
+    )
+    p.add_argument(
+        "--appearance", type=bounded(float, 0), default=1.0, help="scale of the query appearance change"
+    )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.set_defaults(func=_synth)
 
@@ -371,7 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
         "and how many queries have at least one positive.",
     )
     p.add_argument("path", help="dataset folder or file")
-    p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
+    p.add_argument(
+        "--radius-m", type=positive_float, default=25.0, help="positive radius in metres (default 25)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     _add_dataset_args(p)
     p.set_defaults(func=_dataset_info)
@@ -432,9 +463,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
     p.add_argument("--top-k", type=positive_int, default=10, help="matches to print (default 10)")
     _add_verify_args(p)
-    p.add_argument("--lat", type=float, help="position prior: latitude")
-    p.add_argument("--lon", type=float, help="position prior: longitude")
-    p.add_argument("--radius-m", type=float, default=500.0, help="position prior radius (default 500 m)")
+    p.add_argument("--lat", type=latitude, help="position prior: latitude")
+    p.add_argument("--lon", type=longitude, help="position prior: longitude")
+    p.add_argument(
+        "--radius-m", type=positive_float, default=500.0, help="position prior radius (default 500 m)"
+    )
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
@@ -450,8 +483,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("queries", help="query dataset (folder or file)")
     p.add_argument("--out", required=True, help="output folder for the report")
     p.add_argument("--methods", help="comma-separated methods (default: all the index supports)")
-    p.add_argument("--recall", default="1,5,10,20", help="comma-separated N of recall@N")
-    p.add_argument("--radius-m", type=float, default=25.0, help="positive radius in metres (default 25)")
+    p.add_argument(
+        "--recall",
+        type=recall_list,
+        default=(1, 5, 10, 20),
+        help="comma-separated N of recall@N (default 1,5,10,20)",
+    )
+    p.add_argument(
+        "--radius-m", type=positive_float, default=25.0, help="positive radius in metres (default 25)"
+    )
     _add_verify_args(p)
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
     _add_dataset_args(p)
@@ -492,11 +532,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("index", help="index directory")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument(
+        "--port", type=bounded(int, 0, 65535), default=8000, help="port (default 8000; 0: any free)"
+    )
     p.add_argument("--max-upload-bytes", type=positive_int, help="upload size cap (default 20 MiB)")
     p.add_argument("--max-pixels", type=positive_int, help="decoded-pixel cap (default 40 Mpx)")
     p.add_argument("--max-concurrency", type=positive_int, help="queries computed at once (default 2)")
-    p.add_argument("--max-queue", type=int, help="queries waiting for a slot before 503 (default 64)")
+    p.add_argument(
+        "--max-queue", type=bounded(int, 0), help="queries waiting for a slot before 503 (default 64)"
+    )
     p.set_defaults(func=_serve)
 
     p = sub.add_parser(
