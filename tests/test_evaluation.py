@@ -105,6 +105,12 @@ def test_bad_numbers_on_the_command_line(city_index, city, argv, message, capsys
     assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_prior_needs_both_coordinates(city_index, city, capsys):
+    q = min((city / "images" / "test" / "queries").glob("*.jpg"))
+    assert cli(["query", str(city_index), str(q), "--lat", "55.7"]) == 2
+    assert "a position prior needs both --lat and --lon" in capsys.readouterr().err
+
+
 def test_eval_bad_method(city_index, city, tmp_path, capsys):
     assert cli(["eval", str(city_index), str(city), "--out", str(tmp_path), "--methods", "magic"]) == 2
     assert "unsupported methods ['magic']" in capsys.readouterr().err

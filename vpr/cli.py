@@ -114,10 +114,12 @@ def _query(args) -> None:
     from .retrieval import Retriever
     from .serialize import result_to_dict
 
+    if (args.lat is None) != (args.lon is None):
+        raise ConfigError("a position prior needs both --lat and --lon")
     index = Index.load(args.index)
     retriever = Retriever(index, _verify_conf(args))
     gray = read_gray(args.image)
-    prior = (args.lat, args.lon, args.radius_m) if args.lat is not None and args.lon is not None else None
+    prior = (args.lat, args.lon, args.radius_m) if args.lat is not None else None
     res = retriever.query(
         gray,
         args.method,
