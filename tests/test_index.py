@@ -142,6 +142,18 @@ def test_too_small_database(city, tmp_path):
         build.main(config.resolve("default"), ds, tmp_path / "idx")
 
 
+def test_out_must_be_a_folder(city, city_index, tmp_path, capsys):
+    afile = tmp_path / "notes.txt"
+    afile.write_text("mine")
+    assert cli(["index", str(city), "--out", str(afile)]) == 2
+    assert f"{afile}: exists and is not a folder (--out names a folder" in capsys.readouterr().err
+    assert cli(["eval", str(city_index), str(city), "--out", str(afile), "--limit", "1"]) == 2
+    assert f"{afile}: exists and is not a folder" in capsys.readouterr().err
+    assert afile.read_text() == "mine"
+    assert cli(["query", str(city_index), str(afile)]) == 2
+    assert "notes.txt: not a readable image (unknown or unsupported format)" in capsys.readouterr().err
+
+
 def test_bad_set_option(city, tmp_path, capsys):
     assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", "{vlad: 1"]) == 2
     assert "--set: not valid JSON" in capsys.readouterr().err

@@ -565,6 +565,9 @@ def main(argv: list[str] | None = None) -> int:
     except VprError as exc:
         print(f"vpr: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file system refusal the command did not foresee: still one line
+        print(f"vpr: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("vpr: interrupted", file=sys.stderr)
         return 130

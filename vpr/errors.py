@@ -41,5 +41,11 @@ def require(ok: bool, key: str, value, what: str) -> None:
         raise ConfigError(f"{key} must be {what}, got {value!r}")
 
 
+def require_folder(path, flag: str) -> None:
+    """ConfigError unless path is a folder or does not exist yet (flag: the option that named it)."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{path}: exists and is not a folder ({flag} names a folder to write into)")
+
+
 class BackendError(VprError):
     """The search backend (e.g. a Milvus server) failed or is unreachable; the service answers 503."""

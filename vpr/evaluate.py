@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from . import geo
 from .datasets import Dataset, GeoImage, ground_truth
-from .errors import ConfigError, VprError
+from .errors import ConfigError, VprError, require_folder
 from .evaluation import (
     RECALL_VALUES,
     auc_pr,
@@ -113,6 +113,7 @@ def main(
 ) -> dict:
     """Evaluate the queries of a dataset against an index; writes the report files into out.
     methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors)."""
+    require_folder(Path(out), "--out")
     bad = [m for m in methods or () if m not in METHODS]
     if bad:
         raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")

@@ -34,7 +34,9 @@ def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
             return im.size
     except Image.DecompressionBombError as exc:
         raise ImageError(f"{source}: refused as a decompression bomb ({exc})", 413) from None
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+    except UnidentifiedImageError:
+        raise ImageError(f"{source}: not a readable image (unknown or unsupported format)") from None
+    except (OSError, ValueError) as exc:
         raise ImageError(f"{source}: not a readable image ({exc})") from None
 
 

@@ -19,7 +19,7 @@ from .. import config
 from ..backends import get_backend
 from ..bovw import InvertedFile
 from ..datasets import Dataset
-from ..errors import DatasetError, VprError
+from ..errors import DatasetError, VprError, require_folder
 from ..features.base import dequantize_desc
 from ..images import read_gray
 from ..log import logger
@@ -200,6 +200,7 @@ def main(
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
     config.validate(conf)
+    require_folder(Path(out), "--out")
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, Path(out))
     runner = make_engine(engine, workers, address)
