@@ -150,6 +150,8 @@ def test_out_must_be_a_folder(city, city_index, tmp_path, capsys):
     assert cli(["eval", str(city_index), str(city), "--out", str(afile), "--limit", "1"]) == 2
     assert f"{afile}: exists and is not a folder" in capsys.readouterr().err
     assert afile.read_text() == "mine"
+    assert cli(["serve", str(tmp_path / "none")]) == 2  # not an index: nothing is created there
+    assert "not a vpr index" in capsys.readouterr().err and not (tmp_path / "none").exists()
     assert cli(["query", str(city_index), str(afile)]) == 2
     assert "notes.txt: not a readable image (unknown or unsupported format)" in capsys.readouterr().err
 
@@ -165,7 +167,7 @@ def test_bad_set_option(city, tmp_path, capsys):
         ('{"features": {"max_keypoints": 0}}', "features.max_keypoints must be an integer >= 1, got 0"),
         ('{"features": {"double_below": "x"}}', "features.double_below must be an integer >= 0"),
         ('{"bovw": {"words": 0}}', "bovw.words must be an integer >= 2, got 0"),
-        ('{"bovw": {"stop_fraction": 2}}', "bovw.stop_fraction must be a number in [0, 1), got 2"),
+        ('{"bovw": {"stop_fraction": 2}}', "bovw.stop_fraction must be a number >= 0 and < 1, got 2"),
         ('{"vlad": {"pca_dim": "big"}}', "vlad.pca_dim must be an integer >= 1, got 'big'"),
         ('{"vlad": {"factory": "IVFx"}}', "invalid faiss factory string 'IVFx': could not parse"),
         ('{"milvus": {"index": "IVF"}}', "milvus.index must be auto, FLAT or HNSW, got 'IVF'"),

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from vpr import ann
 from vpr.datasets import Dataset
 from vpr.datasets.base import coords
-from vpr.errors import DatasetError
+from vpr.errors import ConfigError, DatasetError, check_rules, int_rule, is_int, number_rule, require_folder
 from vpr.geo import metric_coords
 from vpr.log import logger
 from vpr.vlad import PCAWhitening
@@ -49,6 +49,44 @@ default_conf = {
     "device": "auto",
     "seed": 0,
 }
+
+
+RULES = {
+    "input_size": (
+        lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x, 32) for x in v),
+        "[width, height], integers >= 32",
+    ),
+    "clusters": int_rule(2),
+    "epochs": int_rule(1),
+    "lr": number_rule(0, open_lo=True),
+    "margin": number_rule(0),
+    "pos_radius_m": number_rule(0, open_lo=True),
+    "neg_radius_m": number_rule(0, open_lo=True),
+    "num_candidates": int_rule(1),
+    "num_hard": int_rule(1),
+    "cache_refresh": int_rule(1),
+    "queries_per_step": int_rule(1),
+    "val_fraction": number_rule(0, 1),
+    "patience": int_rule(1),
+    "pca_dim": int_rule(1),
+    "train_blocks": int_rule(0),
+    "device": (lambda v: isinstance(v, str) and v != "", "auto, cpu or a torch device name"),
+    "seed": int_rule(0),
+}
+
+
+def validate(conf: dict) -> dict:
+    """conf, once every training option is usable (ConfigError naming the option otherwise)."""
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise ConfigError(f"unknown training options {sorted(unknown)}; valid: {sorted(default_conf)}")
+    full = {**default_conf, **conf}
+    check_rules(full, RULES)
+    if full["neg_radius_m"] <= full["pos_radius_m"]:
+        raise ConfigError(
+            "neg_radius_m must be larger than pos_radius_m (negatives lie beyond the positives)"
+        )
+    return conf
 
 
 def _positions(images) -> np.ndarray:
@@ -149,9 +187,10 @@ def _device(name: str) -> torch.device:
 
 def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     """Train (or resume) a NetVLAD model on dataset; returns the path of the best checkpoint."""
+    require_folder(Path(run_dir), "--out")
     saved = run_dir / "state.json"
     previous = json.loads(saved.read_text()).get("conf", {}) if saved.is_file() else {}
-    conf = {**default_conf, **previous, **(conf or {})}  # a resumed run keeps its own settings
+    conf = validate({**default_conf, **previous, **(conf or {})})  # a resumed run keeps its own settings
     torch.manual_seed(conf["seed"])
     run_dir.mkdir(parents=True, exist_ok=True)
     if any(not im.has_position for im in dataset.database + dataset.queries):

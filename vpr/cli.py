@@ -215,9 +215,7 @@ def _train(args) -> None:
     conf = _json_option(args.set, "--set")
     if args.epochs is not None:
         conf["epochs"] = args.epochs
-    unknown = set(conf) - set(train.default_conf)
-    if unknown:
-        raise VprError(f"unknown training options {sorted(unknown)}; valid: {sorted(train.default_conf)}")
+    train.validate(conf)  # before the dataset is read
     best = train.main(_load(args.db, args), Path(args.out), conf)
     print(f"best checkpoint: {best}")
 

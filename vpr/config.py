@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 
-from .errors import ConfigError, is_int, is_number, require
+from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_int, number_rule
 from .features import RootSIFT, get_extractor
 
 DEFAULT = {
@@ -67,50 +67,38 @@ def upgrade(conf: dict) -> dict:
     return {**conf, "features": {**legacy, **conf["features"]}}
 
 
-def _count(lo: int):
-    return lambda v: is_int(v, lo), f"an integer >= {lo}"
-
-
-def _flag():
-    return lambda v: isinstance(v, bool), "true or false"
-
-
 def _text_or_null(what: str):
     return lambda v: v is None or (isinstance(v, str) and v != ""), f"{what} or null"
 
 
 # what each value may be (features are checked by their extractor, the backend name by the registry)
 RULES = {
-    "bovw.words": _count(2),
-    "bovw.sqrt_tf": _flag(),
-    "bovw.stop_fraction": (lambda v: is_number(v, 0) and v < 1, "a number in [0, 1)"),
-    "bovw.train_max_descriptors": _count(1),
-    "vlad.centroids": _count(2),
-    "vlad.pca_dim": _count(1),
+    "bovw.words": int_rule(2),
+    "bovw.sqrt_tf": FLAG_RULE,
+    "bovw.stop_fraction": number_rule(0, 1),
+    "bovw.train_max_descriptors": int_rule(1),
+    "vlad.centroids": int_rule(2),
+    "vlad.pca_dim": int_rule(1),
     "vlad.factory": (lambda v: isinstance(v, str) and v != "", "a faiss factory string or auto"),
     "vlad.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
-    "vlad.train_max_descriptors": _count(1),
-    "local.store_descriptors": _flag(),
+    "vlad.train_max_descriptors": int_rule(1),
+    "local.store_descriptors": FLAG_RULE,
     "backend": (lambda v: isinstance(v, str), "a backend name"),
     "milvus.uri": _text_or_null("a URI or a file path"),
     "milvus.collection": _text_or_null("a collection name"),
     "milvus.index": (lambda v: v in ("auto", "FLAT", "HNSW"), "auto, FLAT or HNSW"),
-    "milvus.hnsw_m": _count(2),
-    "milvus.ef_construction": _count(1),
-    "milvus.ef": _count(1),
-    "milvus.batch": _count(1),
-    "seed": _count(0),
+    "milvus.hnsw_m": int_rule(2),
+    "milvus.ef_construction": int_rule(1),
+    "milvus.ef": int_rule(1),
+    "milvus.batch": int_rule(1),
+    "seed": int_rule(0),
 }
 
 
 def validate(conf: dict) -> dict:
     """conf itself, once every value is one its component accepts (ConfigError naming the key otherwise):
     checked before any work starts, not deep inside a worker process."""
-    for key, (ok, what) in RULES.items():
-        value = conf
-        for part in key.split("."):
-            value = value[part]
-        require(ok(value), key, value, what)
+    check_rules(conf, RULES)
     features = conf["features"]
     if not isinstance(features, dict) or "name" not in features:
         raise ConfigError(f"features must be an object with a name, got {features!r}")

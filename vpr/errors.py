@@ -41,6 +41,32 @@ def require(ok: bool, key: str, value, what: str) -> None:
         raise ConfigError(f"{key} must be {what}, got {value!r}")
 
 
+def int_rule(lo: int):
+    """A check_rules rule: an integer >= lo."""
+    return lambda v: is_int(v, lo), f"an integer >= {lo}"
+
+
+def number_rule(lo: float, hi: float | None = None, open_lo: bool = False):
+    """A check_rules rule: a number >= lo (> lo with open_lo), < hi when hi is given."""
+    what = f"a number {'>' if open_lo else '>='} {lo}" + (f" and < {hi}" if hi is not None else "")
+    return (
+        lambda v: is_number(v, lo) and (v > lo or not open_lo) and (hi is None or v < hi),
+        what,
+    )
+
+
+FLAG_RULE = (lambda v: isinstance(v, bool), "true or false")
+
+
+def check_rules(conf: dict, rules: dict, prefix: str = "") -> None:
+    """ConfigError for the first value that breaks its rule; rules: dotted key -> (test, what it must be)."""
+    for key, (ok, what) in rules.items():
+        value = conf
+        for part in key.split("."):
+            value = value[part]
+        require(ok(value), prefix + key, value, what)
+
+
 def require_folder(path, flag: str) -> None:
     """ConfigError unless path is a folder or does not exist yet (flag: the option that named it)."""
     if path.exists() and not path.is_dir():

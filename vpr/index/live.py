@@ -47,6 +47,9 @@ def write_durable(path: Path, data: bytes) -> None:
 @contextmanager
 def writer_lock(index_dir: Path, who: str):
     """Exclusive right to change INDEX/live and publish versions: one `vpr serve` or one `vpr compact`."""
+    from .store import current_version
+
+    current_version(index_dir)  # not an index: say so, and create nothing there
     path = Path(index_dir) / "live" / ".writer.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a+") as f:
