@@ -1,4 +1,6 @@
-"""User-facing errors: each carries a message that says what is wrong and where."""
+"""User-facing errors: each carries a message that says what is wrong and where; the checks that raise them."""
+
+import math
 
 
 class VprError(Exception):
@@ -31,8 +33,8 @@ def is_int(v, lo: int) -> bool:
 
 
 def is_number(v, lo: float) -> bool:
-    """v is a number (not a bool) >= lo."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and v >= lo
+    """v is a finite number (not a bool) >= lo."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= lo
 
 
 def require(ok: bool, key: str, value, what: str) -> None:
@@ -58,13 +60,14 @@ def number_rule(lo: float, hi: float | None = None, open_lo: bool = False):
 FLAG_RULE = (lambda v: isinstance(v, bool), "true or false")
 
 
-def check_rules(conf: dict, rules: dict, prefix: str = "") -> None:
+def check_rules(conf: dict, rules: dict) -> None:
     """ConfigError for the first value that breaks its rule; rules: dotted key -> (test, what it must be)."""
     for key, (ok, what) in rules.items():
-        value = conf
-        for part in key.split("."):
+        value, parts = conf, key.split(".")
+        for i, part in enumerate(parts):
+            require(isinstance(value, dict), ".".join(parts[:i]), value, "an object")
             value = value[part]
-        require(ok(value), prefix + key, value, what)
+        require(ok(value), key, value, what)
 
 
 def require_folder(path, flag: str) -> None:
