@@ -177,13 +177,9 @@ class Index:
     def positions_of(self, ids: np.ndarray) -> np.ndarray:
         """Positions of many image ids, -1 for an id the index does not hold."""
         ids = np.asarray(ids, np.int64)
-        base = self.images.ids
-        p = np.minimum(np.searchsorted(base, ids), max(len(base) - 1, 0))
-        found = (base[p] == ids) if len(base) else np.zeros(len(ids), bool)
-        live = np.array([self._live_pos.get(int(i), -1) for i in ids[~found]], np.int64)
-        out = np.full(len(ids), -1, np.int64)
-        out[found] = p[found]
-        out[~found] = live
+        out = self.images.positions_of(ids)
+        missing = out < 0
+        out[missing] = [self._live_pos.get(int(i), -1) for i in ids[missing]]
         return out
 
     def next_id(self) -> int:

@@ -105,9 +105,7 @@ class ImageTable:
         return len(self.ids)
 
     def __getitem__(self, pos: int) -> dict:
-        with self._lock:
-            r = self._con.execute(f"{self._select} WHERE id = ?", (int(self.ids[pos]),)).fetchone()
-        return dict(zip(IMAGE_COLUMNS, r))
+        return self.rows([pos])[0]
 
     def rows(self, positions) -> list[dict]:
         """The rows at many positions, in that order (one query per 500, under SQLite's variable limit)."""
@@ -136,9 +134,17 @@ class ImageTable:
             yield from (dict(zip(IMAGE_COLUMNS, r)) for r in page)
             last = page[-1][0]
 
+    def positions_of(self, ids) -> np.ndarray:
+        """Positions of image ids (the ids are sorted: a binary search), -1 for an id not in the table."""
+        ids = np.asarray(ids, np.int64)
+        if not len(self.ids):
+            return np.full(len(ids), -1, np.int64)
+        p = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
+        return np.where(self.ids[p] == ids, p, -1)
+
     def position(self, image_id: int) -> int | None:
-        p = int(np.searchsorted(self.ids, image_id))
-        return p if p < len(self.ids) and self.ids[p] == image_id else None
+        p = int(self.positions_of([image_id])[0])
+        return None if p < 0 else p
 
     def close(self) -> None:
         self._con.close()
