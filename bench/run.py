@@ -3,6 +3,7 @@
 index: indexing throughput and bytes per database image on a synthetic city (both traverses indexed).
 query: per-stage query latency (decode+extract, encode, BoVW, VLAD ANN, re-rank) and verification cost.
 ann:   faiss IVF-PQ at N synthetic VLAD-like vectors: bytes/vector, latency, recall@10 vs exact.
+quality: R@1/R@5 of every method and stage on the real sets in ../shared/data, beside a naive baseline.
 scale: indexing on the local engine vs Ray, faiss vs Milvus Lite search latency, sizing for 10M/100M.
 """
 
@@ -22,7 +23,7 @@ from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.evaluate import memory_report
-from vpr.images import decode_gray
+from vpr.images import decode_image
 from vpr.index import Index, build
 from vpr.log import setup_logging
 from vpr.retrieval import Retriever
@@ -102,7 +103,7 @@ def bench_query(args) -> dict:
         for q in queries:
             data = q.read_bytes()
             t0 = time.perf_counter()
-            gray = decode_gray(data)
+            gray = decode_image(data)
             t_dec = (time.perf_counter() - t0) * 1e3
             qf, tim = r.encode(gray)
             t1 = time.perf_counter()
@@ -217,6 +218,14 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--queries", type=int, default=50, help="queries timed per backend")
     p.add_argument("--cores", type=int, default=0, help="cores of this machine (default: all)")
+    p = sub.add_parser(
+        "quality", help="R@1/R@5 per method on the real sets of ../shared/data, with a naive baseline"
+    )
+    p.add_argument(
+        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
+    )
+    p.add_argument("--preset", default="default")
+    p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
     p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     args = parser.parse_args()
     setup_logging()
@@ -236,6 +245,11 @@ def main() -> None:
                     n=100,
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
+        return
+    if args.what == "quality":
+        from .quality import bench_quality
+
+        bench_quality(args)
         return
     if args.what == "scale":
         from .scale import bench_scale

@@ -25,6 +25,14 @@ from .state import State
 STATIC = Path(__file__).parent / "static"
 
 
+KNOWN_METHODS = {"GET", "HEAD", "POST", "PUT", "DELETE", "OPTIONS", "PATCH"}
+# the page loads only its own script, style and images (thumbnails, the dropped photo as a blob: URL)
+CSP = (
+    "default-src 'self'; img-src 'self' blob: data:; object-src 'none'; base-uri 'none'; "
+    "frame-ancestors 'none'; form-action 'self'"
+)
+
+
 def create_app(settings: Settings | None = None, index: Index | None = None) -> FastAPI:
     """The app; with index given, the caller has loaded it and holds the index's writer lock."""
     settings = settings or Settings()
@@ -86,7 +94,12 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
         route = request.scope.get("route")
         state = getattr(request.app.state, "vpr", None)
         if state is not None:
-            state.metrics.count(request.method, getattr(route, "path", "unmatched"), response.status_code)
+            # only known methods and routes become metric labels: made-up ones must not grow /metrics
+            method = request.method if request.method in KNOWN_METHODS else "other"
+            state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
+        if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
+            response.headers.setdefault("Content-Security-Policy", CSP)
+            response.headers.setdefault("X-Content-Type-Options", "nosniff")
         return response
 
     return app

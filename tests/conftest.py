@@ -31,6 +31,15 @@ def city(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def city_index(city, tmp_path_factory) -> Path:
+    """The default index of the city (with the learned global descriptor)."""
     out = tmp_path_factory.mktemp("index")
     build.main(config.resolve("default"), load_dataset(city), out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def classic_index(city, tmp_path_factory) -> Path:
+    """The city indexed with the local-feature methods only (`vpr index --no-cnn`)."""
+    out = tmp_path_factory.mktemp("classic")
+    build.main(config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), out)
     return out

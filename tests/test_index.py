@@ -33,6 +33,11 @@ def test_manifest_and_layout(city_index):
     assert manifest["config"]["features"]["name"] == "rootsift" and "numpy" in manifest["packages"]
     for rel in ("images.sqlite", "bovw/ptr.npy", "vlad/ann.faiss", "local/kpts.npy", "local/words.npy"):
         assert len(manifest["files"][rel]["sha256"]) == 64
+    # the learned descriptor by default: its model travels with the index, checksummed like the rest
+    for rel in ("netvlad/model.onnx", "netvlad/vectors.npy", "netvlad/encoder.json"):
+        assert len(manifest["files"][rel]["sha256"]) == 64
+    assert manifest["config"]["global"] == {"enabled": True, "colour": True}  # the city is in colour
+    assert np.load(version / "netvlad" / "vectors.npy").shape == (40, 1920)
     assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
     assert all(r["path"].startswith("/") for r in Index.load(city_index).images)  # usable from any cwd
 
@@ -51,9 +56,13 @@ def test_round_trip_and_query(city_index, city):
 
 def test_zero_keypoint_query_answers_empty(city_index):
     retriever = Retriever(Index.load(city_index))
-    for method in ("bovw", "vlad", "fused"):
-        res = retriever.query(np.full((480, 640), 127, np.uint8), method=method)
+    blank = np.full((480, 640), 127, np.uint8)
+    for method in ("bovw", "vlad"):
+        res = retriever.query(blank, method=method)
         assert res.matches == [] and res.estimate is None and res.num_keypoints == 0
+    # the learned descriptor needs no keypoints: candidates, but nothing verifies, so no position
+    res = retriever.query(blank, method="fused")
+    assert len(res.matches) == 10 and res.estimate is None and res.num_keypoints == 0
 
 
 def test_corrupt_file_is_refused(city_index, tmp_path):
@@ -102,7 +111,8 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     ds = load_dataset(city)
     ds.database = ds.database[:12]
     out = tmp_path / "small"
-    version = build.main(config.resolve("default"), ds, out, vocabulary=city_index, workers=1)
+    conf = config.resolve("default", {"global": {"enabled": False}})
+    version = build.main(conf, ds, out, vocabulary=city_index, workers=1)
     manifest = json.loads((version / "manifest.json").read_text())
     assert manifest["vocabulary_from"] == str(city_index)
     assert manifest["counts"]["bovw_words"] == Index.load(city_index).books.bovw.size
@@ -110,17 +120,13 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     calls = []
     real = build._extract_chunk
     monkeypatch.setattr(build, "_extract_chunk", lambda paths: calls.append(len(paths)) or real(paths))
-    work = build._work_dir(out, [im.path for im in ds.database], config.resolve("default")["features"])
+    work = build._work_dir(out, [im.path for im in ds.database], build.work_key(conf, None))
     inline = LocalEngine(1)
-    build.extract_features(
-        [im.path for im in ds.database], config.resolve("default")["features"], work, inline
-    )
+    build.extract_features([im.path for im in ds.database], conf["features"], work, inline)
     assert calls == [12]
-    build.extract_features(
-        [im.path for im in ds.database], config.resolve("default")["features"], work, inline
-    )
+    build.extract_features([im.path for im in ds.database], conf["features"], work, inline)
     assert calls == [12]  # nothing extracted twice
-    v2 = build.main(config.resolve("default"), ds, out, vocabulary=city_index, workers=1)
+    v2 = build.main(conf, ds, out, vocabulary=city_index, workers=1)
     assert v2.name == "v0002" and current_version(out) == v2 and calls == [12]
 
 

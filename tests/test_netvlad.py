@@ -119,9 +119,9 @@ def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
     assert (min((tmp_path / "served").glob("v0002")) / "netvlad" / "model.onnx").is_file()
 
 
-def test_netvlad_on_an_index_without_it(city_index, city, capsys):
+def test_netvlad_on_an_index_without_it(classic_index, city, capsys):
     q = min((city / "images" / "test" / "queries").glob("*.jpg"))
-    assert cli(["query", str(city_index), str(q), "--method", "netvlad"]) == 2
+    assert cli(["query", str(classic_index), str(q), "--method", "netvlad"]) == 2
     assert "no NetVLAD descriptors" in capsys.readouterr().err
 
 

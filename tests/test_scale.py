@@ -116,7 +116,12 @@ def _flipped(city, i):
 
 def _add(index, qf) -> int:
     return index.add(
-        {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""}, qf.kpts, qf.desc, qf.words, qf.vlad
+        {"name": "new", "lat": 55.8, "lon": 13.3, "path": ""},
+        qf.kpts,
+        qf.desc,
+        qf.words,
+        qf.vlad,
+        netvlad=qf.netvlad,
     )
 
 

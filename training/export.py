@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,16 +45,18 @@ def main(
     dim = model.whiten.out_features
     example = torch.from_numpy(load_inputs(db_paths[:1], size))
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        model,
-        (example,),
-        str(out),
-        input_names=["image"],
-        output_names=["descriptor"],
-        dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}},
-        opset_version=17,
-        dynamo=False,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.onnx's tracer warnings say nothing a user can act on
+        torch.onnx.export(
+            model,
+            (example,),
+            str(out),
+            input_names=["image"],
+            output_names=["descriptor"],
+            dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}},
+            opset_version=17,
+            dynamo=False,
+        )
     proto = onnx.load(str(out))
     meta = {
         "input_size": list(size),

@@ -93,6 +93,10 @@ def _index(args) -> None:
         overrides["milvus"] = {**overrides.get("milvus", {}), **milvus}
     if args.address and args.engine != "ray":
         raise ConfigError("--address needs --engine ray")
+    if args.no_cnn:
+        if args.netvlad:
+            raise ConfigError("--no-cnn and --netvlad exclude each other")
+        overrides["global"] = {**overrides.get("global", {}), "enabled": False}
     conf = config.resolve(args.preset, overrides)
     ds = _load(args.dataset, args)
     version = build.main(
@@ -109,7 +113,7 @@ def _index(args) -> None:
 
 
 def _query(args) -> None:
-    from .images import read_gray
+    from .images import as_gray, read_image
     from .index import Index
     from .retrieval import Retriever
     from .serialize import result_to_dict
@@ -118,7 +122,7 @@ def _query(args) -> None:
         raise ConfigError("a position prior needs both --lat and --lon")
     index = Index.load(args.index)
     retriever = Retriever(index, _verify_conf(args))
-    gray = read_gray(args.image)
+    gray = read_image(args.image)
     prior = (args.lat, args.lon, args.radius_m) if args.lat is not None else None
     res = retriever.query(
         gray,
@@ -135,7 +139,7 @@ def _query(args) -> None:
         draw_result(
             index,
             args.image,
-            gray,
+            as_gray(gray),
             res,
             Path(args.show),
             retriever.index.extractor,
@@ -322,9 +326,10 @@ def _add_verify_args(p) -> None:
     )
     p.add_argument(
         "--verify-mode",
-        default="words",
-        choices=("words", "descriptors"),
-        help="tentative matches from shared visual words (fast) or descriptor matching",
+        default="auto",
+        choices=("auto", "words", "descriptors"),
+        help="tentative matches from shared visual words (fast) or descriptor matching; auto (default): "
+        "descriptors when the index's vocabulary is too small for words",
     )
     p.add_argument(
         "--model",
@@ -426,7 +431,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
     p.add_argument(
-        "--netvlad", metavar="MODEL.onnx", help="also index NetVLAD descriptors (from `vpr export`)"
+        "--netvlad",
+        metavar="MODEL.onnx",
+        help="learned global descriptor from this model (a trained NetVLAD from `vpr export`) instead of "
+        "the default ImageNet EfficientNet-Lite0 GeM pyramid",
+    )
+    p.add_argument(
+        "--no-cnn",
+        action="store_true",
+        help="no learned global descriptor: the classic local-feature methods only (bovw, vlad)",
     )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.add_argument(

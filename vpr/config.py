@@ -20,6 +20,9 @@ DEFAULT = {
         "train_max_descriptors": 200_000,
     },
     "local": {"store_descriptors": True},
+    # the learned global descriptor (method `netvlad`): the default network of vpr.models unless
+    # `vpr index --netvlad MODEL`; colour "auto" shows the network grey images when the database is grey
+    "global": {"enabled": True, "colour": "auto"},
     # where global descriptors and BoVW vectors are searched: "faiss" (embedded, the default) or "milvus"
     "backend": "faiss",
     "milvus": {
@@ -64,7 +67,9 @@ def upgrade(conf: dict) -> dict:
     """An index manifest's configuration with the options older versions did not record filled in
     with the values those versions used, so their queries are extracted the way the index was."""
     legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
-    return {**conf, "features": {**legacy, **conf["features"]}}
+    # before the learned descriptor was a default, an index had one only when built with --netvlad
+    glob = conf.get("global", {"enabled": False, "colour": False})
+    return {**conf, "features": {**legacy, **conf["features"]}, "global": glob}
 
 
 def _text_or_null(what: str):
@@ -83,6 +88,8 @@ RULES = {
     "vlad.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
     "vlad.train_max_descriptors": int_rule(1),
     "local.store_descriptors": FLAG_RULE,
+    "global.enabled": FLAG_RULE,
+    "global.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
     "backend": (lambda v: isinstance(v, str), "a backend name"),
     "milvus.uri": _text_or_null("a URI or a file path"),
     "milvus.collection": _text_or_null("a collection name"),

@@ -25,7 +25,7 @@ from .evaluation import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .images import read_gray
+from .images import read_image
 from .index import Index
 from .log import logger
 from .retrieval import METHODS, Retriever
@@ -145,7 +145,7 @@ def _evaluate(
     t_start = time.perf_counter()
     for q in tqdm(qims, desc="eval", unit="query"):
         try:
-            gray = read_gray(q.path)
+            gray = read_image(q.path)
         except VprError as exc:
             failed.append(str(exc))
             gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer

@@ -40,13 +40,15 @@ def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
         raise ImageError(f"{source}: not a readable image ({exc})") from None
 
 
-def decode_gray(
+def decode_image(
     data: bytes,
     source: str = "image",
     max_pixels: int = DEFAULT_MAX_PIXELS,
     allowed: tuple[str, ...] | None = None,
+    colour: bool = True,
 ) -> np.ndarray:
-    """Decode bytes to a grayscale uint8 [H, W] image, refusing unknown formats and oversized images."""
+    """Decode bytes to a BGR uint8 [H, W, 3] image (grayscale [H, W] with colour False), refusing unknown
+    formats and oversized images."""
     if not data:
         raise ImageError(f"{source}: empty file")
     fmt = sniff_format(data)
@@ -55,20 +57,42 @@ def decode_gray(
     w, h = image_size(data, source)
     if w * h > max_pixels:
         raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    flag = cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None or img.size == 0:
         raise ImageError(f"{source}: image data is truncated or corrupt")
     return img
 
 
-def read_gray(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """Read an image file as grayscale uint8 [H, W]; a missing or broken file raises ImageError."""
+def decode_gray(
+    data: bytes,
+    source: str = "image",
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    allowed: tuple[str, ...] | None = None,
+) -> np.ndarray:
+    """Decode bytes to a grayscale uint8 [H, W] image (see decode_image)."""
+    return decode_image(data, source, max_pixels, allowed, colour=False)
+
+
+def read_image(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS, colour: bool = True) -> np.ndarray:
+    """Read an image file as BGR uint8 [H, W, 3] (or grayscale [H, W]); a missing or broken file raises
+    ImageError."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise ImageError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    return decode_gray(data, str(path), max_pixels)
+    return decode_image(data, str(path), max_pixels, colour=colour)
+
+
+def read_gray(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Read an image file as grayscale uint8 [H, W]."""
+    return read_image(path, max_pixels, colour=False)
+
+
+def as_gray(img: np.ndarray) -> np.ndarray:
+    """The grayscale [H, W] version of a BGR or grayscale image (local features see grey)."""
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
 
 def resize_max_side(img: np.ndarray, max_side: int | None) -> tuple[np.ndarray, float]:

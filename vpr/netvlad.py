@@ -1,4 +1,11 @@
-"""NetVLAD inference with onnxruntime (no torch): the exported model records its input size."""
+"""Learned global descriptors with onnxruntime (no torch).
+
+Two kinds of exported model, told apart by their `vpr` metadata:
+- `feature-maps` (the default of every index): ImageNet EfficientNet-Lite0 cut at several stages; the
+  maps are pooled here by a spatial GeM pyramid (`gem_pyramid`), so no fitting to the database is needed.
+- a NetVLAD export (`vpr export`, trained or k-means-initialised): pooling and whitening inside the model,
+  a fixed input size.
+"""
 
 from __future__ import annotations
 
@@ -12,43 +19,127 @@ from .errors import ConfigError
 
 MEAN = np.array((0.485, 0.456, 0.406), np.float32)[:, None, None]
 STD = np.array((0.229, 0.224, 0.225), np.float32)[:, None, None]
+GEM_P = 3.0
 
 
-def preprocess(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """[3, H, W] float32 network input from a grayscale uint8 image: resized to size (width, height),
-    replicated to 3 channels (the query path decodes grayscale) and ImageNet-normalised.
+def to_rgb(img: np.ndarray, colour: bool) -> np.ndarray:
+    """[H, W, 3] uint8 RGB from a BGR or grayscale image; colour False gives the grey image x3."""
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    if not colour:
+        return np.repeat(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)[:, :, None], 3, axis=2)
+    return img[:, :, ::-1]
+
+
+def normalise(rgb: np.ndarray) -> np.ndarray:
+    """[3, H, W] float32 network input: /255 and ImageNet mean/std."""
+    return (rgb.astype(np.float32).transpose(2, 0, 1) / 255.0 - MEAN) / STD
+
+
+def preprocess(img: np.ndarray, size: tuple[int, int], colour: bool = False) -> np.ndarray:
+    """[3, H, W] input resized to size (width, height): the NetVLAD exports' fixed-size convention.
     Training and export use this same function."""
-    img = cv2.resize(gray, tuple(size), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    return (np.repeat(img[None], 3, axis=0) - MEAN) / STD
+    return normalise(cv2.resize(to_rgb(img, colour), tuple(size), interpolation=cv2.INTER_AREA))
+
+
+def resize_long_side(img: np.ndarray, long_side: int, stride: int = 16) -> np.ndarray:
+    """img resized (up or down) so its longer side is long_side, both sides multiples of stride."""
+    h, w = img.shape[:2]
+    s = long_side / max(h, w)
+    size = (max(stride, round(w * s / stride) * stride), max(stride, round(h * s / stride) * stride))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+
+
+def l2n(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return x / (np.linalg.norm(x, axis=axis, keepdims=True) + 1e-12)
+
+
+def gem_grid(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.ndarray:
+    """[rows * cols * C] GeM of each cell of a rows x cols grid over fmap [C, h, w], each cell L2-normalised.
+    Cells split the map as evenly as integers allow; a map smaller than the grid reuses its edge cells."""
+    c, h, w = fmap.shape
+    x = np.clip(fmap, 1e-6, None) ** p
+    out = []
+    for a in range(rows):
+        r0 = min(a * h // rows, h - 1)
+        r1 = max((a + 1) * h // rows, r0 + 1)
+        for b in range(cols):
+            c0 = min(b * w // cols, w - 1)
+            c1 = max((b + 1) * w // cols, c0 + 1)
+            out.append(l2n(x[:, r0:r1, c0:c1].reshape(c, -1).mean(1) ** (1.0 / p)))
+    return np.concatenate(out)
+
+
+def gem_pyramid(fmaps: list[np.ndarray], parts: list[dict]) -> np.ndarray:
+    """[D] unit descriptor: the parts' grid GeMs, each unit-normalised and scaled by sqrt(weight), so the
+    cosine of two descriptors is the weighted mean of the parts' cosines."""
+    pieces = [np.sqrt(pt["weight"]) * l2n(gem_grid(f, *pt["grid"])) for f, pt in zip(fmaps, parts)]
+    return l2n(np.concatenate(pieces)).astype(np.float32)
 
 
 class NetVLADEncoder:
-    """Grayscale uint8 images -> L2-normalised (whitened) NetVLAD descriptors [N, dim]."""
+    """Images (BGR [H, W, 3] or grayscale [H, W] uint8) -> L2-normalised global descriptors [N, dim]."""
 
-    def __init__(self, model_path: str | Path, threads: int | None = None):
+    def __init__(self, model_path: str | Path, threads: int | None = None, colour: bool | None = None):
         import onnxruntime as ort
 
         path = Path(model_path)
         if not path.is_file():
-            raise ConfigError(f"{path}: no such NetVLAD model (export one with `vpr export`)")
+            raise ConfigError(f"{path}: no such model (export one with `vpr export`)")
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
             raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         if "vpr" not in meta:
-            raise ConfigError(f"{path}: not a vpr NetVLAD export (no 'vpr' metadata)")
+            raise ConfigError(f"{path}: not a vpr model export (no 'vpr' metadata)")
         self.meta = json.loads(meta["vpr"])
-        self.size = tuple(self.meta["input_size"])  # (width, height)
-        self.dim = int(self.meta["dim"])
+        self.kind = self.meta.get("kind", "netvlad")
+        # NetVLAD exports were trained on the grey image; the pyramid sees colour unless told otherwise
+        default = self.kind == "feature-maps"
+        self.colour = bool(self.meta.get("colour", default)) if colour is None else colour
+        if self.kind == "feature-maps":
+            self.parts = self.meta["parts"]
+            self.long_side = int(self.meta["long_side"])
+            self.dim = sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in self.parts)
+        else:
+            self.size = tuple(self.meta["input_size"])  # (width, height)
+            self.dim = int(self.meta["dim"])
         self.path = path
 
-    def __call__(self, grays: list[np.ndarray], batch: int = 8) -> np.ndarray:
+    def describe(self) -> str:
+        if self.kind == "feature-maps":
+            grids = ", ".join(f"block {pt['block']} {pt['grid'][0]}x{pt['grid'][1]}" for pt in self.parts)
+            return (
+                f"{self.meta['backbone']} GeM pyramid ({grids}; {self.dim}-d, longer side "
+                f"{self.long_side} px, {'colour' if self.colour else 'grey'})"
+            )
+        return f"NetVLAD ({self.dim}-d, input {self.size[0]}x{self.size[1]})"
+
+    def __call__(self, images: list[np.ndarray], batch: int = 8) -> np.ndarray:
+        if not images:
+            return np.zeros((0, self.dim), np.float32)
+        if self.kind == "feature-maps":  # sizes differ with the aspect ratio: one image per run
+            return np.stack([self._pyramid(img) for img in images])
         out = []
-        for i in range(0, len(grays), batch):
-            x = np.stack([preprocess(g, self.size) for g in grays[i : i + batch]])
+        for i in range(0, len(images), batch):
+            x = np.stack([preprocess(g, self.size, self.colour) for g in images[i : i + batch]])
             out.append(self.session.run(None, {"image": x})[0])
-        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
+        return np.concatenate(out)
+
+    def _pyramid(self, img: np.ndarray) -> np.ndarray:
+        x = normalise(resize_long_side(to_rgb(img, self.colour), self.long_side))[None]
+        fmaps = [f[0] for f in self.session.run(None, {"image": x})]
+        return gem_pyramid(fmaps, self.parts)
+
+
+def is_grey(img: np.ndarray, tol: float = 2.0) -> bool:
+    """Whether a decoded image carries no colour (a greyscale file, or three equal channels)."""
+    if img.ndim == 2:
+        return True
+    small = cv2.resize(img, (64, 64), interpolation=cv2.INTER_AREA).astype(np.int16)
+    return float(np.abs(small - small[:, :, :1]).mean()) <= tol

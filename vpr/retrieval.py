@@ -10,14 +10,25 @@ import numpy as np
 
 from . import geo
 from .errors import ConfigError
-from .images import DEFAULT_MAX_PIXELS, decode_gray
+from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.encode import encode, extract
-from .verify import Verification, verify_conf, verify_pair
+from .verify import Verification, resolve_mode, verify_conf, verify_pair
 
 METHODS = ("bovw", "vlad", "netvlad", "fused")
 STAGES = ("exact", "ann")
 RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
+# Every stream's list is fused at this depth whatever top_k or the shortlist, so a query's answer never
+# depends on how many results are asked for.
+FUSE_DEPTH = 100
+# Stream weights in `fused`, from measured reliability (README, "Quality"): on real photos the learned
+# descriptor is far ahead, so the local-feature streams only break its near-ties (with a small k the top
+# ranks dominate); without it (--no-cnn) BoVW and VLAD weigh the same, with the classic k.
+FUSION_WEIGHTS = {"netvlad": 1.0, "bovw": 0.1, "vlad": 0.1}
+FUSION_K = 10
+# A verified candidate replaces the retrieval's top-1 only when its inliers are decisive: at least this many
+# times those of every rival (a candidate not within CONSISTENT_M of it) and >= min_inliers.
+DECISIVE_RATIO = 1.5
 CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
 
 
@@ -61,12 +72,15 @@ class QueryResult:
     query_kpts: np.ndarray | None = None  # [N, 4], what the inlier correspondences index into
 
 
-def rrf(rankings: list[np.ndarray], k: int = RRF_K) -> tuple[np.ndarray, np.ndarray]:
-    """Reciprocal-rank fusion: score(id) = sum over rankings of 1 / (k + rank), rank from 1; best first."""
+def rrf(
+    rankings: list[np.ndarray], k: int = RRF_K, weights: list[float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted reciprocal-rank fusion: score(id) = sum over rankings of w / (k + rank), rank from 1;
+    (scores, ids) best first, ties by the lower id."""
     scores: dict[int, float] = {}
-    for ids in rankings:
+    for ids, w in zip(rankings, weights or [1.0] * len(rankings)):
         for rank, i in enumerate(ids.tolist(), start=1):
-            scores[i] = scores.get(i, 0.0) + 1.0 / (k + rank)
+            scores[i] = scores.get(i, 0.0) + w / (k + rank)
     if not scores:
         return np.zeros(0, np.float32), np.zeros(0, np.int64)
     ids = np.array(list(scores), np.int64)
@@ -81,10 +95,15 @@ class Retriever:
     def __init__(self, index: Index, verify: dict | None = None, time_budget_ms: float = 5000.0):
         self.index = index
         self.verify_conf = verify_conf(verify)
+        self.verify_conf.mode = resolve_mode(
+            self.verify_conf.mode, index.books.bovw.size, index.local.desc is not None
+        )
         self.time_budget_ms = time_budget_ms
         self.last_verify_ms = 0.0
 
     def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
+        """Query features of an image (BGR [H, W, 3] or grayscale [H, W]; local features see grey, the
+        learned descriptor colour), with per-step timings."""
         t0 = time.perf_counter()
         kpts, desc = extract(self.index.extractor, gray)
         t1 = time.perf_counter()
@@ -124,14 +143,18 @@ class Retriever:
             return self._global(method, qf, k, stage, prior)
         if method == "bovw":
             return self.index.bovw_search(qf.words, k, prior)
-        # fused: BoVW + VLAD, + NetVLAD when the index has it
-        rankings = [
-            self.index.bovw_search(qf.words, k, prior)[1],
-            self._global("vlad", qf, k, stage, prior)[1],
-        ]
+        # fused: BoVW + VLAD, + the learned descriptor when the index has it, each FUSE_DEPTH deep
+        depth = max(k, FUSE_DEPTH)
+        streams = {
+            "bovw": self.index.bovw_search(qf.words, depth, prior)[1],
+            "vlad": self._global("vlad", qf, depth, stage, prior)[1],
+        }
         if qf.netvlad is not None:
-            rankings.append(self._global("netvlad", qf, k, stage, prior)[1])
-        s, ids = rrf(rankings)
+            streams["netvlad"] = self._global("netvlad", qf, depth, stage, prior)[1]
+        if "netvlad" in streams:
+            s, ids = rrf(list(streams.values()), FUSION_K, [FUSION_WEIGHTS[m] for m in streams])
+        else:
+            s, ids = rrf(list(streams.values()))
         return s[:k], ids[:k]
 
     def verify(
@@ -180,12 +203,15 @@ class Retriever:
         shortlist: int,
         cache: dict | None = None,
     ) -> list[Match]:
-        """The candidates as matches ordered by verified inliers (>= min_inliers), ties by retrieval score;
-        candidates beyond the shortlist keep their retrieval order after the verified ones."""
+        """The candidates as matches in retrieval order, each with its verification; the best verified one
+        moves to the top only when its evidence is decisive (see decisive_winner)."""
         matches = self._matches(ids, scores)
         for m, v in zip(matches, self.verify(qf, ids[:shortlist], cache)):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
-        matches.sort(key=lambda m: (-self._rank_inliers(m), -m.score))
+        latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
+        win = decisive_winner([m.inliers or 0 for m in matches], self.verify_conf.min_inliers, latlon=latlon)
+        if win is not None:
+            matches.insert(0, matches.pop(win))
         return matches
 
     def query(
@@ -233,15 +259,12 @@ class Retriever:
         **kw,
     ) -> QueryResult:
         t0 = time.perf_counter()
-        gray = decode_gray(data, source, max_pixels, allowed)
+        gray = decode_image(data, source, max_pixels, allowed)
         decode_ms = (time.perf_counter() - t0) * 1e3
         res = self.query(gray, **kw)
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms
         return res
-
-    def _rank_inliers(self, m: Match) -> int:
-        return m.inliers if m.inliers is not None and m.inliers >= self.verify_conf.min_inliers else 0
 
     def _matches(self, positions: np.ndarray, scores: np.ndarray) -> list[Match]:
         rows = self.index.rows(positions.tolist())
@@ -249,6 +272,28 @@ class Retriever:
             Match(r["id"], r["name"], r["lat"], r["lon"], float(s), pos=p)
             for r, s, p in zip(rows, scores.tolist(), positions.tolist())
         ]
+
+
+def decisive_winner(
+    inliers: list[int], min_inliers: int, ratio: float = DECISIVE_RATIO, latlon: np.ndarray | None = None
+) -> int | None:
+    """Index of the candidate with the most inliers if they are decisive: >= min_inliers and > ratio times
+    those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
+    other candidates, except those within CONSISTENT_M of it when latlon [N, 2] (NaN: unknown) says so:
+    neighbouring views of one place support it rather than contest it."""
+    if not len(inliers):
+        return None
+    n = np.asarray(inliers, float)
+    best = int(np.argmax(n))  # the first of equal maxima: the better-retrieved one
+    rival = np.arange(len(n)) != best
+    if latlon is not None and np.isfinite(latlon[best]).all():
+        with np.errstate(invalid="ignore"):
+            near = (
+                geo.haversine_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= CONSISTENT_M
+            )
+        rival &= ~near
+    rest = float(n[rival].max()) if rival.any() else 0.0
+    return best if n[best] >= max(min_inliers, ratio * rest) and n[best] > rest else None
 
 
 def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:

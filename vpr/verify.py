@@ -18,7 +18,7 @@ default_conf = {
     "max_iters": 2000,
     "confidence": 0.999,
     "ratio": 0.85,
-    "mode": "words",
+    "mode": "auto",  # words, descriptors, or auto: descriptors when the vocabulary is too small for words
     "min_inliers": 12,
 }
 
@@ -31,8 +31,8 @@ def verify_conf(conf: dict | None = None) -> SimpleNamespace:
         raise ConfigError(f"unknown verification options {sorted(unknown)}; valid: {sorted(default_conf)}")
     if conf["model"] not in MIN_MATCHES:
         raise ConfigError(f"unsupported model {conf['model']!r} not in {{{','.join(MIN_MATCHES)}}}")
-    if conf["mode"] not in MATCHERS:
-        raise ConfigError(f"unsupported matching mode {conf['mode']!r} not in {{{','.join(MATCHERS)}}}")
+    if conf["mode"] not in MODES:
+        raise ConfigError(f"unsupported matching mode {conf['mode']!r} not in {{{','.join(MODES)}}}")
     return SimpleNamespace(**conf)
 
 
@@ -77,6 +77,17 @@ def match_words(words0: np.ndarray, words1: np.ndarray) -> np.ndarray:
 
 
 MATCHERS = {"descriptors": match_mnn_ratio, "words": match_words}
+MODES = (*MATCHERS, "auto")
+# below this many visual words, words shared once per image are too few to verify a pair (a 6,561-word
+# vocabulary gave every Sacre Coeur pair 5 inliers where descriptor matching found 35-49)
+AUTO_MIN_WORDS = 20_000
+
+
+def resolve_mode(mode: str, vocabulary_words: int, has_descriptors: bool) -> str:
+    """The matching mode auto stands for, for an index with this vocabulary and stored descriptors."""
+    if mode != "auto":
+        return mode
+    return "descriptors" if has_descriptors and vocabulary_words < AUTO_MIN_WORDS else "words"
 
 
 @dataclass

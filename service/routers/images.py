@@ -12,7 +12,7 @@ from fastapi.responses import Response
 
 from vpr import geo
 from vpr.datasets.exif import gps_from_bytes
-from vpr.images import decode_gray, resize_max_side, sniff_format
+from vpr.images import decode_image, resize_max_side, sniff_format
 
 from ..deps import StateDep, read_upload
 from ..schemas import AddedOut, ImageOut
@@ -34,7 +34,7 @@ async def add_image(
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
 
     def run() -> dict:
-        gray = decode_gray(
+        gray = decode_image(
             data, image.filename or "upload", state.settings.max_pixels, state.settings.allowed_formats
         )
         pos = (lat, lon) if lat is not None else gps_from_bytes(data)

@@ -5,6 +5,8 @@ let positions = [];
 async function loadIndex() {
   const info = await (await fetch("/v1/index")).json();
   $("index-info").textContent = `index ${info.version}: ${info.images} images`;
+  const select = $("method");  // every method this index supports, the default first
+  select.replaceChildren(...info.methods.slice().sort((a, b) => (b === "fused") - (a === "fused")).map((m) => new Option(m, m)));
   positions = (await (await fetch("/v1/positions")).json()).positions;
   drawMap(null, []);
 }
@@ -46,7 +48,7 @@ function drawMap(estimate, matches) {
 async function query(file) {
   $("preview").src = URL.createObjectURL(file);
   $("status").textContent = "matching…"; $("status").className = "";
-  $("matches").innerHTML = ""; $("estimate").textContent = "";
+  $("matches").replaceChildren(); $("estimate").textContent = "";
   const form = new FormData();
   form.append("image", file);
   form.append("method", $("method").value);
@@ -65,8 +67,13 @@ async function query(file) {
   for (const m of out.matches) {
     const li = document.createElement("li");
     li.className = "match" + (m.inliers >= 12 ? " verified" : "");
-    li.innerHTML = `<img src="/v1/images/${m.id}/thumbnail" alt="">#${m.id} ${m.name.slice(0, 28)}<br>` +
-      `score ${m.score.toFixed(3)} · inliers ${m.inliers ?? "–"}` + (m.distance_m !== undefined ? ` · ${m.distance_m.toFixed(0)} m` : "");
+    // names come from uploads: text nodes only, never HTML
+    const img = document.createElement("img");
+    img.src = `/v1/images/${encodeURIComponent(m.id)}/thumbnail`; img.alt = "";
+    const name = document.createElement("span");
+    name.textContent = `#${m.id} ${m.name}`; name.title = m.name; name.className = "name";
+    const facts = `score ${m.score.toFixed(3)} · inliers ${m.inliers ?? "–"}` + (m.distance_m !== undefined && m.distance_m !== null ? ` · ${m.distance_m.toFixed(0)} m` : "");
+    li.append(img, name, document.createElement("br"), document.createTextNode(facts));
     $("matches").appendChild(li);
   }
   drawMap(e, out.matches);

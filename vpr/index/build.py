@@ -21,7 +21,7 @@ from ..bovw import InvertedFile
 from ..datasets import Dataset
 from ..errors import DatasetError, VprError, require_folder
 from ..features.base import dequantize_desc
-from ..images import read_gray
+from ..images import read_image
 from ..log import logger
 from ..parallel import make_engine
 from ..vlad import PCAWhitening
@@ -40,16 +40,27 @@ def _single_thread() -> None:
     faiss.omp_set_num_threads(1)
 
 
-def _init_extract(features_conf: dict) -> None:
+def _init_extract(features_conf: dict, model: str | None = None, colour: bool | None = None) -> None:
     _single_thread()
     _worker["extractor"] = make_extractor(features_conf)
+    if model is not None:
+        from ..netvlad import NetVLADEncoder
+
+        _worker["netvlad"] = NetVLADEncoder(model, threads=1, colour=colour)
+    else:
+        _worker["netvlad"] = None
 
 
-def _extract_chunk(paths: list[str]) -> list[tuple[np.ndarray, np.ndarray] | str]:
+def _extract_chunk(paths: list[str]) -> list[tuple | str]:
+    """(kpts, desc uint8, global descriptor or None) per image, from one decode; an error string if the
+    image cannot be read."""
     out = []
     for p in paths:
         try:
-            out.append(extract(_worker["extractor"], read_gray(p)))
+            img = read_image(p)
+            kpts, desc = extract(_worker["extractor"], img)
+            g = _worker["netvlad"]([img])[0] if _worker["netvlad"] is not None else None
+            out.append((kpts, desc, g))
         except VprError as exc:
             out.append(str(exc))
     return out
@@ -59,12 +70,15 @@ def _run(engine, fn, init, init_args, jobs: list, desc: str, unit_counts: list[i
     """Yield fn(job) results in order on the engine, with a progress bar."""
     with tqdm(total=sum(unit_counts), desc=desc, unit="img") as bar:
         for res, n in zip(engine.map(fn, init, init_args, jobs), unit_counts):
+            bar.update(n)  # before the yield: a consumer that stops after the last result still sees 100%
             yield res
-            bar.update(n)
 
 
-def extract_features(paths: list[Path], features_conf: dict, work: Path, engine) -> list:
-    """Per image (kpts, desc uint8) or an error string; chunks already in work/ are reused (resume)."""
+def extract_features(
+    paths: list[Path], features_conf: dict, work: Path, engine, model: Path | None = None, colour=None
+) -> list:
+    """Per image (kpts, desc uint8, global descriptor or None) or an error string; chunks already in work/
+    are reused (resume). With model (an ONNX global-descriptor model) the same decode feeds the CNN."""
     work.mkdir(parents=True, exist_ok=True)
     chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
     todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
@@ -76,9 +90,8 @@ def extract_features(paths: list[Path], features_conf: dict, work: Path, engine)
             work,
         )
     jobs = [[str(p) for p in chunks[i]] for i in todo]
-    results = _run(
-        engine, _extract_chunk, _init_extract, (features_conf,), jobs, "extract", [len(j) for j in jobs]
-    )
+    init_args = (features_conf, None if model is None else str(model), colour)
+    results = _run(engine, _extract_chunk, _init_extract, init_args, jobs, "extract", [len(j) for j in jobs])
     for i, res in zip(todo, results):
         _save_chunk(work / f"chunk_{i:06d}.npz", res)
     out = []
@@ -91,6 +104,7 @@ def _save_chunk(path: Path, res: list) -> None:
     ok = [r for r in res if not isinstance(r, str)]
     counts = [len(r[0]) if not isinstance(r, str) else 0 for r in res]
     errors = json.dumps([r if isinstance(r, str) else "" for r in res])
+    glob = [r[2] for r in ok if r[2] is not None]
     tmp = path.with_suffix(".tmp.npz")
     np.savez(
         tmp,
@@ -98,6 +112,7 @@ def _save_chunk(path: Path, res: list) -> None:
         errors=np.array(errors),
         kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
         desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8),
+        **({"glob": np.stack(glob)} if glob and len(glob) == len(ok) else {}),
     )
     os.replace(tmp, path)
 
@@ -105,10 +120,15 @@ def _save_chunk(path: Path, res: list) -> None:
 def _load_chunk(path: Path) -> list:
     with np.load(path, allow_pickle=False) as z:
         counts, errors, kpts, desc = z["counts"], json.loads(str(z["errors"])), z["kpts"], z["desc"]
-    out, pos = [], 0
+        glob = z.get("glob", None)
+    out, pos, k = [], 0, 0
     for n, err in zip(counts, errors):
-        out.append(err if err else (kpts[pos : pos + n], desc[pos : pos + n]))
+        if err:
+            out.append(err)
+            continue
+        out.append((kpts[pos : pos + n], desc[pos : pos + n], None if glob is None else glob[k]))
         pos += n
+        k += 1
     return out
 
 
@@ -178,8 +198,13 @@ def load_vocabulary(path: Path) -> Codebooks:
     return Codebooks.from_arrays(arrays)
 
 
-def _work_dir(out: Path, paths: list[Path], features_conf: dict) -> Path:
-    key = hashlib.sha256(json.dumps([features_conf, [str(p) for p in paths]]).encode()).hexdigest()[:16]
+def work_key(conf: dict, model: Path | None) -> list:
+    """What the cached per-image work depends on: the local features and the learned descriptor."""
+    return [conf["features"], conf["global"], None if model is None else str(model)]
+
+
+def _work_dir(out: Path, paths: list[Path], key) -> Path:
+    key = hashlib.sha256(json.dumps([key, [str(p) for p in paths]]).encode()).hexdigest()[:16]
     return out / f".work-{key}"
 
 
@@ -220,9 +245,11 @@ def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Pa
         engine.name,
         engine.workers,
     )
-    work = _work_dir(out, [im.path for im in images], conf["features"])
+    model, conf = global_model(conf, netvlad, images)
+    work = _work_dir(out, [im.path for im in images], work_key(conf, model))
     clock = _Stages()
-    feats = extract_features([im.path for im in images], conf["features"], work, engine)
+    colour = conf["global"]["colour"] if model is not None else None
+    feats = extract_features([im.path for im in images], conf["features"], work, engine, model, colour)
     clock("extract")
     failed = [(im.path, f) for im, f in zip(images, feats) if isinstance(f, str)]
     for path, err in failed[:10]:
@@ -232,7 +259,7 @@ def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Pa
         raise DatasetError(f"{dataset.name}: none of the {len(images)} images could be read")
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
     clock("vocabulary")
-    items = [f for _, f in kept]
+    items = [f[:2] for _, f in kept]
     jobs = [items[i : i + CHUNK] for i in range(0, len(items), CHUNK)]
     encoded = []
     for res in _run(
@@ -258,9 +285,9 @@ def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Pa
             words,
             vectors["vlad"],
         )
-        if netvlad is not None:
-            vectors["netvlad"] = netvlad_vectors(Path(netvlad), [im.path for im, _ in kept], engine)
-            write_global(staging, "netvlad", vectors["netvlad"], Path(netvlad))
+        if model is not None:
+            vectors["netvlad"] = np.stack([f[2] for _, f in kept]).astype(np.float32)
+            write_global(staging, "netvlad", vectors["netvlad"], model, {"colour": colour})
         clock("write")
         ids, positions, bovw = search_vectors(rows, words, ivf)
         section = backend.create(conf, out, staging, ids, positions, vectors, bovw)
@@ -269,7 +296,7 @@ def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Pa
             "config": conf,
             "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
             "vocabulary_from": str(vocabulary) if vocabulary else None,
-            "netvlad_from": str(netvlad) if netvlad else None,
+            "netvlad_from": str(model) if model else None,
             "counts": {
                 "images": len(kept),
                 "skipped": len(failed),
@@ -359,11 +386,49 @@ def write_arrays(
     return ivf
 
 
-def write_global(d: Path, kind: str, vectors: np.ndarray, model: Path | None = None) -> None:
-    """kind/vectors.npy (and the ONNX model that makes the vectors, for netvlad); the backend indexes them."""
+def write_global(
+    d: Path, kind: str, vectors: np.ndarray, model: Path | None = None, encoder: dict | None = None
+) -> None:
+    """kind/vectors.npy (and, for netvlad, the ONNX model that makes the vectors and the encoder options
+    it was run with); the backend indexes them."""
     store.save_array(d / kind / "vectors.npy", vectors)
     if model is not None:
         shutil.copyfile(model, d / kind / "model.onnx")
+    if encoder is not None:
+        (d / kind / "encoder.json").write_text(json.dumps(encoder))
+
+
+def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None, dict]:
+    """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved)."""
+    if netvlad is None and not conf["global"]["enabled"]:
+        return None, conf
+    from ..models import default_model
+    from ..netvlad import NetVLADEncoder
+
+    model = Path(netvlad) if netvlad is not None else default_model()
+    enc = NetVLADEncoder(model)  # fails here, before any work, on a file that is not a model
+    colour = conf["global"]["colour"]
+    if colour == "auto":
+        colour = enc.colour and not grey_database(images)
+        if enc.colour and not colour:
+            logger.info("the database images are greyscale: the learned descriptor sees grey queries too")
+    conf = {**conf, "global": {"enabled": True, "colour": bool(colour)}}
+    logger.info("learned descriptor: %s from %s", NetVLADEncoder(model, colour=colour).describe(), model)
+    return model, conf
+
+
+def grey_database(images, sample: int = 16) -> bool:
+    """Whether the database is greyscale, judged on up to sample images spread over it."""
+    from ..netvlad import is_grey
+
+    picks = images[:: max(1, len(images) // sample)][:sample]
+    seen = []
+    for im in picks:
+        try:
+            seen.append(is_grey(read_image(im.path)))
+        except VprError:
+            continue
+    return bool(seen) and all(seen)
 
 
 def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile):
@@ -371,27 +436,3 @@ def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile)
     ids = np.array([r["id"] for r in rows], np.int64)
     bovw = (bovw_vector(w, np.asarray(ivf.idf), ivf.sqrt_tf) for w in words)
     return ids, store.row_positions(rows), bovw
-
-
-def _init_netvlad(model: str) -> None:
-    from ..netvlad import NetVLADEncoder
-
-    _single_thread()
-    _worker["netvlad"] = NetVLADEncoder(model, threads=1)
-
-
-def _netvlad_chunk(paths: list[str]) -> np.ndarray:
-    return _worker["netvlad"]([read_gray(p) for p in paths])
-
-
-def netvlad_vectors(model: Path, paths: list[Path], engine) -> np.ndarray:
-    """[N, dim] NetVLAD descriptors of image files (onnxruntime, one thread per worker, progress bar)."""
-    from ..netvlad import NetVLADEncoder
-
-    enc = NetVLADEncoder(model)
-    logger.info("computing NetVLAD descriptors with %s (%d-d, input %dx%d)", model, enc.dim, *enc.size)
-    jobs = [[str(p) for p in paths[i : i + CHUNK]] for i in range(0, len(paths), CHUNK)]
-    out = list(
-        _run(engine, _netvlad_chunk, _init_netvlad, (str(model),), jobs, "netvlad", [len(j) for j in jobs])
-    )
-    return np.concatenate(out) if out else np.zeros((0, enc.dim), np.float32)

@@ -27,7 +27,7 @@ def _compact(index_dir: Path) -> Path:
     if len(keep) == 0:
         raise VprError(f"{index_dir}: every image was removed; nothing to compact")
     folded = index.live.seq
-    if folded == 0:
+    if folded == int(index.manifest.get("folded_seq", 0)):
         logger.info("%s: no additions or removals to fold", index_dir)
         return index.dir
     feats = [index.features(int(p)) for p in keep]
@@ -51,7 +51,11 @@ def _compact(index_dir: Path) -> Path:
             vectors["vlad"],
         )
         if "netvlad" in vectors:
-            write_global(staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx")
+            colour = index.netvlad_colour
+            encoder = None if colour is None else {"colour": colour}
+            write_global(
+                staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
+            )
         ids, positions, bovw = search_vectors(rows, words, ivf)
         section = index.backend.fold(staging, ids, positions, vectors, bovw)
         m = index.manifest

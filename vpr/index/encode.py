@@ -8,6 +8,7 @@ import numpy as np
 
 from ..features import Features, get_extractor
 from ..features.base import dequantize_desc, quantize_desc
+from ..images import as_gray
 from ..vlad import PCAWhitening, vlad
 from ..vocab import TreeVocabulary, nearest
 
@@ -46,9 +47,9 @@ class Encoded:
     vlad: np.ndarray
 
 
-def extract(extractor, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(kpts [N, 4] float32, desc [N, D] uint8) of a grayscale image."""
-    f: Features = extractor(gray)
+def extract(extractor, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(kpts [N, 4] float32, desc [N, D] uint8) of an image (BGR or grayscale; features see grey)."""
+    f: Features = extractor(as_gray(img))
     return f.kpts, quantize_desc(f.desc)
 
 

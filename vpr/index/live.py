@@ -2,10 +2,13 @@
 
 INDEX/live/ holds a write-ahead log (wal.log, one JSON line per operation, fsync'd) and, per added
 image, its features (feats/ID.npz) and uploaded bytes (images/ID.EXT), written and fsync'd before the
-log line that refers to them. Replaying the log on load restores every acknowledged operation; a torn
-last line (a crash mid-write, never acknowledged) is ignored. `vpr compact` folds the log into a new
-version and records the last folded sequence number, so a crash between publishing and truncating
-the log cannot apply an operation twice.
+log line that refers to them. Each line carries a CRC-32 of its operation. Replaying the log on load
+restores every acknowledged operation; a torn last line (a crash mid-write, never acknowledged) is
+ignored, and the writer cuts it off before its next append so that no acknowledged line is ever glued
+onto it. A corrupt line anywhere else refuses to load, naming the line. `vpr compact` folds the log
+into a new version and records the last folded sequence number; sequence numbers (and image ids) go
+on growing from there, so a crash between publishing and truncating the log cannot apply an operation
+twice, and an operation logged after compaction is never mistaken for a folded one.
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import zipfile
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,28 +99,42 @@ class LiveLog:
         """The operations not yet folded into the version, in order; a torn last line is dropped."""
         if not self.path.is_file():
             return []
-        ops, lines = [], self.path.read_bytes().split(b"\n")
-        for n, line in enumerate(lines):
-            if not line.strip():
-                continue
-            try:
-                op = json.loads(line)
-            except json.JSONDecodeError:
-                if n >= len(lines) - 2:  # only the last line can be torn by a crash
-                    logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
-                    continue
-                raise IndexError_(f"{self.path}: line {n + 1} is corrupt") from None
-            if op["seq"] > self.folded_seq:
-                ops.append(op)
+        data = self.path.read_bytes()
+        lines = data.split(b"\n")
+        torn = lines.pop()  # after the last newline: empty, or a line a crash cut short
+        if torn.strip():
+            logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
+        ops = []
+        for n, line in enumerate(lines, start=1):
+            if line.strip():
+                op = parse_record(line, f"{self.path}: line {n}")
+                if op["seq"] > self.folded_seq:
+                    ops.append(op)
         return ops
 
     def append(self, op: dict) -> None:
         """Append one operation and fsync before returning (the acknowledgement point)."""
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._cut_torn_tail()
         with self.path.open("ab") as f:
-            f.write(json.dumps(op, separators=(",", ":")).encode() + b"\n")
+            f.write(encode_record(op) + b"\n")
             f.flush()
             os.fsync(f.fileno())
+
+    def _cut_torn_tail(self) -> None:
+        """Truncate an unterminated last line (left by a crash mid-append) so the next line starts clean."""
+        if not self.path.is_file() or self.path.stat().st_size == 0:
+            return
+        with self.path.open("r+b") as f:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) == b"\n":
+                return
+            f.seek(0)
+            keep = f.read().rfind(b"\n") + 1
+            f.truncate(keep)
+            f.flush()
+            os.fsync(f.fileno())
+        logger.warning("%s: cut a torn last line (an unacknowledged write) at byte %d", self.path, keep)
 
     def features_path(self, image_id: int) -> Path:
         return self.dir / "feats" / f"{image_id}.npz"
@@ -136,13 +155,49 @@ class LiveLog:
         try:
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
             raise IndexError_(f"{path}: features of added image {image_id} unreadable ({exc})") from None
 
     def reset(self) -> None:
         """Empty the log after compaction (the folded sequence number guards against a crash before this)."""
         if self.path.is_file():
             write_durable(self.path, b"")
+
+
+OPS = ("add", "remove")
+
+
+def encode_record(op: dict) -> bytes:
+    """One log line: the operation's JSON with a CRC-32 of that JSON (without the crc key)."""
+    body = json.dumps(op, separators=(",", ":"), sort_keys=True)
+    return json.dumps(
+        {**op, "crc": zlib.crc32(body.encode())}, separators=(",", ":"), sort_keys=True
+    ).encode()
+
+
+def parse_record(line: bytes, where: str) -> dict:
+    """The operation of one log line; IndexError_ naming where for anything malformed or failing its CRC
+    (lines written before checksums were recorded have no crc and are accepted)."""
+    recover = (
+        "the log is damaged; restore INDEX/live/wal.log from a backup, or delete that line to drop "
+        "the change it records"
+    )
+    try:
+        op = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise IndexError_(f"{where} is corrupt (not JSON); {recover}") from None
+    if not isinstance(op, dict):
+        raise IndexError_(f"{where} is corrupt (not an operation); {recover}")
+    crc = op.pop("crc", None)
+    body = json.dumps(op, separators=(",", ":"), sort_keys=True).encode()
+    if crc is not None and crc != zlib.crc32(body):
+        raise IndexError_(f"{where} fails its checksum; {recover}")
+    seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (seq, image_id)) or kind not in OPS:
+        raise IndexError_(f"{where} is corrupt (needs integer seq and id, op add or remove); {recover}")
+    if kind == "add" and not isinstance(op.get("row"), dict):
+        raise IndexError_(f"{where} is corrupt (an add without its row); {recover}")
+    return op
 
 
 def bovw_vector(words: np.ndarray, idf: np.ndarray, sqrt_tf: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,7 @@ are the stable external names (equal to positions in a freshly built index, kept
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Self
@@ -82,7 +83,7 @@ class Index:
             from ..netvlad import NetVLADEncoder
 
             self.globals["netvlad"] = GlobalDescriptors.load(version_dir / "netvlad")
-            self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx")
+            self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx", colour=self.netvlad_colour)
         loc = version_dir / "local"
         desc_path = loc / "desc.npy"
         self.local = LocalFeatures(
@@ -102,7 +103,8 @@ class Index:
             raise IndexError_(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
             )
-        self.live = LiveSegment()
+        # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
+        self.live = LiveSegment(seq=int(manifest.get("folded_seq", 0)))
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
         if live:
             for op in self.log.replay():
@@ -116,6 +118,12 @@ class Index:
             except BaseException:
                 self.backend.close()
                 raise
+
+    @property
+    def netvlad_colour(self) -> bool | None:
+        """The colour mode the index's learned descriptor was computed with (None: the model's default)."""
+        path = self.dir / "netvlad" / "encoder.json"
+        return json.loads(path.read_text())["colour"] if path.is_file() else None
 
     @classmethod
     def load(cls, path: str | Path, verify: bool = True, live: bool = True) -> Index:
@@ -273,6 +281,8 @@ class Index:
         netvlad: np.ndarray | None = None,
     ) -> int:
         """Add an image durably (features and bytes first, then the log line); returns its id."""
+        if "netvlad" in self.globals and netvlad is None:  # refused before anything is written
+            raise IndexError_("this index holds learned descriptors: an addition needs its netvlad vector")
         image_id = self.next_id()
         row = {**row, "id": image_id}
         if image_bytes is not None:

@@ -1,0 +1,107 @@
+"""`python -m bench.run quality`: R@1/R@5 of every method, before and after re-ranking, and of a naive
+baseline, on the real sets in ../shared/data that have ground truth, computed in one run.
+
+Sets (their README says where they come from): fordham_places (day/night phone photos, by place),
+gardens_point_sample (night database, day queries, by place), nordland_dev second half (summer database,
+winter queries, +-1 frame), lund alternate frames (EXIF GPS, 25 m).
+Naive baseline: ImageNet EfficientNet-Lite0, global average pooling of its last feature map, exact cosine
+search (torch; the `train` extra).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vpr import config
+from vpr.datasets import load_dataset
+from vpr.datasets.base import Dataset, ground_truth
+from vpr.evaluate import main as evaluate
+from vpr.evaluation import recall_at_n
+from vpr.index import build
+
+SETS = ("fordham_places", "gardens_point_sample", "nordland_dev", "lund")
+
+
+def dev_sets(data: Path) -> dict[str, tuple[Dataset, float]]:
+    """name -> (dataset, radius_m) for every set present under data."""
+    out = {}
+    if (data / "fordham_places").is_dir():
+        out["fordham_places"] = (load_dataset(data / "fordham_places" / "manifest.csv"), 25.0)
+    if (data / "gardens_point_sample").is_dir():
+        out["gardens_point_sample"] = (load_dataset(data / "gardens_point_sample", "places"), 25.0)
+    if (data / "nordland_dev").is_dir():
+        ds = load_dataset(data / "nordland_dev", "places", place_tolerance=1)
+        half = len(ds.database) // 2  # the first half is what `vpr train` may see
+        out["nordland_dev"] = (
+            Dataset("nordland_dev (2nd half)", ds.format, ds.root, ds.database[half:], ds.queries[half:], 1),
+            25.0,
+        )
+    if (data / "lund").is_dir():
+        ds = load_dataset(data / "lund", "exif")
+        out["lund"] = (
+            Dataset("lund (alternate)", ds.format, ds.root, ds.database[0::2], ds.database[1::2]),
+            25.0,
+        )
+    return out
+
+
+def naive_baseline(ds: Dataset, radius_m: float, long_side: int = 320) -> dict[str, float]:
+    """R@1/R@5 of global average pooling over Lite0's last feature map (1280-d), exact cosine search."""
+    import torch
+
+    from training.model import load_backbone
+    from vpr.images import read_image
+    from vpr.netvlad import normalise, resize_long_side, to_rgb
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        net = load_backbone().eval()
+
+    @torch.no_grad()
+    def describe(images) -> np.ndarray:
+        out = []
+        for im in images:
+            x = torch.from_numpy(normalise(resize_long_side(to_rgb(read_image(im.path), True), long_side)))
+            f = net.extract_features(x[None])[0]
+            out.append(f.mean((1, 2)).numpy())
+        v = np.stack(out)
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    xb, xq = describe(ds.database), describe(ds.queries)
+    ranked = np.argsort(-(xq @ xb.T), axis=1, kind="stable")[:, :5]
+    positives = ground_truth(ds, radius_m)
+    return {str(n): float(v) for n, v in recall_at_n(ranked, positives, (1, 5)).items()}
+
+
+def bench_quality(args) -> dict:
+    data = Path(args.data)
+    sets = dev_sets(data)
+    if not sets:
+        raise SystemExit(f"no dev sets under {data} (expected some of {', '.join(SETS)})")
+    work = Path(args.work) / "quality"
+    rows = {}
+    for name, (ds, radius) in sets.items():
+        idx = work / f"{name}.idx"
+        if not (idx / "CURRENT").is_file() or args.rebuild:
+            build.main(config.resolve(args.preset), ds, idx)
+        report = evaluate(idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5))
+        row = {f"{r['method']}/{r['stage']}": r["recall"] for r in report["results"] if r["stage"] != "exact"}
+        row["naive"] = naive_baseline(ds, radius)
+        rows[name] = row
+    print(table(rows))
+    (work / "quality.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def table(rows: dict) -> str:
+    """A markdown table: one row per set, R@1 / R@5 per method and stage."""
+    cols = list(next(iter(rows.values())))
+    lines = ["| set | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for name, row in rows.items():
+        cells = [f"{100 * row[c]['1']:.1f} / {100 * row[c]['5']:.1f}" if c in row else "-" for c in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
