@@ -46,6 +46,8 @@ browser:
 
 ## Install the test dependencies and run the whole suite.
 test: setup-test browser
+	$(PY) -m ruff check vpr service training bench tests
+	$(PY) -m ruff format --check vpr service training bench tests
 	$(PY) -m pytest -q tests
 
 ## Benchmarks (numbers, not pass/fail): indexing throughput, bytes per image, latency, ANN at 1M.

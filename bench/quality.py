@@ -10,8 +10,6 @@ search (torch; the `train` extra).
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 
@@ -58,8 +56,7 @@ def naive_baseline(ds: Dataset, radius_m: float, long_side: int = 320) -> dict[s
     from vpr.images import read_image
     from vpr.netvlad import normalise, resize_long_side, to_rgb
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        net = load_backbone().eval()
+    net = load_backbone().eval()
 
     @torch.no_grad()
     def describe(images) -> np.ndarray:

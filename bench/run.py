@@ -3,6 +3,7 @@
 index: indexing throughput and bytes per database image on a synthetic city (both traverses indexed).
 query: per-stage query latency (decode+extract, encode, BoVW, VLAD ANN, re-rank) and verification cost.
 ann:   faiss IVF-PQ at N synthetic VLAD-like vectors: bytes/vector, latency, recall@10 vs exact.
+training: trained NetVLAD vs its k-means initialisation on held-out places (nordland_dev, synthetic).
 quality: R@1/R@5 of every method and stage on the real sets in ../shared/data, beside a naive baseline.
 scale: indexing on the local engine vs Ray, faiss vs Milvus Lite search latency, sizing for 10M/100M.
 """
@@ -118,13 +119,14 @@ def bench_query(args) -> dict:
             row = {
                 "decode+extract": t_dec + tim["extract"],
                 "encode": tim["encode"],
+                "cnn": tim.get("netvlad", 0.0),  # the learned descriptor's network
                 "bovw": (t2 - t1) * 1e3,
                 "vlad_ann": (t3 - t2) * 1e3,
                 "fused_shortlist": (t4 - t3) * 1e3,
                 "rerank_50": (t5 - t4) * 1e3,
             }
             row["total_fused_rerank"] = (
-                row["decode+extract"] + row["encode"] + row["fused_shortlist"] + row["rerank_50"]
+                row["decode+extract"] + row["encode"] + row["cnn"] + row["fused_shortlist"] + row["rerank_50"]
             )
             for k, v in row.items():
                 stages.setdefault(k, []).append(v)
@@ -226,6 +228,13 @@ def main() -> None:
     )
     p.add_argument("--preset", default="default")
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
+    p = sub.add_parser("training", help="vpr train vs its k-means initialisation on held-out places")
+    p.add_argument(
+        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
+    )
+    p.add_argument("--places", type=int, default=400, help="places of the training city (default 400)")
+    p.add_argument("--sets", default="nordland_dev,city", help="which splits (default nordland_dev,city)")
+    p.add_argument("--set", help="JSON training options for every set, e.g. '{\"train_blocks\": 1}'")
     p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     args = parser.parse_args()
     setup_logging()
@@ -245,6 +254,11 @@ def main() -> None:
                     n=100,
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
+        return
+    if args.what == "training":
+        from .training import bench_training
+
+        bench_training(args)
         return
     if args.what == "quality":
         from .quality import bench_quality

@@ -15,3 +15,5 @@ class Settings(BaseSettings):
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
     allowed_formats: tuple[str, ...] = ("jpeg", "png", "webp")
     thumbnail_px: int = 200
+    # when set, additions and deletions need `Authorization: Bearer <token>` (queries stay open)
+    api_token: str | None = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, UploadFile
@@ -14,6 +15,19 @@ def get_state(request: Request) -> State:
 
 
 StateDep = Annotated[State, Depends(get_state)]
+
+
+def require_writer(request: Request) -> None:
+    """Additions and deletions need the configured token (VPR_API_TOKEN); open when none is set."""
+    token = request.app.state.vpr.settings.api_token
+    if not token:
+        return
+    given = request.headers.get("authorization", "")
+    if not hmac.compare_digest(given.encode(), f"Bearer {token}".encode()):
+        raise HTTPException(401, "this server needs a token for changes: Authorization: Bearer <token>")
+
+
+WriterDep = Depends(require_writer)
 
 
 async def read_upload(image: UploadFile | None) -> bytes:

@@ -15,17 +15,19 @@ from .metrics import Metrics
 
 
 class RWLock:
-    """Many concurrent queries, or one add/remove: a writer never changes arrays a reader is using."""
+    """Many concurrent queries, or one add/remove: a writer never changes arrays a reader is using.
+    A waiting writer goes before readers that arrive after it, so a stream of queries cannot starve it."""
 
     def __init__(self):
         self._cond = threading.Condition()
         self._readers = 0
         self._writer = False
+        self._writers_waiting = 0
 
     @contextmanager
     def read(self):
         with self._cond:
-            while self._writer:
+            while self._writer or self._writers_waiting:
                 self._cond.wait()
             self._readers += 1
         try:
@@ -38,8 +40,10 @@ class RWLock:
     @contextmanager
     def write(self):
         with self._cond:
+            self._writers_waiting += 1
             while self._writer or self._readers:
                 self._cond.wait()
+            self._writers_waiting -= 1
             self._writer = True
         try:
             yield
@@ -57,4 +61,37 @@ class State:
     lock: RWLock = field(default_factory=RWLock)
     metrics: Metrics = field(default_factory=Metrics)
     slots: asyncio.Semaphore | None = None
-    pending: int = 0  # queries running or waiting (touched only on the event loop)
+    pending: int = 0  # requests computing or waiting for a slot (touched only on the event loop)
+
+    async def compute(self, fn, what: str):
+        """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
+        max_concurrency + max_queue, 504 past the request timeout. A timed-out computation keeps its
+        slot until its thread really ends, so the work in flight never exceeds max_concurrency."""
+        from fastapi import HTTPException
+        from fastapi.concurrency import run_in_threadpool
+
+        if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
+            raise HTTPException(
+                503,
+                f"overloaded: {self.pending} requests in flight or waiting; retry shortly",
+                headers={"Retry-After": "1"},
+            )
+        self.pending += 1
+        try:
+            await self.slots.acquire()
+        except BaseException:
+            self.pending -= 1
+            raise
+
+        def finished(_) -> None:  # on the event loop, when the thread is really done
+            self.slots.release()
+            self.pending -= 1
+
+        work = asyncio.ensure_future(run_in_threadpool(fn))
+        work.add_done_callback(finished)
+        try:
+            return await asyncio.wait_for(asyncio.shield(work), self.settings.request_timeout_s)
+        except TimeoutError:
+            raise HTTPException(
+                504, f"{what} exceeded the time budget of {self.settings.request_timeout_s} s"
+            ) from None

@@ -8,6 +8,8 @@ from vpr.netvlad import gem_grid, gem_pyramid, is_grey, l2n, resize_long_side
 from vpr.retrieval import decisive_winner, rrf
 from vpr.verify import AUTO_MIN_WORDS, resolve_mode
 
+from .conftest import shared
+
 
 def test_gem_grid_against_a_hand_computed_map():
     fmap = np.zeros((2, 2, 4), np.float32)
@@ -89,3 +91,44 @@ def test_neighbouring_views_support_the_winner_rather_than_contest_it():
     far = np.array([[55.0, 13.0], [55.01, 13.0], [np.nan, np.nan]])  # ~1.1 km apart: a rival
     assert decisive_winner([30, 40, 5], 12, 1.5, far) is None
     assert decisive_winner([30, 40, 5], 12, 1.5) is None  # no positions: every other is a rival
+
+
+def test_abstention_names_missing_positions_rather_than_weak_geometry():
+    from vpr.retrieval import Match, estimate_position
+
+    matches = [Match(1, "a.jpg", None, None, 0.9, inliers=40), Match(2, "b.jpg", None, None, 0.8, inliers=5)]
+    est, reason = estimate_position(matches, 12)
+    assert est is None and reason == "1 candidates verified, but none has a position (lat/lon) in the index"
+    est, reason = estimate_position([Match(2, "b.jpg", 55.0, 13.0, 0.8, inliers=5)], 12)
+    assert est is None and reason == "no candidate verified with >= 12 inliers"
+
+
+def test_fused_answer_does_not_depend_on_how_many_results_are_asked_for(city_index, city):
+    from vpr.datasets import load_dataset
+    from vpr.images import read_image
+    from vpr.index import Index
+    from vpr.retrieval import Retriever
+
+    r = Retriever(Index.load(city_index))
+    for q in load_dataset(city).queries[:8]:
+        qf, _ = r.encode(read_image(q.path))
+        ten = r.shortlist(qf, "fused", 10)[1].tolist()
+        assert r.shortlist(qf, "fused", 1)[1].tolist() == ten[:1]
+        assert r.shortlist(qf, "fused", 50)[1].tolist()[:10] == ten  # the re-ranking path's depth
+
+
+def test_real_sets_reach_the_targets_with_the_default_index(tmp_path):
+    """fordham_places R@1 >= 16/17 and gardens_point_sample R@5 >= 0.9 with `vpr index` defaults."""
+    from vpr import config
+    from vpr.datasets import load_dataset
+    from vpr.evaluate import main as evaluate
+    from vpr.index import build
+
+    targets = {"fordham_places": ("manifest.csv", 16 / 17, "1"), "gardens_point_sample": ("", 0.9, "5")}
+    for name, (manifest, target, n) in targets.items():
+        ds = load_dataset(shared(name) / manifest, None if manifest else "places")
+        build.main(config.resolve("default"), ds, tmp_path / name)
+        report = evaluate(tmp_path / name, ds, tmp_path / f"{name}.eval", recall_values=(1, 5))
+        got = {(r["method"], r["stage"]): r["recall"][n] for r in report["results"]}
+        assert got[("fused", "rerank")] >= target - 1e-9, (name, got)
+        assert got[("fused", "rerank")] >= got[("fused", "ann")]  # re-ranking never lowers it

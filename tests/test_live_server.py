@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -155,3 +156,65 @@ def test_torn_log_line_is_ignored(index_copy):
     log.write_bytes(b'{"seq":1,"op":"remove","id":2}\n{"seq":2,"op":"rem')
     index = Index.load(index_copy)
     assert index.live.removed == {2} and len(index) == 39
+
+
+def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, city):
+    """Rounds of 3-way concurrent additions and deletions, `kill -9` at a random moment, restart, and
+    a compaction between rounds: every acknowledged change is there, and nothing but what was in flight."""
+    import random
+
+    rng = random.Random(7)
+    photos = [cv2.imencode(".jpg", cv2.flip(cv2.imread(str(p)), 1))[1].tobytes() for p in _queries(city)[:6]]
+    added, removed = set(), set()  # acknowledged
+    in_flight: set[int] = set()  # deletions sent when the server died (either outcome is correct)
+    for rnd in range(3):
+        server = Server(index_copy)
+        stop = time.time() + rng.uniform(2.0, 4.0)
+        lock = threading.Lock()
+
+        def worker(seed, server=server, stop=stop, lock=lock):
+            local = random.Random(seed)
+            while time.time() < stop:
+                try:
+                    if local.random() < 0.3 and added - removed:
+                        with lock:
+                            victim = local.choice(sorted(added - removed))
+                            in_flight.add(victim)
+                        r = httpx.delete(f"{server.url}/v1/images/{victim}", timeout=30)
+                        with lock:
+                            if r.status_code == 200:
+                                removed.add(victim)
+                            in_flight.discard(victim)
+                    else:
+                        r = httpx.post(
+                            server.url + "/v1/images",
+                            files={"image": ("a.jpg", local.choice(photos))},
+                            data={"lat": "55.8", "lon": "13.3"},
+                            timeout=30,
+                        )
+                        if r.status_code == 201:
+                            with lock:
+                                added.add(r.json()["id"])
+                except httpx.HTTPError:
+                    return  # the server is gone
+
+        with ThreadPoolExecutor(3) as pool:
+            futures = [pool.submit(worker, rnd * 10 + i) for i in range(3)]
+            time.sleep(max(0.0, stop - time.time()) * rng.uniform(0.5, 0.95))
+            server.kill()
+            for f in futures:
+                f.result()
+        index = Index.load(index_copy)
+        live = {int(i) for i in added if index.get(i) is not None}
+        assert live >= added - removed - in_flight, f"round {rnd}: acknowledged additions lost"
+        assert not {i for i in removed if index.get(i) is not None}, f"round {rnd}: deletions lost"
+        present = {r["id"] for r in index.live.rows if index.get(r["id"]) is not None}
+        if rnd == 2:  # after the compaction the additions of rounds 0-1 are in the version
+            present |= {i for i in added if index.get(i) is not None}
+        # beyond the acknowledged ones, only additions in flight at a kill (one per worker) may exist
+        assert len(present - added) <= 3 * (rnd + 1), f"round {rnd}: unexplained images"
+        assert all(index.get(i) is not None for i in range(40))  # the published images are untouched
+        index.close()
+        if rnd == 1:
+            assert cli(["compact", str(index_copy)]) == 0
+    assert added, "no addition was acknowledged at all"

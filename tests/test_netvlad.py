@@ -38,9 +38,6 @@ def test_ranking_loss_hand_computed():
     neg = torch.tensor([[0.0, 0.2], [0.5, 0.0], [0.0, 0.1]])  # d^2 = 0.04, 0.25, 0.01
     # hinge(0.01 + 0.1 - d^2) summed: 0.07 + 0 + 0.1
     assert float(ranking_loss(q, pos, neg, 0.1)) == pytest.approx(0.17)
-    # torch's TripletMarginLoss (non-squared distances, one positive, mean) gives another number
-    tml = torch.nn.TripletMarginLoss(margin=0.1)(q.expand(3, 2), pos[:1].expand(3, 2), neg)
-    assert float(tml) != pytest.approx(0.17)
 
 
 @pytest.fixture(scope="module")
@@ -146,13 +143,27 @@ def test_training_options_are_checked_before_any_work(city, tmp_path, capsys):
     assert not run.exists()
 
 
+def test_cached_frozen_prefix_gives_the_full_forward_pass(city):
+    """Fine-tuning the last blocks on cached maps of the frozen part is exact, not an approximation."""
+    from training.model import NetVLADModel
+    from training.train import Describer
+
+    paths = {"db": [im.path for im in load_dataset(city).database[:6]]}
+    model = NetVLADModel(8)
+    cached = Describer(model, paths, (96, 64), 2, torch.device("cpu"), cache_frozen=True).all("db")
+    full = Describer(model, paths, (96, 64), 2, torch.device("cpu"), cache_frozen=False).all("db")
+    np.testing.assert_allclose(cached, full, atol=1e-5)
+    assert not model.training  # BatchNorm statistics stay frozen during training
+
+
 def test_fine_tuning_backbone_blocks_runs(city, tmp_path):
-    """train_blocks > 0 (the GPU setting) trains through the backbone without a feature cache."""
+    """train_blocks > 0 without a feature cache (the GPU setting) trains through the backbone."""
     from training import train
 
     ds = load_dataset(city)
     ds.database, ds.queries = ds.database[:12], ds.queries[:12]
     conf = {"input_size": [96, 64], "epochs": 1, "train_blocks": 1, "cache_refresh": 4, "num_hard": 3}
+    conf["cache_frozen"] = False
     best = train.main(ds, tmp_path / "run", conf)
     state = json.loads((tmp_path / "run" / "state.json").read_text())
     assert best.is_file() and state["epoch"] == 1 and state["history"][1]["loss"] is not None

@@ -266,3 +266,47 @@ def test_serving_path_does_not_import_torch(index_copy, city):
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("image_id", [str(2**63), str(2**64), str(-(2**63) - 1), "-1"])
+def test_ids_outside_int64_are_422_not_500(client, image_id):
+    for method, path in (
+        ("GET", f"/v1/images/{image_id}"),
+        ("GET", f"/v1/images/{image_id}/thumbnail"),
+        ("DELETE", f"/v1/images/{image_id}"),
+    ):
+        r = client.request(method, path)
+        assert r.status_code == 422, (method, path, r.status_code)
+    assert client.get("/v1/positions?limit=-1").status_code == 422
+
+
+def test_page_headers_and_learned_method_listed(client):
+    page = client.get("/")
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "object-src 'none'" in csp
+    assert "netvlad" in client.get("/v1/index").json()["methods"]
+    # made-up HTTP methods do not become metric labels
+    client.request("BREW", "/v1/query")
+    assert 'method="BREW"' not in client.get("/metrics").text
+
+
+def test_writes_need_the_token_when_one_is_set(index_copy, city):
+    settings = Settings(index=str(index_copy), api_token="s3cret")
+    with TestClient(create_app(settings)) as c:
+        photo = {"image": ("x.jpg", _query_bytes(city, 3))}
+        r = c.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"})
+        assert r.status_code == 401 and "Authorization: Bearer" in r.json()["detail"]
+        assert c.delete("/v1/images/1", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.delete("/v1/images/1", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert c.post("/v1/query", files=photo).status_code == 200  # queries stay open
+
+
+def test_a_retried_add_with_its_idempotency_key_returns_the_first_id(client, city):
+    photo = {"image": ("x.jpg", _query_bytes(city, 3))}
+    headers = {"Idempotency-Key": "upload-7f3a"}
+    first = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"}, headers=headers)
+    again = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"}, headers=headers)
+    assert first.status_code == 201 and again.json()["id"] == first.json()["id"]
+    other = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"})
+    assert other.json()["id"] == first.json()["id"] + 1
+    assert client.get("/v1/index").json()["images"] == 42

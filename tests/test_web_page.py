@@ -66,3 +66,39 @@ def test_upload_through_the_page_shows_matches(browser, city_index, city, tmp_pa
         browser.save_screenshot(str(tmp_path / "page.png"))
     finally:
         server.stop()
+
+
+def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index, city, tmp_path):
+    import cv2
+    import httpx
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    index = tmp_path / "index"
+    shutil.copytree(city_index, index)
+    server = Server(index)
+    hostile = '<img src=x onerror="window.__xss=1">'
+    try:
+        photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[4]
+        flipped = tmp_path / "flipped.jpg"
+        cv2.imwrite(str(flipped), cv2.flip(cv2.imread(str(photo)), 1))
+        r = httpx.post(
+            server.url + "/v1/images",
+            files={"image": ("x.jpg", flipped.read_bytes())},
+            data={"lat": "55.8", "lon": "13.3", "name": hostile},
+            timeout=60,
+        )
+        assert r.status_code == 201
+        browser.get(server.url + "/")
+        wait = WebDriverWait(browser, 60)
+        wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "41 images"))
+        options = [o.text for o in browser.find_elements(By.CSS_SELECTOR, "#method option")]
+        assert options[0] == "fused" and set(options) == {"fused", "bovw", "vlad", "netvlad"}
+        browser.find_element(By.ID, "file").send_keys(str(flipped))
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
+        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+        assert hostile in first.text  # rendered as text
+        assert browser.execute_script("return window.__xss") is None  # and never run
+    finally:
+        server.stop()

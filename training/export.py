@@ -32,12 +32,18 @@ def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tu
 
 @torch.no_grad()
 def main(
-    out: Path, run_dir: Path | None = None, dataset: Dataset | None = None, pca_dim: int | None = None
+    out: Path,
+    run_dir: Path | None = None,
+    dataset: Dataset | None = None,
+    pca_dim: int | None = None,
+    options: dict | None = None,
 ) -> Path:
-    """Fit the whitening on the database descriptors and write a single-file ONNX model to out."""
+    """Fit the whitening on the database descriptors and write a single-file ONNX model to out; options
+    (training options such as input_size) shape a k-means-initialised model, a run keeps its own."""
     import onnx
 
-    conf = {**default_conf, **(json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {})}
+    run_conf = json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {}
+    conf = {**default_conf, **(options or {}), **run_conf}
     model, db_paths = build_model(run_dir, dataset, conf)
     size = tuple(conf["input_size"])
     feats = backbone_features(model, db_paths, size)

@@ -3,8 +3,6 @@ ONNX once (from the offline weights wheel) with the feature maps as outputs; `vp
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import warnings
@@ -45,9 +43,7 @@ def export(out: Path, meta: dict) -> Path:
     """Write the ONNX model of meta's parts (blocks) to out, atomically; meta goes into its metadata."""
     import onnx
 
-    with contextlib.redirect_stdout(io.StringIO()):  # the weights package prints on load
-        net = load_backbone(pretrained=True)
-    model = FeatureMaps(net, [pt["block"] for pt in meta["parts"]]).eval()
+    model = FeatureMaps(load_backbone(pretrained=True), [pt["block"] for pt in meta["parts"]]).eval()
     names = [f"block{pt['block']}" for pt in meta["parts"]]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")

@@ -1,8 +1,9 @@
 """`vpr train`: weakly supervised NetVLAD training from GPS (positives <= 10 m, negatives > 25 m).
 
-On CPU the backbone is frozen by default (`train_blocks: 0`) and its feature maps are computed once,
-so an epoch only runs the NetVLAD layer; `train_blocks: N` also fine-tunes the last N backbone
-blocks with a full forward pass per step (the paper's setting, for a GPU).
+The last `train_blocks` (2) backbone blocks are fine-tuned with the NetVLAD layer; the frozen part
+before them runs once per image and its maps are cached (`cache_frozen`), so a step costs two MBConv
+blocks and the pooling, and CPU training takes minutes. `train_blocks: 0` trains the NetVLAD layer
+only; `cache_frozen: false` runs the whole network at every step (memory stays flat on a large set).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from .model import NetVLADModel
 default_conf = {
     "input_size": [320, 240],
     "clusters": 64,
-    "epochs": 8,
-    "lr": 1e-2,
+    "epochs": 6,
+    "lr": 1e-4,
     "margin": 0.1,
     "pos_radius_m": 10.0,
     "neg_radius_m": 25.0,
@@ -45,7 +46,8 @@ default_conf = {
     "val_fraction": 0.2,
     "patience": 3,
     "pca_dim": 256,
-    "train_blocks": 0,
+    "train_blocks": 2,
+    "cache_frozen": True,
     "device": "auto",
     "seed": 0,
 }
@@ -70,6 +72,7 @@ RULES = {
     "patience": int_rule(1),
     "pca_dim": int_rule(1),
     "train_blocks": int_rule(0),
+    "cache_frozen": (lambda v: isinstance(v, bool), "true or false"),
     "device": (lambda v: isinstance(v, str) and v != "", "auto, cpu or a torch device name"),
     "seed": int_rule(0),
 }
@@ -95,11 +98,14 @@ def _positions(images) -> np.ndarray:
 
 
 @torch.no_grad()
-def backbone_features(model: NetVLADModel, paths, size, batch: int = 16) -> torch.Tensor:
-    """[N, 112, h, w] frozen backbone features, with a progress bar."""
+def backbone_features(
+    model: NetVLADModel, paths, size, batch: int = 16, stop: int | None = None
+) -> torch.Tensor:
+    """[N, C, h, w] frozen backbone features (blocks before stop; all by default), with a progress bar."""
     out = []
+    model.eval()
     for i in tqdm(range(0, len(paths), batch), desc="backbone", unit="batch"):
-        out.append(model.backbone(torch.from_numpy(load_inputs(paths[i : i + batch], size))))
+        out.append(model.backbone(torch.from_numpy(load_inputs(paths[i : i + batch], size)), stop=stop))
     return torch.cat(out)
 
 
@@ -136,38 +142,48 @@ def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarra
 class Describer:
     """NetVLAD descriptors of the database, training and validation images.
 
-    train_blocks 0: the backbone is frozen and its feature maps are computed once (CPU-friendly).
-    train_blocks N: the last N backbone blocks are trained too, images go through the whole network
-    at every step and nothing is cached (memory stays flat at Pittsburgh scale; meant for a GPU).
+    The last train_blocks backbone blocks are trained with the NetVLAD layer; the frozen part before them
+    runs once per image and its feature maps are cached (cache_frozen, CPU-friendly), or runs at every
+    step with nothing cached (memory stays flat at Pittsburgh scale; for a GPU). BatchNorm statistics
+    stay frozen (the model is kept in eval mode): one query tuple is far too small a batch for them.
     """
 
-    def __init__(self, model: NetVLADModel, paths: dict[str, list[Path]], size, train_blocks: int, device):
-        self.model, self.paths, self.size, self.device = model.to(device), paths, size, device
-        self.train_blocks = train_blocks
+    def __init__(
+        self,
+        model: NetVLADModel,
+        paths: dict[str, list[Path]],
+        size,
+        train_blocks: int,
+        device,
+        cache_frozen: bool = True,
+    ):
+        self.model, self.paths, self.size, self.device = model.to(device).eval(), paths, size, device
+        self.split = len(model.backbone.blocks) - train_blocks  # blocks [split:] are trained
         for p in model.backbone.parameters():
             p.requires_grad = False
-        for block in (
-            model.backbone.blocks[len(model.backbone.blocks) - train_blocks :] if train_blocks else []
-        ):
+        for block in model.backbone.blocks[self.split :]:
             for p in block.parameters():
                 p.requires_grad = True
         self.cache = {}
-        if train_blocks == 0:
-            self.cache = {k: backbone_features(model, v, size).to(device) for k, v in paths.items()}
+        if cache_frozen:
+            self.cache = {
+                k: backbone_features(model, v, size, stop=self.split).to(device) for k, v in paths.items()
+            }
 
     def parameters(self) -> list:
         return [p for p in self.model.parameters() if p.requires_grad]
 
+    @torch.no_grad()
     def sample_features(self, n: int = 500) -> torch.Tensor:
         """Backbone features of (up to n) database images, for the k-means initialisation."""
         if self.cache:
-            return self.cache["db"].cpu()
+            return self.model.backbone(self.cache["db"][:n], start=self.split).cpu()
         return backbone_features(self.model, self.paths["db"][:n], self.size).cpu()
 
     def __call__(self, name: str, idx) -> torch.Tensor:
         """Descriptors [len(idx), D] of images idx of a set, with gradients when training."""
         if self.cache:
-            return self.model.pool(self.cache[name][idx])
+            return self.model.pool(self.model.backbone(self.cache[name][idx], start=self.split))
         x = torch.from_numpy(load_inputs([self.paths[name][i] for i in idx], self.size)).to(self.device)
         return self.model(x)
 
@@ -226,7 +242,9 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
         "q": [im.path for im in train_q],
         "val": [im.path for im in val_q],
     }
-    desc = Describer(model, paths, tuple(conf["input_size"]), conf["train_blocks"], device)
+    desc = Describer(
+        model, paths, tuple(conf["input_size"]), conf["train_blocks"], device, conf["cache_frozen"]
+    )
     state_path, ckpt = run_dir / "state.json", run_dir / "last.safetensors"
     state = (
         json.loads(state_path.read_text())

@@ -255,10 +255,17 @@ def _serve(args) -> None:
             "max_pixels": args.max_pixels,
             "max_concurrency": args.max_concurrency,
             "max_queue": args.max_queue,
+            "request_timeout_s": args.request_timeout_s,
         }.items()
         if v is not None
     }
     settings = Settings(index=str(args.index), **overrides)
+    if not settings.api_token and args.host not in ("127.0.0.1", "localhost", "::1"):
+        logger.warning(
+            "additions and deletions are open to anyone who can reach %s; set VPR_API_TOKEN to require "
+            "a token for them",
+            args.host,
+        )
     # lock and load here, once: a busy or broken index is a one-line error, not a uvicorn traceback
     with writer_lock(Path(args.index), "vpr serve"):
         index = Index.load(args.index)
@@ -518,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--db", required=True, help="training dataset (database + queries, with positions)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, state, history)")
-    p.add_argument("--epochs", type=positive_int, help="epochs (default 8)")
+    p.add_argument("--epochs", type=positive_int, help="epochs (default 6)")
     p.add_argument("--set", help='JSON training options, e.g. \'{"lr": 0.01, "input_size": [320, 240]}\'')
     _add_dataset_args(p)
     p.set_defaults(func=_train)
@@ -553,6 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-concurrency", type=positive_int, help="queries computed at once (default 2)")
     p.add_argument(
         "--max-queue", type=bounded(int, 0), help="queries waiting for a slot before 503 (default 64)"
+    )
+    p.add_argument(
+        "--request-timeout-s",
+        type=bounded(float, 0, open_lo=True),
+        help="per-request budget before 504 (default 30)",
     )
     p.set_defaults(func=_serve)
 

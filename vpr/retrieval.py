@@ -298,10 +298,11 @@ def decisive_winner(
 
 def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
     """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
-    verified = [
-        m for m in matches if m.inliers is not None and m.inliers >= min_inliers and m.lat is not None
-    ]
+    strong = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers]
+    verified = [m for m in strong if m.lat is not None]
     if not verified:
+        if strong:  # the geometry is fine: what is missing is where those images were taken
+            return None, f"{len(strong)} candidates verified, but none has a position (lat/lon) in the index"
         return None, f"no candidate verified with >= {min_inliers} inliers"
     best = max(verified, key=lambda m: m.inliers)
     lat = np.array([m.lat for m in verified])

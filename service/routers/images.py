@@ -6,21 +6,24 @@ from typing import Annotated
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, File, Form, HTTPException, UploadFile
-from fastapi.concurrency import run_in_threadpool
+from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
 from fastapi.responses import Response
 
 from vpr import geo
 from vpr.datasets.exif import gps_from_bytes
 from vpr.images import decode_image, resize_max_side, sniff_format
 
-from ..deps import StateDep, read_upload
+from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut
 
 router = APIRouter(prefix="/v1", tags=["images"])
 
 
-@router.post("/images", response_model=AddedOut, status_code=201)
+# image ids are SQLite integers: anything outside int64 is a 422, never an OverflowError (a 500)
+ImageId = Annotated[int, Path(ge=0, le=2**63 - 1, description="image id")]
+
+
+@router.post("/images", response_model=AddedOut, status_code=201, dependencies=[WriterDep])
 async def add_image(
     state: StateDep,
     image: Annotated[UploadFile | None, File(description="geotagged photo")] = None,
@@ -28,7 +31,10 @@ async def add_image(
     lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
     heading: Annotated[float | None, Form(ge=0, le=360)] = None,
     name: Annotated[str | None, Form(max_length=255)] = None,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> dict:
+    if idempotency_key is not None and (done := state.index.added_with_key(idempotency_key)) is not None:
+        return {"id": done, "num_keypoints": state.index.num_keypoints(done)}  # a retry: the first answer
     data = await read_upload(image)
     if (lat is None) != (lon is None):
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
@@ -45,7 +51,7 @@ async def add_image(
             raise HTTPException(422, "the image has no local features, so it could never be matched")
         east, north, zone = geo.latlon_to_utm(*pos)
         row = {
-            "name": name or image.filename or "upload",
+            "name": (name or image.filename or "upload")[:255],
             "lat": pos[0],
             "lon": pos[1],
             "easting": east,
@@ -55,13 +61,19 @@ async def add_image(
             "timestamp": None,
             "place": None,
             "path": "",
+            **({"idempotency_key": idempotency_key} if idempotency_key is not None else {}),
         }
         ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
+            if (
+                idempotency_key is not None
+                and (done := state.index.added_with_key(idempotency_key)) is not None
+            ):
+                return {"id": done, "num_keypoints": state.index.num_keypoints(done)}
             image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
         return {"id": image_id, "num_keypoints": len(qf.kpts)}
 
-    return await run_in_threadpool(run)
+    return await state.compute(run, "addition")
 
 
 def _row(state, image_id: int) -> dict:
@@ -72,13 +84,13 @@ def _row(state, image_id: int) -> dict:
 
 
 @router.get("/images/{image_id}", response_model=ImageOut)
-def get_image(state: StateDep, image_id: int) -> dict:
+def get_image(state: StateDep, image_id: ImageId) -> dict:
     row = _row(state, image_id)
     return {**row, "added": state.index.position(image_id) >= state.index.num_base}
 
 
 @router.get("/images/{image_id}/thumbnail", responses={200: {"content": {"image/jpeg": {}}}})
-def thumbnail(state: StateDep, image_id: int) -> Response:
+def thumbnail(state: StateDep, image_id: ImageId) -> Response:
     row = _row(state, image_id)
     img = cv2.imread(row["path"])
     if img is None:
@@ -88,8 +100,8 @@ def thumbnail(state: StateDep, image_id: int) -> Response:
     return Response(buf.tobytes(), media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 
-@router.delete("/images/{image_id}")
-def remove_image(state: StateDep, image_id: int) -> dict:
+@router.delete("/images/{image_id}", dependencies=[WriterDep])
+def remove_image(state: StateDep, image_id: ImageId) -> dict:
     with state.lock.write():
         if not state.index.remove(image_id):
             raise HTTPException(404, f"no image with id {image_id}")
@@ -97,7 +109,7 @@ def remove_image(state: StateDep, image_id: int) -> dict:
 
 
 @router.get("/positions")
-def positions(state: StateDep, limit: int = 5000) -> dict:
+def positions(state: StateDep, limit: Annotated[int, Query(ge=1, le=1_000_000)] = 5000) -> dict:
     """Database positions for the page's map: [[id, lat, lon], ...] (evenly subsampled to limit)."""
     idx = state.index
     pos = np.nonzero(idx.alive & ~np.isnan(idx.positions[:, 0]))[0]

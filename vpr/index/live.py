@@ -85,6 +85,7 @@ class LiveSegment:
     bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
     removed: set[int] = field(default_factory=set)
     seq: int = 0
+    keys: dict[str, int] = field(default_factory=dict)  # idempotency key -> id of the addition it made
 
 
 class LiveLog:

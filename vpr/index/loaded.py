@@ -254,6 +254,8 @@ class Index:
         if op["op"] == "add":
             f = self.log.load_features(op["id"])
             self.live.rows.append(op["row"])
+            if op["row"].get("idempotency_key") is not None:
+                self.live.keys[op["row"]["idempotency_key"]] = int(op["id"])
             self.live.kpts.append(f["kpts"])
             self.live.desc.append(f["desc"])
             self.live.words.append(f["words"])
@@ -297,6 +299,14 @@ class Index:
         self._apply(op)
         self.backend.add(self.position(image_id))
         return image_id
+
+    def added_with_key(self, key: str) -> int | None:
+        """The id of the live addition made with this idempotency key, if any (kept until compaction)."""
+        return self.live.keys.get(key)
+
+    def num_keypoints(self, image_id: int) -> int:
+        pos = self.position(image_id)
+        return 0 if pos is None else len(self.features(pos)[0])
 
     def remove(self, image_id: int) -> bool:
         """Remove an image durably; False when there is no such (live) image."""

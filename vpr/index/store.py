@@ -223,7 +223,14 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
             f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
             f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr"
         )
-    for rel, info in manifest.get("files", {}).items():
+    listed = manifest.get("files", {})
+    for f in version_dir.rglob("*"):  # a file the manifest does not vouch for would load unchecked
+        rel = f.relative_to(version_dir).as_posix()
+        if f.is_file() and rel != "manifest.json" and rel not in listed:
+            raise IndexError_(
+                f"{f}: not listed in the manifest; the index was altered, rebuild or restore it"
+            )
+    for rel, info in listed.items():
         f = version_dir / rel
         if not f.is_file():
             raise IndexError_(f"{f}: file listed in the manifest is missing")
