@@ -3,6 +3,7 @@
 index: indexing throughput and bytes per database image on a synthetic city (both traverses indexed).
 query: per-stage query latency (decode+extract, encode, BoVW, VLAD ANN, re-rank) and verification cost.
 ann:   faiss IVF-PQ at N synthetic VLAD-like vectors: bytes/vector, latency, recall@10 vs exact.
+uploads: peak memory of a live `vpr serve` under 32 concurrent 40-Mpx PNG uploads.
 training: trained NetVLAD vs its k-means initialisation on held-out places (nordland_dev, synthetic).
 quality: R@1/R@5 of every method and stage on the real sets in ../shared/data, beside a naive baseline.
 scale: indexing on the local engine vs Ray, faiss vs Milvus Lite search latency, sizing for 10M/100M.
@@ -235,6 +236,10 @@ def main() -> None:
     p.add_argument("--places", type=int, default=400, help="places of the training city (default 400)")
     p.add_argument("--sets", default="nordland_dev,city", help="which splits (default nordland_dev,city)")
     p.add_argument("--set", help="JSON training options for every set, e.g. '{\"train_blocks\": 1}'")
+    p = sub.add_parser("uploads", help="peak server memory under concurrent large uploads")
+    p.add_argument("index")
+    p.add_argument("--clients", type=int, default=32)
+    p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
     p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     args = parser.parse_args()
     setup_logging()
@@ -254,6 +259,11 @@ def main() -> None:
                     n=100,
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
+        return
+    if args.what == "uploads":
+        from .uploads import bench_uploads
+
+        print(json.dumps({"uploads": bench_uploads(args)}, indent=2))
         return
     if args.what == "training":
         from .training import bench_training

@@ -12,6 +12,8 @@ class Settings(BaseSettings):
     max_concurrency: int = 2  # queries computed at once (one per core is the sweet spot)
     max_queue: int = 64  # queries waiting for a slot; beyond this they are answered 503 at once
     request_timeout_s: float = 30.0  # per-request budget; over it the answer is 504
+    body_timeout_s: float = 30.0  # the whole request body must arrive within this; else 408
+    header_timeout_s: float = 10.0  # a connection that sends no complete request headers is closed
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
     allowed_formats: tuple[str, ...] = ("jpeg", "png", "webp")
     thumbnail_px: int = 200

@@ -1,8 +1,11 @@
-"""Request-body cap enforced while streaming: 413 before the whole upload is read."""
+"""Request-body cap enforced while streaming: 413 before the whole upload is read; 408 for a body that
+trickles in slower than the read budget allows (a slow client holds no worker forever)."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 
 from fastapi import HTTPException
 
@@ -10,8 +13,8 @@ from fastapi import HTTPException
 class BodyLimitMiddleware:
     """Pure ASGI middleware: refuses by Content-Length at once, and counts streamed bytes otherwise."""
 
-    def __init__(self, app, max_bytes: int):
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(self, app, max_bytes: int, body_timeout_s: float = 30.0):
+        self.app, self.max_bytes, self.body_timeout_s = app, max_bytes, body_timeout_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -20,10 +23,16 @@ class BodyLimitMiddleware:
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
             return await self._too_large(send)
         received = 0
+        deadline = time.monotonic() + self.body_timeout_s
 
         async def limited_receive():
             nonlocal received
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise HTTPException(
+                    408, f"request body not received within {self.body_timeout_s} s"
+                ) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:

@@ -2,7 +2,33 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel
+
+
+class ErrorOut(BaseModel):
+    """Every error answer: a one-line message, or FastAPI's list of invalid fields for a 422."""
+
+    detail: str | list[dict[str, Any]]
+
+
+ERROR_TEXT = {
+    400: "bad input (an empty, truncated or unreadable image, a missing field)",
+    401: "a change without the configured token",
+    404: "no such image",
+    408: "the request body arrived too slowly",
+    413: "upload or image too large",
+    415: "unsupported image format",
+    422: "a parameter out of range or missing",
+    503: "overloaded, still loading, or the search backend is unreachable (see Retry-After)",
+    504: "over the time budget",
+}
+
+
+def errors(*codes: int) -> dict:
+    """The `responses=` entry of a route that may answer these error statuses."""
+    return {c: {"model": ErrorOut, "description": ERROR_TEXT[c]} for c in codes}
 
 
 class MatchOut(BaseModel):

@@ -218,3 +218,48 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
         if rnd == 1:
             assert cli(["compact", str(index_copy)]) == 0
     assert added, "no addition was acknowledged at all"
+
+
+def test_a_slow_upload_is_cut_off_with_408(index_copy):
+    server = Server(index_copy, env={"VPR_BODY_TIMEOUT_S": "1"})
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
+            head = (
+                "POST /v1/query HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+                "Content-Length: 100000\r\n\r\n--b\r\n"
+            )
+            s.sendall(head.encode())  # then nothing more: a slowloris client
+            t0 = time.time()
+            answer = ""
+            while "within" not in answer and (chunk := s.recv(4096)):
+                answer += chunk.decode(errors="replace")
+        assert answer.startswith("HTTP/1.1 408") and "not received within 1.0 s" in answer
+        assert time.time() - t0 < 8
+        assert httpx.get(server.url + "/healthz").status_code == 200
+    finally:
+        server.stop()
+
+
+def test_a_client_that_never_finishes_its_headers_is_disconnected(index_copy):
+    server = Server(index_copy, env={"VPR_HEADER_TIMEOUT_S": "1"})
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
+            t0 = time.time()
+            closed = False
+            for ch in "GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ":  # one byte every 0.2 s, never done
+                try:
+                    s.sendall(ch.encode())
+                except OSError:
+                    closed = True
+                    break
+                s.settimeout(0.2)
+                try:
+                    if s.recv(1) == b"":
+                        closed = True
+                        break
+                except TimeoutError:
+                    pass
+            assert closed and time.time() - t0 < 5, "the slow client kept its connection"
+        assert httpx.get(server.url + "/healthz").status_code == 200  # normal clients are fine
+    finally:
+        server.stop()

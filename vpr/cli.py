@@ -270,7 +270,15 @@ def _serve(args) -> None:
     with writer_lock(Path(args.index), "vpr serve"):
         index = Index.load(args.index)
         print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
-        uvicorn.run(create_app(settings, index), host=args.host, port=args.port, log_level="info")
+        from service.protocol import with_header_timeout
+
+        uvicorn.run(
+            create_app(settings, index),
+            host=args.host,
+            port=args.port,
+            log_level="info",
+            http=with_header_timeout(settings.header_timeout_s),
+        )
 
 
 def _compact(args) -> None:

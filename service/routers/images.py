@@ -14,7 +14,7 @@ from vpr.datasets.exif import gps_from_bytes
 from vpr.images import decode_image, resize_max_side, sniff_format
 
 from ..deps import StateDep, WriterDep, read_upload
-from ..schemas import AddedOut, ImageOut
+from ..schemas import AddedOut, ImageOut, errors
 
 router = APIRouter(prefix="/v1", tags=["images"])
 
@@ -23,7 +23,13 @@ router = APIRouter(prefix="/v1", tags=["images"])
 ImageId = Annotated[int, Path(ge=0, le=2**63 - 1, description="image id")]
 
 
-@router.post("/images", response_model=AddedOut, status_code=201, dependencies=[WriterDep])
+@router.post(
+    "/images",
+    response_model=AddedOut,
+    status_code=201,
+    dependencies=[WriterDep],
+    responses=errors(400, 401, 408, 413, 415, 422, 503, 504),
+)
 async def add_image(
     state: StateDep,
     image: Annotated[UploadFile | None, File(description="geotagged photo")] = None,
@@ -83,13 +89,16 @@ def _row(state, image_id: int) -> dict:
     return row
 
 
-@router.get("/images/{image_id}", response_model=ImageOut)
+@router.get("/images/{image_id}", response_model=ImageOut, responses=errors(404, 422))
 def get_image(state: StateDep, image_id: ImageId) -> dict:
     row = _row(state, image_id)
     return {**row, "added": state.index.position(image_id) >= state.index.num_base}
 
 
-@router.get("/images/{image_id}/thumbnail", responses={200: {"content": {"image/jpeg": {}}}})
+@router.get(
+    "/images/{image_id}/thumbnail",
+    responses={200: {"content": {"image/jpeg": {}}}, **errors(404, 422)},
+)
 def thumbnail(state: StateDep, image_id: ImageId) -> Response:
     row = _row(state, image_id)
     img = cv2.imread(row["path"])
@@ -100,7 +109,7 @@ def thumbnail(state: StateDep, image_id: ImageId) -> Response:
     return Response(buf.tobytes(), media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 
-@router.delete("/images/{image_id}", dependencies=[WriterDep])
+@router.delete("/images/{image_id}", dependencies=[WriterDep], responses=errors(401, 404, 422))
 def remove_image(state: StateDep, image_id: ImageId) -> dict:
     with state.lock.write():
         if not state.index.remove(image_id):
@@ -108,7 +117,7 @@ def remove_image(state: StateDep, image_id: ImageId) -> dict:
     return {"id": image_id, "removed": True}
 
 
-@router.get("/positions")
+@router.get("/positions", responses=errors(422))
 def positions(state: StateDep, limit: Annotated[int, Query(ge=1, le=1_000_000)] = 5000) -> dict:
     """Database positions for the page's map: [[id, lat, lon], ...] (evenly subsampled to limit)."""
     idx = state.index

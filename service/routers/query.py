@@ -9,12 +9,12 @@ from fastapi import APIRouter, File, Form, HTTPException, UploadFile
 from vpr.serialize import result_to_dict
 
 from ..deps import StateDep, read_upload
-from ..schemas import QueryOut
+from ..schemas import QueryOut, errors
 
 router = APIRouter(prefix="/v1", tags=["query"])
 
 
-@router.post("/query", response_model=QueryOut)
+@router.post("/query", response_model=QueryOut, responses=errors(400, 408, 413, 415, 422, 503, 504))
 async def query(
     state: StateDep,
     image: Annotated[UploadFile | None, File(description="query photo (JPEG, PNG or WebP)")] = None,

@@ -8,7 +8,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from vpr.retrieval import METHODS
 
 from ..deps import StateDep
-from ..schemas import IndexOut
+from ..schemas import IndexOut, errors
 
 router = APIRouter(tags=["system"])
 
@@ -18,7 +18,7 @@ def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", responses=errors(503))
 def readyz(request: Request):
     state = getattr(request.app.state, "vpr", None)
     if state is None:

@@ -1,0 +1,88 @@
+"""`python -m bench.run uploads INDEX`: peak memory of a live `vpr serve` under concurrent large uploads.
+
+Starts the server on loopback, sends N concurrent queries of one large but small-to-upload PNG (a
+6300 x 6300 gradient, ~40 Mpx, under the default pixel cap), samples the server's resident memory every
+20 ms, and reports the peak with the answers' status codes. Decoding is bounded by the compute slots
+(VPR_MAX_CONCURRENCY), so the peak should not grow with N.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def bench_uploads(args) -> dict:
+    import httpx
+
+    side = args.side
+    ramp = np.linspace(0, 255, side, dtype=np.float32)
+    img = np.stack([np.add.outer(ramp, ramp) / 2] * 3, axis=2).astype(np.uint8)
+    png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vpr.cli", "serve", str(args.index), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        idle = _rss_mb(proc.pid)
+        peak, done = [idle], threading.Event()
+
+        def sample():
+            while not done.is_set():
+                peak.append(_rss_mb(proc.pid))
+                time.sleep(0.02)
+
+        sampler = threading.Thread(target=sample)
+        sampler.start()
+        t0 = time.perf_counter()
+
+        def one(_):
+            try:
+                files = {"image": ("big.png", png)}
+                return httpx.post(url + "/v1/query", files=files, timeout=300).status_code
+            except httpx.HTTPError as exc:
+                return type(exc).__name__
+
+        with ThreadPoolExecutor(args.clients) as pool:
+            codes = list(pool.map(one, range(args.clients)))
+        wall = time.perf_counter() - t0
+        done.set()
+        sampler.join()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    statuses = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
+    return {
+        "clients": args.clients,
+        "image": f"{side}x{side} PNG, {len(png) / 1024:.0f} KB upload, {side * side / 1e6:.1f} Mpx",
+        "idle_rss_mb": round(idle, 1),
+        "peak_rss_mb": round(max(peak), 1),
+        "statuses": statuses,
+        "wall_s": round(wall, 1),
+    }
