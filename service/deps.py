@@ -30,10 +30,13 @@ def require_writer(request: Request) -> None:
 WriterDep = Depends(require_writer)
 
 
+MISSING_IMAGE = "missing the multipart field 'image'"
+
+
 async def read_upload(image: UploadFile | None) -> bytes:
     """The uploaded bytes; a missing or empty field is a clear 400."""
     if image is None:
-        raise HTTPException(400, "missing the multipart field 'image'")
+        raise HTTPException(400, MISSING_IMAGE)
     data = await image.read()
     if not data:
         raise HTTPException(400, "the uploaded image is empty")

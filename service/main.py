@@ -7,6 +7,8 @@ from contextlib import asynccontextmanager, nullcontext
 from pathlib import Path
 
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
@@ -21,6 +23,7 @@ from vpr.log import logger
 from vpr.retrieval import Retriever
 
 from .config import Settings
+from .deps import MISSING_IMAGE
 from .limits import BodyLimitMiddleware
 from .routers import images, query, system
 from .state import State
@@ -90,6 +93,13 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
                     allowed |= route.methods
             headers["Allow"] = ", ".join(sorted(allowed))
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError):
+        errors = exc.errors()
+        if any(e.get("type") == "missing" and tuple(e.get("loc", ())) == ("body", "image") for e in errors):
+            return JSONResponse({"detail": MISSING_IMAGE}, status_code=400)  # the one-line message
+        return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
 
     @app.exception_handler(ImageError)
     async def image_error(request: Request, exc: ImageError):

@@ -32,7 +32,7 @@ ImageId = Annotated[int, Path(ge=0, le=2**63 - 1, description="image id")]
 )
 async def add_image(
     state: StateDep,
-    image: Annotated[UploadFile | None, File(description="geotagged photo")] = None,
+    image: Annotated[UploadFile, File(description="geotagged photo")],
     lat: Annotated[float | None, Form(ge=-90, le=90)] = None,
     lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
     heading: Annotated[float | None, Form(ge=0, le=360)] = None,

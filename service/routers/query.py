@@ -17,7 +17,7 @@ router = APIRouter(prefix="/v1", tags=["query"])
 @router.post("/query", response_model=QueryOut, responses=errors(400, 408, 413, 415, 422, 503, 504))
 async def query(
     state: StateDep,
-    image: Annotated[UploadFile | None, File(description="query photo (JPEG, PNG or WebP)")] = None,
+    image: Annotated[UploadFile, File(description="query photo (JPEG, PNG or WebP)")],
     top_k: Annotated[int, Form(ge=1, le=100)] = 10,
     method: Annotated[Literal["bovw", "vlad", "netvlad", "fused"], Form()] = "fused",
     shortlist: Annotated[int, Form(ge=1, le=500)] = 50,
