@@ -413,7 +413,8 @@ def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None,
         if enc.colour and not colour:
             logger.info("the database images are greyscale: the learned descriptor sees grey queries too")
     conf = {**conf, "global": {"enabled": True, "colour": bool(colour)}}
-    logger.info("learned descriptor: %s from %s", NetVLADEncoder(model, colour=colour).describe(), model)
+    enc.colour = bool(colour)
+    logger.info("learned descriptor: %s from %s", enc.describe(), model)
     return model, conf
 
 
