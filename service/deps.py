@@ -33,10 +33,8 @@ WriterDep = Depends(require_writer)
 MISSING_IMAGE = "missing the multipart field 'image'"
 
 
-async def read_upload(image: UploadFile | None) -> bytes:
-    """The uploaded bytes; a missing or empty field is a clear 400."""
-    if image is None:
-        raise HTTPException(400, MISSING_IMAGE)
+async def read_upload(image: UploadFile) -> bytes:
+    """The uploaded bytes; an empty field is a clear 400 (a missing one: see the validation handler)."""
     data = await image.read()
     if not data:
         raise HTTPException(400, "the uploaded image is empty")

@@ -7,6 +7,9 @@ import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
+from fastapi import HTTPException
+from fastapi.concurrency import run_in_threadpool
+
 from vpr.index import Index
 from vpr.retrieval import Retriever
 
@@ -67,9 +70,6 @@ class State:
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
         max_concurrency + max_queue, 504 past the request timeout. A timed-out computation keeps its
         slot until its thread really ends, so the work in flight never exceeds max_concurrency."""
-        from fastapi import HTTPException
-        from fastapi.concurrency import run_in_threadpool
-
         if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
             raise HTTPException(
                 503,

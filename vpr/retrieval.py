@@ -151,10 +151,9 @@ class Retriever:
         }
         if qf.netvlad is not None:
             streams["netvlad"] = self._global("netvlad", qf, depth, stage, prior)[1]
-        if "netvlad" in streams:
-            s, ids = rrf(list(streams.values()), FUSION_K, [FUSION_WEIGHTS[m] for m in streams])
-        else:
-            s, ids = rrf(list(streams.values()))
+        weighted = "netvlad" in streams  # without the learned stream: plain RRF, as before
+        weights = [FUSION_WEIGHTS[m] for m in streams] if weighted else None
+        s, ids = rrf(list(streams.values()), FUSION_K if weighted else RRF_K, weights)
         return s[:k], ids[:k]
 
     def verify(
@@ -277,8 +276,8 @@ class Retriever:
 def decisive_winner(
     inliers: list[int], min_inliers: int, ratio: float = DECISIVE_RATIO, latlon: np.ndarray | None = None
 ) -> int | None:
-    """Index of the candidate with the most inliers if they are decisive: >= min_inliers and > ratio times
-    those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
+    """Index of the candidate with the most inliers if they are decisive: >= min_inliers, >= ratio times and
+    more than those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
     other candidates, except those within CONSISTENT_M of it when latlon [N, 2] (NaN: unknown) says so:
     neighbouring views of one place support it rather than contest it."""
     if not len(inliers):

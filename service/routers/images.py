@@ -39,8 +39,8 @@ async def add_image(
     name: Annotated[str | None, Form(max_length=255)] = None,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> dict:
-    if idempotency_key is not None and (done := state.index.added_with_key(idempotency_key)) is not None:
-        return {"id": done, "num_keypoints": state.index.num_keypoints(done)}  # a retry: the first answer
+    if (earlier := _earlier_answer(state, idempotency_key)) is not None:
+        return earlier  # a retry: the first answer
     data = await read_upload(image)
     if (lat is None) != (lon is None):
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
@@ -71,15 +71,18 @@ async def add_image(
         }
         ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
-            if (
-                idempotency_key is not None
-                and (done := state.index.added_with_key(idempotency_key)) is not None
-            ):
-                return {"id": done, "num_keypoints": state.index.num_keypoints(done)}
+            if (earlier := _earlier_answer(state, idempotency_key)) is not None:
+                return earlier  # the same key raced in while this one computed
             image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
         return {"id": image_id, "num_keypoints": len(qf.kpts)}
 
     return await state.compute(run, "addition")
+
+
+def _earlier_answer(state, key: str | None) -> dict | None:
+    """The answer of the addition already made with this idempotency key, if any."""
+    done = None if key is None else state.index.added_with_key(key)
+    return None if done is None else {"id": done, "num_keypoints": state.index.num_keypoints(done)}
 
 
 def _row(state, image_id: int) -> dict:
