@@ -167,6 +167,7 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
     photos = [cv2.imencode(".jpg", cv2.flip(cv2.imread(str(p)), 1))[1].tobytes() for p in _queries(city)[:6]]
     added, removed = set(), set()  # acknowledged
     in_flight: set[int] = set()  # deletions sent when the server died (either outcome is correct)
+    unexpected: list[tuple[int, int]] = []  # deletions of acknowledged, live images that did not answer 200
     for rnd in range(3):
         server = Server(index_copy)
         stop = time.time() + rng.uniform(2.0, 4.0)
@@ -176,14 +177,18 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
             local = random.Random(seed)
             while time.time() < stop:
                 try:
-                    if local.random() < 0.3 and added - removed:
+                    # a deletion whose answer a kill cut off stays in flight for good: its image may or
+                    # may not be gone, so it is never chosen again (a second try would see a 404)
+                    if local.random() < 0.3 and added - removed - in_flight:
                         with lock:
-                            victim = local.choice(sorted(added - removed))
+                            victim = local.choice(sorted(added - removed - in_flight))
                             in_flight.add(victim)
                         r = httpx.delete(f"{server.url}/v1/images/{victim}", timeout=30)
                         with lock:
                             if r.status_code == 200:
                                 removed.add(victim)
+                            else:
+                                unexpected.append((victim, r.status_code))
                             in_flight.discard(victim)
                     else:
                         r = httpx.post(
@@ -207,6 +212,7 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
         index = Index.load(index_copy)
         live = {int(i) for i in added if index.get(i) is not None}
         assert live >= added - removed - in_flight, f"round {rnd}: acknowledged additions lost"
+        assert not unexpected, f"round {rnd}: deletions of live images refused: {unexpected}"
         assert not {i for i in removed if index.get(i) is not None}, f"round {rnd}: deletions lost"
         present = {r["id"] for r in index.live.rows if index.get(r["id"]) is not None}
         if rnd == 2:  # after the compaction the additions of rounds 0-1 are in the version
