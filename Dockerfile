@@ -9,13 +9,9 @@ COPY training ./training
 ARG EXTRAS=""
 RUN pip install --no-cache-dir ".${EXTRAS}" && useradd --create-home vpr
 USER vpr
-# limits of the service (see service/config.py); the index is mounted at /index
-ENV VPR_INDEX=/index \
-    VPR_MAX_UPLOAD_BYTES=20971520 \
-    VPR_MAX_PIXELS=40000000 \
-    VPR_MAX_CONCURRENCY=2 \
-    VPR_MAX_QUEUE=64 \
-    VPR_REQUEST_TIMEOUT_S=30
+# the index is mounted at /index; the service's limits keep their defaults (service/config.py) unless
+# given at run time: docker run -e VPR_MAX_CONCURRENCY=4 -e VPR_API_TOKEN=... vpr
+ENV VPR_INDEX=/index
 EXPOSE 8000
 HEALTHCHECK CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"
 CMD ["sh", "-c", "vpr serve \"$VPR_INDEX\" --host 0.0.0.0 --port 8000"]

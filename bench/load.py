@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from tests.test_live_server import Server  # the same start-and-wait helper the tests use
+from service.process import Server
 
 
 async def _run(url: str, files: list[bytes], clients: int, total: int) -> dict:

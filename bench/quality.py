@@ -19,8 +19,8 @@ from vpr import config
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset, ground_truth
 from vpr.evaluate import main as evaluate
-from vpr.evaluation import recall_at_n
 from vpr.index import build
+from vpr.metrics import recall_at_n
 
 SETS = ("fordham_places", "gardens_point_sample", "nordland_dev", "lund")
 

@@ -82,7 +82,7 @@ def bench_scale(args) -> dict:
     }
     with Index.load(work / "local") as a, Index.load(work / "ray") as b:
         same = list(a.images) == list(b.images) and np.allclose(
-            np.asarray(a.globals["vlad"].vectors), np.asarray(b.globals["vlad"].vectors), atol=1e-5
+            a.vectors("vlad"), b.vectors("vlad"), atol=1e-5
         )
         mem = memory_report(a)["bytes_per_image"]
         keypoints = a.manifest["counts"]["keypoints"] / n

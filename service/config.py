@@ -1,6 +1,9 @@
-"""Service settings, from the environment (prefix VPR_) or `vpr serve` options."""
+"""Service settings, from the environment (prefix VPR_) or `vpr serve` options: the one place their
+defaults are written (`vpr serve --help` and the Dockerfile read them from here)."""
 
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from vpr.images import ALLOWED_FORMATS, DEFAULT_MAX_PIXELS
 
 
 class Settings(BaseSettings):
@@ -8,14 +11,14 @@ class Settings(BaseSettings):
 
     index: str = "index"
     max_upload_bytes: int = 20 * 1024 * 1024  # refused with 413 while streaming
-    max_pixels: int = 40_000_000  # decoded-pixel cap, checked from the header before decoding
+    max_pixels: int = DEFAULT_MAX_PIXELS  # decoded-pixel cap, checked from the header before decoding
     max_concurrency: int = 2  # queries computed at once (one per core is the sweet spot)
     max_queue: int = 64  # queries waiting for a slot; beyond this they are answered 503 at once
     request_timeout_s: float = 30.0  # per-request budget; over it the answer is 504
     body_timeout_s: float = 30.0  # the whole request body must arrive within this; else 408
     header_timeout_s: float = 10.0  # a connection that sends no complete request headers is closed
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
-    allowed_formats: tuple[str, ...] = ("jpeg", "png", "webp")
+    allowed_formats: tuple[str, ...] = ALLOWED_FORMATS
     thumbnail_px: int = 200
     # when set, additions and deletions need `Authorization: Bearer <token>` (queries stay open)
     api_token: str | None = None

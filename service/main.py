@@ -17,8 +17,7 @@ from starlette.routing import Match
 
 from vpr import __version__
 from vpr.errors import BackendError, ImageError, VprError
-from vpr.index import Index
-from vpr.index.live import writer_lock
+from vpr.index import Index, writer_lock
 from vpr.log import logger
 from vpr.retrieval import Retriever
 

@@ -1,26 +1,25 @@
-"""Shared fixtures: a synthetic city and its index, built once per session; paths to ../shared/data."""
+"""Shared fixtures: a synthetic city, its indexes and a trained model, built once per session; a private
+copy of the index per test.
+
+Layout: tests/<package>/test_<module>.py tests <package>/<module>.py (tests/test_<module>.py for vpr/,
+tests/<package>/test_<package>.py for a package's __init__), helpers several modules share are in
+tests/helpers.py, fixtures in the conftest.py of the folder that uses them; end-to-end tests of a real
+`vpr serve` process are in tests/service/test_live_server.py."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 from vpr import config
+from vpr.cli import main as cli
 from vpr.datasets import load_dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.index import build
-
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def shared(name: str) -> Path:
-    """A folder of ../shared/data, or skip the test with the reason."""
-    path = SHARED_DATA / name
-    if not path.is_dir():
-        pytest.skip(f"real data {path} is absent (only present next to the project checkout)")
-    return path
 
 
 @pytest.fixture(scope="session")
@@ -43,3 +42,25 @@ def classic_index(city, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("classic")
     build.main(config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), out)
     return out
+
+
+@pytest.fixture()
+def index_copy(city_index, tmp_path) -> Path:
+    """A private copy of the city's index, for a test that changes it."""
+    dst = tmp_path / "index"
+    shutil.copytree(city_index, dst)
+    return dst
+
+
+@pytest.fixture(scope="session")
+def trained_model(city, tmp_path_factory) -> tuple[Path, Path]:
+    """(run directory, exported ONNX model) of a 2-epoch `vpr train` on the city (needs torch)."""
+    pytest.importorskip("torch", reason="the train extra (torch) is not installed")
+    run = tmp_path_factory.mktemp("run")
+    opts = json.dumps({"input_size": [160, 120], "cache_refresh": 10, "epochs": 2})
+    assert cli(["train", "--db", str(city), "--out", str(run), "--set", opts]) == 0
+    state = json.loads((run / "state.json").read_text())
+    assert state["epoch"] == 2 and len(state["history"]) == 3 and (run / "best.safetensors").is_file()
+    model = run / "model.onnx"
+    assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32"]) == 0
+    return run, model

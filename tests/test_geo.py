@@ -1,3 +1,5 @@
+"""vpr.geo: UTM zones, metric radius search, the prior's bounding box."""
+
 import numpy as np
 import pytest
 

@@ -1,24 +1,28 @@
-"""Geometric verification: real overlapping photos vs unrelated ones, both matching modes, degenerate input,
-and re-ranking gains on a synthetic city with strong viewpoint change."""
+"""vpr.verify: matching and RANSAC on real and degenerate inputs."""
 
 import numpy as np
 import pytest
 
+from tests.helpers import shared
 from vpr import config
 from vpr.datasets import load_dataset
 from vpr.datasets.exif import list_images
-from vpr.datasets.synth import SynthConfig
-from vpr.datasets.synth import main as synth_main
 from vpr.errors import ConfigError
-from vpr.evaluate import main as evaluate
 from vpr.features import get_extractor
 from vpr.images import read_gray
-from vpr.index import Index, build
-from vpr.retrieval import Match, Retriever, estimate_position
-from vpr.verify import match_mnn_ratio, match_words, ransac, verify_conf, verify_pair
+from vpr.index import Index
+from vpr.rerank import Match, estimate_position
+from vpr.retrieval import Retriever
+from vpr.verify import (
+    AUTO_MIN_WORDS,
+    match_mnn_ratio,
+    match_words,
+    ransac,
+    resolve_mode,
+    verify_conf,
+    verify_pair,
+)
 from vpr.vocab import TreeVocabulary
-
-from .conftest import shared
 
 OVERLAPPING = [(0, 5), (2, 7), (3, 9), (6, 8), (8, 9), (0, 8)]
 
@@ -48,6 +52,13 @@ EXPECTED = {
     ("accurate", "descriptors"): (6, 150),
     ("accurate", "words"): (6, 50),
 }
+
+
+def test_verification_mode_follows_the_vocabulary():
+    assert resolve_mode("auto", AUTO_MIN_WORDS - 1, True) == "descriptors"
+    assert resolve_mode("auto", AUTO_MIN_WORDS - 1, False) == "words"  # words-only index
+    assert resolve_mode("auto", 65536, True) == "words"
+    assert resolve_mode("descriptors", 65536, True) == "descriptors"
 
 
 @pytest.mark.parametrize("mode", ["descriptors", "words"])
@@ -83,7 +94,9 @@ def test_degenerate_inputs():
     assert ransac(k, k, np.stack([np.arange(7)] * 2, 1), fconf).num_inliers == 0  # F needs 8
     same_point = np.zeros((20, 4), np.float32)
     assert ransac(same_point, same_point, np.stack([np.arange(20)] * 2, 1), conf).num_inliers == 0
-    with pytest.raises(ConfigError, match="unsupported model"):
+    with pytest.raises(
+        ConfigError, match=r"unknown geometric model .affine.; valid: \{homography,fundamental\}"
+    ):
         verify_conf({"model": "affine"})
     assert estimate_position([], 12) == (None, "no candidate verified with >= 12 inliers")
     weak = [Match(0, "a", 55.0, 13.0, 0.9, inliers=5)]
@@ -101,13 +114,3 @@ def test_empty_shortlist_and_fundamental(city_index, city):
         best.verification.inliers.sum() == best.inliers >= 30
         and len(best.verification.matches) >= best.inliers
     )
-
-
-def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
-    city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
-    build.main(config.resolve("default"), load_dataset(city), tmp_path / "idx")
-    report = evaluate(
-        tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",), recall_values=(1, 5)
-    )
-    r1 = {r["stage"]: r["recall"]["1"] for r in report["results"]}
-    assert r1["rerank"] > r1["ann"] and r1["rerank"] >= 0.95, r1

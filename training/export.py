@@ -13,9 +13,10 @@ from safetensors.torch import load_file
 from vpr.datasets import Dataset
 from vpr.log import logger
 
+from .conf import default_conf
 from .data import load_inputs
+from .features import backbone_features, fit_whitening, init_netvlad
 from .model import NetVLADModel
-from .train import backbone_features, default_conf, fit_whitening, init_netvlad
 
 
 def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tuple[NetVLADModel, list[Path]]:

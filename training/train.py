@@ -4,6 +4,7 @@ The last `train_blocks` (2) backbone blocks are fine-tuned with the NetVLAD laye
 before them runs once per image and its maps are cached (`cache_frozen`), so a step costs two MBConv
 blocks and the pooling, and CPU training takes minutes. `train_blocks: 0` trains the NetVLAD layer
 only; `cache_frozen: false` runs the whole network at every step (memory stays flat on a large set).
+Options and their defaults: `training.conf`; what export shares with training: `training.features`.
 """
 
 from __future__ import annotations
@@ -20,104 +21,24 @@ from tqdm import tqdm
 from vpr import ann
 from vpr.datasets import Dataset
 from vpr.datasets.base import coords
-from vpr.errors import ConfigError, DatasetError, check_rules, int_rule, is_int, number_rule, require_folder
+from vpr.errors import DatasetError, require_folder
 from vpr.geo import metric_coords
 from vpr.log import logger
-from vpr.vlad import PCAWhitening
-from vpr.vocab import kmeans
+from vpr.metrics import recall_at_n
 
+from .conf import default_conf, validate
 from .data import load_inputs
+from .features import backbone_features, init_netvlad
 from .loss import ranking_loss
 from .mining import GPSMiner, needs_refresh
 from .model import NetVLADModel
 
-default_conf = {
-    "input_size": [320, 240],
-    "clusters": 64,
-    "epochs": 6,
-    "lr": 1e-4,
-    "margin": 0.1,
-    "pos_radius_m": 10.0,
-    "neg_radius_m": 25.0,
-    "num_candidates": 1000,
-    "num_hard": 10,
-    "cache_refresh": 200,
-    "queries_per_step": 4,
-    "val_fraction": 0.2,
-    "patience": 3,
-    "pca_dim": 256,
-    "train_blocks": 2,
-    "cache_frozen": True,
-    "device": "auto",
-    "seed": 0,
-}
-
-
-RULES = {
-    "input_size": (
-        lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x, 32) for x in v),
-        "[width, height], integers >= 32",
-    ),
-    "clusters": int_rule(2),
-    "epochs": int_rule(1),
-    "lr": number_rule(0, open_lo=True),
-    "margin": number_rule(0),
-    "pos_radius_m": number_rule(0, open_lo=True),
-    "neg_radius_m": number_rule(0, open_lo=True),
-    "num_candidates": int_rule(1),
-    "num_hard": int_rule(1),
-    "cache_refresh": int_rule(1),
-    "queries_per_step": int_rule(1),
-    "val_fraction": number_rule(0, 1),
-    "patience": int_rule(1),
-    "pca_dim": int_rule(1),
-    "train_blocks": int_rule(0),
-    "cache_frozen": (lambda v: isinstance(v, bool), "true or false"),
-    "device": (lambda v: isinstance(v, str) and v != "", "auto, cpu or a torch device name"),
-    "seed": int_rule(0),
-}
-
-
-def validate(conf: dict) -> dict:
-    """conf, once every training option is usable (ConfigError naming the option otherwise)."""
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ConfigError(f"unknown training options {sorted(unknown)}; valid: {sorted(default_conf)}")
-    full = {**default_conf, **conf}
-    check_rules(full, RULES)
-    if full["neg_radius_m"] <= full["pos_radius_m"]:
-        raise ConfigError(
-            "neg_radius_m must be larger than pos_radius_m (negatives lie beyond the positives)"
-        )
-    return conf
+__all__ = ["default_conf", "main", "validate"]
 
 
 def _positions(images) -> np.ndarray:
     c = coords(images)
     return metric_coords(c["lat"], c["lon"], c["east"], c["north"], c["zones"])
-
-
-@torch.no_grad()
-def backbone_features(
-    model: NetVLADModel, paths, size, batch: int = 16, stop: int | None = None
-) -> torch.Tensor:
-    """[N, C, h, w] frozen backbone features (blocks before stop; all by default), with a progress bar."""
-    out = []
-    model.eval()
-    for i in tqdm(range(0, len(paths), batch), desc="backbone", unit="batch"):
-        out.append(model.backbone(torch.from_numpy(load_inputs(paths[i : i + batch], size)), stop=stop))
-    return torch.cat(out)
-
-
-def init_netvlad(model: NetVLADModel, feats: torch.Tensor, seed: int) -> None:
-    """Centroids and assignment from k-means on L2-normalised local features of the database."""
-    local = (
-        torch.nn.functional.normalize(feats, dim=1).permute(0, 2, 3, 1).reshape(-1, feats.shape[1]).numpy()
-    )
-    rng = np.random.default_rng(seed)
-    sample = local[rng.choice(len(local), min(len(local), 50_000), replace=False)]
-    centroids = kmeans(sample, model.pool.centroids.shape[0], 20, seed)
-    model.pool.init_from_kmeans(centroids, sample)
 
 
 def _split(dataset: Dataset, val_fraction: float):
@@ -130,13 +51,6 @@ def _split(dataset: Dataset, val_fraction: float):
     return [queries[i] for i in order[: len(order) - n_val]], [
         queries[i] for i in order[len(order) - n_val :]
     ]
-
-
-def recall_at(db_desc: np.ndarray, q_desc: np.ndarray, positives: list[np.ndarray], n: int = 5) -> float:
-    """recall@n of descriptor search (queries without positives excluded)."""
-    _, I = ann.exact_search(db_desc, q_desc, n)
-    hits = [np.isin(I[i], p).any() for i, p in enumerate(positives) if len(p)]
-    return float(np.mean(hits)) if hits else float("nan")
 
 
 class Describer:
@@ -211,111 +125,130 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     if any(not im.has_position for im in dataset.database + dataset.queries):
         raise DatasetError(f"{dataset.name}: NetVLAD training needs positions (GPS/UTM) for every image")
-    train_q, val_q = _split(dataset, conf["val_fraction"])
-    xb = _positions(dataset.database)
-    miner = GPSMiner(
-        xb,
-        _positions(train_q),
-        conf["pos_radius_m"],
-        conf["neg_radius_m"],
-        conf["num_candidates"],
-        conf["num_hard"],
-        conf["seed"],
-    )
-    val_pos = GPSMiner(xb, _positions(val_q), 25.0, 25.0).positives
-    trainable = miner.trainable()
-    if len(trainable) == 0:
-        raise DatasetError(f"{dataset.name}: no query has a database image within {conf['pos_radius_m']} m")
-    device = _device(conf["device"])
-    logger.info(
-        "training NetVLAD on %r (%s): %d training queries (%d usable), %d validation queries; conf %s",
-        dataset,
-        device,
-        len(train_q),
-        len(trainable),
-        len(val_q),
-        json.dumps(conf),
-    )
-    model = NetVLADModel(conf["clusters"])
-    paths = {
-        "db": [im.path for im in dataset.database],
-        "q": [im.path for im in train_q],
-        "val": [im.path for im in val_q],
-    }
-    desc = Describer(
-        model, paths, tuple(conf["input_size"]), conf["train_blocks"], device, conf["cache_frozen"]
-    )
-    state_path, ckpt = run_dir / "state.json", run_dir / "last.safetensors"
-    state = (
-        json.loads(state_path.read_text())
-        if state_path.is_file()
-        else {"epoch": 0, "best": -1.0, "history": []}
-    )
-    if ckpt.is_file():
-        model.load_state_dict(load_file(ckpt))
-        logger.info("resuming from %s at epoch %d", ckpt, state["epoch"])
-    else:
-        init_netvlad(model, desc.sample_features(), conf["seed"])
-        model.to(device)
-    opt = torch.optim.Adam(desc.parameters(), lr=conf["lr"])
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, conf["epochs"] // 2), gamma=0.5)
-    for _ in range(state["epoch"]):
-        sched.step()
-    rng = np.random.default_rng(conf["seed"] + state["epoch"])
+    run = Run(dataset, run_dir, conf)
     stale = 0
-    if state["epoch"] == 0:  # the k-means-initialised model is the baseline to beat
-        state["best"] = recall_at(desc.all("db"), desc.all("val"), val_pos)
-        state["history"].append({"epoch": 0, "loss": None, "val_recall@5": state["best"], "seconds": 0.0})
-        save_file(model.state_dict(), run_dir / "best.safetensors")
-        logger.info("k-means initialisation: validation recall@5 %.3f", state["best"])
-    for epoch in range(state["epoch"], conf["epochs"]):
+    for epoch in range(run.state["epoch"], conf["epochs"]):
         t0 = time.perf_counter()
-        losses, order = [], rng.permutation(trainable)
-        opt.zero_grad()
-        for step, q in enumerate(tqdm(order, desc=f"epoch {epoch + 1}", unit="query")):
-            if needs_refresh(step, conf["cache_refresh"]):
-                db_cache = desc.all("db")
-            with torch.no_grad():
-                dq = desc("q", [q]).cpu().numpy()[0]
-            p = miner.best_positive(q, dq, db_cache)
-            negs = miner.hard_negatives(q, dq, db_cache)
-            vq, vdb = desc("q", [q]), desc("db", [p, *negs.tolist()])
-            loss = ranking_loss(vq[0], vdb[:1], vdb[1:], conf["margin"]) / conf["queries_per_step"]
-            loss.backward()
-            losses.append(float(loss.detach()) * conf["queries_per_step"])
-            if (step + 1) % conf["queries_per_step"] == 0:
-                opt.step()
-                opt.zero_grad()
-        opt.step()
-        sched.step()
-        r5 = recall_at(desc.all("db"), desc.all("val"), val_pos)
-        state["history"].append(
-            {
-                "epoch": epoch + 1,
-                "loss": float(np.mean(losses)),
-                "val_recall@5": r5,
-                "seconds": round(time.perf_counter() - t0, 1),
-            }
-        )
-        logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, np.mean(losses), r5)
-        save_file(model.state_dict(), ckpt)
-        if r5 > state["best"]:
-            state["best"], stale = r5, 0
-            save_file(model.state_dict(), run_dir / "best.safetensors")
-        else:
-            stale += 1
-        state["epoch"] = epoch + 1
-        state_path.write_text(json.dumps({**state, "conf": conf}, indent=2))
+        loss = run.epoch(epoch)
+        r5 = run.validate()
+        logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, loss, r5)
+        stale = 0 if run.checkpoint(epoch + 1, loss, r5, time.perf_counter() - t0) else stale + 1
         if stale >= conf["patience"]:
             logger.info("early stopping: no validation gain for %d epochs", stale)
             break
-    state_path.write_text(json.dumps({**state, "conf": conf}, indent=2))
-    run = {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]}
-    (run_dir / "run.json").write_text(json.dumps(run, indent=2))
+    run.save_state()
+    record = {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]}
+    (run_dir / "run.json").write_text(json.dumps(record, indent=2))
     return run_dir / "best.safetensors"
 
 
-def fit_whitening(model: NetVLADModel, db_desc: np.ndarray, dim: int) -> None:
-    """PCA-whitening of the trained descriptors, folded into the model as a linear layer."""
-    pca = PCAWhitening.fit(db_desc, dim)
-    model.set_whitening(pca.mean, pca.proj)
+class Run:
+    """One training run: the mined tuples, the model and its optimiser, resumed from run_dir's state."""
+
+    def __init__(self, dataset: Dataset, run_dir: Path, conf: dict):
+        self.conf, self.dir = conf, run_dir
+        train_q, val_q = _split(dataset, conf["val_fraction"])
+        xb = _positions(dataset.database)
+        c = conf
+        self.miner = GPSMiner(
+            xb,
+            _positions(train_q),
+            c["pos_radius_m"],
+            c["neg_radius_m"],
+            c["num_candidates"],
+            c["num_hard"],
+            c["seed"],
+        )
+        self.val_pos = GPSMiner(xb, _positions(val_q), 25.0, 25.0).positives
+        self.trainable = self.miner.trainable()
+        if len(self.trainable) == 0:
+            raise DatasetError(f"{dataset.name}: no query has a database image within {c['pos_radius_m']} m")
+        device = _device(c["device"])
+        logger.info(
+            "training NetVLAD on %r (%s): %d training queries (%d usable), %d validation queries; conf %s",
+            dataset,
+            device,
+            len(train_q),
+            len(self.trainable),
+            len(val_q),
+            json.dumps(c),
+        )
+        self.model = NetVLADModel(c["clusters"])
+        paths = {"db": [im.path for im in dataset.database], "q": [im.path for im in train_q]}
+        paths["val"] = [im.path for im in val_q]
+        self.desc = Describer(
+            self.model, paths, tuple(c["input_size"]), c["train_blocks"], device, c["cache_frozen"]
+        )
+        self._resume(device)
+
+    def _resume(self, device) -> None:
+        """The state and last checkpoint of an interrupted run, or the k-means initialisation (scored as
+        epoch 0: the baseline to beat)."""
+        state_path, ckpt = self.dir / "state.json", self.dir / "last.safetensors"
+        fresh = {"epoch": 0, "best": -1.0, "history": []}
+        self.state = json.loads(state_path.read_text()) if state_path.is_file() else fresh
+        if ckpt.is_file():
+            self.model.load_state_dict(load_file(ckpt))
+            logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
+        else:
+            init_netvlad(self.model, self.desc.sample_features(), self.conf["seed"])
+            self.model.to(device)
+        self.opt = torch.optim.Adam(self.desc.parameters(), lr=self.conf["lr"])
+        step = max(1, self.conf["epochs"] // 2)
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=step, gamma=0.5)
+        self.sched.last_epoch = self.state["epoch"]  # the schedule of the epochs already run
+        for group in self.opt.param_groups:
+            group["lr"] = self.conf["lr"] * 0.5 ** (self.state["epoch"] // step)
+        self.rng = np.random.default_rng(self.conf["seed"] + self.state["epoch"])
+        if self.state["epoch"] == 0:
+            self.state["best"] = self.validate()
+            self.state["history"].append(
+                {"epoch": 0, "loss": None, "val_recall@5": self.state["best"], "seconds": 0.0}
+            )
+            save_file(self.model.state_dict(), self.dir / "best.safetensors")
+            logger.info("k-means initialisation: validation recall@5 %.3f", self.state["best"])
+
+    def epoch(self, epoch: int) -> float:
+        """One pass over the trainable queries (hard negatives from a descriptor cache refreshed every
+        cache_refresh queries); the mean triplet loss."""
+        c, desc, miner = self.conf, self.desc, self.miner
+        losses, order = [], self.rng.permutation(self.trainable)
+        self.opt.zero_grad()
+        for step, q in enumerate(tqdm(order, desc=f"epoch {epoch + 1}", unit="query")):
+            if needs_refresh(step, c["cache_refresh"]):
+                db_cache = desc.all("db")
+            with torch.no_grad():
+                dq = desc("q", [q]).cpu().numpy()[0]
+            p, negs = miner.best_positive(q, dq, db_cache), miner.hard_negatives(q, dq, db_cache)
+            vq, vdb = desc("q", [q]), desc("db", [p, *negs.tolist()])
+            loss = ranking_loss(vq[0], vdb[:1], vdb[1:], c["margin"]) / c["queries_per_step"]
+            loss.backward()
+            losses.append(float(loss.detach()) * c["queries_per_step"])
+            if (step + 1) % c["queries_per_step"] == 0:
+                self.opt.step()
+                self.opt.zero_grad()
+        self.opt.step()
+        self.sched.step()
+        return float(np.mean(losses))
+
+    def validate(self) -> float:
+        """recall@5 of the validation queries against the database (places the training never sees)."""
+        _, ranked = ann.exact_search(self.desc.all("db"), self.desc.all("val"), 5)
+        return float(recall_at_n(list(ranked), self.val_pos, (5,))[5])
+
+    def checkpoint(self, epoch: int, loss: float, r5: float, seconds: float) -> bool:
+        """Save the last checkpoint and the state, and the best one when r5 improved (returned)."""
+        self.state["history"].append(
+            {"epoch": epoch, "loss": loss, "val_recall@5": r5, "seconds": round(seconds, 1)}
+        )
+        save_file(self.model.state_dict(), self.dir / "last.safetensors")
+        better = r5 > self.state["best"]
+        if better:
+            self.state["best"] = r5
+            save_file(self.model.state_dict(), self.dir / "best.safetensors")
+        self.state["epoch"] = epoch
+        self.save_state()
+        return better
+
+    def save_state(self) -> None:
+        (self.dir / "state.json").write_text(json.dumps({**self.state, "conf": self.conf}, indent=2))

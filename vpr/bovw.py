@@ -25,6 +25,17 @@ def tf_weight(counts: np.ndarray, sqrt_tf: bool) -> np.ndarray:
     return np.sqrt(counts) if sqrt_tf else counts
 
 
+def tfidf_vector(words: np.ndarray, idf: np.ndarray, sqrt_tf: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(unique words, L2-normalised tf-idf weights float32) of one image's visual words: the vector a
+    query is scored with and a live addition is stored as."""
+    w, c = term_counts(words)
+    weight = tf_weight(c, sqrt_tf) * idf[w]
+    keep = weight > 0
+    w, weight = w[keep], weight[keep]
+    norm = np.linalg.norm(weight)
+    return w, (weight / norm if norm > 0 else weight).astype(np.float32)
+
+
 @dataclass
 class InvertedFile:
     """ptr [V+1] int64, ids [nnz] int32, tf [nnz] uint8, idf [V] float32, norms [N] float32."""
@@ -71,12 +82,7 @@ class InvertedFile:
 
     def query_vector(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(words, weights) of the L2-normalised tf-idf vector of a query."""
-        w, c = term_counts(words)
-        weight = tf_weight(c, self.sqrt_tf) * self.idf[w]
-        keep = weight > 0
-        w, weight = w[keep], weight[keep]
-        norm = np.linalg.norm(weight)
-        return w, (weight / norm if norm > 0 else weight)
+        return tfidf_vector(words, np.asarray(self.idf), self.sqrt_tf)
 
     def scores(self, words: np.ndarray) -> np.ndarray:
         """Cosine similarity [N] to every database image, walking only the query words' posting lists."""
@@ -95,14 +101,6 @@ class InvertedFile:
         contrib = np.repeat(qv * self.idf[qw], lengths) * tf_weight(self.tf[offs], self.sqrt_tf)
         out = np.bincount(ids, weights=contrib, minlength=self.num_images).astype(np.float32)
         return np.divide(out, self.norms, out=np.zeros_like(out), where=self.norms > 0)
-
-    def search(self, words: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(scores [k'], ids [k']) of the k best images with a non-zero score, best first."""
-        from .ann import top_k
-
-        s = self.scores(words)
-        cand = np.nonzero(s > 0)[0]
-        return top_k(s[cand], cand, k)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"ptr": self.ptr, "ids": self.ids, "tf": self.tf, "idf": self.idf, "norms": self.norms}

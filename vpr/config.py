@@ -6,6 +6,7 @@ import copy
 
 from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_int, number_rule
 from .features import RootSIFT, get_extractor
+from .registry import Registry
 
 DEFAULT = {
     # resize_max 640, max_keypoints 2000, contrast_threshold 0.01, first_octave 0, double_below 320 px
@@ -37,16 +38,19 @@ DEFAULT = {
     "seed": 0,
 }
 
-PRESETS = {
-    "default": {},
-    # quicker indexing of large databases: fewer, coarser features
-    "fast": {"features": {"resize_max": 480, "max_keypoints": 1000}},
-    # wide-baseline photo collections (tourist photos, large viewpoint change): SIFT's doubled first
-    # octave keeps the smallest-scale keypoints, 2-3x the RANSAC inliers for ~4x the extraction time
-    "accurate": {"features": {"first_octave": -1, "contrast_threshold": 0.02}},
-    # a tiny database (tens of images): a small vocabulary it can train itself
-    "small": {"bovw": {"words": 4096}, "vlad": {"centroids": 32}},
-}
+PRESETS: Registry[dict] = Registry(
+    "preset",
+    {
+        "default": {},
+        # quicker indexing of large databases: fewer, coarser features
+        "fast": {"features": {"resize_max": 480, "max_keypoints": 1000}},
+        # wide-baseline photo collections (tourist photos, large viewpoint change): SIFT's doubled first
+        # octave keeps the smallest-scale keypoints, 2-3x the RANSAC inliers for ~4x the extraction time
+        "accurate": {"features": {"first_octave": -1, "contrast_threshold": 0.02}},
+        # a tiny database (tens of images): a small vocabulary it can train itself
+        "small": {"bovw": {"words": 4096}, "vlad": {"centroids": 32}},
+    },
+)
 
 
 def merge(base: dict, override: dict) -> dict:
@@ -119,6 +123,4 @@ def validate(conf: dict) -> dict:
 
 def resolve(preset: str = "default", overrides: dict | None = None) -> dict:
     """The full, validated configuration of a preset with overrides applied."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; valid presets: {{{','.join(PRESETS)}}}")
-    return validate(merge(merge(DEFAULT, PRESETS[preset]), overrides or {}))
+    return validate(merge(merge(DEFAULT, PRESETS.get(preset)), overrides or {}))

@@ -19,7 +19,7 @@ class ImageError(VprError):
         self.status = status
 
 
-class IndexError_(VprError):
+class VprIndexError(VprError):
     """An index on disk is missing, corrupt or does not match this version of vpr."""
 
 

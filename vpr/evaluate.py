@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import math
 import time
@@ -14,9 +13,12 @@ import numpy as np
 from tqdm import tqdm
 
 from . import geo
-from .datasets import Dataset, GeoImage, ground_truth
+from .datasets import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth
 from .errors import ConfigError, VprError, require_folder
-from .evaluation import (
+from .images import read_image
+from .index import Index
+from .log import logger
+from .metrics import (
     RECALL_VALUES,
     auc_pr,
     correct_at,
@@ -25,17 +27,14 @@ from .evaluation import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .images import read_image
-from .index import Index
-from .log import logger
-from .retrieval import METHODS, Retriever
+from .retrieval import METHODS, SHORTLIST, Retriever
 
 STAGE_NAMES = ("exact", "ann", "rerank")
 
 
 @dataclass
 class Run:
-    """Per (method, stage): the ranked ids, top-1 confidence and latency of every query."""
+    """Per (method, stage): the ranked positions, top-1 confidence and latency of every query."""
 
     method: str
     stage: str
@@ -46,7 +45,6 @@ class Run:
 
 def index_images(index: Index) -> list[GeoImage]:
     """Every image of the index (live additions included) in position order."""
-    rows = itertools.chain(index.images, index.live.rows)  # the base version's read in pages
     return [
         GeoImage(
             Path(r["path"]),
@@ -59,16 +57,16 @@ def index_images(index: Index) -> list[GeoImage]:
             r.get("timestamp"),
             r.get("place"),
         )
-        for r in rows
+        for r in index.all_rows()
     ]
 
 
 def memory_report(index: Index) -> dict:
     """Bytes on disk per database image for each index component, and the total size."""
     groups: dict[str, int] = {}
-    for rel, info in index.manifest["files"].items():
+    for rel, size in index.file_sizes().items():
         key = {"vlad/ann.faiss": "ann_index", "vlad/vectors.npy": "vlad_vectors"}.get(rel, rel.split("/")[0])
-        groups[key] = groups.get(key, 0) + info["bytes"]
+        groups[key] = groups.get(key, 0) + size
     n = max(len(index), 1)
     return {
         "index_bytes": sum(groups.values()),
@@ -86,13 +84,13 @@ def _evaluate_query(
     for method in methods:
         for stage in ("exact", "ann"):
             t0 = time.perf_counter()
-            scores, ids = retriever.shortlist(qf, method, max(depth, shortlist), stage)
+            scores, pos = retriever.shortlist(qf, method, max(depth, shortlist), stage)
             run = runs[(method, stage)]
             run.latency_ms.append(encode_ms + (time.perf_counter() - t0) * 1e3)
-            run.ranked.append(ids[:depth])
+            run.ranked.append(pos[:depth])
             run.confidence.append(float(scores[0]) if len(scores) else -math.inf)
         if rerank:
-            matches = retriever.rerank(qf, scores, ids, shortlist, cache)
+            matches = retriever.rerank(qf, scores, pos, shortlist, cache)
             run = runs[(method, "rerank")]
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
             run.ranked.append(np.array([m.pos for m in matches[:depth]], np.int64))
@@ -105,8 +103,8 @@ def main(
     out: Path,
     methods: tuple[str, ...] | None = None,
     recall_values=RECALL_VALUES,
-    radius_m: float = 25.0,
-    shortlist: int = 50,
+    radius_m: float = DEFAULT_RADIUS_M,
+    shortlist: int = SHORTLIST,
     rerank: bool = True,
     limit: int | None = None,
     verify: dict | None = None,
@@ -152,24 +150,7 @@ def _evaluate(
         _evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank)
     wall_s = time.perf_counter() - t_start
     has_pos = np.array([len(p) > 0 for p in positives])
-    results = []
-    curves = {}
-    for (method, stage), run in runs.items():
-        hits = correct_at(run.ranked, positives)
-        top1 = hits[:, 0] if hits.shape[1] else np.zeros(len(qims), bool)
-        p, r = curves[(method, stage)] = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
-        results.append(
-            {
-                "method": method,
-                "stage": stage,
-                "recall": {
-                    str(n): round(v, 4) for n, v in recall_at_n(run.ranked, positives, recall_values).items()
-                },
-                "auc_pr": round(auc_pr(p, r), 4),
-                "recall_at_100p": round(recall_at_full_precision(p, r), 4),
-                "latency_ms": latency_summary(run.latency_ms),
-            }
-        )
+    results, curves = _results(runs, positives, has_pos, recall_values, len(qims))
     report = {
         "index": str(index.dir),
         "index_version": index.version,
@@ -192,6 +173,27 @@ def _evaluate(
     return report
 
 
+def _results(runs: dict, positives, has_pos: np.ndarray, recall_values, num_queries: int):
+    """(one result row per method and stage, the PR curve of each)."""
+    results, curves = [], {}
+    for (method, stage), run in runs.items():
+        hits = correct_at(run.ranked, positives)
+        top1 = hits[:, 0] if hits.shape[1] else np.zeros(num_queries, bool)
+        p, r = curves[(method, stage)] = precision_recall(np.array(run.confidence)[has_pos], top1[has_pos])
+        recall = recall_at_n(run.ranked, positives, recall_values)
+        results.append(
+            {
+                "method": method,
+                "stage": stage,
+                "recall": {str(n): round(v, 4) for n, v in recall.items()},
+                "auc_pr": round(auc_pr(p, r), 4),
+                "recall_at_100p": round(recall_at_full_precision(p, r), 4),
+                "latency_ms": latency_summary(run.latency_ms),
+            }
+        )
+    return results, curves
+
+
 def _write_outputs(out: Path, report: dict, runs: dict, curves: dict, positives, qims, index: Index) -> None:
     from . import report as rep
 
@@ -206,39 +208,21 @@ def _write_outputs(out: Path, report: dict, runs: dict, curves: dict, positives,
 
 
 def _per_query_csv(path: Path, runs: dict, positives, qims, index: Index, n: int = 5) -> None:
-    pos = index.positions
+    """One row per query, method and stage: the image ids of its top n, their distances, hits."""
+    latlon = index.latlon
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(
-            [
-                "query",
-                "method",
-                "stage",
-                "num_positives",
-                "top_ids",
-                "top_distances_m",
-                "correct_at_1",
-                f"correct_at_{n}",
-            ]
-        )
+        head = ["query", "method", "stage", "num_positives", "top_ids", "top_distances_m", "correct_at_1"]
+        w.writerow([*head, f"correct_at_{n}"])
         for run in runs.values():
             for q, ranked, p in zip(qims, run.ranked, positives):
-                ids = ranked[:n]
-                if q.lat is not None and len(ids):
-                    dist = geo.haversine_m(q.lat, q.lon, pos[ids, 0], pos[ids, 1])
-                    dists = " ".join(f"{d:.1f}" for d in dist)
-                else:
-                    dists = ""
-                hit = np.isin(ids, p)
+                pos = ranked[:n]
+                dists = ""
+                if q.lat is not None and len(pos):
+                    d = geo.haversine_m(q.lat, q.lon, latlon[pos, 0], latlon[pos, 1])
+                    dists = " ".join(f"{x:.1f}" for x in d)
+                hit = np.isin(pos, p)
+                ids = " ".join(map(str, index.ids_of(pos).tolist()))
                 w.writerow(
-                    [
-                        q.name,
-                        run.method,
-                        run.stage,
-                        len(p),
-                        " ".join(map(str, ids.tolist())),
-                        dists,
-                        bool(hit[:1].any()),
-                        bool(hit.any()),
-                    ]
+                    [q.name, run.method, run.stage, len(p), ids, dists, bool(hit[:1].any()), bool(hit.any())]
                 )

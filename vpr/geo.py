@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -103,3 +104,22 @@ def radius_neighbours(xb: np.ndarray, xq: np.ndarray, radius_m: float) -> list[n
         return [np.zeros(0, np.int64) for _ in range(len(xq))]
     tree = cKDTree(xb)
     return [np.array(sorted(ids), np.int64) for ids in tree.query_ball_point(xq, r=radius_m)]
+
+
+def bounding_box(lat: float, lon: float, radius_m: float):
+    """((lat_lo, lat_hi), lon ranges) of a lat/lon box that holds the circle of radius_m around (lat, lon):
+    the lon ranges are None when every longitude is in (the box reaches a pole, or spans the globe), two
+    ranges when the box crosses the antimeridian, one otherwise."""
+    dlat = math.degrees(radius_m / EARTH_RADIUS_M)
+    lats = (lat - dlat, lat + dlat)
+    if abs(lat) + dlat >= 89.0:
+        return lats, None
+    dlon = math.degrees(radius_m / (EARTH_RADIUS_M * math.cos(math.radians(abs(lat) + dlat))))
+    if dlon >= 180.0:
+        return lats, None
+    lo, hi = lon - dlon, lon + dlon
+    if lo < -180.0:
+        return lats, [(lo + 360.0, 180.0), (-180.0, hi)]
+    if hi > 180.0:
+        return lats, [(lo, 180.0), (-180.0, hi - 360.0)]
+    return lats, [(lo, hi)]

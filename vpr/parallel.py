@@ -12,6 +12,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from .errors import ConfigError, VprError
 from .log import logger
+from .registry import Registry
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -28,15 +29,13 @@ def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExec
     )
 
 
-ENGINES = ("local", "ray")
-
-
 class LocalEngine:
     """Jobs over a pool of single-threaded processes on this machine (inline for one worker)."""
 
     name = "local"
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None, address: str | None = None):
+        """address: unused (a local pool has none; the CLI refuses --address without --engine ray)."""
         self.workers = workers or os.cpu_count() or 1
 
     def map(self, fn, init, init_args: tuple, jobs: list):
@@ -129,8 +128,7 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
 
 def make_engine(name: str, workers: int | None = None, address: str | None = None):
     """The engine that runs indexing jobs: `local` (process pool) or `ray`."""
-    if name == "local":
-        return LocalEngine(workers)
-    if name == "ray":
-        return RayEngine(workers, address)
-    raise ConfigError(f"unknown engine {name!r}; valid: {{{','.join(ENGINES)}}}")
+    return ENGINES.get(name)(workers, address)
+
+
+ENGINES = Registry("engine", {"local": LocalEngine, "ray": RayEngine})

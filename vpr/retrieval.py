@@ -8,14 +8,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import geo
 from .errors import ConfigError
 from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.encode import encode, extract
+from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .verify import Verification, resolve_mode, verify_conf, verify_pair
 
 METHODS = ("bovw", "vlad", "netvlad", "fused")
+TOP_K = 10  # matches answered by default
+SHORTLIST = 50  # candidates verified by default
 STAGES = ("exact", "ann")
 RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
 # Every stream's list is fused at this depth whatever top_k or the shortlist, so a query's answer never
@@ -26,10 +28,6 @@ FUSE_DEPTH = 100
 # ranks dominate); without it (--no-cnn) BoVW and VLAD weigh the same, with the classic k.
 FUSION_WEIGHTS = {"netvlad": 1.0, "bovw": 0.1, "vlad": 0.1}
 FUSION_K = 10
-# A verified candidate replaces the retrieval's top-1 only when its inliers are decisive: at least this many
-# times those of every rival (a candidate not within CONSISTENT_M of it) and >= min_inliers.
-DECISIVE_RATIO = 1.5
-CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
 
 
 @dataclass
@@ -39,27 +37,6 @@ class QueryFeatures:
     words: np.ndarray
     vlad: np.ndarray  # PCA-whitened [dim]
     netvlad: np.ndarray | None = None  # [dim'] when the index has NetVLAD descriptors
-
-
-@dataclass
-class Match:
-    id: int
-    name: str
-    lat: float | None
-    lon: float | None
-    score: float
-    inliers: int | None = None
-    verification: Verification | None = None
-    pos: int = -1  # position in the index arrays (equals id in a freshly built index)
-
-
-@dataclass
-class Estimate:
-    lat: float
-    lon: float
-    uncertainty_m: float
-    confidence: float
-    support: int  # number of verified database images behind it
 
 
 @dataclass
@@ -75,18 +52,18 @@ class QueryResult:
 def rrf(
     rankings: list[np.ndarray], k: int = RRF_K, weights: list[float] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted reciprocal-rank fusion: score(id) = sum over rankings of w / (k + rank), rank from 1;
-    (scores, ids) best first, ties by the lower id."""
+    """Weighted reciprocal-rank fusion of rankings of positions: score(pos) = sum over the rankings of
+    w / (k + rank), rank from 1; (scores, pos) best first, ties by the lower position."""
     scores: dict[int, float] = {}
-    for ids, w in zip(rankings, weights or [1.0] * len(rankings)):
-        for rank, i in enumerate(ids.tolist(), start=1):
-            scores[i] = scores.get(i, 0.0) + w / (k + rank)
+    for ranking, w in zip(rankings, weights or [1.0] * len(rankings)):
+        for rank, p in enumerate(ranking.tolist(), start=1):
+            scores[p] = scores.get(p, 0.0) + w / (k + rank)
     if not scores:
         return np.zeros(0, np.float32), np.zeros(0, np.int64)
-    ids = np.array(list(scores), np.int64)
+    pos = np.array(list(scores), np.int64)
     s = np.array(list(scores.values()), np.float32)
-    order = np.lexsort((ids, -s))
-    return s[order], ids[order]
+    order = np.lexsort((pos, -s))
+    return s[order], pos[order]
 
 
 class Retriever:
@@ -134,7 +111,8 @@ class Retriever:
         stage: str = "ann",
         prior: tuple[float, float, float] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(scores, ids) of the k best database images by one retrieval method, best first."""
+        """(scores, pos) of the k best database images by one retrieval method, best first (positions;
+        `Index.ids_of` names them)."""
         if method not in METHODS:
             raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
         if stage not in STAGES:
@@ -153,20 +131,20 @@ class Retriever:
             streams["netvlad"] = self._global("netvlad", qf, depth, stage, prior)[1]
         weighted = "netvlad" in streams  # without the learned stream: plain RRF, as before
         weights = [FUSION_WEIGHTS[m] for m in streams] if weighted else None
-        s, ids = rrf(list(streams.values()), FUSION_K if weighted else RRF_K, weights)
-        return s[:k], ids[:k]
+        s, pos = rrf(list(streams.values()), FUSION_K if weighted else RRF_K, weights)
+        return s[:k], pos[:k]
 
     def verify(
-        self, qf: QueryFeatures, ids: np.ndarray, cache: dict | None = None
+        self, qf: QueryFeatures, positions: np.ndarray, cache: dict | None = None
     ) -> list[Verification | None]:
         """RANSAC for each candidate until the time budget runs out (None = not verified in time).
 
-        cache (database id -> Verification) lets several shortlists of one query share the work."""
+        cache (database position -> Verification) lets several shortlists of one query share the work."""
         out: list[Verification | None] = []
         t0 = time.perf_counter()
         self.last_verify_ms = 0.0  # includes the cost of cached verifications, for honest latencies
         desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
-        for i in ids.tolist():
+        for i in positions.tolist():
             if cache is not None and i in cache:
                 out.append(cache[i][0])
                 self.last_verify_ms += cache[i][1]
@@ -198,14 +176,14 @@ class Retriever:
         self,
         qf: QueryFeatures,
         scores: np.ndarray,
-        ids: np.ndarray,
+        positions: np.ndarray,
         shortlist: int,
         cache: dict | None = None,
     ) -> list[Match]:
         """The candidates as matches in retrieval order, each with its verification; the best verified one
         moves to the top only when its evidence is decisive (see decisive_winner)."""
-        matches = self._matches(ids, scores)
-        for m, v in zip(matches, self.verify(qf, ids[:shortlist], cache)):
+        matches = self._matches(positions, scores)
+        for m, v in zip(matches, self.verify(qf, positions[:shortlist], cache)):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
         latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
         win = decisive_winner([m.inliers or 0 for m in matches], self.verify_conf.min_inliers, latlon=latlon)
@@ -217,8 +195,8 @@ class Retriever:
         self,
         gray: np.ndarray,
         method: str = "fused",
-        top_k: int = 10,
-        shortlist: int = 50,
+        top_k: int = TOP_K,
+        shortlist: int = SHORTLIST,
         rerank: bool = True,
         stage: str = "ann",
         prior: tuple[float, float, float] | None = None,
@@ -229,18 +207,18 @@ class Retriever:
             raise ConfigError("top_k and shortlist must be >= 1")
         qf, timings = self.encode(gray)
         t0 = time.perf_counter()
-        scores, ids = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
+        scores, pos = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
         timings["shortlist"] = (time.perf_counter() - t0) * 1e3
         estimate, reason = None, None
-        if len(ids) == 0:
+        if len(pos) == 0:
             matches, reason = [], "no candidates (no features or an empty shortlist)"
         elif rerank:
             t0 = time.perf_counter()
-            matches = self.rerank(qf, scores, ids, shortlist)
+            matches = self.rerank(qf, scores, pos, shortlist)
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
-            matches, reason = self._matches(ids, scores), "re-ranking disabled"
+            matches, reason = self._matches(pos, scores), "re-ranking disabled"
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
@@ -271,48 +249,3 @@ class Retriever:
             Match(r["id"], r["name"], r["lat"], r["lon"], float(s), pos=p)
             for r, s, p in zip(rows, scores.tolist(), positions.tolist())
         ]
-
-
-def decisive_winner(
-    inliers: list[int], min_inliers: int, ratio: float = DECISIVE_RATIO, latlon: np.ndarray | None = None
-) -> int | None:
-    """Index of the candidate with the most inliers if they are decisive: >= min_inliers, >= ratio times and
-    more than those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
-    other candidates, except those within CONSISTENT_M of it when latlon [N, 2] (NaN: unknown) says so:
-    neighbouring views of one place support it rather than contest it."""
-    if not len(inliers):
-        return None
-    n = np.asarray(inliers, float)
-    best = int(np.argmax(n))  # the first of equal maxima: the better-retrieved one
-    rival = np.arange(len(n)) != best
-    if latlon is not None and np.isfinite(latlon[best]).all():
-        with np.errstate(invalid="ignore"):
-            near = (
-                geo.haversine_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= CONSISTENT_M
-            )
-        rival &= ~near
-    rest = float(n[rival].max()) if rival.any() else 0.0
-    return best if n[best] >= max(min_inliers, ratio * rest) and n[best] > rest else None
-
-
-def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
-    """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
-    strong = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers]
-    verified = [m for m in strong if m.lat is not None]
-    if not verified:
-        if strong:  # the geometry is fine: what is missing is where those images were taken
-            return None, f"{len(strong)} candidates verified, but none has a position (lat/lon) in the index"
-        return None, f"no candidate verified with >= {min_inliers} inliers"
-    best = max(verified, key=lambda m: m.inliers)
-    lat = np.array([m.lat for m in verified])
-    lon = np.array([m.lon for m in verified])
-    w = np.array([m.inliers for m in verified], float)
-    d_best = geo.haversine_m(best.lat, best.lon, lat, lon)
-    agree = d_best <= CONSISTENT_M
-    rival = float(w[~agree].max()) if (~agree).any() else 0.0
-    wa = w[agree]
-    est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())
-    spread = geo.haversine_m(est_lat, est_lon, lat[agree], lon[agree])
-    uncertainty = float(max(np.sqrt((wa * spread**2).sum() / wa.sum()), 5.0) + 5.0)
-    confidence = float(best.inliers / (best.inliers + rival + min_inliers))
-    return Estimate(est_lat, est_lon, uncertainty, confidence, int(agree.sum())), None

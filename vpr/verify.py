@@ -10,6 +10,7 @@ import faiss
 import numpy as np
 
 from .errors import ConfigError
+from .registry import Registry, merge_conf
 
 MIN_MATCHES = {"homography": 4, "fundamental": 8}
 default_conf = {
@@ -25,15 +26,12 @@ default_conf = {
 
 def verify_conf(conf: dict | None = None) -> SimpleNamespace:
     """Defaults merged with conf; unknown keys or values fail with the valid ones."""
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ConfigError(f"unknown verification options {sorted(unknown)}; valid: {sorted(default_conf)}")
-    if conf["model"] not in MIN_MATCHES:
-        raise ConfigError(f"unsupported model {conf['model']!r} not in {{{','.join(MIN_MATCHES)}}}")
-    if conf["mode"] not in MODES:
-        raise ConfigError(f"unsupported matching mode {conf['mode']!r} not in {{{','.join(MODES)}}}")
-    return SimpleNamespace(**conf)
+    out = merge_conf(default_conf, conf, "verification")
+    if out.model not in MIN_MATCHES:
+        raise ConfigError(f"unknown geometric model {out.model!r}; valid: {{{','.join(MIN_MATCHES)}}}")
+    if out.mode not in MODES:
+        raise ConfigError(f"unknown matching mode {out.mode!r}; valid: {{{','.join(MODES)}}}")
+    return out
 
 
 def _knn(xq: np.ndarray, xb: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -76,8 +74,17 @@ def match_words(words0: np.ndarray, words1: np.ndarray) -> np.ndarray:
     return np.stack([i0[a], i1[b]], axis=1).astype(np.int64)
 
 
-MATCHERS = {"descriptors": match_mnn_ratio, "words": match_words}
-MODES = (*MATCHERS, "auto")
+def _by_descriptors(conf, desc0, desc1, words0, words1) -> np.ndarray:
+    return match_mnn_ratio(desc0, desc1, conf.ratio)
+
+
+def _by_words(conf, desc0, desc1, words0, words1) -> np.ndarray:
+    return match_words(words0, words1)
+
+
+# matching modes: tentative correspondences of a pair; `auto` picks one per index (resolve_mode)
+MATCHERS = Registry("matching mode", {"descriptors": _by_descriptors, "words": _by_words})
+MODES = (*MATCHERS.names(), "auto")
 # below this many visual words, words shared once per image are too few to verify a pair (a 6,561-word
 # vocabulary gave every Sacre Coeur pair 5 inliers where descriptor matching found 35-49)
 AUTO_MIN_WORDS = 20_000
@@ -133,9 +140,8 @@ def ransac(pts0: np.ndarray, pts1: np.ndarray, matches: np.ndarray, conf: Simple
 def verify_pair(
     kpts0, kpts1, conf: SimpleNamespace, desc0=None, desc1=None, words0=None, words1=None
 ) -> Verification:
-    """Tentative matches in conf.mode, then RANSAC; the single entry point of geometric verification."""
-    if conf.mode == "words":
-        matches = match_words(words0, words1)
-    else:
-        matches = match_mnn_ratio(desc0, desc1, conf.ratio)
+    """Tentative matches in conf.mode (auto, unresolved here: descriptors when given), then RANSAC; the
+    single entry point of geometric verification."""
+    mode = resolve_mode(conf.mode, 0, desc0 is not None)
+    matches = MATCHERS.get(mode)(conf, desc0, desc1, words0, words1)
     return ransac(kpts0, kpts1, matches, conf)

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated
 
 import cv2
-import numpy as np
 from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
 from fastapi.responses import Response
 
@@ -95,7 +94,7 @@ def _row(state, image_id: int) -> dict:
 @router.get("/images/{image_id}", response_model=ImageOut, responses=errors(404, 422))
 def get_image(state: StateDep, image_id: ImageId) -> dict:
     row = _row(state, image_id)
-    return {**row, "added": state.index.position(image_id) >= state.index.num_base}
+    return {**row, "added": state.index.is_added(image_id)}
 
 
 @router.get(
@@ -123,12 +122,4 @@ def remove_image(state: StateDep, image_id: ImageId) -> dict:
 @router.get("/positions", responses=errors(422))
 def positions(state: StateDep, limit: Annotated[int, Query(ge=1, le=1_000_000)] = 5000) -> dict:
     """Database positions for the page's map: [[id, lat, lon], ...] (evenly subsampled to limit)."""
-    idx = state.index
-    pos = np.nonzero(idx.alive & ~np.isnan(idx.positions[:, 0]))[0]
-    if len(pos) > limit:
-        pos = pos[np.linspace(0, len(pos) - 1, limit).astype(int)]
-    return {
-        "positions": [
-            [idx.row(int(p))["id"], float(idx.positions[p, 0]), float(idx.positions[p, 1])] for p in pos
-        ]
-    }
+    return {"positions": state.index.map_points(limit)}

@@ -6,6 +6,8 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, UploadFile
 
+from vpr.retrieval import METHODS, SHORTLIST, TOP_K
+from vpr.search import PRIOR_RADIUS_M
 from vpr.serialize import result_to_dict
 
 from ..deps import StateDep, read_upload
@@ -18,13 +20,13 @@ router = APIRouter(prefix="/v1", tags=["query"])
 async def query(
     state: StateDep,
     image: Annotated[UploadFile, File(description="query photo (JPEG, PNG or WebP)")],
-    top_k: Annotated[int, Form(ge=1, le=100)] = 10,
-    method: Annotated[Literal["bovw", "vlad", "netvlad", "fused"], Form()] = "fused",
-    shortlist: Annotated[int, Form(ge=1, le=500)] = 50,
+    top_k: Annotated[int, Form(ge=1, le=100)] = TOP_K,
+    method: Annotated[Literal[METHODS], Form()] = "fused",
+    shortlist: Annotated[int, Form(ge=1, le=500)] = SHORTLIST,
     rerank: Annotated[bool, Form()] = True,
     lat: Annotated[float | None, Form(ge=-90, le=90)] = None,
     lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
-    radius_m: Annotated[float, Form(gt=0, le=20_000_000)] = 1000.0,
+    radius_m: Annotated[float, Form(gt=0, le=20_000_000)] = PRIOR_RADIUS_M,
 ) -> dict:
     if (lat is None) != (lon is None):
         raise HTTPException(422, "a position prior needs both lat and lon")

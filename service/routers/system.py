@@ -23,7 +23,7 @@ def readyz(request: Request):
     state = getattr(request.app.state, "vpr", None)
     if state is None:
         return JSONResponse({"status": "loading"}, status_code=503)
-    problem = state.index.backend.problem()
+    problem = state.index.problem()
     if problem is not None:  # e.g. the Milvus server is unreachable: take this replica out of rotation
         return JSONResponse({"status": "backend unavailable", "detail": problem}, status_code=503)
     return {"status": "ready", "index_version": state.index.version, "images": len(state.index)}
@@ -31,29 +31,20 @@ def readyz(request: Request):
 
 @router.get("/v1/index", response_model=IndexOut)
 def index_info(state: StateDep) -> dict:
-    idx = state.index
-    return {
-        "version": idx.version,
-        "images": len(idx),
-        "base_images": idx.num_base,
-        "added": len(idx.live.rows),
-        "removed": len(idx.live.removed),
-        "methods": [m for m in METHODS if m != "netvlad" or idx.netvlad is not None],
-        "backend": idx.backend.describe(),
-        "configuration": idx.conf,
-        "created": idx.manifest.get("created", ""),
-    }
+    info = state.index.summary()
+    methods = [m for m in METHODS if m != "netvlad" or "netvlad" in info["kinds"]]
+    keys = ("version", "images", "base_images", "added", "removed", "backend", "configuration", "created")
+    return {**{k: info[k] for k in keys}, "methods": methods}
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
 def metrics(state: StateDep) -> str:
-    idx = state.index
-    size = sum(f["bytes"] for f in idx.manifest["files"].values())
+    info = state.index.summary()
     return state.metrics.render(
         {
-            "vpr_index_images": len(idx),
-            "vpr_index_bytes": size,
-            "vpr_index_added_images": len(idx.live.rows),
-            "vpr_index_removed_images": len(idx.live.removed),
+            "vpr_index_images": info["images"],
+            "vpr_index_bytes": info["bytes"],
+            "vpr_index_added_images": info["added"],
+            "vpr_index_removed_images": info["removed"],
         }
     )

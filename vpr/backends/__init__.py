@@ -9,20 +9,19 @@ log, so the query pipeline, the evaluator and the service do not change.
 
 from __future__ import annotations
 
-from importlib import import_module
+from ..registry import Registry
+from ..search import Prior
+from .base import SearchBackend
 
-from ..errors import ConfigError
-from .base import Prior, SearchBackend
-
-BACKENDS = {"faiss": "vpr.backends.faiss_backend:FaissBackend", "milvus": "vpr.backends.milvus:MilvusBackend"}
+BACKENDS: Registry[type[SearchBackend]] = Registry(
+    "search backend",
+    {"faiss": "vpr.backends.faiss_backend:FaissBackend", "milvus": "vpr.backends.milvus:MilvusBackend"},
+)
 
 
 def get_backend(name: str) -> type[SearchBackend]:
     """The backend class registered under name; unknown names fail with the valid list."""
-    if name not in BACKENDS:
-        raise ConfigError(f"unknown search backend {name!r}; valid: {{{','.join(BACKENDS)}}}")
-    module, cls = BACKENDS[name].split(":")
-    return getattr(import_module(module), cls)
+    return BACKENDS.get(name)
 
 
 __all__ = ["BACKENDS", "Prior", "SearchBackend", "get_backend"]

@@ -4,14 +4,10 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from ..index.loaded import Index
-
-Prior = tuple[float, float, float]  # (lat, lon, radius in metres): search only images within it
+from ..search import Prior, SearchView
 
 
 class SearchBackend(ABC):
@@ -20,12 +16,13 @@ class SearchBackend(ABC):
 
     The backend of a loaded index is told about every addition and removal after the write-ahead log
     has made it durable (`add`, `remove`), and once after loading (`sync`), so an operation a crash cut
-    short is applied again (both must be idempotent)."""
+    short is applied again (both must be idempotent). It reads the index only through its `SearchView`
+    (kept current by the index) and the functions of `vpr.search`."""
 
     name: str = ""
 
-    def __init__(self, index: Index, section: dict):
-        self.index, self.section = index, section
+    def __init__(self, view: SearchView, section: dict):
+        self.view, self.section = view, section
 
     @classmethod
     def preflight(cls, conf: dict, index_dir: Path) -> None:
@@ -39,17 +36,17 @@ class SearchBackend(ABC):
         index_dir: Path,
         staging: Path,
         ids: np.ndarray,
-        positions: np.ndarray,
+        latlon: np.ndarray,
         vectors: dict[str, np.ndarray],
         bovw: list[tuple[np.ndarray, np.ndarray]],
     ) -> dict:
         """Store a new version's vectors (ids [N], lat/lon [N, 2] NaN where unknown, global descriptors
         per kind [N, d], BoVW (words, unit weights) per image); returns the manifest's `backend` section."""
 
-    def fold(self, staging: Path, ids, positions, vectors, bovw) -> dict:
+    def fold(self, staging: Path, ids, latlon, vectors, bovw) -> dict:
         """The backend section of a compacted version holding exactly these images (same arguments as
         `create`); by default the vectors are indexed anew."""
-        return type(self).create(self.index.conf, self.index.root, staging, ids, positions, vectors, bovw)
+        return type(self).create(self.view.conf, self.view.root, staging, ids, latlon, vectors, bovw)
 
     @abstractmethod
     def global_search(
@@ -62,7 +59,7 @@ class SearchBackend(ABC):
         """The k images of highest BoVW cosine similarity (> 0) to a query's visual words."""
 
     def add(self, pos: int) -> None:
-        """The image at pos (a live addition the index already holds) becomes searchable."""
+        """The image at pos (a live addition already in the view) becomes searchable."""
 
     def remove(self, image_id: int) -> None:
         """The image stops being returned."""

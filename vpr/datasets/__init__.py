@@ -5,21 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 from types import ModuleType
 
-from ..errors import ConfigError, DatasetError
+from ..errors import DatasetError
 from ..log import logger
-from . import csv_manifest, exif, mat, msls, paired, utm_names
+from ..registry import Registry
+from . import benchmark, csv_manifest, exif, mat, msls, paired
 from .base import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth, make_image
 
 # Detection order matters: the specific layouts first, a plain folder of EXIF photos last.
-READERS: dict[str, ModuleType] = {
-    "mat": mat,
-    "csv": csv_manifest,
-    "msls": msls,
-    "benchmark": utm_names,
-    "places": paired,
-    "exif": exif,
-}
-FORMATS = tuple(READERS) + ("utm-names",)
+READERS: Registry[ModuleType] = Registry(
+    "dataset format",
+    {"mat": mat, "csv": csv_manifest, "msls": msls, "benchmark": benchmark, "places": paired, "exif": exif},
+    aliases={"utm-names": "benchmark"},  # the file naming the benchmark format reads
+)
+FORMATS = READERS.names()
 
 
 def detect_format(path: Path) -> str:
@@ -40,11 +38,8 @@ def load_dataset(path: str | Path, format: str | None = None, **options) -> Data
     if path.is_dir() and not any(path.iterdir()):
         raise DatasetError(f"{path}: the folder is empty")
     name = format or detect_format(path)
-    if name == "utm-names":
-        name = "benchmark"
-    if name not in READERS:
-        raise ConfigError(f"unknown dataset format {name!r}; valid formats: {{{','.join(FORMATS)}}}")
-    dataset = READERS[name].read(path, **{k: v for k, v in options.items() if v is not None})
+    reader = READERS.get(name)
+    dataset = reader.read(path, **{k: v for k, v in options.items() if v is not None})
     logger.info("loaded %r from %s (format %s)", dataset, path, name)
     return dataset
 

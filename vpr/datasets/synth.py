@@ -25,7 +25,7 @@ from tqdm import tqdm
 from .. import geo
 from ..log import logger
 from ..parallel import process_pool
-from .utm_names import format_name
+from .benchmark import format_name
 
 TEX_W, TEX_H = 1200, 600  # facade texture size in pixels, FACADE_M wide
 FACADE_M, FACADE_H_M = 30.0, 15.0

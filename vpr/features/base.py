@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import ClassVar
 
 import numpy as np
 
 from ..errors import is_int, require
 from ..images import resize_max_side
+from ..registry import merge_conf
 
 
 @dataclass
@@ -42,14 +42,7 @@ class Extractor:
     default_conf: ClassVar[dict] = {"resize_max": 640, "max_keypoints": 2000}
 
     def __init__(self, conf: dict):
-        unknown = set(conf) - set(self.default_conf)
-        if unknown:
-            from ..errors import ConfigError
-
-            raise ConfigError(
-                f"{self.name}: unknown options {sorted(unknown)}; valid: {sorted(self.default_conf)}"
-            )
-        self.conf = SimpleNamespace(**{**self.default_conf, **conf})
+        self.conf = merge_conf(self.default_conf, conf, self.name)
         c = self.conf
         require(
             c.resize_max is None or is_int(c.resize_max, 32),

@@ -10,9 +10,9 @@ import numpy as np
 from ..errors import VprError
 from ..log import logger
 from . import store
-from .build import search_vectors, write_arrays, write_global
 from .live import writer_lock
 from .loaded import Index
+from .write import search_vectors, version_manifest, write_arrays, write_global
 
 
 def main(index_dir: Path) -> Path:
@@ -26,59 +26,10 @@ def _compact(index_dir: Path) -> Path:
     keep = np.nonzero(index.alive)[0]
     if len(keep) == 0:
         raise VprError(f"{index_dir}: every image was removed; nothing to compact")
-    folded = index.live.seq
-    if folded == int(index.manifest.get("folded_seq", 0)):
+    if index.live.seq == int(index.manifest.get("folded_seq", 0)):
         logger.info("%s: no additions or removals to fold", index_dir)
         return index.dir
-    feats = [index.features(int(p)) for p in keep]
-    vectors = {
-        kind: np.concatenate([np.asarray(g.vectors), g.live_matrix()])[keep]
-        for kind, g in index.globals.items()
-    }
-    rows = index.rows([int(p) for p in keep])
-    has_desc = all(d is not None for _, _, d in feats)
-    staging = store.staging_dir(Path(index_dir))
-    try:
-        words = [np.asarray(w) for _, w, _ in feats]
-        ivf = write_arrays(
-            staging,
-            index.conf,
-            index.books,
-            rows,
-            [np.asarray(k) for k, _, _ in feats],
-            [np.asarray(d) for _, _, d in feats] if has_desc else None,
-            words,
-            vectors["vlad"],
-        )
-        if "netvlad" in vectors:
-            colour = index.netvlad_colour
-            encoder = None if colour is None else {"colour": colour}
-            write_global(
-                staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
-            )
-        ids, positions, bovw = search_vectors(rows, words, ivf)
-        section = index.backend.fold(staging, ids, positions, vectors, bovw)
-        m = index.manifest
-        counts = {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k, _, _ in feats))}
-        version = store.publish(
-            Path(index_dir),
-            staging,
-            {
-                "config": m["config"],
-                "dataset": m.get("dataset"),
-                "vocabulary_from": m.get("vocabulary_from"),
-                "netvlad_from": m.get("netvlad_from"),
-                "counts": counts,
-                "skipped": m.get("skipped", []),
-                "compacted_from": index.version,
-                "folded_seq": folded,
-                "next_id": index.next_id(),
-                "backend": section,
-            },
-        )
-    except BaseException:
-        store.discard(staging)
-        raise
+    version = _publish(index, index_dir, keep)
     # the new manifest's folded_seq already makes the old log lines inert; now drop them
     index.log.reset()
     shutil.rmtree(index.log.dir / "feats", ignore_errors=True)
@@ -86,9 +37,47 @@ def _compact(index_dir: Path) -> Path:
         "compacted %s into %s: %d images (%d added, %d removed since %s)",
         index_dir,
         version.name,
-        len(rows),
-        len(index.live.rows),
+        len(keep),
+        index.num_added,
         len(index.live.removed),
         index.version,
     )
     return version
+
+
+def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
+    """Write the kept images (positions keep) as a new version of index_dir, through the same writer as
+    `vpr index`, and publish it with the last folded sequence number and the next free id."""
+    feats = [index.features(int(p)) for p in keep]
+    vectors = {kind: index.vectors(kind)[keep] for kind in index.kinds}
+    rows = index.rows([int(p) for p in keep])
+    has_desc = all(d is not None for _, _, d in feats)
+    staging = store.staging_dir(Path(index_dir))
+    try:
+        kpts, words = [np.asarray(k) for k, _, _ in feats], [np.asarray(w) for _, w, _ in feats]
+        desc = [np.asarray(d) for _, _, d in feats] if has_desc else None
+        ivf = write_arrays(staging, index.conf, index.books, rows, kpts, desc, words, vectors["vlad"])
+        if "netvlad" in vectors:
+            colour = index.netvlad_colour
+            encoder = None if colour is None else {"colour": colour}
+            write_global(
+                staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
+            )
+        section = index.backend.fold(staging, *search_vectors(rows, words, ivf, vectors))
+        m = index.manifest
+        manifest = version_manifest(
+            m["config"],
+            m.get("dataset"),
+            {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k in kpts))},
+            section,
+            vocabulary_from=m.get("vocabulary_from"),
+            netvlad_from=m.get("netvlad_from"),
+            skipped=m.get("skipped", []),
+            compacted_from=index.version,
+            folded_seq=index.live.seq,
+            next_id=index.next_id(),
+        )
+        return store.publish(Path(index_dir), staging, manifest)
+    except BaseException:
+        store.discard(staging)
+        raise

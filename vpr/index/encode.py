@@ -12,6 +12,8 @@ from ..images import as_gray
 from ..vlad import PCAWhitening, vlad
 from ..vocab import TreeVocabulary, nearest
 
+CODEBOOK_NAMES = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")  # vocab/NAME.npy
+
 
 @dataclass
 class Codebooks:

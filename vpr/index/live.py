@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bovw import term_counts, tf_weight
-from ..errors import IndexError_
+from ..bovw import tfidf_vector
+from ..errors import VprIndexError
 from ..log import logger
 
 
@@ -63,7 +63,7 @@ def writer_lock(index_dir: Path, who: str):
         except BlockingIOError:
             f.seek(0)
             holder = f.read().strip() or "another process"
-            raise IndexError_(f"{index_dir} is in use by {holder}; stop it first") from None
+            raise VprIndexError(f"{index_dir} is in use by {holder}; stop it first") from None
         f.seek(0)
         f.truncate()
         f.write(f"{who} (pid {os.getpid()})")
@@ -76,16 +76,44 @@ def writer_lock(index_dir: Path, who: str):
 
 @dataclass
 class LiveSegment:
-    """Images added since the version was built (features in memory) and removed ids."""
+    """Images added since the version was built (features in memory) and removed ids: the log replayed."""
 
+    kinds: tuple[str, ...] = ("vlad",)  # the global descriptor kinds every addition must carry
     rows: list[dict] = field(default_factory=list)
     kpts: list[np.ndarray] = field(default_factory=list)
     words: list[np.ndarray] = field(default_factory=list)
     desc: list[np.ndarray] = field(default_factory=list)
     bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
+    vectors: dict[str, list[np.ndarray]] = field(default_factory=dict)  # kind -> one vector per addition
     removed: set[int] = field(default_factory=set)
     seq: int = 0
     keys: dict[str, int] = field(default_factory=dict)  # idempotency key -> id of the addition it made
+
+    def apply(self, op: dict, feats: dict | None, idf: np.ndarray, sqrt_tf: bool) -> None:
+        """One logged operation; an addition comes with its saved features (LiveLog.load_features)."""
+        if op["op"] == "add":
+            missing = [k for k in self.kinds if k not in feats]
+            if missing:
+                raise VprIndexError(
+                    f"added image {op['id']} has no {'/'.join(missing)} descriptor; re-add it"
+                )
+            self.rows.append(op["row"])
+            if op["row"].get("idempotency_key") is not None:
+                self.keys[op["row"]["idempotency_key"]] = int(op["id"])
+            self.kpts.append(feats["kpts"])
+            self.desc.append(feats["desc"])
+            self.words.append(feats["words"])
+            for kind in self.kinds:
+                self.vectors.setdefault(kind, []).append(feats[kind].astype(np.float32))
+            self.bovw.append(tfidf_vector(feats["words"], idf, sqrt_tf))
+        elif op["op"] == "remove":
+            self.removed.add(int(op["id"]))
+        self.seq = max(self.seq, int(op["seq"]))
+
+    def matrix(self, kind: str, dim: int) -> np.ndarray:
+        """[additions, dim] global descriptors of a kind."""
+        rows = self.vectors.get(kind, [])
+        return np.stack(rows) if rows else np.zeros((0, dim), np.float32)
 
 
 class LiveLog:
@@ -143,6 +171,10 @@ class LiveLog:
     def image_path(self, image_id: int, ext: str) -> Path:
         return self.dir / "images" / f"{image_id}.{ext}"
 
+    def save_image(self, path: Path, data: bytes) -> None:
+        """The uploaded bytes of an addition, durable before its log line."""
+        write_durable(path, data)
+
     def save_features(self, image_id: int, kpts, desc, words, vlad, netvlad=None) -> None:
         import io
 
@@ -157,7 +189,7 @@ class LiveLog:
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            raise IndexError_(f"{path}: features of added image {image_id} unreadable ({exc})") from None
+            raise VprIndexError(f"{path}: features of added image {image_id} unreadable ({exc})") from None
 
     def reset(self) -> None:
         """Empty the log after compaction (the folded sequence number guards against a crash before this)."""
@@ -177,7 +209,7 @@ def encode_record(op: dict) -> bytes:
 
 
 def parse_record(line: bytes, where: str) -> dict:
-    """The operation of one log line; IndexError_ naming where for anything malformed or failing its CRC
+    """The operation of one log line; VprIndexError naming where for anything malformed or failing its CRC
     (lines written before checksums were recorded have no crc and are accepted)."""
     recover = (
         "the log is damaged; restore INDEX/live/wal.log from a backup, or delete that line to drop "
@@ -186,26 +218,16 @@ def parse_record(line: bytes, where: str) -> dict:
     try:
         op = json.loads(line)
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise IndexError_(f"{where} is corrupt (not JSON); {recover}") from None
+        raise VprIndexError(f"{where} is corrupt (not JSON); {recover}") from None
     if not isinstance(op, dict):
-        raise IndexError_(f"{where} is corrupt (not an operation); {recover}")
+        raise VprIndexError(f"{where} is corrupt (not an operation); {recover}")
     crc = op.pop("crc", None)
     body = json.dumps(op, separators=(",", ":"), sort_keys=True).encode()
     if crc is not None and crc != zlib.crc32(body):
-        raise IndexError_(f"{where} fails its checksum; {recover}")
+        raise VprIndexError(f"{where} fails its checksum; {recover}")
     seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in (seq, image_id)) or kind not in OPS:
-        raise IndexError_(f"{where} is corrupt (needs integer seq and id, op add or remove); {recover}")
+        raise VprIndexError(f"{where} is corrupt (needs integer seq and id, op add or remove); {recover}")
     if kind == "add" and not isinstance(op.get("row"), dict):
-        raise IndexError_(f"{where} is corrupt (an add without its row); {recover}")
+        raise VprIndexError(f"{where} is corrupt (an add without its row); {recover}")
     return op
-
-
-def bovw_vector(words: np.ndarray, idf: np.ndarray, sqrt_tf: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(unique words, L2-normalised tf-idf weights) of one image, as the inverted file weights it."""
-    w, c = term_counts(words)
-    weight = tf_weight(c, sqrt_tf) * idf[w]
-    keep = weight > 0
-    w, weight = w[keep], weight[keep]
-    norm = np.linalg.norm(weight)
-    return w, (weight / norm if norm > 0 else weight).astype(np.float32)

@@ -1,65 +1,30 @@
-"""A loaded index version plus its live additions/removals: the search primitives of the query path.
+"""A loaded index version plus its live additions/removals: what the query path reads.
 
 Positions (`pos`) index the arrays: 0..N-1 are the version's images, N.. the live additions. Image ids
-are the stable external names (equal to positions in a freshly built index, kept across compaction).
+are the stable external names (equal to positions in a freshly built index, kept across compaction,
+with gaps after it); `latlon` is where an image was taken. Everything that leaves the index (answers,
+reports, the service) names images by id.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Self
 
 import faiss
 import numpy as np
 
-from .. import ann, config, geo
-from ..backends import Prior, SearchBackend, get_backend
+from .. import ann, config, search
+from ..backends import SearchBackend, get_backend
 from ..bovw import InvertedFile
-from ..errors import IndexError_
+from ..errors import VprIndexError
 from ..log import logger
+from ..search import Prior, SearchView
 from . import store
-from .encode import Codebooks, make_extractor
-from .live import LiveLog, LiveSegment, bovw_vector
-
-
-def _load(path: Path, mmap: bool = False) -> np.ndarray:
-    try:
-        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise IndexError_(f"{path}: unreadable array ({exc})") from None
-
-
-@dataclass
-class LocalFeatures:
-    """Database keypoints/words/descriptors, concatenated; image i owns rows offsets[i]:offsets[i+1]."""
-
-    offsets: np.ndarray
-    kpts: np.ndarray
-    words: np.ndarray
-    desc: np.ndarray | None
-
-    def get(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
-        return self.kpts[a:b], self.words[a:b], None if self.desc is None else self.desc[a:b]
-
-
-@dataclass
-class GlobalDescriptors:
-    """One kind of global descriptor (vlad, netvlad): stored vectors [N, d] (mmap) and the vectors of live
-    additions; the search structure over them belongs to the backend."""
-
-    vectors: np.ndarray
-    live: list = field(default_factory=list)
-    exact: faiss.Index | None = None
-
-    @classmethod
-    def load(cls, folder: Path) -> GlobalDescriptors:
-        return cls(_load(folder / "vectors.npy", mmap=True))
-
-    def live_matrix(self) -> np.ndarray:
-        return np.stack(self.live) if self.live else np.zeros((0, self.vectors.shape[1]), np.float32)
+from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
+from .live import LiveLog, LiveSegment
 
 
 class Index:
@@ -70,48 +35,40 @@ class Index:
         self.conf: dict = config.upgrade(manifest["config"])
         self.version: str = manifest["version"]
         self.images = store.ImageTable(version_dir / "images.sqlite")
-        names = ("bovw_top", "bovw_leaves", "vlad_centroids", "pca_mean", "pca_proj")
-        self.books = Codebooks.from_arrays({n: _load(version_dir / "vocab" / f"{n}.npy") for n in names})
+        self.books = Codebooks.from_arrays(
+            {n: store.load_array(version_dir / "vocab" / f"{n}.npy") for n in CODEBOOK_NAMES}
+        )
         b = version_dir / "bovw"
         self.ivf = InvertedFile(
-            *(_load(b / f"{n}.npy", mmap=True) for n in ("ptr", "ids", "tf", "idf", "norms")),
+            *(store.load_array(b / f"{n}.npy", mmap=True) for n in ("ptr", "ids", "tf", "idf", "norms")),
             sqrt_tf=self.conf["bovw"]["sqrt_tf"],
         )
-        self.globals = {"vlad": GlobalDescriptors.load(version_dir / "vlad")}
+        vectors = {"vlad": store.load_array(version_dir / "vlad" / "vectors.npy", mmap=True)}
         self.netvlad = None
         if (version_dir / "netvlad").is_dir():
             from ..netvlad import NetVLADEncoder
 
-            self.globals["netvlad"] = GlobalDescriptors.load(version_dir / "netvlad")
+            vectors["netvlad"] = store.load_array(version_dir / "netvlad" / "vectors.npy", mmap=True)
             self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx", colour=self.netvlad_colour)
-        loc = version_dir / "local"
-        desc_path = loc / "desc.npy"
-        self.local = LocalFeatures(
-            _load(loc / "offsets.npy"),
-            _load(loc / "kpts.npy", True),
-            _load(loc / "words.npy", True),
-            _load(desc_path, True) if desc_path.is_file() else None,
-        )
+        self.local = store.local_features(version_dir / "local")
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
-        if not (
-            self.num_base
-            == self.ivf.num_images
-            == len(self.globals["vlad"].vectors)
-            == len(self.local.offsets) - 1
-        ):
-            raise IndexError_(
+        sizes = {self.ivf.num_images, len(vectors["vlad"]), len(self.local.offsets) - 1}
+        if sizes != {self.num_base}:
+            raise VprIndexError(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
             )
+        self._exact: dict[str, faiss.Index] = {}  # built on first use by the `exact` evaluation stage
+        self.view = SearchView(index_dir, version_dir, self.conf, vectors, self.ivf, self.pos_of_ids)
         # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
-        self.live = LiveSegment(seq=int(manifest.get("folded_seq", 0)))
+        self.live = LiveSegment(kinds=tuple(vectors), seq=int(manifest.get("folded_seq", 0)))
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
         if live:
             for op in self.log.replay():
                 self._apply(op, refresh=False)
         self._refresh()
         section = manifest.get("backend", {"name": "faiss"})
-        self.backend: SearchBackend = get_backend(section["name"])(self, section)
+        self.backend: SearchBackend = get_backend(section["name"])(self.view, section)
         if live:
             try:
                 self.backend.sync()
@@ -136,10 +93,10 @@ class Index:
             "loaded index %s (%d images, %d added, %d removed, %d BoVW words, VLAD %d-d, search: %s) from %s",
             index.version,
             index.num_base,
-            len(index.live.rows),
+            index.num_added,
             len(index.live.removed),
             index.books.bovw.size,
-            index.globals["vlad"].vectors.shape[1],
+            index.view.vectors["vlad"].shape[1],
             index.backend.describe(),
             version_dir,
         )
@@ -147,13 +104,17 @@ class Index:
 
     # --- metadata ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
-        self.positions = np.concatenate([self.images.latlon, store.row_positions(self.live.rows)])
+        v = self.view
+        self.latlon = v.latlon = np.concatenate([self.images.latlon, store.row_latlon(self.live.rows)])
         self._live_pos = {r["id"]: self.num_base + j for j, r in enumerate(self.live.rows)}
-        alive = np.ones(len(self.positions), bool)
-        removed = [self.position(i) for i in self.live.removed]
+        alive = np.ones(len(self.latlon), bool)
+        removed = [self.pos_of(i) for i in self.live.removed]
         alive[[p for p in removed if p is not None]] = False
-        self.alive = alive
-        self._live = {kind: g.live_matrix() for kind, g in self.globals.items()}
+        self.alive = v.alive = alive
+        v.live_vectors = {kind: self.live.matrix(kind, x.shape[1]) for kind, x in v.vectors.items()}
+        v.live_bovw = self.live.bovw
+        v.live_ids = np.array([r["id"] for r in self.live.rows], np.int64)
+        v.removed = frozenset(self.live.removed)
 
     def close(self) -> None:
         """Release the backend's connections (a Milvus Lite folder becomes free for another process)."""
@@ -169,6 +130,16 @@ class Index:
     def __len__(self) -> int:
         return int(self.alive.sum())
 
+    @property
+    def num_added(self) -> int:
+        """Live additions since the version was built (removed ones included)."""
+        return len(self.live.rows)
+
+    @property
+    def kinds(self) -> list[str]:
+        """The global descriptor kinds the index holds (vlad, and netvlad when it has the learned one)."""
+        return self.view.kinds()
+
     def row(self, pos: int) -> dict:
         return self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
 
@@ -177,69 +148,93 @@ class Index:
         base = iter(self.images.rows([p for p in positions if p < self.num_base]))
         return [next(base) if p < self.num_base else self.live.rows[p - self.num_base] for p in positions]
 
-    def position(self, image_id: int) -> int | None:
+    def pos_of(self, image_id: int) -> int | None:
         """The position of an image id (base version or live addition, removed or not), or None."""
-        pos = self.images.position(image_id)
+        pos = self.images.pos_of(image_id)
         return self._live_pos.get(image_id) if pos is None else pos
 
-    def positions_of(self, ids: np.ndarray) -> np.ndarray:
+    def pos_of_ids(self, ids: np.ndarray) -> np.ndarray:
         """Positions of many image ids, -1 for an id the index does not hold."""
         ids = np.asarray(ids, np.int64)
-        out = self.images.positions_of(ids)
+        out = self.images.pos_of_ids(ids)
         missing = out < 0
         out[missing] = [self._live_pos.get(int(i), -1) for i in ids[missing]]
         return out
+
+    def ids_of(self, positions) -> np.ndarray:
+        """Image ids of positions."""
+        pos = np.asarray(positions, np.int64)
+        base = pos < self.num_base
+        out = np.empty(len(pos), np.int64)
+        out[base] = self.images.ids[pos[base]]
+        out[~base] = self.view.live_ids[pos[~base] - self.num_base]
+        return out
+
+    def is_added(self, image_id: int) -> bool:
+        """Whether an image id is a live addition (not in the version)."""
+        return image_id in self._live_pos
 
     def next_id(self) -> int:
         """A fresh id: never one handed out before, even if that image was removed and compacted away."""
         top = max(int(self.images.ids[-1]) if len(self.images) else -1, max(self._live_pos, default=-1))
         return max(top + 1, int(self.manifest.get("next_id", 0)))
 
-    # --- search primitives (positions, best first) ----------------------------------------------
-    def live_vectors(self, kind: str) -> np.ndarray:
-        """[live additions, d] global descriptors of a kind."""
-        return self._live[kind]
+    def summary(self) -> dict:
+        """What the service reports about the index (GET /v1/index, /metrics)."""
+        return {
+            "version": self.version,
+            "images": len(self),
+            "base_images": self.num_base,
+            "added": self.num_added,
+            "removed": len(self.live.removed),
+            "kinds": self.kinds,
+            "backend": self.backend.describe(),
+            "configuration": self.conf,
+            "created": self.manifest.get("created", ""),
+            "bytes": sum(self.file_sizes().values()),
+        }
 
-    def within(self, prior: Prior) -> np.ndarray:
-        """Positions of the live images within a (lat, lon, radius_m) prior."""
-        lat, lon, radius_m = prior
-        d = geo.haversine_m(lat, lon, self.positions[:, 0], self.positions[:, 1])
-        return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & self.alive)[0]
+    def map_points(self, limit: int) -> list[list]:
+        """[[id, lat, lon], ...] of the live images with a position, evenly subsampled to limit."""
+        pos = np.nonzero(self.alive & ~np.isnan(self.latlon[:, 0]))[0]
+        if len(pos) > limit:
+            pos = pos[np.linspace(0, len(pos) - 1, limit).astype(int)]
+        ids = self.ids_of(pos)
+        return [[int(i), float(self.latlon[p, 0]), float(self.latlon[p, 1])] for i, p in zip(ids, pos)]
 
-    def scan(self, kind: str, v: np.ndarray, k: int, allowed: np.ndarray):
-        """Exact (scores, positions) of the k best among the allowed positions."""
-        g, live = self.globals[kind], self._live[kind]
-        base, extra = allowed[allowed < self.num_base], allowed[allowed >= self.num_base]
-        s = np.concatenate([np.asarray(g.vectors[base]) @ v, live[extra - self.num_base] @ v])
-        cand = np.concatenate([base, extra])
-        ok = self.alive[cand]
-        return ann.top_k(s[ok], cand[ok], k)
+    def all_rows(self):
+        """Every metadata row in position order, live additions last (the version's read in pages)."""
+        return itertools.chain(self.images, self.live.rows)
 
+    def file_sizes(self) -> dict[str, int]:
+        """Bytes of every file of the version, by path relative to it."""
+        return {rel: f["bytes"] for rel, f in self.manifest["files"].items()}
+
+    def problem(self) -> str | None:
+        """Why searches would fail right now (the backend's view), or None."""
+        return self.backend.problem()
+
+    def vectors(self, kind: str) -> np.ndarray:
+        """[N + L, d] global descriptors of a kind, the version's and the live additions' (in memory)."""
+        return np.concatenate([np.asarray(self.view.vectors[kind]), self.view.live_vectors[kind]])
+
+    # --- search (scores, positions best first) ----------------------------------------------------
     def global_search(self, kind: str, v: np.ndarray, k: int, stage: str = "ann", prior: Prior | None = None):
-        """(scores, positions) of the k nearest global descriptors of a kind (vlad, netvlad): through the
+        """(scores, pos) of the k nearest global descriptors of a kind (vlad, netvlad): through the
         backend (stage `ann`) or by brute force over the stored vectors (stage `exact`, the reference)."""
         if stage == "ann":
             return self.backend.global_search(kind, v, k, prior)
+        view = self.view
         if prior is not None:
-            return self.scan(kind, v, k, self.within(prior))
-        g = self.globals[kind]
-        if g.exact is None:  # built once: the exact reference of the `exact` evaluation stage
-            g.exact = ann.build(np.asarray(g.vectors), "Flat")
-        D, I = ann.search(g.exact, v[None], k + len(self.live.removed))
-        return self.merge_live(kind, v, D[0], I[0], k)
-
-    def merge_live(self, kind: str, v: np.ndarray, scores, positions, k: int):
-        """The k best of a base-version search (scores, positions; -1 = none) and an exact scan of the
-        live additions, removed images left out."""
-        live = self._live[kind]
-        keep = positions >= 0
-        s = np.concatenate([scores[keep], live @ v])
-        cand = np.concatenate([positions[keep], np.arange(self.num_base, self.num_base + len(live))])
-        ok = self.alive[cand]
-        return ann.top_k(s[ok], cand[ok], k)
+            allowed = search.within(view.latlon, view.alive, prior)
+            return search.scan(view.vectors[kind], view.live_vectors[kind], view.alive, v, k, allowed)
+        if kind not in self._exact:
+            self._exact[kind] = ann.build(np.asarray(view.vectors[kind]), "Flat")
+        D, I = ann.search(self._exact[kind], v[None], k + len(self.live.removed))
+        return search.merge_live(D[0], I[0], view.live_vectors[kind], view.alive, v, k)
 
     def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None = None):
-        """(scores, positions) of the k images of highest BoVW cosine similarity (> 0)."""
+        """(scores, pos) of the k images of highest BoVW cosine similarity (> 0)."""
         return self.backend.bovw_search(words, k, prior)
 
     def features(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -251,53 +246,26 @@ class Index:
 
     # --- live updates -----------------------------------------------------------------------------
     def _apply(self, op: dict, refresh: bool = True) -> None:
-        if op["op"] == "add":
-            f = self.log.load_features(op["id"])
-            self.live.rows.append(op["row"])
-            if op["row"].get("idempotency_key") is not None:
-                self.live.keys[op["row"]["idempotency_key"]] = int(op["id"])
-            self.live.kpts.append(f["kpts"])
-            self.live.desc.append(f["desc"])
-            self.live.words.append(f["words"])
-            self.globals["vlad"].live.append(f["vlad"].astype(np.float32))
-            if "netvlad" in self.globals:
-                if "netvlad" not in f:
-                    raise IndexError_(f"added image {op['id']} has no NetVLAD descriptor; re-add it")
-                self.globals["netvlad"].live.append(f["netvlad"].astype(np.float32))
-            self.live.bovw.append(bovw_vector(f["words"], np.asarray(self.ivf.idf), self.ivf.sqrt_tf))
-        elif op["op"] == "remove":
-            self.live.removed.add(int(op["id"]))
-        self.live.seq = max(self.live.seq, int(op["seq"]))
+        feats = self.log.load_features(op["id"]) if op["op"] == "add" else None
+        self.live.apply(op, feats, np.asarray(self.ivf.idf), self.ivf.sqrt_tf)
         if refresh:
             self._refresh()
 
-    def add(
-        self,
-        row: dict,
-        kpts,
-        desc,
-        words,
-        vlad,
-        image_bytes: bytes | None = None,
-        ext: str = "jpg",
-        netvlad: np.ndarray | None = None,
-    ) -> int:
+    def add(self, row: dict, kpts, desc, words, vlad, image_bytes=None, ext="jpg", netvlad=None) -> int:
         """Add an image durably (features and bytes first, then the log line); returns its id."""
-        if "netvlad" in self.globals and netvlad is None:  # refused before anything is written
-            raise IndexError_("this index holds learned descriptors: an addition needs its netvlad vector")
+        if "netvlad" in self.kinds and netvlad is None:  # refused before anything is written
+            raise VprIndexError("this index holds learned descriptors: an addition needs its netvlad vector")
         image_id = self.next_id()
         row = {**row, "id": image_id}
         if image_bytes is not None:
             path = self.log.image_path(image_id, ext)
-            from .live import write_durable
-
-            write_durable(path, image_bytes)
+            self.log.save_image(path, image_bytes)
             row["path"] = str(path.resolve())
         self.log.save_features(image_id, kpts, desc, words, vlad, netvlad)
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
         self._apply(op)
-        self.backend.add(self.position(image_id))
+        self.backend.add(self.pos_of(image_id))
         return image_id
 
     def added_with_key(self, key: str) -> int | None:
@@ -305,12 +273,12 @@ class Index:
         return self.live.keys.get(key)
 
     def num_keypoints(self, image_id: int) -> int:
-        pos = self.position(image_id)
+        pos = self.pos_of(image_id)
         return 0 if pos is None else len(self.features(pos)[0])
 
     def remove(self, image_id: int) -> bool:
         """Remove an image durably; False when there is no such (live) image."""
-        if self.position(image_id) is None or image_id in self.live.removed:
+        if self.pos_of(image_id) is None or image_id in self.live.removed:
             return False
         op = {"seq": self.live.seq + 1, "op": "remove", "id": int(image_id)}
         self.log.append(op)
@@ -320,5 +288,5 @@ class Index:
 
     def get(self, image_id: int) -> dict | None:
         """The metadata row of a live image id, or None."""
-        pos = self.position(image_id)
+        pos = self.pos_of(image_id)
         return None if pos is None or not self.alive[pos] else self.row(pos)

@@ -16,12 +16,13 @@ import sqlite3
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import IndexError_
+from ..errors import VprIndexError
 
 FORMAT = "vpr-index"
 FORMAT_VERSION = 1
@@ -95,7 +96,7 @@ class ImageTable:
                 ids.append(np.array([r[0] for r in batch], np.int64))
                 latlon.append(np.array([r[1:] for r in batch], float).reshape(-1, 2))  # None -> NaN
         except sqlite3.DatabaseError as exc:
-            raise IndexError_(f"{path}: unreadable image table ({exc})") from None
+            raise VprIndexError(f"{path}: unreadable image table ({exc})") from None
         self.ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
         self.latlon = np.concatenate(latlon) if latlon else np.zeros((0, 2))
         self._lock = threading.Lock()  # one connection shared by the service's worker threads
@@ -134,7 +135,7 @@ class ImageTable:
             yield from (dict(zip(IMAGE_COLUMNS, r)) for r in page)
             last = page[-1][0]
 
-    def positions_of(self, ids) -> np.ndarray:
+    def pos_of_ids(self, ids) -> np.ndarray:
         """Positions of image ids (the ids are sorted: a binary search), -1 for an id not in the table."""
         ids = np.asarray(ids, np.int64)
         if not len(self.ids):
@@ -142,15 +143,15 @@ class ImageTable:
         p = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
         return np.where(self.ids[p] == ids, p, -1)
 
-    def position(self, image_id: int) -> int | None:
-        p = int(self.positions_of([image_id])[0])
+    def pos_of(self, image_id: int) -> int | None:
+        p = int(self.pos_of_ids([image_id])[0])
         return None if p < 0 else p
 
     def close(self) -> None:
         self._con.close()
 
 
-def row_positions(rows: list[dict]) -> np.ndarray:
+def row_latlon(rows: list[dict]) -> np.ndarray:
     """[N, 2] lat/lon of metadata rows, NaN where unknown."""
     pos = [[np.nan if r[c] is None else r[c] for c in ("lat", "lon")] for r in rows]
     return np.array(pos, float).reshape(-1, 2)
@@ -204,10 +205,10 @@ def current_version(index_dir: Path) -> Path:
         return index_dir
     current = index_dir / "CURRENT"
     if not current.is_file():
-        raise IndexError_(f"{index_dir}: not a vpr index (no CURRENT file); build one with `vpr index`")
+        raise VprIndexError(f"{index_dir}: not a vpr index (no CURRENT file); build one with `vpr index`")
     version = index_dir / current.read_text().strip()
     if not (version / "manifest.json").is_file():
-        raise IndexError_(f"{current}: names {version.name}, which has no manifest.json")
+        raise VprIndexError(f"{current}: names {version.name}, which has no manifest.json")
     return version
 
 
@@ -217,9 +218,9 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
     try:
         manifest = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise IndexError_(f"{path}: unreadable manifest ({exc})") from None
+        raise VprIndexError(f"{path}: unreadable manifest ({exc})") from None
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise IndexError_(
+        raise VprIndexError(
             f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
             f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr"
         )
@@ -227,13 +228,46 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
     for f in version_dir.rglob("*"):  # a file the manifest does not vouch for would load unchecked
         rel = f.relative_to(version_dir).as_posix()
         if f.is_file() and rel != "manifest.json" and rel not in listed:
-            raise IndexError_(
+            raise VprIndexError(
                 f"{f}: not listed in the manifest; the index was altered, rebuild or restore it"
             )
     for rel, info in listed.items():
         f = version_dir / rel
         if not f.is_file():
-            raise IndexError_(f"{f}: file listed in the manifest is missing")
+            raise VprIndexError(f"{f}: file listed in the manifest is missing")
         if f.stat().st_size != info["bytes"] or (verify and sha256(f) != info["sha256"]):
-            raise IndexError_(f"{f}: checksum mismatch, the index is corrupt; rebuild it or restore the file")
+            raise VprIndexError(
+                f"{f}: checksum mismatch, the index is corrupt; rebuild it or restore the file"
+            )
     return manifest
+
+
+def load_array(path: Path, mmap: bool = False) -> np.ndarray:
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise VprIndexError(f"{path}: unreadable array ({exc})") from None
+
+
+@dataclass
+class LocalFeatures:
+    """Database keypoints/words/descriptors, concatenated; image i owns rows offsets[i]:offsets[i+1]."""
+
+    offsets: np.ndarray
+    kpts: np.ndarray
+    words: np.ndarray
+    desc: np.ndarray | None
+
+    def get(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return self.kpts[a:b], self.words[a:b], None if self.desc is None else self.desc[a:b]
+
+
+def local_features(folder: Path) -> LocalFeatures:
+    desc = folder / "desc.npy"
+    return LocalFeatures(
+        load_array(folder / "offsets.npy"),
+        load_array(folder / "kpts.npy", True),
+        load_array(folder / "words.npy", True),
+        load_array(desc, True) if desc.is_file() else None,
+    )

@@ -1,0 +1,25 @@
+"""vpr.cli.index: `vpr index` options."""
+
+from vpr.cli import main as cli
+
+
+def test_bad_set_option(city, tmp_path, capsys):
+    assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", "{vlad: 1"]) == 2
+    assert "--set: not valid JSON" in capsys.readouterr().err
+    assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", '{"vald": {}}']) == 2
+    assert "unknown configuration key 'vald'" in capsys.readouterr().err
+    # values a component would choke on are refused before any work, naming the key
+    for override, message in [
+        ('{"features": {"first_octave": 2}}', "features.first_octave must be -1 or 0, got 2"),
+        ('{"features": {"max_keypoints": 0}}', "features.max_keypoints must be an integer >= 1, got 0"),
+        ('{"features": {"double_below": "x"}}', "features.double_below must be an integer >= 0"),
+        ('{"bovw": {"words": 0}}', "bovw.words must be an integer >= 2, got 0"),
+        ('{"bovw": {"stop_fraction": 2}}', "bovw.stop_fraction must be a number >= 0 and < 1, got 2"),
+        ('{"vlad": {"pca_dim": "big"}}', "vlad.pca_dim must be an integer >= 1, got 'big'"),
+        ('{"vlad": {"factory": "IVFx"}}', "invalid faiss factory string 'IVFx': could not parse"),
+        ('{"milvus": {"index": "IVF"}}', "milvus.index must be auto, FLAT or HNSW, got 'IVF'"),
+        ('{"bovw": 5}', "bovw must be an object, got 5"),
+    ]:
+        assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", override]) == 2
+        assert message in capsys.readouterr().err, override
+    assert not (tmp_path / "i").exists()

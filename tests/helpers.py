@@ -1,0 +1,83 @@
+"""Helpers several test modules share (fixtures are in the conftest.py files)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import pytest
+from PIL import ExifTags, Image
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def shared(name: str) -> Path:
+    """A folder of ../shared/data, or skip the test with the reason."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"real data {path} is absent (only present next to the project checkout)")
+    return path
+
+
+def query_paths(city: Path) -> list[Path]:
+    """The synthetic city's query images, in place order."""
+    return sorted((city / "images" / "test" / "queries").glob("*.jpg"))
+
+
+def query_bytes(city: Path, i: int) -> bytes:
+    return query_paths(city)[i].read_bytes()
+
+
+def jpg(path: Path, exif_gps=None, size=(32, 24)) -> Path:
+    """A small JPEG, with EXIF GPS tags when given."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = Image.new("RGB", size, (120, 80, 40))
+    exif = img.getexif()
+    if exif_gps:
+        exif.get_ifd(ExifTags.IFD.GPSInfo).update(exif_gps)
+    img.save(path, exif=exif)
+    return path
+
+
+def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
+    """A small PNG whose header claims 64 Mpx: must be refused before decoding."""
+
+    def chunk(kind, data):
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
+
+    raw = zlib.compress(b"\x00" * (w // 8 + 1) * 64)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0))
+        + chunk(b"IDAT", raw)
+        + chunk(b"IEND", b"")
+    )
+
+
+def add_features(index, qf, name: str = "new") -> int:
+    """Add an image to a loaded index from its query features (what the service does after encoding)."""
+    row = {"name": name, "lat": 55.8, "lon": 13.3, "path": ""}
+    return index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, netvlad=qf.netvlad)
+
+
+def check_outputs(out: Path, num_queries: int) -> dict:
+    """The report files of `vpr eval` are all there and consistent; the report."""
+    report = json.loads((out / "results.json").read_text())
+    assert report["num_queries"] == num_queries
+    for name in ("results.md", "recall.png", "pr.png", "per_query.csv"):
+        assert (out / name).stat().st_size > 100, name
+    rows = list(csv.DictReader((out / "per_query.csv").open()))
+    assert len(rows) == num_queries * len(report["results"])
+    assert {r["stage"] for r in report["results"]} == {"exact", "ann", "rerank"}
+    for r in report["results"]:
+        assert set(r["recall"]) == {"1", "5", "10", "20"} and r["latency_ms"]["p50"] > 0
+        assert 0 <= r["auc_pr"] <= 1 and 0 <= r["recall_at_100p"] <= 1
+    return report

@@ -1,0 +1,99 @@
+"""vpr.index.build: the default index, its layout, resume, vocabulary reuse, bad databases."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.errors import DatasetError
+from vpr.evaluate import main as evaluate
+from vpr.index import Index, build, extract
+from vpr.index.store import current_version
+from vpr.parallel import LocalEngine
+
+
+def test_recall_on_synthetic_city(city_index, city, tmp_path):
+    report = evaluate(city_index, load_dataset(city), tmp_path / "eval", recall_values=(1, 5))
+    recall = {(r["method"], r["stage"]): r["recall"]["1"] for r in report["results"]}
+    for method in ("bovw", "vlad"):
+        assert recall[(method, "ann")] >= 0.90, recall
+        assert recall[(method, "exact")] >= 0.90, recall
+    # the fusion weights follow real photographs, where the learned stream leads; on this synthetic
+    # city RootSIFT leads, and decisive verification restores what the weighting gives up
+    for method in ("bovw", "vlad", "netvlad", "fused"):
+        assert recall[(method, "rerank")] >= 0.95, recall
+        assert recall[(method, "rerank")] >= recall[(method, "ann")], recall
+
+
+def test_manifest_and_layout(city_index):
+    version = current_version(city_index)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["version"] == "v0001" and manifest["counts"]["images"] == 40
+    assert manifest["config"]["features"]["name"] == "rootsift" and "numpy" in manifest["packages"]
+    for rel in ("images.sqlite", "bovw/ptr.npy", "vlad/ann.faiss", "local/kpts.npy", "local/words.npy"):
+        assert len(manifest["files"][rel]["sha256"]) == 64
+    # the learned descriptor by default: its model travels with the index, checksummed like the rest
+    for rel in ("netvlad/model.onnx", "netvlad/vectors.npy", "netvlad/encoder.json"):
+        assert len(manifest["files"][rel]["sha256"]) == 64
+    assert manifest["config"]["global"] == {"enabled": True, "colour": True}  # the city is in colour
+    assert np.load(version / "netvlad" / "vectors.npy").shape == (40, 1920)
+    assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
+    assert all(r["path"].startswith("/") for r in Index.load(city_index).images)  # usable from any cwd
+
+
+def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
+    ds = load_dataset(city)
+    ds.database = ds.database[:12]
+    out = tmp_path / "small"
+    conf = config.resolve("default", {"global": {"enabled": False}})
+    version = build.main(conf, ds, out, vocabulary=city_index, workers=1)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["vocabulary_from"] == str(city_index)
+    assert manifest["counts"]["bovw_words"] == Index.load(city_index).books.bovw.size
+    # a second build of the same data reuses cached features when the first was interrupted
+    calls = []
+    real = extract._extract_chunk
+    monkeypatch.setattr(extract, "_extract_chunk", lambda paths: calls.append(len(paths)) or real(paths))
+    work = extract.work_dir(out, [im.path for im in ds.database], extract.work_key(conf, None))
+    inline = LocalEngine(1)
+    extract.extract_features([im.path for im in ds.database], conf["features"], work, inline)
+    assert calls == [12]
+    extract.extract_features([im.path for im in ds.database], conf["features"], work, inline)
+    assert calls == [12]  # nothing extracted twice
+    v2 = build.main(conf, ds, out, vocabulary=city_index, workers=1)
+    assert v2.name == "v0002" and current_version(out) == v2 and calls == [12]
+
+
+def test_unreadable_images_are_skipped(city, tmp_path):
+    ds = load_dataset(city)
+    ds.database = ds.database[:10]
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\xff\xd8\xff garbage")
+    ds.database.append(type(ds.database[0])(bad, 55.7, 13.19))
+    version = build.main(config.resolve("default"), ds, tmp_path / "idx", workers=1)
+    manifest = json.loads((version / "manifest.json").read_text())
+    assert manifest["counts"]["images"] == 10 and manifest["skipped"] == [str(bad)]
+
+
+def test_too_small_database(city, tmp_path):
+    ds = load_dataset(city)
+    ds.database = ds.database[:0]
+    with pytest.raises(DatasetError, match="no database images"):
+        build.main(config.resolve("default"), ds, tmp_path / "idx")
+
+
+def test_out_must_be_a_folder(city, city_index, tmp_path, capsys):
+    afile = tmp_path / "notes.txt"
+    afile.write_text("mine")
+    assert cli(["index", str(city), "--out", str(afile)]) == 2
+    assert f"{afile}: exists and is not a folder (--out names a folder" in capsys.readouterr().err
+    assert cli(["eval", str(city_index), str(city), "--out", str(afile), "--limit", "1"]) == 2
+    assert f"{afile}: exists and is not a folder" in capsys.readouterr().err
+    assert afile.read_text() == "mine"
+    assert cli(["serve", str(tmp_path / "none")]) == 2  # not an index: nothing is created there
+    assert "not a vpr index" in capsys.readouterr().err and not (tmp_path / "none").exists()
+    assert cli(["query", str(city_index), str(afile)]) == 2
+    assert "notes.txt: not a readable image (unknown or unsupported format)" in capsys.readouterr().err

@@ -1,0 +1,64 @@
+"""vpr.index.store: checksummed versions, the image table."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from vpr.errors import VprIndexError
+from vpr.index import Index
+from vpr.index.store import current_version
+
+
+def test_a_file_dropped_from_the_manifest_is_refused(city_index, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(city_index, copy)
+    path = current_version(copy) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    del manifest["files"]["netvlad/model.onnx"]  # so a swapped model would load unchecked
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(VprIndexError, match=r"model.onnx: not listed in the manifest"):
+        Index.load(copy)
+
+
+def test_corrupt_file_is_refused(city_index, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(city_index, copy)
+    target = current_version(copy) / "vlad" / "vectors.npy"
+    data = bytearray(target.read_bytes())
+    data[-10] ^= 0xFF
+    target.write_bytes(bytes(data))
+    with pytest.raises(VprIndexError, match=r"vectors.npy: checksum mismatch"):
+        Index.load(copy)
+    (current_version(copy) / "bovw" / "ptr.npy").unlink()
+    with pytest.raises(VprIndexError, match="ptr.npy: file listed in the manifest is missing"):
+        Index.load(copy)
+    with pytest.raises(VprIndexError, match="not a vpr index"):
+        Index.load(tmp_path)
+
+
+def test_image_table_reads_rows_on_demand(city_index, tmp_path):
+    from vpr.index.store import ImageTable, write_images_db
+
+    # ids with gaps (as after compaction), unknown positions, more rows than one page of iteration
+    rows = [
+        {"id": 3 * i, "path": f"/x/{i}.jpg", "name": f"{i}.jpg", "lat": None if i % 7 else 55.0 + i * 1e-6}
+        for i in range(25_000)
+    ]
+    write_images_db(tmp_path / "images.sqlite", rows)
+    table = ImageTable(tmp_path / "images.sqlite")
+    assert len(table) == 25_000 and table.ids[:3].tolist() == [0, 3, 6]
+    assert table[2]["id"] == 6 and table[2]["path"] == "/x/2.jpg" and table[7]["lat"] == 55.0 + 7e-6
+    assert np.isnan(table.latlon[1]).all() and table.latlon[7, 0] == 55.0 + 7e-6
+    assert table.pos_of(9) == 3 and table.pos_of(10) is None and table.pos_of(10**9) is None
+    assert [r["id"] for r in table] == [r["id"] for r in rows]  # iterated across pages, in order
+    picked = [24_999, 0, 7, *range(100, 1300)]  # more than one IN (...) query, in the order asked
+    assert [r["id"] for r in table.rows(picked)] == [3 * p for p in picked]
+    table.close()
+    (tmp_path / "bad.sqlite").write_bytes(b"not a database")
+    with pytest.raises(VprIndexError, match="bad.sqlite: unreadable image table"):
+        ImageTable(tmp_path / "bad.sqlite")
+    index = Index.load(city_index)
+    assert index.pos_of_ids(np.array([0, 3, 10**9])).tolist() == [0, 3, -1]
+    assert index.row(3)["id"] == 3 and index.get(10**9) is None

@@ -1,0 +1,83 @@
+"""service.routers.query: POST /v1/query, priors, bad uploads and parameters."""
+
+import pytest
+
+from tests.helpers import png_header_bomb, query_bytes
+
+
+def test_query(client, city):
+    r = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", query_bytes(city, 7), "image/jpeg")},
+        data={"top_k": "3", "method": "fused"},
+    )
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["matches"][0]["id"] == 7 and out["matches"][0]["inliers"] >= 30 and len(out["matches"]) == 3
+    assert out["estimate"]["confidence"] > 0.5 and out["matches"][0]["distance_m"] < 15
+    assert out["index_version"] == "v0001" and out["timings_ms"]["extract"] > 0
+    for method in ("bovw", "vlad"):
+        r = client.post(
+            "/v1/query",
+            files={"image": ("q.jpg", query_bytes(city, 7))},
+            data={"method": method, "rerank": "false"},
+        )
+        assert r.status_code == 200 and r.json()["matches"][0]["id"] == 7 and r.json()["estimate"] is None
+
+
+def test_position_prior_restricts_candidates(client, city):
+    far = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", query_bytes(city, 7))},
+        data={"lat": "10", "lon": "10", "radius_m": "100"},
+    )
+    assert far.status_code == 200 and far.json()["matches"] == []
+    row = client.get("/v1/images/7").json()
+    near = client.post(
+        "/v1/query",
+        files={"image": ("q.jpg", query_bytes(city, 7))},
+        data={"lat": str(row["lat"]), "lon": str(row["lon"]), "radius_m": "40"},
+    )
+    ids = [m["id"] for m in near.json()["matches"]]
+    assert ids[0] == 7 and len(ids) <= 3
+
+
+@pytest.mark.parametrize(
+    "payload, status, message",
+    [
+        (None, 400, "missing the multipart field 'image'"),
+        (b"", 400, "empty"),
+        (b"this is plain text, not a picture", 415, "unsupported image format"),
+        (b"GIF89a" + bytes(64), 415, "unsupported image format"),
+        ("truncated", 400, "not a readable image|truncated or corrupt"),
+        ("bomb", 413, "exceeds the limit"),
+    ],
+)
+def test_bad_uploads(client, city, payload, status, message):
+    import re
+
+    if payload == "truncated":
+        payload = query_bytes(city, 0)[:300]
+    elif payload == "bomb":
+        payload = png_header_bomb()
+    files = None if payload is None else {"image": ("x.jpg", payload)}
+    r = client.post("/v1/query", files=files)
+    assert r.status_code == status, r.text
+    assert re.search(message, r.json()["detail"]), r.json()
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        {"top_k": "0"},
+        {"top_k": "abc"},
+        {"method": "magic"},
+        {"shortlist": "9999"},
+        {"lat": "100", "lon": "0"},
+        {"lat": "55.7"},
+        {"radius_m": "-5", "lat": "1", "lon": "1"},
+    ],
+)
+def test_out_of_range_parameters(client, city, data):
+    r = client.post("/v1/query", files={"image": ("q.jpg", query_bytes(city, 0))}, data=data)
+    assert r.status_code == 422, (data, r.text)

@@ -1,0 +1,29 @@
+"""service.main: the app's headers, what serving imports."""
+
+
+def test_serving_path_does_not_import_torch(index_copy, city):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from fastapi.testclient import TestClient; from service.main import create_app; "
+        "from service.config import Settings; "
+        f"c = TestClient(create_app(Settings(index={str(index_copy)!r}))); c.__enter__(); "
+        f"r = c.post('/v1/query', files={{'image': ('q.jpg', open({str(min((city / 'images' / 'test' / 'queries').glob('*.jpg')))!r}, 'rb').read())}}); "
+        "assert r.status_code == 200; print('torch' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"
+
+
+def test_page_headers_and_learned_method_listed(client):
+    page = client.get("/")
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "object-src 'none'" in csp
+    assert "netvlad" in client.get("/v1/index").json()["methods"]
+    # made-up HTTP methods do not become metric labels
+    client.request("BREW", "/v1/query")
+    assert 'method="BREW"' not in client.get("/metrics").text

@@ -1,0 +1,104 @@
+"""service/static: the web page in a real browser (skipped without chromium)."""
+
+import shutil
+
+import pytest
+
+from service.process import Server
+
+CHROMIUM, DRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+
+
+@pytest.fixture()
+def browser():
+    if not (CHROMIUM and DRIVER):
+        pytest.skip("Debian's chromium and chromium-driver are not installed (`make test` installs them)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1200,900",
+    ):
+        opts.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
+    yield driver
+    driver.quit()
+
+
+def test_upload_through_the_page_shows_matches(browser, city_index, city, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    index = tmp_path / "index"
+    shutil.copytree(city_index, index)
+    server = Server(index)
+    try:
+        browser.get(server.url + "/")
+        wait = WebDriverWait(browser, 60)
+        wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "40 images"))
+        photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[9]
+        browser.find_element(By.ID, "file").send_keys(str(photo))
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
+        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+        assert (
+            first.text.startswith("#9 ")
+            and "inliers" in first.text
+            and "verified" in first.get_attribute("class")
+        )
+        assert "estimate:" in browser.find_element(By.ID, "estimate").text
+        wait.until(
+            lambda d: d.execute_script(
+                "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"
+            )
+        )
+        browser.save_screenshot(str(tmp_path / "page.png"))
+    finally:
+        server.stop()
+
+
+def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index, city, tmp_path):
+    import cv2
+    import httpx
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    index = tmp_path / "index"
+    shutil.copytree(city_index, index)
+    server = Server(index)
+    hostile = '<img src=x onerror="window.__xss=1">'
+    try:
+        photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[4]
+        flipped = tmp_path / "flipped.jpg"
+        cv2.imwrite(str(flipped), cv2.flip(cv2.imread(str(photo)), 1))
+        r = httpx.post(
+            server.url + "/v1/images",
+            files={"image": ("x.jpg", flipped.read_bytes())},
+            data={"lat": "55.8", "lon": "13.3", "name": hostile},
+            timeout=60,
+        )
+        assert r.status_code == 201
+        browser.get(server.url + "/")
+        wait = WebDriverWait(browser, 60)
+        wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "41 images"))
+        options = [o.text for o in browser.find_elements(By.CSS_SELECTOR, "#method option")]
+        assert options[0] == "fused" and set(options) == {"fused", "bovw", "vlad", "netvlad"}
+        browser.find_element(By.ID, "file").send_keys(str(flipped))
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
+        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+        assert hostile in first.text  # rendered as text
+        assert browser.execute_script("return window.__xss") is None  # and never run
+    finally:
+        server.stop()

@@ -1,0 +1,33 @@
+"""vpr.ann: faiss factories against exact search."""
+
+import numpy as np
+import pytest
+
+from vpr import ann
+from vpr.errors import ConfigError
+from vpr.vlad import l2n
+
+
+def _low_rank(n, rng, d=64, rank=8):
+    """Unit vectors near a low-dimensional subspace, like real global descriptors."""
+    basis = np.random.default_rng(99).normal(size=(rank, d))
+    return l2n(rng.normal(size=(n, rank)) @ basis + 0.05 * rng.normal(size=(n, d))).astype(np.float32)
+
+
+def test_ivfpq_agrees_with_exact_search():
+    rng = np.random.default_rng(0)
+    xb, xq = _low_rank(10_000, rng), _low_rank(200, rng)
+    index = ann.build(xb, "IVF64,PQ16", nprobe=16)
+    _, Iref = ann.exact_search(xb, xq, 10)
+    _, Iann = ann.search_refined(index, xb, xq, 10)
+    recall = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(Iref, Iann)])
+    assert recall >= 0.95, recall
+    _, Iraw = ann.search(index, xq, 10)  # without refinement the PQ codes alone lose some
+    assert np.mean([len(set(a) & set(b)) / 10 for a, b in zip(Iref, Iraw)]) <= recall
+
+
+def test_auto_factory_and_bad_factory():
+    assert ann.resolve_factory("auto", 1000, 256) == "Flat"
+    assert ann.resolve_factory("auto", 1_000_000, 256) == "IVF4096,PQ64"
+    with pytest.raises(ConfigError, match="invalid faiss factory"):
+        ann.build(np.ones((10, 8), np.float32), "IVFnonsense")

@@ -1,0 +1,42 @@
+"""vpr.bovw: the inverted file against a sparse tf-idf product."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from vpr import search
+from vpr.bovw import InvertedFile
+
+
+def _tfidf_matrix(words, vocab, sqrt_tf, idf):
+    rows, cols, vals = [], [], []
+    for i, w in enumerate(words):
+        u, c = np.unique(w, return_counts=True)
+        rows += [i] * len(u)
+        cols += u.tolist()
+        vals += ((np.sqrt(c) if sqrt_tf else c) * idf[u]).tolist()
+    m = sp.csr_matrix((vals, (rows, cols)), shape=(len(words), vocab))
+    norms = np.sqrt(np.asarray(m.multiply(m).sum(1)).ravel())
+    return sp.diags(1 / np.where(norms > 0, norms, 1)) @ m
+
+
+@pytest.mark.parametrize("sqrt_tf, stop", [(False, 0.0), (True, 0.0), (True, 0.05)])
+def test_inverted_file_equals_sparse_dot_product(sqrt_tf, stop):
+    rng = np.random.default_rng(1)
+    vocab = 500
+    words = [rng.zipf(1.3, rng.integers(0, 300)) % vocab for _ in range(60)]
+    ivf = InvertedFile.build(words, vocab, sqrt_tf, stop)
+    db = _tfidf_matrix(words, vocab, sqrt_tf, ivf.idf)
+    for q in words[:5] + [rng.integers(0, vocab, 200), np.zeros(0, np.int64)]:
+        qv = _tfidf_matrix([q], vocab, sqrt_tf, ivf.idf)
+        ref = np.asarray((db @ qv.T).todense()).ravel()
+        np.testing.assert_allclose(ivf.scores(q), ref, rtol=1e-5, atol=1e-6)
+    assert ivf.ids.dtype == np.int32 and ivf.tf.dtype == np.uint8
+    s, i = search.top_k(search.bovw_scores(ivf, [], np.ones(60, bool), words[3]), np.arange(60), 5)
+    assert i[0] == 3 and np.all(np.diff(s) <= 0)
+
+
+def test_stop_words_are_removed():
+    words = [np.array([0, 1, 2]), np.array([0, 3]), np.array([0, 4])]
+    ivf = InvertedFile.build(words, 5, stop_fraction=0.2)
+    assert ivf.idf[0] == 0 and ivf.ptr[1] - ivf.ptr[0] == 0

@@ -1,0 +1,24 @@
+"""vpr.images: decoding errors and limits."""
+
+import numpy as np
+import pytest
+
+from vpr.errors import ImageError
+
+
+def test_image_errors(tmp_path):
+    from vpr.images import decode_gray, read_gray
+
+    with pytest.raises(ImageError, match="empty file"):
+        decode_gray(b"")
+    with pytest.raises(ImageError, match="cannot read"):
+        read_gray(tmp_path / "missing.jpg")
+    import cv2
+
+    _ok, png = cv2.imencode(".png", np.zeros((100, 100), np.uint8))
+    with pytest.raises(ImageError, match="exceeds the limit"):
+        decode_gray(png.tobytes(), max_pixels=5000)
+    with pytest.raises(ImageError, match="unsupported image format"):
+        decode_gray(b"GIF89a" + bytes(100), allowed=("jpeg", "png"))
+    with pytest.raises(ImageError, match="truncated or corrupt"):
+        decode_gray(png.tobytes()[:60])

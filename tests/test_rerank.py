@@ -1,0 +1,55 @@
+"""vpr.rerank: the decisive-winner rule and the position estimate."""
+
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.datasets import load_dataset
+from vpr.datasets.synth import SynthConfig
+from vpr.datasets.synth import main as synth_main
+from vpr.evaluate import main as evaluate
+from vpr.index import build
+from vpr.rerank import Match, decisive_winner, estimate_position
+
+
+@pytest.mark.parametrize(
+    "inliers, expected",
+    [
+        ([0, 40, 10], 1),  # decisive: >= 12 and >= 1.5x every other
+        ([30, 40, 10], None),  # 40 < 1.5 x 30: contested, the retrieval order stands
+        ([20, 11, 3], 0),  # the top-1 itself is decisive: nothing moves
+        ([5, 11, 3], None),  # nothing reaches 12 inliers
+        ([0, 18, 18], None),  # a tie is not decisive
+        ([], None),
+    ],
+)
+def test_decisive_winner(inliers, expected):
+    assert decisive_winner(inliers, 12, 1.5) == expected
+
+
+def test_neighbouring_views_support_the_winner_rather_than_contest_it():
+    # 40 inliers beat 30 only if the 30 comes from elsewhere: a view 10 m away is the same place
+    latlon = np.array([[55.0, 13.0], [55.0, 13.0001], [np.nan, np.nan]])  # 0 and 1 are ~6 m apart
+    assert decisive_winner([30, 40, 5], 12, 1.5, latlon) == 1
+    far = np.array([[55.0, 13.0], [55.01, 13.0], [np.nan, np.nan]])  # ~1.1 km apart: a rival
+    assert decisive_winner([30, 40, 5], 12, 1.5, far) is None
+    assert decisive_winner([30, 40, 5], 12, 1.5) is None  # no positions: every other is a rival
+
+
+def test_abstention_names_missing_positions_rather_than_weak_geometry():
+
+    matches = [Match(1, "a.jpg", None, None, 0.9, inliers=40), Match(2, "b.jpg", None, None, 0.8, inliers=5)]
+    est, reason = estimate_position(matches, 12)
+    assert est is None and reason == "1 candidates verified, but none has a position (lat/lon) in the index"
+    est, reason = estimate_position([Match(2, "b.jpg", 55.0, 13.0, 0.8, inliers=5)], 12)
+    assert est is None and reason == "no candidate verified with >= 12 inliers"
+
+
+def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
+    city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
+    build.main(config.resolve("default"), load_dataset(city), tmp_path / "idx")
+    report = evaluate(
+        tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",), recall_values=(1, 5)
+    )
+    r1 = {r["stage"]: r["recall"]["1"] for r in report["results"]}
+    assert r1["rerank"] > r1["ann"] and r1["rerank"] >= 0.95, r1

@@ -1,0 +1,60 @@
+"""vpr.retrieval: the query pipeline, fusion, answers independent of top_k."""
+
+import numpy as np
+
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.images import read_gray
+from vpr.index import Index
+from vpr.retrieval import Retriever, rrf
+
+
+def test_round_trip_and_query(city_index, city):
+    index = Index.load(city_index)
+    ds = load_dataset(city)
+    retriever = Retriever(index)
+
+    res = retriever.query(read_gray(ds.queries[12].path), method="fused", top_k=5)
+    assert res.matches[0].id == 12 and res.matches[0].inliers >= 30
+    assert res.estimate is not None and res.estimate.confidence > 0.5
+    assert abs(res.estimate.lat - ds.queries[12].lat) < 2e-4
+
+
+def test_zero_keypoint_query_answers_empty(city_index):
+    retriever = Retriever(Index.load(city_index))
+    blank = np.full((480, 640), 127, np.uint8)
+    for method in ("bovw", "vlad"):
+        res = retriever.query(blank, method=method)
+        assert res.matches == [] and res.estimate is None and res.num_keypoints == 0
+    # the learned descriptor needs no keypoints: candidates, but nothing verifies, so no position
+    res = retriever.query(blank, method="fused")
+    assert len(res.matches) == 10 and res.estimate is None and res.num_keypoints == 0
+
+
+def test_weighted_rrf_hand_computed():
+    s, ids = rrf([np.array([5, 7]), np.array([7, 9])], k=10, weights=[1.0, 0.25])
+    # 5: 1/11; 7: 1/12 + 0.25/11; 9: 0.25/12
+    assert ids.tolist() == [7, 5, 9]
+    np.testing.assert_allclose(s, [1 / 12 + 0.25 / 11, 1 / 11, 0.25 / 12], rtol=1e-6)
+    s, ids = rrf([np.array([3]), np.array([1])])  # equal scores: the lower id first
+    assert ids.tolist() == [1, 3]
+
+
+def test_fused_answer_does_not_depend_on_how_many_results_are_asked_for(city_index, city):
+    from vpr.datasets import load_dataset
+    from vpr.images import read_image
+    from vpr.index import Index
+    from vpr.retrieval import Retriever
+
+    r = Retriever(Index.load(city_index))
+    for q in load_dataset(city).queries[:8]:
+        qf, _ = r.encode(read_image(q.path))
+        ten = r.shortlist(qf, "fused", 10)[1].tolist()
+        assert r.shortlist(qf, "fused", 1)[1].tolist() == ten[:1]
+        assert r.shortlist(qf, "fused", 50)[1].tolist()[:10] == ten  # the re-ranking path's depth
+
+
+def test_netvlad_on_an_index_without_it(classic_index, city, capsys):
+    q = min((city / "images" / "test" / "queries").glob("*.jpg"))
+    assert cli(["query", str(classic_index), str(q), "--method", "netvlad"]) == 2
+    assert "no NetVLAD descriptors" in capsys.readouterr().err

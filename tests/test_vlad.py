@@ -1,0 +1,30 @@
+"""vpr.vlad: VLAD and PCA-whitening."""
+
+import numpy as np
+import pytest
+
+from vpr.vlad import PCAWhitening, l2n, vlad
+
+
+def test_vlad_properties_and_whitening():
+    rng = np.random.default_rng(2)
+    centroids = rng.random((8, 16)).astype(np.float32)
+    v = vlad(rng.random((100, 16)).astype(np.float32), centroids)
+    assert v.shape == (128,) and np.linalg.norm(v) == pytest.approx(1.0, abs=1e-5)
+    assert not vlad(np.zeros((0, 16), np.float32), centroids).any()
+    x = rng.normal(size=(50, 128)).astype(np.float32)
+    pca = PCAWhitening.fit(x, 256)
+    assert pca.dim == 49 and pca(x).shape == (50, 49)
+
+
+def test_randomized_pca_whitens_like_the_exact_one(monkeypatch):
+    rng = np.random.default_rng(4)
+    # VLAD-like: a decaying spectrum in 3000 dimensions
+    x = (rng.normal(size=(2500, 300)) * np.linspace(3, 0.2, 300)) @ rng.normal(size=(300, 3000))
+    x = l2n(x.astype(np.float32) + 0.01 * rng.normal(size=x.shape).astype(np.float32), axis=1)
+    exact = PCAWhitening.fit(x, 64)
+    monkeypatch.setattr("vpr.vlad.EXACT_MAX", 1000)
+    fast = PCAWhitening.fit(x, 64)
+    a, b = exact(x[:200]), fast(x[:200])
+    # axes may flip sign: compare the whitened vectors' similarity structure
+    np.testing.assert_allclose(a @ a.T, b @ b.T, atol=0.02)

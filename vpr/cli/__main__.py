@@ -1,0 +1,7 @@
+"""`python -m vpr.cli`: the `vpr` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())

@@ -1,0 +1,22 @@
+"""`vpr compact`: fold the additions and removals made through the service into a new version."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "compact",
+        help="fold added/removed images into a new index version",
+        description="Write a new version holding the index's images after the additions and "
+        "removals made through the service, keeping image ids, and empty the log.",
+    )
+    p.add_argument("index", help="index directory")
+    p.set_defaults(func=run)
+
+
+def run(args) -> None:
+    from ..index import compact
+
+    print(f"current version: {compact.main(Path(args.index))}")

@@ -1,0 +1,59 @@
+"""`vpr dataset info`: what a dataset is, as the readers see it."""
+
+from __future__ import annotations
+
+import json
+
+from ..datasets import DEFAULT_RADIUS_M
+from .args import add_dataset_args, load_dataset_arg, positive_float
+
+
+def register(sub) -> None:
+    p = sub.add_parser("dataset", help="inspect a dataset", description="Inspect a geotagged image dataset.")
+    dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
+    p = dsub.add_parser(
+        "info",
+        help="format, counts, bounding box, queries with positives",
+        description="Detected format, numbers of database images and queries, bounding box, "
+        "and how many queries have at least one positive.",
+    )
+    p.add_argument("path", help="dataset folder or file")
+    p.add_argument(
+        "--radius-m",
+        type=positive_float,
+        default=DEFAULT_RADIUS_M,
+        help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
+    )
+    p.add_argument("--json", action="store_true", help="print JSON")
+    add_dataset_args(p)
+    p.set_defaults(func=info)
+
+
+def info(args) -> None:
+    from ..datasets import ground_truth
+
+    ds = load_dataset_arg(args.path, args)
+    out = {
+        "path": str(args.path),
+        "format": ds.format,
+        "name": ds.name,
+        "database_images": len(ds.database),
+        "queries": len(ds.queries),
+        "skipped": ds.skipped,
+        "bbox": ds.bbox(),
+    }
+    if ds.queries:
+        try:
+            gt = ground_truth(ds, args.radius_m)
+            out["queries_with_positive"] = int(sum(len(g) > 0 for g in gt))
+            by_radius = all(im.has_position for im in ds.queries)
+            out["ground_truth"] = f"radius {args.radius_m:g} m" if by_radius else "place labels"
+        except ValueError as exc:
+            out["ground_truth"] = f"unavailable: {exc}"
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return
+    for k, v in out.items():
+        if k == "bbox" and v:
+            v = f"lat {v[0]:.6f}..{v[2]:.6f}, lon {v[1]:.6f}..{v[3]:.6f}"
+        print(f"{k:>22}: {v}")

@@ -1,0 +1,67 @@
+"""`vpr eval`: recall@N, PR and latency of a query set against an index."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..datasets import DEFAULT_RADIUS_M
+from ..metrics import RECALL_VALUES
+from .args import (
+    add_dataset_args,
+    add_verify_args,
+    load_dataset_arg,
+    positive_float,
+    positive_int,
+    recall_list,
+    verify_options,
+)
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="recall@N, PR and latency of a query set against an index",
+        description="Evaluate a query set (any dataset the readers accept: its queries, or all its "
+        "images when it has no query split) against an index, per method and stage.",
+    )
+    p.add_argument("index", help="index directory")
+    p.add_argument("queries", help="query dataset (folder or file)")
+    p.add_argument("--out", required=True, help="output folder for the report")
+    p.add_argument("--methods", help="comma-separated methods (default: all the index supports)")
+    recall = ",".join(map(str, RECALL_VALUES))
+    p.add_argument(
+        "--recall",
+        type=recall_list,
+        default=tuple(RECALL_VALUES),
+        help=f"comma-separated N of recall@N (default {recall})",
+    )
+    p.add_argument(
+        "--radius-m",
+        type=positive_float,
+        default=DEFAULT_RADIUS_M,
+        help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
+    )
+    add_verify_args(p)
+    p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
+    add_dataset_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> None:
+    from .. import evaluate
+    from ..report import markdown_table
+
+    report = evaluate.main(
+        Path(args.index),
+        load_dataset_arg(args.queries, args),
+        Path(args.out),
+        tuple(args.methods.split(",")) if args.methods else None,
+        args.recall,
+        args.radius_m,
+        args.shortlist,
+        args.rerank,
+        args.limit,
+        verify_options(args),
+    )
+    print(markdown_table(report))
+    print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")

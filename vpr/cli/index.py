@@ -1,0 +1,105 @@
+"""`vpr index`: build a versioned index from a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+from .args import add_dataset_args, json_option, load_dataset_arg, positive_int
+
+
+def register(sub) -> None:
+    from ..backends import BACKENDS
+    from ..config import PRESETS
+    from ..parallel import ENGINES
+
+    p = sub.add_parser(
+        "index",
+        help="build a versioned index from a dataset",
+        description="Extract local features and the learned global descriptor, train vocabularies, build "
+        "the BoVW inverted file and VLAD + PCA-whitening + faiss, and publish a new index version. Resumable.",
+    )
+    p.add_argument("dataset", help="dataset folder or file (its database images are indexed)")
+    p.add_argument("--out", required=True, help="index directory (a new version is added)")
+    p.add_argument(
+        "--preset",
+        default="default",
+        choices=sorted(PRESETS),
+        help="configuration preset: default; fast (480 px, 1000 keypoints); accurate (SIFT from the doubled "
+        "image: 2-3x the RANSAC inliers on wide-baseline photos, ~4x the extraction time); small (a "
+        "database of tens of images)",
+    )
+    p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
+    p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
+    p.add_argument(
+        "--netvlad",
+        metavar="MODEL.onnx",
+        help="learned global descriptor from this model (a trained NetVLAD from `vpr export`) instead of "
+        "the default ImageNet EfficientNet-Lite0 GeM pyramid",
+    )
+    p.add_argument(
+        "--no-cnn",
+        action="store_true",
+        help="no learned global descriptor: the classic local-feature methods only (bovw, vlad)",
+    )
+    p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    p.add_argument(
+        "--backend",
+        choices=sorted(BACKENDS),
+        help="where descriptors are searched: faiss (embedded, default) or milvus (Lite file or server)",
+    )
+    p.add_argument(
+        "--milvus-uri",
+        metavar="URI",
+        help="Milvus Lite folder (default INDEX/milvus.db) or server, e.g. http://host:19530 "
+        "(token in VPR_MILVUS_TOKEN)",
+    )
+    p.add_argument("--milvus-collection", metavar="NAME", help="collection name (default: from --out)")
+    p.add_argument(
+        "--engine",
+        choices=ENGINES.names(),
+        default="local",
+        help="local: a process pool on this machine (default); ray: Ray tasks over a cluster",
+    )
+    p.add_argument(
+        "--address", help="Ray cluster address (e.g. ray://head:10001 or auto; default: start Ray locally)"
+    )
+    add_dataset_args(p)
+    p.set_defaults(func=run)
+
+
+def overrides(args) -> dict:
+    """The configuration overrides that --set and the other options make (ConfigError when they clash)."""
+    out = json_option(args.set, "--set") or {}
+    if args.backend:
+        out["backend"] = args.backend
+    milvus = {k: v for k, v in (("uri", args.milvus_uri), ("collection", args.milvus_collection)) if v}
+    if milvus:
+        if (args.backend or out.get("backend")) != "milvus":
+            raise ConfigError("--milvus-uri and --milvus-collection need --backend milvus")
+        out["milvus"] = {**out.get("milvus", {}), **milvus}
+    if args.address and args.engine != "ray":
+        raise ConfigError("--address needs --engine ray")
+    if args.no_cnn:
+        if args.netvlad:
+            raise ConfigError("--no-cnn and --netvlad exclude each other")
+        out["global"] = {**out.get("global", {}), "enabled": False}
+    return out
+
+
+def run(args) -> None:
+    from .. import config
+    from ..index import build
+
+    conf = config.resolve(args.preset, overrides(args))
+    version = build.main(
+        conf,
+        load_dataset_arg(args.dataset, args),
+        Path(args.out),
+        Path(args.vocabulary) if args.vocabulary else None,
+        args.workers,
+        Path(args.netvlad) if args.netvlad else None,
+        engine=args.engine,
+        address=args.address,
+    )
+    print(f"published {version}")

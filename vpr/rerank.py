@@ -1,0 +1,82 @@
+"""What geometric verification may change: the decisive-winner rule that lets a verified candidate move
+to the top of a shortlist, and the position estimate from the verified matches (or why there is none)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import geo
+from .verify import Verification
+
+# A verified candidate replaces the retrieval's top-1 only when its inliers are decisive: at least this many
+# times those of every rival (a candidate not within CONSISTENT_M of it) and >= min_inliers.
+DECISIVE_RATIO = 1.5
+CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
+
+
+@dataclass
+class Match:
+    id: int
+    name: str
+    lat: float | None
+    lon: float | None
+    score: float
+    inliers: int | None = None
+    verification: Verification | None = None
+    pos: int = -1  # position in the index arrays (the image is named by id; pos is internal)
+
+
+@dataclass
+class Estimate:
+    lat: float
+    lon: float
+    uncertainty_m: float
+    confidence: float
+    support: int  # number of verified database images behind it
+
+
+def decisive_winner(
+    inliers: list[int], min_inliers: int, ratio: float = DECISIVE_RATIO, latlon: np.ndarray | None = None
+) -> int | None:
+    """Index of the candidate with the most inliers if they are decisive: >= min_inliers, >= ratio times and
+    more than those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
+    other candidates, except those within CONSISTENT_M of it when latlon [N, 2] (NaN: unknown) says so:
+    neighbouring views of one place support it rather than contest it."""
+    if not len(inliers):
+        return None
+    n = np.asarray(inliers, float)
+    best = int(np.argmax(n))  # the first of equal maxima: the better-retrieved one
+    rival = np.arange(len(n)) != best
+    if latlon is not None and np.isfinite(latlon[best]).all():
+        with np.errstate(invalid="ignore"):
+            near = (
+                geo.haversine_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= CONSISTENT_M
+            )
+        rival &= ~near
+    rest = float(n[rival].max()) if rival.any() else 0.0
+    return best if n[best] >= max(min_inliers, ratio * rest) and n[best] > rest else None
+
+
+def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
+    """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
+    strong = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers]
+    verified = [m for m in strong if m.lat is not None]
+    if not verified:
+        if strong:  # the geometry is fine: what is missing is where those images were taken
+            return None, f"{len(strong)} candidates verified, but none has a position (lat/lon) in the index"
+        return None, f"no candidate verified with >= {min_inliers} inliers"
+    best = max(verified, key=lambda m: m.inliers)
+    lat = np.array([m.lat for m in verified])
+    lon = np.array([m.lon for m in verified])
+    w = np.array([m.inliers for m in verified], float)
+    d_best = geo.haversine_m(best.lat, best.lon, lat, lon)
+    agree = d_best <= CONSISTENT_M
+    rival = float(w[~agree].max()) if (~agree).any() else 0.0
+    wa = w[agree]
+    est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())
+    spread = geo.haversine_m(est_lat, est_lon, lat[agree], lon[agree])
+    uncertainty = float(max(np.sqrt((wa * spread**2).sum() / wa.sum()), 5.0) + 5.0)
+    confidence = float(best.inliers / (best.inliers + rival + min_inliers))
+    return Estimate(est_lat, est_lon, uncertainty, confidence, int(agree.sum())), None

@@ -1,0 +1,100 @@
+"""Search primitives over positions (`pos`: 0..N-1 the version's images, N.. its live additions), as pure
+functions of arrays, and `SearchView`: the read-only view of a loaded index that a backend is given.
+
+A backend never sees the `Index`: it reads the view, which the index keeps current after every addition
+and removal, and calls the functions here. The `exact` evaluation stage uses the same functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import geo
+from .bovw import InvertedFile
+
+Prior = tuple[float, float, float]  # (lat, lon, radius in metres): search only images within it
+PRIOR_RADIUS_M = 1000.0  # the radius of a position prior given without one (CLI and HTTP)
+
+
+def top_k(scores: np.ndarray, pos: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k best (scores, pos), best first, ties broken by the lower position (the evaluation convention)."""
+    order = np.lexsort((pos, -scores))[:k]
+    return scores[order].astype(np.float32), pos[order].astype(np.int64)
+
+
+def within(latlon: np.ndarray, alive: np.ndarray, prior: Prior) -> np.ndarray:
+    """Positions of the live images within a (lat, lon, radius_m) prior (unknown positions never are)."""
+    lat, lon, radius_m = prior
+    d = geo.haversine_m(lat, lon, latlon[:, 0], latlon[:, 1])
+    return np.nonzero((np.nan_to_num(d, nan=np.inf) <= radius_m) & alive)[0]
+
+
+def scan(vectors, live: np.ndarray, alive: np.ndarray, v: np.ndarray, k: int, allowed: np.ndarray):
+    """Exact (scores, pos) of the k best among the allowed positions: vectors [N, d] of the version,
+    live [L, d] of the additions (positions N..N+L-1)."""
+    n = len(vectors)
+    base, extra = allowed[allowed < n], allowed[allowed >= n]
+    s = np.concatenate([np.asarray(vectors[base]) @ v, live[extra - n] @ v])
+    cand = np.concatenate([base, extra])
+    ok = alive[cand]
+    return top_k(s[ok], cand[ok], k)
+
+
+def merge_live(scores, pos, live: np.ndarray, alive: np.ndarray, v: np.ndarray, k: int):
+    """The k best of a search over the version (scores, pos; pos -1 = none) and an exact scan of the live
+    additions live [L, d] (the last L positions of alive), removed images left out."""
+    keep = pos >= 0
+    n = len(alive) - len(live)
+    s = np.concatenate([scores[keep], live @ v])
+    cand = np.concatenate([pos[keep], np.arange(n, n + len(live))])
+    ok = alive[cand]
+    return top_k(s[ok], cand[ok], k)
+
+
+def bovw_scores(ivf: InvertedFile, live_bovw: list, alive: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Cosine similarity [N + L] of a query's visual words to every image: the inverted file for the
+    version, the sparse (words, unit weights) of each live addition; removed images score 0."""
+    s = ivf.scores(words)
+    if live_bovw:
+        qw, qv = ivf.query_vector(words)
+        lookup = dict(zip(qw.tolist(), qv.tolist()))
+        extra = [
+            sum(lookup.get(w, 0.0) * x for w, x in zip(lw.tolist(), lv.tolist())) for lw, lv in live_bovw
+        ]
+        s = np.concatenate([s, np.array(extra, np.float32)])
+    return np.where(alive, s, 0).astype(np.float32)
+
+
+@dataclass
+class SearchView:
+    """What a backend may read of a loaded index. The index owns it and updates it in place after every
+    change (live_*, removed, alive, latlon); a backend only reads it."""
+
+    root: Path  # the index directory
+    dir: Path  # the loaded version's directory
+    conf: dict
+    vectors: dict[str, np.ndarray]  # kind (vlad, netvlad) -> [N, d] of the version (memory-mapped)
+    ivf: InvertedFile
+    pos_of: Callable[[np.ndarray], np.ndarray]  # image ids -> positions (-1: not in the index)
+    live_vectors: dict[str, np.ndarray] = field(default_factory=dict)  # kind -> [L, d] of the additions
+    live_bovw: list = field(default_factory=list)  # (unique words, unit weights) per addition
+    live_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [L]
+    removed: frozenset = frozenset()  # removed image ids (version or live)
+    alive: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [N + L]
+    latlon: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # [N + L, 2], NaN = unknown
+
+    @property
+    def num_base(self) -> int:
+        return len(self.ivf.norms)
+
+    def kinds(self) -> list[str]:
+        return list(self.vectors)
+
+    def live_positions(self) -> list[int]:
+        """Positions of the live additions that are not removed."""
+        n = self.num_base
+        return [p for p in range(n, n + len(self.live_ids)) if self.alive[p]]
