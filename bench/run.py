@@ -196,7 +196,7 @@ def bench_ann(args) -> dict:
     return res
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m bench.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -245,8 +245,12 @@ def main() -> None:
     p.add_argument("index")
     p.add_argument("--clients", type=int, default=32)
     p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
-    p = sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
-    args = parser.parse_args()
+    sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     setup_logging()
     Path(args.work).mkdir(parents=True, exist_ok=True)
     if args.what == "all":

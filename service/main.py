@@ -41,7 +41,29 @@ CSP = (
 def create_app(settings: Settings | None = None, index: Index | None = None) -> FastAPI:
     """The app; with index given, the caller has loaded it and holds the index's writer lock."""
     settings = settings or Settings()
+    app = FastAPI(
+        title="vpr",
+        description="Visual place recognition: where was this photo taken?",
+        version=__version__,
+        lifespan=_lifespan(settings, index),
+    )
+    app.add_middleware(
+        BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
+    )
+    for router in (query.router, images.router, system.router):
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    _add_error_handlers(app)
+    app.middleware("http")(_count_and_secure)
+    return app
+
+
+def _lifespan(settings: Settings, index: Index | None):
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         # the server is the only writer of the index's live log while it runs (compaction refuses)
@@ -65,22 +87,11 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
                 if index is None:  # ours to release (a Milvus Lite folder is then free again)
                     served.close()
 
-    app = FastAPI(
-        title="vpr",
-        description="Visual place recognition: where was this photo taken?",
-        version=__version__,
-        lifespan=lifespan,
-    )
-    app.add_middleware(
-        BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
-    )
-    for router in (query.router, images.router, system.router):
-        app.include_router(router)
-    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    return lifespan
 
-    @app.get("/", include_in_schema=False)
-    def page() -> FileResponse:
-        return FileResponse(STATIC / "index.html")
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error answers one JSON line {"detail": ...} with its status; nothing becomes a 500."""
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
@@ -113,18 +124,17 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     async def vpr_error(request: Request, exc: VprError):
         return JSONResponse({"detail": str(exc)}, status_code=400)
 
-    @app.middleware("http")
-    async def count_requests(request: Request, call_next):
-        response = await call_next(request)
-        route = request.scope.get("route")
-        state = getattr(request.app.state, "vpr", None)
-        if state is not None:
-            # only known methods and routes become metric labels: made-up ones must not grow /metrics
-            method = request.method if request.method in KNOWN_METHODS else "other"
-            state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
-        if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
-            response.headers.setdefault("Content-Security-Policy", CSP)
-            response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        return response
 
-    return app
+async def _count_and_secure(request: Request, call_next):
+    """Count the request for /metrics and set the security headers of the answer."""
+    response = await call_next(request)
+    route = request.scope.get("route")
+    state = getattr(request.app.state, "vpr", None)
+    if state is not None:
+        # only known methods and routes become metric labels: made-up ones must not grow /metrics
+        method = request.method if request.method in KNOWN_METHODS else "other"
+        state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
+    if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
+        response.headers.setdefault("Content-Security-Policy", CSP)
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+    return response

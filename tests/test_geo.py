@@ -44,3 +44,36 @@ def test_radius_ground_truth_matches_brute_force():
     for qi, qq in enumerate(q):
         d = np.hypot(xy_db[:, 0] - qq.easting, xy_db[:, 1] - qq.northing)
         assert gt[qi].tolist() == np.nonzero(d <= 25.0)[0].tolist()
+
+
+@pytest.mark.parametrize(
+    "lat, lon, radius_m, lats, lons",
+    [
+        (55.0, 13.0, 1000.0, (54.991, 55.009), [(12.984, 13.016)]),  # one box, wider in longitude
+        (10.0, 179.99, 5000.0, (9.955, 10.045), [(179.944, 180.0), (-180.0, -179.964)]),  # antimeridian
+        (-10.0, -179.99, 5000.0, (-10.045, -9.955), [(179.964, 180.0), (-180.0, -179.944)]),
+        (88.9, 40.0, 20_000.0, (88.72, 89.08), None),  # the box reaches the pole: every longitude
+        (60.0, 0.0, 20_000_000.0, (-119.864, 239.864), None),  # wider than the globe
+    ],
+)
+def test_the_bounding_box_holds_the_circle(lat, lon, radius_m, lats, lons):
+    (lo, hi), got = geo.bounding_box(lat, lon, radius_m)
+    assert lo == pytest.approx(lats[0], abs=2e-3) and hi == pytest.approx(lats[1], abs=2e-3)
+    if lons is None:
+        assert got is None
+    else:
+        assert len(got) == len(lons)
+        for (a, b), (ea, eb) in zip(got, lons):
+            assert a == pytest.approx(ea, abs=2e-3) and b == pytest.approx(eb, abs=2e-3)
+    # every point of the circle is inside the box (brute force over its boundary)
+    bearings = np.radians(np.arange(0, 360, 5))
+    d = radius_m / geo.EARTH_RADIUS_M
+    phi, lam = np.radians(lat), np.radians(lon)
+    plat = np.arcsin(np.sin(phi) * np.cos(d) + np.cos(phi) * np.sin(d) * np.cos(bearings))
+    plon = lam + np.arctan2(
+        np.sin(bearings) * np.sin(d) * np.cos(phi), np.cos(d) - np.sin(phi) * np.sin(plat)
+    )
+    plat, plon = np.degrees(plat), (np.degrees(plon) + 180) % 360 - 180
+    assert (plat >= lo - 1e-9).all() and (plat <= hi + 1e-9).all()
+    if got is not None:
+        assert all(any(a - 1e-9 <= x <= b + 1e-9 for a, b in got) for x in plon)

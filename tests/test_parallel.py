@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from vpr import config
+from vpr.cli import main as cli
 from vpr.datasets import load_dataset
 from vpr.index import Index, build
 
@@ -22,3 +23,9 @@ def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
                 np.asarray(getattr(a.local, name)), np.asarray(getattr(b.local, name))
             )
         assert a.manifest["config"] == b.manifest["config"] and a.manifest["counts"] == b.manifest["counts"]
+
+
+def test_an_unreachable_ray_cluster_is_a_one_line_error(city, tmp_path, capsys):
+    args = ["index", str(city), "--out", str(tmp_path / "x"), "--engine", "ray", "--address", "127.0.0.1:1"]
+    assert cli(args) == 2
+    assert "no Ray cluster answers at 127.0.0.1:1" in capsys.readouterr().err

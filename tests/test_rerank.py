@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vpr import config
+from vpr import config, geo
 from vpr.datasets import load_dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
@@ -47,9 +47,29 @@ def test_abstention_names_missing_positions_rather_than_weak_geometry():
 
 def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
     city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
-    build.main(config.resolve("default"), load_dataset(city), tmp_path / "idx")
+    # VLAD is what is measured: the index skips the learned descriptor
+    build.main(config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), tmp_path / "idx")
     report = evaluate(
         tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",), recall_values=(1, 5)
     )
     r1 = {r["stage"]: r["recall"]["1"] for r in report["results"]}
     assert r1["rerank"] > r1["ann"] and r1["rerank"] >= 0.95, r1
+
+
+def test_estimate_weights_the_agreeing_matches_by_their_inliers():
+    # two views of one place ~25 m apart (30 and 20 inliers), a rival 1.1 km away (12 inliers: it lowers
+    # the confidence) and a view below the 12-inlier threshold (ignored)
+    matches = [
+        Match(0, "a", 55.0, 13.0, 0.9, inliers=30),
+        Match(1, "b", 55.0, 13.0004, 0.8, inliers=20),
+        Match(2, "c", 55.01, 13.0, 0.7, inliers=12),
+        Match(3, "d", 56.0, 13.0, 0.6, inliers=5),
+    ]
+    est, reason = estimate_position(matches, 12)
+    assert reason is None and est.support == 2
+    assert est.lat == pytest.approx(55.0) and est.lon == pytest.approx((30 * 13.0 + 20 * 13.0004) / 50)
+    assert est.confidence == pytest.approx(30 / (30 + 12 + 12))  # best / (best + rival + threshold)
+    # uncertainty: the inlier-weighted RMS distance of the agreeing views to the estimate, plus 5 m
+    gap = float(geo.haversine_m(55.0, 13.0, 55.0, 13.0004))
+    rms = ((30 * (0.4 * gap) ** 2 + 20 * (0.6 * gap) ** 2) / 50) ** 0.5
+    assert est.uncertainty_m == pytest.approx(rms + 5.0, rel=1e-3) and rms > 5.0

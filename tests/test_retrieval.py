@@ -58,3 +58,15 @@ def test_netvlad_on_an_index_without_it(classic_index, city, capsys):
     q = min((city / "images" / "test" / "queries").glob("*.jpg"))
     assert cli(["query", str(classic_index), str(q), "--method", "netvlad"]) == 2
     assert "no NetVLAD descriptors" in capsys.readouterr().err
+
+
+def test_verification_stops_at_its_time_budget(city_index, city):
+    index = Index.load(city_index)
+    gray = read_gray(load_dataset(city).queries[3].path)
+    unbounded = Retriever(index).query(gray, top_k=10, shortlist=10)
+    assert all(m.inliers is not None for m in unbounded.matches)
+    # with no time left nothing is verified: the retrieval order stands and no position is claimed
+    res = Retriever(index, time_budget_ms=0.0).query(gray, top_k=10, shortlist=10)
+    plain = Retriever(index).query(gray, top_k=10, rerank=False)
+    assert all(m.inliers is None for m in res.matches) and res.estimate is None
+    assert [m.id for m in res.matches] == [m.id for m in plain.matches]

@@ -114,3 +114,19 @@ def test_empty_shortlist_and_fundamental(city_index, city):
         best.verification.inliers.sum() == best.inliers >= 30
         and len(best.verification.matches) >= best.inliers
     )
+
+
+def test_mutual_nearest_neighbours_with_ratio_equal_a_brute_force_reference():
+    rng = np.random.default_rng(3)
+    d0 = rng.random((60, 16)).astype(np.float32)
+    d1 = np.concatenate([d0[:30] + 0.01 * rng.random((30, 16)), rng.random((50, 16))]).astype(np.float32)
+    dist = ((d0[:, None] - d1[None]) ** 2).sum(-1)
+    expected = []
+    for i in range(len(d0)):
+        order = np.argsort(dist[i])
+        j, second = order[0], order[1]
+        mutual = np.argmin(dist[:, j]) == i
+        if mutual and dist[i, j] <= 0.85**2 * dist[i, second]:
+            expected.append((i, j))
+    got = match_mnn_ratio(d0, d1, 0.85)
+    assert [tuple(m) for m in got.tolist()] == expected and len(expected) >= 25

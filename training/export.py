@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ from .conf import default_conf
 from .data import load_inputs
 from .features import backbone_features, fit_whitening, init_netvlad
 from .model import NetVLADModel
+from .onnx_file import write_onnx
 
 
 def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tuple[NetVLADModel, list[Path]]:
@@ -41,8 +41,6 @@ def main(
 ) -> Path:
     """Fit the whitening on the database descriptors and write a single-file ONNX model to out; options
     (training options such as input_size) shape a k-means-initialised model, a run keeps its own."""
-    import onnx
-
     run_conf = json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {}
     conf = {**default_conf, **(options or {}), **run_conf}
     model, db_paths = build_model(run_dir, dataset, conf)
@@ -50,21 +48,6 @@ def main(
     feats = backbone_features(model, db_paths, size)
     fit_whitening(model, model.pool(feats).numpy(), pca_dim or conf["pca_dim"])
     dim = model.whiten.out_features
-    example = torch.from_numpy(load_inputs(db_paths[:1], size))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch.onnx's tracer warnings say nothing a user can act on
-        torch.onnx.export(
-            model,
-            (example,),
-            str(out),
-            input_names=["image"],
-            output_names=["descriptor"],
-            dynamic_axes={"image": {0: "batch"}, "descriptor": {0: "batch"}},
-            opset_version=17,
-            dynamo=False,
-        )
-    proto = onnx.load(str(out))
     meta = {
         "input_size": list(size),
         "normalisation": "grayscale x3, /255, ImageNet mean/std",
@@ -72,8 +55,9 @@ def main(
         "clusters": conf["clusters"],
         "trained": run_dir is not None,
     }
-    proto.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(meta)))
-    onnx.save_model(proto, str(out), save_as_external_data=False)
+    example = torch.from_numpy(load_inputs(db_paths[:1], size))
+    batch = {"image": {0: "batch"}, "descriptor": {0: "batch"}}
+    write_onnx(model, example, out, meta, ["descriptor"], batch)
     logger.info(
         "exported %s NetVLAD (%d-d, input %dx%d) to %s",
         "trained" if run_dir else "k-means-initialised",

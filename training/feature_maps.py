@@ -3,9 +3,6 @@ ONNX once (from the offline weights wheel) with the feature maps as outputs; `vp
 
 from __future__ import annotations
 
-import json
-import os
-import warnings
 from pathlib import Path
 
 import torch
@@ -14,6 +11,7 @@ from torch import nn
 from vpr.log import logger
 
 from .model import load_backbone
+from .onnx_file import write_onnx
 
 # block (0-based MBConv index) -> channels, for EfficientNet-Lite0's stages at stride 16 and 32
 CHANNELS = {10: 112, 14: 192, 15: 320}
@@ -41,27 +39,9 @@ class FeatureMaps(nn.Module):
 @torch.no_grad()
 def export(out: Path, meta: dict) -> Path:
     """Write the ONNX model of meta's parts (blocks) to out, atomically; meta goes into its metadata."""
-    import onnx
-
     model = FeatureMaps(load_backbone(pretrained=True), [pt["block"] for pt in meta["parts"]]).eval()
     names = [f"block{pt['block']}" for pt in meta["parts"]]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch.onnx's tracer warnings say nothing a user can act on
-        torch.onnx.export(
-            model,
-            (torch.zeros(1, 3, 224, 320),),
-            str(tmp),
-            input_names=["image"],
-            output_names=names,
-            dynamic_axes={"image": {2: "height", 3: "width"}, **{n: {2: "h", 3: "w"} for n in names}},
-            opset_version=17,
-            dynamo=False,
-        )
-    proto = onnx.load(str(tmp))
-    proto.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(meta)))
-    onnx.save_model(proto, str(tmp), save_as_external_data=False)
-    os.replace(tmp, out)
+    dynamic = {"image": {2: "height", 3: "width"}, **{n: {2: "h", 3: "w"} for n in names}}
+    write_onnx(model, torch.zeros(1, 3, 224, 320), out, meta, names, dynamic)
     logger.info("exported the %s feature maps (%s) to %s", meta["backbone"], ", ".join(names), out)
     return out

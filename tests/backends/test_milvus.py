@@ -224,9 +224,8 @@ def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_
         assert index.row(int(r.shortlist(qf, "fused", 40)[1].max()))["id"] != 0
 
 
-def test_milvus_errors_are_clear(milvus_index, city, tmp_path, capsys):
+def test_a_busy_milvus_lite_folder_is_a_one_line_error(milvus_index, city, tmp_path, capsys):
     idx = _copy(milvus_index, tmp_path)
-    q = str(query_paths(city)[0])
     # Milvus Lite admits one process: a second one is told what to do
     code = f"import time; from pymilvus import MilvusClient; MilvusClient({str(idx / 'milvus.db')!r}); "
     holder = subprocess.Popen(
@@ -236,31 +235,22 @@ def test_milvus_errors_are_clear(milvus_index, city, tmp_path, capsys):
     )
     try:
         assert holder.stdout.readline().strip() == b"ready"
-        assert cli(["query", str(idx), q]) != 0
+        assert cli(["query", str(idx), str(query_paths(city)[0])]) != 0
         err = capsys.readouterr().err
         assert "in use by another process" in err and "Traceback" not in err
     finally:
         holder.kill()
         holder.wait()
-    # a dropped collection
+
+
+def test_a_dropped_collection_is_a_one_line_error(milvus_index, city, tmp_path, capsys):
+    idx = _copy(milvus_index, tmp_path)
     manifest = json.loads((idx / "v0001" / "manifest.json").read_text())
     client = connect(str(idx / "milvus.db"))
     client.drop_collection(manifest["backend"]["collection"])
     disconnect(client, str(idx / "milvus.db"))
-    assert cli(["query", str(idx), q]) != 0
+    assert cli(["query", str(idx), str(query_paths(city)[0])]) != 0
     assert "has no collection" in capsys.readouterr().err
-    # options that do not go together, and unknown names
-    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--milvus-uri", "m.db"]) == 2
-    assert "need --backend milvus" in capsys.readouterr().err
-    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--set", '{"backend": "qdrant"}']) == 2
-    assert "unknown search backend 'qdrant'; valid: {faiss,milvus}" in capsys.readouterr().err
-    assert (
-        cli(["index", str(city), "--out", str(tmp_path / "x"), "--engine", "ray", "--address", "127.0.0.1:1"])
-        == 2
-    )
-    assert "no Ray cluster answers at 127.0.0.1:1" in capsys.readouterr().err
-    assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--address", "auto"]) == 2
-    assert "--address needs --engine ray" in capsys.readouterr().err
 
 
 def test_an_interrupted_milvus_build_leaves_no_collection(city, tmp_path, monkeypatch):

@@ -1,5 +1,7 @@
 """vpr.cli.index: `vpr index` options."""
 
+import pytest
+
 from vpr.cli import main as cli
 
 
@@ -23,3 +25,19 @@ def test_bad_set_option(city, tmp_path, capsys):
         assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", override]) == 2
         assert message in capsys.readouterr().err, override
     assert not (tmp_path / "i").exists()
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        (["--milvus-uri", "m.db"], "--milvus-uri and --milvus-collection need --backend milvus"),
+        (["--set", '{"backend": "qdrant"}'], "unknown search backend 'qdrant'; valid: {faiss,milvus}"),
+        (["--address", "auto"], "--address needs --engine ray"),
+        (["--no-cnn", "--netvlad", "m.onnx"], "--no-cnn and --netvlad exclude each other"),
+    ],
+)
+def test_options_that_do_not_go_together_are_refused_before_any_work(
+    city, tmp_path, capsys, options, message
+):
+    assert cli(["index", str(city), "--out", str(tmp_path / "x"), *options]) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -9,9 +9,7 @@ from .args import add_dataset_args, json_option, load_dataset_arg, positive_int
 
 
 def register(sub) -> None:
-    from ..backends import BACKENDS
     from ..config import PRESETS
-    from ..parallel import ENGINES
 
     p = sub.add_parser(
         "index",
@@ -43,6 +41,16 @@ def register(sub) -> None:
         help="no learned global descriptor: the classic local-feature methods only (bovw, vlad)",
     )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    _add_engine_args(p)
+    add_dataset_args(p)
+    p.set_defaults(func=run)
+
+
+def _add_engine_args(p) -> None:
+    """Where the descriptors are searched and where the per-image work runs."""
+    from ..backends import BACKENDS
+    from ..parallel import ENGINES
+
     p.add_argument(
         "--backend",
         choices=sorted(BACKENDS),
@@ -64,8 +72,6 @@ def register(sub) -> None:
     p.add_argument(
         "--address", help="Ray cluster address (e.g. ray://head:10001 or auto; default: start Ray locally)"
     )
-    add_dataset_args(p)
-    p.set_defaults(func=run)
 
 
 def overrides(args) -> dict:

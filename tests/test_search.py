@@ -1,0 +1,67 @@
+"""vpr.search: the search primitives against brute force."""
+
+import numpy as np
+
+from vpr import geo, search
+from vpr.bovw import InvertedFile, tfidf_vector
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_top_k_is_best_first_with_ties_by_the_lower_position():
+    s, p = search.top_k(np.array([0.5, 0.9, 0.5, 0.1], np.float32), np.array([7, 3, 2, 9]), 3)
+    assert p.tolist() == [3, 2, 7] and s.tolist() == [np.float32(0.9), np.float32(0.5), np.float32(0.5)]
+
+
+def test_within_is_a_haversine_radius_over_the_live_images():
+    latlon = np.array([[55.0, 13.0], [55.0, 13.001], [55.0, 13.01], [np.nan, np.nan], [55.0, 13.0005]])
+    alive = np.array([True, True, True, True, False])
+    prior = (55.0, 13.0, 100.0)  # 13.001 is ~64 m east, 13.01 ~640 m
+    d = geo.haversine_m(55.0, 13.0, latlon[:, 0], latlon[:, 1])
+    expected = [i for i in range(5) if alive[i] and np.isfinite(d[i]) and d[i] <= 100.0]
+    assert search.within(latlon, alive, prior).tolist() == expected == [0, 1]
+
+
+def test_scan_and_merge_live_equal_a_brute_force_search():
+    rng = np.random.default_rng(0)
+    base, live = _unit(rng.normal(size=(30, 8))), _unit(rng.normal(size=(5, 8)))
+    alive = np.ones(35, bool)
+    alive[[3, 31]] = False  # removed: one of the version's, one addition
+    v = _unit(rng.normal(size=(1, 8)))[0]
+    every = np.concatenate([base, live]) @ v
+    ok = np.nonzero(alive)[0]
+    brute = ok[np.argsort(-every[ok], kind="stable")][:6]
+    allowed = np.arange(35)
+    assert search.scan(base, live, alive, v, 6, allowed)[1].tolist() == brute.tolist()
+    some = np.array([1, 3, 5, 30, 31, 34])
+    ref = [p for p in some[np.argsort(-every[some], kind="stable")] if alive[p]][:4]
+    assert search.scan(base, live, alive, v, 4, some)[1].tolist() == ref
+    # a version search that returned -1 padding and a removed image, merged with the live scan
+    version = np.argsort(-(base @ v), kind="stable")[:8]
+    scores = np.concatenate([(base @ v)[version], [-np.inf]]).astype(np.float32)
+    pos = np.concatenate([version, [-1]])
+    merged = search.merge_live(scores, pos, live, alive, v, 6)[1]
+    assert merged.tolist() == brute.tolist()
+
+
+def test_bovw_scores_of_live_additions_equal_the_inverted_file_of_them():
+    rng = np.random.default_rng(1)
+    words = [rng.integers(0, 50, rng.integers(5, 40)) for _ in range(12)]
+    ivf = InvertedFile.build(words[:8], 50)
+    live = [tfidf_vector(w, np.asarray(ivf.idf), ivf.sqrt_tf) for w in words[8:]]
+    alive = np.ones(12, bool)
+    alive[9] = False
+    q = words[10]
+    s = search.bovw_scores(ivf, live, alive, q)
+    qw, qv = ivf.query_vector(q)
+    dense_q = np.zeros(50)
+    dense_q[qw] = qv
+    for j, (lw, lv) in enumerate(live):
+        if j != 1:  # addition 9 is removed
+            dense = np.zeros(50)
+            dense[lw] = lv
+            assert abs(s[8 + j] - dense @ dense_q) < 1e-6
+    np.testing.assert_allclose(s[:8], ivf.scores(q), rtol=1e-6)
+    assert s[9] == 0 and s[10] > 0.99  # removed scores 0; the query itself scores 1
