@@ -129,3 +129,15 @@ def training_module(name: str):
         raise VprError(
             f"`vpr {name}` needs the train extra: pip install torch==2.13.0 && pip install -e '.[train]' ({exc})"
         ) from None
+
+
+def add_radius_arg(p) -> None:
+    """--radius-m: how far from a query a database image still shows its place (the ground truth)."""
+    from ..datasets import DEFAULT_RADIUS_M
+
+    p.add_argument(
+        "--radius-m",
+        type=positive_float,
+        default=DEFAULT_RADIUS_M,
+        help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
+    )

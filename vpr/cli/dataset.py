@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ..datasets import DEFAULT_RADIUS_M
-from .args import add_dataset_args, load_dataset_arg, positive_float
+from .args import add_dataset_args, add_radius_arg, load_dataset_arg
 
 
 def register(sub) -> None:
@@ -18,12 +17,7 @@ def register(sub) -> None:
         "and how many queries have at least one positive.",
     )
     p.add_argument("path", help="dataset folder or file")
-    p.add_argument(
-        "--radius-m",
-        type=positive_float,
-        default=DEFAULT_RADIUS_M,
-        help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
-    )
+    add_radius_arg(p)
     p.add_argument("--json", action="store_true", help="print JSON")
     add_dataset_args(p)
     p.set_defaults(func=info)

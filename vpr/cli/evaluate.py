@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..datasets import DEFAULT_RADIUS_M
 from ..metrics import RECALL_VALUES
 from .args import (
     add_dataset_args,
+    add_radius_arg,
     add_verify_args,
     load_dataset_arg,
-    positive_float,
     positive_int,
     recall_list,
     verify_options,
@@ -35,12 +34,7 @@ def register(sub) -> None:
         default=tuple(RECALL_VALUES),
         help=f"comma-separated N of recall@N (default {recall})",
     )
-    p.add_argument(
-        "--radius-m",
-        type=positive_float,
-        default=DEFAULT_RADIUS_M,
-        help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
-    )
+    add_radius_arg(p)
     add_verify_args(p)
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
     add_dataset_args(p)

@@ -34,8 +34,9 @@ def register(sub) -> None:
     )
     for name, (kind, what) in LIMITS.items():
         default = Settings.model_fields[name].default
+        shown = f"{default:g}" if isinstance(default, float) else str(default)
         p.add_argument(
-            f"--{name.replace('_', '-')}", type=kind, help=f"{what} (default {default:g}, VPR_{name.upper()})"
+            f"--{name.replace('_', '-')}", type=kind, help=f"{what} (default {shown}, VPR_{name.upper()})"
         )
     p.set_defaults(func=run)
 
