@@ -84,7 +84,7 @@ def bench_quality(args) -> dict:
     for name, (ds, radius) in sets.items():
         idx = work / f"{name}.idx"
         if not (idx / "CURRENT").is_file() or args.rebuild:
-            build.main(config.resolve(args.preset), ds, idx)
+            build.main(config.resolve(args.preset), ds, idx, force=args.rebuild)
         report = evaluate(idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5))
         row = {f"{r['method']}/{r['stage']}": r["recall"] for r in report["results"] if r["stage"] != "exact"}
         row["naive"] = naive_baseline(ds, radius)

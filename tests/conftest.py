@@ -9,6 +9,7 @@ tests/helpers.py, fixtures in the conftest.py of the folder that uses them; end-
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from vpr.datasets import load_dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.index import build
+from vpr.log import logger
 
 
 @pytest.fixture(scope="session")
@@ -64,3 +66,11 @@ def trained_model(city, tmp_path_factory) -> tuple[Path, Path]:
     model = run / "model.onnx"
     assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32"]) == 0
     return run, model
+
+
+@pytest.fixture()
+def vpr_log(caplog, monkeypatch):
+    """caplog for vpr's own log lines, whether or not a CLI call earlier set up its stderr handler."""
+    monkeypatch.setattr(logger, "propagate", True)
+    caplog.set_level(logging.INFO, logger="vpr")
+    return caplog

@@ -48,7 +48,9 @@ def test_abstention_names_missing_positions_rather_than_weak_geometry():
 def test_rerank_raises_recall_under_strong_viewpoint_change(tmp_path):
     city = synth_main(SynthConfig(places=40, seed=21, viewpoint=2.5, appearance=1.5), tmp_path / "city")
     # VLAD is what is measured: the index skips the learned descriptor
-    build.main(config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), tmp_path / "idx")
+    build.main(
+        config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), tmp_path / "idx"
+    )
     report = evaluate(
         tmp_path / "idx", load_dataset(city), tmp_path / "eval", methods=("vlad",), recall_values=(1, 5)
     )

@@ -54,6 +54,7 @@ def main(
         "dim": dim,
         "clusters": conf["clusters"],
         "trained": run_dir is not None,
+        "trained_on": json.loads((run_dir / "run.json").read_text()).get("trained_on", []) if run_dir else [],
     }
     example = torch.from_numpy(load_inputs(db_paths[:1], size))
     batch = {"image": {0: "batch"}, "descriptor": {0: "batch"}}

@@ -137,7 +137,13 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
             logger.info("early stopping: no validation gain for %d epochs", stale)
             break
     run.save_state()
-    record = {"conf": conf, "dataset": dataset.name, "database": [str(im.path) for im in dataset.database]}
+    record = {
+        "conf": conf,
+        "dataset": dataset.name,
+        "database": [str(im.path) for im in dataset.database],
+        # every image the model saw: `vpr eval` refuses to score queries among them
+        "trained_on": [str(im.path.resolve()) for im in dataset.database + dataset.queries],
+    }
     (run_dir / "run.json").write_text(json.dumps(record, indent=2))
     return run_dir / "best.safetensors"
 

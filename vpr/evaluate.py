@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import time
@@ -108,30 +109,81 @@ def main(
     rerank: bool = True,
     limit: int | None = None,
     verify: dict | None = None,
+    allow_overlap: bool = False,
 ) -> dict:
     """Evaluate the queries of a dataset against an index; writes the report files into out.
-    methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors)."""
+    methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors).
+    Queries that are database images, or images the index's learned descriptor was trained on, are
+    refused (they would score themselves) unless allow_overlap."""
     require_folder(Path(out), "--out")
     bad = [m for m in methods or () if m not in METHODS]
     if bad:
         raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
     with Index.load(index_path) as index:
         return _evaluate(
-            index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify
+            index,
+            queries,
+            out,
+            methods,
+            recall_values,
+            radius_m,
+            shortlist,
+            rerank,
+            limit,
+            verify,
+            allow_overlap,
         )
 
 
+def held_out(db_images: list[GeoImage], qims: list[GeoImage], trained_on: list[str], allow: bool) -> dict:
+    """How many queries are database images (the same file, or the same bytes under another name) or
+    training images; VprError unless allow (then a warning). The counts go into the report."""
+    db_paths = {str(im.path.resolve()) for im in db_images}
+    by_size: dict[int, list[Path]] = {}
+    for im in db_images:
+        if im.path.is_file():
+            by_size.setdefault(im.path.stat().st_size, []).append(im.path)
+    same = [q for q in qims if str(q.path.resolve()) in db_paths or _same_bytes(q.path, by_size)]
+    trained = [q for q in qims if str(q.path.resolve()) in set(trained_on)]
+    for found, what, fix in (
+        (same, "are database images of the index", "hold queries out (`vpr dataset split`)"),
+        (trained, "were used to train the index's learned descriptor", "evaluate on places it never saw"),
+    ):
+        if found:
+            msg = f"{len(found)} of {len(qims)} queries {what} (e.g. {found[0].path}): they would find themselves"
+            if not allow:
+                raise VprError(f"{msg}; {fix}, or pass --allow-overlap to score them anyway")
+            logger.warning("%s; scored anyway (--allow-overlap)", msg)
+    return {"queries_in_database": len(same), "queries_in_training": len(trained)}
+
+
+def _same_bytes(path: Path, by_size: dict[int, list[Path]]) -> bool:
+    """Whether a database file of the same size has the same content."""
+    if not path.is_file():
+        return False
+    candidates = by_size.get(path.stat().st_size, [])
+    if not candidates:
+        return False
+    digest = _sha256(path)
+    return any(_sha256(c) == digest for c in candidates)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def _evaluate(
-    index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify
+    index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify, allow_overlap
 ) -> dict:
     methods = methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
     retriever = Retriever(index, verify)
     qims = (queries.queries or queries.database)[:limit]
     if not qims:
         raise VprError(f"{queries.name}: no query images")
-    gt_set = Dataset(
-        queries.name, queries.format, queries.root, index_images(index), qims, queries.place_tolerance
-    )
+    db_images = index_images(index)
+    trained_on = index.netvlad.meta.get("trained_on", []) if index.netvlad is not None else []
+    overlap = held_out(db_images, qims, trained_on, allow_overlap)
+    gt_set = Dataset(queries.name, queries.format, queries.root, db_images, qims, queries.place_tolerance)
     try:
         positives = ground_truth(gt_set, radius_m)
     except ValueError as exc:
@@ -139,15 +191,8 @@ def _evaluate(
     depth = max(recall_values)
     stages = STAGE_NAMES if rerank else STAGE_NAMES[:2]
     runs = {(m, s): Run(m, s) for m in methods for s in stages}
-    failed = []
     t_start = time.perf_counter()
-    for q in tqdm(qims, desc="eval", unit="query"):
-        try:
-            gray = read_image(q.path)
-        except VprError as exc:
-            failed.append(str(exc))
-            gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer
-        _evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank)
+    failed = _run_queries(retriever, qims, runs, methods, depth, shortlist, rerank)
     wall_s = time.perf_counter() - t_start
     has_pos = np.array([len(p) > 0 for p in positives])
     results, curves = _results(runs, positives, has_pos, recall_values, len(qims))
@@ -158,7 +203,9 @@ def _evaluate(
         "radius_m": radius_m,
         "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
         "num_queries": len(qims),
+        "database_images": len(db_images),
         "num_queries_without_positives": int((~has_pos).sum()),
+        **overlap,
         "unreadable_queries": failed,
         "shortlist": shortlist,
         "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
@@ -171,6 +218,19 @@ def _evaluate(
     _write_outputs(out, report, runs, curves, positives, qims, index)
     logger.info("wrote evaluation of %d queries to %s", len(qims), out)
     return report
+
+
+def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: int, rerank: bool) -> list[str]:
+    """Every query through every method and stage into runs; the errors of unreadable queries."""
+    failed = []
+    for q in tqdm(qims, desc="eval", unit="query"):
+        try:
+            gray = read_image(q.path)
+        except VprError as exc:
+            failed.append(str(exc))
+            gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer
+        _evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank)
+    return failed
 
 
 def _results(runs: dict, positives, has_pos: np.ndarray, recall_values, num_queries: int):

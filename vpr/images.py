@@ -27,13 +27,22 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
+# PIL only ever reads headers and EXIF in vpr (OpenCV decodes, after our own pixel cap): its
+# decompression-bomb check, which warns in two lines of its own or raises before our one-line limit
+# message, is off for the process (set once: swapping it per call would race between threads)
+Image.MAX_IMAGE_PIXELS = None
+
+
+def open_header(source) -> Image.Image:
+    """A PIL image opened for its header and EXIF only (a path or a file object; a context manager)."""
+    return Image.open(source)
+
+
 def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
     """(width, height) read from the header only, so a decompression bomb is never decoded."""
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with open_header(io.BytesIO(data)) as im:
             return im.size
-    except Image.DecompressionBombError as exc:
-        raise ImageError(f"{source}: refused as a decompression bomb ({exc})", 413) from None
     except UnidentifiedImageError:
         raise ImageError(f"{source}: not a readable image (unknown or unsupported format)") from None
     except (OSError, ValueError) as exc:

@@ -44,7 +44,8 @@ def precision_recall(confidence: np.ndarray, correct: np.ndarray) -> tuple[np.nd
     tp = np.cumsum(correct[order])
     accepted = np.arange(1, len(order) + 1)
     # equal confidences form one threshold: keep the last point of each group
-    last = np.r_[np.diff(confidence[order]) != 0, True]
+    ranked = confidence[order]
+    last = np.r_[ranked[1:] != ranked[:-1], True]  # not np.diff: -inf - -inf is NaN (and a warning)
     precision, recall = (tp / accepted)[last], (tp / len(order))[last]
     return np.r_[1.0, precision], np.r_[0.0, recall]
 

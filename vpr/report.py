@@ -27,6 +27,13 @@ def markdown_table(report: dict) -> str:
         + (f" (radius {report['radius_m']:g} m)" if report["ground_truth"] == "radius" else "")
         + f", shortlist {report['shortlist']}, index {report['index_version']}.\n"
     )
+    size = report.get("database_images")
+    trivial = [n for n in ns if size is not None and int(n) >= size]
+    if trivial:
+        notes += (
+            f"R@{', R@'.join(trivial)}: N is at least the database size ({size} images), so every query "
+            "with a positive is found by construction.\n"
+        )
     return "\n".join(rows) + "\n" + notes
 
 
@@ -40,15 +47,19 @@ def _plt():
 
 
 def plot_recall(report: dict, path: Path) -> None:
+    """recall@N per method, at its final stage (rerank when run, else ann): one line per method."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
+    final = {}
     for r in report["results"]:
-        ns = [int(n) for n in r["recall"]]
-        ax.plot(
-            ns, [r["recall"][str(n)] * 100 for n in ns], marker="o", label=f"{r['method']} / {r['stage']}"
-        )
+        if r["stage"] != "exact":
+            final[r["method"]] = r  # rerank comes after ann
+    ns = [int(n) for n in next(iter(final.values()))["recall"]] if final else []
+    for r in final.values():
+        label = f"{r['method']} ({r['stage']})"
+        ax.plot(range(len(ns)), [r["recall"][str(n)] * 100 for n in ns], marker="o", label=label)
     ax.set(xlabel="N", ylabel="recall@N (%)", title=f"{report['queries']}: recall@N", ylim=(0, 101))
-    ax.set_xscale("log")
+    ax.set_xticks(range(len(ns)), [str(n) for n in ns])  # evenly spaced, labelled with N itself
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -5,7 +5,6 @@ import pytest
 
 from tests.helpers import jpg, shared
 from vpr.datasets import load_dataset
-from vpr.errors import DatasetError
 
 
 def _dms(x):
@@ -29,10 +28,16 @@ def test_exif_folder_reads_gps_and_skips_the_rest(tmp_path, caplog):
     assert "without EXIF GPS" in caplog.text and "broken.jpg" in caplog.text
 
 
-def test_exif_folder_without_any_gps(tmp_path):
+def test_a_folder_without_any_gps_is_read_without_positions(tmp_path, vpr_log):
     jpg(tmp_path / "a.jpg")
-    with pytest.raises(DatasetError, match="none of the 1 images has EXIF GPS"):
-        load_dataset(tmp_path, format="exif")
+    jpg(tmp_path / "sub" / "b.jpg")
+    (tmp_path / "notes.jpg").write_bytes(b"not a picture")
+    ds = load_dataset(tmp_path, format="exif")
+    assert [im.name for im in ds.database] == ["a.jpg", "b.jpg"] and ds.skipped == 1
+    assert not any(im.has_position for im in ds.database) and ds.queries == []
+    err = vpr_log.text
+    assert "none of the 2 images has EXIF GPS tags: reading them without positions" in err
+    assert "skipped 1 files that are not readable images: notes.jpg" in err and "Error)" not in err
 
 
 def test_lund_real_photos():

@@ -63,8 +63,28 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     assert calls == [12]
     extract.extract_features([im.path for im in ds.database], conf["features"], work, inline)
     assert calls == [12]  # nothing extracted twice
-    v2 = build.main(conf, ds, out, vocabulary=city_index, workers=1)
+    v2 = build.main(conf, ds, out, vocabulary=city_index, workers=1, force=True)
     assert v2.name == "v0002" and current_version(out) == v2 and calls == [12]
+
+
+def test_the_same_inputs_build_nothing_new(city, tmp_path, vpr_log):
+    ds = load_dataset(city)
+    ds.database = ds.database[:12]
+    conf = config.resolve("default", {"global": {"enabled": False}})
+    out = tmp_path / "idx"
+    v1 = build.main(conf, ds, out, workers=1)
+    assert build.main(conf, ds, out, workers=1) == v1 and not (out / "v0002").exists()
+    assert f"{out} is up to date: v0001 indexes the same images" in vpr_log.text
+    # another option, another image list, or a changed file: a new version
+    assert (
+        build.main(config.resolve("default", {"global": {"enabled": False}, "seed": 1}), ds, out).name
+        == "v0002"
+    )
+    ds.database = ds.database[:11]
+    assert (
+        build.main(config.resolve("default", {"global": {"enabled": False}, "seed": 1}), ds, out).name
+        == "v0003"
+    )
 
 
 def test_unreadable_images_are_skipped(city, tmp_path):

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from .args import add_dataset_args, add_radius_arg, load_dataset_arg
+from ..errors import VprError
+from .args import add_dataset_args, add_radius_arg, bounded, load_dataset_arg, positive_int
 
 
 def register(sub) -> None:
@@ -21,6 +23,19 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print JSON")
     add_dataset_args(p)
     p.set_defaults(func=info)
+    p = dsub.add_parser(
+        "split",
+        help="hold every N-th image out as a query (a manifest for `vpr index` and `vpr eval`)",
+        description="Write a CSV manifest in which every N-th database image is a query and the others "
+        "the database, so that `vpr index MANIFEST` indexes the database and `vpr eval INDEX MANIFEST` "
+        "scores queries the index does not hold (a query found as itself proves nothing).",
+    )
+    p.add_argument("path", help="dataset folder or file")
+    p.add_argument("--every", type=positive_int, default=2, help="one query every N images (default 2)")
+    p.add_argument("--offset", type=bounded(int, 0), default=1, help="index of the first query (default 1)")
+    p.add_argument("--out", required=True, help="manifest to write (.csv)")
+    add_dataset_args(p)
+    p.set_defaults(func=split)
 
 
 def info(args) -> None:
@@ -51,3 +66,17 @@ def info(args) -> None:
         if k == "bbox" and v:
             v = f"lat {v[0]:.6f}..{v[2]:.6f}, lon {v[1]:.6f}..{v[3]:.6f}"
         print(f"{k:>22}: {v}")
+
+
+def split(args) -> None:
+    from ..datasets import csv_manifest
+    from ..datasets.base import hold_out
+
+    ds = load_dataset_arg(args.path, args)
+    if ds.queries:
+        raise VprError(
+            f"{args.path}: already has {len(ds.queries)} queries apart from its database; use it as it is"
+        )
+    held = hold_out(ds, args.every, args.offset)
+    out = csv_manifest.write(held, Path(args.out))
+    print(f"wrote {out}: {len(held.database)} database images, {len(held.queries)} queries")

@@ -37,6 +37,12 @@ def register(sub) -> None:
     add_radius_arg(p)
     add_verify_args(p)
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
+    p.add_argument(
+        "--allow-overlap",
+        action="store_true",
+        help="score queries that are database images or training images too (refused by default: they "
+        "find themselves)",
+    )
     add_dataset_args(p)
     p.set_defaults(func=run)
 
@@ -56,6 +62,7 @@ def run(args) -> None:
         args.rerank,
         args.limit,
         verify_options(args),
+        allow_overlap=args.allow_overlap,
     )
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")

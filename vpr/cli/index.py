@@ -41,6 +41,11 @@ def register(sub) -> None:
         help="no learned global descriptor: the classic local-feature methods only (bovw, vlad)",
     )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="publish a new version even when the current one indexes the same images with the same options",
+    )
     _add_engine_args(p)
     add_dataset_args(p)
     p.set_defaults(func=run)
@@ -107,5 +112,6 @@ def run(args) -> None:
         Path(args.netvlad) if args.netvlad else None,
         engine=args.engine,
         address=args.address,
+        force=args.force,
     )
     print(f"published {version}")

@@ -1,9 +1,12 @@
-"""`vpr query`: the places that match a photo, and where it was taken."""
+"""`vpr query`: the places that match a photo (or each photo of a folder), and where it was taken."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
+
+from tqdm import tqdm
 
 from ..errors import ConfigError, VprError
 from ..log import logger
@@ -16,13 +19,16 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "query",
-        help="find the places that match a photo",
-        description="Rank database images for a query photo and estimate its position.",
+        help="find the places that match a photo (or every photo of a folder)",
+        description="Rank database images for a query photo and estimate its position. With a folder of "
+        "photos, every one is queried: --csv writes the top-k of each, --pairs an image-pairs file for "
+        "structure from motion (hloc's pairs_from_retrieval format: `query database` per line), --geojson "
+        "the estimated positions. An index without positions still answers the similar images.",
     )
     p.add_argument("index", help="index directory")
-    p.add_argument("image", help="query image file")
+    p.add_argument("image", help="query image file, or a folder of them")
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
-    p.add_argument("--top-k", type=positive_int, default=TOP_K, help=f"matches to print (default {TOP_K})")
+    p.add_argument("--top-k", type=positive_int, default=TOP_K, help=f"matches per query (default {TOP_K})")
     add_verify_args(p)
     p.add_argument("--lat", type=latitude, help="position prior: latitude")
     p.add_argument("--lon", type=longitude, help="position prior: longitude")
@@ -33,39 +39,109 @@ def register(sub) -> None:
         help=f"position prior radius (default {PRIOR_RADIUS_M:g} m)",
     )
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--json", action="store_true", help="print one JSON object (one per line for a folder)")
     p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
+    p.add_argument("--csv", metavar="OUT.csv", help="write query, rank, id, name, score, inliers, lat, lon")
+    p.add_argument("--pairs", metavar="OUT.txt", help="write `query database` image pairs, top-k per query")
+    p.add_argument("--geojson", metavar="OUT.geojson", help="write the position estimates as GeoJSON points")
     p.set_defaults(func=run)
 
 
 def run(args) -> None:
-    from ..images import read_image
+    from ..datasets.exif import list_images
     from ..index import Index
     from ..retrieval import Retriever
-    from ..serialize import result_to_dict
 
     if (args.lat is None) != (args.lon is None):
         raise ConfigError("a position prior needs both --lat and --lon")
+    source = Path(args.image)
+    many = source.is_dir()
+    paths = list_images(source) if many else [source]
+    if many and not paths:
+        raise VprError(f"{source}: no images found in the folder")
+    if args.show:
+        if many:
+            raise ConfigError("--show draws one query: give an image file, not a folder")
+        from ..visualize import check_drawing_path
+
+        check_drawing_path(Path(args.show))
+    for out in (args.csv, args.pairs, args.geojson):
+        if out and not Path(out).parent.is_dir():
+            raise VprError(f"{out}: the folder {Path(out).parent} does not exist")
     index = Index.load(args.index)
     retriever = Retriever(index, verify_options(args))
-    img = read_image(args.image)
+    answers = _answer(args, index, retriever, paths, source if many else source.parent, many)
+    _write_outputs(args, answers)
+
+
+def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -> list[tuple[str, dict]]:
+    """(query name, answer dict) per readable query, printed as they come."""
+    from ..images import read_image
+    from ..serialize import result_to_dict
+
     prior = (args.lat, args.lon, args.radius_m) if args.lat is not None else None
-    res = retriever.query(
-        img,
-        args.method,
-        args.top_k,
-        args.shortlist,
-        args.rerank,
-        prior=prior,
-        return_inliers=bool(args.show) or args.inliers,
-    )
-    if args.show:
-        _show(args, index, retriever, img, res)
-    out = result_to_dict(res, index, with_inliers=args.inliers)
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        _print(args, res, out)
+    answers = []
+    for path in tqdm(paths, desc="query", unit="img", disable=not many):
+        try:
+            img = read_image(path)
+        except VprError as exc:
+            if not many:
+                raise
+            logger.warning("skipped %s", exc)
+            continue
+        wants = bool(args.show) or args.inliers
+        res = retriever.query(
+            img, args.method, args.top_k, args.shortlist, args.rerank, prior=prior, return_inliers=wants
+        )
+        if args.show:
+            _show(args, index, retriever, img, res)
+        out = result_to_dict(res, index, with_inliers=args.inliers)
+        name = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+        answers.append((name, out))
+        if args.json:
+            print(json.dumps({"query": name, **out}) if many else json.dumps(out, indent=2))
+        elif many:
+            best = out["matches"][0] if out["matches"] else None
+            print(
+                f"{name}: "
+                + (f"#{best['id']} {best['name']} score {best['score']:.4f}" if best else "no match")
+            )
+        else:
+            _print(args, res, out)
+    return answers
+
+
+def _write_outputs(args, answers: list[tuple[str, dict]]) -> None:
+    if args.csv:
+        with Path(args.csv).open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["query", "rank", "id", "name", "score", "inliers", "lat", "lon"])
+            for name, out in answers:
+                for rank, m in enumerate(out["matches"], 1):
+                    w.writerow([name, rank, m["id"], m["name"], m["score"], m["inliers"], m["lat"], m["lon"]])
+        logger.info("wrote the top %d of %d queries to %s", args.top_k, len(answers), args.csv)
+    if args.pairs:
+        lines = [f"{name} {m['name']}" for name, out in answers for m in out["matches"]]
+        Path(args.pairs).write_text("".join(line + "\n" for line in lines))
+        logger.info("wrote %d image pairs to %s", len(lines), args.pairs)
+    if args.geojson:
+        Path(args.geojson).write_text(json.dumps(_geojson(answers), indent=1))
+        logger.info("wrote the estimates of %d queries to %s", len(answers), args.geojson)
+
+
+def _geojson(answers: list[tuple[str, dict]]) -> dict:
+    """A FeatureCollection: one Point per query with an estimate (lon, lat order, as GeoJSON wants)."""
+    features = []
+    for name, out in answers:
+        e = out["estimate"]
+        if e is None:
+            continue
+        best = out["matches"][0]
+        props = {"query": name, "uncertainty_m": e["uncertainty_m"], "confidence": e["confidence"]}
+        props |= {"support": e["support"], "best_id": best["id"], "best_name": best["name"]}
+        geometry = {"type": "Point", "coordinates": [e["lon"], e["lat"]]}
+        features.append({"type": "Feature", "geometry": geometry, "properties": props})
+    return {"type": "FeatureCollection", "features": features}
 
 
 def _show(args, index, retriever, img, res) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import geo
+from ..errors import DatasetError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 DEFAULT_RADIUS_M = 25.0
@@ -82,6 +83,30 @@ class Dataset:
             return None
         arr = np.array(pts)
         return (*arr.min(0).tolist(), *arr.max(0).tolist())
+
+
+def hold_out(dataset: Dataset, every: int, offset: int = 1) -> Dataset:
+    """Every `every`-th image (from offset) of the database as a query, the others as the database: a
+    query set that shares no image with the database (for sets without one, e.g. a single traverse)."""
+    if every < 2:
+        raise DatasetError(f"--every must be at least 2, not {every}")
+    if not 0 <= offset < every:
+        raise DatasetError(f"--offset must be in 0..{every - 1}, not {offset}")
+    images = dataset.database
+    if not any(im.has_position or im.place is not None for im in images):
+        raise DatasetError(
+            f"{dataset.name}: no image has a position or a place label: there is nothing to evaluate against"
+        )
+    queries = [im for i, im in enumerate(images) if i % every == offset]
+    database = [im for i, im in enumerate(images) if i % every != offset]
+    return Dataset(
+        f"{dataset.name} (every {every})",
+        dataset.format,
+        dataset.root,
+        database,
+        queries,
+        dataset.place_tolerance,
+    )
 
 
 def coords(images: list[GeoImage]) -> dict[str, object]:

@@ -77,3 +77,27 @@ def read(path: Path, place_tolerance: int = 0, **_) -> Dataset:
     if not db:
         raise DatasetError(f"{path}: manifest has no database rows")
     return Dataset(path.stem, "csv", path.parent, db, queries, place_tolerance=place_tolerance)
+
+
+COLUMNS = ("path", "lat", "lon", "utm_east", "utm_north", "utm_zone", "heading", "timestamp", "place", "role")
+
+
+def write(dataset: Dataset, out: Path) -> Path:
+    """dataset as a manifest this reader reads back (absolute paths, a role per row), atomically."""
+    import io
+
+    def cell(v):
+        return "" if v is None else v
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for role, images in (("database", dataset.database), ("query", dataset.queries)):
+        for im in images:
+            fields = (im.lat, im.lon, im.easting, im.northing, im.zone, im.heading, im.timestamp, im.place)
+            w.writerow([str(im.path.resolve()), *map(cell, fields), role])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(buf.getvalue())
+    tmp.replace(out)
+    return out

@@ -8,6 +8,7 @@ from pathlib import Path
 from PIL import ExifTags, Image, UnidentifiedImageError
 
 from ..errors import DatasetError
+from ..images import open_header
 from ..log import logger
 from .base import IMAGE_EXTENSIONS, Dataset, GeoImage, make_image
 
@@ -44,7 +45,7 @@ def _gps(img: Image.Image) -> dict | None:
 
 def read_exif_gps(path: Path) -> GeoImage | None:
     """The image's EXIF GPS position (and heading/time), or None when it has no GPS tags."""
-    with Image.open(path) as img:
+    with open_header(path) as img:
         fields = _gps(img)
     return None if fields is None else make_image(path, **fields)
 
@@ -52,7 +53,7 @@ def read_exif_gps(path: Path) -> GeoImage | None:
 def gps_from_bytes(data: bytes) -> tuple[float, float] | None:
     """(lat, lon) from the EXIF of encoded image bytes, or None (no GPS, or unreadable EXIF)."""
     try:
-        with Image.open(io.BytesIO(data)) as img:
+        with open_header(io.BytesIO(data)) as img:
             fields = _gps(img)
     except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError):
         return None
@@ -64,7 +65,8 @@ def detect(path: Path) -> bool:
 
 
 def read(path: Path, **_) -> Dataset:
-    """Every photo in the folder (recursively) that carries GPS; the others are counted and skipped."""
+    """Every photo in the folder (recursively) that carries GPS, the others counted and skipped; a folder
+    in which no photo carries GPS is read without positions (retrieval only: similar images, no estimate)."""
     files = list_images(path)
     if not files:
         raise DatasetError(f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})")
@@ -72,25 +74,32 @@ def read(path: Path, **_) -> Dataset:
     for f in files:
         try:
             rec = read_exif_gps(f)
-        except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError) as exc:
-            unreadable.append(f"{f.name} ({type(exc).__name__})")
+        except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError):
+            unreadable.append(f.name)
             continue
-        (images.append(rec) if rec else no_gps.append(f.name))
+        (images.append(rec) if rec else no_gps.append(f))
+    if unreadable:
+        logger.warning(
+            "%s: skipped %d files that are not readable images: %s",
+            path,
+            len(unreadable),
+            ", ".join(unreadable[:5]),
+        )
+    if not images:
+        logger.warning(
+            "%s: none of the %d images has EXIF GPS tags: reading them without positions (queries find "
+            "similar images, no position estimate); to localise, give positions in a CSV manifest "
+            "(path,lat,lon; see `vpr dataset --help`)",
+            path,
+            len(no_gps),
+        )
+        return Dataset(path.name, "exif", path, [make_image(f) for f in no_gps], [], skipped=len(unreadable))
     if no_gps:
         logger.warning(
             "%s: skipped %d of %d images without EXIF GPS (e.g. %s)",
             path,
             len(no_gps),
             len(files),
-            ", ".join(no_gps[:3]),
-        )
-    if unreadable:
-        logger.warning(
-            "%s: skipped %d unreadable images: %s", path, len(unreadable), ", ".join(unreadable[:5])
-        )
-    if not images:
-        raise DatasetError(
-            f"{path}: none of the {len(files)} images has EXIF GPS tags; "
-            "give positions in a CSV manifest instead (see `vpr dataset --help`)"
+            ", ".join(f.name for f in no_gps[:3]),
         )
     return Dataset(path.name, "exif", path, images, [], skipped=len(no_gps) + len(unreadable))

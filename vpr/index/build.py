@@ -3,6 +3,7 @@ codebooks in `vocabulary`, files and manifest in `write`; this module runs them 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import time
@@ -33,35 +34,59 @@ def main(
     netvlad: Path | None = None,
     engine: str = "local",
     address: str | None = None,
+    force: bool = False,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
     With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors. engine `local` runs
     the per-image work (extraction, encoding, NetVLAD) on a process pool, `ray` as Ray actor calls on a
-    cluster (address) or a local Ray instance; both write the same index."""
+    cluster (address) or a local Ray instance; both write the same index. When the current version
+    already indexes the same images (paths, sizes, times, positions) with the same configuration and
+    models, nothing is done and it is returned, unless force."""
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
     config.validate(conf)
     require_folder(Path(out), "--out")
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, Path(out))
+    model, conf = global_model(conf, netvlad, dataset.database)
+    inputs = inputs_key(conf, dataset, vocabulary, model)
+    current = store.version_with_inputs(Path(out), inputs)
+    if current is not None and not force:
+        logger.info(
+            "%s is up to date: %s indexes the same images with the same configuration (--force builds anew)",
+            out,
+            current.name,
+        )
+        return current
     runner = make_engine(engine, workers, address)
     try:
-        return _build(conf, dataset, Path(out), vocabulary, netvlad, backend, runner)
+        return _build(conf, dataset, Path(out), vocabulary, model, backend, runner, inputs)
     finally:
         runner.close()
 
 
-def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Path:
+def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Path | None) -> str:
+    """A digest of everything a version is computed from: configuration, reused vocabulary, model file,
+    and every database image (path, size, modification time, position, place)."""
+
+    def stat(path: Path | None):
+        if path is None or not Path(path).exists():
+            return None
+        st = Path(path).stat()
+        return [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
+
+    images = [
+        [stat(im.path), im.lat, im.lon, im.easting, im.northing, im.zone, im.heading, im.place]
+        for im in dataset.database
+    ]
+    text = json.dumps([conf, stat(vocabulary and store.current_version(vocabulary)), stat(model), images])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, inputs: str) -> Path:
     images = dataset.database
-    logger.info(
-        "indexing %r into %s with configuration %s (engine %s, %d workers)",
-        dataset,
-        out,
-        json.dumps(conf),
-        engine.name,
-        engine.workers,
-    )
-    model, conf = global_model(conf, netvlad, images)
+    logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
+    logger.debug("configuration %s", json.dumps(conf))
     work = work_dir(out, [im.path for im in images], work_key(conf, model))
     clock = _Stages()
     colour = conf["global"]["colour"] if model is not None else None
@@ -74,21 +99,40 @@ def _build(conf, dataset, out: Path, vocabulary, netvlad, backend, engine) -> Pa
     if books.pca is None:
         books.pca = PCAWhitening.fit(np.stack([v for _, v in encoded]), conf["vlad"]["pca_dim"])
     clock("encode + PCA")
-    version = _publish(out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock)
+    version = _publish(
+        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, inputs
+    )
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
-        "published %s: %d images, %d skipped, in %.1f s (%.1f images/s; %s)",
+        "published %s: %d images, %d skipped, in %.1f s (%.1f images/s; %s)%s",
         version,
         len(kept),
-        len(failed),
+        len(failed) + dataset.skipped,
         clock.total,
         len(images) / max(clock.total, 1e-9),
         clock.summary(),
+        _sized_to_data(conf, books),
     )
     return version
 
 
-def _publish(out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock) -> Path:
+def _sized_to_data(conf: dict, books) -> str:
+    """What the build made smaller than configured because the database is small, said once."""
+    notes = []
+    if books.bovw.size < conf["bovw"]["words"]:
+        notes.append(
+            f"a {books.bovw.size}-word vocabulary (of {conf['bovw']['words']}: too few features for more)"
+        )
+    if books.pca.dim < conf["vlad"]["pca_dim"]:
+        notes.append(
+            f"VLAD {books.pca.dim}-d (of {conf['vlad']['pca_dim']}: PCA needs more images than dimensions)"
+        )
+    return "; sized to the data: " + ", ".join(notes) if notes else ""
+
+
+def _publish(
+    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, inputs
+) -> Path:
     """Write the version's files into a staging folder, let the backend index its vectors, publish."""
     staging = store.staging_dir(out)
     try:
@@ -117,6 +161,7 @@ def _publish(out, conf, dataset, kept, failed, books, encoded, model, vocabulary
             vocabulary_from=str(vocabulary) if vocabulary else None,
             netvlad_from=str(model) if model else None,
             skipped=[str(p) for p, _ in failed],
+            inputs=inputs,
         )
         return store.publish(out, staging, manifest)
     except BaseException:

@@ -212,6 +212,20 @@ def current_version(index_dir: Path) -> Path:
     return version
 
 
+def version_with_inputs(index_dir: Path, inputs: str) -> Path | None:
+    """The current version of index_dir when it was built from exactly these inputs (build.inputs_key)
+    and has no live changes since, else None."""
+    try:
+        version = current_version(index_dir)
+        manifest = json.loads((version / "manifest.json").read_text())
+    except (VprIndexError, OSError, json.JSONDecodeError):
+        return None
+    log = Path(index_dir) / "live" / "wal.log"
+    if manifest.get("inputs") != inputs or (log.is_file() and log.stat().st_size > 0):
+        return None
+    return version
+
+
 def load_manifest(version_dir: Path, verify: bool = True) -> dict:
     """The manifest of a version, after checking format and (by default) every file's size and sha256."""
     path = version_dir / "manifest.json"

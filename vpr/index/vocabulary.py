@@ -41,14 +41,6 @@ def train_codebooks(descs: list[np.ndarray], conf: dict) -> Codebooks:
         )
     centroids = kmeans(_sample(descs, vconf["train_max_descriptors"], seed), vconf["centroids"], 20, seed)
     k1, k2 = tree_shape(bconf["words"], min(total, bconf["train_max_descriptors"]))
-    if k1 * k2 < bconf["words"]:
-        logger.warning(
-            "the database has %d features, too few for a %d-word vocabulary: training %d words "
-            "instead; reuse a larger vocabulary with --vocabulary INDEX for better BoVW",
-            total,
-            bconf["words"],
-            k1 * k2,
-        )
     tree = TreeVocabulary.train(_sample(descs, bconf["train_max_descriptors"], seed + 1), k1, k2, seed=seed)
     return Codebooks(tree, centroids)
 
