@@ -1,6 +1,7 @@
 """Service settings, from the environment (prefix VPR_) or `vpr serve` options: the one place their
 defaults are written (`vpr serve --help` and the Dockerfile read them from here)."""
 
+from pydantic import field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from vpr.images import ALLOWED_FORMATS, DEFAULT_MAX_PIXELS
@@ -20,5 +21,16 @@ class Settings(BaseSettings):
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
     allowed_formats: tuple[str, ...] = ALLOWED_FORMATS
     thumbnail_px: int = 200
+    # map tiles under the page's map, from a tile server you run or may use, e.g.
+    # https://tiles.example.org/{z}/{x}/{y}.png (never a built-in external host; without it the page
+    # draws positions, scale bar and north arrow on a blank background and needs no network)
+    tile_url: str | None = None
     # when set, additions and deletions need `Authorization: Bearer <token>` (queries stay open)
     api_token: str | None = None
+
+    @field_validator("tile_url")
+    @classmethod
+    def _tile_template(cls, v: str | None) -> str | None:
+        if v is not None and (not v.startswith(("http://", "https://")) or not all(k in v for k in ("{z}", "{x}", "{y}"))):
+            raise ValueError("VPR_TILE_URL must be an http(s) URL template with {z}, {x} and {y}")
+        return v

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 from contextlib import asynccontextmanager, nullcontext
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
@@ -32,10 +33,17 @@ STATIC = Path(__file__).parent / "static"
 
 KNOWN_METHODS = {"GET", "HEAD", "POST", "PUT", "DELETE", "OPTIONS", "PATCH"}
 # the page loads only its own script, style and images (thumbnails, the dropped photo as a blob: URL)
-CSP = (
-    "default-src 'self'; img-src 'self' blob: data:; object-src 'none'; base-uri 'none'; "
-    "frame-ancestors 'none'; form-action 'self'"
-)
+def csp(tile_url: str | None = None) -> str:
+    """The page's Content-Security-Policy: its own origin only, plus the configured tile server's origin
+    for images when there is one."""
+    tiles = ""
+    if tile_url:
+        parts = urlsplit(tile_url)
+        tiles = f" {parts.scheme}://{parts.netloc}"
+    return (
+        f"default-src 'self'; img-src 'self' blob: data:{tiles}; object-src 'none'; base-uri 'none'; "
+        "frame-ancestors 'none'; form-action 'self'"
+    )
 
 
 def create_app(settings: Settings | None = None, index: Index | None = None) -> FastAPI:
@@ -135,6 +143,8 @@ async def _count_and_secure(request: Request, call_next):
         method = request.method if request.method in KNOWN_METHODS else "other"
         state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
     if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
-        response.headers.setdefault("Content-Security-Policy", CSP)
+        state = getattr(request.app.state, "vpr", None)
+        tiles = state.settings.tile_url if state is not None else None
+        response.headers.setdefault("Content-Security-Policy", csp(tiles))
         response.headers.setdefault("X-Content-Type-Options", "nosniff")
     return response

@@ -84,3 +84,4 @@ class IndexOut(BaseModel):
     backend: str  # where descriptors are searched, e.g. "faiss vlad IndexFlatIP" or "milvus URI collection"
     configuration: dict
     created: str
+    tile_url: str | None = None  # the map tile server the page may load tiles from (VPR_TILE_URL)

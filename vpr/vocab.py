@@ -9,6 +9,7 @@ from __future__ import annotations
 import faiss
 import numpy as np
 from faiss.contrib.ivf_tools import add_preassigned
+from tqdm import tqdm
 
 from .log import logger
 
@@ -68,7 +69,7 @@ class TreeVocabulary:
         top = kmeans(x[: max(k1 * 800, 1)], k1, niter, seed)
         assign = nearest(x, top)
         leaves = np.full((k1, k2, x.shape[1]), FAR, np.float32)
-        for c in range(k1):
+        for c in tqdm(range(k1), desc="vocabulary", unit="cluster"):
             pts = x[assign == c]
             k = min(k2, len(pts))
             if k == 0:

@@ -34,7 +34,7 @@ def index_info(state: StateDep) -> dict:
     info = state.index.summary()
     methods = [m for m in METHODS if m != "netvlad" or "netvlad" in info["kinds"]]
     keys = ("version", "images", "base_images", "added", "removed", "backend", "configuration", "created")
-    return {**{k: info[k] for k in keys}, "methods": methods}
+    return {**{k: info[k] for k in keys}, "methods": methods, "tile_url": state.settings.tile_url}
 
 
 @router.get("/metrics", response_class=PlainTextResponse)

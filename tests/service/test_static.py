@@ -1,5 +1,6 @@
 """service/static: the web page in a real browser (skipped without chromium)."""
 
+import os
 import shutil
 
 import pytest
@@ -63,7 +64,11 @@ def test_upload_through_the_page_shows_matches(browser, city_index, city, tmp_pa
                 "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"
             )
         )
-        browser.save_screenshot(str(tmp_path / "page.png"))
+        # the map has its scale bar (a round length) and the page a legend
+        scale = browser.find_element(By.ID, "map").get_attribute("data-scale")
+        assert scale is not None and int(scale.split()[0]) > 0 and scale.endswith(" m")
+        assert "estimate" in browser.find_element(By.ID, "legend").text
+        browser.save_screenshot(os.environ.get("VPR_SCREENSHOT", str(tmp_path / "page.png")))
     finally:
         server.stop()
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
+from ..errors import VprError
 from ..log import logger
 from .args import bounded, positive_int
 
@@ -58,6 +60,7 @@ def run(args) -> None:
             "a token for them",
             args.host,
         )
+    _check_port(args.host, args.port)  # before the index loads, not after (uvicorn's exit 3)
     # lock and load here, once: a busy or broken index is a one-line error, not a uvicorn traceback
     with writer_lock(Path(args.index), "vpr serve"):
         index = Index.load(args.index)
@@ -69,3 +72,26 @@ def run(args) -> None:
             log_level="info",
             http=with_header_timeout(settings.header_timeout_s),
         )
+
+
+def _check_port(host: str, port: int) -> None:
+    """VprError when host:port cannot be listened on (in use, or not an address of this machine)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise VprError(f"--host {host}: not an address of this machine ({exc.strerror})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(address)
+        except OSError as exc:
+            taken = exc.errno == errno.EADDRINUSE
+            why = (
+                "is in use (another vpr serve?); choose another with --port"
+                if taken
+                else f"cannot be used ({exc.strerror})"
+            )
+            raise VprError(f"port {port} on {host} {why}") from None

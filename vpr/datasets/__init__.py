@@ -9,7 +9,8 @@ from ..errors import DatasetError
 from ..log import logger
 from ..registry import Registry
 from . import benchmark, csv_manifest, exif, mat, msls, paired
-from .base import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth, make_image
+from .base import DEFAULT_RADIUS_M, IMAGE_EXTENSIONS, Dataset, GeoImage, ground_truth, make_image
+from .exif import list_images
 
 # Detection order matters: the specific layouts first, a plain folder of EXIF photos last.
 READERS: Registry[ModuleType] = Registry(
@@ -25,6 +26,10 @@ def detect_format(path: Path) -> str:
     for name, reader in READERS.items():
         if reader.detect(path):
             return name
+    if path.is_dir() and not list_images(path):
+        raise DatasetError(
+            f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)}, in sub-folders too)"
+        )
     raise DatasetError(
         f"{path}: cannot tell the dataset format; pass --format one of {{{','.join(FORMATS)}}}"
     )
