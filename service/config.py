@@ -31,6 +31,8 @@ class Settings(BaseSettings):
     @field_validator("tile_url")
     @classmethod
     def _tile_template(cls, v: str | None) -> str | None:
-        if v is not None and (not v.startswith(("http://", "https://")) or not all(k in v for k in ("{z}", "{x}", "{y}"))):
+        if v is not None and (
+            not v.startswith(("http://", "https://")) or not all(k in v for k in ("{z}", "{x}", "{y}"))
+        ):
             raise ValueError("VPR_TILE_URL must be an http(s) URL template with {z}, {x} and {y}")
         return v

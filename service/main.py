@@ -32,6 +32,8 @@ STATIC = Path(__file__).parent / "static"
 
 
 KNOWN_METHODS = {"GET", "HEAD", "POST", "PUT", "DELETE", "OPTIONS", "PATCH"}
+
+
 # the page loads only its own script, style and images (thumbnails, the dropped photo as a blob: URL)
 def csp(tile_url: str | None = None) -> str:
     """The page's Content-Security-Policy: its own origin only, plus the configured tile server's origin

@@ -27,7 +27,8 @@ class Server:
     def __init__(self, index: Path, *args: str, env: dict | None = None):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.log = tempfile.TemporaryFile()  # its stderr: a pipe nobody reads would fill and block it
+        # its stderr, in a file: a pipe nobody reads would fill and block it (closed with the object)
+        self.log = tempfile.TemporaryFile()  # noqa: SIM115
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "vpr.cli", "serve", str(index), "--port", str(self.port), *args],
             stdout=subprocess.DEVNULL,

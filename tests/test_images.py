@@ -22,3 +22,17 @@ def test_image_errors(tmp_path):
         decode_gray(b"GIF89a" + bytes(100), allowed=("jpeg", "png"))
     with pytest.raises(ImageError, match="truncated or corrupt"):
         decode_gray(png.tobytes()[:60])
+
+
+def test_a_huge_header_gets_our_one_line_limit_and_no_pil_warning(recwarn):
+    import io
+
+    from PIL import Image
+
+    from vpr.images import decode_image
+
+    buf = io.BytesIO()
+    Image.new("1", (12000, 12000)).save(buf, "PNG")  # 144 Mpx, a small file
+    with pytest.raises(ImageError, match=r"^big.png: 12000x12000 = 144000000 pixels exceeds the limit"):
+        decode_image(buf.getvalue(), "big.png")
+    assert not [w for w in recwarn if "DecompressionBomb" in type(w.message).__name__]

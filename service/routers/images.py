@@ -8,9 +8,9 @@ import cv2
 from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
 from fastapi.responses import Response
 
-from vpr import geo
 from vpr.datasets.exif import gps_from_bytes
 from vpr.images import decode_image, resize_max_side, sniff_format
+from vpr.index.live import addition_row
 
 from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut, errors
@@ -54,20 +54,7 @@ async def add_image(
         qf, _ = state.retriever.encode(gray)
         if len(qf.kpts) == 0:
             raise HTTPException(422, "the image has no local features, so it could never be matched")
-        east, north, zone = geo.latlon_to_utm(*pos)
-        row = {
-            "name": (name or image.filename or "upload")[:255],
-            "lat": pos[0],
-            "lon": pos[1],
-            "easting": east,
-            "northing": north,
-            "zone": zone,
-            "heading": heading,
-            "timestamp": None,
-            "place": None,
-            "path": "",
-            **({"idempotency_key": idempotency_key} if idempotency_key is not None else {}),
-        }
+        row = addition_row(name or image.filename or "upload", pos[0], pos[1], heading, idempotency_key)
         ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
             if (earlier := _earlier_answer(state, idempotency_key)) is not None:

@@ -41,3 +41,22 @@ def test_options_that_do_not_go_together_are_refused_before_any_work(
 ):
     assert cli(["index", str(city), "--out", str(tmp_path / "x"), *options]) == 2
     assert message in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_a_new_version_keeps_the_preset_of_the_index(city, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "idx"
+    small = city / "images" / "test" / "database"
+    assert cli(["index", str(small), "--out", str(out), "--no-cnn", "--preset", "small"]) == 0
+    capsys.readouterr()
+    assert cli(["index", str(small), "--out", str(out), "--no-cnn", "--set", '{"seed": 1}']) == 0
+    manifest = json.loads((out / "v0002" / "manifest.json").read_text())
+    assert manifest["preset"] == "small" and manifest["config"]["bovw"]["words"] == 4096
+    assert "keeping the preset 'small'" in capsys.readouterr().err
+
+
+def test_the_folder_pair_options_are_named_as_typed(tmp_path, capsys):
+    (tmp_path / "a").mkdir()
+    assert cli(["dataset", "info", str(tmp_path), "--format", "places"]) == 2
+    assert "or pass --db-dir and --query-dir)" in capsys.readouterr().err

@@ -1,7 +1,11 @@
 """vpr.cli.query: `vpr query` output and errors."""
 
+import csv
 import json
+import shutil
+from pathlib import Path
 
+from tests.helpers import query_paths
 from vpr.cli import main as cli
 
 
@@ -28,3 +32,58 @@ def test_cli_query_json(city_index, city, capsys, tmp_path):
     assert "not a readable image" in capsys.readouterr().err
     assert cli(["query", str(tmp_path), str(q)]) == 2
     assert "not a vpr index" in capsys.readouterr().err
+
+
+def test_a_folder_of_queries_writes_csv_pairs_and_geojson(city_index, city, tmp_path, capsys):
+    folder = tmp_path / "q"
+    folder.mkdir()
+    for p in query_paths(city)[:3]:
+        shutil.copy(p, folder / p.name)
+    (folder / "broken.jpg").write_text("not an image")
+    out = [
+        f"--{k}={tmp_path / f'out.{e}'}"
+        for k, e in (("csv", "csv"), ("pairs", "txt"), ("geojson", "geojson"))
+    ]
+    assert cli(["query", str(city_index), str(folder), "--top-k", "2", *out]) == 0
+    text, err = capsys.readouterr()
+    assert len(text.splitlines()) == 3 and "skipped" in err and "broken.jpg" in err
+    rows = list(csv.DictReader((tmp_path / "out.csv").open()))
+    assert len(rows) == 6 and rows[0]["rank"] == "1" and rows[0]["query"] == query_paths(city)[0].name
+    assert rows[0]["id"] == "0"  # the city's query i shows place i
+    pairs = (tmp_path / "out.txt").read_text().splitlines()
+    assert len(pairs) == 6 and pairs[0].split() == [query_paths(city)[0].name, rows[0]["name"]]
+    geo = json.loads((tmp_path / "out.geojson").read_text())
+    assert geo["type"] == "FeatureCollection" and len(geo["features"]) == 3
+    lon, lat = geo["features"][0]["geometry"]["coordinates"]
+    assert abs(lat - 55.70) < 0.05 and abs(lon - 13.19) < 0.05  # GeoJSON order: lon, lat
+
+
+def test_show_mistakes_are_one_line_errors_before_any_work(city_index, city, tmp_path, capsys):
+    q = str(query_paths(city)[0])
+    for target, message in (
+        (tmp_path / "drawing", "needs an image extension (.png"),
+        (tmp_path / "missing" / "d.png", "the folder"),
+        (Path("/proc/x.png"), "could not write /proc/x.png"),
+    ):
+        assert cli(["query", str(city_index), q, "--show", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and "wrote" not in err
+    assert not (tmp_path / "missing").exists()
+    folder = str(query_paths(city)[0].parent)
+    assert cli(["query", str(city_index), folder, "--show", str(tmp_path / "d.png")]) == 2
+    assert "--show draws one query" in capsys.readouterr().err
+
+
+def test_an_index_without_positions_answers_similar_images(tmp_path, city, capsys):
+    folder = tmp_path / "plain"
+    folder.mkdir()
+    for i, p in enumerate(sorted((city / "images" / "test" / "database").glob("*.jpg"))[:12]):
+        shutil.copy(p, folder / f"img{i:02d}.jpg")  # other names: no @UTM@ positions
+    assert cli(["index", str(folder), "--out", str(tmp_path / "idx"), "--no-cnn", "--preset", "small"]) == 0
+    err = capsys.readouterr().err
+    assert "none of the 12 images has EXIF GPS tags: reading them without positions" in err
+    q = sorted(folder.glob("*.jpg"))[4]
+    assert cli(["query", str(tmp_path / "idx"), str(q), "--json", "--top-k", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["matches"][0]["name"] == q.name and out["matches"][0]["lat"] is None
+    assert out["estimate"] is None and "none has a position (lat/lon) in the index" in out["abstain_reason"]

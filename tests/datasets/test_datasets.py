@@ -14,5 +14,8 @@ def test_missing_and_empty_paths(tmp_path):
         load_dataset(tmp_path / "empty")
     (tmp_path / "stuff").mkdir()
     (tmp_path / "stuff" / "notes.txt.bak").write_text("x")
-    with pytest.raises(DatasetError, match="cannot tell the dataset format"):
-        detect_format(tmp_path / "stuff")
+    with pytest.raises(DatasetError, match=r"stuff: no images found \(looked for .jpg"):
+        detect_format(tmp_path / "stuff")  # not "cannot tell the format": there is nothing to read
+    (tmp_path / "data.json").write_text("{}")
+    with pytest.raises(DatasetError, match="cannot tell the dataset format; pass --format one of"):
+        detect_format(tmp_path / "data.json")

@@ -1,6 +1,7 @@
 """vpr.index.build: the default index, its layout, resume, vocabulary reuse, bad databases."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -117,3 +118,20 @@ def test_out_must_be_a_folder(city, city_index, tmp_path, capsys):
     assert "not a vpr index" in capsys.readouterr().err and not (tmp_path / "none").exists()
     assert cli(["query", str(city_index), str(afile)]) == 2
     assert "notes.txt: not a readable image (unknown or unsupported format)" in capsys.readouterr().err
+
+
+def test_the_build_summary_counts_every_skip_and_says_what_was_sized_to_the_data(tmp_path, city, capsys):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i, p in enumerate(sorted((city / "images" / "test" / "database").glob("*.jpg"))[:12]):
+        shutil.copy(p, folder / f"p{i:02d}.jpg")
+    (folder / "broken.jpg").write_bytes(b"\xff\xd8\xff garbage")  # the reader skips it
+    assert cli(["index", str(folder), "--out", str(tmp_path / "idx"), "--no-cnn", "--preset", "small"]) == 0
+    err = capsys.readouterr().err
+    summary = next(line for line in err.splitlines() if "published" in line)
+    assert ": 12 images, 1 skipped," in summary
+    assert "sized to the data: a " in summary and "-word vocabulary (of 4096" in summary
+    assert "VLAD 11-d (of 256: PCA needs more images than dimensions)" in summary
+    assert "extract: 100%" in err and "vocabulary: 100%" in err  # progress bars that end at 100%
+    assert '"features"' not in err  # the whole configuration is logged at debug only
+    assert "reuse a larger vocabulary" not in err

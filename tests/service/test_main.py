@@ -1,5 +1,7 @@
 """service.main: the app's headers, what serving imports."""
 
+import pytest
+
 
 def test_serving_path_does_not_import_torch(index_copy, city):
     import subprocess
@@ -27,3 +29,25 @@ def test_page_headers_and_learned_method_listed(client):
     # made-up HTTP methods do not become metric labels
     client.request("BREW", "/v1/query")
     assert 'method="BREW"' not in client.get("/metrics").text
+
+
+def test_favicon_and_map_tiles_only_from_the_configured_server(index_copy):
+    from fastapi.testclient import TestClient
+    from pydantic import ValidationError
+
+    from service.config import Settings
+    from service.main import create_app
+
+    with TestClient(create_app(Settings(index=str(index_copy)))) as client:
+        assert client.get("/static/favicon.svg").status_code == 200
+        assert client.get("/v1/index").json()["tile_url"] is None
+        assert "img-src 'self' blob: data:;" in client.get("/").headers["content-security-policy"]
+    tiles = "https://tiles.example.org/{z}/{x}/{y}.png"
+    with TestClient(create_app(Settings(index=str(index_copy), tile_url=tiles))) as c:
+        assert c.get("/v1/index").json()["tile_url"] == tiles
+        assert (
+            "img-src 'self' blob: data: https://tiles.example.org;"
+            in c.get("/").headers["content-security-policy"]
+        )
+    with pytest.raises(ValidationError, match=r"must be an http\(s\) URL template with \{z\}"):
+        Settings(index="x", tile_url="tiles.example.org/{z}")

@@ -54,9 +54,14 @@ def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["matches"][0]["id"] == 6 and out["timings_ms"]["netvlad"] > 0
     report_dir = tmp_path / "eval"
-    assert cli(["eval", str(index), str(city), "--out", str(report_dir), "--methods", "netvlad,fused"]) == 0
+    # the model was trained on the city: its queries are refused, or scored with --allow-overlap
+    args = ["eval", str(index), str(city), "--out", str(report_dir), "--methods", "netvlad,fused"]
+    assert cli(args) == 2
+    assert "40 of 40 queries were used to train the index's learned descriptor" in capsys.readouterr().err
+    assert cli([*args, "--allow-overlap"]) == 0
     report = json.loads((report_dir / "results.json").read_text())
     r1 = {(r["method"], r["stage"]): r["recall"]["1"] for r in report["results"]}
+    assert report["queries_in_training"] == 40 and report["queries_in_database"] == 0
     assert r1[("netvlad", "rerank")] >= 0.9 and r1[("fused", "rerank")] >= 0.9
     shutil.copytree(index, tmp_path / "served")
     with TestClient(create_app(Settings(index=str(tmp_path / "served")))) as client:

@@ -9,9 +9,9 @@ import sys
 from .. import __version__
 from ..errors import VprError
 from ..log import setup_logging
-from . import compact, dataset, evaluate, index, query, serve, synth, train
+from . import compact, dataset, evaluate, images, index, query, serve, synth, train
 
-COMMANDS = (synth, dataset, index, query, evaluate, train, serve, compact)
+COMMANDS = (synth, dataset, index, query, evaluate, train, serve, compact, images)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,15 +2,36 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 from ..errors import VprError
 from .args import add_dataset_args, add_radius_arg, bounded, load_dataset_arg, positive_int
 
+FORMATS_HELP = """dataset formats (detected; --format overrides):
+  exif        a folder of photos with EXIF GPS (none with GPS: read without positions, retrieval only)
+  csv         a manifest with a header row, paths relative to the manifest's folder:
+                path,lat,lon[,heading,timestamp]            WGS84 degrees
+                path,utm_east,utm_north,utm_zone            UTM metres, zone like 33U
+                path,place                                  a place label, no positions
+              optional column role: database (default) or query
+  benchmark   @UTM_east@UTM_north@zone@letter@lat@lon@...@.jpg files, or a benchmark root
+              images/{train,val,test}/{database,queries} (--split)
+  mat         Pittsburgh / Tokyo 24/7 dbStruct .mat (--images-root, --utm-zone)
+  msls        a Mapillary SLS city folder
+  places      folder pairs such as database/queries, ref/query, summer/winter (--db-dir, --query-dir):
+              alike file names label places (--place-tolerance N), others are read without labels"""
+
 
 def register(sub) -> None:
-    p = sub.add_parser("dataset", help="inspect a dataset", description="Inspect a geotagged image dataset.")
+    p = sub.add_parser(
+        "dataset",
+        help="inspect a dataset, or split one into database and queries",
+        description="Inspect a geotagged image dataset, or hold queries out of one.",
+        epilog=FORMATS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
     p = dsub.add_parser(
         "info",

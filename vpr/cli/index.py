@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, VprIndexError
+from ..log import logger
 from .args import add_dataset_args, json_option, load_dataset_arg, positive_int
 
 
@@ -21,11 +22,11 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="index directory (a new version is added)")
     p.add_argument(
         "--preset",
-        default="default",
+        default=None,
         choices=sorted(PRESETS),
         help="configuration preset: default; fast (480 px, 1000 keypoints); accurate (SIFT from the doubled "
         "image: 2-3x the RANSAC inliers on wide-baseline photos, ~4x the extraction time); small (a "
-        "database of tens of images)",
+        "database of tens of images). Default: the preset of the index's current version, else default",
     )
     p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
@@ -102,7 +103,8 @@ def run(args) -> None:
     from .. import config
     from ..index import build
 
-    conf = config.resolve(args.preset, overrides(args))
+    preset = args.preset or _current_preset(Path(args.out))
+    conf = config.resolve(preset, overrides(args))
     version = build.main(
         conf,
         load_dataset_arg(args.dataset, args),
@@ -113,5 +115,21 @@ def run(args) -> None:
         engine=args.engine,
         address=args.address,
         force=args.force,
+        preset=preset,
     )
     print(f"published {version}")
+
+
+def _current_preset(out: Path) -> str:
+    """The preset the index's current version was built with (a new version keeps it), else default."""
+    import json
+
+    from ..index import store
+
+    try:
+        preset = json.loads((store.current_version(out) / "manifest.json").read_text()).get("preset")
+    except (VprIndexError, OSError, ValueError):
+        return "default"
+    if preset and preset != "default":
+        logger.info("keeping the preset %r of %s (give --preset to change it)", preset, out)
+    return preset or "default"

@@ -35,13 +35,14 @@ def main(
     engine: str = "local",
     address: str | None = None,
     force: bool = False,
+    preset: str | None = None,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
     With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors. engine `local` runs
     the per-image work (extraction, encoding, NetVLAD) on a process pool, `ray` as Ray actor calls on a
     cluster (address) or a local Ray instance; both write the same index. When the current version
     already indexes the same images (paths, sizes, times, positions) with the same configuration and
-    models, nothing is done and it is returned, unless force."""
+    models, nothing is done and it is returned, unless force. preset: the name conf came from, recorded."""
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
     config.validate(conf)
@@ -60,7 +61,9 @@ def main(
         return current
     runner = make_engine(engine, workers, address)
     try:
-        return _build(conf, dataset, Path(out), vocabulary, model, backend, runner, inputs)
+        return _build(
+            conf, dataset, Path(out), vocabulary, model, backend, runner, {"inputs": inputs, "preset": preset}
+        )
     finally:
         runner.close()
 
@@ -83,7 +86,7 @@ def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Pat
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, inputs: str) -> Path:
+def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict) -> Path:
     images = dataset.database
     logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
     logger.debug("configuration %s", json.dumps(conf))
@@ -100,7 +103,7 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, inputs:
         books.pca = PCAWhitening.fit(np.stack([v for _, v in encoded]), conf["vlad"]["pca_dim"])
     clock("encode + PCA")
     version = _publish(
-        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, inputs
+        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record
     )
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
@@ -131,7 +134,7 @@ def _sized_to_data(conf: dict, books) -> str:
 
 
 def _publish(
-    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, inputs
+    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record
 ) -> Path:
     """Write the version's files into a staging folder, let the backend index its vectors, publish."""
     staging = store.staging_dir(out)
@@ -161,7 +164,7 @@ def _publish(
             vocabulary_from=str(vocabulary) if vocabulary else None,
             netvlad_from=str(model) if model else None,
             skipped=[str(p) for p, _ in failed],
-            inputs=inputs,
+            **record,  # inputs (what the version was computed from), preset
         )
         return store.publish(out, staging, manifest)
     except BaseException:

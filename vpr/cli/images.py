@@ -1,0 +1,126 @@
+"""`vpr images` and `vpr versions`: manage an index from the command line (what the service does over
+HTTP), list and prune its versions, export its descriptors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import VprError
+from .args import latitude, longitude, positive_int
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "images",
+        help="add, remove, list the images of an index; export its descriptors",
+        description="Change an index without a rebuild (durable, as over HTTP; refused while `vpr serve` "
+        "owns the index), list its images, or export its global descriptors.",
+    )
+    isub = p.add_subparsers(dest="images_command", required=True, metavar="SUBCOMMAND")
+    p = isub.add_parser("add", help="add photos (positions from --lat/--lon or their EXIF GPS)")
+    p.add_argument("index", help="index directory")
+    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("--lat", type=latitude, help="latitude for every image given (default: EXIF GPS)")
+    p.add_argument("--lon", type=longitude, help="longitude for every image given")
+    p.set_defaults(func=add)
+    p = isub.add_parser("rm", help="remove images by id")
+    p.add_argument("index", help="index directory")
+    p.add_argument("ids", nargs="+", type=int, help="image ids")
+    p.set_defaults(func=remove)
+    p = isub.add_parser("list", help="id, name, position of every image")
+    p.add_argument("index", help="index directory")
+    p.add_argument("--limit", type=positive_int, help="the first N only")
+    p.set_defaults(func=list_images)
+    p = isub.add_parser("export", help="the global descriptors as a .npz of ids and vectors")
+    p.add_argument("index", help="index directory")
+    p.add_argument("--kind", default="netvlad", help="vlad or netvlad (default netvlad, the learned one)")
+    p.add_argument("--out", required=True, help="output file (.npz: arrays ids [N], vectors [N, d])")
+    p.set_defaults(func=export)
+    p = sub.add_parser(
+        "versions",
+        help="list the versions of an index, or prune old ones",
+        description="List every version of an index (the current one marked); --prune deletes old ones.",
+    )
+    p.add_argument("index", help="index directory")
+    p.add_argument(
+        "--prune", type=int, metavar="KEEP", help="delete all but the current and KEEP newest others"
+    )
+    p.set_defaults(func=versions)
+
+
+def add(args) -> None:
+    from ..datasets.exif import gps_from_bytes
+    from ..images import decode_image, sniff_format
+    from ..index import Index, writer_lock
+    from ..index.live import addition_row
+    from ..retrieval import Retriever
+
+    if (args.lat is None) != (args.lon is None):
+        raise VprError("give both --lat and --lon, or neither (then the EXIF GPS is used)")
+    with writer_lock(Path(args.index), "vpr images add"), Index.load(args.index) as index:
+        retriever = Retriever(index)
+        for path in map(Path, args.images):
+            data = path.read_bytes() if path.is_file() else b""
+            img = decode_image(data, str(path))
+            pos = (args.lat, args.lon) if args.lat is not None else gps_from_bytes(data)
+            if pos is None:
+                raise VprError(f"{path}: no EXIF GPS position; give --lat and --lon")
+            qf, _ = retriever.encode(img)
+            if len(qf.kpts) == 0:
+                raise VprError(f"{path}: no local features, so it could never be matched")
+            ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}.get(sniff_format(data) or "", "jpg")
+            row = addition_row(path.name, pos[0], pos[1])
+            image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
+            print(f"added {path} as #{image_id}")
+
+
+def remove(args) -> None:
+    from ..index import Index, writer_lock
+
+    with writer_lock(Path(args.index), "vpr images rm"), Index.load(args.index) as index:
+        missing = [i for i in args.ids if index.get(i) is None]
+        if missing:
+            raise VprError(f"no image with id {', '.join(map(str, missing))}; nothing removed")
+        for i in args.ids:
+            index.remove(i)
+            print(f"removed #{i}")
+
+
+def list_images(args) -> None:
+    from ..index import Index
+
+    with Index.load(args.index) as index:
+        for n, row in enumerate(r for r in index.all_rows() if index.get(r["id"]) is not None):
+            if args.limit is not None and n >= args.limit:
+                break
+            where = "" if row["lat"] is None else f"  {row['lat']:.6f}, {row['lon']:.6f}"
+            print(f"#{row['id']:<7d} {row['name']}{where}")
+
+
+def export(args) -> None:
+    from ..index import Index
+
+    with Index.load(args.index) as index:
+        if args.kind not in index.kinds:
+            raise VprError(f"this index has no {args.kind!r} descriptors; it has {', '.join(index.kinds)}")
+        live = np.nonzero(index.alive)[0]
+        out = Path(args.out)
+        if out.suffix != ".npz" or not out.parent.is_dir():
+            raise VprError(f"--out {out}: needs a .npz file in a folder that exists")
+        np.savez(out, ids=index.ids_of(live), vectors=index.vectors(args.kind)[live])
+        print(f"wrote {len(live)} {args.kind} descriptors ({index.vectors(args.kind).shape[1]}-d) to {out}")
+
+
+def versions(args) -> None:
+    from ..index import versions as store
+
+    if args.prune is not None:
+        if args.prune < 0:
+            raise VprError("--prune KEEP must be 0 or more")
+        for name in store.prune(Path(args.index), args.prune):
+            print(f"deleted {name}")
+    for v in store.versions(Path(args.index)):
+        mark = "*" if v["current"] else " "
+        print(f"{mark} {v['version']}  {v['created']}  {v['images']} images  {v['bytes'] / 1e6:.1f} MB")
