@@ -70,7 +70,8 @@ def trained_model(city, tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.fixture()
 def vpr_log(caplog, monkeypatch):
-    """caplog for vpr's own log lines, whether or not a CLI call earlier set up its stderr handler."""
+    """caplog for vpr's own log lines, whether or not an earlier CLI call set up its stderr handler (a cli()
+    call inside the test turns propagation off again: read capsys there)."""
     monkeypatch.setattr(logger, "propagate", True)
     caplog.set_level(logging.INFO, logger="vpr")
     return caplog
