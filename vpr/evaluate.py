@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from tqdm import tqdm
 
-from . import geo
+from . import geo, holdout
 from .datasets import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth
 from .errors import ConfigError, VprError, require_folder
 from .images import read_image
@@ -29,6 +29,7 @@ from .metrics import (
     recall_at_n,
 )
 from .retrieval import METHODS, SHORTLIST, Retriever
+from .sequence import rank_sequences
 
 STAGE_NAMES = ("exact", "ann", "rerank")
 
@@ -42,6 +43,7 @@ class Run:
     ranked: list[np.ndarray] = field(default_factory=list)
     confidence: list[float] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
+    sequence_length: int | None = None
 
 
 def index_images(index: Index) -> list[GeoImage]:
@@ -81,6 +83,7 @@ def _evaluate_query(
     t0 = time.perf_counter()
     qf, _ = retriever.encode(gray)
     encode_ms = (time.perf_counter() - t0) * 1e3
+    descriptor = {"vlad": qf.vlad, "netvlad": qf.netvlad}
     cache: dict = {}
     for method in methods:
         for stage in ("exact", "ann"):
@@ -96,6 +99,7 @@ def _evaluate_query(
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
             run.ranked.append(np.array([m.pos for m in matches[:depth]], np.int64))
             run.confidence.append(float(matches[0].inliers or 0) if matches else -math.inf)
+    return descriptor
 
 
 def main(
@@ -110,104 +114,71 @@ def main(
     limit: int | None = None,
     verify: dict | None = None,
     allow_overlap: bool = False,
+    sequence: int | None = None,
 ) -> dict:
     """Evaluate the queries of a dataset against an index; writes the report files into out.
     methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors).
     Queries that are database images, or images the index's learned descriptor was trained on, are
-    refused (they would score themselves) unless allow_overlap."""
+    refused (they would score themselves) unless allow_overlap. sequence L: also rank each query with
+    the L-1 frames before it in its traverse (stage `sequence`, see vpr.sequence)."""
     require_folder(Path(out), "--out")
     bad = [m for m in methods or () if m not in METHODS]
     if bad:
         raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
     with Index.load(index_path) as index:
-        return _evaluate(
-            index,
-            queries,
-            out,
-            methods,
-            recall_values,
-            radius_m,
-            shortlist,
-            rerank,
-            limit,
-            verify,
-            allow_overlap,
+        opts = SimpleNamespace(
+            methods=methods,
+            recall_values=recall_values,
+            radius_m=radius_m,
+            shortlist=shortlist,
+            rerank=rerank,
+            limit=limit,
+            verify=verify,
+            allow_overlap=allow_overlap,
+            sequence=sequence,
         )
+        return _evaluate(index, queries, out, opts)
 
 
-def held_out(db_images: list[GeoImage], qims: list[GeoImage], trained_on: list[str], allow: bool) -> dict:
-    """How many queries are database images (the same file, or the same bytes under another name) or
-    training images; VprError unless allow (then a warning). The counts go into the report."""
-    db_paths = {str(im.path.resolve()) for im in db_images}
-    by_size: dict[int, list[Path]] = {}
-    for im in db_images:
-        if im.path.is_file():
-            by_size.setdefault(im.path.stat().st_size, []).append(im.path)
-    same = [q for q in qims if str(q.path.resolve()) in db_paths or _same_bytes(q.path, by_size)]
-    trained = [q for q in qims if str(q.path.resolve()) in set(trained_on)]
-    for found, what, fix in (
-        (same, "are database images of the index", "hold queries out (`vpr dataset split`)"),
-        (trained, "were used to train the index's learned descriptor", "evaluate on places it never saw"),
-    ):
-        if found:
-            msg = f"{len(found)} of {len(qims)} queries {what} (e.g. {found[0].path}): they would find themselves"
-            if not allow:
-                raise VprError(f"{msg}; {fix}, or pass --allow-overlap to score them anyway")
-            logger.warning("%s; scored anyway (--allow-overlap)", msg)
-    return {"queries_in_database": len(same), "queries_in_training": len(trained)}
-
-
-def _same_bytes(path: Path, by_size: dict[int, list[Path]]) -> bool:
-    """Whether a database file of the same size has the same content."""
-    if not path.is_file():
-        return False
-    candidates = by_size.get(path.stat().st_size, [])
-    if not candidates:
-        return False
-    digest = _sha256(path)
-    return any(_sha256(c) == digest for c in candidates)
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _evaluate(
-    index, queries, out, methods, recall_values, radius_m, shortlist, rerank, limit, verify, allow_overlap
-) -> dict:
-    methods = methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
-    retriever = Retriever(index, verify)
-    qims = (queries.queries or queries.database)[:limit]
+def _evaluate(index, queries, out, o: SimpleNamespace) -> dict:
+    """o: main's options (methods, recall_values, radius_m, shortlist, rerank, limit, verify,
+    allow_overlap, sequence)."""
+    methods = o.methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
+    retriever = Retriever(index, o.verify)
+    qims = (queries.queries or queries.database)[: o.limit]
     if not qims:
         raise VprError(f"{queries.name}: no query images")
     db_images = index_images(index)
     trained_on = index.netvlad.meta.get("trained_on", []) if index.netvlad is not None else []
-    overlap = held_out(db_images, qims, trained_on, allow_overlap)
+    overlap = holdout.check(db_images, qims, trained_on, o.allow_overlap)
     gt_set = Dataset(queries.name, queries.format, queries.root, db_images, qims, queries.place_tolerance)
     try:
-        positives = ground_truth(gt_set, radius_m)
+        positives = ground_truth(gt_set, o.radius_m)
     except ValueError as exc:
         raise VprError(f"cannot compute ground truth: {exc}") from None
-    depth = max(recall_values)
-    stages = STAGE_NAMES if rerank else STAGE_NAMES[:2]
+    depth = max(o.recall_values)
+    stages = STAGE_NAMES if o.rerank else STAGE_NAMES[:2]
     runs = {(m, s): Run(m, s) for m in methods for s in stages}
     t_start = time.perf_counter()
-    failed = _run_queries(retriever, qims, runs, methods, depth, shortlist, rerank)
+    failed, descriptors = _run_queries(retriever, qims, runs, methods, depth, o.shortlist, o.rerank)
+    if o.sequence:
+        seq = _sequence_run(index, db_images, qims, descriptors, runs, o.sequence, depth)
+        runs[(seq.method, seq.stage)] = seq
     wall_s = time.perf_counter() - t_start
     has_pos = np.array([len(p) > 0 for p in positives])
-    results, curves = _results(runs, positives, has_pos, recall_values, len(qims))
+    results, curves = _results(runs, positives, has_pos, o.recall_values, len(qims))
     report = {
         "index": str(index.dir),
         "index_version": index.version,
         "queries": queries.name,
-        "radius_m": radius_m,
+        "radius_m": o.radius_m,
         "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
         "num_queries": len(qims),
         "database_images": len(db_images),
         "num_queries_without_positives": int((~has_pos).sum()),
         **overlap,
         "unreadable_queries": failed,
-        "shortlist": shortlist,
+        "shortlist": o.shortlist,
         "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
         "or sharing a place label; ties by lower database id; PR confidence = top-1 score "
         "(rerank: top-1 inliers), recall over all queries with positives",
@@ -220,17 +191,29 @@ def _evaluate(
     return report
 
 
-def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: int, rerank: bool) -> list[str]:
-    """Every query through every method and stage into runs; the errors of unreadable queries."""
-    failed = []
+def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: int, rerank: bool):
+    """Every query through every method and stage into runs; (the errors of unreadable queries, each
+    query's global descriptor for the sequence stage)."""
+    failed, descriptors = [], []
     for q in tqdm(qims, desc="eval", unit="query"):
         try:
             gray = read_image(q.path)
         except VprError as exc:
             failed.append(str(exc))
             gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer
-        _evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank)
-    return failed
+        descriptors.append(_evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank))
+    return failed, descriptors
+
+
+def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, depth: int) -> Run:
+    """The `sequence` stage (vpr.sequence) as a run; latency includes the query's own encoding."""
+    kind = "netvlad" if "netvlad" in index.kinds else "vlad"
+    run = Run(f"{kind} x{length}", "sequence", sequence_length=length)
+    encode_ms = runs[next(iter(runs))].latency_ms  # the first stage's latency includes the encoding
+    run.ranked, run.confidence, run.latency_ms = rank_sequences(
+        index, db_images, qims, descriptors, length, depth, encode_ms
+    )
+    return run
 
 
 def _results(runs: dict, positives, has_pos: np.ndarray, recall_values, num_queries: int):
@@ -249,6 +232,7 @@ def _results(runs: dict, positives, has_pos: np.ndarray, recall_values, num_quer
                 "auc_pr": round(auc_pr(p, r), 4),
                 "recall_at_100p": round(recall_at_full_precision(p, r), 4),
                 "latency_ms": latency_summary(run.latency_ms),
+                **({"sequence_length": run.sequence_length} if run.sequence_length else {}),
             }
         )
     return results, curves

@@ -71,6 +71,7 @@ def info(args) -> None:
         "queries": len(ds.queries),
         "skipped": ds.skipped,
         "bbox": ds.bbox(),
+        "order": _order(ds),
     }
     if ds.queries:
         try:
@@ -101,3 +102,17 @@ def split(args) -> None:
     held = hold_out(ds, args.every, args.offset)
     out = csv_manifest.write(held, Path(args.out))
     print(f"wrote {out}: {len(held.database)} database images, {len(held.queries)} queries")
+
+
+def _order(ds) -> str:
+    """How the images are ordered within their traverses (folders), for sequence matching."""
+    from ..sequence import traverse_order
+
+    parts = []
+    for role, images in (("database", ds.database), ("queries", ds.queries)):
+        if images:
+            traverses = len({im.path.parent for im in images})
+            parts.append(
+                f"{role}: {traverses} traverse{'s' * (traverses > 1)} by {traverse_order(images)[1]}"
+            )
+    return "; ".join(parts)

@@ -38,6 +38,12 @@ def register(sub) -> None:
     add_verify_args(p)
     p.add_argument("--limit", type=positive_int, help="evaluate only the first N queries")
     p.add_argument(
+        "--sequence",
+        type=positive_int,
+        metavar="L",
+        help="also rank each query with the L-1 frames before it in its traverse (stage `sequence`)",
+    )
+    p.add_argument(
         "--allow-overlap",
         action="store_true",
         help="score queries that are database images or training images too (refused by default: they "
@@ -63,6 +69,7 @@ def run(args) -> None:
         args.limit,
         verify_options(args),
         allow_overlap=args.allow_overlap,
+        sequence=args.sequence,
     )
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")
