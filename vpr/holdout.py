@@ -20,7 +20,8 @@ def check(db_images: list[GeoImage], qims: list[GeoImage], trained_on: list[str]
         if im.path.is_file():
             by_size.setdefault(im.path.stat().st_size, []).append(im.path)
     same = [q for q in qims if str(q.path.resolve()) in db_paths or _same_bytes(q.path, by_size)]
-    trained = [q for q in qims if str(q.path.resolve()) in set(trained_on)]
+    seen = set(trained_on)
+    trained = [q for q in qims if str(q.path.resolve()) in seen]
     for found, what, fix in (
         (same, "are database images of the index", "hold queries out (`vpr dataset split`)"),
         (trained, "were used to train the index's learned descriptor", "evaluate on places it never saw"),

@@ -11,6 +11,10 @@ from vpr.index import Index
 def test_images_added_and_removed_from_the_command_line_are_in_the_index(index_copy, city, tmp_path, capsys):
     photo = tmp_path / "new.jpg"
     cv2.imwrite(str(photo), cv2.flip(cv2.imread(str(query_paths(city)[3])), 1))
+    assert (
+        cli(["images", "add", str(index_copy), str(tmp_path / "nope.jpg"), "--lat", "1", "--lon", "2"]) == 2
+    )
+    assert "nope.jpg: no such file" in capsys.readouterr().err
     assert cli(["images", "add", str(index_copy), str(photo)]) == 2  # no EXIF GPS and no position given
     assert "no EXIF GPS position; give --lat and --lon" in capsys.readouterr().err
     assert cli(["images", "add", str(index_copy), str(photo), "--lat", "55.8", "--lon", "13.3"]) == 0

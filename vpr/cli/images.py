@@ -62,7 +62,9 @@ def add(args) -> None:
     with writer_lock(Path(args.index), "vpr images add"), Index.load(args.index) as index:
         retriever = Retriever(index)
         for path in map(Path, args.images):
-            data = path.read_bytes() if path.is_file() else b""
+            if not path.is_file():
+                raise VprError(f"{path}: no such file; nothing after it was added")
+            data = path.read_bytes()
             img = decode_image(data, str(path))
             pos = (args.lat, args.lon) if args.lat is not None else gps_from_bytes(data)
             if pos is None:
@@ -70,7 +72,8 @@ def add(args) -> None:
             qf, _ = retriever.encode(img)
             if len(qf.kpts) == 0:
                 raise VprError(f"{path}: no local features, so it could never be matched")
-            ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}.get(sniff_format(data) or "", "jpg")
+            known = {"jpeg": "jpg", "png": "png", "webp": "webp"}.get(sniff_format(data) or "")
+            ext = known or path.suffix.lstrip(".").lower() or "img"
             row = addition_row(path.name, pos[0], pos[1])
             image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
             print(f"added {path} as #{image_id}")
