@@ -135,7 +135,8 @@ def measure(method, queries, database, pairs, models: dict[str, dict]) -> dict[s
     return out
 
 
-def main(data: Path) -> list[dict]:
+def bench_local_features(args) -> list[dict]:
+    data = Path(args.data)
     sets = _pairs(data)
     if not sets:
         raise SystemExit(f"no set with pairs under {data} (needs fordham_places, gardens_point_sample)")

@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import time
+from importlib import import_module
 from pathlib import Path
 
 import numpy as np
@@ -255,6 +256,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# name -> (module, function, whether its result is printed as JSON; the others print their own tables)
+MODULES = {
+    "uploads": ("uploads", "bench_uploads", True),
+    "training": ("training", "bench_training", False),
+    "sequence": ("sequence", "bench_sequence", False),
+    "local-features": ("local_features", "bench_local_features", False),
+    "quality": ("quality", "bench_quality", False),
+    "scale": ("scale", "bench_scale", True),
+}
+
+
 def main() -> None:
     args = build_parser().parse_args()
     setup_logging()
@@ -275,36 +287,13 @@ def main() -> None:
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
         return
-    if args.what == "uploads":
-        from .uploads import bench_uploads
-
-        print(json.dumps({"uploads": bench_uploads(args)}, indent=2))
-        return
-    if args.what == "training":
-        from .training import bench_training
-
-        bench_training(args)
-        return
-    if args.what == "sequence":
-        from .sequence import bench_sequence
-
-        bench_sequence(args)
-        return
-    if args.what == "local-features":
-        from .local_features import main as bench_local_features
-
-        bench_local_features(Path(args.data))
-        return
-    if args.what == "quality":
-        from .quality import bench_quality
-
-        bench_quality(args)
-        return
-    if args.what == "scale":
-        from .scale import bench_scale
-
-        args.cores = args.cores or os.cpu_count()
-        print(json.dumps({"scale": bench_scale(args)}, indent=2))
+    if args.what in MODULES:  # benchmarks in their own modules, imported only when run
+        module, fn, prints = MODULES[args.what]
+        if args.what == "scale":
+            args.cores = args.cores or os.cpu_count()
+        res = getattr(import_module(f"bench.{module}"), fn)(args)
+        if prints:
+            print(json.dumps({args.what: res}, indent=2))
         return
     res = {"index": bench_index, "query": bench_query, "ann": bench_ann}[args.what](args)
     print(json.dumps({args.what: res}, indent=2))

@@ -8,9 +8,6 @@ Starts the server on loopback, sends N concurrent queries of one large but small
 
 from __future__ import annotations
 
-import socket
-import subprocess
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -18,6 +15,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from service.process import Server
 
 
 def _rss_mb(pid: int) -> float:
@@ -34,22 +33,9 @@ def bench_uploads(args) -> dict:
     ramp = np.linspace(0, 255, side, dtype=np.float32)
     img = np.stack([np.add.outer(ramp, ramp) / 2] * 3, axis=2).astype(np.uint8)
     png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "vpr.cli", "serve", str(args.index), "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
+    server = Server(Path(args.index))  # started and ready
+    proc, url = server.proc, server.url
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
         idle = _rss_mb(proc.pid)
         peak, done = [idle], threading.Event()
 
@@ -75,8 +61,7 @@ def bench_uploads(args) -> dict:
         done.set()
         sampler.join()
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        server.stop()
     statuses = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
     return {
         "clients": args.clients,

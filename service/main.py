@@ -68,6 +68,7 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     def page() -> FileResponse:
         return FileResponse(STATIC / "index.html")
 
+    app.state.csp = csp(settings.tile_url)  # once: every answer carries it
     _add_error_handlers(app)
     app.middleware("http")(_count_and_secure)
     return app
@@ -145,8 +146,6 @@ async def _count_and_secure(request: Request, call_next):
         method = request.method if request.method in KNOWN_METHODS else "other"
         state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
     if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
-        state = getattr(request.app.state, "vpr", None)
-        tiles = state.settings.tile_url if state is not None else None
-        response.headers.setdefault("Content-Security-Policy", csp(tiles))
+        response.headers.setdefault("Content-Security-Policy", request.app.state.csp)
         response.headers.setdefault("X-Content-Type-Options", "nosniff")
     return response

@@ -211,7 +211,7 @@ def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, 
     run = Run(f"{kind} x{length}", "sequence", sequence_length=length)
     encode_ms = runs[next(iter(runs))].latency_ms  # the first stage's latency includes the encoding
     run.ranked, run.confidence, run.latency_ms = rank_sequences(
-        index, db_images, qims, descriptors, length, depth, encode_ms
+        index, kind, db_images, qims, descriptors, length, depth, encode_ms
     )
     return run
 

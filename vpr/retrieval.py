@@ -5,19 +5,23 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
-from .images import DEFAULT_MAX_PIXELS, decode_image
+from .datasets.exif import gps_from_bytes
+from .errors import ConfigError, ImageError
+from .images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
 from .index import Index
 from .index.encode import encode, extract
+from .index.live import addition_row
 from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .verify import Verification, resolve_mode, verify_conf, verify_pair
 
 METHODS = ("bovw", "vlad", "netvlad", "fused")
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
+STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
 STAGES = ("exact", "ann")
 RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
 # Every stream's list is fused at this depth whatever top_k or the shortlist, so a query's answer never
@@ -242,6 +246,35 @@ class Retriever:
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms
         return res
+
+    def prepare_addition(
+        self,
+        data: bytes,
+        source: str,
+        name: str,
+        pos: tuple[float, float] | None = None,
+        heading: float | None = None,
+        key: str | None = None,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+        allowed: tuple[str, ...] | None = None,
+        hint: str = "give its position",
+    ) -> tuple[dict, QueryFeatures, str]:
+        """(metadata row, features, file extension) of an image to add to the index (the service's
+        POST /v1/images and `vpr images add`): decoded under the limits, placed at pos or its EXIF GPS,
+        encoded; ImageError 422 when it has no position or could never be matched."""
+        img = decode_image(data, source, max_pixels, allowed)
+        pos = pos if pos is not None else gps_from_bytes(data)
+        if pos is None:
+            raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
+        qf, _ = self.encode(img)
+        if len(qf.kpts) == 0:
+            raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
+        ext = (
+            STORED_EXTENSIONS.get(sniff_format(data) or "")
+            or Path(source).suffix.lstrip(".").lower()
+            or "img"
+        )
+        return addition_row(name, pos[0], pos[1], heading, key), qf, ext
 
     def _matches(self, positions: np.ndarray, scores: np.ndarray) -> list[Match]:
         rows = self.index.rows(positions.tolist())

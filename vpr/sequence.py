@@ -105,11 +105,12 @@ class SequenceMatcher:
         return top_k(scores, pos, k)
 
 
-def rank_sequences(index, db_images, qims, descriptors, length: int, depth: int, encode_ms: list[float]):
+def rank_sequences(
+    index, kind: str, db_images, qims, descriptors, length: int, depth: int, encode_ms: list[float]
+):
     """(ranked positions, top-1 score, latency ms) per query for `vpr eval --sequence`: each query with
-    the length-1 frames before it in its traverse, on the learned descriptor when the index has it, else
-    VLAD; removed images left out; a query's latency adds its own encoding (encode_ms)."""
-    kind = "netvlad" if "netvlad" in index.kinds else "vlad"
+    the length-1 frames before it in its traverse, on the global descriptor of this kind; removed images
+    left out; a query's latency adds its own encoding (encode_ms)."""
     folders = {f: i for i, f in enumerate(sorted({str(im.path.parent) for im in db_images}))}
     db_traverse = np.array([folders[str(im.path.parent)] for im in db_images])
     matcher = SequenceMatcher(

@@ -8,9 +8,7 @@ import cv2
 from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
 from fastapi.responses import Response
 
-from vpr.datasets.exif import gps_from_bytes
-from vpr.images import decode_image, resize_max_side, sniff_format
-from vpr.index.live import addition_row
+from vpr.images import resize_max_side
 
 from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut, errors
@@ -45,17 +43,18 @@ async def add_image(
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
 
     def run() -> dict:
-        gray = decode_image(
-            data, image.filename or "upload", state.settings.max_pixels, state.settings.allowed_formats
+        source = image.filename or "upload"
+        row, qf, ext = state.retriever.prepare_addition(
+            data,
+            source,
+            name or source,
+            None if lat is None else (lat, lon),
+            heading,
+            idempotency_key,
+            state.settings.max_pixels,
+            state.settings.allowed_formats,
+            hint="send lat and lon",
         )
-        pos = (lat, lon) if lat is not None else gps_from_bytes(data)
-        if pos is None:
-            raise HTTPException(422, "the image has no EXIF GPS position; send lat and lon")
-        qf, _ = state.retriever.encode(gray)
-        if len(qf.kpts) == 0:
-            raise HTTPException(422, "the image has no local features, so it could never be matched")
-        row = addition_row(name or image.filename or "upload", pos[0], pos[1], heading, idempotency_key)
-        ext = {"jpeg": "jpg", "png": "png", "webp": "webp"}[sniff_format(data)]
         with state.lock.write():
             if (earlier := _earlier_answer(state, idempotency_key)) is not None:
                 return earlier  # the same key raced in while this one computed

@@ -51,10 +51,7 @@ def register(sub) -> None:
 
 
 def add(args) -> None:
-    from ..datasets.exif import gps_from_bytes
-    from ..images import decode_image, sniff_format
     from ..index import Index, writer_lock
-    from ..index.live import addition_row
     from ..retrieval import Retriever
 
     if (args.lat is None) != (args.lon is None):
@@ -64,17 +61,11 @@ def add(args) -> None:
         for path in map(Path, args.images):
             if not path.is_file():
                 raise VprError(f"{path}: no such file; nothing after it was added")
+            pos = None if args.lat is None else (args.lat, args.lon)
             data = path.read_bytes()
-            img = decode_image(data, str(path))
-            pos = (args.lat, args.lon) if args.lat is not None else gps_from_bytes(data)
-            if pos is None:
-                raise VprError(f"{path}: no EXIF GPS position; give --lat and --lon")
-            qf, _ = retriever.encode(img)
-            if len(qf.kpts) == 0:
-                raise VprError(f"{path}: no local features, so it could never be matched")
-            known = {"jpeg": "jpg", "png": "png", "webp": "webp"}.get(sniff_format(data) or "")
-            ext = known or path.suffix.lstrip(".").lower() or "img"
-            row = addition_row(path.name, pos[0], pos[1])
+            row, qf, ext = retriever.prepare_addition(
+                data, str(path), path.name, pos, hint="give --lat and --lon"
+            )
             image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
             print(f"added {path} as #{image_id}")
 
@@ -112,8 +103,9 @@ def export(args) -> None:
         out = Path(args.out)
         if out.suffix != ".npz" or not out.parent.is_dir():
             raise VprError(f"--out {out}: needs a .npz file in a folder that exists")
-        np.savez(out, ids=index.ids_of(live), vectors=index.vectors(args.kind)[live])
-        print(f"wrote {len(live)} {args.kind} descriptors ({index.vectors(args.kind).shape[1]}-d) to {out}")
+        vectors = index.vectors(args.kind)[live]
+        np.savez(out, ids=index.ids_of(live), vectors=vectors)
+        print(f"wrote {len(live)} {args.kind} descriptors ({vectors.shape[1]}-d) to {out}")
 
 
 def versions(args) -> None:
