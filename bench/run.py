@@ -241,6 +241,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
     )
     p.add_argument("--lengths", default="1,2,5,10,20", help="sequence lengths (default 1,2,5,10,20)")
+    p.add_argument(
+        "--sizes",
+        default="10000,100000",
+        help="database sizes for the per-frame cost (synthetic descriptors; default 10000,100000; '' skips)",
+    )
+    p.add_argument("--recall", action=argparse.BooleanOptionalAction, default=True, help="the nordland part")
     p = sub.add_parser("training", help="vpr train vs its k-means initialisation on held-out places")
     p.add_argument(
         "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"

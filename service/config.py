@@ -19,6 +19,9 @@ class Settings(BaseSettings):
     body_timeout_s: float = 30.0  # the whole request body must arrive within this; else 408
     header_timeout_s: float = 10.0  # a connection that sends no complete request headers is closed
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
+    max_sequence_frames: int = 100  # frames of one POST /v1/query/sequence (longer runs: sessions)
+    max_sessions: int = 64  # open streaming sessions (each holds L x N floats); beyond: 429
+    session_ttl_s: float = 300.0  # a session idle this long is closed
     allowed_formats: tuple[str, ...] = ALLOWED_FORMATS
     thumbnail_px: int = 200
     # map tiles under the page's map, from a tile server you run or may use, e.g.

@@ -25,7 +25,8 @@ from vpr.retrieval import Retriever
 from .config import Settings
 from .deps import MISSING_IMAGE
 from .limits import BodyLimitMiddleware
-from .routers import images, query, system
+from .routers import images, query, sequence, system
+from .sessions import Sessions
 from .state import State
 
 STATIC = Path(__file__).parent / "static"
@@ -60,7 +61,7 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
     )
-    for router in (query.router, images.router, system.router):
+    for router in (query.router, sequence.router, images.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
@@ -82,6 +83,7 @@ def _lifespan(settings: Settings, index: Index | None):
             served = index if index is not None else Index.load(settings.index)
             state = State(settings, served, Retriever(served, time_budget_ms=settings.verify_budget_ms))
             state.slots = asyncio.Semaphore(settings.max_concurrency)
+            state.sessions = Sessions(settings.max_sessions, settings.session_ttl_s)
             app.state.vpr = state
             logger.info(
                 "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",

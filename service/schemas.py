@@ -16,11 +16,12 @@ class ErrorOut(BaseModel):
 ERROR_TEXT = {
     400: "bad input (an empty, truncated or unreadable image, a missing field)",
     401: "a change without the configured token",
-    404: "no such image",
+    404: "no such image or session",
     408: "the request body arrived too slowly",
     413: "upload or image too large",
     415: "unsupported image format",
     422: "a parameter out of range or missing",
+    429: "too many open sessions (see Retry-After)",
     503: "overloaded, still loading, or the search backend is unreachable (see Retry-After)",
     504: "over the time budget",
 }
@@ -85,3 +86,40 @@ class IndexOut(BaseModel):
     configuration: dict
     created: str
     tile_url: str | None = None  # the map tile server the page may load tiles from (VPR_TILE_URL)
+
+
+class SequenceMatchOut(BaseModel):
+    id: int
+    name: str
+    lat: float | None
+    lon: float | None
+    score: float  # sequence score: mean z-normalised similarity along the best velocity line
+
+
+class PositionOut(BaseModel):
+    lat: float
+    lon: float
+
+
+class FrameOut(BaseModel):
+    frame: int  # frames matched in this sequence so far, this one included
+    sequence_frames: int  # frames the score is computed over (at most sequence_length)
+    sequence_length: int
+    matches: list[SequenceMatchOut]
+    position: PositionOut | None  # the best match's
+    index_version: str
+    timings_ms: dict[str, float]
+    filename: str | None = None
+    restarted: bool = False  # additions changed the database: the session's sequence started again
+
+
+class SequenceOut(BaseModel):
+    frames: list[FrameOut]
+    index_version: str
+
+
+class SessionOut(BaseModel):
+    id: str
+    sequence_length: int
+    idle_expiry_s: float
+    frames_url: str

@@ -15,6 +15,7 @@ from vpr.retrieval import Retriever
 
 from .config import Settings
 from .metrics import Metrics
+from .sessions import Sessions
 
 
 class RWLock:
@@ -63,6 +64,7 @@ class State:
     retriever: Retriever
     lock: RWLock = field(default_factory=RWLock)
     metrics: Metrics = field(default_factory=Metrics)
+    sessions: Sessions | None = None
     slots: asyncio.Semaphore | None = None
     pending: int = 0  # requests computing or waiting for a slot (touched only on the event loop)
 

@@ -24,8 +24,8 @@ def _confused(db, truth, seed=1, weight=0.55):
 
 
 def _run(matcher, frames):
-    matcher.reset()
-    return [int(matcher.top(f, 1)[1][0]) for f in frames]
+    stream = matcher.stream()
+    return [int(stream.top(f, 1)[1][0]) for f in frames]
 
 
 def test_a_sequence_resolves_what_single_frames_cannot():

@@ -29,7 +29,7 @@ from .metrics import (
     recall_at_n,
 )
 from .retrieval import METHODS, SHORTLIST, Retriever
-from .sequence import rank_sequences
+from .sequence import rank_sequences, sequence_kind
 
 STAGE_NAMES = ("exact", "ann", "rerank")
 
@@ -48,20 +48,7 @@ class Run:
 
 def index_images(index: Index) -> list[GeoImage]:
     """Every image of the index (live additions included) in position order."""
-    return [
-        GeoImage(
-            Path(r["path"]),
-            r["lat"],
-            r["lon"],
-            r.get("easting"),
-            r.get("northing"),
-            r.get("zone"),
-            r.get("heading"),
-            r.get("timestamp"),
-            r.get("place"),
-        )
-        for r in index.all_rows()
-    ]
+    return [GeoImage.from_row(r) for r in index.all_rows()]
 
 
 def memory_report(index: Index) -> dict:
@@ -207,7 +194,7 @@ def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: in
 
 def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, depth: int) -> Run:
     """The `sequence` stage (vpr.sequence) as a run; latency includes the query's own encoding."""
-    kind = "netvlad" if "netvlad" in index.kinds else "vlad"
+    kind = sequence_kind(index)
     run = Run(f"{kind} x{length}", "sequence", sequence_length=length)
     encode_ms = runs[next(iter(runs))].latency_ms  # the first stage's latency includes the encoding
     run.ranked, run.confidence, run.latency_ms = rank_sequences(

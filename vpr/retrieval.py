@@ -98,6 +98,15 @@ class Retriever:
             timings["netvlad"] = (time.perf_counter() - t2) * 1e3
         return QueryFeatures(kpts, desc, e.words, v, nv), timings
 
+    def describe(self, gray: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
+        """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
+        if kind == "netvlad" and self.index.netvlad is not None:
+            t0 = time.perf_counter()
+            v = self.index.netvlad([gray])[0]
+            return v, {"netvlad": (time.perf_counter() - t0) * 1e3}
+        qf, timings = self.encode(gray)
+        return (qf.netvlad if kind == "netvlad" else qf.vlad), timings
+
     def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior):
         if kind == "netvlad" and qf.netvlad is None:
             raise ConfigError(

@@ -63,69 +63,138 @@ def traverse_order(images) -> tuple[np.ndarray, str]:
 
 
 class SequenceMatcher:
-    """Scores database frames for a stream of query frames (feed them in their traverse's order)."""
+    """The database side of sequence matching: its descriptors in traverse order; shared by every
+    query stream (`stream()`), which holds only its own last L rows."""
 
-    def __init__(self, db_vectors: np.ndarray, db_order: np.ndarray, db_traverse: np.ndarray, conf=None):
-        """db_vectors [N, d] unit; db_order: positions in traverse order; db_traverse [N]: traverse id."""
-        self.conf = sequence_conf(conf)
-        self.db = np.asarray(db_vectors, np.float32)  # not reordered: no second copy of the database
+    def __init__(self, db_vectors, db_order: np.ndarray, db_traverse: np.ndarray, conf=None, kind=None):
+        """db_vectors [N, d] unit, or a list of arrays whose rows follow each other (an index's version
+        and its live additions: never concatenated into a second copy); db_order: positions in traverse
+        order; db_traverse [N]: traverse id; kind: the descriptor kind they are."""
+        self.conf, self.kind = sequence_conf(conf), kind
+        self.parts = [np.asarray(db_vectors)] if not isinstance(db_vectors, list) else db_vectors
+        self.size = sum(len(p) for p in self.parts)
         self.order = db_order
         trav = np.asarray(db_traverse)[db_order]
         # ordered index of the first frame of each frame's traverse: nothing before it counts
         starts = np.r_[0, np.nonzero(trav[1:] != trav[:-1])[0] + 1]
         self.start = np.repeat(starts, np.diff(np.r_[starts, len(trav)]))
-        self.rows: list[np.ndarray] = []  # z-normalised similarities of the last frames, newest last
 
-    def reset(self) -> None:
-        """A new query traverse begins: forget the frames before."""
-        self.rows = []
+    def similarity(self, v: np.ndarray) -> np.ndarray:
+        """[N] similarities of a query descriptor to the database frames, in position order."""
+        v = np.asarray(v, np.float32)
+        return np.concatenate([np.asarray(p, np.float32) @ v for p in self.parts])
 
-    def push(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Add the next query frame's descriptor; (sequence score [N], positions [N]) in traverse order."""
-        s = (self.db @ np.asarray(v, np.float32))[self.order]
-        self.rows = [*self.rows, (s - s.mean()) / (s.std() + 1e-6)][-self.conf.length :]
-        n = len(self.db)
+    @classmethod
+    def for_index(cls, index, kind: str | None = None, conf=None, images=None) -> SequenceMatcher:
+        """The matcher of a loaded index (live additions included, each folder a traverse) on its
+        learned descriptor, else VLAD; images: the index's images when the caller has them."""
+        from .datasets import GeoImage
+
+        images = images if images is not None else [GeoImage.from_row(r) for r in index.all_rows()]
+        folders = {f: i for i, f in enumerate(sorted({str(im.path.parent) for im in images}))}
+        traverse = np.array([folders[str(im.path.parent)] for im in images], np.int64)
+        kind = kind or sequence_kind(index)
+        parts = [index.view.vectors[kind], index.view.live_vectors[kind]]
+        return cls(parts, traverse_order(images)[0], traverse, conf, kind)
+
+    def stream(self, length: int | None = None) -> SequenceStream:
+        """A query stream matching its last `length` frames (default: the matcher's)."""
+        return SequenceStream(self, length)
+
+    def score(self, rows: list[np.ndarray]) -> np.ndarray:
+        """[N] sequence score in traverse order of the ordered database frames, rows newest last."""
+        n = self.size
         best = np.full(n, -np.inf, np.float32)
         u = np.arange(n)
         for vel in self.conf.velocities:
             total, count = np.zeros(n, np.float32), np.zeros(n, np.float32)
-            for k, row in enumerate(reversed(self.rows)):
+            for k, row in enumerate(reversed(rows)):
                 back = u - round(vel * k)
                 ok = back >= self.start
                 total[ok] += row[back[ok]]
                 count[ok] += 1
             best = np.maximum(best, total / np.maximum(count, 1))
-        return best, self.order
+        return best
 
-    def top(self, v: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """push(v), then the k best (scores, positions), ties by the lower position."""
+
+def sequence_kind(index) -> str:
+    """The descriptor sequences are matched on: the learned one when the index has it."""
+    return "netvlad" if "netvlad" in index.kinds else "vlad"
+
+
+class SequenceStream:
+    """One query traverse being matched: feed its frames in order (push/top), reset() between traverses.
+    Holds the last L z-normalised similarity rows (L x N floats) and nothing else."""
+
+    def __init__(self, matcher: SequenceMatcher, length: int | None = None):
+        self.matcher = matcher
+        self.length = sequence_conf({"length": length}).length if length else matcher.conf.length
+        self.rows: list[np.ndarray] = []  # newest last
+        self.frames = 0  # pushed since the last reset
+
+    def reset(self) -> None:
+        """A new query traverse begins: forget the frames before."""
+        self.rows, self.frames = [], 0
+
+    def push(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Add the next query frame's descriptor; (sequence score [N], positions [N]) in traverse order."""
+        m = self.matcher
+        s = m.similarity(v)[m.order]
+        self.rows = [*self.rows, (s - s.mean()) / (s.std() + 1e-6)][-self.length :]
+        self.frames += 1
+        return m.score(self.rows), m.order
+
+    def top(self, v: np.ndarray, k: int, dead: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """push(v), then the k best (scores, positions), ties by the lower position; positions where
+        dead [N] is true (removed images) never answer."""
         from .search import top_k
 
         scores, pos = self.push(v)
+        if dead is not None and dead.any():
+            keep = ~dead[pos]
+            scores, pos = scores[keep], pos[keep]
         return top_k(scores, pos, k)
 
 
-def rank_sequences(
-    index, kind: str, db_images, qims, descriptors, length: int, depth: int, encode_ms: list[float]
-):
+def rank_sequences(index, kind: str, db_images, qims, descriptors, length: int, depth: int, encode_ms):
     """(ranked positions, top-1 score, latency ms) per query for `vpr eval --sequence`: each query with
     the length-1 frames before it in its traverse, on the global descriptor of this kind; removed images
     left out; a query's latency adds its own encoding (encode_ms)."""
-    folders = {f: i for i, f in enumerate(sorted({str(im.path.parent) for im in db_images}))}
-    db_traverse = np.array([folders[str(im.path.parent)] for im in db_images])
-    matcher = SequenceMatcher(
-        index.vectors(kind), traverse_order(db_images)[0], db_traverse, {"length": length}
-    )
+    stream = SequenceMatcher.for_index(index, kind, {"length": length}, images=db_images).stream()
     dead = ~index.alive
     ranked, conf, latency = [None] * len(qims), [0.0] * len(qims), [0.0] * len(qims)
     previous = None
     for i in traverse_order(qims)[0].tolist():
         if str(qims[i].path.parent) != previous:  # a new query traverse: no frames before
-            matcher.reset()
+            stream.reset()
             previous = str(qims[i].path.parent)
         t0 = time.perf_counter()
-        s, pos = matcher.top(descriptors[i][kind], depth + int(dead.sum()))
-        keep = ~dead[pos]
-        ranked[i], conf[i] = pos[keep][:depth], float(s[keep][0]) if keep.any() else -math.inf
+        s, pos = stream.top(descriptors[i][kind], depth, dead)
+        ranked[i], conf[i] = pos, float(s[0]) if len(s) else -math.inf
         latency[i] = encode_ms[i] + (time.perf_counter() - t0) * 1e3
     return ranked, conf, latency
+
+
+def answer_frame(retriever, stream: SequenceStream, gray: np.ndarray, top_k: int) -> dict:
+    """The next frame of a query sequence (`vpr query --sequence`, the service's sequence endpoints):
+    its descriptor pushed onto the stream; the top_k database frames by sequence score (removed images
+    left out), the best one's position, and timings."""
+    index = retriever.index
+    v, timings = retriever.describe(gray, stream.matcher.kind)
+    t0 = time.perf_counter()
+    scores, pos = stream.top(v, top_k, ~index.alive)
+    timings["sequence"] = (time.perf_counter() - t0) * 1e3
+    matches = [
+        {"id": r["id"], "name": r["name"], "lat": r["lat"], "lon": r["lon"], "score": round(float(s), 4)}
+        for r, s in zip(index.rows(pos.tolist()), scores.tolist())
+    ]
+    best = matches[0] if matches else None
+    return {
+        "frame": stream.frames,
+        "sequence_frames": len(stream.rows),
+        "sequence_length": stream.length,
+        "matches": matches,
+        "position": None if best is None or best["lat"] is None else {"lat": best["lat"], "lon": best["lon"]},
+        "index_version": index.version,
+        "timings_ms": {k: round(t, 2) for k, t in timings.items()},
+    }

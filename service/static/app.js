@@ -124,7 +124,13 @@ async function query(file) {
   const e = out.estimate;
   $("estimate").textContent = e ? `estimate: ${e.lat.toFixed(6)}, ${e.lon.toFixed(6)} ± ${e.uncertainty_m.toFixed(0)} m (confidence ${e.confidence.toFixed(2)})`
                                 : `no position: ${out.abstain_reason}`;
-  for (const m of out.matches) {
+  showMatches(out.matches);
+  drawMap(e, out.matches);
+}
+
+function showMatches(matches) {
+  $("matches").replaceChildren();
+  for (const m of matches) {
     const li = document.createElement("li");
     li.className = "match" + (m.inliers >= 12 ? " verified" : "");
     // names come from uploads: text nodes only, never HTML
@@ -134,13 +140,51 @@ async function query(file) {
     // text nodes with a <wbr> after each separator: long names wrap between their parts, not mid-number
     for (const part of `#${m.id} ${m.name}`.split(/(?<=[_\-@\/])/)) name.append(part, document.createElement("wbr"));
     name.title = m.name; name.className = "name";
-    const facts = `score ${m.score.toFixed(3)} · inliers ${m.inliers ?? "–"}` + (m.distance_m !== undefined && m.distance_m !== null ? ` · ${m.distance_m.toFixed(0)} m` : "");
+    const inliers = m.inliers === undefined ? "" : ` · inliers ${m.inliers ?? "–"}`;
+    const facts = `score ${m.score.toFixed(3)}${inliers}` + (m.distance_m !== undefined && m.distance_m !== null ? ` · ${m.distance_m.toFixed(0)} m` : "");
     li.append(img, name, document.createElement("br"), document.createTextNode(facts));
     $("matches").appendChild(li);
   }
-  drawMap(e, out.matches);
 }
 
+function errorText(resp, out) {
+  return `error ${resp.status}: ${typeof out.detail === "string" ? out.detail : JSON.stringify(out.detail)}`;
+}
+
+let playing = null;  // the session being played, or null
+
+async function play(fileList) {
+  const files = [...fileList].filter((f) => /\.(jpe?g|png|webp)$/i.test(f.name))
+    .sort((a, b) => (a.webkitRelativePath || a.name).localeCompare(b.webkitRelativePath || b.name, undefined, { numeric: true }));
+  if (!files.length) { $("status").textContent = "no JPEG, PNG or WebP frames picked"; $("status").className = "error"; return; }
+  const form = new FormData();
+  form.append("length", $("seqlen").value);
+  let resp = await fetch("/v1/sessions", { method: "POST", body: form });
+  let out = await resp.json();
+  if (!resp.ok) { $("status").textContent = errorText(resp, out); $("status").className = "error"; return; }
+  const session = playing = out;
+  $("stop").disabled = false; $("estimate").textContent = "";
+  for (const [i, file] of files.entries()) {
+    if (playing !== session) break;
+    $("preview").src = URL.createObjectURL(file);
+    const frame = new FormData();
+    frame.append("image", file); frame.append("top_k", $("topk").value);
+    resp = await fetch(session.frames_url, { method: "POST", body: frame });
+    out = await resp.json();
+    if (!resp.ok) { $("status").textContent = `frame ${i + 1} (${file.name}): ${errorText(resp, out)}`; $("status").className = "error"; continue; }
+    const best = out.matches[0];
+    $("status").className = "";
+    $("status").textContent = `frame ${i + 1}/${files.length}: ` + (best ? `#${best.id} sequence score ${best.score.toFixed(2)} over ${out.sequence_frames} frames` : "no match");
+    showMatches(out.matches);
+    drawMap(out.position ? { ...out.position, uncertainty_m: 0 } : null, out.matches);
+  }
+  await fetch(`/v1/sessions/${encodeURIComponent(session.id)}`, { method: "DELETE" });
+  if (playing === session) { playing = null; $("stop").disabled = true; }
+}
+
+$("frames").addEventListener("change", (ev) => ev.target.files.length && play(ev.target.files));
+$("frames-dir").addEventListener("change", (ev) => ev.target.files.length && play(ev.target.files));
+$("stop").addEventListener("click", () => { playing = null; $("stop").disabled = true; });
 $("file").addEventListener("change", (ev) => ev.target.files[0] && query(ev.target.files[0]));
 const drop = $("drop");
 drop.addEventListener("dragover", (ev) => { ev.preventDefault(); drop.classList.add("over"); });

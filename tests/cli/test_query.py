@@ -87,3 +87,69 @@ def test_an_index_without_positions_answers_similar_images(tmp_path, city, capsy
     out = json.loads(capsys.readouterr().out)
     assert out["matches"][0]["name"] == q.name and out["matches"][0]["lat"] is None
     assert out["estimate"] is None and "none has a position (lat/lon) in the index" in out["abstain_reason"]
+
+
+def _near(out, place_of_frame, tol=1):
+    """The best match of a frame answer is the frame's own place (city names carry the place index)."""
+    best = out["matches"][0]["name"]
+    return abs(int(best.split("@")[7].split("p")[-1]) - place_of_frame) <= tol
+
+
+def test_a_folder_of_frames_is_matched_as_a_sequence(city_index, city, tmp_path, capsys):
+    folder = tmp_path / "drive"
+    folder.mkdir()
+    frames = query_paths(city)[:12]
+    for p in frames:
+        shutil.copy(p, folder / p.name)
+    (folder / "broken.jpg").write_text("not an image")  # skipped with a warning, the run goes on
+    out_csv = tmp_path / "seq.csv"
+    args = ["query", str(city_index), str(folder), "--sequence", "4", "--json", "--top-k", "3"]
+    assert cli([*args, "--csv", str(out_csv), "--geojson", str(tmp_path / "seq.geojson")]) == 0
+    captured = capsys.readouterr()
+    lines = [json.loads(line) for line in captured.out.splitlines()]
+    assert [a["frame"] for a in lines] == list(range(1, 13))
+    assert [a["sequence_frames"] for a in lines] == [1, 2, 3] + [4] * 9  # the first frames use what they have
+    assert all(_near(a, i) for i, a in enumerate(lines)) and lines[0]["sequence_length"] == 4
+    assert (
+        lines[5]["position"]["lat"] == lines[5]["matches"][0]["lat"] and "sequence" in lines[5]["timings_ms"]
+    )
+    assert "broken.jpg" in captured.err
+    assert len(list(csv.DictReader(out_csv.open()))) == 12 * 3
+    points = json.loads((tmp_path / "seq.geojson").read_text())["features"]
+    assert len(points) == 12 and points[0]["properties"]["sequence_frames"] == 1
+
+
+def test_a_video_is_matched_as_a_sequence_frame_by_frame(city_index, city, tmp_path, capsys):
+    import cv2
+
+    frames = [cv2.imread(str(p)) for p in query_paths(city)[:16]]
+    h, w = frames[0].shape[:2]
+    video = tmp_path / "drive.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (w, h))
+    for f in frames:
+        writer.write(cv2.resize(f, (w, h)))
+    writer.release()
+    assert (
+        cli(["query", str(city_index), str(video), "--stride", "2"]) == 0
+    )  # every other frame: double speed
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 8 and lines[0].startswith("drive.avi#0: #") and lines[-1].endswith("(8 frames)")
+    assert cli(["query", str(city_index), str(video), "--json"]) == 0
+    answers = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(answers) == 16 and sum(_near(a, i) for i, a in enumerate(answers)) >= 15
+
+
+def test_sequence_query_errors(city_index, city, tmp_path, capsys):
+    q = query_paths(city)[0]
+    for extra, message in [
+        ([str(q), "--sequence", "5"], "--sequence needs a folder of frames or a video file"),
+        ([str(tmp_path / "none.mp4")], "none.mp4: no such file or folder"),
+        ([str(city), "--sequence", "3", "--lat", "1", "--lon", "2"], "a position prior (--lat/--lon) is not"),
+        ([str(city), "--sequence", "3", "--show", str(tmp_path / "s.png")], "--show draws one query"),
+    ]:
+        assert cli(["query", str(city_index), *extra]) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    fake = tmp_path / "fake.mp4"
+    fake.write_bytes(b"\0" * 1000)
+    assert cli(["query", str(city_index), str(fake)]) == 2
+    assert "OpenCV cannot open this video" in capsys.readouterr().err

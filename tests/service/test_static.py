@@ -107,3 +107,30 @@ def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index,
         assert browser.execute_script("return window.__xss") is None  # and never run
     finally:
         server.stop()
+
+
+def test_the_page_plays_a_sequence_of_frames(browser, city_index, city, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    index = tmp_path / "index"
+    shutil.copytree(city_index, index)
+    server = Server(index)
+    try:
+        browser.get(server.url + "/")
+        wait = WebDriverWait(browser, 60)
+        wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "40 images"))
+        browser.find_element(By.CSS_SELECTOR, "#sequence summary").click()
+        length = browser.find_element(By.ID, "seqlen")
+        length.clear()
+        length.send_keys("3")
+        frames = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[12:18]
+        browser.find_element(By.ID, "frames").send_keys("\n".join(str(p) for p in frames))
+        wait.until(ec.text_to_be_present_in_element((By.ID, "status"), "frame 6/6: #17 sequence score"))
+        assert "over 3 frames" in browser.find_element(By.ID, "status").text
+        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+        assert first.text.startswith("#17 ") and "inliers" not in first.text
+        wait.until(lambda d: d.find_element(By.ID, "stop").get_attribute("disabled"))  # the session closed
+    finally:
+        server.stop()

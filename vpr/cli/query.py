@@ -12,6 +12,7 @@ from ..errors import ConfigError, VprError
 from ..log import logger
 from ..search import PRIOR_RADIUS_M
 from .args import add_verify_args, latitude, longitude, positive_float, positive_int, verify_options
+from .frames import answer_sequence, check_args, is_video
 
 
 def register(sub) -> None:
@@ -23,10 +24,13 @@ def register(sub) -> None:
         description="Rank database images for a query photo and estimate its position. With a folder of "
         "photos, every one is queried: --csv writes the top-k of each, --pairs an image-pairs file for "
         "structure from motion (hloc's pairs_from_retrieval format: `query database` per line), --geojson "
-        "the estimated positions. An index without positions still answers the similar images.",
+        "the estimated positions. An index without positions still answers the similar images. With "
+        "--sequence L, or a video file, the frames are matched as a sequence: each frame together with the "
+        "L-1 before it (subfolders are separate traverses, frames ordered by the number their names end "
+        "with, else by name), answered frame by frame with the sequence score.",
     )
     p.add_argument("index", help="index directory")
-    p.add_argument("image", help="query image file, or a folder of them")
+    p.add_argument("image", help="query image file, a folder of them, or a video (matched as a sequence)")
     p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
     p.add_argument("--top-k", type=positive_int, default=TOP_K, help=f"matches per query (default {TOP_K})")
     add_verify_args(p)
@@ -38,6 +42,13 @@ def register(sub) -> None:
         default=PRIOR_RADIUS_M,
         help=f"position prior radius (default {PRIOR_RADIUS_M:g} m)",
     )
+    p.add_argument(
+        "--sequence",
+        type=positive_int,
+        metavar="L",
+        help="match a folder of ordered frames (or a video) as a sequence of L frames (a video: 10)",
+    )
+    p.add_argument("--stride", type=positive_int, default=1, help="with a sequence: use every N-th frame")
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
     p.add_argument("--json", action="store_true", help="print one JSON object (one per line for a folder)")
     p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
@@ -55,6 +66,11 @@ def run(args) -> None:
     if (args.lat is None) != (args.lon is None):
         raise ConfigError("a position prior needs both --lat and --lon")
     source = Path(args.image)
+    if not source.exists():
+        raise VprError(f"{source}: no such file or folder")
+    if args.sequence or is_video(source):
+        _query_sequence(args, source)
+        return
     many = source.is_dir()
     paths = list_images(source) if many else [source]
     if many and not paths:
@@ -65,13 +81,29 @@ def run(args) -> None:
         from ..visualize import check_drawing_path
 
         check_drawing_path(Path(args.show))
-    for out in (args.csv, args.pairs, args.geojson):
-        if out and not Path(out).parent.is_dir():
-            raise VprError(f"{out}: the folder {Path(out).parent} does not exist")
+    _check_output_folders(args)
     index = Index.load(args.index)
     retriever = Retriever(index, verify_options(args))
     answers = _answer(args, index, retriever, paths, source if many else source.parent, many)
     _write_outputs(args, answers)
+
+
+def _query_sequence(args, source: Path) -> None:
+    from ..index import Index
+    from ..retrieval import Retriever
+
+    check_args(args)
+    if not (source.is_dir() or is_video(source)):
+        raise ConfigError(f"{source}: --sequence needs a folder of frames or a video file")
+    _check_output_folders(args)
+    index = Index.load(args.index)
+    _write_outputs(args, answer_sequence(args, index, Retriever(index, verify_options(args)), source))
+
+
+def _check_output_folders(args) -> None:
+    for out in (args.csv, args.pairs, args.geojson):
+        if out and not Path(out).parent.is_dir():
+            raise VprError(f"{out}: the folder {Path(out).parent} does not exist")
 
 
 def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -> list[tuple[str, dict]]:
@@ -118,7 +150,9 @@ def _write_outputs(args, answers: list[tuple[str, dict]]) -> None:
             w.writerow(["query", "rank", "id", "name", "score", "inliers", "lat", "lon"])
             for name, out in answers:
                 for rank, m in enumerate(out["matches"], 1):
-                    w.writerow([name, rank, m["id"], m["name"], m["score"], m["inliers"], m["lat"], m["lon"]])
+                    w.writerow(
+                        [name, rank, m["id"], m["name"], m["score"], m.get("inliers"), m["lat"], m["lon"]]
+                    )
         logger.info("wrote the top %d of %d queries to %s", args.top_k, len(answers), args.csv)
     if args.pairs:
         lines = [f"{name} {m['name']}" for name, out in answers for m in out["matches"]]
@@ -130,15 +164,19 @@ def _write_outputs(args, answers: list[tuple[str, dict]]) -> None:
 
 
 def _geojson(answers: list[tuple[str, dict]]) -> dict:
-    """A FeatureCollection: one Point per query with an estimate (lon, lat order, as GeoJSON wants)."""
+    """A FeatureCollection: one Point per query with an estimate (lon, lat order, as GeoJSON wants); a
+    sequence frame's point is its best match's position, with the sequence score."""
     features = []
     for name, out in answers:
-        e = out["estimate"]
+        e = out.get("estimate") or out.get("position")
         if e is None:
             continue
         best = out["matches"][0]
-        props = {"query": name, "uncertainty_m": e["uncertainty_m"], "confidence": e["confidence"]}
-        props |= {"support": e["support"], "best_id": best["id"], "best_name": best["name"]}
+        props = {"query": name, "best_id": best["id"], "best_name": best["name"]}
+        if "estimate" in out:
+            props |= {k: e[k] for k in ("uncertainty_m", "confidence", "support")}
+        else:
+            props |= {"sequence_score": best["score"], "sequence_frames": out["sequence_frames"]}
         geometry = {"type": "Point", "coordinates": [e["lon"], e["lat"]]}
         features.append({"type": "Feature", "geometry": geometry, "properties": props})
     return {"type": "FeatureCollection", "features": features}

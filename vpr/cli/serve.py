@@ -17,6 +17,8 @@ LIMITS = {
     "max_concurrency": (positive_int, "requests computed at once"),
     "max_queue": (bounded(int, 0), "requests waiting for a slot before 503"),
     "request_timeout_s": (bounded(float, 0, open_lo=True), "per-request budget in seconds before 504"),
+    "max_sessions": (positive_int, "open sequence sessions before 429"),
+    "session_ttl_s": (bounded(float, 0, open_lo=True), "seconds a sequence session may stay idle"),
 }
 
 
@@ -26,7 +28,8 @@ def register(sub) -> None:
     p = sub.add_parser(
         "serve",
         help="serve an index over HTTP (API + web page)",
-        description="Start the HTTP service: POST /v1/query, /v1/images, GET /v1/index, /metrics, "
+        description="Start the HTTP service: POST /v1/query, /v1/query/sequence, /v1/sessions, /v1/images, "
+        "GET /v1/index, /metrics, "
         "a web page at /. Limits also come from VPR_* environment variables.",
     )
     p.add_argument("index", help="index directory")

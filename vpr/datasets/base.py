@@ -29,6 +29,12 @@ class GeoImage:
     timestamp: str | None = None
     place: str | None = None
 
+    @classmethod
+    def from_row(cls, r: dict) -> GeoImage:
+        """The image of an index metadata row."""
+        keys = ("lat", "lon", "easting", "northing", "zone", "heading", "timestamp", "place")
+        return cls(Path(r["path"]), **{k: r.get(k) for k in keys})
+
     @property
     def name(self) -> str:
         return self.path.name
