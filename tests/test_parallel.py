@@ -1,8 +1,19 @@
-"""vpr.parallel: the Ray engine builds the same index as the local one."""
+"""vpr.parallel: the Ray engine builds the same index as the local one, in-process and on a cluster of
+a head and a worker node started as separate processes."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from vpr import config
 from vpr.cli import main as cli
@@ -29,3 +40,97 @@ def test_an_unreachable_ray_cluster_is_a_one_line_error(city, tmp_path, capsys):
     args = ["index", str(city), "--out", str(tmp_path / "x"), "--engine", "ray", "--address", "127.0.0.1:1"]
     assert cli(args) == 2
     assert "no Ray cluster answers at 127.0.0.1:1" in capsys.readouterr().err
+
+
+class RayCluster:
+    """A Ray head and a worker node as separate `ray start --block` processes on loopback."""
+
+    def __init__(self, tmp):
+        from service.process import _free_port
+
+        self.port, self.procs = _free_port(), []
+        self.address = f"127.0.0.1:{self.port}"
+        ray = [str(Path(sys.executable).parent / "ray"), "start", "--block", "--num-cpus", "1"]
+        common = ["--include-dashboard", "false", "--disable-usage-stats", "--node-ip-address", "127.0.0.1"]
+        self._start([*ray, "--head", "--port", str(self.port), "--temp-dir", str(tmp), *common[:3]])
+        self._start([*ray, "--address", self.address, *common[3:]])
+
+    def _start(self, cmd):
+        self.procs.append(
+            subprocess.Popen(
+                cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+            )
+        )
+
+    def wait_for_nodes(self, n: int, timeout: float = 90) -> None:
+        code = f"import ray; ray.init(address='{self.address}', logging_level='ERROR'); print(len([x for x in ray.nodes() if x['Alive']]))"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            out = subprocess.run(
+                [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+            )
+            if out.stdout.strip() == str(n):
+                return
+            time.sleep(2)
+        raise RuntimeError(f"the Ray cluster at {self.address} did not get {n} nodes")
+
+    def stop(self) -> None:
+        for p in self.procs:
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                if p.poll() is None:
+                    os.killpg(p.pid, sig)
+                    try:
+                        p.wait(timeout=15)
+                    except subprocess.TimeoutExpired:
+                        continue
+
+
+def _ray_worker_pids() -> list[int]:
+    out = subprocess.run(
+        ["pgrep", "-f", "ray::_RayWorker"], capture_output=True, text=True, check=False
+    ).stdout
+    return [int(x) for x in out.split()]
+
+
+def test_a_ray_cluster_of_two_nodes_builds_the_same_index_despite_a_killed_worker(city, city_index):
+    pytest.importorskip("ray", reason="the scale extra (ray) is not installed")
+    tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths must fit
+    cluster = RayCluster(tmp)
+    out = tmp / "index"
+    try:
+        cluster.wait_for_nodes(2)
+        build = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "vpr.cli",
+                "index",
+                str(city),
+                "--out",
+                str(out),
+                "--engine",
+                "ray",
+                "--address",
+                cluster.address,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        deadline = time.monotonic() + 120
+        while not (pids := _ray_worker_pids()) and time.monotonic() < deadline and build.poll() is None:
+            time.sleep(0.2)
+        assert pids, "no Ray worker ever ran"
+        time.sleep(1)  # mid-build: a job in flight
+        os.kill(pids[0], signal.SIGKILL)
+        _, err = build.communicate(timeout=300)
+        assert build.returncode == 0, err[-2000:]
+        assert "Ray cluster at " + cluster.address in err
+        with Index.load(city_index) as a, Index.load(out) as b:
+            assert list(a.images) == list(b.images)
+            np.testing.assert_allclose(a.vectors("vlad"), b.vectors("vlad"), atol=1e-5)
+            np.testing.assert_allclose(a.vectors("netvlad"), b.vectors("netvlad"), atol=1e-5)
+            assert a.manifest["counts"] == b.manifest["counts"]
+    finally:
+        cluster.stop()
+        shutil.rmtree(tmp, ignore_errors=True)

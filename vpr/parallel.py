@@ -61,6 +61,9 @@ class _RayWorker:
         return fn(job)
 
 
+RAY_RETRIES = 3  # restarts of a Ray worker, and retries of the job it was running
+
+
 class RayEngine:
     """Jobs as Ray actor calls over a cluster (address) or a Ray instance started on this machine.
 
@@ -96,7 +99,10 @@ class RayEngine:
         ray = self.ray
         from ray.util import ActorPool
 
-        actor = ray.remote(num_cpus=1)(_RayWorker)
+        # a worker process that dies (killed, out of memory) is restarted and its job retried, so a lost
+        # worker costs one job's time, not the build
+        retries = {"max_restarts": RAY_RETRIES, "max_task_retries": RAY_RETRIES}
+        actor = ray.remote(num_cpus=1, **retries)(_RayWorker)
         args = ray.put(init_args)  # shipped once to the object store, not once per actor
         actors = [actor.remote(init, args) for _ in range(max(1, min(self.workers, len(jobs))))]
         try:

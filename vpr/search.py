@@ -98,3 +98,13 @@ class SearchView:
         """Positions of the live additions that are not removed."""
         n = self.num_base
         return [p for p in range(n, n + len(self.live_ids)) if self.alive[p]]
+
+
+def bovw_search(view: SearchView, words: np.ndarray, k: int, prior: Prior | None):
+    """(scores, pos) of the k images of highest BoVW cosine (> 0) in the index's own inverted file (the
+    faiss backend's BoVW search, and Milvus's where the server cannot hold sparse vectors)."""
+    s = bovw_scores(view.ivf, view.live_bovw, view.alive, words)
+    cand = np.nonzero(s > 0)[0]
+    if prior is not None:
+        cand = np.intersect1d(cand, within(view.latlon, view.alive, prior))
+    return top_k(s[cand], cand, k)

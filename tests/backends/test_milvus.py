@@ -254,12 +254,12 @@ def test_a_dropped_collection_is_a_one_line_error(milvus_index, city, tmp_path, 
 
 
 def test_an_interrupted_milvus_build_leaves_no_collection(city, tmp_path, monkeypatch):
-    from vpr.backends import milvus
+    from vpr.backends import milvus_rows
 
-    def interrupted(*_):
+    def interrupted(*_, **__):
         raise KeyboardInterrupt  # Ctrl-C while the rows are being inserted
 
-    monkeypatch.setattr(milvus, "milvus_row", interrupted)
+    monkeypatch.setattr(milvus_rows, "milvus_row", interrupted)
     conf = config.resolve("small", {"backend": "milvus", "milvus": {"collection": "unfinished"}})
     with pytest.raises(KeyboardInterrupt):
         build.main(conf, load_dataset(city), tmp_path / "index")

@@ -46,12 +46,7 @@ class FaissBackend(SearchBackend):
         return search.merge_live(D[0], I[0], view.live_vectors[kind], view.alive, v, k)
 
     def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
-        view = self.view
-        s = search.bovw_scores(view.ivf, view.live_bovw, view.alive, words)
-        cand = np.nonzero(s > 0)[0]
-        if prior is not None:
-            cand = np.intersect1d(cand, search.within(view.latlon, view.alive, prior))
-        return search.top_k(s[cand], cand, k)
+        return search.bovw_search(self.view, words, k, prior)
 
     def describe(self) -> str:
         return "faiss " + ", ".join(f"{k} {type(a).__name__}" for k, a in self.ann.items())

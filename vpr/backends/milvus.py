@@ -11,28 +11,28 @@ override the URI recorded in the manifest and supply credentials.
 from __future__ import annotations
 
 import os
-import re
-import uuid
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import ann, search
 from ..errors import BackendError, VprError, VprIndexError
 from ..log import logger
 from ..search import Prior
 from .base import SearchBackend
-from .milvus_connect import connect, disconnect, is_remote, pymilvus_module, reason, resolve_uri
-from .milvus_rows import bbox_filter, milvus_row, sparse
+from .milvus_connect import (
+    capabilities,
+    connect,
+    disconnect,
+    is_remote,
+    pymilvus_module,
+    reason,
+    resolve_uri,
+)
+from .milvus_rows import bbox_filter, collection_name, create_collections, milvus_row, sparse
 
 MAX_TOPK = 16384  # Milvus's largest limit per search
 FLAT_MAX = ann.AUTO_FLAT_MAX  # `auto`: exact FLAT below this many images, HNSW above (as faiss's auto)
-
-
-def _collection_name(index_dir: Path) -> str:
-    slug = re.sub(r"[^0-9a-zA-Z_]", "_", Path(index_dir).resolve().name)[:150] or "index"
-    return f"vpr_{slug}_{uuid.uuid4().hex[:8]}"
 
 
 class MilvusBackend(SearchBackend):
@@ -44,8 +44,16 @@ class MilvusBackend(SearchBackend):
         if not is_remote(uri) and not Path(uri).is_absolute():
             uri = str((view.root / uri).resolve())  # a Lite database inside the index directory
         self.uri, self.collection = uri, section["collection"]
+        # the collection of each descriptor kind: one for all (Milvus 2.4+), or one per kind on a Milvus
+        # that allows one vector field per collection (2.3); older manifests: one for all
+        self.layout = section.get("collections") or {kind: self.collection for kind in view.vectors}
+        self.names = sorted(set(self.layout.values()))
         self._pending = False  # a logged change that has not reached Milvus yet
         self.conf = {**section.get("params", {})}
+        # what the collection holds (recorded at build from the server's capabilities; older manifests:
+        # everything): BoVW as sparse vectors, or in the index's own inverted file; nullable lat/lon
+        self.remote_bovw = section.get("bovw", "milvus") == "milvus"
+        self.nullable = section.get("nullable", True)
         self.client = connect(uri)
         try:
             self._check()
@@ -57,21 +65,23 @@ class MilvusBackend(SearchBackend):
             raise VprIndexError(f"Milvus at {uri}: {reason(exc)}") from None
 
     def _check(self) -> None:
-        """The collection exists, is loaded and holds this index's descriptor kinds and dimensions."""
+        """The collections exist, are loaded and hold this index's descriptor kinds and dimensions."""
         view, uri = self.view, self.uri
-        if not self.client.has_collection(self.collection):
-            raise VprIndexError(
-                f"Milvus at {uri} has no collection {self.collection!r} for index {view.dir}: it was "
-                "dropped, or VPR_MILVUS_URI points at another Milvus; rebuild with "
-                "`vpr index ... --backend milvus`"
-            )
-        self._call("load", self.client.load_collection)
-        fields = {f["name"]: f for f in self.client.describe_collection(self.collection)["fields"]}
+        for name in self.names:
+            if not self.client.has_collection(name):
+                raise VprIndexError(
+                    f"Milvus at {uri} has no collection {name!r} for index {view.dir}: it was "
+                    "dropped, or VPR_MILVUS_URI points at another Milvus; rebuild with "
+                    "`vpr index ... --backend milvus`"
+                )
+            self._call("load", self.client.load_collection, name)
         for kind, x in view.vectors.items():
+            name = self.layout.get(kind, self.collection)
+            fields = {f["name"]: f for f in self.client.describe_collection(name)["fields"]}
             dim = fields.get(kind, {}).get("params", {}).get("dim")
             if dim is None or int(dim) != x.shape[1]:
                 raise VprIndexError(
-                    f"Milvus collection {self.collection!r} has no {x.shape[1]}-d {kind!r} field "
+                    f"Milvus collection {name!r} has no {x.shape[1]}-d {kind!r} field "
                     f"(found {dim}); it does not belong to {view.dir}"
                 )
 
@@ -97,28 +107,33 @@ class MilvusBackend(SearchBackend):
         pymilvus = pymilvus_module()
         mconf = conf["milvus"]
         uri = resolve_uri(mconf["uri"], index_dir)
-        name = mconf["collection"] or _collection_name(index_dir)
+        name = mconf["collection"] or collection_name(index_dir)
         kind_index = (
             mconf["index"] if mconf["index"] != "auto" else ("FLAT" if len(ids) < FLAT_MAX else "HNSW")
         )
         client = connect(uri)
-        created = False
+        created = []
         try:
             if client.has_collection(name):
                 raise VprIndexError(
                     f"Milvus at {uri} already has a collection {name!r}; choose another milvus.collection"
                 )
-            schema, params = cls._schema(client, pymilvus, vectors, kind_index, mconf)
-            client.create_collection(name, schema=schema, index_params=params, consistency_level="Session")
-            created = True
-            logger.info("created Milvus collection %r at %s (%s, %d images)", name, uri, kind_index, len(ids))
-            cls._insert(client, name, int(mconf["batch"]), ids, latlon, vectors, bovw)
+            caps = capabilities(client)
+            if not caps.sparse:
+                logger.warning(
+                    "Milvus at %s is %s, which has no sparse vectors (Milvus 2.4 or later): the BoVW "
+                    "search stays in the index's own inverted file; the global descriptors go to Milvus",
+                    uri,
+                    caps.version,
+                )
+            spec = {"name": name, "index": kind_index, "conf": mconf, "caps": caps}
+            layout = create_collections(client, pymilvus, spec, created, ids, latlon, vectors, bovw)
         except BaseException as exc:
-            if created:  # no version will refer to a half-filled collection
+            for cname in created:  # no version will refer to a half-filled collection
                 try:
-                    client.drop_collection(name)
+                    client.drop_collection(cname)
                 except Exception:  # noqa: BLE001 - best effort; the original error is what matters
-                    logger.warning("could not drop the unfinished Milvus collection %r at %s", name, uri)
+                    logger.warning("could not drop the unfinished Milvus collection %r at %s", cname, uri)
             if isinstance(exc, pymilvus.exceptions.MilvusException):
                 raise VprIndexError(f"Milvus at {uri}: {exc.message}") from None
             raise
@@ -130,42 +145,12 @@ class MilvusBackend(SearchBackend):
             # a Lite database inside the index directory is recorded relative to it (the index can move)
             "uri": str(Path(uri).relative_to(Path(index_dir).resolve())) if inside else uri,
             "collection": name,
+            "collections": layout,
             "params": {"index": kind_index, "ef": int(mconf["ef"])},
+            "bovw": "milvus" if caps.sparse else "local",
+            "nullable": caps.nullable,
+            "server_version": caps.version,
         }
-
-    @staticmethod
-    def _schema(client, pymilvus, vectors: dict, kind_index: str, mconf: dict):
-        """The collection's schema (id, one dense field per kind, sparse BoVW, lat/lon) and index params."""
-        dt = pymilvus.DataType
-        schema = pymilvus.MilvusClient.create_schema(auto_id=False, enable_dynamic_field=False)
-        schema.add_field("id", dt.INT64, is_primary=True)
-        for kind, x in vectors.items():
-            schema.add_field(kind, dt.FLOAT_VECTOR, dim=int(x.shape[1]))
-        schema.add_field("bovw", dt.SPARSE_FLOAT_VECTOR)
-        schema.add_field("lat", dt.DOUBLE, nullable=True)
-        schema.add_field("lon", dt.DOUBLE, nullable=True)
-        params = client.prepare_index_params()
-        hnsw = {"M": mconf["hnsw_m"], "efConstruction": mconf["ef_construction"]}
-        for kind in vectors:
-            params.add_index(
-                kind, index_type=kind_index, metric_type="IP", params=hnsw if kind_index == "HNSW" else {}
-            )
-        params.add_index("bovw", index_type="SPARSE_INVERTED_INDEX", metric_type="IP")
-        return schema, params
-
-    @classmethod
-    def _insert(cls, client, name: str, batch: int, ids, latlon, vectors: dict, bovw) -> None:
-        n, rows = len(ids), []
-        with tqdm(total=n, desc="milvus insert", unit="img") as bar:
-            for i, (words, weights) in enumerate(bovw):
-                rows.append(
-                    milvus_row(int(ids[i]), latlon[i], {k: x[i] for k, x in vectors.items()}, words, weights)
-                )
-                if len(rows) == batch or i == n - 1:
-                    client.insert(name, rows)
-                    bar.update(len(rows))
-                    rows = []
-        client.flush(name)
 
     def fold(self, staging, ids, latlon, vectors, bovw) -> dict:
         # the collection already holds every live addition and none of the removals
@@ -184,7 +169,7 @@ class MilvusBackend(SearchBackend):
         while True:
             try:
                 hits = self.client.search(
-                    self.collection,
+                    self.layout.get(field, self.collection),
                     data=[data],
                     anns_field=field,
                     limit=limit,
@@ -213,6 +198,8 @@ class MilvusBackend(SearchBackend):
         return self._search(kind, np.asarray(v, np.float32).tolist(), k, prior, params)
 
     def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
+        if not self.remote_bovw:
+            return search.bovw_search(self.view, words, k, prior)
         qw, qv = self.view.ivf.query_vector(words)
         if len(qw) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
@@ -220,27 +207,43 @@ class MilvusBackend(SearchBackend):
         return s[s > 0], pos[s > 0]
 
     # --- live updates ------------------------------------------------------------------------------
-    def _live_row(self, pos: int) -> dict:
-        view = self.view
-        j = pos - view.num_base
-        vecs = {kind: x[j] for kind, x in view.live_vectors.items()}
-        return milvus_row(int(view.live_ids[j]), view.latlon[pos], vecs, *view.live_bovw[j])
+    def _live_rows(self, positions: list[int]) -> dict[str, list[dict]]:
+        """The rows of live additions for each collection (each holds its kinds' vectors only)."""
+        view, out = self.view, {name: [] for name in self.names}
+        flags = {"with_bovw": self.remote_bovw, "nullable": self.nullable}
+        for pos in positions:
+            j = pos - view.num_base
+            words, weights = view.live_bovw[j]
+            for name in self.names:
+                vecs = {k: x[j] for k, x in view.live_vectors.items() if self.layout[k] == name}
+                out[name].append(
+                    milvus_row(int(view.live_ids[j]), view.latlon[pos], vecs, words, weights, **flags)
+                )
+        return out
 
-    def _call(self, what: str, fn, *args, **kw):
+    def _call(self, what: str, fn, collection: str, *args, **kw):
         try:
-            return fn(self.collection, *args, **kw)
+            return fn(collection, *args, **kw)
         except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
             raise BackendError(
-                f"Milvus {what} on {self.collection!r} at {self.uri} failed: {reason(exc)}"
+                f"Milvus {what} on {collection!r} at {self.uri} failed: {reason(exc)}"
             ) from None
 
-    def _write(self, what: str, fn, *args, **kw) -> None:
+    def _upsert(self, positions: list[int]) -> None:
+        for name, rows in self._live_rows(positions).items():
+            self._call("upsert", self.client.upsert, name, rows)
+
+    def _delete(self, ids: list[int]) -> None:
+        for name in self.names:
+            self._call("delete", self.client.delete, name, ids=ids)
+
+    def _write(self, fn, *args) -> None:
         """An upsert/delete after the log made the change durable, so the change stands even when Milvus
         fails: it is then logged as pending and the whole live segment is synced again at the next
         write or search (both idempotent), or at the next start."""
         try:
             self._catch_up()
-            self._call(what, fn, *args, **kw)
+            fn(*args)
         except BackendError as exc:
             self._pending = True
             logger.warning("%s; the change is in the index's log and will be sent again", exc)
@@ -252,19 +255,19 @@ class MilvusBackend(SearchBackend):
             logger.info("Milvus collection %r caught up with the index's log", self.collection)
 
     def add(self, pos: int) -> None:
-        self._write("upsert", self.client.upsert, [self._live_row(pos)])
+        self._write(self._upsert, [pos])
 
     def remove(self, image_id: int) -> None:
-        self._write("delete", self.client.delete, ids=[int(image_id)])
+        self._write(self._delete, [int(image_id)])
 
     def sync(self) -> None:
         """Upsert every live addition and delete every removal again: both are idempotent, so an
         operation logged just before a crash reaches Milvus."""
         live, removed = self.view.live_positions(), sorted(self.view.removed)
         for i in range(0, len(live), 256):
-            self._call("upsert", self.client.upsert, [self._live_row(p) for p in live[i : i + 256]])
+            self._upsert(live[i : i + 256])
         if removed:
-            self._call("delete", self.client.delete, ids=removed)
+            self._delete(removed)
         if live or removed:
             logger.info(
                 "replayed %d additions and %d removals into Milvus collection %r",
@@ -274,12 +277,14 @@ class MilvusBackend(SearchBackend):
             )
 
     def problem(self) -> str | None:
-        try:
-            state = self.client.get_load_state(self.collection, timeout=3)
-        except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
-            return f"Milvus at {self.uri}: {reason(exc)}"
-        loaded = str(state.get("state", "")).endswith("Loaded")
-        return None if loaded else f"Milvus collection {self.collection!r} is not loaded ({state})"
+        for name in self.names:
+            try:
+                state = self.client.get_load_state(name, timeout=3)
+            except Exception as exc:  # noqa: BLE001 - pymilvus raises MilvusException and gRPC errors
+                return f"Milvus at {self.uri}: {reason(exc)}"
+            if not str(state.get("state", "")).endswith("Loaded"):
+                return f"Milvus collection {name!r} is not loaded ({state})"
+        return None
 
     def close(self) -> None:
         if self.client is not None:
@@ -287,4 +292,6 @@ class MilvusBackend(SearchBackend):
             self.client = None
 
     def describe(self) -> str:
-        return f"milvus {self.uri} collection {self.collection} ({self.conf.get('index')})"
+        where = "" if self.remote_bovw else ", BoVW in the local inverted file"
+        names = ", ".join(self.names)
+        return f"milvus {self.uri} collection{'s' if len(self.names) > 1 else ''} {names} ({self.conf.get('index')}{where})"

@@ -7,7 +7,9 @@ from __future__ import annotations
 import fcntl
 import logging
 import os
+import re
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError, VprIndexError
@@ -87,6 +89,26 @@ def disconnect(client, uri: str) -> None:
             from milvus_lite.server_manager import server_manager_instance
 
             server_manager_instance.release_server(uri)
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a Milvus can hold: sparse vectors (BoVW) and several vector fields in one collection from
+    2.4, nullable scalar fields from 2.5; Milvus Lite (what pymilvus embeds) has all of them."""
+
+    version: str
+    sparse: bool
+    nullable: bool
+    multi_vector: bool
+
+
+def capabilities(client) -> Capabilities:
+    version = str(client.get_server_version())
+    if version.startswith("milvus_lite"):
+        return Capabilities(version, True, True, True)
+    m = re.match(r"v?(\d+)\.(\d+)", version)
+    major_minor = (int(m.group(1)), int(m.group(2))) if m else (0, 0)
+    return Capabilities(version, major_minor >= (2, 4), major_minor >= (2, 5), major_minor >= (2, 4))
 
 
 def reason(exc: Exception) -> str:
