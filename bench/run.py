@@ -224,22 +224,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--queries", type=int, default=50, help="queries timed per backend")
     p.add_argument("--cores", type=int, default=0, help="cores of this machine (default: all)")
+    p.add_argument(
+        "--images",
+        help="database sizes, e.g. 10000,30000,100000: the city plus distractors, indexed and served "
+        "(the growth table); without it, the engine/backend comparison",
+    )
+    p.add_argument("--service-queries", type=int, default=1000, help="with --images: queries per size")
+    _add_real_set_parsers(sub)
+    p = sub.add_parser("uploads", help="peak server memory under concurrent large uploads")
+    p.add_argument("index")
+    p.add_argument("--clients", type=int, default=32)
+    p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
+    sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
+    return parser
+
+
+def _data_arg(p) -> None:
+    p.add_argument(
+        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
+    )
+
+
+def _add_real_set_parsers(sub) -> None:
+    """The benchmarks on the real sets of ../shared/data."""
     p = sub.add_parser(
         "quality", help="R@1/R@5 per method on the real sets of ../shared/data, with a naive baseline"
     )
-    p.add_argument(
-        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
-    )
+    _data_arg(p)
     p.add_argument("--preset", default="default")
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
     p = sub.add_parser("local-features", help="RootSIFT vs XFeat inliers on true and false real pairs")
-    p.add_argument(
-        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
-    )
+    _data_arg(p)
     p = sub.add_parser("sequence", help="sequence matching R@1 against L on nordland_dev, with a plot")
-    p.add_argument(
-        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
-    )
+    _data_arg(p)
     p.add_argument("--lengths", default="1,2,5,10,20", help="sequence lengths (default 1,2,5,10,20)")
     p.add_argument(
         "--sizes",
@@ -248,18 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--recall", action=argparse.BooleanOptionalAction, default=True, help="the nordland part")
     p = sub.add_parser("training", help="vpr train vs its k-means initialisation on held-out places")
-    p.add_argument(
-        "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
-    )
+    _data_arg(p)
     p.add_argument("--places", type=int, default=400, help="places of the training city (default 400)")
     p.add_argument("--sets", default="nordland_dev,city", help="which splits (default nordland_dev,city)")
     p.add_argument("--set", help="JSON training options for every set, e.g. '{\"train_blocks\": 1}'")
-    p = sub.add_parser("uploads", help="peak server memory under concurrent large uploads")
-    p.add_argument("index")
-    p.add_argument("--clients", type=int, default=32)
-    p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
-    sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
-    return parser
 
 
 # name -> (module, function, whether its result is printed as JSON; the others print their own tables)
@@ -295,7 +304,9 @@ def main() -> None:
         return
     if args.what in MODULES:  # benchmarks in their own modules, imported only when run
         module, fn, prints = MODULES[args.what]
-        if args.what == "scale":
+        if args.what == "scale" and args.images:
+            module, fn, args.queries = "scale_images", "bench_scale_images", args.service_queries
+        elif args.what == "scale":
             args.cores = args.cores or os.cpu_count()
         res = getattr(import_module(f"bench.{module}"), fn)(args)
         if prints:

@@ -15,6 +15,18 @@ def test_top_k_is_best_first_with_ties_by_the_lower_position():
     assert p.tolist() == [3, 2, 7] and s.tolist() == [np.float32(0.9), np.float32(0.5), np.float32(0.5)]
 
 
+def test_top_k_of_many_scores_equals_the_full_sort_ties_and_nan_included():
+    rng = np.random.default_rng(3)
+    for n, k in [(10, 3), (1000, 1), (1000, 10), (100_000, 100), (5000, 2000)]:
+        scores = np.round(rng.random(n), 2).astype(np.float32)  # many ties at the k-th score
+        scores[:: max(1, n // 50)] = np.nan if n == 1000 else scores[0]
+        pos = rng.permutation(n)
+        order = np.lexsort((pos, -scores))[:k]  # the definition
+        got = search.top_k(scores, pos, k)
+        assert np.array_equal(got[1], pos[order]), (n, k)
+        np.testing.assert_array_equal(got[0], scores[order])
+
+
 def test_within_is_a_haversine_radius_over_the_live_images():
     latlon = np.array([[55.0, 13.0], [55.0, 13.001], [55.0, 13.01], [np.nan, np.nan], [55.0, 13.0005]])
     alive = np.array([True, True, True, True, False])

@@ -22,6 +22,11 @@ PRIOR_RADIUS_M = 1000.0  # the radius of a position prior given without one (CLI
 
 def top_k(scores: np.ndarray, pos: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k best (scores, pos), best first, ties broken by the lower position (the evaluation convention)."""
+    if 0 < k < len(scores) // 4:  # sort only what can make the top k: every score >= the k-th best
+        kth = np.partition(scores, len(scores) - k)[len(scores) - k]
+        if not np.isnan(kth):  # (NaN scores, which sort last, take the full sort)
+            keep = np.nonzero(scores >= kth)[0]
+            scores, pos = scores[keep], pos[keep]
     order = np.lexsort((pos, -scores))[:k]
     return scores[order].astype(np.float32), pos[order].astype(np.int64)
 

@@ -37,40 +37,47 @@ def browser():
     driver.quit()
 
 
-def test_upload_through_the_page_shows_matches(browser, city_index, city, tmp_path):
+@pytest.fixture()
+def page(browser, index_copy):
+    """(browser, wait) on the page of a `vpr serve` of the city's index, once it shows the index."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
-    index = tmp_path / "index"
-    shutil.copytree(city_index, index)
-    server = Server(index)
+    server = Server(index_copy)
     try:
         browser.get(server.url + "/")
         wait = WebDriverWait(browser, 60)
         wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "40 images"))
-        photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[9]
-        browser.find_element(By.ID, "file").send_keys(str(photo))
-        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
-        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
-        assert (
-            first.text.startswith("#9 ")
-            and "inliers" in first.text
-            and "verified" in first.get_attribute("class")
-        )
-        assert "estimate:" in browser.find_element(By.ID, "estimate").text
-        wait.until(
-            lambda d: d.execute_script(
-                "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"
-            )
-        )
-        # the map has its scale bar (a round length) and the page a legend
-        scale = browser.find_element(By.ID, "map").get_attribute("data-scale")
-        assert scale is not None and int(scale.split()[0]) > 0 and scale.endswith(" m")
-        assert "estimate" in browser.find_element(By.ID, "legend").text
-        browser.save_screenshot(os.environ.get("VPR_SCREENSHOT", str(tmp_path / "page.png")))
+        yield browser, wait
     finally:
         server.stop()
+
+
+def test_upload_through_the_page_shows_matches(page, city, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    browser, wait = page
+    photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[9]
+    browser.find_element(By.ID, "file").send_keys(str(photo))
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
+    first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+    assert (
+        first.text.startswith("#9 ")
+        and "inliers" in first.text
+        and "verified" in first.get_attribute("class")
+    )
+    assert "estimate:" in browser.find_element(By.ID, "estimate").text
+    wait.until(
+        lambda d: d.execute_script(
+            "return [...document.querySelectorAll('#matches img')].every(i => i.complete && i.naturalWidth > 0)"
+        )
+    )
+    # the map has its scale bar (a round length) and the page a legend
+    scale = browser.find_element(By.ID, "map").get_attribute("data-scale")
+    assert scale is not None and int(scale.split()[0]) > 0 and scale.endswith(" m")
+    assert "estimate" in browser.find_element(By.ID, "legend").text
+    browser.save_screenshot(os.environ.get("VPR_SCREENSHOT", str(tmp_path / "page.png")))
 
 
 def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index, city, tmp_path):
@@ -109,28 +116,19 @@ def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index,
         server.stop()
 
 
-def test_the_page_plays_a_sequence_of_frames(browser, city_index, city, tmp_path):
+def test_the_page_plays_a_sequence_of_frames(page, city):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
-    from selenium.webdriver.support.ui import WebDriverWait
 
-    index = tmp_path / "index"
-    shutil.copytree(city_index, index)
-    server = Server(index)
-    try:
-        browser.get(server.url + "/")
-        wait = WebDriverWait(browser, 60)
-        wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "40 images"))
-        browser.find_element(By.CSS_SELECTOR, "#sequence summary").click()
-        length = browser.find_element(By.ID, "seqlen")
-        length.clear()
-        length.send_keys("3")
-        frames = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[12:18]
-        browser.find_element(By.ID, "frames").send_keys("\n".join(str(p) for p in frames))
-        wait.until(ec.text_to_be_present_in_element((By.ID, "status"), "frame 6/6: #17 sequence score"))
-        assert "over 3 frames" in browser.find_element(By.ID, "status").text
-        first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
-        assert first.text.startswith("#17 ") and "inliers" not in first.text
-        wait.until(lambda d: d.find_element(By.ID, "stop").get_attribute("disabled"))  # the session closed
-    finally:
-        server.stop()
+    browser, wait = page
+    browser.find_element(By.CSS_SELECTOR, "#sequence summary").click()
+    length = browser.find_element(By.ID, "seqlen")
+    length.clear()
+    length.send_keys("3")
+    frames = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[12:18]
+    browser.find_element(By.ID, "frames").send_keys("\n".join(str(p) for p in frames))
+    wait.until(ec.text_to_be_present_in_element((By.ID, "status"), "frame 6/6: #17 sequence score"))
+    assert "over 3 frames" in browser.find_element(By.ID, "status").text
+    first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
+    assert first.text.startswith("#17 ") and "inliers" not in first.text
+    wait.until(lambda d: d.find_element(By.ID, "stop").get_attribute("disabled"))  # the session closed

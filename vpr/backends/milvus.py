@@ -1,7 +1,10 @@
 """The Milvus backend (pymilvus): one collection per index version with the global descriptors as dense
 vectors (FLAT or HNSW, inner product), the BoVW tf-idf vectors as SPARSE_FLOAT_VECTOR (inverted index,
 inner product = cosine, as the inverted file scores them) and lat/lon as scalar fields, so a position
-prior is a filtered search. Additions and removals are Milvus upserts and deletes.
+prior is a filtered search. Additions and removals are Milvus upserts and deletes. What the server
+can hold is read from it at build time (milvus_connect.capabilities) and recorded: a Milvus 2.3 has no
+sparse vectors (BoVW then stays in the index's own inverted file) and one vector field per collection
+(one collection per descriptor kind then).
 
 The same code talks to Milvus Lite (a local folder URI, the default INDEX/milvus.db; one process at a
 time) and to a Milvus server or cluster (http://host:19530); VPR_MILVUS_URI and VPR_MILVUS_TOKEN

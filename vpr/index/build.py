@@ -164,6 +164,7 @@ def _publish(
             vocabulary_from=str(vocabulary) if vocabulary else None,
             netvlad_from=str(model) if model else None,
             skipped=[str(p) for p, _ in failed],
+            build_seconds={k: round(v, 1) for k, v in clock.times.items()},  # per stage, as logged
             **record,  # inputs (what the version was computed from), preset
         )
         return store.publish(out, staging, manifest)
