@@ -15,7 +15,7 @@ import urllib.request
 from pathlib import Path
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -25,7 +25,7 @@ class Server:
     """A `vpr serve INDEX ARGS` process on a free loopback port (url), ready once constructed."""
 
     def __init__(self, index: Path, *args: str, env: dict | None = None):
-        self.port = _free_port()
+        self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         # its stderr, in a file: a pipe nobody reads would fill and block it (closed with the object)
         self.log = tempfile.TemporaryFile()  # noqa: SIM115

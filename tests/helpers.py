@@ -8,6 +8,7 @@ import struct
 import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import ExifTags, Image
 
@@ -81,3 +82,16 @@ def check_outputs(out: Path, num_queries: int) -> dict:
         assert set(r["recall"]) == {"1", "5", "10", "20"} and r["latency_ms"]["p50"] > 0
         assert 0 <= r["auc_pr"] <= 1 and 0 <= r["recall_at_100p"] <= 1
     return report
+
+
+def same_up_to_ties(a, b, atol=1e-5):
+    """Two (scores, ids) rankings agree: equal scores, and equal id sets within each run of tied scores
+    (the last run may be cut differently by k)."""
+    (sa, ia), (sb, ib) = a, b
+    assert len(ia) == len(ib) and np.allclose(sa, sb, atol=atol), (a, b)
+    start = 0
+    for i in range(1, len(sa) + 1):
+        if i == len(sa) or abs(sa[i] - sa[start]) > atol:
+            if i < len(sa):
+                assert set(ia[start:i].tolist()) == set(ib[start:i].tolist()), (a, b)
+            start = i

@@ -46,9 +46,9 @@ class RayCluster:
     """A Ray head and a worker node as separate `ray start --block` processes on loopback."""
 
     def __init__(self, tmp):
-        from service.process import _free_port
+        from service.process import free_port
 
-        self.port, self.procs = _free_port(), []
+        self.port, self.procs = free_port(), []
         self.address = f"127.0.0.1:{self.port}"
         ray = [str(Path(sys.executable).parent / "ray"), "start", "--block", "--num-cpus", "1"]
         common = ["--include-dashboard", "false", "--disable-usage-stats", "--node-ip-address", "127.0.0.1"]

@@ -240,6 +240,13 @@ class Retriever:
         timings["total"] = sum(timings.values())
         return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts)
 
+    @staticmethod
+    def decode(data: bytes, source: str, max_pixels: int = DEFAULT_MAX_PIXELS, allowed=None):
+        """(image, decode ms) of uploaded bytes under the limits (ImageError otherwise)."""
+        t0 = time.perf_counter()
+        gray = decode_image(data, source, max_pixels, allowed)
+        return gray, (time.perf_counter() - t0) * 1e3
+
     def query_bytes(
         self,
         data: bytes,
@@ -248,9 +255,7 @@ class Retriever:
         allowed: tuple[str, ...] | None = None,
         **kw,
     ) -> QueryResult:
-        t0 = time.perf_counter()
-        gray = decode_image(data, source, max_pixels, allowed)
-        decode_ms = (time.perf_counter() - t0) * 1e3
+        gray, decode_ms = self.decode(data, source, max_pixels, allowed)
         res = self.query(gray, **kw)
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms

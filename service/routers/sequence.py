@@ -3,14 +3,12 @@
 
 from __future__ import annotations
 
-import time
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, HTTPException, Path, UploadFile
 from fastapi.responses import Response
 
 from vpr.errors import ImageError
-from vpr.images import decode_image
 from vpr.sequence import answer_frame
 
 from ..deps import StateDep, read_upload
@@ -25,9 +23,8 @@ SessionId = Annotated[str, Path(max_length=64, description="session id from POST
 
 def _frame(state, stream, data: bytes, filename: str, top_k: int) -> dict:
     """Decode one frame under the limits and match it as the stream's next frame."""
-    t0 = time.perf_counter()
-    gray = decode_image(data, filename, state.settings.max_pixels, state.settings.allowed_formats)
-    decode_ms = (time.perf_counter() - t0) * 1e3
+    settings = state.settings
+    gray, decode_ms = state.retriever.decode(data, filename, settings.max_pixels, settings.allowed_formats)
     out = answer_frame(state.retriever, stream, gray, top_k)
     out["timings_ms"] = {"decode": round(decode_ms, 2), **out["timings_ms"]}
     for stage, ms in out["timings_ms"].items():

@@ -9,11 +9,10 @@ import sys
 
 import cv2
 import httpx
-import numpy as np
 import pytest
 
 from service.process import Server
-from tests.helpers import add_features, query_paths
+from tests.helpers import add_features, query_paths, same_up_to_ties
 from vpr import config, search
 from vpr.backends.milvus import connect, disconnect
 from vpr.cli import main as cli
@@ -32,19 +31,6 @@ def milvus_index(city, tmp_path_factory):
     out = tmp_path_factory.mktemp("milvus") / "index"
     assert cli(["index", str(city), "--out", str(out), "--backend", "milvus"]) == 0
     return out
-
-
-def _same_up_to_ties(a, b, atol=1e-5):
-    """Two (scores, ids) rankings agree: equal scores, and equal id sets within each run of tied scores
-    (the last run may be cut differently by k)."""
-    (sa, ia), (sb, ib) = a, b
-    assert len(ia) == len(ib) and np.allclose(sa, sb, atol=atol), (a, b)
-    start = 0
-    for i in range(1, len(sa) + 1):
-        if i == len(sa) or abs(sa[i] - sa[start]) > atol:
-            if i < len(sa):
-                assert set(ia[start:i].tolist()) == set(ib[start:i].tolist()), (a, b)
-            start = i
 
 
 def _rows_in_collection(index) -> int:
@@ -95,7 +81,7 @@ def test_netvlad_indexed_on_ray_into_milvus_matches_exact_search(trained_model, 
         r = Retriever(index)
         for q in sorted((city / "images" / "test" / "queries").glob("*.jpg"))[:8]:
             qf, _ = r.encode(read_gray(q))
-            _same_up_to_ties(r.shortlist(qf, "netvlad", 10), r.shortlist(qf, "netvlad", 10, stage="exact"))
+            same_up_to_ties(r.shortlist(qf, "netvlad", 10), r.shortlist(qf, "netvlad", 10, stage="exact"))
 
 
 def test_milvus_gives_the_faiss_top10(city_index, milvus_index, city):
@@ -109,12 +95,12 @@ def test_milvus_gives_the_faiss_top10(city_index, milvus_index, city):
             gray = read_gray(q)
             qa, qb = rf.encode(gray)[0], rm.encode(gray)[0]
             for method in ("bovw", "vlad", "fused"):
-                _same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
+                same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
             # a position prior is a filtered Milvus search: same answer as the faiss path, all inside
             row = fa.row(5)
             prior = (row["lat"], row["lon"], 80.0)
             s, pos = rm.shortlist(qb, "vlad", 10, prior=prior)
-            _same_up_to_ties(rf.shortlist(qa, "vlad", 10, prior=prior), (s, pos))
+            same_up_to_ties(rf.shortlist(qa, "vlad", 10, prior=prior), (s, pos))
             inside = search.within(fa.latlon, fa.alive, prior)
             assert 0 < len(pos) < len(fa) and set(pos.tolist()) <= set(inside.tolist())
 
@@ -131,7 +117,7 @@ def test_milvus_hnsw_index(city, city_index, tmp_path):
         rf, rm = Retriever(fa), Retriever(mi)
         for q in query_paths(city)[:10]:
             gray = read_gray(q)
-            _same_up_to_ties(
+            same_up_to_ties(
                 rf.shortlist(rf.encode(gray)[0], "vlad", 10), rm.shortlist(rm.encode(gray)[0], "vlad", 10)
             )
     # a collection name that is taken is refused, not overwritten

@@ -16,9 +16,8 @@ import cv2
 import httpx
 import pytest
 
-from service.process import Server, _free_port
-from tests.backends.test_milvus import _same_up_to_ties
-from tests.helpers import query_paths
+from service.process import Server, free_port
+from tests.helpers import query_paths, same_up_to_ties
 from vpr.backends.milvus_connect import connect, disconnect
 from vpr.cli import main as cli
 from vpr.images import read_gray
@@ -59,7 +58,7 @@ class MilvusProcess:
 @pytest.fixture(scope="module")
 def milvus_server(tmp_path_factory):
     pytest.importorskip("milvus", reason="the `milvus` wheel (a Milvus 2.3 server) is not installed")
-    server = MilvusProcess(tmp_path_factory.mktemp("milvus_server"), _free_port())
+    server = MilvusProcess(tmp_path_factory.mktemp("milvus_server"), free_port())
     try:
         server.start()
     except RuntimeError as exc:
@@ -96,10 +95,10 @@ def test_a_milvus_without_sparse_vectors_keeps_bovw_local_and_answers_as_faiss(
             gray = read_gray(q)
             qa, qb = rf.encode(gray)[0], rm.encode(gray)[0]
             for method in ("bovw", "vlad", "netvlad", "fused"):
-                _same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
+                same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
             row = fa.row(5)
             prior = (row["lat"], row["lon"], 80.0)  # a filtered search on the server
-            _same_up_to_ties(
+            same_up_to_ties(
                 rf.shortlist(qa, "vlad", 10, prior=prior), rm.shortlist(qb, "vlad", 10, prior=prior)
             )
 
