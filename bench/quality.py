@@ -48,6 +48,28 @@ def dev_sets(data: Path) -> dict[str, tuple[Dataset, float]]:
     return out
 
 
+def swapped_sets(sets: dict) -> dict[str, tuple[Dataset, float]]:
+    """The same images in other roles: nordland's first half (what the four sets do not evaluate),
+    gardens (day database, night queries) and fordham (queries as the database) swapped."""
+    out = {}
+    if "nordland_dev" in sets:
+        ds = sets["nordland_dev"][0]
+        full = load_dataset(ds.root, "places", place_tolerance=1)
+        half = len(full.database) // 2
+        first = Dataset(
+            "nordland_dev (1st half)", ds.format, ds.root, full.database[:half], full.queries[:half], 1
+        )
+        out["nordland_dev_first"] = (first, 25.0)
+    for name in ("gardens_point_sample", "fordham_places"):
+        if name in sets:
+            ds, radius = sets[name]
+            out[f"{name}_swapped"] = (
+                Dataset(f"{name} (swapped)", ds.format, ds.root, ds.queries, ds.database),
+                radius,
+            )
+    return out
+
+
 def naive_baseline(ds: Dataset, radius_m: float, long_side: int = 320) -> dict[str, float]:
     """R@1/R@5 of global average pooling over Lite0's last feature map (1280-d), exact cosine search."""
     import torch
@@ -79,6 +101,8 @@ def bench_quality(args) -> dict:
     sets = dev_sets(data)
     if not sets:
         raise SystemExit(f"no dev sets under {data} (expected some of {', '.join(SETS)})")
+    if getattr(args, "swapped", False):
+        sets.update(swapped_sets(sets))
     work = Path(args.work) / "quality"
     rows = {}
     for name, (ds, radius) in sets.items():

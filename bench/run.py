@@ -128,6 +128,7 @@ def bench_query(args) -> dict:
                 "vlad_ann": (t3 - t2) * 1e3,
                 "fused_shortlist": (t4 - t3) * 1e3,
                 "rerank_50": (t5 - t4) * 1e3,
+                "of_which_tiebreak": r.last_tiebreak_ms,  # XFeat of the query and its near-ties, if any
             }
             row["total_fused_rerank"] = (
                 row["decode+extract"] + row["encode"] + row["cnn"] + row["fused_shortlist"] + row["rerank_50"]
@@ -253,6 +254,12 @@ def _add_real_set_parsers(sub) -> None:
     _data_arg(p)
     p.add_argument("--preset", default="default")
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
+    p.add_argument(
+        "--swapped",
+        action="store_true",
+        help="also the same images in other roles: nordland first half, gardens and fordham with database "
+        "and queries swapped (a check against tuning to the four sets)",
+    )
     p = sub.add_parser("local-features", help="RootSIFT vs XFeat inliers on true and false real pairs")
     _data_arg(p)
     p = sub.add_parser("sequence", help="sequence matching R@1 against L on nordland_dev, with a plot")

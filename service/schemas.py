@@ -39,6 +39,7 @@ class MatchOut(BaseModel):
     lon: float | None
     score: float
     inliers: int | None
+    xfeat_inliers: int | None = None  # XFeat inliers, for the near-ties the tie-break matched
     distance_m: float | None = None
 
 

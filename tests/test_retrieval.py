@@ -4,9 +4,10 @@ import numpy as np
 
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
+from vpr.fusion import rrf
 from vpr.images import read_gray
 from vpr.index import Index
-from vpr.retrieval import Retriever, rrf
+from vpr.retrieval import Retriever
 
 
 def test_round_trip_and_query(city_index, city):

@@ -24,6 +24,16 @@ DEFAULT = {
     # the learned global descriptor (method `netvlad`): the default network of vpr.models unless
     # `vpr index --netvlad MODEL`; colour "auto" shows the network grey images when the database is grey
     "global": {"enabled": True, "colour": "auto"},
+    # the geometric tie-break among the learned descriptor's near-ties (vpr.tiebreak): XFeat features of
+    # every database image (longer side long_side, at most max_keypoints) and the rule's three numbers
+    "tiebreak": {
+        "enabled": True,
+        "long_side": 640,
+        "max_keypoints": 1024,
+        "candidates": 5,
+        "margin_sigma": 1.0,
+        "min_inliers": 12,
+    },
     # where global descriptors and BoVW vectors are searched: "faiss" (embedded, the default) or "milvus"
     "backend": "faiss",
     "milvus": {
@@ -73,7 +83,9 @@ def upgrade(conf: dict) -> dict:
     legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
     # before the learned descriptor was a default, an index had one only when built with --netvlad
     glob = conf.get("global", {"enabled": False, "colour": False})
-    return {**conf, "features": {**legacy, **conf["features"]}, "global": glob}
+    # before the tie-break, an index had no XFeat features
+    tiebreak = conf.get("tiebreak", {**DEFAULT["tiebreak"], "enabled": False})
+    return {**conf, "features": {**legacy, **conf["features"]}, "global": glob, "tiebreak": tiebreak}
 
 
 def _text_or_null(what: str):
@@ -94,6 +106,12 @@ RULES = {
     "local.store_descriptors": FLAG_RULE,
     "global.enabled": FLAG_RULE,
     "global.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
+    "tiebreak.enabled": FLAG_RULE,
+    "tiebreak.long_side": int_rule(32),
+    "tiebreak.max_keypoints": int_rule(8),
+    "tiebreak.candidates": int_rule(2),
+    "tiebreak.margin_sigma": number_rule(0, 100),
+    "tiebreak.min_inliers": int_rule(1),
     "backend": (lambda v: isinstance(v, str), "a backend name"),
     "milvus.uri": _text_or_null("a URI or a file path"),
     "milvus.collection": _text_or_null("a collection name"),

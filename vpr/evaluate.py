@@ -81,7 +81,7 @@ def _evaluate_query(
             run.ranked.append(pos[:depth])
             run.confidence.append(float(scores[0]) if len(scores) else -math.inf)
         if rerank:
-            matches = retriever.rerank(qf, scores, pos, shortlist, cache)
+            matches = retriever.rerank(qf, scores, pos, shortlist, cache, method)
             run = runs[(method, "rerank")]
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
             run.ranked.append(np.array([m.pos for m in matches[:depth]], np.int64))

@@ -77,23 +77,29 @@ def gem_pyramid(fmaps: list[np.ndarray], parts: list[dict]) -> np.ndarray:
     return l2n(np.concatenate(pieces)).astype(np.float32)
 
 
+def onnx_session(path: Path, threads: int | None, missing: str):
+    """An onnxruntime CPU session of the model at path (threads intra-op threads when given); ConfigError
+    `path: missing` when there is no file, naming the problem when it is not a loadable model."""
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise ConfigError(f"{path}: {missing}")
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
+        raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
+
+
 class NetVLADEncoder:
     """Images (BGR [H, W, 3] or grayscale [H, W] uint8) -> L2-normalised global descriptors [N, dim]."""
 
     def __init__(self, model_path: str | Path, threads: int | None = None, colour: bool | None = None):
-        import onnxruntime as ort
-
         path = Path(model_path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such model (export one with `vpr export`)")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-            opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
-            raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
+        self.session = onnx_session(path, threads, "no such model (export one with `vpr export`)")
         meta = self.session.get_modelmeta().custom_metadata_map
         if "vpr" not in meta:
             raise ConfigError(f"{path}: not a vpr model export (no 'vpr' metadata)")

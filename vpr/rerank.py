@@ -25,6 +25,7 @@ class Match:
     score: float
     inliers: int | None = None
     verification: Verification | None = None
+    xfeat_inliers: int | None = None  # the tie-break's evidence, for the candidates it matched
     pos: int = -1  # position in the index arrays (the image is named by id; pos is internal)
 
 

@@ -11,11 +11,13 @@ import numpy as np
 
 from .datasets.exif import gps_from_bytes
 from .errors import ConfigError, ImageError
+from .fusion import FUSE_DEPTH, FUSION_K, FUSION_WEIGHTS, RRF_K, rrf
 from .images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
 from .index import Index
 from .index.encode import encode, extract
 from .index.live import addition_row
 from .rerank import Estimate, Match, decisive_winner, estimate_position
+from .tiebreak import break_ties
 from .verify import Verification, resolve_mode, verify_conf, verify_pair
 
 METHODS = ("bovw", "vlad", "netvlad", "fused")
@@ -23,15 +25,6 @@ TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
 STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
 STAGES = ("exact", "ann")
-RRF_K = 60  # reciprocal-rank fusion constant (Cormack et al. 2009)
-# Every stream's list is fused at this depth whatever top_k or the shortlist, so a query's answer never
-# depends on how many results are asked for.
-FUSE_DEPTH = 100
-# Stream weights in `fused`, from measured reliability (README, "Quality"): on real photos the learned
-# descriptor is far ahead, so the local-feature streams only break its near-ties (with a small k the top
-# ranks dominate); without it (--no-cnn) BoVW and VLAD weigh the same, with the classic k.
-FUSION_WEIGHTS = {"netvlad": 1.0, "bovw": 0.1, "vlad": 0.1}
-FUSION_K = 10
 
 
 @dataclass
@@ -41,6 +34,9 @@ class QueryFeatures:
     words: np.ndarray
     vlad: np.ndarray  # PCA-whitened [dim]
     netvlad: np.ndarray | None = None  # [dim'] when the index has NetVLAD descriptors
+    image: np.ndarray | None = None  # the decoded query, for the tie-break's XFeat (extracted on demand)
+    xfeat: tuple[np.ndarray, np.ndarray] | None = None
+    learned_scores: np.ndarray | None = None  # the learned stream's best similarities, best first
 
 
 @dataclass
@@ -53,23 +49,6 @@ class QueryResult:
     query_kpts: np.ndarray | None = None  # [N, 4], what the inlier correspondences index into
 
 
-def rrf(
-    rankings: list[np.ndarray], k: int = RRF_K, weights: list[float] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted reciprocal-rank fusion of rankings of positions: score(pos) = sum over the rankings of
-    w / (k + rank), rank from 1; (scores, pos) best first, ties by the lower position."""
-    scores: dict[int, float] = {}
-    for ranking, w in zip(rankings, weights or [1.0] * len(rankings)):
-        for rank, p in enumerate(ranking.tolist(), start=1):
-            scores[p] = scores.get(p, 0.0) + w / (k + rank)
-    if not scores:
-        return np.zeros(0, np.float32), np.zeros(0, np.int64)
-    pos = np.array(list(scores), np.int64)
-    s = np.array(list(scores.values()), np.float32)
-    order = np.lexsort((pos, -s))
-    return s[order], pos[order]
-
-
 class Retriever:
     """Answers queries against one loaded index."""
 
@@ -80,7 +59,7 @@ class Retriever:
             self.verify_conf.mode, index.books.bovw.size, index.local.desc is not None
         )
         self.time_budget_ms = time_budget_ms
-        self.last_verify_ms = 0.0
+        self.last_verify_ms = self.last_tiebreak_ms = 0.0
 
     def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
         """Query features of an image (BGR [H, W, 3] or grayscale [H, W]; local features see grey, the
@@ -96,7 +75,7 @@ class Retriever:
         if self.index.netvlad is not None:  # the CNN does not need keypoints: a blank wall still gets one
             nv = self.index.netvlad([gray])[0]
             timings["netvlad"] = (time.perf_counter() - t2) * 1e3
-        return QueryFeatures(kpts, desc, e.words, v, nv), timings
+        return QueryFeatures(kpts, desc, e.words, v, nv, gray), timings
 
     def describe(self, gray: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
         """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
@@ -114,7 +93,12 @@ class Retriever:
             )
         if kind == "vlad" and len(qf.kpts) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
-        return self.index.global_search(kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, prior)
+        scores, pos = self.index.global_search(
+            kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, prior
+        )
+        if kind == "netvlad":
+            qf.learned_scores = scores  # their spread scales the tie-break's margin
+        return scores, pos
 
     def shortlist(
         self,
@@ -155,7 +139,7 @@ class Retriever:
         cache (database position -> Verification) lets several shortlists of one query share the work."""
         out: list[Verification | None] = []
         t0 = time.perf_counter()
-        self.last_verify_ms = 0.0  # includes the cost of cached verifications, for honest latencies
+        self.last_verify_ms = self.last_tiebreak_ms = 0.0  # with cached verifications: honest latencies
         desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
         for i in positions.tolist():
             if cache is not None and i in cache:
@@ -192,9 +176,11 @@ class Retriever:
         positions: np.ndarray,
         shortlist: int,
         cache: dict | None = None,
+        method: str = "fused",
     ) -> list[Match]:
         """The candidates as matches in retrieval order, each with its verification; the best verified one
-        moves to the top only when its evidence is decisive (see decisive_winner)."""
+        moves to the top only when its evidence is decisive (see decisive_winner). Otherwise, for the
+        methods with the learned descriptor, XFeat may break its near-ties at the top (vpr.tiebreak)."""
         matches = self._matches(positions, scores)
         for m, v in zip(matches, self.verify(qf, positions[:shortlist], cache)):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
@@ -202,6 +188,9 @@ class Retriever:
         win = decisive_winner([m.inliers or 0 for m in matches], self.verify_conf.min_inliers, latlon=latlon)
         if win is not None:
             matches.insert(0, matches.pop(win))
+        elif self.index.xfeat is not None and method in ("netvlad", "fused"):
+            self.last_tiebreak_ms = break_ties(self.index, qf, matches, self.index.conf["tiebreak"], cache)
+            self.last_verify_ms += self.last_tiebreak_ms
         return matches
 
     def query(
@@ -227,7 +216,7 @@ class Retriever:
             matches, reason = [], "no candidates (no features or an empty shortlist)"
         elif rerank:
             t0 = time.perf_counter()
-            matches = self.rerank(qf, scores, pos, shortlist)
+            matches = self.rerank(qf, scores, pos, shortlist, method=method)
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
@@ -283,6 +272,8 @@ class Retriever:
         qf, _ = self.encode(img)
         if len(qf.kpts) == 0:
             raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
+        if self.index.xfeat is not None:
+            qf.xfeat = self.index.xfeat.extractor()(img)
         ext = (
             STORED_EXTENSIONS.get(sniff_format(data) or "")
             or Path(source).suffix.lstrip(".").lower()

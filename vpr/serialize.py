@@ -18,6 +18,8 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
             "score": round(m.score, 6),
             "inliers": m.inliers,
         }
+        if m.xfeat_inliers is not None:  # the tie-break matched it (vpr.tiebreak)
+            d["xfeat_inliers"] = m.xfeat_inliers
         if est is not None and m.lat is not None:
             d["distance_m"] = round(float(geo.haversine_m(est.lat, est.lon, m.lat, m.lon)), 2)
         if m.verification is not None and m.verification.model is not None:

@@ -58,7 +58,9 @@ async def add_image(
         with state.lock.write():
             if (earlier := _earlier_answer(state, idempotency_key)) is not None:
                 return earlier  # the same key raced in while this one computed
-            image_id = state.index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
+            image_id = state.index.add(
+                row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad, qf.xfeat
+            )
         return {"id": image_id, "num_keypoints": len(qf.kpts)}
 
     return await state.compute(run, "addition")

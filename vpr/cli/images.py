@@ -66,7 +66,7 @@ def add(args) -> None:
             row, qf, ext = retriever.prepare_addition(
                 data, str(path), path.name, pos, hint="give --lat and --lon"
             )
-            image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad)
+            image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad, qf.xfeat)
             print(f"added {path} as #{image_id}")
 
 

@@ -41,6 +41,11 @@ def register(sub) -> None:
         action="store_true",
         help="no learned global descriptor: the classic local-feature methods only (bovw, vlad)",
     )
+    p.add_argument(
+        "--no-xfeat",
+        action="store_true",
+        help="no XFeat features: the learned descriptor's near-ties are not broken by XFeat geometry",
+    )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.add_argument(
         "--force",
@@ -96,6 +101,8 @@ def overrides(args) -> dict:
         if args.netvlad:
             raise ConfigError("--no-cnn and --netvlad exclude each other")
         out["global"] = {**out.get("global", {}), "enabled": False}
+    if args.no_xfeat or args.no_cnn:
+        out["tiebreak"] = {**out.get("tiebreak", {}), "enabled": False}
     return out
 
 

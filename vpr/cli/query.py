@@ -205,6 +205,7 @@ def _print(args, res, out: dict) -> None:
     )
     for rank, m in enumerate(out["matches"], 1):
         inl = "" if m["inliers"] is None else f"  inliers {m['inliers']:4d}"
+        inl += f"  xfeat {m['xfeat_inliers']:4d}" if m.get("xfeat_inliers") is not None else ""
         pos = "" if m["lat"] is None else f"  ({m['lat']:.6f}, {m['lon']:.6f})"
         print(f"{rank:3d}. #{m['id']:<6d} {m['name'][:60]:60s} score {m['score']:.4f}{inl}{pos}")
     e = out["estimate"]

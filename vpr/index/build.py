@@ -18,6 +18,7 @@ from ..errors import DatasetError, VprError, require_folder
 from ..images import read_image
 from ..log import logger
 from ..parallel import make_engine
+from ..tiebreak import XFeatFeatures
 from ..vlad import PCAWhitening
 from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
@@ -93,7 +94,9 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
     work = work_dir(out, [im.path for im in images], work_key(conf, model))
     clock = _Stages()
     colour = conf["global"]["colour"] if model is not None else None
-    feats = extract_features([im.path for im in images], conf["features"], work, engine, model, colour)
+    xfeat = xfeat_options(conf, model)
+    paths = [im.path for im in images]
+    feats = extract_features(paths, conf["features"], work, engine, model, colour, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
@@ -146,6 +149,10 @@ def _publish(
         if model is not None:
             vectors["netvlad"] = np.stack([f[2] for _, f in kept]).astype(np.float32)
             write_global(staging, "netvlad", vectors["netvlad"], model, {"colour": conf["global"]["colour"]})
+        xfeat = xfeat_options(conf, model)
+        if xfeat is not None:
+            opts = {k: xfeat[k] for k in ("long_side", "max_keypoints")}
+            XFeatFeatures.write(staging / "xfeat", [f[3] for _, f in kept], Path(xfeat["model"]), opts)
         clock("write")
         section = backend.create(conf, out, staging, *search_vectors(rows, words, ivf, vectors))
         clock(f"{backend.name} index")
@@ -223,6 +230,17 @@ def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None,
     enc.colour = bool(colour)
     logger.info("learned descriptor: %s from %s", enc.describe(), model)
     return model, conf
+
+
+def xfeat_options(conf: dict, model: Path | None) -> dict | None:
+    """What the tie-break's XFeat extraction needs ({model, long_side, max_keypoints}), or None: the
+    tie-break is off, or there is no learned descriptor whose near-ties it would break."""
+    t = conf["tiebreak"]
+    if not t["enabled"] or model is None:
+        return None
+    from ..models import xfeat_model
+
+    return {"model": str(xfeat_model()), "long_side": t["long_side"], "max_keypoints": t["max_keypoints"]}
 
 
 def grey_database(images, sample: int = 16) -> bool:

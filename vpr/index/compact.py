@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from ..errors import VprError
 from ..log import logger
+from ..tiebreak import XFeatFeatures
 from . import store
 from .live import writer_lock
 from .loaded import Index
@@ -63,6 +65,11 @@ def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
             write_global(
                 staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
             )
+        if index.xfeat is not None:  # the tie-break's features travel with their images
+            src = index.dir / "xfeat"
+            opts = json.loads((src / "extractor.json").read_text())
+            xfeat = [index.xfeat_features(int(p)) for p in keep]
+            XFeatFeatures.write(staging / "xfeat", xfeat, src / "model.onnx", opts)
         section = index.backend.fold(staging, *search_vectors(rows, words, ivf, vectors))
         m = index.manifest
         manifest = version_manifest(

@@ -28,27 +28,33 @@ def _single_thread() -> None:
     faiss.omp_set_num_threads(1)
 
 
-def _init_extract(features_conf: dict, model: str | None = None, colour: bool | None = None) -> None:
+def _init_extract(
+    features_conf: dict, model: str | None = None, colour: bool | None = None, xfeat: dict | None = None
+) -> None:
     _single_thread()
     _worker["extractor"] = make_extractor(features_conf)
+    _worker["netvlad"] = _worker["xfeat"] = None
     if model is not None:
         from ..netvlad import NetVLADEncoder
 
         _worker["netvlad"] = NetVLADEncoder(model, threads=1, colour=colour)
-    else:
-        _worker["netvlad"] = None
+    if xfeat is not None:
+        from ..features.xfeat import XFeatExtractor
+
+        _worker["xfeat"] = XFeatExtractor(xfeat["model"], xfeat["long_side"], xfeat["max_keypoints"], 1)
 
 
 def _extract_chunk(paths: list[str]) -> list[tuple | str]:
-    """(kpts, desc uint8, global descriptor or None) per image, from one decode; an error string if the
-    image cannot be read."""
+    """(kpts, desc uint8, global descriptor or None, XFeat (kpts, desc) or None) per image, from one
+    decode; an error string if the image cannot be read."""
     out = []
     for p in paths:
         try:
             img = read_image(p)
             kpts, desc = extract(_worker["extractor"], img)
             g = _worker["netvlad"]([img])[0] if _worker["netvlad"] is not None else None
-            out.append((kpts, desc, g))
+            x = _worker["xfeat"](img) if _worker["xfeat"] is not None else None
+            out.append((kpts, desc, g, x))
         except VprError as exc:
             out.append(str(exc))
     return out
@@ -63,10 +69,17 @@ def run_jobs(engine, fn, init, init_args, jobs: list, desc: str, unit_counts: li
 
 
 def extract_features(
-    paths: list[Path], features_conf: dict, work: Path, engine, model: Path | None = None, colour=None
+    paths: list[Path],
+    features_conf: dict,
+    work: Path,
+    engine,
+    model: Path | None = None,
+    colour=None,
+    xfeat: dict | None = None,
 ) -> list:
-    """Per image (kpts, desc uint8, global descriptor or None) or an error string; chunks already in work/
-    are reused (resume). With model (an ONNX global-descriptor model) the same decode feeds the CNN."""
+    """Per image (kpts, desc uint8, global descriptor or None, XFeat features or None) or an error
+    string; chunks already in work/ are reused (resume). With model (an ONNX global-descriptor model) the
+    same decode feeds the CNN, with xfeat ({model, long_side, max_keypoints}) XFeat."""
     work.mkdir(parents=True, exist_ok=True)
     chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
     todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
@@ -78,7 +91,7 @@ def extract_features(
             work,
         )
     jobs = [[str(p) for p in chunks[i]] for i in todo]
-    init_args = (features_conf, None if model is None else str(model), colour)
+    init_args = (features_conf, None if model is None else str(model), colour, xfeat)
     results = run_jobs(
         engine, _extract_chunk, _init_extract, init_args, jobs, "extract", [len(j) for j in jobs]
     )
@@ -95,6 +108,15 @@ def _save_chunk(path: Path, res: list) -> None:
     counts = [len(r[0]) if not isinstance(r, str) else 0 for r in res]
     errors = json.dumps([r if isinstance(r, str) else "" for r in res])
     glob = [r[2] for r in ok if r[2] is not None]
+    xf = [r[3] for r in ok if r[3] is not None]
+    if xf and len(xf) == len(ok):
+        extra = {
+            "xcounts": np.array([len(k) for k, _ in xf], np.int64),
+            "xkpts": np.concatenate([k for k, _ in xf]),
+            "xdesc": np.concatenate([d for _, d in xf]),
+        }
+    else:
+        extra = {}
     tmp = path.with_suffix(".tmp.npz")
     np.savez(
         tmp,
@@ -103,6 +125,7 @@ def _save_chunk(path: Path, res: list) -> None:
         kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
         desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8),
         **({"glob": np.stack(glob)} if glob and len(glob) == len(ok) else {}),
+        **extra,
     )
     os.replace(tmp, path)
 
@@ -111,12 +134,17 @@ def _load_chunk(path: Path) -> list:
     with np.load(path, allow_pickle=False) as z:
         counts, errors, kpts, desc = z["counts"], json.loads(str(z["errors"])), z["kpts"], z["desc"]
         glob = z.get("glob", None)
-    out, pos, k = [], 0, 0
+        xf = [z[n] for n in ("xcounts", "xkpts", "xdesc")] if "xcounts" in z.files else None
+    out, pos, k, xpos = [], 0, 0, 0
     for n, err in zip(counts, errors):
         if err:
             out.append(err)
             continue
-        out.append((kpts[pos : pos + n], desc[pos : pos + n], None if glob is None else glob[k]))
+        x = None
+        if xf is not None:
+            m = int(xf[0][k])
+            x, xpos = (xf[1][xpos : xpos + m], xf[2][xpos : xpos + m]), xpos + m
+        out.append((kpts[pos : pos + n], desc[pos : pos + n], None if glob is None else glob[k], x))
         pos += n
         k += 1
     return out
@@ -143,8 +171,8 @@ def encode_all(engine, items: list, books: Codebooks) -> list:
 
 
 def work_key(conf: dict, model: Path | None) -> list:
-    """What the cached per-image work depends on: the local features and the learned descriptor."""
-    return [conf["features"], conf["global"], None if model is None else str(model)]
+    """What the cached per-image work depends on: the local features, the learned descriptor, XFeat's."""
+    return [conf["features"], conf["global"], None if model is None else str(model), conf["tiebreak"]]
 
 
 def work_dir(out: Path, paths: list[Path], key) -> Path:

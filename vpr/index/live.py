@@ -83,6 +83,7 @@ class LiveSegment:
     kpts: list[np.ndarray] = field(default_factory=list)
     words: list[np.ndarray] = field(default_factory=list)
     desc: list[np.ndarray] = field(default_factory=list)
+    xfeat: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # the tie-break's (kpts, desc)
     bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
     vectors: dict[str, list[np.ndarray]] = field(default_factory=dict)  # kind -> one vector per addition
     removed: set[int] = field(default_factory=set)
@@ -102,6 +103,8 @@ class LiveSegment:
                 self.keys[op["row"]["idempotency_key"]] = int(op["id"])
             self.kpts.append(feats["kpts"])
             self.desc.append(feats["desc"])
+            none = (np.zeros((0, 2), np.float32), np.zeros((0, 64), np.int8))
+            self.xfeat.append((feats["xkpts"], feats["xdesc"]) if "xkpts" in feats else none)
             self.words.append(feats["words"])
             for kind in self.kinds:
                 self.vectors.setdefault(kind, []).append(feats[kind].astype(np.float32))
@@ -175,11 +178,13 @@ class LiveLog:
         """The uploaded bytes of an addition, durable before its log line."""
         write_durable(path, data)
 
-    def save_features(self, image_id: int, kpts, desc, words, vlad, netvlad=None) -> None:
+    def save_features(self, image_id: int, kpts, desc, words, vlad, netvlad=None, xfeat=None) -> None:
         import io
 
         buf = io.BytesIO()
         extra = {} if netvlad is None else {"netvlad": netvlad}
+        if xfeat is not None:
+            extra.update(xkpts=xfeat[0], xdesc=xfeat[1])
         np.savez(buf, kpts=kpts, desc=desc, words=words, vlad=vlad, **extra)
         write_durable(self.features_path(image_id), buf.getvalue())
 

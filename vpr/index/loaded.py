@@ -22,6 +22,7 @@ from ..bovw import InvertedFile
 from ..errors import VprIndexError
 from ..log import logger
 from ..search import Prior, SearchView
+from ..tiebreak import XFeatFeatures
 from . import store
 from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
 from .live import LiveLog, LiveSegment
@@ -51,9 +52,11 @@ class Index:
             vectors["netvlad"] = store.load_array(version_dir / "netvlad" / "vectors.npy", mmap=True)
             self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx", colour=self.netvlad_colour)
         self.local = store.local_features(version_dir / "local")
+        self.xfeat = XFeatFeatures.load(version_dir / "xfeat")  # the tie-break's features (vpr.tiebreak)
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
         sizes = {self.ivf.num_images, len(vectors["vlad"]), len(self.local.offsets) - 1}
+        sizes |= {len(self.xfeat.offsets) - 1} if self.xfeat is not None else set()
         if sizes != {self.num_base}:
             raise VprIndexError(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
@@ -244,6 +247,10 @@ class Index:
         j = pos - self.num_base
         return self.live.kpts[j], self.live.words[j], self.live.desc[j]
 
+    def xfeat_features(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
+        """(XFeat kpts [n, 2], desc [n, 64] int8) of the image at pos (none for an addition made without)."""
+        return self.xfeat.get(pos) if pos < self.num_base else self.live.xfeat[pos - self.num_base]
+
     # --- live updates -----------------------------------------------------------------------------
     def _apply(self, op: dict, refresh: bool = True) -> None:
         feats = self.log.load_features(op["id"]) if op["op"] == "add" else None
@@ -251,7 +258,7 @@ class Index:
         if refresh:
             self._refresh()
 
-    def add(self, row: dict, kpts, desc, words, vlad, image_bytes=None, ext="jpg", netvlad=None) -> int:
+    def add(self, row, kpts, desc, words, vlad, image_bytes=None, ext="jpg", netvlad=None, xfeat=None) -> int:
         """Add an image durably (features and bytes first, then the log line); returns its id."""
         if "netvlad" in self.kinds and netvlad is None:  # refused before anything is written
             raise VprIndexError("this index holds learned descriptors: an addition needs its netvlad vector")
@@ -261,7 +268,7 @@ class Index:
             path = self.log.image_path(image_id, ext)
             self.log.save_image(path, image_bytes)
             row["path"] = str(path.resolve())
-        self.log.save_features(image_id, kpts, desc, words, vlad, netvlad)
+        self.log.save_features(image_id, kpts, desc, words, vlad, netvlad, xfeat)
         op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
         self.log.append(op)
         self._apply(op)

@@ -1,0 +1,95 @@
+"""vpr.tiebreak: XFeat geometry decides among the learned descriptor's near-ties, never beyond them."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vpr.datasets import load_dataset
+from vpr.images import read_image
+from vpr.index import Index
+from vpr.index.compact import main as compact
+from vpr.retrieval import Retriever
+from vpr.tiebreak import near_ties, pick, tie_break
+
+
+def test_near_ties_are_within_the_margin_of_the_first():
+    sims = np.array([0.90, 0.895, 0.892, 0.91, 0.85])
+    assert near_ties(sims, sigma=0.01, margin_sigma=1.0).tolist() == [0, 1, 2, 3]
+    assert near_ties(sims, sigma=0.01, margin_sigma=0.25).tolist() == [0, 3]
+
+
+def test_pick_needs_enough_inliers_and_more_than_the_first():
+    ties = np.array([0, 1, 2])
+    assert pick(np.array([40, 90, 60, 500]), ties, 12) == 1  # 500 is not a near-tie
+    assert pick(np.array([40, 40, 30]), ties, 12) is None  # equal: the retrieval order stands
+    assert pick(np.array([3, 10, 11]), ties, 12) is None  # too few to mean anything
+    assert pick(np.array([90, 40, 60]), ties, 12) is None  # the first is already the best
+
+
+def _city_features(index, city):
+    """(XFeat features of a query, position of its place's database image, of a place far from it)."""
+    q = load_dataset(city).queries[0]
+    pano = q.path.name.split("@")[7]  # the benchmark name's place id
+    names = [r["name"] for r in index.rows(list(range(index.num_base)))]
+    same = next(p for p, n in enumerate(names) if n.split("@")[7] == pano)
+    return index.xfeat.extractor()(read_image(q.path)), same, len(names) - 1
+
+
+def test_index_stores_xfeat_features_and_its_model(city_index):
+    with Index.load(city_index) as index:
+        assert index.xfeat is not None and len(index.xfeat.offsets) == index.num_base + 1
+        kpts, desc = index.xfeat_features(0)
+        assert desc.dtype == np.int8 and desc.shape[1] == 64 and 100 <= len(kpts) <= 1024
+        assert kpts.min() >= 0 and kpts.max() < 640  # in the 640-px working image
+        files = index.manifest["files"]
+        assert "xfeat/model.onnx" in files and "xfeat/desc.npy" in files
+        assert json.loads((index.dir / "xfeat" / "extractor.json").read_text()) == {
+            "long_side": 640,
+            "max_keypoints": 1024,
+        }
+
+
+def test_geometry_promotes_a_near_tie_but_never_a_clearly_worse_candidate(city_index, city):
+    with Index.load(city_index) as index:
+        query, same, other = _city_features(index, city)
+        positions = np.array([other, same])
+        res = tie_break(query, positions, np.array([0.90, 0.899]), 0.01, index.xfeat_features)
+        assert res.moved == 1
+        assert res.inliers[same] >= 12 and res.inliers[same] > 2 * res.inliers[other]
+        far = tie_break(query, positions, np.array([0.90, 0.85]), 0.01, index.xfeat_features)
+        assert far.moved is None and far.inliers == {}  # beyond the margin: not even matched
+
+
+def test_additions_carry_xfeat_features_through_compaction(index_copy, city):
+    path = load_dataset(city).queries[0].path
+    with Index.load(index_copy) as index:
+        r = Retriever(index)
+        row, qf, ext = r.prepare_addition(path.read_bytes(), path.name, path.name, pos=(55.8, 13.3))
+        new = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, None, ext, qf.netvlad, qf.xfeat)
+        kpts, desc = index.xfeat_features(index.pos_of(new))
+        assert len(kpts) > 100 and np.array_equal(desc, qf.xfeat[1])
+    compact(index_copy)
+    with Index.load(index_copy) as index:
+        assert index.num_added == 0
+        kpts2, desc2 = index.xfeat_features(index.pos_of(new))
+        assert np.array_equal(kpts2, kpts) and np.array_equal(desc2, desc)
+
+
+def test_without_the_learned_descriptor_there_is_no_tie_break(classic_index):
+    from vpr.cli import build_parser
+    from vpr.cli.index import overrides
+
+    with Index.load(classic_index) as index:  # --no-cnn: no near-ties to break
+        assert index.xfeat is None and not (index.dir / "xfeat").exists()
+    args = build_parser().parse_args(["index", "db", "--out", "idx", "--no-xfeat"])
+    assert overrides(args)["tiebreak"] == {"enabled": False}
+
+
+@pytest.mark.parametrize("bad", [{"margin_sigma": -1}, {"candidates": 1}, {"enabled": "yes"}])
+def test_bad_tiebreak_options_are_refused_by_name(bad):
+    from vpr import config
+    from vpr.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="tiebreak"):
+        config.resolve("default", {"tiebreak": bad})

@@ -1,0 +1,71 @@
+"""XFeat sparse features with onnxruntime (no torch), for the geometric tie-break among near-equal candidates
+(`vpr.tiebreak`). The model is exported once by `training.xfeat_export`; here the best keypoints of its score
+map are picked and their descriptors sampled (bilinear) from the dense map, as XFeat's detectAndCompute does."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+QUANT = 127.0  # unit descriptors are stored as int8 (x 127): 64 bytes a keypoint
+
+
+class XFeatExtractor:
+    """Image (BGR [H, W, 3] or grey [H, W] uint8) -> (keypoints [N, 2] float32, descriptors [N, 64] int8),
+    N <= max_keypoints, best first. The image is resized so its longer side is long_side (small frames are
+    upsampled), sides floored to multiples of 32; keypoints are in that resized image's pixels, so RANSAC
+    thresholds mean the same whatever size the original had."""
+
+    def __init__(self, model_path: str | Path, long_side: int = 640, max_keypoints: int = 1024, threads=None):
+        from ..netvlad import onnx_session
+
+        path = Path(model_path)
+        self.session = onnx_session(path, threads, "no such XFeat model")
+        self.path, self.long_side, self.max_keypoints = path, int(long_side), int(max_keypoints)
+
+    def __call__(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        grey = img.astype(np.float32).mean(axis=2) if img.ndim == 3 else img.astype(np.float32)
+        h0, w0 = grey.shape
+        s = self.long_side / max(h0, w0)
+        w, h = max(32, int(w0 * s) // 32 * 32), max(32, int(h0 * s) // 32 * 32)
+        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        scores, dense = self.session.run(None, {"image": grey[None, None]})
+        flat = scores.ravel()
+        idx = np.flatnonzero(flat > 0)
+        if len(idx) > self.max_keypoints:
+            idx = idx[np.argpartition(-flat[idx], self.max_keypoints - 1)[: self.max_keypoints]]
+        idx = idx[np.argsort(-flat[idx], kind="stable")]
+        y, x = np.divmod(idx, w)
+        desc = sample(dense, x / max(w - 1, 1), y / max(h - 1, 1))
+        kpts = np.stack([x, y], axis=1).astype(np.float32)
+        return kpts, np.round(desc * QUANT).astype(np.int8)
+
+
+def sample(dense: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[N, C] unit vectors bilinearly sampled from dense [C, h, w] at relative positions u, v in [0, 1]
+    (the grid convention of XFeat's interpolator: align_corners False)."""
+    _, h, w = dense.shape
+    fx, fy = u * w - 0.5, v * h - 0.5
+    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    ax, ay = np.clip(fx - x0, 0, 1), np.clip(fy - y0, 0, 1)
+    x0c, x1c = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
+    y0c, y1c = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
+    out = (
+        dense[:, y0c, x0c] * (1 - ax) * (1 - ay)
+        + dense[:, y0c, x1c] * ax * (1 - ay)
+        + dense[:, y1c, x0c] * (1 - ax) * ay
+        + dense[:, y1c, x1c] * ax * ay
+    ).T
+    return out / (np.linalg.norm(out, axis=1, keepdims=True) + 1e-12)
+
+
+def mutual_matches(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
+    """Mutual nearest neighbours by cosine of two int8 descriptor sets: matches [M, 2]."""
+    if len(desc0) == 0 or len(desc1) == 0:
+        return np.zeros((0, 2), np.int64)
+    a, b = desc0.astype(np.float32), desc1.astype(np.float32)
+    ab, ba = (a @ b.T).argmax(1), (b @ a.T).argmax(1)  # two products: a column argmax is 4x slower
+    keep = np.flatnonzero(ba[ab] == np.arange(len(ab)))
+    return np.stack([keep, ab[keep]], axis=1).astype(np.int64)

@@ -1,0 +1,162 @@
+"""The geometric tie-break: XFeat correspondences decide among the first candidates that the learned
+descriptor cannot tell apart.
+
+Neighbouring places of one street or corridor, and one place across day and night or seasons, get learned
+similarities within a fraction of their spread; RootSIFT rarely verifies across those changes, XFeat
+(Potje et al., CVPR 2024) does. Among the first `candidates` of the retrieval order, those whose learned
+similarity is within `margin_sigma` standard deviations (of the similarities of the learned top 100) of
+the top-1's are near-ties; the near-tie with the most XFeat inliers (MNN matches, MAGSAC fundamental
+matrix at 2 px in 640-px images) becomes the top-1 if it has at least `min_inliers` and more than the top-1 has. A
+candidate the learned descriptor clearly ranks lower is never promoted: XFeat also fits tens of inliers
+on unrelated pairs of repeated structure (README, "Quality")."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .features.xfeat import XFeatExtractor, mutual_matches
+from .index import store
+from .verify import ransac, verify_conf
+
+DEFAULTS = {"candidates": 5, "margin_sigma": 1.0, "min_inliers": 12}
+SPREAD_DEPTH = 100  # the learned similarities whose spread scales the margin
+RANSAC = verify_conf({"model": "fundamental", "threshold_px": 2.0})
+
+
+@dataclass
+class XFeatFeatures:
+    """Every database image's XFeat keypoints and int8 descriptors, memory-mapped (INDEX/vNNNN/xfeat/)."""
+
+    offsets: np.ndarray
+    kpts: np.ndarray  # [total, 2] float32
+    desc: np.ndarray  # [total, 64] int8
+    folder: Path | None = None
+    _extractor: XFeatExtractor | None = None
+
+    def extractor(self) -> XFeatExtractor:
+        """The extractor these features were made with (its model and options), made on first use."""
+        if self._extractor is None:
+            self._extractor = extractor_for(self.folder)
+        return self._extractor
+
+    def get(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
+        return np.asarray(self.kpts[a:b]), np.asarray(self.desc[a:b])
+
+    @classmethod
+    def load(cls, folder: Path) -> XFeatFeatures | None:
+        if not (folder / "offsets.npy").is_file():
+            return None
+        arrays = (store.load_array(folder / f"{n}.npy", mmap=True) for n in ("offsets", "kpts", "desc"))
+        return cls(*arrays, folder=folder)
+
+    @staticmethod
+    def write(folder: Path, feats: list[tuple[np.ndarray, np.ndarray]], model: Path, conf: dict) -> None:
+        """The arrays of feats (one (kpts, desc) per image, in position order) and the model."""
+        import json
+        import shutil
+
+        counts = np.array([len(k) for k, _ in feats], np.int64)
+        store.save_array(folder / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
+        store.save_array(
+            folder / "kpts.npy",
+            np.concatenate([k for k, _ in feats] or [np.zeros((0, 2))]).astype(np.float32),
+        )
+        store.save_array(
+            folder / "desc.npy", np.concatenate([d for _, d in feats] or [np.zeros((0, 64))]).astype(np.int8)
+        )
+        shutil.copyfile(model, folder / "model.onnx")
+        (folder / "extractor.json").write_text(json.dumps(conf))
+
+
+def extractor_for(folder: Path, threads: int | None = None) -> XFeatExtractor:
+    """The XFeat extractor an index's features were made with (its model and options)."""
+    import json
+
+    conf = json.loads((folder / "extractor.json").read_text())
+    return XFeatExtractor(folder / "model.onnx", conf["long_side"], conf["max_keypoints"], threads)
+
+
+def near_ties(sims: np.ndarray, sigma: float, margin_sigma: float) -> np.ndarray:
+    """Indices of the candidates whose learned similarity is within margin_sigma * sigma of the first's."""
+    return np.flatnonzero(sims[0] - sims <= margin_sigma * sigma)
+
+
+def pick(inliers: np.ndarray, ties: np.ndarray, min_inliers: int) -> int | None:
+    """The near-tie to put first (an index into the candidates), or None: the order stands."""
+    best = int(ties[np.argmax(inliers[ties])])  # the first of equal maxima: the better-retrieved one
+    if best == 0 or inliers[best] < min_inliers or inliers[best] <= inliers[0]:
+        return None
+    return best
+
+
+@dataclass
+class TieBreakResult:
+    moved: int | None  # the candidate index that became the top-1, or None
+    inliers: dict[int, int]  # database position -> XFeat inliers, for the candidates matched
+    ms: float
+
+
+def tie_break(
+    query: tuple[np.ndarray, np.ndarray],
+    positions: np.ndarray,
+    sims: np.ndarray,
+    sigma: float,
+    features,
+    conf: dict | None = None,
+    cache: dict | None = None,
+) -> TieBreakResult:
+    """Decide among positions (the first candidates, retrieval order) with their learned similarities sims;
+    features(pos) -> (kpts, desc) of a database image; query: its (kpts, desc); cache (("xfeat", pos) ->
+    inliers) lets several shortlists of one query share the matching."""
+    c = {**DEFAULTS, **(conf or {})}
+    t0 = time.perf_counter()
+    ties = near_ties(np.asarray(sims, float), sigma, c["margin_sigma"])
+    if len(ties) < 2:
+        return TieBreakResult(None, {}, (time.perf_counter() - t0) * 1e3)
+    inliers = np.zeros(len(positions), np.int64)
+    cache = {} if cache is None else cache
+    for i in ties.tolist():
+        key = ("xfeat", int(positions[i]))
+        if key not in cache:
+            kpts, desc = features(int(positions[i]))
+            cache[key] = ransac(query[0], kpts, mutual_matches(query[1], desc), RANSAC).num_inliers
+        inliers[i] = cache[key]
+    moved = pick(inliers, ties, c["min_inliers"])
+    seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist()}
+    return TieBreakResult(moved, seen, (time.perf_counter() - t0) * 1e3)
+
+
+def learned_similarities(index, v: np.ndarray, positions: list[int]) -> np.ndarray:
+    """Cosine of the query's learned descriptor v with those of the images at positions."""
+    view, n = index.view, index.num_base
+    rows = [view.vectors["netvlad"][p] if p < n else view.live_vectors["netvlad"][p - n] for p in positions]
+    return np.stack(rows).astype(np.float32) @ v
+
+
+def break_ties(index, qf, matches: list, conf: dict, cache: dict | None = None) -> float:
+    """Reorder matches (retrieval order, no decisive verification) in place by the tie-break; sets each
+    matched candidate's `xfeat_inliers`. Returns the milliseconds spent (query extraction included)."""
+    t0 = time.perf_counter()
+    head = matches[: conf["candidates"]]
+    if len(head) < 2 or qf.netvlad is None:
+        return 0.0
+    if qf.learned_scores is None:  # a bovw or vlad shortlist: the learned stream's spread is needed
+        qf.learned_scores = index.global_search("netvlad", qf.netvlad, SPREAD_DEPTH, "ann")[0]
+    spread = float(np.std(qf.learned_scores[:SPREAD_DEPTH])) if len(qf.learned_scores) > 1 else 0.0
+    positions = np.array([m.pos for m in head], np.int64)
+    sims = learned_similarities(index, qf.netvlad, positions.tolist())
+    if len(near_ties(sims, spread, conf["margin_sigma"])) < 2:
+        return (time.perf_counter() - t0) * 1e3
+    if qf.xfeat is None:
+        qf.xfeat = index.xfeat.extractor()(qf.image)
+    res = tie_break(qf.xfeat, positions, sims, spread, index.xfeat_features, conf, cache)
+    for m in head:
+        m.xfeat_inliers = res.inliers.get(m.pos)
+    if res.moved is not None:
+        matches.insert(0, matches.pop(res.moved))
+    return (time.perf_counter() - t0) * 1e3
