@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -22,6 +24,14 @@ from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
 from vpr.index import build
 from vpr.log import logger
+
+
+def pytest_configure(config) -> None:
+    """The models are exported from their weights wheels into a cache of this run, as on a fresh machine
+    (a cache left by earlier runs would hide an export that no longer works); VPR_MODELS set by the caller
+    is kept. Processes the tests start (vpr serve) inherit it."""
+    if "VPR_MODELS" not in os.environ:
+        os.environ["VPR_MODELS"] = tempfile.mkdtemp(prefix="vpr-models-")
 
 
 @pytest.fixture(scope="session")
