@@ -28,13 +28,14 @@ def test_eval_counts_queries_without_positives(city_index, city, tmp_path):
 
 
 def test_real_sets_reach_the_targets_with_the_default_index(tmp_path):
-    """fordham_places R@1 >= 16/17 and gardens_point_sample R@5 >= 0.9 with `vpr index` defaults."""
+    """With `vpr index` defaults: fordham_places R@1 >= 16/17; gardens_point_sample R@1 >= 0.6, which only
+    the XFeat tie-break among the learned descriptor's near-ties reaches (0.5 before re-ranking)."""
     from vpr import config
     from vpr.datasets import load_dataset
     from vpr.evaluate import main as evaluate
     from vpr.index import build
 
-    targets = {"fordham_places": ("manifest.csv", 16 / 17, "1"), "gardens_point_sample": ("", 0.9, "5")}
+    targets = {"fordham_places": ("manifest.csv", 16 / 17, "1"), "gardens_point_sample": ("", 0.6, "1")}
     for name, (manifest, target, n) in targets.items():
         ds = load_dataset(shared(name) / manifest, None if manifest else "places")
         build.main(config.resolve("default"), ds, tmp_path / name)
@@ -42,3 +43,4 @@ def test_real_sets_reach_the_targets_with_the_default_index(tmp_path):
         got = {(r["method"], r["stage"]): r["recall"][n] for r in report["results"]}
         assert got[("fused", "rerank")] >= target - 1e-9, (name, got)
         assert got[("fused", "rerank")] >= got[("fused", "ann")]  # re-ranking never lowers it
+    assert got[("fused", "rerank")] > got[("fused", "ann")]  # on gardens it is what reaches the target
