@@ -145,7 +145,9 @@ def break_ties(index, qf, matches: list, conf: dict, cache: dict | None = None) 
     head = matches[: conf["candidates"]]
     if len(head) < 2 or qf.netvlad is None:
         return 0.0
-    if qf.learned_scores is None:  # a bovw or vlad shortlist: the learned stream's spread is needed
+    # the spread of the query's SPREAD_DEPTH best learned similarities, whatever depth (or geographic
+    # prior) the shortlist used, so the margin and the answer do not depend on them
+    if qf.learned_scores is None or len(qf.learned_scores) < min(SPREAD_DEPTH, len(index)):
         qf.learned_scores = index.global_search("netvlad", qf.netvlad, SPREAD_DEPTH, "ann")[0]
     spread = float(np.std(qf.learned_scores[:SPREAD_DEPTH])) if len(qf.learned_scores) > 1 else 0.0
     positions = np.array([m.pos for m in head], np.int64)
