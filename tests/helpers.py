@@ -95,3 +95,12 @@ def same_up_to_ties(a, b, atol=1e-5):
             if i < len(sa):
                 assert set(ia[start:i].tolist()) == set(ib[start:i].tolist()), (a, b)
             start = i
+
+
+def post_image(url: str, data: bytes, filename: str = "n.jpg", timeout: float = 60, **fields):
+    """POST /v1/images to a live `vpr serve` at url: an addition at lat 55.8, lon 13.3 unless fields say
+    otherwise (form fields: lat, lon, name, ...); the response."""
+    import httpx
+
+    form = {"lat": "55.8", "lon": "13.3", **fields}
+    return httpx.post(url + "/v1/images", files={"image": (filename, data)}, data=form, timeout=timeout)

@@ -54,10 +54,10 @@ def test_geometry_promotes_a_near_tie_but_never_a_clearly_worse_candidate(city_i
     with Index.load(city_index) as index:
         query, same, other = _city_features(index, city)
         positions = np.array([other, same])
-        res = tie_break(query, positions, np.array([0.90, 0.899]), 0.01, index.xfeat_features)
+        res = tie_break(lambda: query, positions, np.array([0.90, 0.899]), 0.01, index.xfeat_features)
         assert res.moved == 1
         assert res.inliers[same] >= 12 and res.inliers[same] > 2 * res.inliers[other]
-        far = tie_break(query, positions, np.array([0.90, 0.85]), 0.01, index.xfeat_features)
+        far = tie_break(lambda: query, positions, np.array([0.90, 0.85]), 0.01, index.xfeat_features)
         assert far.moved is None and far.inliers == {}  # beyond the margin: not even matched
 
 

@@ -12,35 +12,41 @@ on unrelated pairs of repeated structure (README, "Quality")."""
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .config import DEFAULT
 from .features.xfeat import XFeatExtractor, mutual_matches
 from .index import store
 from .verify import ransac, verify_conf
 
-DEFAULTS = {"candidates": 5, "margin_sigma": 1.0, "min_inliers": 12}
 SPREAD_DEPTH = 100  # the learned similarities whose spread scales the margin
 RANSAC = verify_conf({"model": "fundamental", "threshold_px": 2.0})
 
 
 @dataclass
 class XFeatFeatures:
-    """Every database image's XFeat keypoints and int8 descriptors, memory-mapped (INDEX/vNNNN/xfeat/)."""
+    """Every database image's XFeat keypoints and int8 descriptors, memory-mapped (INDEX/vNNNN/xfeat/), and
+    the options ({long_side, max_keypoints}) they were extracted with."""
 
     offsets: np.ndarray
     kpts: np.ndarray  # [total, 2] float32
     desc: np.ndarray  # [total, 64] int8
-    folder: Path | None = None
-    _extractor: XFeatExtractor | None = None
+    folder: Path
+    options: dict
+    _extractor: XFeatExtractor | None = field(default=None, repr=False)
 
     def extractor(self) -> XFeatExtractor:
-        """The extractor these features were made with (its model and options), made on first use."""
+        """The extractor these features were made with (the folder's model, the options), made on first use."""
         if self._extractor is None:
-            self._extractor = extractor_for(self.folder)
+            o = self.options
+            self._extractor = XFeatExtractor(self.folder / "model.onnx", o["long_side"], o["max_keypoints"])
         return self._extractor
 
     def get(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
@@ -52,14 +58,11 @@ class XFeatFeatures:
         if not (folder / "offsets.npy").is_file():
             return None
         arrays = (store.load_array(folder / f"{n}.npy", mmap=True) for n in ("offsets", "kpts", "desc"))
-        return cls(*arrays, folder=folder)
+        return cls(*arrays, folder=folder, options=json.loads((folder / "extractor.json").read_text()))
 
     @staticmethod
-    def write(folder: Path, feats: list[tuple[np.ndarray, np.ndarray]], model: Path, conf: dict) -> None:
-        """The arrays of feats (one (kpts, desc) per image, in position order) and the model."""
-        import json
-        import shutil
-
+    def write(folder: Path, feats: list[tuple[np.ndarray, np.ndarray]], model: Path, options: dict) -> None:
+        """The arrays of feats (one (kpts, desc) per image, in position order), the model, the options."""
         counts = np.array([len(k) for k, _ in feats], np.int64)
         store.save_array(folder / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
         store.save_array(
@@ -70,15 +73,7 @@ class XFeatFeatures:
             folder / "desc.npy", np.concatenate([d for _, d in feats] or [np.zeros((0, 64))]).astype(np.int8)
         )
         shutil.copyfile(model, folder / "model.onnx")
-        (folder / "extractor.json").write_text(json.dumps(conf))
-
-
-def extractor_for(folder: Path, threads: int | None = None) -> XFeatExtractor:
-    """The XFeat extractor an index's features were made with (its model and options)."""
-    import json
-
-    conf = json.loads((folder / "extractor.json").read_text())
-    return XFeatExtractor(folder / "model.onnx", conf["long_side"], conf["max_keypoints"], threads)
+        (folder / "extractor.json").write_text(json.dumps(options))
 
 
 def near_ties(sims: np.ndarray, sigma: float, margin_sigma: float) -> np.ndarray:
@@ -98,44 +93,36 @@ def pick(inliers: np.ndarray, ties: np.ndarray, min_inliers: int) -> int | None:
 class TieBreakResult:
     moved: int | None  # the candidate index that became the top-1, or None
     inliers: dict[int, int]  # database position -> XFeat inliers, for the candidates matched
-    ms: float
 
 
 def tie_break(
-    query: tuple[np.ndarray, np.ndarray],
+    query: Callable[[], tuple[np.ndarray, np.ndarray]],
     positions: np.ndarray,
     sims: np.ndarray,
     sigma: float,
     features,
-    conf: dict | None = None,
+    margin_sigma: float = DEFAULT["tiebreak"]["margin_sigma"],
+    min_inliers: int = DEFAULT["tiebreak"]["min_inliers"],
     cache: dict | None = None,
 ) -> TieBreakResult:
-    """Decide among positions (the first candidates, retrieval order) with their learned similarities sims;
-    features(pos) -> (kpts, desc) of a database image; query: its (kpts, desc); cache (("xfeat", pos) ->
-    inliers) lets several shortlists of one query share the matching."""
-    c = {**DEFAULTS, **(conf or {})}
-    t0 = time.perf_counter()
-    ties = near_ties(np.asarray(sims, float), sigma, c["margin_sigma"])
+    """Decide among positions (the first candidates, retrieval order) with their learned similarities sims
+    (sigma: their spread); features(pos) -> (kpts, desc) of a database image; query() -> the query's
+    (kpts, desc), asked for only when there are near-ties; cache (("xfeat", pos) -> inliers) lets several
+    shortlists of one query share the matching."""
+    ties = near_ties(np.asarray(sims, float), sigma, margin_sigma)
     if len(ties) < 2:
-        return TieBreakResult(None, {}, (time.perf_counter() - t0) * 1e3)
+        return TieBreakResult(None, {})
+    q = query()
     inliers = np.zeros(len(positions), np.int64)
     cache = {} if cache is None else cache
     for i in ties.tolist():
         key = ("xfeat", int(positions[i]))
         if key not in cache:
             kpts, desc = features(int(positions[i]))
-            cache[key] = ransac(query[0], kpts, mutual_matches(query[1], desc), RANSAC).num_inliers
+            cache[key] = ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
         inliers[i] = cache[key]
-    moved = pick(inliers, ties, c["min_inliers"])
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist()}
-    return TieBreakResult(moved, seen, (time.perf_counter() - t0) * 1e3)
-
-
-def learned_similarities(index, v: np.ndarray, positions: list[int]) -> np.ndarray:
-    """Cosine of the query's learned descriptor v with those of the images at positions."""
-    view, n = index.view, index.num_base
-    rows = [view.vectors["netvlad"][p] if p < n else view.live_vectors["netvlad"][p - n] for p in positions]
-    return np.stack(rows).astype(np.float32) @ v
+    return TieBreakResult(pick(inliers, ties, min_inliers), seen)
 
 
 def break_ties(index, qf, matches: list, conf: dict, cache: dict | None = None) -> float:
@@ -149,14 +136,18 @@ def break_ties(index, qf, matches: list, conf: dict, cache: dict | None = None) 
     # prior) the shortlist used, so the margin and the answer do not depend on them
     if qf.learned_scores is None or len(qf.learned_scores) < min(SPREAD_DEPTH, len(index)):
         qf.learned_scores = index.global_search("netvlad", qf.netvlad, SPREAD_DEPTH, "ann")[0]
-    spread = float(np.std(qf.learned_scores[:SPREAD_DEPTH])) if len(qf.learned_scores) > 1 else 0.0
+    spread = float(np.std(qf.learned_scores[:SPREAD_DEPTH]))
     positions = np.array([m.pos for m in head], np.int64)
-    sims = learned_similarities(index, qf.netvlad, positions.tolist())
-    if len(near_ties(sims, spread, conf["margin_sigma"])) < 2:
-        return (time.perf_counter() - t0) * 1e3
-    if qf.xfeat is None:
-        qf.xfeat = index.xfeat.extractor()(qf.image)
-    res = tie_break(qf.xfeat, positions, sims, spread, index.xfeat_features, conf, cache)
+    sims = index.vectors("netvlad", positions) @ qf.netvlad
+
+    def query() -> tuple[np.ndarray, np.ndarray]:
+        if qf.xfeat is None:  # extracted once per query, and only when there are near-ties
+            qf.xfeat = index.xfeat.extractor()(qf.image)
+        return qf.xfeat
+
+    res = tie_break(
+        query, positions, sims, spread, index.xfeat_features, conf["margin_sigma"], conf["min_inliers"], cache
+    )
     for m in head:
         m.xfeat_inliers = res.inliers.get(m.pos)
     if res.moved is not None:

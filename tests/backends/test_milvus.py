@@ -12,7 +12,7 @@ import httpx
 import pytest
 
 from service.process import Server
-from tests.helpers import add_features, query_paths, same_up_to_ties
+from tests.helpers import add_features, post_image, query_paths, same_up_to_ties
 from vpr import config, search
 from vpr.backends.milvus import connect, disconnect
 from vpr.cli import main as cli
@@ -142,12 +142,7 @@ def test_service_add_and_delete_reach_milvus_and_survive_restart(milvus_index, c
     img = cv2.imencode(".jpg", cv2.flip(cv2.imread(str(query_paths(city)[7])), 1))[1].tobytes()
     server = Server(idx)
     try:
-        r = httpx.post(
-            server.url + "/v1/images",
-            files={"image": ("new.jpg", img)},
-            data={"lat": "55.8", "lon": "13.3"},
-            timeout=60,
-        )
+        r = post_image(server.url, img, "new.jpg")
         assert r.status_code == 201, r.text
         new_id = r.json()["id"]
         assert httpx.delete(server.url + "/v1/images/3", timeout=30).status_code == 200

@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from service.process import Server, free_port
-from tests.helpers import query_paths, same_up_to_ties
+from tests.helpers import post_image, query_paths, same_up_to_ties
 from vpr.backends.milvus_connect import connect, disconnect
 from vpr.cli import main as cli
 from vpr.images import read_gray
@@ -133,12 +133,7 @@ def test_the_service_answers_503_while_the_server_is_down_and_catches_up(server_
     try:
 
         def add(img):
-            r = httpx.post(
-                server.url + "/v1/images",
-                files={"image": ("n.jpg", img)},
-                data={"lat": "55.8", "lon": "13.3"},
-                timeout=60,
-            )
+            r = post_image(server.url, img)
             assert r.status_code == 201, r.text
             return r.json()["id"]
 

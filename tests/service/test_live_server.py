@@ -9,7 +9,7 @@ import cv2
 import httpx
 
 from service.process import Server
-from tests.helpers import query_paths
+from tests.helpers import post_image, query_paths
 from vpr.cli import main as cli
 from vpr.index import Index
 
@@ -60,12 +60,8 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
     try:
         for i, path in enumerate(query_paths(city)[:5]):
             img = cv2.flip(cv2.imread(str(path)), 1)
-            r = httpx.post(
-                server.url + "/v1/images",
-                files={"image": (f"new{i}.jpg", cv2.imencode(".jpg", img)[1].tobytes())},
-                data={"lat": str(55.8 + i * 1e-3), "lon": "13.3"},
-                timeout=60,
-            )
+            data = cv2.imencode(".jpg", img)[1].tobytes()
+            r = post_image(server.url, data, f"new{i}.jpg", lat=str(55.8 + i * 1e-3))
             assert r.status_code == 201
             added[r.json()["id"]] = img
         assert httpx.delete(server.url + "/v1/images/0").status_code == 200
@@ -132,12 +128,7 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
                                 unexpected.append((victim, r.status_code))
                             in_flight.discard(victim)
                     else:
-                        r = httpx.post(
-                            server.url + "/v1/images",
-                            files={"image": ("a.jpg", local.choice(photos))},
-                            data={"lat": "55.8", "lon": "13.3"},
-                            timeout=30,
-                        )
+                        r = post_image(server.url, local.choice(photos), "a.jpg", timeout=30)
                         if r.status_code == 201:
                             with lock:
                                 added.add(r.json()["id"])

@@ -6,6 +6,7 @@ import shutil
 import pytest
 
 from service.process import Server
+from tests.helpers import post_image
 
 CHROMIUM, DRIVER = shutil.which("chromium"), shutil.which("chromedriver")
 
@@ -82,7 +83,6 @@ def test_upload_through_the_page_shows_matches(page, city, tmp_path):
 
 def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index, city, tmp_path):
     import cv2
-    import httpx
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
@@ -95,12 +95,7 @@ def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index,
         photo = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[4]
         flipped = tmp_path / "flipped.jpg"
         cv2.imwrite(str(flipped), cv2.flip(cv2.imread(str(photo)), 1))
-        r = httpx.post(
-            server.url + "/v1/images",
-            files={"image": ("x.jpg", flipped.read_bytes())},
-            data={"lat": "55.8", "lon": "13.3", "name": hostile},
-            timeout=60,
-        )
+        r = post_image(server.url, flipped.read_bytes(), "x.jpg", name=hostile)
         assert r.status_code == 201
         browser.get(server.url + "/")
         wait = WebDriverWait(browser, 60)

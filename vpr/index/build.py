@@ -106,7 +106,7 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
         books.pca = PCAWhitening.fit(np.stack([v for _, v in encoded]), conf["vlad"]["pca_dim"])
     clock("encode + PCA")
     version = _publish(
-        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record
+        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat
     )
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
@@ -137,9 +137,10 @@ def _sized_to_data(conf: dict, books) -> str:
 
 
 def _publish(
-    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record
+    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat
 ) -> Path:
-    """Write the version's files into a staging folder, let the backend index its vectors, publish."""
+    """Write the version's files into a staging folder, let the backend index its vectors, publish.
+    xfeat: the tie-break's extraction options (xfeat_options), or None."""
     staging = store.staging_dir(out)
     try:
         rows, words = image_rows([im for im, _ in kept]), [w for w, _ in encoded]
@@ -149,7 +150,6 @@ def _publish(
         if model is not None:
             vectors["netvlad"] = np.stack([f[2] for _, f in kept]).astype(np.float32)
             write_global(staging, "netvlad", vectors["netvlad"], model, {"colour": conf["global"]["colour"]})
-        xfeat = xfeat_options(conf, model)
         if xfeat is not None:
             opts = {k: xfeat[k] for k in ("long_side", "max_keypoints")}
             XFeatFeatures.write(staging / "xfeat", [f[3] for _, f in kept], Path(xfeat["model"]), opts)

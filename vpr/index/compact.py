@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -51,7 +50,7 @@ def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
     """Write the kept images (positions keep) as a new version of index_dir, through the same writer as
     `vpr index`, and publish it with the last folded sequence number and the next free id."""
     feats = [index.features(int(p)) for p in keep]
-    vectors = {kind: index.vectors(kind)[keep] for kind in index.kinds}
+    vectors = {kind: index.vectors(kind, keep) for kind in index.kinds}
     rows = index.rows([int(p) for p in keep])
     has_desc = all(d is not None for _, _, d in feats)
     staging = store.staging_dir(Path(index_dir))
@@ -66,10 +65,9 @@ def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
                 staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
             )
         if index.xfeat is not None:  # the tie-break's features travel with their images
-            src = index.dir / "xfeat"
-            opts = json.loads((src / "extractor.json").read_text())
             xfeat = [index.xfeat_features(int(p)) for p in keep]
-            XFeatFeatures.write(staging / "xfeat", xfeat, src / "model.onnx", opts)
+            x = index.xfeat
+            XFeatFeatures.write(staging / "xfeat", xfeat, x.folder / "model.onnx", x.options)
         section = index.backend.fold(staging, *search_vectors(rows, words, ivf, vectors))
         m = index.manifest
         manifest = version_manifest(

@@ -217,9 +217,16 @@ class Index:
         """Why searches would fail right now (the backend's view), or None."""
         return self.backend.problem()
 
-    def vectors(self, kind: str) -> np.ndarray:
-        """[N + L, d] global descriptors of a kind, the version's and the live additions' (in memory)."""
-        return np.concatenate([np.asarray(self.view.vectors[kind]), self.view.live_vectors[kind]])
+    def vectors(self, kind: str, positions: np.ndarray | None = None) -> np.ndarray:
+        """[N + L, d] global descriptors of a kind, the version's and the live additions' (in memory), or
+        only those at positions (without copying the rest)."""
+        base, live = self.view.vectors[kind], self.view.live_vectors[kind]
+        if positions is None:
+            return np.concatenate([np.asarray(base), live])
+        n, rows = self.num_base, np.asarray(positions).tolist()
+        if not rows:
+            return np.zeros((0, base.shape[1]), np.float32)
+        return np.stack([base[p] if p < n else live[p - n] for p in rows])
 
     # --- search (scores, positions best first) ----------------------------------------------------
     def global_search(self, kind: str, v: np.ndarray, k: int, stage: str = "ann", prior: Prior | None = None):
