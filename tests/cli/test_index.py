@@ -33,7 +33,7 @@ def test_bad_set_option(city, tmp_path, capsys):
         (["--milvus-uri", "m.db"], "--milvus-uri and --milvus-collection need --backend milvus"),
         (["--set", '{"backend": "qdrant"}'], "unknown search backend 'qdrant'; valid: {faiss,milvus}"),
         (["--address", "auto"], "--address needs --engine ray"),
-        (["--no-cnn", "--netvlad", "m.onnx"], "--no-cnn and --netvlad exclude each other"),
+        (["--no-cnn", "--netvlad", "m.onnx"], "--no-cnn and --model exclude each other"),
     ],
 )
 def test_options_that_do_not_go_together_are_refused_before_any_work(

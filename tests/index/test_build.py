@@ -6,10 +6,11 @@ import shutil
 import numpy as np
 import pytest
 
+from tests.helpers import jpg, query_paths
 from vpr import config
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
-from vpr.errors import DatasetError
+from vpr.errors import DatasetError, VprIndexError
 from vpr.evaluate import main as evaluate
 from vpr.index import Index, build, extract
 from vpr.index.store import current_version
@@ -135,3 +136,73 @@ def test_the_build_summary_counts_every_skip_and_says_what_was_sized_to_the_data
     assert "extract: 100%" in err and "vocabulary: 100%" in err  # progress bars that end at 100%
     assert '"features"' not in err  # the whole configuration is logged at debug only
     assert "reuse a larger vocabulary" not in err
+
+
+def _small_copy(city, folder, n):
+    """n of the city's database photos copied into a plain folder (an exif folder of another name)."""
+    folder.mkdir()
+    for i, p in enumerate(sorted((city / "images" / "test" / "database").glob("*.jpg"))[:n]):
+        shutil.copy(p, folder / p.name)
+    return folder
+
+
+def test_a_rebuild_onto_unfolded_live_changes_is_refused_then_discards_them_without_reusing_ids(
+    city, tmp_path, capsys
+):
+    from vpr.index import writer_lock
+
+    ds = load_dataset(city)
+    first, rest = ds.database[:12], ds.database[12:16]
+    conf = config.resolve("small", {"global": {"enabled": False}})
+    out = tmp_path / "idx"
+    ds.database = first
+    build.main(conf, ds, out, workers=1)
+    photo = query_paths(city)[3]
+    assert cli(["images", "add", str(out), str(photo), "--lat", "55.8", "--lon", "13.3"]) == 0
+    assert "as #12" in capsys.readouterr().out
+    ds.database = first + rest
+    with pytest.raises(VprIndexError, match=r"1 addition\(s\) and 0 removal\(s\) that no version holds yet"):
+        build.main(conf, ds, out, workers=1)
+    with Index.load(out) as index:  # untouched: the acknowledged addition is still there
+        assert index.version == "v0001" and index.get(12)["name"] == photo.name and len(index) == 13
+    # while a server holds the index, a build is refused like `vpr compact`
+    with writer_lock(out, "vpr serve"), pytest.raises(VprIndexError, match="in use by vpr serve"):
+        build.main(conf, ds, out, workers=1, discard_changes=True)
+    build.main(conf, ds, out, workers=1, discard_changes=True)
+    with Index.load(out) as index:
+        ids = [int(i) for i in index.images.ids]
+        # the same photos keep their ids; the new ones get fresh ids, never the discarded addition's 12
+        assert ids == list(range(12)) + [13, 14, 15, 16] and index.num_added == 0
+        assert [index.get(i)["path"] for i in ids] == [str(im.path.resolve()) for im in first + rest]
+        assert (out / "live" / "wal.log").read_bytes() == b""
+    assert cli(["images", "add", str(out), str(photo), "--lat", "55.8", "--lon", "13.3"]) == 0
+    assert "as #17" in capsys.readouterr().out
+    assert cli(["images", "rm", str(out), "15"]) == 0
+    with Index.load(out) as index:
+        assert index.get(15) is None and index.get(17)["name"] == photo.name and len(index) == 16
+    # the CLI says the same in one line, naming the way out
+    assert cli(["index", str(city), "--out", str(out), "--no-cnn", "--preset", "small"]) == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last.startswith("vpr: error: ") and "`vpr compact" in last and "--discard-changes" in last
+    # after compaction the rebuild goes through, and sequence numbers and ids go on
+    assert cli(["compact", str(out)]) == 0
+    ds.database = first
+    build.main(conf, ds, out, workers=1)
+    with Index.load(out) as index:
+        assert [int(i) for i in index.images.ids] == list(range(12)) and index.next_id() == 18
+        assert index.manifest["folded_seq"] == 3  # 1 discarded, then one add and one rm
+
+
+def test_an_index_is_never_read_as_a_dataset(city, tmp_path, capsys):
+    photos = _small_copy(city, tmp_path / "photos", 12)
+    inside = photos / "idx"
+    assert cli(["index", str(photos), "--out", str(inside), "--no-cnn", "--preset", "small"]) == 2
+    assert "is inside the dataset folder" in capsys.readouterr().err and not inside.exists()
+    out = tmp_path / "idx"
+    assert cli(["index", str(photos), "--out", str(out), "--no-cnn", "--preset", "small"]) == 0
+    assert cli(["dataset", "info", str(out)]) == 2
+    assert "this is a vpr index, not a dataset" in capsys.readouterr().err
+    # an index that was put inside a photo folder (moved there) is not read as photos of it
+    shutil.move(out, inside)
+    jpg(inside / "live" / "images" / "12.jpg")
+    assert len(load_dataset(photos, format="exif").database) == 12

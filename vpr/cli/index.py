@@ -31,10 +31,13 @@ def register(sub) -> None:
     p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
     p.add_argument(
+        "--model",
         "--netvlad",
+        dest="netvlad",
         metavar="MODEL.onnx",
-        help="learned global descriptor from this model (a trained NetVLAD from `vpr export`) instead of "
-        "the default ImageNet EfficientNet-Lite0 GeM pyramid",
+        help="learned global descriptor from this model (`vpr train` + `vpr export`: the fine-tuned "
+        "default, or a NetVLAD) instead of the default ImageNet EfficientNet-Lite0 GeM pyramid "
+        "(--netvlad is the same option)",
     )
     p.add_argument(
         "--no-cnn",
@@ -51,6 +54,12 @@ def register(sub) -> None:
         "--force",
         action="store_true",
         help="publish a new version even when the current one indexes the same images with the same options",
+    )
+    p.add_argument(
+        "--discard-changes",
+        action="store_true",
+        help="rebuild an index whose live additions/removals no version holds yet, dropping them "
+        "(without it such a rebuild is refused: `vpr compact` keeps them in a version first)",
     )
     _add_engine_args(p)
     add_dataset_args(p)
@@ -99,7 +108,7 @@ def overrides(args) -> dict:
         raise ConfigError("--address needs --engine ray")
     if args.no_cnn:
         if args.netvlad:
-            raise ConfigError("--no-cnn and --netvlad exclude each other")
+            raise ConfigError("--no-cnn and --model exclude each other")
         out["global"] = {**out.get("global", {}), "enabled": False}
     if args.no_xfeat or args.no_cnn:
         out["tiebreak"] = {**out.get("tiebreak", {}), "enabled": False}
@@ -123,6 +132,7 @@ def run(args) -> None:
         address=args.address,
         force=args.force,
         preset=preset,
+        discard_changes=args.discard_changes,
     )
     print(f"published {version}")
 

@@ -10,7 +10,7 @@ from ..log import logger
 from ..registry import Registry
 from . import benchmark, csv_manifest, exif, mat, msls, paired
 from .base import DEFAULT_RADIUS_M, IMAGE_EXTENSIONS, Dataset, GeoImage, ground_truth, make_image
-from .exif import list_images
+from .exif import is_index_folder, list_images
 
 # Detection order matters: the specific layouts first, a plain folder of EXIF photos last.
 READERS: Registry[ModuleType] = Registry(
@@ -42,6 +42,11 @@ def load_dataset(path: str | Path, format: str | None = None, **options) -> Data
         raise DatasetError(f"{path}: no such file or folder")
     if path.is_dir() and not any(path.iterdir()):
         raise DatasetError(f"{path}: the folder is empty")
+    if path.is_dir() and is_index_folder(path):
+        raise DatasetError(
+            f"{path}: this is a vpr index, not a dataset (`vpr images list {path}` shows its images, "
+            f"`vpr images export` writes them out)"
+        )
     name = format or detect_format(path)
     reader = READERS.get(name)
     dataset = reader.read(path, **{k: v for k, v in options.items() if v is not None})

@@ -15,10 +15,19 @@ from .base import IMAGE_EXTENSIONS, Dataset, GeoImage, make_image
 _GPS_IFD = 0x8825
 
 
+def is_index_folder(path: Path) -> bool:
+    """Whether a folder is a vpr index (its CURRENT file) or one of its versions: never dataset images."""
+    return (path / "CURRENT").is_file() or (path / "manifest.json").is_file() and (path / "vocab").is_dir()
+
+
 def list_images(folder: Path, recursive: bool = True) -> list[Path]:
-    """Image files below folder, sorted by path."""
+    """Image files below folder, sorted by path; the files of a vpr index inside it are not images of
+    the dataset (an added photo's copy under INDEX/live/images/ would be read back as one)."""
     pattern = "**/*" if recursive else "*"
-    return sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    found = [p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
+    indexes = {c.parent for c in folder.glob("**/CURRENT" if recursive else "CURRENT")} if found else set()
+    indexes = {d for d in indexes if is_index_folder(d)}
+    return sorted(p for p in found if not indexes.intersection(p.parents))
 
 
 def _dms(value, ref: str | None) -> float:

@@ -3,10 +3,12 @@ codebooks in `vocabulary`, files and manifest in `write`; this module runs them 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,7 @@ import numpy as np
 from .. import config
 from ..backends import get_backend
 from ..datasets import Dataset
-from ..errors import DatasetError, VprError, require_folder
+from ..errors import DatasetError, VprError, VprIndexError, require_folder
 from ..images import read_image
 from ..log import logger
 from ..parallel import make_engine
@@ -22,6 +24,7 @@ from ..tiebreak import XFeatFeatures
 from ..vlad import PCAWhitening
 from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
+from .live import LiveLog, writer_lock
 from .vocabulary import load_vocabulary, train_codebooks
 from .write import image_rows, search_vectors, version_manifest, write_arrays, write_global
 
@@ -37,36 +40,137 @@ def main(
     address: str | None = None,
     force: bool = False,
     preset: str | None = None,
+    discard_changes: bool = False,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
     With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors. engine `local` runs
     the per-image work (extraction, encoding, NetVLAD) on a process pool, `ray` as Ray actor calls on a
     cluster (address) or a local Ray instance; both write the same index. When the current version
     already indexes the same images (paths, sizes, times, positions) with the same configuration and
-    models, nothing is done and it is returned, unless force. preset: the name conf came from, recorded."""
+    models, nothing is done and it is returned, unless force. preset: the name conf came from, recorded.
+    The build holds the index's writer lock (refused while `vpr serve` or another writer has it). Onto an
+    index with live changes no version holds it refuses, unless discard_changes; a new version keeps the
+    ids of the images it already indexed (by path) and never hands out an id or a log sequence number
+    that the index used before (Lineage)."""
+    out = Path(out)
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
     config.validate(conf)
-    require_folder(Path(out), "--out")
+    require_folder(out, "--out")
+    refuse_out_inside(dataset, out)
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
-    backend.preflight(conf, Path(out))
-    model, conf = global_model(conf, netvlad, dataset.database)
+    backend.preflight(conf, out)
+    model, conf, about = global_model(conf, netvlad, dataset.database)
     inputs = inputs_key(conf, dataset, vocabulary, model)
-    current = store.version_with_inputs(Path(out), inputs)
-    if current is not None and not force:
-        logger.info(
-            "%s is up to date: %s indexes the same images with the same configuration (--force builds anew)",
-            out,
-            current.name,
+    with writer_lock(out, "vpr index", new=True):
+        lineage = Lineage.of(out, discard_changes)
+        current = store.version_with_inputs(out, inputs)
+        if current is not None and not force:
+            logger.info(
+                "%s is up to date: %s indexes the same images with the same configuration "
+                "(--force builds anew)",
+                out,
+                current.name,
+            )
+            return current
+        ids = lineage.assign(dataset.database)
+        order = sorted(range(len(ids)), key=ids.__getitem__)  # a version's rows are in id order
+        dataset = dataclasses.replace(dataset, database=[dataset.database[i] for i in order])
+        lineage.ids_in_order = [ids[i] for i in order]
+        runner = make_engine(engine, workers, address)
+        try:
+            record = {"inputs": inputs, "preset": preset, "model": about}
+            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, lineage)
+        finally:
+            runner.close()
+        lineage.empty_log(out)
+        return version
+
+
+def refuse_out_inside(dataset: Dataset, out: Path) -> None:
+    """An index written inside the dataset folder it indexes would be read back as dataset images by the
+    next build (its added photos under live/images/): refused."""
+    root = Path(dataset.root)
+    if not root.is_dir() or dataset.format == "csv":
+        return  # a manifest lists its images: nothing else in its folder is read
+    if out.resolve().is_relative_to(root.resolve()):
+        raise DatasetError(
+            f"--out {out} is inside the dataset folder {root}: the next build would read the index's own "
+            "files as images; put the index beside the dataset"
         )
-        return current
-    runner = make_engine(engine, workers, address)
-    try:
-        return _build(
-            conf, dataset, Path(out), vocabulary, model, backend, runner, {"inputs": inputs, "preset": preset}
-        )
-    finally:
-        runner.close()
+
+
+@dataclass
+class Lineage:
+    """What a new version of an existing index carries on from it, so that no image id and no log
+    sequence number is ever handed out twice: the ids of the images it already indexes (by resolved
+    path; the same photo keeps its id across rebuilds), the next free id, and the last sequence number
+    its write-ahead log used (recorded as the new version's folded_seq, so that no line written against
+    an older version is ever replayed onto it)."""
+
+    ids: dict[str, int] = field(default_factory=dict)
+    next_id: int = 0
+    folded_seq: int = 0
+    log_lines: bool = False  # the log has lines, to be emptied once the new version is published
+    ids_in_order: list[int] = field(default_factory=list)  # the database's ids, in row order (main sets)
+
+    @classmethod
+    def of(cls, out: Path, discard_changes: bool) -> Lineage:
+        """The lineage of the index at out (empty for a new one). Live changes that no version holds are
+        refused with what to do, unless discard_changes."""
+        if not store.is_index(out):
+            return cls()
+        ids, next_id, folded = {}, 0, 0
+        try:
+            version = store.current_version(out)
+            manifest = json.loads((version / "manifest.json").read_text())
+            table = store.ImageTable(version / "images.sqlite")
+            try:
+                for row in table:
+                    ids.setdefault(row["path"], int(row["id"]))
+            finally:
+                table.close()
+            next_id = max([int(manifest.get("next_id", 0)), *(i + 1 for i in ids.values())])
+            folded = int(manifest.get("folded_seq", 0))
+        except (VprIndexError, OSError, ValueError) as exc:
+            logger.warning("%s: the current version is unreadable (%s); building a new one", out, exc)
+            version = None
+        log = LiveLog(out, folded)
+        if not discard_changes:
+            adds, removes, _ = log.unfolded()
+            if adds or removes:
+                raise VprIndexError(
+                    f"{out} has {adds} addition(s) and {removes} removal(s) that no version holds yet: "
+                    f"`vpr compact {out}` folds them into a version (a rebuild indexes only the dataset's "
+                    "images), or pass --discard-changes to rebuild without them"
+                )
+        seq, top_added = log.highest()
+        has_lines = log.path.is_file() and log.path.stat().st_size > 0
+        if has_lines and discard_changes:
+            logger.warning("%s: discarding the live changes since %s (--discard-changes)", out, version)
+        return cls(ids, max(next_id, top_added + 1), max(folded, seq), has_lines)
+
+    def assign(self, images) -> list[int]:
+        """An id per image: its id in the current version when it has one, else the next free id."""
+        out, taken, free = [], set(), self.next_id
+        for im in images:
+            image_id = self.ids.get(str(Path(im.path).resolve()))
+            if image_id is None or image_id in taken:  # a new image, or the same file listed twice
+                image_id, free = free, free + 1
+            taken.add(image_id)
+            out.append(image_id)
+        return out
+
+    def record(self, ids: list[int]) -> dict:
+        """What the new version's manifest carries on (read by Index: ids and sequence numbers go on)."""
+        return {"folded_seq": self.folded_seq, "next_id": max([self.next_id, *(i + 1 for i in ids)])}
+
+    def empty_log(self, out: Path) -> None:
+        """After publishing: the new version's folded_seq already makes every old line inert; drop them."""
+        if self.log_lines:
+            log = LiveLog(out, self.folded_seq)
+            log.reset()
+            shutil.rmtree(log.dir / "feats", ignore_errors=True)
 
 
 def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Path | None) -> str:
@@ -87,7 +191,7 @@ def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Pat
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict) -> Path:
+def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, lineage) -> Path:
     images = dataset.database
     logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
     logger.debug("configuration %s", json.dumps(conf))
@@ -99,6 +203,9 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
     feats = extract_features(paths, conf["features"], work, engine, model, colour, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
+    readable = [not isinstance(f, str) for f in feats]
+    record = {**record, **lineage.record(lineage.ids_in_order)}
+    ids = [i for i, ok in zip(lineage.ids_in_order, readable) if ok]
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
     clock("vocabulary")
     encoded = encode_all(engine, [f[:2] for _, f in kept], books)
@@ -106,7 +213,20 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
         books.pca = PCAWhitening.fit(np.stack([v for _, v in encoded]), conf["vlad"]["pca_dim"])
     clock("encode + PCA")
     version = _publish(
-        out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat
+        out,
+        conf,
+        dataset,
+        kept,
+        failed,
+        books,
+        encoded,
+        model,
+        vocabulary,
+        backend,
+        clock,
+        record,
+        xfeat,
+        ids,
     )
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
@@ -137,13 +257,13 @@ def _sized_to_data(conf: dict, books) -> str:
 
 
 def _publish(
-    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat
+    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat, ids
 ) -> Path:
     """Write the version's files into a staging folder, let the backend index its vectors, publish.
-    xfeat: the tie-break's extraction options (xfeat_options), or None."""
+    xfeat: the tie-break's extraction options (xfeat_options), or None; ids: the kept images' ids."""
     staging = store.staging_dir(out)
     try:
-        rows, words = image_rows([im for im, _ in kept]), [w for w, _ in encoded]
+        rows, words = image_rows([im for im, _ in kept], ids), [w for w, _ in encoded]
         kpts, desc = [f[0] for _, f in kept], [f[1] for _, f in kept]
         vectors = {"vlad": books.pca(np.stack([v for _, v in encoded]))}
         ivf = write_arrays(staging, conf, books, rows, kpts, desc, words, vectors["vlad"])
@@ -212,10 +332,11 @@ class _Stages:
         return ", ".join(f"{k} {v:.1f} s" for k, v in self.times.items())
 
 
-def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None, dict]:
-    """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved)."""
+def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None, dict, dict | None]:
+    """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved, what the
+    manifest records of the model: its name, whether it was trained, and a trained model's provenance)."""
     if netvlad is None and not conf["global"]["enabled"]:
-        return None, conf
+        return None, conf, None
     from ..models import default_model
     from ..netvlad import NetVLADEncoder
 
@@ -229,7 +350,10 @@ def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None,
     conf = {**conf, "global": {"enabled": True, "colour": bool(colour)}}
     enc.colour = bool(colour)
     logger.info("learned descriptor: %s from %s", enc.describe(), model)
-    return model, conf
+    about = {"name": enc.meta.get("name", enc.kind), "kind": enc.kind, "trained": bool(enc.meta.get("trained"))}
+    if enc.meta.get("provenance"):
+        about["provenance"] = enc.meta["provenance"]
+    return model, conf, about
 
 
 def xfeat_options(conf: dict, model: Path | None) -> dict | None:

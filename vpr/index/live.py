@@ -50,11 +50,14 @@ def write_durable(path: Path, data: bytes) -> None:
 
 
 @contextmanager
-def writer_lock(index_dir: Path, who: str):
-    """Exclusive right to change INDEX/live and publish versions: one `vpr serve` or one `vpr compact`."""
-    from .store import current_version
+def writer_lock(index_dir: Path, who: str, new: bool = False):
+    """Exclusive right to change INDEX/live and publish versions: one `vpr serve`, `vpr compact`, `vpr
+    images add|rm` or `vpr index` at a time. new: index_dir may be a folder that is not an index yet
+    (`vpr index` creating one); otherwise a folder that is not an index is refused and left untouched."""
+    from .store import current_version, is_index
 
-    current_version(index_dir)  # not an index: say so, and create nothing there
+    if not (new and not is_index(index_dir)):
+        current_version(index_dir)  # not an index: say so, and create nothing there
     path = Path(index_dir) / "live" / ".writer.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a+") as f:
@@ -195,6 +198,36 @@ class LiveLog:
                 return {k: z[k] for k in z.files}
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
             raise VprIndexError(f"{path}: features of added image {image_id} unreadable ({exc})") from None
+
+    def unfolded(self) -> tuple[int, int, int]:
+        """(additions, removals, the highest sequence number) of the log lines not yet folded into the
+        version, read leniently (for `vpr index`, which only needs to know whether there are any)."""
+        adds = removes = 0
+        top = self.folded_seq
+        for op in self.replay():
+            adds += op["op"] == "add"
+            removes += op["op"] == "remove"
+            top = max(top, int(op["seq"]))
+        return adds, removes, top
+
+    def highest(self) -> tuple[int, int]:
+        """(the highest sequence number, the highest added image id; -1 when none) of any line of the log,
+        folded or not, read leniently: a damaged line is skipped (a rebuild that discards the log needs
+        only these, so that it never reuses a sequence number or an id)."""
+        seq, image_id = self.folded_seq, -1
+        lines = self.path.read_bytes().split(b"\n") if self.path.is_file() else []
+        for line in lines:
+            try:
+                op = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if not isinstance(op, dict):
+                continue
+            if isinstance(op.get("seq"), int):
+                seq = max(seq, op["seq"])
+            if op.get("op") == "add" and isinstance(op.get("id"), int):
+                image_id = max(image_id, op["id"])
+        return seq, image_id
 
     def reset(self) -> None:
         """Empty the log after compaction (the folded sequence number guards against a crash before this)."""

@@ -198,6 +198,20 @@ def discard(staging: Path) -> None:
     shutil.rmtree(staging, ignore_errors=True)
 
 
+def is_index(path: Path) -> bool:
+    """Whether path is a vpr index folder (CURRENT and its version folders) or one of its versions."""
+    path = Path(path)
+    if (path / "CURRENT").is_file():
+        return True
+    manifest = path / "manifest.json"
+    if manifest.is_file():
+        try:
+            return json.loads(manifest.read_text()).get("format") == FORMAT
+        except (OSError, ValueError, AttributeError):
+            return False
+    return False
+
+
 def current_version(index_dir: Path) -> Path:
     """The live version directory of an index (or the directory itself when it is a version)."""
     index_dir = Path(index_dir)

@@ -15,12 +15,12 @@ from . import store
 from .encode import Codebooks
 
 
-def image_rows(images) -> list[dict]:
-    """SQLite rows of GeoImages, ids = positions (a fresh index); absolute paths, so thumbnails and
-    drawings work from any working directory."""
+def image_rows(images, ids: list[int] | None = None) -> list[dict]:
+    """SQLite rows of GeoImages with their ids (ascending; default: positions, a fresh index); absolute
+    paths, so thumbnails and drawings work from any working directory."""
     return [
         {
-            "id": i,
+            "id": i if ids is None else int(ids[i]),
             **{k: v for k, v in asdict(im).items() if k != "path"},
             "path": str(im.path.resolve()),
             "name": im.name,
