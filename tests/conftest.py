@@ -66,15 +66,16 @@ def index_copy(city_index, tmp_path) -> Path:
 
 @pytest.fixture(scope="session")
 def trained_model(city, tmp_path_factory) -> tuple[Path, Path]:
-    """(run directory, exported ONNX model) of a 2-epoch `vpr train` on the city (needs torch)."""
+    """(run directory, exported ONNX model) of a 2-epoch `vpr train --head netvlad` on the city (needs
+    torch), exported with --force (a 2-epoch NetVLAD need not beat the default descriptor)."""
     pytest.importorskip("torch", reason="the train extra (torch) is not installed")
     run = tmp_path_factory.mktemp("run")
-    opts = json.dumps({"input_size": [160, 120], "cache_refresh": 10, "epochs": 2})
+    opts = json.dumps({"head": "netvlad", "input_size": [160, 120], "cache_refresh": 10, "epochs": 2})
     assert cli(["train", "--db", str(city), "--out", str(run), "--set", opts]) == 0
     state = json.loads((run / "state.json").read_text())
     assert state["epoch"] == 2 and len(state["history"]) == 3 and (run / "best.safetensors").is_file()
     model = run / "model.onnx"
-    assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32"]) == 0
+    assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32", "--force"]) == 0
     return run, model
 
 

@@ -38,9 +38,20 @@ def main(
     dataset: Dataset | None = None,
     pca_dim: int | None = None,
     options: dict | None = None,
+    force: bool = False,
 ) -> Path:
-    """Fit the whitening on the database descriptors and write a single-file ONNX model to out; options
+    """Write a single-file ONNX model to out. A run of the pyramid head: the fine-tuned default descriptor
+    (refused when it validates below the untrained default, unless force). A NetVLAD run, or a
+    k-means-initialised NetVLAD of dataset: the whitening fitted on the database descriptors; options
     (training options such as input_size) shape a k-means-initialised model, a run keeps its own."""
+    if run_dir is not None and json.loads((run_dir / "run.json").read_text()).get("head") == "pyramid":
+        from .pyramid import export as export_pyramid
+
+        return export_pyramid(run_dir, out, force)
+    if run_dir is not None:
+        from .pyramid import refuse_worse
+
+        refuse_worse(run_dir, json.loads((run_dir / "state.json").read_text()), force)
     run_conf = json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {}
     conf = {**default_conf, **(options or {}), **run_conf}
     model, db_paths = build_model(run_dir, dataset, conf)

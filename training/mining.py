@@ -20,12 +20,15 @@ class GPSMiner:
     num_candidates: int = 1000
     num_hard: int = 10
     seed: int = 0
+    exclude: np.ndarray | None = None  # per query, a database slot that is never its positive (itself), -1
     previous_hard: dict[int, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
         tree = cKDTree(self.xb)
+        ex = np.full(len(self.xq), -1) if self.exclude is None else self.exclude
         self.positives = [
-            np.array(sorted(p), np.int64) for p in tree.query_ball_point(self.xq, self.pos_radius_m)
+            np.array(sorted(set(p) - {int(e)}), np.int64)
+            for p, e in zip(tree.query_ball_point(self.xq, self.pos_radius_m), ex)
         ]
         self._not_negative = [set(p) for p in tree.query_ball_point(self.xq, self.neg_radius_m)]
         self.rng = np.random.default_rng(self.seed)

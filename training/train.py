@@ -1,6 +1,8 @@
-"""`vpr train`: weakly supervised NetVLAD training from GPS (positives <= 10 m, negatives > 25 m).
+"""`vpr train`: weakly supervised training from GPS or place labels (positives <= 10 m, negatives > 25 m).
 
-The last `train_blocks` (2) backbone blocks are fine-tuned with the NetVLAD layer; the frozen part
+Two heads. `pyramid` (the default) fine-tunes the default learned descriptor of every index: a linear
+map per pyramid part over the frozen network (`training.pyramid`). `netvlad` trains the paper's model:
+the last `train_blocks` (2) backbone blocks are fine-tuned with the NetVLAD layer; the frozen part
 before them runs once per image and its maps are cached (`cache_frozen`), so a step costs two MBConv
 blocks and the pooling, and CPU training takes minutes. `train_blocks: 0` trains the NetVLAD layer
 only; `cache_frozen: false` runs the whole network at every step (memory stays flat on a large set).
@@ -10,7 +12,6 @@ Options and their defaults: `training.conf`; what export shares with training: `
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,39 +19,19 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from vpr import ann
 from vpr.datasets import Dataset
-from vpr.datasets.base import coords
-from vpr.errors import DatasetError, require_folder
-from vpr.geo import metric_coords
+from vpr.errors import require_folder
 from vpr.log import logger
-from vpr.metrics import recall_at_n
 
-from .conf import default_conf, validate
+from .conf import default_conf, validate, with_defaults
 from .data import load_inputs
 from .features import backbone_features, init_netvlad
 from .loss import ranking_loss
-from .mining import GPSMiner, needs_refresh
+from .mining import needs_refresh
 from .model import NetVLADModel
+from .supervision import Supervision
 
 __all__ = ["default_conf", "main", "validate"]
-
-
-def _positions(images) -> np.ndarray:
-    c = coords(images)
-    return metric_coords(c["lat"], c["lon"], c["east"], c["north"], c["zones"])
-
-
-def _split(dataset: Dataset, val_fraction: float):
-    """Training queries and validation queries (the validation ones are the last along northing, so the
-    two sets share no place); without queries, the database images serve as queries."""
-    queries = dataset.queries or dataset.database
-    xq = _positions(queries)
-    order = np.argsort(xq[:, 1], kind="stable")
-    n_val = int(len(queries) * val_fraction)
-    return [queries[i] for i in order[: len(order) - n_val]], [
-        queries[i] for i in order[len(order) - n_val :]
-    ]
 
 
 class Describer:
@@ -116,30 +97,24 @@ def _device(name: str) -> torch.device:
 
 
 def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
-    """Train (or resume) a NetVLAD model on dataset; returns the path of the best checkpoint."""
+    """Train (or resume) on dataset; returns the path of the best checkpoint. A resumed run keeps its
+    own settings (and head); the options given override them."""
     require_folder(Path(run_dir), "--out")
     saved = run_dir / "state.json"
     previous = json.loads(saved.read_text()).get("conf", {}) if saved.is_file() else {}
-    conf = validate({**default_conf, **previous, **(conf or {})})  # a resumed run keeps its own settings
+    conf = validate(with_defaults({**previous, **(conf or {})}))
     torch.manual_seed(conf["seed"])
     run_dir.mkdir(parents=True, exist_ok=True)
-    if any(not im.has_position for im in dataset.database + dataset.queries):
-        raise DatasetError(f"{dataset.name}: NetVLAD training needs positions (GPS/UTM) for every image")
-    run = Run(dataset, run_dir, conf)
-    stale = 0
-    for epoch in range(run.state["epoch"], conf["epochs"]):
-        t0 = time.perf_counter()
-        loss = run.epoch(epoch)
-        r5 = run.validate()
-        logger.info("epoch %d: loss %.4f, validation recall@5 %.3f", epoch + 1, loss, r5)
-        stale = 0 if run.checkpoint(epoch + 1, loss, r5, time.perf_counter() - t0) else stale + 1
-        if stale >= conf["patience"]:
-            logger.info("early stopping: no validation gain for %d epochs", stale)
-            break
-    run.save_state()
-    record = {
-        "conf": conf,
-        "dataset": dataset.name,
+    device = _device(conf["device"])
+    record = {"conf": conf, "head": conf["head"], "dataset": dataset.name}
+    if conf["head"] == "pyramid":
+        from .pyramid import train as train_pyramid
+
+        state = train_pyramid(dataset, run_dir, conf, device)
+        record |= {"colour": state["colour"], "split": state["split"]}
+    else:
+        _train_netvlad(dataset, run_dir, conf, device)
+    record |= {
         "database": [str(im.path) for im in dataset.database],
         # every image the model saw: `vpr eval` refuses to score queries among them
         "trained_on": [str(im.path.resolve()) for im in dataset.database + dataset.queries],
@@ -148,40 +123,33 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     return run_dir / "best.safetensors"
 
 
+def _train_netvlad(dataset: Dataset, run_dir: Path, conf: dict, device) -> None:
+    from .pyramid import fit
+
+    fit(Run(dataset, run_dir, conf, device), conf)
+
+
 class Run:
     """One training run: the mined tuples, the model and its optimiser, resumed from run_dir's state."""
 
-    def __init__(self, dataset: Dataset, run_dir: Path, conf: dict):
+    def __init__(self, dataset: Dataset, run_dir: Path, conf: dict, device):
         self.conf, self.dir = conf, run_dir
-        train_q, val_q = _split(dataset, conf["val_fraction"])
-        xb = _positions(dataset.database)
         c = conf
-        self.miner = GPSMiner(
-            xb,
-            _positions(train_q),
-            c["pos_radius_m"],
-            c["neg_radius_m"],
-            c["num_candidates"],
-            c["num_hard"],
-            c["seed"],
-        )
-        self.val_pos = GPSMiner(xb, _positions(val_q), 25.0, 25.0).positives
+        sup = Supervision.of(dataset, conf)
+        split = sup.split(conf["val_fraction"])
+        self.dataset, self.split = dataset, split
+        self.miner = split.miner(conf)
+        self.val_pos, self.val_self = split.val_positives(), split.val_selves()
         self.trainable = self.miner.trainable()
-        if len(self.trainable) == 0:
-            raise DatasetError(f"{dataset.name}: no query has a database image within {c['pos_radius_m']} m")
-        device = _device(c["device"])
+        split.check(dataset.name, len(self.trainable))
         logger.info(
-            "training NetVLAD on %r (%s): %d training queries (%d usable), %d validation queries; conf %s",
-            dataset,
-            device,
-            len(train_q),
-            len(self.trainable),
-            len(val_q),
-            json.dumps(c),
+            "training NetVLAD on %r (%s): %s; conf %s", dataset, device, split.describe(), json.dumps(c)
         )
         self.model = NetVLADModel(c["clusters"])
-        paths = {"db": [im.path for im in dataset.database], "q": [im.path for im in train_q]}
-        paths["val"] = [im.path for im in val_q]
+        db = [im.path for im in dataset.database]
+        qs = db if sup.self_query else [im.path for im in dataset.queries]
+        paths = {"db": [db[i] for i in split.train_db], "q": [qs[i] for i in split.train_q]}
+        paths |= {"val_db": [db[i] for i in split.val_db], "val": [qs[i] for i in split.val_q]}
         self.desc = Describer(
             self.model, paths, tuple(c["input_size"]), c["train_blocks"], device, c["cache_frozen"]
         )
@@ -191,7 +159,7 @@ class Run:
         """The state and last checkpoint of an interrupted run, or the k-means initialisation (scored as
         epoch 0: the baseline to beat)."""
         state_path, ckpt = self.dir / "state.json", self.dir / "last.safetensors"
-        fresh = {"epoch": 0, "best": -1.0, "history": []}
+        fresh = {"epoch": 0, "best": None, "history": []}
         self.state = json.loads(state_path.read_text()) if state_path.is_file() else fresh
         if ckpt.is_file():
             self.model.load_state_dict(load_file(ckpt))
@@ -207,12 +175,25 @@ class Run:
             group["lr"] = self.conf["lr"] * 0.5 ** (self.state["epoch"] // step)
         self.rng = np.random.default_rng(self.conf["seed"] + self.state["epoch"])
         if self.state["epoch"] == 0:
-            self.state["best"] = self.validate()
+            from .pyramid import untrained_validation
+
+            r = self.validate()
+            self.state["best"] = {"epoch": 0, **r}
+            self.state["untrained"] = untrained_validation(self.dataset, self.split, self.dir)
             self.state["history"].append(
-                {"epoch": 0, "loss": None, "val_recall@5": self.state["best"], "seconds": 0.0}
+                {"epoch": 0, "loss": None, "val_recall@1": r["recall@1"], "val_recall@5": r["recall@5"]}
             )
+            self.state["history"][-1]["seconds"] = 0.0
             save_file(self.model.state_dict(), self.dir / "best.safetensors")
-            logger.info("k-means initialisation: validation recall@5 %.3f", self.state["best"])
+            u = self.state["untrained"]
+            logger.info(
+                "k-means initialisation: validation recall@1 %.3f, recall@5 %.3f (untrained default "
+                "descriptor %.3f, %.3f)",
+                r["recall@1"],
+                r["recall@5"],
+                u["recall@1"],
+                u["recall@5"],
+            )
 
     def epoch(self, epoch: int) -> float:
         """One pass over the trainable queries (hard negatives from a descriptor cache refreshed every
@@ -237,20 +218,24 @@ class Run:
         self.sched.step()
         return float(np.mean(losses))
 
-    def validate(self) -> float:
-        """recall@5 of the validation queries against the database (places the training never sees)."""
-        _, ranked = ann.exact_search(self.desc.all("db"), self.desc.all("val"), 5)
-        return float(recall_at_n(list(ranked), self.val_pos, (5,))[5])
+    def validate(self) -> dict[str, float]:
+        """R@1 / R@5 of the validation queries against the validation database (a stretch of the route
+        no training query or its positives and negatives reach)."""
+        from .pyramid import validation_recall
 
-    def checkpoint(self, epoch: int, loss: float, r5: float, seconds: float) -> bool:
-        """Save the last checkpoint and the state, and the best one when r5 improved (returned)."""
+        return validation_recall(self.desc.all("val_db"), self.desc.all("val"), self.val_pos, self.val_self)
+
+    def checkpoint(self, epoch: int, loss: float, r: dict, seconds: float) -> bool:
+        """Save the last checkpoint and the state, and the best one when R@1 (then R@5) improved."""
         self.state["history"].append(
-            {"epoch": epoch, "loss": loss, "val_recall@5": r5, "seconds": round(seconds, 1)}
+            {"epoch": epoch, "loss": loss, "val_recall@1": r["recall@1"], "val_recall@5": r["recall@5"]}
         )
+        self.state["history"][-1]["seconds"] = round(seconds, 1)
         save_file(self.model.state_dict(), self.dir / "last.safetensors")
-        better = r5 > self.state["best"]
+        best = self.state["best"]
+        better = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])
         if better:
-            self.state["best"] = r5
+            self.state["best"] = {"epoch": epoch, **r}
             save_file(self.model.state_dict(), self.dir / "best.safetensors")
         self.state["epoch"] = epoch
         self.save_state()

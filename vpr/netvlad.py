@@ -54,9 +54,10 @@ def l2n(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return x / (np.linalg.norm(x, axis=axis, keepdims=True) + 1e-12)
 
 
-def gem_grid(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.ndarray:
-    """[rows * cols * C] GeM of each cell of a rows x cols grid over fmap [C, h, w], each cell L2-normalised.
-    Cells split the map as evenly as integers allow; a map smaller than the grid reuses its edge cells."""
+def gem_cells(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.ndarray:
+    """[rows * cols, C] GeM of each cell of a rows x cols grid over fmap [C, h, w] (not normalised), cells
+    in row-major order. Cells split the map as evenly as integers allow; a map smaller than the grid
+    reuses its edge cells."""
     c, h, w = fmap.shape
     x = np.clip(fmap, 1e-6, None) ** p
     out = []
@@ -66,15 +67,62 @@ def gem_grid(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.nda
         for b in range(cols):
             c0 = min(b * w // cols, w - 1)
             c1 = max((b + 1) * w // cols, c0 + 1)
-            out.append(l2n(x[:, r0:r1, c0:c1].reshape(c, -1).mean(1) ** (1.0 / p)))
-    return np.concatenate(out)
+            out.append(x[:, r0:r1, c0:c1].reshape(c, -1).mean(1) ** (1.0 / p))
+    return np.stack(out)
 
 
-def gem_pyramid(fmaps: list[np.ndarray], parts: list[dict]) -> np.ndarray:
-    """[D] unit descriptor: the parts' grid GeMs, each unit-normalised and scaled by sqrt(weight), so the
-    cosine of two descriptors is the weighted mean of the parts' cosines."""
-    pieces = [np.sqrt(pt["weight"]) * l2n(gem_grid(f, *pt["grid"])) for f, pt in zip(fmaps, parts)]
+def gem_grid(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.ndarray:
+    """[rows * cols * C] GeM of each cell of a rows x cols grid over fmap, each cell L2-normalised."""
+    return l2n(gem_cells(fmap, rows, cols, p)).reshape(-1)
+
+
+def pool_cells(
+    cells: list[np.ndarray], parts: list[dict], head: list[np.ndarray] | None = None
+) -> np.ndarray:
+    """[D] unit descriptor from each part's raw cell GeMs [cells, C]: a cell is mapped by its part's
+    learned matrix (head, from `vpr train`; none for the untrained default) and L2-normalised, a part's
+    cells are unit-normalised together and scaled by sqrt(weight), so the cosine of two descriptors is
+    the weighted mean of the parts' cosines. `training.pyramid.PyramidHead` is the same in torch."""
+    pieces = []
+    for i, (x, pt) in enumerate(zip(cells, parts)):
+        y = x if head is None else x @ head[i].T
+        pieces.append(np.sqrt(pt["weight"]) * l2n(l2n(y).reshape(-1)))
     return l2n(np.concatenate(pieces)).astype(np.float32)
+
+
+def gem_pyramid(
+    fmaps: list[np.ndarray], parts: list[dict], head: list[np.ndarray] | None = None
+) -> np.ndarray:
+    """[D] unit descriptor: the parts' grid GeMs pooled by pool_cells."""
+    return pool_cells([gem_cells(f, *pt["grid"]) for f, pt in zip(fmaps, parts)], parts, head)
+
+
+HEAD_KEY = "vpr_head"  # ONNX metadata key of a fine-tuned pyramid's head: base64 of an .npz, part0..partN
+
+
+def encode_head(head: list[np.ndarray]) -> str:
+    """The metadata value that stores a head's matrices in the model file (read back by decode_head)."""
+    import base64
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{f"part{i}": np.asarray(w, np.float32) for i, w in enumerate(head)})
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def decode_head(text: str, parts: list[dict], where: Path) -> list[np.ndarray]:
+    import base64
+    import io
+
+    try:
+        with np.load(io.BytesIO(base64.b64decode(text)), allow_pickle=False) as z:
+            head = [z[f"part{i}"].astype(np.float32) for i in range(len(parts))]
+    except (ValueError, KeyError, OSError) as exc:
+        raise ConfigError(f"{where}: unreadable fine-tuned head ({exc})") from None
+    for w, pt in zip(head, parts):
+        if w.shape != (pt["channels"], pt["channels"]):
+            raise ConfigError(f"{where}: a head matrix of shape {w.shape} for {pt['channels']} channels")
+    return head
 
 
 def onnx_session(path: Path, threads: int | None, missing: str):
@@ -108,10 +156,13 @@ class NetVLADEncoder:
         # NetVLAD exports were trained on the grey image; the pyramid sees colour unless told otherwise
         default = self.kind == "feature-maps"
         self.colour = bool(self.meta.get("colour", default)) if colour is None else colour
+        self.head = None  # a fine-tuned pyramid's learned matrices (vpr train), one per part
         if self.kind == "feature-maps":
             self.parts = self.meta["parts"]
             self.long_side = int(self.meta["long_side"])
             self.dim = sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in self.parts)
+            if HEAD_KEY in meta:
+                self.head = decode_head(meta[HEAD_KEY], self.parts, path)
         else:
             self.size = tuple(self.meta["input_size"])  # (width, height)
             self.dim = int(self.meta["dim"])
@@ -120,8 +171,9 @@ class NetVLADEncoder:
     def describe(self) -> str:
         if self.kind == "feature-maps":
             grids = ", ".join(f"block {pt['block']} {pt['grid'][0]}x{pt['grid'][1]}" for pt in self.parts)
+            tuned = ", fine-tuned by `vpr train`" if self.head is not None else ""
             return (
-                f"{self.meta['backbone']} GeM pyramid ({grids}; {self.dim}-d, longer side "
+                f"{self.meta['backbone']} GeM pyramid{tuned} ({grids}; {self.dim}-d, longer side "
                 f"{self.long_side} px, {'colour' if self.colour else 'grey'})"
             )
         return f"NetVLAD ({self.dim}-d, input {self.size[0]}x{self.size[1]})"
@@ -137,10 +189,14 @@ class NetVLADEncoder:
             out.append(self.session.run(None, {"image": x})[0])
         return np.concatenate(out)
 
-    def _pyramid(self, img: np.ndarray) -> np.ndarray:
+    def cells(self, img: np.ndarray) -> list[np.ndarray]:
+        """A feature-maps model's raw cell GeMs of one image, per part [cells, C] (what training reads)."""
         x = normalise(resize_long_side(to_rgb(img, self.colour), self.long_side))[None]
         fmaps = [f[0] for f in self.session.run(None, {"image": x})]
-        return gem_pyramid(fmaps, self.parts)
+        return [gem_cells(f, *pt["grid"]) for f, pt in zip(fmaps, self.parts)]
+
+    def _pyramid(self, img: np.ndarray) -> np.ndarray:
+        return pool_cells(self.cells(img), self.parts, self.head)
 
 
 def is_grey(img: np.ndarray, tol: float = 2.0) -> bool:

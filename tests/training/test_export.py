@@ -21,7 +21,7 @@ def test_onnx_is_single_file_with_metadata_and_matches_torch(trained_model):
 
     run, _ = trained_model
     model = run / "parity.onnx"  # exported from the run as it is now (another test may have resumed it)
-    assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32"]) == 0
+    assert cli(["export", str(run), "--out", str(model), "--pca-dim", "32", "--force"]) == 0
     proto = onnx.load(str(model))
     meta = json.loads({p.key: p.value for p in proto.metadata_props}["vpr"])
     assert meta["input_size"] == [160, 120] and meta["dim"] == 32 and meta["trained"] is True

@@ -36,8 +36,8 @@ def test_fine_tuning_backbone_blocks_runs(city, tmp_path):
     from training import train
 
     ds = load_dataset(city)
-    ds.database, ds.queries = ds.database[:12], ds.queries[:12]
-    conf = {"input_size": [96, 64], "epochs": 1, "train_blocks": 1, "cache_refresh": 4, "num_hard": 3}
+    conf = {"head": "netvlad", "input_size": [96, 64], "epochs": 1, "train_blocks": 1, "cache_refresh": 4}
+    conf["num_hard"] = 3
     conf["cache_frozen"] = False
     best = train.main(ds, tmp_path / "run", conf)
     state = json.loads((tmp_path / "run" / "state.json").read_text())

@@ -10,34 +10,55 @@ from .args import add_dataset_args, json_option, load_dataset_arg, positive_int,
 
 
 def register(sub) -> None:
-    from training.conf import default_conf  # torch-free: the defaults the help shows
+    from training.conf import HEAD_DEFAULTS, HEADS, default_conf  # torch-free: what the help shows
 
     p = sub.add_parser(
         "train",
-        help="train NetVLAD with the weakly supervised GPS triplet loss (needs torch)",
-        description=f"Train NetVLAD on a geotagged dataset: positives within {default_conf['pos_radius_m']:g} "
-        f"m, negatives beyond {default_conf['neg_radius_m']:g} m, hard negatives mined from a refreshed "
-        "descriptor cache. Resumes from RUN_DIR.",
+        help="fine-tune the learned descriptor on your own places (weakly supervised; needs torch)",
+        description="Teach the learned global descriptor your domain with the weakly supervised ranking "
+        f"loss of NetVLAD: positives within {default_conf['pos_radius_m']:g} m (or "
+        f"+-{default_conf['pos_places']} place numbers), negatives beyond "
+        f"{default_conf['neg_radius_m']:g} m ({default_conf['neg_places']} places), hard negatives mined "
+        "from a refreshed descriptor cache. Reads a benchmark root, a CSV manifest with a role column, a "
+        "folder pair with place labels, or one geotagged traverse (its frames are their own queries). "
+        "Validates each epoch on a place-disjoint stretch at the end of the route, beside the untrained "
+        "default, and keeps the best epoch. Resumes from --out. Then `vpr export RUN --out model.onnx` "
+        "and `vpr index DB --out IDX --model model.onnx`.",
     )
-    p.add_argument("--db", required=True, help="training dataset (database + queries, with positions)")
+    p.add_argument("--db", required=True, help="training dataset (positions or place labels)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, state, history)")
-    p.add_argument("--epochs", type=positive_int, help=f"epochs (default {default_conf['epochs']})")
+    p.add_argument(
+        "--head",
+        choices=HEADS,
+        help="pyramid: fine-tune the default descriptor (default; minutes on a CPU); netvlad: train the "
+        "paper's NetVLAD from a k-means initialisation (for comparison)",
+    )
+    epochs = HEAD_DEFAULTS["pyramid"].get("epochs", default_conf["epochs"])
+    p.add_argument(
+        "--epochs", type=positive_int, help=f"epochs (default {epochs}; netvlad {default_conf['epochs']})"
+    )
     p.add_argument("--set", help='JSON training options, e.g. \'{"lr": 0.01, "input_size": [320, 240]}\'')
     add_dataset_args(p)
     p.set_defaults(func=train)
 
     p = sub.add_parser(
         "export",
-        help="export NetVLAD (with PCA-whitening) to a single ONNX file",
-        description="Export the best checkpoint of a training run, or with --init-only the k-means-"
-        "initialised NetVLAD of a database, to one ONNX file for `vpr index --netvlad`.",
+        help="export a trained descriptor to a single ONNX file (for vpr index --model)",
+        description="Export the best epoch of a training run, or with --init-only the k-means-"
+        "initialised NetVLAD of a database, to one ONNX file for `vpr index --model`. A fine-tuned "
+        "default descriptor whose validation R@1 is below the untrained default's is refused (--force).",
     )
     p.add_argument("run_dir", nargs="?", help="training run directory")
     p.add_argument("--out", required=True, help="output .onnx file")
     p.add_argument("--init-only", action="store_true", help="no training: k-means initialisation on --db")
     p.add_argument("--db", help="dataset for --init-only")
     p.add_argument(
-        "--pca-dim", type=positive_int, help=f"whitened output dimension (default {default_conf['pca_dim']})"
+        "--pca-dim",
+        type=positive_int,
+        help=f"NetVLAD: whitened output dimension (default {default_conf['pca_dim']})",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="export even a model that validates below the untrained default"
     )
     add_dataset_args(p)
     p.set_defaults(func=export)
@@ -48,6 +69,8 @@ def train(args) -> None:
     conf = json_option(args.set, "--set")
     if args.epochs is not None:
         conf["epochs"] = args.epochs
+    if args.head is not None:
+        conf["head"] = args.head
     module.validate(conf)  # before the dataset is read
     best = module.main(load_dataset_arg(args.db, args), Path(args.out), conf)
     print(f"best checkpoint: {best}")
@@ -64,5 +87,7 @@ def export(args) -> None:
             raise VprError(
                 f"{args.run_dir}: not a training run (no best.safetensors); train with `vpr train`"
             )
-        out = module.main(Path(args.out), run_dir=Path(args.run_dir), pca_dim=args.pca_dim)
+        if not (Path(args.run_dir) / "run.json").is_file():
+            raise VprError(f"{args.run_dir}: the run has not finished an epoch yet (no run.json); resume it")
+        out = module.main(Path(args.out), run_dir=Path(args.run_dir), pca_dim=args.pca_dim, force=args.force)
     print(f"wrote {out}")

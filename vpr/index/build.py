@@ -350,7 +350,11 @@ def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None,
     conf = {**conf, "global": {"enabled": True, "colour": bool(colour)}}
     enc.colour = bool(colour)
     logger.info("learned descriptor: %s from %s", enc.describe(), model)
-    about = {"name": enc.meta.get("name", enc.kind), "kind": enc.kind, "trained": bool(enc.meta.get("trained"))}
+    about = {
+        "name": enc.meta.get("name", enc.kind),
+        "kind": enc.kind,
+        "trained": bool(enc.meta.get("trained")),
+    }
     if enc.meta.get("provenance"):
         about["provenance"] = enc.meta["provenance"]
     return model, conf, about

@@ -1,0 +1,126 @@
+"""training.pyramid: fine-tuning the default descriptor helps on places it never saw, export, provenance."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vpr import config
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.datasets.synth import SynthConfig
+from vpr.datasets.synth import main as synth_main
+from vpr.evaluate import main as evaluate
+from vpr.index import Index, build
+
+torch = pytest.importorskip("torch", reason="the train extra (torch) is not installed")
+
+HARD = {"viewpoint": 2.5, "appearance": 2.0}  # strong viewpoint and appearance change
+
+
+@pytest.fixture(scope="module")
+def cities(tmp_path_factory):
+    """(training city, held-out city): other places, the same kind of change between the two sides."""
+    root = tmp_path_factory.mktemp("cities")
+    train = synth_main(SynthConfig(places=120, seed=31, **HARD), root / "train")
+    held = synth_main(SynthConfig(places=60, seed=32, **HARD), root / "held")
+    return train, held
+
+
+@pytest.fixture(scope="module")
+def tuned(cities, tmp_path_factory):
+    """(run, exported model) of `vpr train` with its defaults (4 epochs) on the training city."""
+    run = tmp_path_factory.mktemp("tuned")
+    assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "4"]) == 0
+    model = run / "model.onnx"
+    assert cli(["export", str(run), "--out", str(model)]) == 0
+    return run, model
+
+
+def _learned_recall(held, model, out):
+    conf = config.resolve("default", {"tiebreak": {"enabled": False}})
+    build.main(conf, load_dataset(held), out / "idx", netvlad=model)
+    report = evaluate(out / "idx", load_dataset(held), out / "eval", ("netvlad",), (1, 5), rerank=False)
+    row = next(r for r in report["results"] if r["stage"] == "exact")
+    return row["recall"], out / "idx"
+
+
+def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_path):
+    run, model = tuned
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    untrained, _ = _learned_recall(cities[1], None, tmp_path / "a")
+    trained, idx = _learned_recall(cities[1], model, tmp_path / "b")
+    assert trained["1"] >= untrained["1"] + 0.05, (trained, untrained)
+    assert trained["5"] >= untrained["5"], (trained, untrained)
+    # validation said so too, beside the untrained default (epoch 0 is the default itself)
+    state = json.loads((run / "state.json").read_text())
+    assert state["history"][0]["val_recall@1"] == state["untrained"]["recall@1"]
+    assert state["best"]["epoch"] > 0 and state["best"]["recall@1"] > state["untrained"]["recall@1"]
+    # the index records where its model came from
+    with Index.load(idx) as index:
+        about = index.manifest["model"]
+        assert about["name"] == "lite0-gem-pyramid-v1-finetuned" and about["trained"]
+        prov = about["provenance"]
+        assert prov["training_set"] == load_dataset(cities[0]).name and prov["epochs"] == 4
+        assert prov["training_images"] == 240 and prov["validation"]["recall@1"] == state["best"]["recall@1"]
+        assert prov["options"]["head"] == "pyramid" and "validation:" in prov["split"]
+        assert index.netvlad.head is not None and index.netvlad.dim == 1920
+    # and the evaluator refuses queries the model was trained on, as for any trained model
+    assert cli(["eval", str(idx), str(cities[0]), "--out", str(tmp_path / "e"), "--limit", "3"]) == 2
+
+
+def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned):
+    from safetensors.torch import load_file
+
+    from training.pyramid import PyramidHead, encoder_for
+    from vpr.images import read_image
+    from vpr.netvlad import NetVLADEncoder
+
+    run, model = tuned
+    ds = load_dataset(cities[1])
+    images = [read_image(im.path) for im in ds.queries[:4]]
+    plain = encoder_for(ds)
+    head = PyramidHead(plain.parts)
+    head.load_state_dict(load_file(run / "best.safetensors"))
+    cells = [plain.cells(img) for img in images]
+    expected = head([torch.from_numpy(np.stack([c[i] for c in cells])) for i in range(3)]).detach().numpy()
+    np.testing.assert_allclose(NetVLADEncoder(model)(images), expected, atol=1e-5)
+    assert not np.allclose(plain(images), expected, atol=1e-3)  # the head changed the descriptor
+
+
+def test_resume_continues_from_the_last_epoch_without_extracting_again(cities, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "1"]) == 0
+    assert "descriptor cells" in capsys.readouterr().err
+    assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "resuming from" in err and "at epoch 1" in err and "descriptor cells" not in err
+    state = json.loads((run / "state.json").read_text())
+    assert [h["epoch"] for h in state["history"]] == [0, 1, 2] and state["epoch"] == 2
+    assert "epoch 2: loss" in err and "(untrained default " in err
+
+
+def test_export_refuses_a_model_no_better_than_the_default(cities, tmp_path, capsys):
+    run = tmp_path / "run"
+    opts = json.dumps({"lr": 1e-12})  # learns nothing: the best epoch stays the untrained default
+    assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "1", "--set", opts]) == 0
+    assert "NOT better than the untrained default" in capsys.readouterr().err
+    state = json.loads((run / "state.json").read_text())
+    u = state["untrained"]
+    assert cli(["export", str(run), "--out", str(tmp_path / "m.onnx")]) == 2
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert f"is no better than the untrained default's {u['recall@1']:.3f}" in err and "--force" in err
+    assert not (tmp_path / "m.onnx").exists()
+    assert cli(["export", str(run), "--out", str(tmp_path / "m.onnx"), "--force"]) == 0
+
+
+def test_a_set_too_small_to_train_on_is_refused_saying_how_much_is_needed(city, tmp_path, capsys):
+    ds = tmp_path / "few.csv"
+    rows = load_dataset(city).database[:12]
+    ds.write_text(
+        "path,lat,lon\n" + "".join(f"{im.path},{im.lat},{im.lon}\n" for im in rows if im.lat is not None)
+    )
+    assert cli(["train", "--db", str(ds), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert "too small to train on" in err and "needs 20" in err and "places along the route" in err
