@@ -81,3 +81,86 @@ def test_records_round_trip_with_their_checksum():
     op = {"seq": 9, "op": "add", "id": 12, "row": {"name": "x", "lat": 1.5}}
     assert parse_record(encode_record(op), "here") == op
     assert parse_record(b'{"seq":1,"op":"remove","id":2}', "here")["id"] == 2  # older logs: no crc
+
+
+def test_a_new_log_starts_with_its_format_and_then_every_line_needs_its_checksum(index_copy):
+    with Index.load(index_copy) as index:
+        assert index.remove(2)
+    log = index_copy / "live" / "wal.log"
+    first, record, end = log.read_bytes().split(b"\n")
+    assert first == b'{"format":"vpr-wal","version":2}' and end == b""
+    # one flipped byte in the key name would have disabled the check in a log of the old format
+    log.write_bytes(first + b"\n" + record.replace(b'"crc"', b'"crd"') + b"\n")
+    with pytest.raises(VprIndexError, match=r"wal.log: line 2 has no checksum; the log is damaged"):
+        Index.load(index_copy)
+
+
+def test_a_repeated_line_is_applied_once_and_a_reused_sequence_number_is_refused(index_copy):
+    remove2 = encode_record({"seq": 1, "op": "remove", "id": 2})
+    log = index_copy / "live" / "wal.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_bytes(remove2 + b"\n" + remove2 + b"\n")
+    with Index.load(index_copy) as index:
+        assert index.live.removed == {2} and index.live.seq == 1 and len(index) == 39
+    compact(index_copy)
+    log.write_bytes(remove2 + b"\n")  # the old line back after compaction: inert, never re-applied
+    with Index.load(index_copy) as index:
+        assert index.get(2) is None and len(index) == 39 and index.num_added == 0
+    other = encode_record({"seq": 7, "op": "remove", "id": 5})
+    log.write_bytes(other + b"\n" + encode_record({"seq": 7, "op": "remove", "id": 6}) + b"\n")
+    with pytest.raises(VprIndexError, match="line 2 reuses sequence number 7 for another change"):
+        Index.load(index_copy)
+
+
+def test_a_log_that_is_not_a_file_refuses_to_load(index_copy, capsys):
+    from vpr.cli import main as cli
+
+    (index_copy / "live" / "wal.log").mkdir(parents=True)
+    with pytest.raises(VprIndexError, match="the write-ahead log is not a regular file"):
+        Index.load(index_copy)
+    assert cli(["serve", str(index_copy), "--port", "0"]) == 2
+    assert "the write-ahead log is not a regular file" in capsys.readouterr().err
+
+
+def test_compaction_makes_the_new_version_durable_before_it_empties_the_log(index_copy, monkeypatch):
+    import os
+
+    with Index.load(index_copy) as index:
+        assert index.remove(2)
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))) or real_fsync(fd)
+    )
+    monkeypatch.setattr(
+        os, "replace", lambda a, b: events.append(("replace", str(a), str(b))) or real_replace(a, b)
+    )
+    version = compact(index_copy)
+    log_emptied = next(i for i, e in enumerate(events) if e[0] == "replace" and e[2].endswith("wal.log"))
+    renamed = next(i for i, e in enumerate(events) if e[0] == "replace" and e[2] == str(version))
+    staging = events[renamed][1]
+    synced = {e[1] for e in events[:renamed] if e[0] == "fsync"}
+    files = {str(p).replace(str(version), staging) for p in version.rglob("*")}
+    assert files <= synced and staging in synced  # every file and folder of the version, before its rename
+    after = [e for e in events[renamed:log_emptied] if e[0] == "fsync"]
+    assert ("fsync", str(index_copy.resolve())) in after  # the rename itself, before the log is emptied
+    current = next(i for i, e in enumerate(events) if e[0] == "replace" and e[2].endswith("CURRENT"))
+    assert renamed < current < log_emptied
+    assert oct(version.stat().st_mode & 0o777) == oct(0o777 & ~_umask())  # not mkdtemp's 0o700
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def test_staging_folders_of_a_killed_build_are_removed_by_the_next_writer(index_copy):
+    from vpr.index import writer_lock
+
+    (index_copy / ".tmp-abc123").mkdir()
+    (index_copy / ".tmp-abc123" / "vectors.npy").write_bytes(b"half written")
+    with writer_lock(index_copy, "vpr compact"):
+        assert not (index_copy / ".tmp-abc123").exists()

@@ -71,6 +71,11 @@ def writer_lock(index_dir: Path, who: str, new: bool = False):
         f.truncate()
         f.write(f"{who} (pid {os.getpid()})")
         f.flush()
+        from .store import remove_stale_staging
+
+        stale = remove_stale_staging(index_dir)
+        if stale:
+            logger.info("%s: removed %d staging folder(s) of an interrupted build", index_dir, len(stale))
         try:
             yield
         finally:
@@ -130,31 +135,62 @@ class LiveLog:
         self.path = self.dir / "wal.log"
         self.folded_seq = folded_seq
 
+    def _check_file(self) -> bool:
+        """Whether there is a log file; VprIndexError when something else stands in its place."""
+        if self.path.is_file():
+            return True
+        if self.path.exists() or self.path.is_symlink():
+            raise VprIndexError(
+                f"{self.path}: the write-ahead log is not a regular file; move it away (it may hold "
+                "acknowledged changes) and restore the log"
+            )
+        return False
+
     def replay(self) -> list[dict]:
-        """The operations not yet folded into the version, in order; a torn last line is dropped."""
-        if not self.path.is_file():
+        """The operations not yet folded into the version, in order; a torn last line is dropped. A line
+        repeated with the same sequence number is applied once; a log that starts with the format header
+        requires every line's checksum."""
+        if not self._check_file():
             return []
         data = self.path.read_bytes()
         lines = data.split(b"\n")
         torn = lines.pop()  # after the last newline: empty, or a line a crash cut short
         if torn.strip():
             logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
-        ops = []
-        for n, line in enumerate(lines, start=1):
-            if line.strip():
-                op = parse_record(line, f"{self.path}: line {n}")
-                if op["seq"] > self.folded_seq:
-                    ops.append(op)
+        ops, seen = [], {}
+        checked = bool(lines) and is_header(lines[0])
+        for n, line in enumerate(lines[1:] if checked else lines, start=2 if checked else 1):
+            if not line.strip():
+                continue
+            where = f"{self.path}: line {n}"
+            op = parse_record(line, where, require_crc=checked)
+            if op["seq"] in seen:
+                if seen[op["seq"]] != op:
+                    raise VprIndexError(
+                        f"{where} reuses sequence number {op['seq']} for another change; the log is "
+                        "damaged: restore INDEX/live/wal.log from a backup"
+                    )
+                logger.warning("%s repeats sequence number %d: applied once", where, op["seq"])
+                continue
+            seen[op["seq"]] = op
+            if op["seq"] > self.folded_seq:
+                ops.append(op)
         return ops
 
     def append(self, op: dict) -> None:
-        """Append one operation and fsync before returning (the acknowledgement point)."""
+        """Append one operation and fsync before returning (the acknowledgement point). A new or emptied
+        log starts with the format header."""
         self.dir.mkdir(parents=True, exist_ok=True)
+        exists = self._check_file()
         self._cut_torn_tail()
         with self.path.open("ab") as f:
+            if not exists or f.tell() == 0:
+                f.write(HEADER + b"\n")
             f.write(encode_record(op) + b"\n")
             f.flush()
             os.fsync(f.fileno())
+        if not exists:
+            _fsync_dir(self.dir)
 
     def _cut_torn_tail(self) -> None:
         """Truncate an unterminated last line (left by a crash mid-append) so the next line starts clean."""
@@ -236,6 +272,17 @@ class LiveLog:
 
 
 OPS = ("add", "remove")
+WAL_FORMAT = 2  # 2: a header line, and every record carries its CRC-32 (1: no header, crc optional)
+HEADER = json.dumps({"format": "vpr-wal", "version": WAL_FORMAT}, separators=(",", ":")).encode()
+
+
+def is_header(line: bytes) -> bool:
+    """Whether a log line is the format header that a log of format 2 starts with."""
+    try:
+        head = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return isinstance(head, dict) and head.get("format") == "vpr-wal"
 
 
 def encode_record(op: dict) -> bytes:
@@ -246,9 +293,10 @@ def encode_record(op: dict) -> bytes:
     ).encode()
 
 
-def parse_record(line: bytes, where: str) -> dict:
-    """The operation of one log line; VprIndexError naming where for anything malformed or failing its CRC
-    (lines written before checksums were recorded have no crc and are accepted)."""
+def parse_record(line: bytes, where: str, require_crc: bool = False) -> dict:
+    """The operation of one log line; VprIndexError naming where for anything malformed or failing its CRC.
+    A line without a crc is accepted only from a log of format 1 (written before checksums; require_crc
+    False), so that a damaged key name cannot switch the check off."""
     recover = (
         "the log is damaged; restore INDEX/live/wal.log from a backup, or delete that line to drop "
         "the change it records"
@@ -261,6 +309,8 @@ def parse_record(line: bytes, where: str) -> dict:
         raise VprIndexError(f"{where} is corrupt (not an operation); {recover}")
     crc = op.pop("crc", None)
     body = json.dumps(op, separators=(",", ":"), sort_keys=True).encode()
+    if crc is None and require_crc:
+        raise VprIndexError(f"{where} has no checksum; {recover}")
     if crc is not None and crc != zlib.crc32(body):
         raise VprIndexError(f"{where} fails its checksum; {recover}")
     seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")

@@ -162,8 +162,40 @@ def _next_version(index_dir: Path) -> str:
     return f"v{max(nums, default=0) + 1:04d}"
 
 
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder (a folder's entries: the names of the files created or renamed in it)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every file below root, then every folder from the deepest up, so that the whole tree is on
+    disk (contents and names) before anything refers to it."""
+    folders = [root]
+    for p in sorted(root.rglob("*")):
+        if p.is_dir():
+            folders.append(p)
+        elif p.is_file():
+            fsync_path(p)
+    for d in sorted(folders, key=lambda d: len(d.parts), reverse=True):
+        fsync_path(d)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def publish(index_dir: Path, staging: Path, manifest: dict) -> Path:
-    """Checksum staging's files, write its manifest, move it to the next version and point CURRENT at it."""
+    """Checksum staging's files, write its manifest, move it to the next version and point CURRENT at it.
+    Durable against power loss, not only a killed process: every file and folder of the version is
+    fsync'd before the rename, the index folder after it, and CURRENT (written to a temporary file,
+    fsync'd, renamed) before this returns, so a caller may drop what the version replaces (the folded
+    log) once it has. The version folder gets the umask's permissions (mkdtemp makes it owner-only)."""
     files = {}
     for p in sorted(staging.rglob("*")):
         if p.is_file() and p.name != "manifest.json":
@@ -179,13 +211,17 @@ def publish(index_dir: Path, staging: Path, manifest: dict) -> Path:
         "files": files,
     }
     (staging / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    os.chmod(staging, 0o777 & ~_umask())
+    fsync_tree(staging)
     target = index_dir / version
     os.replace(staging, target)
+    fsync_path(index_dir)
     tmp = index_dir / f".CURRENT.{os.getpid()}"
     tmp.write_text(version + "\n")
     with tmp.open("rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, index_dir / "CURRENT")
+    fsync_path(index_dir)
     return target
 
 
@@ -196,6 +232,19 @@ def staging_dir(index_dir: Path) -> Path:
 
 def discard(staging: Path) -> None:
     shutil.rmtree(staging, ignore_errors=True)
+
+
+def remove_stale_staging(index_dir: Path) -> list[str]:
+    """Delete the staging folders (.tmp-*) and work folders of builds that were killed before they
+    published; called by the holder of the writer lock, so no live build owns any of them."""
+    gone = []
+    for p in sorted(Path(index_dir).glob(".tmp-*")):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+            gone.append(p.name)
+    for p in sorted(Path(index_dir).glob(".CURRENT.*")):
+        p.unlink(missing_ok=True)
+    return gone
 
 
 def is_index(path: Path) -> bool:
