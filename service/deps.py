@@ -17,14 +17,23 @@ def get_state(request: Request) -> State:
 StateDep = Annotated[State, Depends(get_state)]
 
 
-def require_writer(request: Request) -> None:
-    """Additions and deletions need the configured token (VPR_API_TOKEN); open when none is set."""
-    token = request.app.state.vpr.settings.api_token
+NEEDS_TOKEN = "this server needs a token for changes: Authorization: Bearer <token>"
+
+
+def authorised(header: str | None, token: str | None) -> bool:
+    """Whether an Authorization header carries the token (scheme names are case-insensitive, RFC 7235);
+    always when no token is configured."""
     if not token:
-        return
-    given = request.headers.get("authorization", "")
-    if not hmac.compare_digest(given.encode(), f"Bearer {token}".encode()):
-        raise HTTPException(401, "this server needs a token for changes: Authorization: Bearer <token>")
+        return True
+    scheme, _, credentials = (header or "").strip().partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(credentials.strip().encode(), token.encode())
+
+
+def require_writer(request: Request) -> None:
+    """Additions and deletions need the configured token (VPR_API_TOKEN); open when none is set.
+    (`limits.WriteAuthMiddleware` refuses them before their body is read; this covers any route.)"""
+    if not authorised(request.headers.get("authorization"), request.app.state.vpr.settings.api_token):
+        raise HTTPException(401, NEEDS_TOKEN, headers={"WWW-Authenticate": "Bearer"})
 
 
 WriterDep = Depends(require_writer)

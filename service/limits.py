@@ -9,6 +9,49 @@ import time
 
 from fastapi import HTTPException
 
+WRITE_METHODS = (b"POST", b"DELETE", b"PUT", b"PATCH")
+
+
+class WriteAuthMiddleware:
+    """Pure ASGI middleware: a change to the index (a write method under /v1/images) without the token is
+    answered 401 from its headers, before a byte of its body is read (a 19 MiB upload is not received
+    to be refused)."""
+
+    def __init__(self, app, token: str | None):
+        self.app, self.token = app, token
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and self.token and _is_write(scope):
+            from .deps import NEEDS_TOKEN, authorised
+
+            header = dict(scope.get("headers", [])).get(b"authorization", b"").decode("latin-1")
+            if not authorised(header, self.token):
+                return await _json(send, 401, NEEDS_TOKEN, [(b"www-authenticate", b"Bearer")])
+        return await self.app(scope, receive, send)
+
+
+def _is_write(scope) -> bool:
+    method = scope.get("method", "").encode()
+    return method in WRITE_METHODS and scope.get("path", "").startswith("/v1/images")
+
+
+async def _json(send, status: int, detail: str, headers: list | None = None) -> None:
+    """A JSON error answer that closes the connection (the client may still be sending its body)."""
+    body = json.dumps({"detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+                *(headers or []),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
 
 class BodyLimitMiddleware:
     """Pure ASGI middleware: refuses by Content-Length at once, and counts streamed bytes otherwise."""
@@ -46,16 +89,4 @@ class BodyLimitMiddleware:
         return f"upload larger than the limit of {self.max_bytes} bytes"
 
     async def _too_large(self, send):
-        body = json.dumps({"detail": self._detail()}).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
+        await _json(send, 413, self._detail())

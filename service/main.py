@@ -17,14 +17,14 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from vpr import __version__
-from vpr.errors import BackendError, ImageError, VprError
+from vpr.errors import BackendError, ImageError, StorageError, VprError
 from vpr.index import Index, writer_lock
 from vpr.log import logger
 from vpr.retrieval import Retriever
 
 from .config import Settings
 from .deps import MISSING_IMAGE
-from .limits import BodyLimitMiddleware
+from .limits import BodyLimitMiddleware, WriteAuthMiddleware
 from .routers import images, query, sequence, system
 from .sessions import Sessions
 from .state import State
@@ -61,6 +61,7 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
     )
+    app.add_middleware(WriteAuthMiddleware, token=settings.api_token)  # outermost: before any body
     for router in (query.router, sequence.router, images.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
@@ -132,6 +133,11 @@ def _add_error_handlers(app: FastAPI) -> None:
     async def backend_error(request: Request, exc: BackendError):
         logger.error("search backend: %s", exc)
         return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "5"})
+
+    @app.exception_handler(StorageError)
+    async def storage_error(request: Request, exc: StorageError):
+        logger.error("%s", exc)
+        return JSONResponse({"detail": str(exc)}, status_code=507)
 
     @app.exception_handler(VprError)
     async def vpr_error(request: Request, exc: VprError):

@@ -57,6 +57,29 @@ class RWLock:
                 self._cond.notify_all()
 
 
+class LRU:
+    """A small thread-safe least-recently-used map (the thumbnails made so far: ~10 KB each)."""
+
+    def __init__(self, size: int = 2048):
+        from collections import OrderedDict
+
+        self.size, self._items, self._lock = size, OrderedDict(), threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            return None
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+
 @dataclass
 class State:
     settings: Settings
@@ -67,6 +90,7 @@ class State:
     sessions: Sessions | None = None
     slots: asyncio.Semaphore | None = None
     pending: int = 0  # requests computing or waiting for a slot (touched only on the event loop)
+    thumbnails: LRU = field(default_factory=LRU)
 
     async def compute(self, fn, what: str):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond

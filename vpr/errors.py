@@ -23,6 +23,15 @@ class VprIndexError(VprError):
     """An index on disk is missing, corrupt or does not match this version of vpr."""
 
 
+class StorageError(VprIndexError):
+    """Writing the index failed (the disk is full, a quota, permissions): names the file; nothing that
+    was acknowledged before is lost, and what was half written is removed."""
+
+    @classmethod
+    def of(cls, path, exc: OSError) -> "StorageError":
+        return cls(f"{path}: cannot write ({exc.strerror or exc}); the index is unchanged")
+
+
 class ConfigError(VprError):
     """A configuration value or a registry name is invalid."""
 

@@ -104,6 +104,39 @@ def as_gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
 
+def open_reduced(path: str | Path, max_side: int, max_pixels: int = DEFAULT_MAX_PIXELS) -> Image.Image:
+    """An image file decoded at reduced size where its format allows it (JPEG's DCT scaling: a 7000 x 7000
+    photo is decoded at 875 x 875 for a 200-px thumbnail, not at 147 MB), refused above max_pixels from
+    its header. Caller closes it."""
+    try:
+        im = Image.open(path)
+    except FileNotFoundError:
+        raise ImageError(f"{path}: no such file", 404) from None
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ImageError(f"{path}: not a readable image ({exc})") from None
+    w, h = im.size
+    if w * h > max_pixels:
+        im.close()
+        raise ImageError(f"{path}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
+    im.draft("RGB", (max_side, max_side))
+    try:
+        im.load()
+    except (OSError, ValueError) as exc:
+        im.close()
+        raise ImageError(f"{path}: image data is truncated or corrupt ({exc})") from None
+    return im
+
+
+def thumbnail_jpeg(path: str | Path, max_side: int, max_pixels: int = DEFAULT_MAX_PIXELS) -> bytes:
+    """A JPEG of at most max_side pixels on its longer side, from a reduced decode (open_reduced)."""
+    with open_reduced(path, max_side, max_pixels) as im:
+        small = im.convert("RGB")
+        small.thumbnail((max_side, max_side))
+        buf = io.BytesIO()
+        small.save(buf, "JPEG", quality=85)
+    return buf.getvalue()
+
+
 def resize_max_side(img: np.ndarray, max_side: int | None) -> tuple[np.ndarray, float]:
     """Downscale so the longest side is at most max_side; returns the image and the scale applied."""
     h, w = img.shape[:2]

@@ -42,11 +42,16 @@ def preprocess(img: np.ndarray, size: tuple[int, int], colour: bool = False) -> 
     return normalise(cv2.resize(to_rgb(img, colour), tuple(size), interpolation=cv2.INTER_AREA))
 
 
+MIN_SIDE = 64  # the network's deeper blocks need maps of >= 2 px at stride 32 (a 16-px side failed)
+
+
 def resize_long_side(img: np.ndarray, long_side: int, stride: int = 16) -> np.ndarray:
-    """img resized (up or down) so its longer side is long_side, both sides multiples of stride."""
+    """img resized (up or down) so its longer side is long_side, both sides multiples of stride; the
+    shorter side is stretched to at least MIN_SIDE (a 1 x 20000 sliver is still described, not a 500)."""
     h, w = img.shape[:2]
     s = long_side / max(h, w)
-    size = (max(stride, round(w * s / stride) * stride), max(stride, round(h * s / stride) * stride))
+    least = max(stride, MIN_SIDE)
+    size = (max(least, round(w * s / stride) * stride), max(least, round(h * s / stride) * stride))
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
 
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import cv2
 from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
 from fastapi.responses import Response
 
-from vpr.images import resize_max_side
+from vpr.errors import ImageError
+from vpr.images import thumbnail_jpeg
 
 from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut, errors
@@ -30,7 +30,10 @@ ImageId = Annotated[int, Path(ge=0, le=2**63 - 1, description="image id")]
 async def add_image(
     state: StateDep,
     image: Annotated[UploadFile, File(description="geotagged photo")],
-    lat: Annotated[float | None, Form(ge=-90, le=90)] = None,
+    # an addition is stored with its UTM coordinates, which cover latitudes -80 to 84 (not the poles)
+    lat: Annotated[
+        float | None, Form(ge=-80, le=84, description="degrees, -80 to 84 (the UTM range)")
+    ] = None,
     lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
     heading: Annotated[float | None, Form(ge=0, le=360)] = None,
     name: Annotated[str | None, Form(max_length=255)] = None,
@@ -89,14 +92,25 @@ def get_image(state: StateDep, image_id: ImageId) -> dict:
     "/images/{image_id}/thumbnail",
     responses={200: {"content": {"image/jpeg": {}}}, **errors(404, 422)},
 )
-def thumbnail(state: StateDep, image_id: ImageId) -> Response:
+async def thumbnail(state: StateDep, image_id: ImageId) -> Response:
+    """Made once per image and kept (State.thumbnails), from a reduced decode, in a compute slot like any
+    other decode: many requests for large photos cannot hold more memory than the slots allow."""
     row = _row(state, image_id)
-    img = cv2.imread(row["path"])
-    if img is None:
-        raise HTTPException(404, f"the file of image {image_id} is not available on the server")
-    img, _ = resize_max_side(img, state.settings.thumbnail_px)
-    _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
-    return Response(buf.tobytes(), media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+    key = (image_id, row["path"])
+    data = state.thumbnails.get(key)
+    if data is None:
+        settings = state.settings
+
+        def make() -> bytes:
+            try:
+                return thumbnail_jpeg(row["path"], settings.thumbnail_px, settings.max_pixels)
+            except ImageError as exc:
+                status = 404 if exc.status == 404 else 422
+                raise HTTPException(status, f"the file of image {image_id} cannot be shown: {exc}") from None
+
+        data = await state.compute(make, "thumbnail")
+        state.thumbnails.put(key, data)
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 
 @router.delete("/images/{image_id}", dependencies=[WriterDep], responses=errors(401, 404, 422))

@@ -164,3 +164,28 @@ def test_staging_folders_of_a_killed_build_are_removed_by_the_next_writer(index_
     (index_copy / ".tmp-abc123" / "vectors.npy").write_bytes(b"half written")
     with writer_lock(index_copy, "vpr compact"):
         assert not (index_copy / ".tmp-abc123").exists()
+
+
+def test_a_compaction_that_runs_out_of_space_names_the_file_and_leaves_the_index(index_copy, monkeypatch):
+    import errno
+
+    import numpy as np
+
+    from vpr.cli import main as cli
+
+    with Index.load(index_copy) as index:
+        assert index.remove(2)
+    real_save = np.save
+
+    def full(path, *args, **kwargs):
+        if str(path).endswith("vectors.npy"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(path, *args, **kwargs)
+
+    monkeypatch.setattr(np, "save", full)
+    with pytest.raises(VprIndexError, match=r"vlad/vectors.npy: cannot write \(No space left on device\)"):
+        compact(index_copy)
+    assert not list(index_copy.glob(".tmp-*")) and (index_copy / "CURRENT").read_text().strip() == "v0001"
+    assert cli(["compact", str(index_copy)]) == 2
+    with Index.load(index_copy) as index:
+        assert index.get(2) is None and index.live.seq == 1  # the logged removal is still there

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bovw import tfidf_vector
-from ..errors import VprIndexError
+from ..errors import StorageError, VprIndexError
 from ..log import logger
 
 
@@ -38,15 +38,20 @@ def _fsync_dir(path: Path) -> None:
 
 
 def write_durable(path: Path, data: bytes) -> None:
-    """Write a file so that it survives a crash once this returns (tmp + fsync + rename + dir fsync)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write a file so that it survives a crash once this returns (tmp + fsync + rename + dir fsync).
+    A failed write (a full disk) removes its temporary file and raises StorageError naming the file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tmp.open("wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise StorageError.of(path, exc) from None
 
 
 @contextmanager
@@ -183,14 +188,22 @@ class LiveLog:
         self.dir.mkdir(parents=True, exist_ok=True)
         exists = self._check_file()
         self._cut_torn_tail()
-        with self.path.open("ab") as f:
-            if not exists or f.tell() == 0:
-                f.write(HEADER + b"\n")
-            f.write(encode_record(op) + b"\n")
-            f.flush()
-            os.fsync(f.fileno())
-        if not exists:
-            _fsync_dir(self.dir)
+        try:
+            with self.path.open("ab") as f:
+                start = f.tell()
+                try:
+                    if not exists or start == 0:
+                        f.write(HEADER + b"\n")
+                    f.write(encode_record(op) + b"\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                except OSError:
+                    f.truncate(start)  # no part of an unacknowledged line stays behind
+                    raise
+            if not exists:
+                _fsync_dir(self.dir)
+        except OSError as exc:
+            raise StorageError.of(self.path, exc) from None
 
     def _cut_torn_tail(self) -> None:
         """Truncate an unterminated last line (left by a crash mid-append) so the next line starts clean."""

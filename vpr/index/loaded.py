@@ -19,7 +19,7 @@ import numpy as np
 from .. import ann, config, search
 from ..backends import SearchBackend, get_backend
 from ..bovw import InvertedFile
-from ..errors import VprIndexError
+from ..errors import StorageError, VprIndexError
 from ..log import logger
 from ..search import Prior, SearchView
 from ..tiebreak import XFeatFeatures
@@ -271,13 +271,21 @@ class Index:
             raise VprIndexError("this index holds learned descriptors: an addition needs its netvlad vector")
         image_id = self.next_id()
         row = {**row, "id": image_id}
-        if image_bytes is not None:
-            path = self.log.image_path(image_id, ext)
-            self.log.save_image(path, image_bytes)
-            row["path"] = str(path.resolve())
-        self.log.save_features(image_id, kpts, desc, words, vlad, netvlad, xfeat)
-        op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
-        self.log.append(op)
+        written = []
+        try:
+            if image_bytes is not None:
+                path = self.log.image_path(image_id, ext)
+                written.append(path)
+                self.log.save_image(path, image_bytes)
+                row["path"] = str(path.resolve())
+            written.append(self.log.features_path(image_id))
+            self.log.save_features(image_id, kpts, desc, words, vlad, netvlad, xfeat)
+            op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
+            self.log.append(op)
+        except StorageError:
+            for p in written:  # never acknowledged: nothing of it stays behind
+                p.unlink(missing_ok=True)
+            raise
         self._apply(op)
         self.backend.add(self.pos_of(image_id))
         return image_id

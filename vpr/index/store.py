@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import VprIndexError
+from ..errors import StorageError, VprIndexError
 
 FORMAT = "vpr-index"
 FORMAT_VERSION = 1
@@ -61,8 +61,12 @@ def package_versions() -> dict[str, str]:
 
 
 def save_array(path: Path, arr: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, np.ascontiguousarray(arr), allow_pickle=False)
+    """One array of a version being written (StorageError naming the file when the disk is full)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, np.ascontiguousarray(arr), allow_pickle=False)
+    except OSError as exc:
+        raise StorageError.of(path, exc) from None
 
 
 def write_images_db(path: Path, rows: list[dict]) -> None:

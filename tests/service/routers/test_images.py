@@ -111,3 +111,70 @@ def test_a_retried_add_with_its_idempotency_key_returns_the_first_id(client, cit
     other = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"})
     assert other.json()["id"] == first.json()["id"] + 1
     assert client.get("/v1/index").json()["images"] == 42
+
+
+def test_thumbnails_decode_reduced_once_in_a_compute_slot(client, tmp_path, monkeypatch):
+    from PIL import Image
+
+    from service.routers import images as router
+    from vpr.images import open_reduced
+
+    big = tmp_path / "big.jpg"
+    Image.new("RGB", (4000, 3000), (90, 120, 30)).save(big, quality=80)
+    with open_reduced(big, 200) as im:
+        assert im.size == (500, 375)  # decoded at 1/8 scale (JPEG DCT scaling), not 4000 x 3000
+    state = client.app.state.vpr
+    made, computed = [], []
+    real_make, real_compute = router.thumbnail_jpeg, state.compute
+    monkeypatch.setattr(router, "thumbnail_jpeg", lambda *a: made.append(a[0]) or real_make(*a))
+
+    async def compute(fn, what):
+        computed.append(what)
+        return await real_compute(fn, what)
+
+    monkeypatch.setattr(state, "compute", compute)
+    first = client.get("/v1/images/5/thumbnail")
+    again = client.get("/v1/images/5/thumbnail")
+    assert first.status_code == 200 and again.content == first.content
+    assert len(made) == 1 and computed == ["thumbnail"]  # made once, in a slot; then from the cache
+    assert max(Image.open(io.BytesIO(first.content)).size) <= 200
+    # a database file that went missing is a clear 404, not a 500
+    monkeypatch.setattr(state.index, "row", lambda pos: {"path": str(tmp_path / "gone.jpg"), "id": 6})
+    r = client.get("/v1/images/6/thumbnail")
+    assert r.status_code == 404 and "cannot be shown" in r.json()["detail"]
+
+
+def test_an_addition_outside_the_utm_latitudes_is_a_422_the_schema_declares(client, city):
+    photo = {"image": ("x.jpg", query_bytes(city, 3))}
+    r = client.post("/v1/images", files=photo, data={"lat": "86", "lon": "13"})
+    assert r.status_code == 422
+    schema = client.get("/openapi.json").json()
+    body = schema["paths"]["/v1/images"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+    ref = body["$ref"].rsplit("/", 1)[-1]
+    lat = schema["components"]["schemas"][ref]["properties"]["lat"]
+    assert lat["anyOf"][0]["maximum"] == 84 and lat["anyOf"][0]["minimum"] == -80
+
+
+def test_a_full_disk_answers_507_leaves_no_temporary_file_and_the_index_unchanged(
+    client, index_copy, city, monkeypatch
+):
+    import errno
+    import os
+
+    real_fsync = os.fsync
+
+    def full(fd):
+        if "/live/" in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full)
+    photo = {"image": ("x.jpg", query_bytes(city, 3))}
+    r = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"})
+    assert r.status_code == 507 and r.headers["content-type"] == "application/json"
+    assert "cannot write (No space left on device); the index is unchanged" in r.json()["detail"]
+    live = index_copy / "live"
+    assert not [p for p in live.rglob("*") if p.is_file() and p.name != ".writer.lock"]
+    monkeypatch.setattr(os, "fsync", real_fsync)  # space again: the next addition gets the next id
+    r = client.post("/v1/images", files=photo, data={"lat": "55.8", "lon": "13.3"})
+    assert r.status_code == 201 and r.json()["id"] == 40

@@ -1,5 +1,7 @@
 """service.routers.query: POST /v1/query, priors, bad uploads and parameters."""
 
+import cv2
+import numpy as np
 import pytest
 
 from tests.helpers import png_header_bomb, query_bytes
@@ -81,3 +83,13 @@ def test_bad_uploads(client, city, payload, status, message):
 def test_out_of_range_parameters(client, city, data):
     r = client.post("/v1/query", files={"image": ("q.jpg", query_bytes(city, 0))}, data=data)
     assert r.status_code == 422, (data, r.text)
+
+
+@pytest.mark.parametrize("h, w", [(1, 20000), (8, 640), (640, 8), (32, 4000)])
+def test_extreme_aspect_ratios_are_answered_never_a_500(client, h, w):
+    rng = np.random.default_rng(h * w)
+    img = cv2.imencode(".png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))[1].tobytes()
+    r = client.post("/v1/query", files={"image": ("sliver.png", img)})
+    assert r.status_code == 200, r.text
+    r = client.post("/v1/images", files={"image": ("sliver.png", img)}, data={"lat": "55.7", "lon": "13.2"})
+    assert r.status_code in (201, 422), r.text  # described, or refused for having no local features
