@@ -13,6 +13,9 @@ class Settings(BaseSettings):
     index: str = "index"
     max_upload_bytes: int = 20 * 1024 * 1024  # refused with 413 while streaming
     max_pixels: int = DEFAULT_MAX_PIXELS  # decoded-pixel cap, checked from the header before decoding
+    # decoded pixels of all the images of one request (a sequence's frames), from their headers: one
+    # anonymous request cannot hold a compute slot for minutes (a 50-Mpx PNG takes ~1.3 s to decode)
+    max_request_pixels: int = 4 * DEFAULT_MAX_PIXELS
     max_concurrency: int = 2  # queries computed at once (one per core is the sweet spot)
     max_queue: int = 64  # queries waiting for a slot; beyond this they are answered 503 at once
     request_timeout_s: float = 30.0  # per-request budget; over it the answer is 504

@@ -36,3 +36,22 @@ def test_a_huge_header_gets_our_one_line_limit_and_no_pil_warning(recwarn):
     with pytest.raises(ImageError, match=r"^big.png: 12000x12000 = 144000000 pixels exceeds the limit"):
         decode_image(buf.getvalue(), "big.png")
     assert not [w for w in recwarn if "DecompressionBomb" in type(w.message).__name__]
+
+
+def test_a_large_photo_is_downscaled_once_at_decode(tmp_path):
+    import cv2
+    import numpy as np
+
+    from vpr.images import WORK_MAX_SIDE, _decode_flag, decode_image
+
+    rng = np.random.default_rng(0)
+    big = cv2.resize(rng.integers(0, 255, (60, 100, 3), dtype=np.uint8), (5000, 3000))
+    jpeg = cv2.imencode(".jpg", big)[1].tobytes()
+    png = cv2.imencode(".png", big[:, :2500])[1].tobytes()
+    assert _decode_flag("jpeg", 5000, True) == cv2.IMREAD_REDUCED_COLOR_2  # 2500 px, still >= 2048
+    assert _decode_flag("jpeg", 20000, False) == cv2.IMREAD_REDUCED_GRAYSCALE_8
+    assert _decode_flag("png", 5000, True) == cv2.IMREAD_COLOR  # PNG has no reduced decode
+    assert decode_image(jpeg).shape == (1229, WORK_MAX_SIDE, 3)
+    assert decode_image(png).shape == (WORK_MAX_SIDE, 1707, 3)
+    small = cv2.imencode(".png", big[:600, :800])[1].tobytes()
+    assert decode_image(small).shape == (600, 800, 3)  # what the pipeline needs is never touched

@@ -12,6 +12,9 @@ from PIL import Image, UnidentifiedImageError
 from .errors import ImageError
 
 DEFAULT_MAX_PIXELS = 50_000_000
+# every step of the pipeline works on at most 640 px (local features, XFeat) or 320 px (the CNN): a larger
+# photo is downscaled once, at decode, so no step ever touches 50 Mpx (JPEGs are decoded reduced)
+WORK_MAX_SIDE = 2048
 # magic bytes -> format name; the service accepts only these
 SIGNATURES = {b"\xff\xd8\xff": "jpeg", b"\x89PNG\r\n\x1a\n": "png"}
 ALLOWED_FORMATS = ("jpeg", "png", "webp")
@@ -66,11 +69,30 @@ def decode_image(
     w, h = image_size(data, source)
     if w * h > max_pixels:
         raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
-    flag = cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _decode_flag(fmt, max(w, h), colour))
     if img is None or img.size == 0:
         raise ImageError(f"{source}: image data is truncated or corrupt")
+    img, _ = resize_max_side(img, WORK_MAX_SIDE)
     return img
+
+
+def _decode_flag(fmt: str | None, side: int, colour: bool) -> int:
+    """OpenCV's decode flag: a JPEG much larger than WORK_MAX_SIDE is decoded at 1/2, 1/4 or 1/8 (DCT
+    scaling), still at least WORK_MAX_SIDE on its longer side."""
+    reduce = 1
+    while fmt == "jpeg" and side // (reduce * 2) >= WORK_MAX_SIDE and reduce < 8:
+        reduce *= 2
+    flags = {
+        (True, 1): cv2.IMREAD_COLOR,
+        (False, 1): cv2.IMREAD_GRAYSCALE,
+        (True, 2): cv2.IMREAD_REDUCED_COLOR_2,
+        (False, 2): cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        (True, 4): cv2.IMREAD_REDUCED_COLOR_4,
+        (False, 4): cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        (True, 8): cv2.IMREAD_REDUCED_COLOR_8,
+        (False, 8): cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }
+    return flags[(colour, reduce)]
 
 
 def decode_gray(

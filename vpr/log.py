@@ -2,6 +2,7 @@
 
 import logging
 import os
+import re
 import sys
 
 logger = logging.getLogger("vpr")
@@ -31,3 +32,12 @@ def setup_logging(verbose: bool = False) -> None:
         logger.addHandler(handler)
     logger.setLevel(level)
     logger.propagate = False
+
+
+_INVISIBLE = re.compile("[\x00-\x1f\x7f-\x9f\u061c\u200b-\u200f\u202a-\u202e\u2060-\u2069\ufeff]")
+
+
+def visible(text: str) -> str:
+    """text with control and bidirectional formatting characters shown as <U+XXXX>: an uploaded name
+    such as U+202E + 'gpj.exe' cannot reorder or hide what a terminal shows (names in JSON stay raw)."""
+    return _INVISIBLE.sub(lambda m: f"<U+{ord(m.group()):04X}>", text)

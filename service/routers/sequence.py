@@ -9,6 +9,7 @@ from fastapi import APIRouter, File, Form, HTTPException, Path, UploadFile
 from fastapi.responses import Response
 
 from vpr.errors import ImageError
+from vpr.images import image_size
 from vpr.sequence import answer_frame
 
 from ..deps import StateDep, read_upload
@@ -32,6 +33,20 @@ def _frame(state, stream, data: bytes, filename: str, top_k: int) -> dict:
     return out
 
 
+def check_request_pixels(images: list[tuple[str, bytes]], budget: int) -> None:
+    """413 when the images of one request decode to more than budget pixels (read from their headers)."""
+    total = 0
+    for name, data in images:
+        w, h = image_size(data, name)
+        total += w * h
+    if total > budget:
+        raise HTTPException(
+            413,
+            f"{len(images)} frames of {total} pixels in all exceed the limit of {budget} pixels per request "
+            "(VPR_MAX_REQUEST_PIXELS); send smaller frames or fewer per request",
+        )
+
+
 @router.post(
     "/query/sequence", response_model=SequenceOut, responses=errors(400, 408, 413, 415, 422, 503, 504)
 )
@@ -50,6 +65,7 @@ async def query_sequence(
             f"{len(image)} frames: at most {limit} per request; stream longer runs through POST /v1/sessions",
         )
     frames = [(f.filename or f"frame {i}", await read_upload(f)) for i, f in enumerate(image, 1)]
+    check_request_pixels([(name, data) for name, data in frames], state.settings.max_request_pixels)
 
     def run() -> dict:
         with state.lock.read():

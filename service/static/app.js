@@ -1,3 +1,10 @@
+// control and bidirectional formatting characters of a name shown as <U+XXXX> (an uploaded name that
+// starts with U+202E cannot reorder what the page shows); vpr.log.visible does the same for the CLI
+const INVISIBLE = /[\u0000-\u001f\u007f-\u009f\u061c\u200b-\u200f\u202a-\u202e\u2060-\u2069\ufeff]/g;
+function visible(text) {
+  return String(text).replace(INVISIBLE, (c) => `<U+${c.codePointAt(0).toString(16).toUpperCase().padStart(4, "0")}>`);
+}
+
 // The page talks only to this server: no external tiles, fonts or scripts.
 const $ = (id) => document.getElementById(id);
 let positions = [];
@@ -138,8 +145,9 @@ function showMatches(matches) {
     img.src = `/v1/images/${encodeURIComponent(m.id)}/thumbnail`; img.alt = "";
     const name = document.createElement("span");
     // text nodes with a <wbr> after each separator: long names wrap between their parts, not mid-number
-    for (const part of `#${m.id} ${m.name}`.split(/(?<=[_\-@\/])/)) name.append(part, document.createElement("wbr"));
-    name.title = m.name; name.className = "name";
+    const shown = visible(m.name);
+    for (const part of `#${m.id} ${shown}`.split(/(?<=[_\-@\/])/)) name.append(part, document.createElement("wbr"));
+    name.title = shown; name.className = "name";
     const inliers = m.inliers === undefined ? "" : ` · inliers ${m.inliers ?? "–"}`;
     const facts = `score ${m.score.toFixed(3)}${inliers}` + (m.distance_m !== undefined && m.distance_m !== null ? ` · ${m.distance_m.toFixed(0)} m` : "");
     li.append(img, name, document.createElement("br"), document.createTextNode(facts));

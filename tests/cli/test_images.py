@@ -45,3 +45,17 @@ def test_versions_are_listed_and_pruned_but_never_the_current_one(index_copy, ca
     out = capsys.readouterr().out
     assert "deleted v0001" in out and not (index_copy / "v0001").exists()
     assert Index.load(index_copy).version == "v0002"
+
+
+def test_names_with_control_or_bidi_characters_are_shown_visibly(index_copy, city, tmp_path, capsys):
+    from vpr.log import visible
+
+    assert visible("\u202egpj.exe") == "<U+202E>gpj.exe" and visible("a\nb\x1b[2J") == "a<U+000A>b<U+001B>[2J"
+    assert visible("Zürich_日本.jpg") == "Zürich_日本.jpg"  # ordinary letters of any script stay
+    photo = tmp_path / "\u202egpj.exe"
+    photo.write_bytes(query_paths(city)[3].read_bytes())
+    assert cli(["images", "add", str(index_copy), str(photo), "--lat", "55.8", "--lon", "13.3"]) == 0
+    capsys.readouterr()
+    assert cli(["images", "list", str(index_copy)]) == 0
+    out = capsys.readouterr().out
+    assert "<U+202E>gpj.exe" in out and "\u202e" not in out

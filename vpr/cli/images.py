@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VprError
+from ..log import visible
 from .args import latitude, longitude, positive_int
 
 
@@ -90,7 +91,7 @@ def list_images(args) -> None:
             if args.limit is not None and n >= args.limit:
                 break
             where = "" if row["lat"] is None else f"  {row['lat']:.6f}, {row['lon']:.6f}"
-            print(f"#{row['id']:<7d} {row['name']}{where}")
+            print(f"#{row['id']:<7d} {visible(row['name'])}{where}")
 
 
 def export(args) -> None:

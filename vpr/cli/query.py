@@ -9,7 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..errors import ConfigError, VprError
-from ..log import logger
+from ..log import logger, visible
 from ..search import PRIOR_RADIUS_M
 from .args import add_verify_args, latitude, longitude, positive_float, positive_int, verify_options
 from .frames import answer_sequence, check_args, is_video
@@ -136,7 +136,7 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -
             best = out["matches"][0] if out["matches"] else None
             print(
                 f"{name}: "
-                + (f"#{best['id']} {best['name']} score {best['score']:.4f}" if best else "no match")
+                + (f"#{best['id']} {visible(best['name'])} score {best['score']:.4f}" if best else "no match")
             )
         else:
             _print(args, res, out)
@@ -207,7 +207,7 @@ def _print(args, res, out: dict) -> None:
         inl = "" if m["inliers"] is None else f"  inliers {m['inliers']:4d}"
         inl += f"  xfeat {m['xfeat_inliers']:4d}" if m.get("xfeat_inliers") is not None else ""
         pos = "" if m["lat"] is None else f"  ({m['lat']:.6f}, {m['lon']:.6f})"
-        print(f"{rank:3d}. #{m['id']:<6d} {m['name'][:60]:60s} score {m['score']:.4f}{inl}{pos}")
+        print(f"{rank:3d}. #{m['id']:<6d} {visible(m['name'])[:60]:60s} score {m['score']:.4f}{inl}{pos}")
     e = out["estimate"]
     if e:
         where = (

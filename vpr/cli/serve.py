@@ -14,11 +14,14 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 LIMITS = {
     "max_upload_bytes": (positive_int, "upload size cap in bytes"),
     "max_pixels": (positive_int, "decoded-pixel cap"),
+    "max_request_pixels": (positive_int, "decoded pixels of all the frames of one request"),
     "max_concurrency": (positive_int, "requests computed at once"),
     "max_queue": (bounded(int, 0), "requests waiting for a slot before 503"),
     "request_timeout_s": (bounded(float, 0, open_lo=True), "per-request budget in seconds before 504"),
     "max_sessions": (positive_int, "open sequence sessions before 429"),
     "session_ttl_s": (bounded(float, 0, open_lo=True), "seconds a sequence session may stay idle"),
+    "body_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a whole request body before 408"),
+    "header_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a request's headers"),
 }
 
 

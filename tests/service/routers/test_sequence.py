@@ -94,3 +94,12 @@ def test_sessions_are_capped_and_expire(small_client, city):
     assert small_client.post("/v1/sessions").status_code == 201
     r = small_client.post("/v1/query/sequence", files=_frames(city, range(4)))
     assert r.status_code == 422 and "at most 3 per request" in r.json()["detail"]
+
+
+def test_a_request_whose_frames_decode_to_too_many_pixels_is_refused_before_decoding(index_copy, city):
+    settings = Settings(index=str(index_copy), max_request_pixels=3 * 640 * 480)
+    with TestClient(create_app(settings)) as c:
+        ok = c.post("/v1/query/sequence", files=_frames(city, range(3)), data={"length": "2"})
+        assert ok.status_code == 200, ok.text
+        r = c.post("/v1/query/sequence", files=_frames(city, range(4)), data={"length": "2"})
+        assert r.status_code == 413 and "exceed the limit of 921600 pixels per request" in r.json()["detail"]
