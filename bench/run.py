@@ -236,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("index")
     p.add_argument("--clients", type=int, default=32)
     p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
+    p.add_argument("--storms", type=int, default=3, help="storms one after another (default 3)")
     sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     return parser
 

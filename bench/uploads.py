@@ -35,39 +35,48 @@ def bench_uploads(args) -> dict:
     png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()
     server = Server(Path(args.index))  # started and ready
     proc, url = server.proc, server.url
+    storms = []
     try:
         idle = _rss_mb(proc.pid)
-        peak, done = [idle], threading.Event()
-
-        def sample():
-            while not done.is_set():
-                peak.append(_rss_mb(proc.pid))
-                time.sleep(0.02)
-
-        sampler = threading.Thread(target=sample)
-        sampler.start()
-        t0 = time.perf_counter()
-
-        def one(_):
-            try:
-                files = {"image": ("big.png", png)}
-                return httpx.post(url + "/v1/query", files=files, timeout=300).status_code
-            except httpx.HTTPError as exc:
-                return type(exc).__name__
-
-        with ThreadPoolExecutor(args.clients) as pool:
-            codes = list(pool.map(one, range(args.clients)))
-        wall = time.perf_counter() - t0
-        done.set()
-        sampler.join()
+        for _ in range(args.storms):  # does memory come back after each, or climb storm by storm?
+            storms.append(_storm(url, png, args.clients, lambda: _rss_mb(proc.pid), httpx))
+            time.sleep(2.0)
+            storms[-1]["idle_after_rss_mb"] = round(_rss_mb(proc.pid), 1)
     finally:
         server.stop()
-    statuses = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
     return {
         "clients": args.clients,
         "image": f"{side}x{side} PNG, {len(png) / 1024:.0f} KB upload, {side * side / 1e6:.1f} Mpx",
         "idle_rss_mb": round(idle, 1),
-        "peak_rss_mb": round(max(peak), 1),
-        "statuses": statuses,
-        "wall_s": round(wall, 1),
+        "peak_rss_mb": max(s["peak_rss_mb"] for s in storms),
+        "storms": storms,
     }
+
+
+def _storm(url: str, png: bytes, clients: int, rss, httpx) -> dict:
+    """clients concurrent queries of png: the peak resident memory while they run, their statuses."""
+    peak, done = [rss()], threading.Event()
+
+    def sample():
+        while not done.is_set():
+            peak.append(rss())
+            time.sleep(0.02)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    t0 = time.perf_counter()
+
+    def one(_):
+        try:
+            files = {"image": ("big.png", png)}
+            return httpx.post(url + "/v1/query", files=files, timeout=300).status_code
+        except httpx.HTTPError as exc:
+            return type(exc).__name__
+
+    with ThreadPoolExecutor(clients) as pool:
+        codes = list(pool.map(one, range(clients)))
+    wall = time.perf_counter() - t0
+    done.set()
+    sampler.join()
+    statuses = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
+    return {"peak_rss_mb": round(max(peak), 1), "statuses": statuses, "wall_s": round(wall, 1)}

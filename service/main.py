@@ -22,6 +22,7 @@ from vpr.index import Index, writer_lock
 from vpr.log import logger
 from vpr.retrieval import Retriever
 
+from . import memory
 from .config import Settings
 from .deps import MISSING_IMAGE
 from .limits import BodyLimitMiddleware, WriteAuthMiddleware
@@ -84,6 +85,7 @@ def _lifespan(settings: Settings, index: Index | None):
             served = index if index is not None else Index.load(settings.index)
             state = State(settings, served, Retriever(served, time_budget_ms=settings.verify_budget_ms))
             state.slots = asyncio.Semaphore(settings.max_concurrency)
+            memory.cap_arenas(max(2, settings.max_concurrency))  # see service.memory
             state.sessions = Sessions(settings.max_sessions, settings.session_ttl_s)
             app.state.vpr = state
             logger.info(

@@ -13,6 +13,7 @@ from fastapi.concurrency import run_in_threadpool
 from vpr.index import Index
 from vpr.retrieval import Retriever
 
+from . import memory
 from .config import Settings
 from .metrics import Metrics
 from .sessions import Sessions
@@ -94,8 +95,9 @@ class State:
 
     async def compute(self, fn, what: str):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
-        max_concurrency + max_queue, 504 past the request timeout. A timed-out computation keeps its
-        slot until its thread really ends, so the work in flight never exceeds max_concurrency."""
+        max_concurrency + max_queue, 504 past the request timeout, which counts the time waiting for a
+        slot as well as computing. A timed-out computation keeps its slot until its thread really ends,
+        so the work in flight never exceeds max_concurrency."""
         if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
             raise HTTPException(
                 503,
@@ -103,8 +105,18 @@ class State:
                 headers={"Retry-After": "1"},
             )
         self.pending += 1
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.settings.request_timeout_s  # the budget counts the wait too
         try:
-            await self.slots.acquire()
+            await asyncio.wait_for(self.slots.acquire(), self.settings.request_timeout_s)
+        except TimeoutError:
+            self.pending -= 1
+            raise HTTPException(
+                504,
+                f"{what} waited {self.settings.request_timeout_s} s for a compute slot (the time budget); "
+                "the server is busy, retry shortly",
+                headers={"Retry-After": "5"},
+            ) from None
         except BaseException:
             self.pending -= 1
             raise
@@ -112,11 +124,13 @@ class State:
         def finished(_) -> None:  # on the event loop, when the thread is really done
             self.slots.release()
             self.pending -= 1
+            if self.pending == 0:
+                memory.trim()  # idle again: what the burst decoded goes back to the system
 
         work = asyncio.ensure_future(run_in_threadpool(fn))
         work.add_done_callback(finished)
         try:
-            return await asyncio.wait_for(asyncio.shield(work), self.settings.request_timeout_s)
+            return await asyncio.wait_for(asyncio.shield(work), max(0.0, deadline - loop.time()))
         except TimeoutError:
             raise HTTPException(
                 504, f"{what} exceeded the time budget of {self.settings.request_timeout_s} s"

@@ -63,10 +63,13 @@ def test_timed_out_work_keeps_its_slot_and_the_queue_is_bounded():
         with pytest.raises(HTTPException) as late:
             await first
         assert late.value.status_code == 504 and "query exceeded the time budget" in late.value.detail
-        with pytest.raises(HTTPException):
-            await second  # it waited for the slot, then ran past the budget too
+        t0 = time.perf_counter()
+        with pytest.raises(HTTPException) as waited:
+            await second  # the budget counts the wait: a's thread still holds the only slot
+        assert waited.value.status_code == 504 and "waited 0.2 s for a compute slot" in waited.value.detail
+        assert time.perf_counter() - t0 < 0.3  # answered at its budget, not after a's thread ended
         await asyncio.sleep(0.8)  # let the threads finish
 
     asyncio.run(scenario())
-    (_, _, a_end), (_, b_start, _) = sorted(spans)
-    assert b_start >= a_end - 1e-3  # b started only when a's thread had ended, not when a answered 504
+    # a's thread kept the slot past its 504, so b, which never got it within its budget, never ran
+    assert [tag for tag, _, _ in spans] == ["a"] and state.pending == 0
