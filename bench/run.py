@@ -116,9 +116,9 @@ def bench_query(args) -> dict:
             t2 = time.perf_counter()
             r.shortlist(qf, "vlad", 50)
             t3 = time.perf_counter()
-            s, ids = r.shortlist(qf, "fused", 50)
+            found = r.shortlist(qf, "fused", 50)
             t4 = time.perf_counter()
-            r.rerank(qf, s, ids, 50)
+            done = r.rerank(qf, found, 50)
             t5 = time.perf_counter()
             row = {
                 "decode+extract": t_dec + tim["extract"],
@@ -128,14 +128,14 @@ def bench_query(args) -> dict:
                 "vlad_ann": (t3 - t2) * 1e3,
                 "fused_shortlist": (t4 - t3) * 1e3,
                 "rerank_50": (t5 - t4) * 1e3,
-                "of_which_tiebreak": r.last_tiebreak_ms,  # XFeat of the query and its near-ties, if any
+                "of_which_tiebreak": done.tiebreak_ms,  # XFeat of the query and its near-ties, if any
             }
             row["total_fused_rerank"] = (
                 row["decode+extract"] + row["encode"] + row["cnn"] + row["fused_shortlist"] + row["rerank_50"]
             )
             for k, v in row.items():
                 stages.setdefault(k, []).append(v)
-            per_candidate.append((t5 - t4) * 1e3 / max(len(ids), 1))
+            per_candidate.append((t5 - t4) * 1e3 / max(len(found), 1))
         out[mode] = {
             "images": len(index),
             "queries": len(queries),

@@ -66,7 +66,7 @@ def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
 def add_features(index, qf, name: str = "new") -> int:
     """Add an image to a loaded index from its query features (what the service does after encoding)."""
     row = {"name": name, "lat": 55.8, "lon": 13.3, "path": ""}
-    return index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, netvlad=qf.netvlad, xfeat=qf.xfeat)
+    return index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, netvlad=qf.netvlad)
 
 
 def check_outputs(out: Path, num_queries: int) -> dict:

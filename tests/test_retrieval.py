@@ -50,9 +50,9 @@ def test_fused_answer_does_not_depend_on_how_many_results_are_asked_for(city_ind
     r = Retriever(Index.load(city_index))
     for q in load_dataset(city).queries[:8]:
         qf, _ = r.encode(read_image(q.path))
-        ten = r.shortlist(qf, "fused", 10)[1].tolist()
-        assert r.shortlist(qf, "fused", 1)[1].tolist() == ten[:1]
-        assert r.shortlist(qf, "fused", 50)[1].tolist()[:10] == ten  # the re-ranking path's depth
+        ten = r.shortlist(qf, "fused", 10).positions.tolist()
+        assert r.shortlist(qf, "fused", 1).positions.tolist() == ten[:1]
+        assert r.shortlist(qf, "fused", 50).positions.tolist()[:10] == ten  # the re-ranking path's depth
 
 
 def test_netvlad_on_an_index_without_it(classic_index, city, capsys):
@@ -71,3 +71,46 @@ def test_verification_stops_at_its_time_budget(city_index, city):
     plain = Retriever(index).query(gray, top_k=10, rerank=False)
     assert all(m.inliers is None for m in res.matches) and res.estimate is None
     assert [m.id for m in res.matches] == [m.id for m in plain.matches]
+
+
+def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
+    """The bug was depth = max(k, FUSE_DEPTH): a shortlist of 200 fused 200-deep streams and reordered the
+    top. Every stream is fused FUSE_DEPTH deep whatever k; deeper candidates only follow."""
+    from vpr.fusion import FUSE_DEPTH
+    from vpr.index.describe import QueryFeatures
+    from vpr.retrieval import Retriever
+
+    rng = np.random.default_rng(3)
+    n = 1000
+    order = {kind: rng.permutation(n) for kind in ("bovw", "vlad", "netvlad")}
+
+    def ranked(kind, k):
+        pos = order[kind][:k]
+        return np.linspace(1, 0.5, len(pos)).astype(np.float32), pos
+
+    class FakeIndex:  # streams that answer prefixes of fixed rankings, as a real search does
+        def __len__(self):
+            return n
+
+        def bovw_search(self, words, k, prior=None):
+            return ranked("bovw", k)
+
+        def global_search(self, kind, v, k, stage="ann", prior=None):
+            return ranked(kind, k)
+
+    r = Retriever.__new__(Retriever)
+    r.index = FakeIndex()
+    qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), np.zeros(8))
+    fused = {k: r.shortlist(qf, "fused", k).positions for k in (5, 50, 100, 200, 500)}
+    base = fused[5]
+    for k, pos in fused.items():
+        assert pos[:5].tolist() == base.tolist() and len(pos) == k
+        assert len(set(pos.tolist())) == k  # no candidate twice
+    whole = r.shortlist(qf, "fused", 500)
+    fusion_len = len(set(np.concatenate([order[m][:FUSE_DEPTH] for m in order]).tolist()))
+    assert whole.positions[:200].tolist() == fused[200].tolist()
+    # beyond what the fusion ranks: the learned stream's next candidates, scored below every fused one
+    tail = whole.positions[fusion_len:]
+    learned_rank = {p: i for i, p in enumerate(order["netvlad"].tolist())}
+    assert [learned_rank[p] for p in tail.tolist()] == sorted(learned_rank[p] for p in tail.tolist())
+    assert whole.scores[fusion_len:].max() < whole.scores[:fusion_len].min()

@@ -7,10 +7,10 @@ import pytest
 
 from vpr.datasets import load_dataset
 from vpr.images import read_image
-from vpr.index import Index
+from vpr.index import Index, additions
 from vpr.index.compact import main as compact
 from vpr.retrieval import Retriever
-from vpr.tiebreak import near_ties, pick, tie_break
+from vpr.tiebreak import break_ties, near_ties, pick, tie_break
 
 
 def test_near_ties_are_within_the_margin_of_the_first():
@@ -64,11 +64,10 @@ def test_geometry_promotes_a_near_tie_but_never_a_clearly_worse_candidate(city_i
 def test_additions_carry_xfeat_features_through_compaction(index_copy, city):
     path = load_dataset(city).queries[0].path
     with Index.load(index_copy) as index:
-        r = Retriever(index)
-        row, qf, ext = r.prepare_addition(path.read_bytes(), path.name, path.name, pos=(55.8, 13.3))
-        new = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, None, ext, qf.netvlad, qf.xfeat)
+        added = additions.prepare(index, path.read_bytes(), path.name, path.name, latlon=(55.8, 13.3))
+        new = index.add_prepared(added)
         kpts, desc = index.xfeat_features(index.pos_of(new))
-        assert len(kpts) > 100 and np.array_equal(desc, qf.xfeat[1])
+        assert len(kpts) > 100 and np.array_equal(desc, added.xfeat[1])
     compact(index_copy)
     with Index.load(index_copy) as index:
         assert index.num_added == 0
@@ -93,3 +92,28 @@ def test_bad_tiebreak_options_are_refused_by_name(bad):
 
     with pytest.raises(ConfigError, match="tiebreak"):
         config.resolve("default", {"tiebreak": bad})
+
+
+def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_the_budget(city_index, city):
+    from vpr.retrieval import PairCache
+    from vpr.tiebreak import learned_spread
+
+    with Index.load(city_index) as index:
+        r = Retriever(index)
+        qf, _ = r.encode(read_image(load_dataset(city).queries[5].path))
+        plain = r.shortlist(qf, "fused", 50)
+        assert plain.learned_spread == pytest.approx(learned_spread(index, qf.netvlad))
+        row = index.row(int(plain.positions[0]))
+        prior = r.shortlist(qf, "fused", 50, prior=(row["lat"], row["lon"], 30.0))
+        assert prior.learned_spread is None  # prior-filtered similarities never scale the margin
+        # a budget already spent: nothing is matched and the order stands
+        matches = r._matches(plain.positions, plain.scores)
+        before = [m.pos for m in matches]
+        cache = PairCache()
+        ms = break_ties(index, qf, matches, index.conf["tiebreak"], cache, plain.learned_spread, 0.0)
+        assert ms == 0.0 and [m.pos for m in matches] == before and cache.query_xfeat is None
+        # with time: the near-ties (a margin wide enough to make some) are matched once, then cached
+        wide = {**index.conf["tiebreak"], "margin_sigma": 50.0}
+        break_ties(index, qf, matches, wide, cache, plain.learned_spread)
+        assert cache.query_xfeat is not None and len(cache.xfeat_inliers) >= 2
+        assert all(m.xfeat_inliers is not None for m in matches[: wide["candidates"]])

@@ -106,7 +106,7 @@ def test_degenerate_inputs():
 def test_empty_shortlist_and_fundamental(city_index, city):
     retriever = Retriever(Index.load(city_index), {"model": "fundamental"})
     qf, _ = retriever.encode(read_gray(load_dataset(city).queries[5].path))
-    assert retriever.rerank(qf, np.zeros(0), np.zeros(0, np.int64), 50) == []
+    assert retriever.rerank(qf, (np.zeros(0), np.zeros(0, np.int64)), 50).matches == []
     res = retriever.query(read_gray(load_dataset(city).queries[5].path), return_inliers=True)
     best = res.matches[0]
     assert best.id == 5 and best.verification.model.shape == (3, 3)

@@ -28,7 +28,7 @@ from .metrics import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .retrieval import METHODS, SHORTLIST, Retriever
+from .retrieval import METHODS, SHORTLIST, PairCache, Retriever
 from .sequence import rank_sequences, sequence_kind
 
 STAGE_NAMES = ("exact", "ann", "rerank")
@@ -71,21 +71,23 @@ def _evaluate_query(
     qf, _ = retriever.encode(gray)
     encode_ms = (time.perf_counter() - t0) * 1e3
     descriptor = {"vlad": qf.vlad, "netvlad": qf.netvlad}
-    cache: dict = {}
+    cache = PairCache()  # the methods of one query verify each pair once
     for method in methods:
+        found = {}
         for stage in ("exact", "ann"):
             t0 = time.perf_counter()
-            scores, pos = retriever.shortlist(qf, method, max(depth, shortlist), stage)
+            found[stage] = retriever.shortlist(qf, method, max(depth, shortlist), stage)
             run = runs[(method, stage)]
             run.latency_ms.append(encode_ms + (time.perf_counter() - t0) * 1e3)
-            run.ranked.append(pos[:depth])
+            run.ranked.append(found[stage].positions[:depth])
+            scores = found[stage].scores
             run.confidence.append(float(scores[0]) if len(scores) else -math.inf)
-        if rerank:
-            matches = retriever.rerank(qf, scores, pos, shortlist, cache, method)
+        if rerank:  # the index actually used (ann) is what the service re-ranks
+            done = retriever.rerank(qf, found["ann"], shortlist, cache, method)
             run = runs[(method, "rerank")]
-            run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + retriever.last_verify_ms)
-            run.ranked.append(np.array([m.pos for m in matches[:depth]], np.int64))
-            run.confidence.append(float(matches[0].inliers or 0) if matches else -math.inf)
+            run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + done.ms)
+            run.ranked.append(np.array([m.pos for m in done.matches[:depth]], np.int64))
+            run.confidence.append(float(done.matches[0].inliers or 0) if done.matches else -math.inf)
     return descriptor
 
 

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError
+from .runtime import onnx_session
 
 MEAN = np.array((0.485, 0.456, 0.406), np.float32)[:, None, None]
 STD = np.array((0.229, 0.224, 0.225), np.float32)[:, None, None]
@@ -128,23 +129,6 @@ def decode_head(text: str, parts: list[dict], where: Path) -> list[np.ndarray]:
         if w.shape != (pt["channels"], pt["channels"]):
             raise ConfigError(f"{where}: a head matrix of shape {w.shape} for {pt['channels']} channels")
     return head
-
-
-def onnx_session(path: Path, threads: int | None, missing: str):
-    """An onnxruntime CPU session of the model at path (threads intra-op threads when given); ConfigError
-    `path: missing` when there is no file, naming the problem when it is not a loadable model."""
-    import onnxruntime as ort
-
-    if not path.is_file():
-        raise ConfigError(f"{path}: {missing}")
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-    try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
-        raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
 
 
 class NetVLADEncoder:

@@ -1,42 +1,73 @@
 """The one query pipeline shared by the CLI, the evaluator and the service:
-decode -> extract -> encode -> shortlist (BoVW / VLAD ANN / fused) -> RANSAC re-rank -> position estimate."""
+decode -> extract -> encode -> shortlist (BoVW / VLAD ANN / fused) -> RANSAC re-rank -> position estimate.
+
+Stateless: a Retriever holds the index and its options only, so one is shared by the service's threads;
+each step returns what it made (features, a Shortlist, a Reranked with its timings), and the evidence
+one query gathers about database images lives in that query's PairCache."""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .datasets.exif import gps_from_bytes
-from .errors import ConfigError, ImageError
+from .errors import ConfigError
 from .fusion import FUSE_DEPTH, FUSION_K, FUSION_WEIGHTS, RRF_K, rrf
-from .images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
+from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
-from .index.encode import encode, extract
-from .index.live import addition_row
+from .index.describe import QueryFeatures, describe
 from .rerank import Estimate, Match, decisive_winner, estimate_position
-from .tiebreak import break_ties
+from .tiebreak import SPREAD_DEPTH, break_ties
 from .verify import Verification, resolve_mode, verify_conf, verify_pair
 
 METHODS = ("bovw", "vlad", "netvlad", "fused")
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
-STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
 STAGES = ("exact", "ann")
+__all__ = ["PairCache", "QueryFeatures", "QueryResult", "Reranked", "Retriever", "Shortlist"]
 
 
 @dataclass
-class QueryFeatures:
-    kpts: np.ndarray
-    desc: np.ndarray
-    words: np.ndarray
-    vlad: np.ndarray  # PCA-whitened [dim]
-    netvlad: np.ndarray | None = None  # [dim'] when the index has NetVLAD descriptors
-    image: np.ndarray | None = None  # the decoded query, for the tie-break's XFeat (extracted on demand)
-    xfeat: tuple[np.ndarray, np.ndarray] | None = None
-    learned_scores: np.ndarray | None = None  # the learned stream's best similarities, best first
+class Shortlist:
+    """The best database images of one retrieval method, best first: their scores and positions
+    (`Index.ids_of` names them), and the spread (standard deviation) of the query's SPREAD_DEPTH best
+    learned similarities over the whole database when the search already had them (None: the tie-break
+    computes it). Unpacks as (scores, positions)."""
+
+    scores: np.ndarray
+    positions: np.ndarray
+    learned_spread: float | None = None
+
+    def __iter__(self):
+        yield from (self.scores, self.positions)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
+@dataclass
+class PairCache:
+    """What one query has learnt about database images, one map per kind of evidence, so that several
+    shortlists of the query (the evaluator's methods) verify each pair once: RANSAC verifications with
+    their milliseconds, XFeat inlier counts, and the query's own XFeat features (extracted once)."""
+
+    verifications: dict[int, tuple[Verification | None, float]] = field(default_factory=dict)
+    xfeat_inliers: dict[int, int] = field(default_factory=dict)
+    query_xfeat: tuple[np.ndarray, np.ndarray] | None = None
+
+
+@dataclass
+class Reranked:
+    """Re-ranked matches (decisive verification, else the tie-break) and what each step cost (ms)."""
+
+    matches: list[Match]
+    verify_ms: float = 0.0
+    tiebreak_ms: float = 0.0
+
+    @property
+    def ms(self) -> float:
+        return self.verify_ms + self.tiebreak_ms
 
 
 @dataclass
@@ -59,23 +90,10 @@ class Retriever:
             self.verify_conf.mode, index.books.bovw.size, index.local.desc is not None
         )
         self.time_budget_ms = time_budget_ms
-        self.last_verify_ms = self.last_tiebreak_ms = 0.0
 
-    def encode(self, gray: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
-        """Query features of an image (BGR [H, W, 3] or grayscale [H, W]; local features see grey, the
-        learned descriptor colour), with per-step timings."""
-        t0 = time.perf_counter()
-        kpts, desc = extract(self.index.extractor, gray)
-        t1 = time.perf_counter()
-        e = encode(kpts, desc, self.index.books)
-        v = self.index.books.pca(e.vlad) if len(kpts) else np.zeros(self.index.books.pca.dim, np.float32)
-        t2 = time.perf_counter()
-        timings = {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
-        nv = None
-        if self.index.netvlad is not None:  # the CNN does not need keypoints: a blank wall still gets one
-            nv = self.index.netvlad([gray])[0]
-            timings["netvlad"] = (time.perf_counter() - t2) * 1e3
-        return QueryFeatures(kpts, desc, e.words, v, nv, gray), timings
+    def encode(self, img: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
+        """Query features of an image (BGR [H, W, 3] or grayscale [H, W]), with per-step timings."""
+        return describe(self.index, img)
 
     def describe(self, gray: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
         """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
@@ -86,19 +104,20 @@ class Retriever:
         qf, timings = self.encode(gray)
         return (qf.netvlad if kind == "netvlad" else qf.vlad), timings
 
-    def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior):
+    def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior) -> Shortlist:
         if kind == "netvlad" and qf.netvlad is None:
             raise ConfigError(
                 "this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`"
             )
         if kind == "vlad" and len(qf.kpts) == 0:
-            return np.zeros(0, np.float32), np.zeros(0, np.int64)
+            return Shortlist(np.zeros(0, np.float32), np.zeros(0, np.int64))
         scores, pos = self.index.global_search(
             kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, prior
         )
-        if kind == "netvlad":
-            qf.learned_scores = scores  # their spread scales the tie-break's margin
-        return scores, pos
+        spread = None
+        if kind == "netvlad" and prior is None and (k >= SPREAD_DEPTH or len(scores) >= len(self.index)):
+            spread = float(np.std(scores[:SPREAD_DEPTH]))  # over the whole database, as the tie-break needs
+        return Shortlist(scores, pos, spread)
 
     def shortlist(
         self,
@@ -107,9 +126,10 @@ class Retriever:
         k: int,
         stage: str = "ann",
         prior: tuple[float, float, float] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(scores, pos) of the k best database images by one retrieval method, best first (positions;
-        `Index.ids_of` names them)."""
+    ) -> Shortlist:
+        """The k best database images by one retrieval method, best first. `fused` fuses every stream at
+        FUSE_DEPTH whatever k, so its order never depends on how deep the shortlist goes: a k beyond
+        what the fusion ranks is filled from the leading stream's deeper candidates, after the fused ones."""
         if method not in METHODS:
             raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
         if stage not in STAGES:
@@ -117,36 +137,46 @@ class Retriever:
         if method in ("vlad", "netvlad"):
             return self._global(method, qf, k, stage, prior)
         if method == "bovw":
-            return self.index.bovw_search(qf.words, k, prior)
+            return Shortlist(*self.index.bovw_search(qf.words, k, prior))
         # fused: BoVW + VLAD, + the learned descriptor when the index has it, each FUSE_DEPTH deep
-        depth = max(k, FUSE_DEPTH)
         streams = {
-            "bovw": self.index.bovw_search(qf.words, depth, prior)[1],
-            "vlad": self._global("vlad", qf, depth, stage, prior)[1],
+            "bovw": self.index.bovw_search(qf.words, FUSE_DEPTH, prior)[1],
+            "vlad": self._global("vlad", qf, FUSE_DEPTH, stage, prior).positions,
         }
+        spread = None
         if qf.netvlad is not None:
-            streams["netvlad"] = self._global("netvlad", qf, depth, stage, prior)[1]
+            learned = self._global("netvlad", qf, FUSE_DEPTH, stage, prior)
+            streams["netvlad"], spread = learned.positions, learned.learned_spread
         weighted = "netvlad" in streams  # without the learned stream: plain RRF, as before
         weights = [FUSION_WEIGHTS[m] for m in streams] if weighted else None
         s, pos = rrf(list(streams.values()), FUSION_K if weighted else RRF_K, weights)
-        return s[:k], pos[:k]
+        if k > len(pos):  # deeper than the fusion ranks: the leading stream's next candidates, after them
+            lead = "netvlad" if weighted else "vlad"
+            deeper = self._global(lead, qf, k, stage, prior).positions
+            extra = deeper[~np.isin(deeper, pos)][: k - len(pos)]
+            floor = float(s[-1]) if len(s) else 0.0
+            s = np.concatenate([s, np.linspace(floor, 0.0, len(extra) + 1, dtype=np.float32)[1:]])
+            pos = np.concatenate([pos, extra])
+        return Shortlist(s[:k], pos[:k], spread)
 
     def verify(
-        self, qf: QueryFeatures, positions: np.ndarray, cache: dict | None = None
-    ) -> list[Verification | None]:
-        """RANSAC for each candidate until the time budget runs out (None = not verified in time).
-
-        cache (database position -> Verification) lets several shortlists of one query share the work."""
+        self, qf: QueryFeatures, positions: np.ndarray, cache: PairCache | None = None, budget_ms=None
+    ) -> tuple[list[Verification | None], float]:
+        """(RANSAC of each candidate until the time budget runs out, None = not verified in time; the
+        milliseconds the verifications cost, cached ones at what they cost when made). cache lets several
+        shortlists of one query share the work."""
         out: list[Verification | None] = []
+        spent = 0.0
+        budget = self.time_budget_ms if budget_ms is None else budget_ms
         t0 = time.perf_counter()
-        self.last_verify_ms = self.last_tiebreak_ms = 0.0  # with cached verifications: honest latencies
         desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
+        done = cache.verifications if cache is not None else {}
         for i in positions.tolist():
-            if cache is not None and i in cache:
-                out.append(cache[i][0])
-                self.last_verify_ms += cache[i][1]
+            if i in done:
+                out.append(done[i][0])
+                spent += done[i][1]
                 continue
-            if (time.perf_counter() - t0) * 1e3 > self.time_budget_ms:
+            if (time.perf_counter() - t0) * 1e3 > budget:
                 out.append(None)
                 continue
             t_pair = time.perf_counter()
@@ -164,34 +194,40 @@ class Retriever:
             )
             out.append(v)
             pair_ms = (time.perf_counter() - t_pair) * 1e3
-            self.last_verify_ms += pair_ms
-            if cache is not None:
-                cache[i] = (v, pair_ms)
-        return out
+            spent += pair_ms
+            done[i] = (v, pair_ms)
+        return out, spent
 
     def rerank(
         self,
         qf: QueryFeatures,
-        scores: np.ndarray,
-        positions: np.ndarray,
-        shortlist: int,
-        cache: dict | None = None,
+        shortlist: Shortlist,
+        verify: int,
+        cache: PairCache | None = None,
         method: str = "fused",
-    ) -> list[Match]:
-        """The candidates as matches in retrieval order, each with its verification; the best verified one
-        moves to the top only when its evidence is decisive (see decisive_winner). Otherwise, for the
-        methods with the learned descriptor, XFeat may break its near-ties at the top (vpr.tiebreak)."""
-        matches = self._matches(positions, scores)
-        for m, v in zip(matches, self.verify(qf, positions[:shortlist], cache)):
+    ) -> Reranked:
+        """The shortlist as matches in retrieval order, the first `verify` with their verification; the
+        best verified one moves to the top only when its evidence is decisive (see decisive_winner).
+        Otherwise, for the methods with the learned descriptor, XFeat may break its near-ties at the top
+        (vpr.tiebreak), within what is left of the time budget."""
+        if not isinstance(shortlist, Shortlist):
+            shortlist = Shortlist(*shortlist)
+        cache = cache if cache is not None else PairCache()
+        matches = self._matches(shortlist.positions, shortlist.scores)
+        verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache)
+        for m, v in zip(matches, verifications):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
         latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
         win = decisive_winner([m.inliers or 0 for m in matches], self.verify_conf.min_inliers, latlon=latlon)
+        out = Reranked(matches, verify_ms)
         if win is not None:
             matches.insert(0, matches.pop(win))
         elif self.index.xfeat is not None and method in ("netvlad", "fused"):
-            self.last_tiebreak_ms = break_ties(self.index, qf, matches, self.index.conf["tiebreak"], cache)
-            self.last_verify_ms += self.last_tiebreak_ms
-        return matches
+            left = max(0.0, self.time_budget_ms - verify_ms)
+            out.tiebreak_ms = break_ties(
+                self.index, qf, matches, self.index.conf["tiebreak"], cache, shortlist.learned_spread, left
+            )
+        return out
 
     def query(
         self,
@@ -209,18 +245,18 @@ class Retriever:
             raise ConfigError("top_k and shortlist must be >= 1")
         qf, timings = self.encode(gray)
         t0 = time.perf_counter()
-        scores, pos = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
+        found = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
         timings["shortlist"] = (time.perf_counter() - t0) * 1e3
         estimate, reason = None, None
-        if len(pos) == 0:
+        if len(found) == 0:
             matches, reason = [], "no candidates (no features or an empty shortlist)"
         elif rerank:
             t0 = time.perf_counter()
-            matches = self.rerank(qf, scores, pos, shortlist, method=method)
+            matches = self.rerank(qf, found, shortlist, method=method).matches
             estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
-            matches, reason = self._matches(pos, scores), "re-ranking disabled"
+            matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
@@ -249,37 +285,6 @@ class Retriever:
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms
         return res
-
-    def prepare_addition(
-        self,
-        data: bytes,
-        source: str,
-        name: str,
-        pos: tuple[float, float] | None = None,
-        heading: float | None = None,
-        key: str | None = None,
-        max_pixels: int = DEFAULT_MAX_PIXELS,
-        allowed: tuple[str, ...] | None = None,
-        hint: str = "give its position",
-    ) -> tuple[dict, QueryFeatures, str]:
-        """(metadata row, features, file extension) of an image to add to the index (the service's
-        POST /v1/images and `vpr images add`): decoded under the limits, placed at pos or its EXIF GPS,
-        encoded; ImageError 422 when it has no position or could never be matched."""
-        img = decode_image(data, source, max_pixels, allowed)
-        pos = pos if pos is not None else gps_from_bytes(data)
-        if pos is None:
-            raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
-        qf, _ = self.encode(img)
-        if len(qf.kpts) == 0:
-            raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
-        if self.index.xfeat is not None:
-            qf.xfeat = self.index.xfeat.extractor()(img)
-        ext = (
-            STORED_EXTENSIONS.get(sniff_format(data) or "")
-            or Path(source).suffix.lstrip(".").lower()
-            or "img"
-        )
-        return addition_row(name, pos[0], pos[1], heading, key), qf, ext
 
     def _matches(self, positions: np.ndarray, scores: np.ndarray) -> list[Match]:
         rows = self.index.rows(positions.tolist())

@@ -12,68 +12,18 @@ on unrelated pairs of repeated structure (README, "Quality")."""
 
 from __future__ import annotations
 
-import json
-import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
 from .config import DEFAULT
-from .features.xfeat import XFeatExtractor, mutual_matches
-from .index import store
+from .features.xfeat import mutual_matches
 from .verify import ransac, verify_conf
 
 SPREAD_DEPTH = 100  # the learned similarities whose spread scales the margin
 RANSAC = verify_conf({"model": "fundamental", "threshold_px": 2.0})
-
-
-@dataclass
-class XFeatFeatures:
-    """Every database image's XFeat keypoints and int8 descriptors, memory-mapped (INDEX/vNNNN/xfeat/), and
-    the options ({long_side, max_keypoints}) they were extracted with."""
-
-    offsets: np.ndarray
-    kpts: np.ndarray  # [total, 2] float32
-    desc: np.ndarray  # [total, 64] int8
-    folder: Path
-    options: dict
-    _extractor: XFeatExtractor | None = field(default=None, repr=False)
-
-    def extractor(self) -> XFeatExtractor:
-        """The extractor these features were made with (the folder's model, the options), made on first use."""
-        if self._extractor is None:
-            o = self.options
-            self._extractor = XFeatExtractor(self.folder / "model.onnx", o["long_side"], o["max_keypoints"])
-        return self._extractor
-
-    def get(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
-        a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
-        return np.asarray(self.kpts[a:b]), np.asarray(self.desc[a:b])
-
-    @classmethod
-    def load(cls, folder: Path) -> XFeatFeatures | None:
-        if not (folder / "offsets.npy").is_file():
-            return None
-        arrays = (store.load_array(folder / f"{n}.npy", mmap=True) for n in ("offsets", "kpts", "desc"))
-        return cls(*arrays, folder=folder, options=json.loads((folder / "extractor.json").read_text()))
-
-    @staticmethod
-    def write(folder: Path, feats: list[tuple[np.ndarray, np.ndarray]], model: Path, options: dict) -> None:
-        """The arrays of feats (one (kpts, desc) per image, in position order), the model, the options."""
-        counts = np.array([len(k) for k, _ in feats], np.int64)
-        store.save_array(folder / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
-        store.save_array(
-            folder / "kpts.npy",
-            np.concatenate([k for k, _ in feats] or [np.zeros((0, 2))]).astype(np.float32),
-        )
-        store.save_array(
-            folder / "desc.npy", np.concatenate([d for _, d in feats] or [np.zeros((0, 64))]).astype(np.int8)
-        )
-        shutil.copyfile(model, folder / "model.onnx")
-        (folder / "extractor.json").write_text(json.dumps(options))
 
 
 def near_ties(sims: np.ndarray, sigma: float, margin_sigma: float) -> np.ndarray:
@@ -103,50 +53,70 @@ def tie_break(
     features,
     margin_sigma: float = DEFAULT["tiebreak"]["margin_sigma"],
     min_inliers: int = DEFAULT["tiebreak"]["min_inliers"],
-    cache: dict | None = None,
+    known: dict[int, int] | None = None,
+    budget_ms: float = float("inf"),
 ) -> TieBreakResult:
     """Decide among positions (the first candidates, retrieval order) with their learned similarities sims
     (sigma: their spread); features(pos) -> (kpts, desc) of a database image; query() -> the query's
-    (kpts, desc), asked for only when there are near-ties; cache (("xfeat", pos) -> inliers) lets several
-    shortlists of one query share the matching."""
+    (kpts, desc), asked for only when there are near-ties; known (database position -> inliers) lets
+    several shortlists of one query share the matching, and receives what is matched here. Near-ties not
+    matched within budget_ms (query extraction included) count 0 inliers."""
     ties = near_ties(np.asarray(sims, float), sigma, margin_sigma)
     if len(ties) < 2:
         return TieBreakResult(None, {})
+    t0 = time.perf_counter()
     q = query()
     inliers = np.zeros(len(positions), np.int64)
-    cache = {} if cache is None else cache
+    known = {} if known is None else known
     for i in ties.tolist():
-        key = ("xfeat", int(positions[i]))
-        if key not in cache:
-            kpts, desc = features(int(positions[i]))
-            cache[key] = ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
-        inliers[i] = cache[key]
-    seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist()}
+        p = int(positions[i])
+        if p not in known:
+            if (time.perf_counter() - t0) * 1e3 > budget_ms:
+                continue  # out of time: this near-tie is not matched (and not remembered)
+            kpts, desc = features(p)
+            known[p] = ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
+        inliers[i] = known[p]
+    seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
     return TieBreakResult(pick(inliers, ties, min_inliers), seen)
 
 
-def break_ties(index, qf, matches: list, conf: dict, cache: dict | None = None) -> float:
+def learned_spread(index, learned: np.ndarray) -> float:
+    """The standard deviation of the query's SPREAD_DEPTH best learned similarities over the whole
+    database (no geographic prior, whatever depth the shortlist used): the margin's unit."""
+    return float(np.std(index.global_search("netvlad", learned, SPREAD_DEPTH, "ann")[0][:SPREAD_DEPTH]))
+
+
+def break_ties(
+    index, qf, matches: list, conf: dict, cache, spread: float | None = None, budget_ms: float = float("inf")
+) -> float:
     """Reorder matches (retrieval order, no decisive verification) in place by the tie-break; sets each
-    matched candidate's `xfeat_inliers`. Returns the milliseconds spent (query extraction included)."""
+    matched candidate's `xfeat_inliers`. cache: the query's retrieval.PairCache (its XFeat inliers and
+    the query's XFeat features, extracted once); spread: the learned similarities' spread when the
+    shortlist had it; budget_ms: what is left of the query's verification budget. Returns the
+    milliseconds spent (query extraction included)."""
     t0 = time.perf_counter()
     head = matches[: conf["candidates"]]
-    if len(head) < 2 or qf.netvlad is None:
+    if len(head) < 2 or qf.netvlad is None or budget_ms <= 0:
         return 0.0
-    # the spread of the query's SPREAD_DEPTH best learned similarities, whatever depth (or geographic
-    # prior) the shortlist used, so the margin and the answer do not depend on them
-    if qf.learned_scores is None or len(qf.learned_scores) < min(SPREAD_DEPTH, len(index)):
-        qf.learned_scores = index.global_search("netvlad", qf.netvlad, SPREAD_DEPTH, "ann")[0]
-    spread = float(np.std(qf.learned_scores[:SPREAD_DEPTH]))
+    sigma = learned_spread(index, qf.netvlad) if spread is None else spread
     positions = np.array([m.pos for m in head], np.int64)
     sims = index.vectors("netvlad", positions) @ qf.netvlad
 
     def query() -> tuple[np.ndarray, np.ndarray]:
-        if qf.xfeat is None:  # extracted once per query, and only when there are near-ties
-            qf.xfeat = index.xfeat.extractor()(qf.image)
-        return qf.xfeat
+        if cache.query_xfeat is None:  # extracted once per query, and only when there are near-ties
+            cache.query_xfeat = index.xfeat.extractor()(qf.image)
+        return cache.query_xfeat
 
     res = tie_break(
-        query, positions, sims, spread, index.xfeat_features, conf["margin_sigma"], conf["min_inliers"], cache
+        query,
+        positions,
+        sims,
+        sigma,
+        index.xfeat_features,
+        conf["margin_sigma"],
+        conf["min_inliers"],
+        cache.xfeat_inliers,
+        budget_ms - (time.perf_counter() - t0) * 1e3,
     )
     for m in head:
         m.xfeat_inliers = res.inliers.get(m.pos)

@@ -9,6 +9,7 @@ from fastapi.responses import Response
 
 from vpr.errors import ImageError
 from vpr.images import thumbnail_jpeg
+from vpr.index import additions
 
 from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut, errors
@@ -47,7 +48,8 @@ async def add_image(
 
     def run() -> dict:
         source = image.filename or "upload"
-        row, qf, ext = state.retriever.prepare_addition(
+        new = additions.prepare(
+            state.index,
             data,
             source,
             name or source,
@@ -61,10 +63,8 @@ async def add_image(
         with state.lock.write():
             if (earlier := _earlier_answer(state, idempotency_key)) is not None:
                 return earlier  # the same key raced in while this one computed
-            image_id = state.index.add(
-                row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad, qf.xfeat
-            )
-        return {"id": image_id, "num_keypoints": len(qf.kpts)}
+            image_id = state.index.add_prepared(new, data)
+        return {"id": image_id, "num_keypoints": len(new.features.kpts)}
 
     return await state.compute(run, "addition")
 

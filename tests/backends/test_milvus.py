@@ -200,9 +200,9 @@ def test_milvus_compaction_keeps_the_collection_in_step(milvus_index, city, tmp_
         assert index.backend.name == "milvus" and _rows_in_collection(index) == len(index) == 40
         r = Retriever(index)
         qf, _ = r.encode(gray)
-        assert r.shortlist(qf, "vlad", 1)[1].tolist() == [index.pos_of(new_id)]
+        assert r.shortlist(qf, "vlad", 1).positions.tolist() == [index.pos_of(new_id)]
         assert index.pos_of(0) is None
-        assert index.row(int(r.shortlist(qf, "fused", 40)[1].max()))["id"] != 0
+        assert index.row(int(r.shortlist(qf, "fused", 40).positions.max()))["id"] != 0
 
 
 def test_a_busy_milvus_lite_folder_is_a_one_line_error(milvus_index, city, tmp_path, capsys):
@@ -269,5 +269,5 @@ def test_a_change_milvus_refuses_stands_and_is_sent_again(milvus_index, city, tm
         assert _live_ids(index, [new_id]) == set()
         index.backend.client.upsert = real
         # the next search sends it first, and finds it
-        assert index.row(int(r.shortlist(qf, "vlad", 1)[1][0]))["id"] == new_id
+        assert index.row(int(r.shortlist(qf, "vlad", 1).positions[0]))["id"] == new_id
         assert _live_ids(index, [new_id]) == {new_id}

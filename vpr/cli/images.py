@@ -52,22 +52,18 @@ def register(sub) -> None:
 
 
 def add(args) -> None:
-    from ..index import Index, writer_lock
-    from ..retrieval import Retriever
+    from ..index import Index, additions, writer_lock
 
     if (args.lat is None) != (args.lon is None):
         raise VprError("give both --lat and --lon, or neither (then the EXIF GPS is used)")
     with writer_lock(Path(args.index), "vpr images add"), Index.load(args.index) as index:
-        retriever = Retriever(index)
         for path in map(Path, args.images):
             if not path.is_file():
                 raise VprError(f"{path}: no such file; nothing after it was added")
             pos = None if args.lat is None else (args.lat, args.lon)
             data = path.read_bytes()
-            row, qf, ext = retriever.prepare_addition(
-                data, str(path), path.name, pos, hint="give --lat and --lon"
-            )
-            image_id = index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, data, ext, qf.netvlad, qf.xfeat)
+            new = additions.prepare(index, data, str(path), path.name, pos, hint="give --lat and --lon")
+            image_id = index.add_prepared(new, data)
             print(f"added {path} as #{image_id}")
 
 

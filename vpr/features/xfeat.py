@@ -19,7 +19,7 @@ class XFeatExtractor:
     thresholds mean the same whatever size the original had."""
 
     def __init__(self, model_path: str | Path, long_side: int = 640, max_keypoints: int = 1024, threads=None):
-        from ..netvlad import onnx_session
+        from ..runtime import onnx_session
 
         path = Path(model_path)
         self.session = onnx_session(path, threads, "no such XFeat model")

@@ -20,13 +20,13 @@ from ..errors import DatasetError, VprError, VprIndexError, require_folder
 from ..images import read_image
 from ..log import logger
 from ..parallel import make_engine
-from ..tiebreak import XFeatFeatures
 from ..vlad import PCAWhitening
 from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
 from .live import LiveLog, writer_lock
 from .vocabulary import load_vocabulary, train_codebooks
 from .write import image_rows, search_vectors, version_manifest, write_arrays, write_global
+from .xfeat import XFeatFeatures
 
 
 def main(

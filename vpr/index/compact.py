@@ -9,11 +9,11 @@ import numpy as np
 
 from ..errors import VprError
 from ..log import logger
-from ..tiebreak import XFeatFeatures
 from . import store
 from .live import writer_lock
 from .loaded import Index
 from .write import search_vectors, version_manifest, write_arrays, write_global
+from .xfeat import XFeatFeatures
 
 
 def main(index_dir: Path) -> Path:

@@ -332,16 +332,3 @@ def parse_record(line: bytes, where: str, require_crc: bool = False) -> dict:
     if kind == "add" and not isinstance(op.get("row"), dict):
         raise VprIndexError(f"{where} is corrupt (an add without its row); {recover}")
     return op
-
-
-def addition_row(
-    name: str, lat: float, lon: float, heading: float | None = None, key: str | None = None
-) -> dict:
-    """The metadata row of an image added to a live index (the service's POST /v1/images, `vpr images
-    add`); the id and the path of the stored bytes are set by Index.add."""
-    from .. import geo
-
-    east, north, zone = geo.latlon_to_utm(lat, lon)
-    row = {"name": name[:255], "lat": lat, "lon": lon, "easting": east, "northing": north, "zone": zone}
-    row |= {"heading": heading, "timestamp": None, "place": None, "path": ""}
-    return row | ({"idempotency_key": key} if key is not None else {})

@@ -22,10 +22,10 @@ from ..bovw import InvertedFile
 from ..errors import StorageError, VprIndexError
 from ..log import logger
 from ..search import Prior, SearchView
-from ..tiebreak import XFeatFeatures
 from . import store
 from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
 from .live import LiveLog, LiveSegment
+from .xfeat import XFeatFeatures
 
 
 class Index:
@@ -289,6 +289,11 @@ class Index:
         self._apply(op)
         self.backend.add(self.pos_of(image_id))
         return image_id
+
+    def add_prepared(self, new, image_bytes: bytes | None = None) -> int:
+        """Add an image prepared by `vpr.index.additions.prepare` (its bytes kept when given); its id."""
+        f = new.features
+        return self.add(new.row, f.kpts, f.desc, f.words, f.vlad, image_bytes, new.ext, f.netvlad, new.xfeat)
 
     def added_with_key(self, key: str) -> int | None:
         """The id of the live addition made with this idempotency key, if any (kept until compaction)."""

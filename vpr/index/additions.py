@@ -1,0 +1,70 @@
+"""An image to add to a live index (the service's POST /v1/images, `vpr images add`): decoded under the
+limits, placed at a given position or its EXIF GPS, described with the index's models; the metadata row
+that `Index.add` logs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..datasets.exif import gps_from_bytes
+from ..errors import ImageError
+from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
+from .describe import QueryFeatures, describe
+
+STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
+
+
+@dataclass(frozen=True)
+class Addition:
+    """What Index.add stores of a new image: its row, its features (XFeat's too, when the index has
+    them) and the extension its bytes are kept under."""
+
+    row: dict
+    features: QueryFeatures
+    xfeat: tuple[np.ndarray, np.ndarray] | None
+    ext: str
+
+    def __iter__(self):  # row, features, ext (as `prepare` returned them before)
+        yield from (self.row, self.features, self.ext)
+
+
+def prepare(
+    index,
+    data: bytes,
+    source: str,
+    name: str,
+    latlon: tuple[float, float] | None = None,
+    heading: float | None = None,
+    key: str | None = None,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    allowed: tuple[str, ...] | None = None,
+    hint: str = "give its position",
+) -> Addition:
+    """The addition of an image's bytes to index: at latlon or its EXIF GPS; ImageError 422 when it has
+    no position or could never be matched (no local features)."""
+    img = decode_image(data, source, max_pixels, allowed)
+    latlon = latlon if latlon is not None else gps_from_bytes(data)
+    if latlon is None:
+        raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
+    qf, _ = describe(index, img)
+    if len(qf.kpts) == 0:
+        raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
+    xfeat = index.xfeat.extractor()(img) if index.xfeat is not None else None
+    ext = STORED_EXTENSIONS.get(sniff_format(data) or "") or Path(source).suffix.lstrip(".").lower() or "img"
+    return Addition(addition_row(name, latlon[0], latlon[1], heading, key), qf, xfeat, ext)
+
+
+def addition_row(
+    name: str, lat: float, lon: float, heading: float | None = None, key: str | None = None
+) -> dict:
+    """The metadata row of an image added to a live index; the id and the path of the stored bytes are
+    set by Index.add."""
+    from .. import geo
+
+    east, north, zone = geo.latlon_to_utm(lat, lon)
+    row = {"name": name[:255], "lat": lat, "lon": lon, "easting": east, "northing": north, "zone": zone}
+    row |= {"heading": heading, "timestamp": None, "place": None, "path": ""}
+    return row | ({"idempotency_key": key} if key is not None else {})
