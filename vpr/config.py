@@ -1,4 +1,6 @@
-"""Named configuration presets for indexing; every component's defaults live here, in one place."""
+"""The index configuration (`DEFAULT`, the named `PRESETS`): what shapes an index on disk, its checks and
+its upgrade from older manifests. Each component keeps its own `default_conf` beside it (features, verification,
+training); the query-time rules that still live here are the tie-break's (`tiebreak`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""JSON views of query results, shared by `vpr query --json`, the evaluator and the service."""
+"""JSON views of query results, shared by `vpr query --json` and the service's POST /v1/query."""
 
 from __future__ import annotations
 

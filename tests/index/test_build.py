@@ -206,3 +206,35 @@ def test_an_index_is_never_read_as_a_dataset(city, tmp_path, capsys):
     shutil.move(out, inside)
     jpg(inside / "live" / "images" / "12.jpg")
     assert len(load_dataset(photos, format="exif").database) == 12
+
+
+def test_a_build_killed_at_any_point_leaves_the_index_and_its_acknowledged_changes(
+    index_copy, city, tmp_path
+):
+    """kill -9 of `vpr index` onto a live index, at several points of its run: the current version and
+    every acknowledged change stay; the next build publishes and removes the killed one's staging."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    with Index.load(index_copy) as index:
+        assert index.remove(7)
+    assert cli(["compact", str(index_copy)]) == 0  # the removal is in v0002 now
+    cmd = [sys.executable, "-m", "vpr.cli", "index", str(city), "--out", str(index_copy), "--workers", "1"]
+    for delay in (1.5, 4.0, 8.0):
+        proc = subprocess.Popen([*cmd, "--force"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        with Index.load(index_copy) as index:  # whatever the build had reached, the index loads whole
+            if index.version == "v0002":
+                assert index.get(7) is None and len(index) == 39
+            else:  # it published before the kill: a complete new version of the dataset
+                assert len(index) == 40 and index.manifest["counts"]["images"] == 40
+    assert cli(["index", str(city), "--out", str(index_copy), "--force"]) == 0
+    assert not list(index_copy.glob(".tmp-*"))
+    with Index.load(index_copy) as index:
+        # the removed photo is indexed again under a new id: id 7 is never handed out twice
+        assert [int(i) for i in index.images.ids] == [*range(7), *range(8, 41)]
