@@ -37,7 +37,10 @@ def check_request_pixels(images: list[tuple[str, bytes]], budget: int) -> None:
     """413 when the images of one request decode to more than budget pixels (read from their headers)."""
     total = 0
     for name, data in images:
-        w, h = image_size(data, name)
+        try:
+            w, h = image_size(data, name)
+        except ImageError:
+            continue  # not an image: its own decode says so, naming the frame, in order
         total += w * h
     if total > budget:
         raise HTTPException(

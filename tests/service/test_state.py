@@ -26,15 +26,23 @@ def test_a_waiting_writer_goes_before_later_readers():
 
     w = threading.Thread(target=writer)
     w.start()
-    time.sleep(0.1)  # the writer now waits for the first reader
+    _until(lambda: lock._writers_waiting == 1)  # the writer now waits for the first reader
     r = threading.Thread(target=reader)
     r.start()
-    time.sleep(0.1)
+    _until(lambda: r.is_alive() and lock._readers == 1)  # the late reader has arrived, and waits
     assert order == []  # the late reader does not slip in ahead of the waiting writer
     first.__exit__(None, None, None)
     w.join(2)
     r.join(2)
     assert order == ["writer", "late reader"]
+
+
+def _until(condition, timeout: float = 5.0) -> None:
+    """Wait for a condition of the other threads (polled), failing after timeout: no fixed sleep."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.001)
 
 
 def test_timed_out_work_keeps_its_slot_and_the_queue_is_bounded():
