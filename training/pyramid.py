@@ -37,6 +37,7 @@ from vpr.errors import VprError
 from vpr.log import logger
 from vpr.metrics import recall_at_n
 
+from .checkpoints import Checkpointed
 from .loss import ranking_loss
 from .supervision import Split, Supervision
 
@@ -93,7 +94,7 @@ def cell_cache(paths: list[Path], enc, cache: Path) -> list[np.ndarray]:
     return parts
 
 
-class PyramidRun:
+class PyramidRun(Checkpointed):
     """One fine-tuning run of the pyramid head, resumed from run_dir's state."""
 
     def __init__(self, dataset: Dataset, run_dir: Path, conf: dict, device: torch.device):
@@ -136,22 +137,20 @@ class PyramidRun:
         return self.head(cells if idx is None else [c[idx] for c in cells])
 
     def _resume(self) -> None:
-        state_path, ckpt = self.dir / "state.json", self.dir / "last.safetensors"
-        fresh = {"epoch": 0, "best": None, "history": []}
-        self.state = json.loads(state_path.read_text()) if state_path.is_file() else fresh
-        if ckpt.is_file():
-            self.head.load_state_dict(load_file(ckpt))
-            logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
+        resumed = self.load_state()
         self.opt = torch.optim.Adam(self.head.parameters(), lr=self.conf["lr"])
         opt_path = self.dir / "optimizer.pt"
-        if ckpt.is_file() and opt_path.is_file():
+        if resumed and opt_path.is_file():
             self.opt.load_state_dict(torch.load(opt_path, weights_only=True))
         self.rng = np.random.default_rng(self.conf["seed"] + self.state["epoch"])
         if self.state["epoch"] == 0:
             r = self.validate()
             self.state["untrained"] = r
             self.state["best"] = {"epoch": 0, **r}
-            self.state["history"].append({"epoch": 0, "loss": None, **_named(r), "seconds": 0.0})
+            self.state["history"].append(
+                {"epoch": 0, "loss": None, "val_recall@1": r["recall@1"], "val_recall@5": r["recall@5"]}
+            )
+            self.state["history"][-1]["seconds"] = 0.0
             save_file(self.head.state_dict(), self.dir / "best.safetensors")
             logger.info(
                 "untrained default: validation recall@1 %.3f, recall@5 %.3f", r["recall@1"], r["recall@5"]
@@ -196,23 +195,11 @@ class PyramidRun:
         xb = self.describe("val_db").cpu().numpy()
         return validation_recall(xb, self.describe("val_q").cpu().numpy(), self.val_pos, self.val_self)
 
-    def checkpoint(self, epoch: int, loss: float, r: dict, seconds: float) -> bool:
-        self.state["history"].append(
-            {"epoch": epoch, "loss": loss, **_named(r), "seconds": round(seconds, 1)}
-        )
-        save_file(self.head.state_dict(), self.dir / "last.safetensors")
-        torch.save(self.opt.state_dict(), self.dir / "optimizer.pt")
-        best = self.state["best"]
-        better = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])
-        if better:
-            self.state["best"] = {"epoch": epoch, **r}
-            save_file(self.head.state_dict(), self.dir / "best.safetensors")
-        self.state["epoch"] = epoch
-        self.save_state()
-        return better
+    def trained(self):
+        return self.head
 
-    def save_state(self) -> None:
-        (self.dir / "state.json").write_text(json.dumps({**self.state, "conf": self.conf}, indent=2))
+    def save_extra(self) -> None:
+        torch.save(self.opt.state_dict(), self.dir / "optimizer.pt")
 
 
 def validation_recall(xb: np.ndarray, xq: np.ndarray, positives, selves: np.ndarray) -> dict[str, float]:
@@ -239,10 +226,6 @@ def untrained_validation(dataset: Dataset, split: Split, run_dir: Path) -> dict[
     d = PyramidHead(enc.parts)([torch.from_numpy(c) for c in cells]).numpy()
     n = len(split.val_db)
     return validation_recall(d[:n], d[n:], split.val_positives(), split.val_selves())
-
-
-def _named(r: dict) -> dict:
-    return {"val_recall@1": r["recall@1"], "val_recall@5": r["recall@5"]}
 
 
 MIN_STEPS = 24  # optimiser steps per epoch, whatever the size of the training set

@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tqdm import tqdm
 
 from vpr.datasets import Dataset
 from vpr.errors import require_folder
 from vpr.log import logger
 
+from .checkpoints import Checkpointed
 from .conf import default_conf, validate, with_defaults
 from .data import load_inputs
 from .features import backbone_features, init_netvlad
@@ -129,7 +130,7 @@ def _train_netvlad(dataset: Dataset, run_dir: Path, conf: dict, device) -> None:
     fit(Run(dataset, run_dir, conf, device), conf)
 
 
-class Run:
+class Run(Checkpointed):
     """One training run: the mined tuples, the model and its optimiser, resumed from run_dir's state."""
 
     def __init__(self, dataset: Dataset, run_dir: Path, conf: dict, device):
@@ -158,13 +159,7 @@ class Run:
     def _resume(self, device) -> None:
         """The state and last checkpoint of an interrupted run, or the k-means initialisation (scored as
         epoch 0: the baseline to beat)."""
-        state_path, ckpt = self.dir / "state.json", self.dir / "last.safetensors"
-        fresh = {"epoch": 0, "best": None, "history": []}
-        self.state = json.loads(state_path.read_text()) if state_path.is_file() else fresh
-        if ckpt.is_file():
-            self.model.load_state_dict(load_file(ckpt))
-            logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
-        else:
+        if not self.load_state():
             init_netvlad(self.model, self.desc.sample_features(), self.conf["seed"])
             self.model.to(device)
         self.opt = torch.optim.Adam(self.desc.parameters(), lr=self.conf["lr"])
@@ -225,21 +220,5 @@ class Run:
 
         return validation_recall(self.desc.all("val_db"), self.desc.all("val"), self.val_pos, self.val_self)
 
-    def checkpoint(self, epoch: int, loss: float, r: dict, seconds: float) -> bool:
-        """Save the last checkpoint and the state, and the best one when R@1 (then R@5) improved."""
-        self.state["history"].append(
-            {"epoch": epoch, "loss": loss, "val_recall@1": r["recall@1"], "val_recall@5": r["recall@5"]}
-        )
-        self.state["history"][-1]["seconds"] = round(seconds, 1)
-        save_file(self.model.state_dict(), self.dir / "last.safetensors")
-        best = self.state["best"]
-        better = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])
-        if better:
-            self.state["best"] = {"epoch": epoch, **r}
-            save_file(self.model.state_dict(), self.dir / "best.safetensors")
-        self.state["epoch"] = epoch
-        self.save_state()
-        return better
-
-    def save_state(self) -> None:
-        (self.dir / "state.json").write_text(json.dumps({**self.state, "conf": self.conf}, indent=2))
+    def trained(self):
+        return self.model

@@ -27,14 +27,7 @@ import numpy as np
 from ..bovw import tfidf_vector
 from ..errors import StorageError, VprIndexError
 from ..log import logger
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+from .store import fsync_path
 
 
 def write_durable(path: Path, data: bytes) -> None:
@@ -48,7 +41,7 @@ def write_durable(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_path(path.parent)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise StorageError.of(path, exc) from None
@@ -201,7 +194,7 @@ class LiveLog:
                     f.truncate(start)  # no part of an unacknowledged line stays behind
                     raise
             if not exists:
-                _fsync_dir(self.dir)
+                fsync_path(self.dir)
         except OSError as exc:
             raise StorageError.of(self.path, exc) from None
 
