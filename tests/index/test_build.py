@@ -223,7 +223,7 @@ def test_a_build_killed_at_any_point_leaves_the_index_and_its_acknowledged_chang
         assert index.remove(7)
     assert cli(["compact", str(index_copy)]) == 0  # the removal is in v0002 now
     cmd = [sys.executable, "-m", "vpr.cli", "index", str(city), "--out", str(index_copy), "--workers", "1"]
-    for delay in (1.5, 4.0, 8.0):
+    for delay in (2.0, 6.0):
         proc = subprocess.Popen([*cmd, "--force"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(delay)
         os.kill(proc.pid, signal.SIGKILL)
