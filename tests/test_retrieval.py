@@ -114,3 +114,35 @@ def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
     learned_rank = {p: i for i, p in enumerate(order["netvlad"].tolist())}
     assert [learned_rank[p] for p in tail.tolist()] == sorted(learned_rank[p] for p in tail.tolist())
     assert whole.scores[fusion_len:].max() < whole.scores[:fusion_len].min()
+
+
+def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams_near_ties():
+    """With the learned stream (weight 1, k 10) and BoVW and VLAD (0.1 each): both local streams ranking a
+    candidate first lift it over the learned top-1 from the learned rank 3, never from rank 4 on."""
+    from vpr.index.describe import QueryFeatures
+    from vpr.retrieval import Retriever
+
+    def fused_top(learned_rank: int, with_learned: bool = True) -> int:
+        target, others = 99, list(range(50))
+        learned = others[: learned_rank - 1] + [target] + others[learned_rank - 1 :]
+        lists = {"netvlad": learned, "bovw": [target, *range(100, 140)], "vlad": [target, *range(140, 180)]}
+
+        class FakeIndex:
+            def __len__(self):
+                return 200
+
+            def bovw_search(self, words, k, prior=None):
+                return np.ones(k, np.float32), np.array(lists["bovw"][:k])
+
+            def global_search(self, kind, v, k, stage="ann", prior=None):
+                return np.ones(k, np.float32), np.array(lists[kind][:k])
+
+        r = Retriever.__new__(Retriever)
+        r.index = FakeIndex()
+        learned_vec = np.zeros(8) if with_learned else None
+        qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), learned_vec)
+        return int(r.shortlist(qf, "fused", 5).positions[0])
+
+    assert fused_top(2) == 99 and fused_top(3) == 99  # a near-tie of the learned stream: broken
+    assert fused_top(4) == 0 and fused_top(10) == 0  # clearly behind in the learned stream: it stays behind
+    assert fused_top(40, with_learned=False) == 99  # without the learned stream BoVW and VLAD decide alone
