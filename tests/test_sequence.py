@@ -85,3 +85,22 @@ def test_traverse_order_by_timestamp_frame_number_or_name():
         im("q/@9@9@33@U@55@13@s1p000003@@10@@@@@q@.jpg"),
     ]
     assert traverse_order(bench)[0].tolist() == [1, 0]  # the pano id's number, not the heading
+
+
+def test_sequence_scores_equal_a_brute_force_reference():
+    """SequenceMatcher.score against loops over every database frame, velocity and step: the mean of
+    the query rows along the line back from the frame, never crossing into another traverse."""
+    rng = np.random.default_rng(5)
+    n, velocities = 40, [0.5, 1.0, 2.0]
+    traverse = np.array([0] * 25 + [1] * 15)  # two traverses, positions already in traverse order
+    m = SequenceMatcher(np.eye(n, 8, dtype=np.float32), np.arange(n), traverse, {"velocities": velocities})
+    rows = [rng.normal(size=n).astype(np.float32) for _ in range(6)]  # oldest first
+    start = np.where(traverse == 0, 0, 25)
+    expected = np.full(n, -np.inf)
+    for j in range(n):
+        for v in velocities:
+            line = [
+                row[j - round(v * k)] for k, row in enumerate(reversed(rows)) if j - round(v * k) >= start[j]
+            ]
+            expected[j] = max(expected[j], np.mean(line))
+    np.testing.assert_allclose(m.score(rows), expected, rtol=1e-5, atol=1e-6)
