@@ -58,6 +58,9 @@ class RWLock:
                 self._cond.notify_all()
 
 
+TRIM_EVERY_S = 1.0  # a server going idle trims at most this often (sequential clients go idle each time)
+
+
 class LRU:
     """A small thread-safe least-recently-used map (the thumbnails made so far: ~10 KB each)."""
 
@@ -92,6 +95,7 @@ class State:
     slots: asyncio.Semaphore | None = None
     pending: int = 0  # requests computing or waiting for a slot (touched only on the event loop)
     thumbnails: LRU = field(default_factory=LRU)
+    trimmed_at: float = float("-inf")  # loop time of the last malloc trim
 
     async def compute(self, fn, what: str):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
@@ -124,8 +128,10 @@ class State:
         def finished(_) -> None:  # on the event loop, when the thread is really done
             self.slots.release()
             self.pending -= 1
-            if self.pending == 0:
-                memory.trim()  # idle again: what the burst decoded goes back to the system
+            now = loop.time()
+            if self.pending == 0 and now - self.trimmed_at > TRIM_EVERY_S:
+                self.trimmed_at = now  # idle again: what the burst decoded goes back, off the event loop
+                loop.run_in_executor(None, memory.trim)
 
         work = asyncio.ensure_future(run_in_threadpool(fn))
         work.add_done_callback(finished)

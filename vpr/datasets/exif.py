@@ -16,7 +16,9 @@ _GPS_IFD = 0x8825
 
 
 def is_index_folder(path: Path) -> bool:
-    """Whether a folder is a vpr index (its CURRENT file) or one of its versions: never dataset images."""
+    """Whether a folder is a vpr index (its CURRENT file) or one of its versions: never dataset images.
+    The one definition (`vpr.index.store.is_index` is this)."""
+    path = Path(path)
     return (path / "CURRENT").is_file() or (path / "manifest.json").is_file() and (path / "vocab").is_dir()
 
 

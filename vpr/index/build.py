@@ -76,11 +76,11 @@ def main(
         ids = lineage.assign(dataset.database)
         order = sorted(range(len(ids)), key=ids.__getitem__)  # a version's rows are in id order
         dataset = dataclasses.replace(dataset, database=[dataset.database[i] for i in order])
-        lineage.ids_in_order = [ids[i] for i in order]
+        ids = [ids[i] for i in order]
         runner = make_engine(engine, workers, address)
         try:
-            record = {"inputs": inputs, "preset": preset, "model": about}
-            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, lineage)
+            record = {"inputs": inputs, "preset": preset, "model": about, **lineage.record()}
+            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, ids)
         finally:
             runner.close()
         lineage.empty_log(out)
@@ -112,7 +112,6 @@ class Lineage:
     next_id: int = 0
     folded_seq: int = 0
     log_lines: bool = False  # the log has lines, to be emptied once the new version is published
-    ids_in_order: list[int] = field(default_factory=list)  # the database's ids, in row order (main sets)
 
     @classmethod
     def of(cls, out: Path, discard_changes: bool) -> Lineage:
@@ -151,19 +150,20 @@ class Lineage:
         return cls(ids, max(next_id, top_added + 1), max(folded, seq), has_lines)
 
     def assign(self, images) -> list[int]:
-        """An id per image: its id in the current version when it has one, else the next free id."""
-        out, taken, free = [], set(), self.next_id
+        """An id per image: its id in the current version when it has one, else the next free id (which
+        then moves on, so record() says what the new version hands out next)."""
+        out, taken = [], set()
         for im in images:
             image_id = self.ids.get(str(Path(im.path).resolve()))
             if image_id is None or image_id in taken:  # a new image, or the same file listed twice
-                image_id, free = free, free + 1
+                image_id, self.next_id = self.next_id, self.next_id + 1
             taken.add(image_id)
             out.append(image_id)
         return out
 
-    def record(self, ids: list[int]) -> dict:
+    def record(self) -> dict:
         """What the new version's manifest carries on (read by Index: ids and sequence numbers go on)."""
-        return {"folded_seq": self.folded_seq, "next_id": max([self.next_id, *(i + 1 for i in ids)])}
+        return {"folded_seq": self.folded_seq, "next_id": self.next_id}
 
     def empty_log(self, out: Path) -> None:
         """After publishing: the new version's folded_seq already makes every old line inert; drop them."""
@@ -191,7 +191,8 @@ def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Pat
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, lineage) -> Path:
+def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, ids: list) -> Path:
+    """ids: the database images' ids, in their (id) order."""
     images = dataset.database
     logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
     logger.debug("configuration %s", json.dumps(conf))
@@ -203,9 +204,7 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
     feats = extract_features(paths, conf["features"], work, engine, model, colour, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
-    readable = [not isinstance(f, str) for f in feats]
-    record = {**record, **lineage.record(lineage.ids_in_order)}
-    ids = [i for i, ok in zip(lineage.ids_in_order, readable) if ok]
+    ids = [i for i, f in zip(ids, feats) if not isinstance(f, str)]  # those of the readable images
     books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
     clock("vocabulary")
     encoded = encode_all(engine, [f[:2] for _, f in kept], books)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets.exif import is_index_folder as is_index  # noqa: F401 - one definition, layer 0
 from ..errors import StorageError, VprIndexError
 
 FORMAT = "vpr-index"
@@ -249,20 +250,6 @@ def remove_stale_staging(index_dir: Path) -> list[str]:
     for p in sorted(Path(index_dir).glob(".CURRENT.*")):
         p.unlink(missing_ok=True)
     return gone
-
-
-def is_index(path: Path) -> bool:
-    """Whether path is a vpr index folder (CURRENT and its version folders) or one of its versions."""
-    path = Path(path)
-    if (path / "CURRENT").is_file():
-        return True
-    manifest = path / "manifest.json"
-    if manifest.is_file():
-        try:
-            return json.loads(manifest.read_text()).get("format") == FORMAT
-        except (OSError, ValueError, AttributeError):
-            return False
-    return False
 
 
 def current_version(index_dir: Path) -> Path:
