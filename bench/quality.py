@@ -18,7 +18,7 @@ import numpy as np
 from vpr import config
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset, ground_truth
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import build
 from vpr.metrics import recall_at_n
 
@@ -76,7 +76,7 @@ def naive_baseline(ds: Dataset, radius_m: float, long_side: int = 320) -> dict[s
 
     from training.model import load_backbone
     from vpr.images import read_image
-    from vpr.netvlad import normalise, resize_long_side, to_rgb
+    from vpr.learned import normalise, resize_long_side, to_rgb
 
     net = load_backbone().eval()
 

@@ -16,7 +16,7 @@ import numpy as np
 from vpr import config
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset
-from vpr.evaluate import memory_report
+from vpr.evaluation import memory_report
 from vpr.images import read_gray
 from vpr.index import Index, build
 from vpr.retrieval import Retriever

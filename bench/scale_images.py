@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from vpr import config, geo
 from vpr.datasets import load_dataset
-from vpr.evaluate import memory_report
+from vpr.evaluation import memory_report
 from vpr.index import Index, build
 
 CITY = (250, 100)  # places, seed: the real queries
@@ -190,7 +190,7 @@ def _extrapolate(results: dict) -> dict:
 
 
 def _table(results: dict) -> None:
-    stages = ["decode", "extract", "encode", "netvlad", "shortlist", "rerank", "total"]
+    stages = ["decode", "extract", "encode", "learned", "shortlist", "rerank", "total"]
     print(
         "| images | index s (extract / vocab / encode / write / faiss) | bytes/image | RSS MB loaded / after | "
         + " | ".join(f"{s} p50/p95" for s in stages)

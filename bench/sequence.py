@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from vpr import config
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import build
 from vpr.sequence import SequenceMatcher
 
@@ -77,7 +77,7 @@ def _recall(args) -> dict:
             idx,
             ds,
             work / f"sequence_{length}",
-            methods=("netvlad",),
+            methods=("learned",),
             recall_values=(1, 5),
             rerank=False,
             radius_m=radius,

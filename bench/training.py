@@ -3,7 +3,7 @@
 For each split, `vpr train` runs on the training part with its defaults and its model is indexed on the
 held-out part, beside the untrained default index, a NetVLAD trained the paper's way (`--head netvlad`)
 and the naive baseline (ImageNet Lite0 + global average pooling + exact search). Per model: the learned
-descriptor alone (`netvlad`, exact search) and the default pipeline (`fused`, re-ranked), R@1 / R@5.
+descriptor alone (`learned`, exact search) and the default pipeline (`fused`, re-ranked), R@1 / R@5.
 - nordland_dev: frames 0-893 for training, 894-1787 for evaluation (summer database, winter queries,
   place labels, +-1 frame; the folder pair as `vpr train` reads it);
 - a synthetic city with strong viewpoint and appearance change (seed 31, --places) for training and
@@ -24,7 +24,7 @@ from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import build
 
 from .quality import dev_sets, naive_baseline
@@ -64,10 +64,12 @@ def pipeline_recall(model: Path | None, held: Dataset, radius: float, work: Path
     re-ranked) on a held-out set indexed with model (None: the untrained default)."""
     idx = work / f"{name}.idx"
     shutil.rmtree(idx, ignore_errors=True)
-    build.main(config.resolve("default"), held, idx, netvlad=model)
-    report = evaluate(idx, held, work / f"{name}.eval", ("netvlad", "fused"), (1, 5), radius, rerank=True)
+    build.main(config.resolve("default"), held, idx, model=model)
+    report = evaluate(
+        idx, held, work / f"{name}.eval", methods=("learned", "fused"), recall_values=(1, 5), radius_m=radius
+    )
     got = {(r["method"], r["stage"]): r["recall"] for r in report["results"]}
-    return {"learned": got[("netvlad", "exact")], "pipeline": got[("fused", "rerank")]}
+    return {"learned": got[("learned", "exact")], "pipeline": got[("fused", "rerank")]}
 
 
 def bench_training(args) -> dict:

@@ -52,7 +52,7 @@ def city_index(city, tmp_path_factory) -> Path:
 def classic_index(city, tmp_path_factory) -> Path:
     """The city indexed with the local-feature methods only (`vpr index --no-cnn`)."""
     out = tmp_path_factory.mktemp("classic")
-    build.main(config.resolve("default", {"global": {"enabled": False}}), load_dataset(city), out)
+    build.main(config.resolve("default", {"learned": {"enabled": False}}), load_dataset(city), out)
     return out
 
 

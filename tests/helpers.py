@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from PIL import ExifTags, Image
 
+from vpr.index.record import ImageFeatures
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
@@ -66,7 +68,7 @@ def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
 def add_features(index, qf, name: str = "new") -> int:
     """Add an image to a loaded index from its query features (what the service does after encoding)."""
     row = {"name": name, "lat": 55.8, "lon": 13.3, "path": ""}
-    return index.add(row, qf.kpts, qf.desc, qf.words, qf.vlad, netvlad=qf.netvlad)
+    return index.add(row, ImageFeatures(qf.kpts, qf.desc, qf.learned, None, qf.words, qf.vlad))
 
 
 def check_outputs(out: Path, num_queries: int) -> dict:

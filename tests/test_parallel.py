@@ -29,9 +29,10 @@ def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
         np.testing.assert_allclose(a.vectors("vlad"), b.vectors("vlad"), atol=1e-5)
         for x, y in zip(a.ivf.arrays().values(), b.ivf.arrays().values()):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        for name in ("offsets", "kpts", "words", "desc"):
+        np.testing.assert_array_equal(a.local.offsets, b.local.offsets)
+        for name in ("kpts", "words", "desc"):
             np.testing.assert_array_equal(
-                np.asarray(getattr(a.local, name)), np.asarray(getattr(b.local, name))
+                np.asarray(getattr(a.local, name).rows), np.asarray(getattr(b.local, name).rows)
             )
         assert a.manifest["config"] == b.manifest["config"] and a.manifest["counts"] == b.manifest["counts"]
 
@@ -129,7 +130,7 @@ def test_a_ray_cluster_of_two_nodes_builds_the_same_index_despite_a_killed_worke
         with Index.load(city_index) as a, Index.load(out) as b:
             assert list(a.images) == list(b.images)
             np.testing.assert_allclose(a.vectors("vlad"), b.vectors("vlad"), atol=1e-5)
-            np.testing.assert_allclose(a.vectors("netvlad"), b.vectors("netvlad"), atol=1e-5)
+            np.testing.assert_allclose(a.vectors("learned"), b.vectors("learned"), atol=1e-5)
             assert a.manifest["counts"] == b.manifest["counts"]
     finally:
         cluster.stop()

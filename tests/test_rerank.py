@@ -7,7 +7,7 @@ from vpr import config, geo
 from vpr.datasets import load_dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import build
 from vpr.rerank import Match, decisive_winner, estimate_position
 

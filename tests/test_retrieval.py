@@ -1,12 +1,13 @@
 """vpr.retrieval: the query pipeline, fusion, answers independent of top_k."""
 
 import numpy as np
+import pytest
 
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
-from vpr.fusion import rrf
 from vpr.images import read_gray
 from vpr.index import Index
+from vpr.options import resolve
 from vpr.retrieval import Retriever
 
 
@@ -32,15 +33,6 @@ def test_zero_keypoint_query_answers_empty(city_index):
     assert len(res.matches) == 10 and res.estimate is None and res.num_keypoints == 0
 
 
-def test_weighted_rrf_hand_computed():
-    s, ids = rrf([np.array([5, 7]), np.array([7, 9])], k=10, weights=[1.0, 0.25])
-    # 5: 1/11; 7: 1/12 + 0.25/11; 9: 0.25/12
-    assert ids.tolist() == [7, 5, 9]
-    np.testing.assert_allclose(s, [1 / 12 + 0.25 / 11, 1 / 11, 0.25 / 12], rtol=1e-6)
-    s, ids = rrf([np.array([3]), np.array([1])])  # equal scores: the lower id first
-    assert ids.tolist() == [1, 3]
-
-
 def test_fused_answer_does_not_depend_on_how_many_results_are_asked_for(city_index, city):
     from vpr.datasets import load_dataset
     from vpr.images import read_image
@@ -55,10 +47,11 @@ def test_fused_answer_does_not_depend_on_how_many_results_are_asked_for(city_ind
         assert r.shortlist(qf, "fused", 50).positions.tolist()[:10] == ten  # the re-ranking path's depth
 
 
-def test_netvlad_on_an_index_without_it(classic_index, city, capsys):
+@pytest.mark.parametrize("method", ["learned", "netvlad"])
+def test_learned_on_an_index_without_it(classic_index, city, capsys, method):
     q = min((city / "images" / "test" / "queries").glob("*.jpg"))
-    assert cli(["query", str(classic_index), str(q), "--method", "netvlad"]) == 2
-    assert "no NetVLAD descriptors" in capsys.readouterr().err
+    assert cli(["query", str(classic_index), str(q), "--method", method]) == 2
+    assert "this index has no learned descriptors (it was built with --no-cnn)" in capsys.readouterr().err
 
 
 def test_verification_stops_at_its_time_budget(city_index, city):
@@ -74,15 +67,15 @@ def test_verification_stops_at_its_time_budget(city_index, city):
 
 
 def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
-    """The bug was depth = max(k, FUSE_DEPTH): a shortlist of 200 fused 200-deep streams and reordered the
-    top. Every stream is fused FUSE_DEPTH deep whatever k; deeper candidates only follow."""
-    from vpr.fusion import FUSE_DEPTH
+    """The bug was depth = max(k, fusion depth): a shortlist of 200 fused 200-deep streams and reordered the
+    top. Every stream is fused query.fusion.depth deep whatever k; deeper candidates only follow."""
     from vpr.index.describe import QueryFeatures
+    from vpr.options import default_conf
     from vpr.retrieval import Retriever
 
     rng = np.random.default_rng(3)
     n = 1000
-    order = {kind: rng.permutation(n) for kind in ("bovw", "vlad", "netvlad")}
+    order = {kind: rng.permutation(n) for kind in ("bovw", "vlad", "learned")}
 
     def ranked(kind, k):
         pos = order[kind][:k]
@@ -99,7 +92,7 @@ def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
             return ranked(kind, k)
 
     r = Retriever.__new__(Retriever)
-    r.index = FakeIndex()
+    r.index, r.options = FakeIndex(), resolve()
     qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), np.zeros(8))
     fused = {k: r.shortlist(qf, "fused", k).positions for k in (5, 50, 100, 200, 500)}
     base = fused[5]
@@ -107,11 +100,13 @@ def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
         assert pos[:5].tolist() == base.tolist() and len(pos) == k
         assert len(set(pos.tolist())) == k  # no candidate twice
     whole = r.shortlist(qf, "fused", 500)
-    fusion_len = len(set(np.concatenate([order[m][:FUSE_DEPTH] for m in order]).tolist()))
+    fusion_len = len(
+        set(np.concatenate([order[m][: default_conf["fusion"]["depth"]] for m in order]).tolist())
+    )
     assert whole.positions[:200].tolist() == fused[200].tolist()
     # beyond what the fusion ranks: the learned stream's next candidates, scored below every fused one
     tail = whole.positions[fusion_len:]
-    learned_rank = {p: i for i, p in enumerate(order["netvlad"].tolist())}
+    learned_rank = {p: i for i, p in enumerate(order["learned"].tolist())}
     assert [learned_rank[p] for p in tail.tolist()] == sorted(learned_rank[p] for p in tail.tolist())
     assert whole.scores[fusion_len:].max() < whole.scores[:fusion_len].min()
 
@@ -125,7 +120,7 @@ def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams
     def fused_top(learned_rank: int, with_learned: bool = True) -> int:
         target, others = 99, list(range(50))
         learned = others[: learned_rank - 1] + [target] + others[learned_rank - 1 :]
-        lists = {"netvlad": learned, "bovw": [target, *range(100, 140)], "vlad": [target, *range(140, 180)]}
+        lists = {"learned": learned, "bovw": [target, *range(100, 140)], "vlad": [target, *range(140, 180)]}
 
         class FakeIndex:
             def __len__(self):
@@ -138,7 +133,7 @@ def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams
                 return np.ones(k, np.float32), np.array(lists[kind][:k])
 
         r = Retriever.__new__(Retriever)
-        r.index = FakeIndex()
+        r.index, r.options = FakeIndex(), resolve()
         learned_vec = np.zeros(8) if with_learned else None
         qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), learned_vec)
         return int(r.shortlist(qf, "fused", 5).positions[0])

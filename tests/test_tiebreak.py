@@ -38,7 +38,7 @@ def _city_features(index, city):
 
 def test_index_stores_xfeat_features_and_its_model(city_index):
     with Index.load(city_index) as index:
-        assert index.xfeat is not None and len(index.xfeat.offsets) == index.num_base + 1
+        assert index.xfeat is not None and len(index.xfeat) == index.num_base
         kpts, desc = index.xfeat_features(0)
         assert desc.dtype == np.int8 and desc.shape[1] == 64 and 100 <= len(kpts) <= 1024
         assert kpts.min() >= 0 and kpts.max() < 640  # in the 640-px working image
@@ -67,7 +67,7 @@ def test_additions_carry_xfeat_features_through_compaction(index_copy, city):
         added = additions.prepare(index, path.read_bytes(), path.name, path.name, latlon=(55.8, 13.3))
         new = index.add_prepared(added)
         kpts, desc = index.xfeat_features(index.pos_of(new))
-        assert len(kpts) > 100 and np.array_equal(desc, added.xfeat[1])
+        assert len(kpts) > 100 and np.array_equal(desc, added.features.xfeat[1])
     compact(index_copy)
     with Index.load(index_copy) as index:
         assert index.num_added == 0
@@ -82,16 +82,18 @@ def test_without_the_learned_descriptor_there_is_no_tie_break(classic_index):
     with Index.load(classic_index) as index:  # --no-cnn: no near-ties to break
         assert index.xfeat is None and not (index.dir / "xfeat").exists()
     args = build_parser().parse_args(["index", "db", "--out", "idx", "--no-xfeat"])
-    assert overrides(args)["tiebreak"] == {"enabled": False}
+    assert overrides(args)["xfeat"] == {"enabled": False}
 
 
 @pytest.mark.parametrize("bad", [{"margin_sigma": -1}, {"candidates": 1}, {"enabled": "yes"}])
 def test_bad_tiebreak_options_are_refused_by_name(bad):
-    from vpr import config
+    from vpr import config, options
     from vpr.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="tiebreak"):
-        config.resolve("default", {"tiebreak": bad})
+    with pytest.raises(ConfigError, match=r"query\.tiebreak"):
+        config.resolve("default", {"query": {"tiebreak": bad}})
+    with pytest.raises(ConfigError, match=r"query\.tiebreak"):
+        options.resolve({"tiebreak": bad})
 
 
 def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_the_budget(city_index, city):
@@ -102,7 +104,7 @@ def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_t
         r = Retriever(index)
         qf, _ = r.encode(read_image(load_dataset(city).queries[5].path))
         plain = r.shortlist(qf, "fused", 50)
-        assert plain.learned_spread == pytest.approx(learned_spread(index, qf.netvlad))
+        assert plain.learned_spread == pytest.approx(learned_spread(index, qf.learned))
         row = index.row(int(plain.positions[0]))
         prior = r.shortlist(qf, "fused", 50, prior=(row["lat"], row["lon"], 30.0))
         assert prior.learned_spread is None  # prior-filtered similarities never scale the margin
@@ -110,10 +112,10 @@ def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_t
         matches = r._matches(plain.positions, plain.scores)
         before = [m.pos for m in matches]
         cache = PairCache()
-        ms = break_ties(index, qf, matches, index.conf["tiebreak"], cache, plain.learned_spread, 0.0)
+        ms = break_ties(index, qf, matches, r.options.tiebreak, cache, plain.learned_spread, 0.0)
         assert ms == 0.0 and [m.pos for m in matches] == before and cache.query_xfeat is None
         # with time: the near-ties (a margin wide enough to make some) are matched once, then cached
-        wide = {**index.conf["tiebreak"], "margin_sigma": 50.0}
+        wide = {**r.options.tiebreak, "margin_sigma": 50.0}
         break_ties(index, qf, matches, wide, cache, plain.learned_spread)
         assert cache.query_xfeat is not None and len(cache.xfeat_inliers) >= 2
         assert all(m.xfeat_inliers is not None for m in matches[: wide["candidates"]])

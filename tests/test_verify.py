@@ -104,7 +104,7 @@ def test_degenerate_inputs():
 
 
 def test_empty_shortlist_and_fundamental(city_index, city):
-    retriever = Retriever(Index.load(city_index), {"model": "fundamental"})
+    retriever = Retriever(Index.load(city_index), {"verification": {"model": "fundamental"}})
     qf, _ = retriever.encode(read_gray(load_dataset(city).queries[5].path))
     assert retriever.rerank(qf, (np.zeros(0), np.zeros(0, np.int64)), 50).matches == []
     res = retriever.query(read_gray(load_dataset(city).queries[5].path), return_inliers=True)

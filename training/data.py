@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from vpr.images import read_gray
-from vpr.netvlad import preprocess
+from vpr.learned import preprocess
 
 
 def load_inputs(paths, size: tuple[int, int]) -> np.ndarray:

@@ -84,9 +84,9 @@ def main(
 @torch.no_grad()
 def parity(model_path: Path, torch_model: NetVLADModel, grays: list[np.ndarray]) -> float:
     """Smallest cosine between onnxruntime and torch descriptors on the given images."""
-    from vpr.netvlad import NetVLADEncoder, preprocess
+    from vpr.learned import LearnedEncoder, preprocess
 
-    enc = NetVLADEncoder(model_path)
+    enc = LearnedEncoder(model_path)
     a = enc(grays)
     b = torch_model(torch.from_numpy(np.stack([preprocess(g, enc.size) for g in grays]))).numpy()
     return float(((a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))).min())

@@ -1,5 +1,5 @@
 """The default global descriptor's network: ImageNet EfficientNet-Lite0 cut at several stages, exported to
-ONNX once (from the offline weights wheel) with the feature maps as outputs; `vpr.netvlad` pools them."""
+ONNX once (from the offline weights wheel) with the feature maps as outputs; `vpr.learned` pools them."""
 
 from __future__ import annotations
 

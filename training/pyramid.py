@@ -3,7 +3,7 @@
 The default descriptor (ImageNet EfficientNet-Lite0, a spatial GeM pyramid over three of its stages,
 `vpr.models.DEFAULT_MODEL`) stays as it is; what is learned is one linear map per pyramid part
 (C x C, initialised as the identity, so epoch 0 *is* the untrained default), applied to each cell's GeM
-vector before its L2 normalisation (`vpr.netvlad.pool_cells`). The network is frozen, so each image's
+vector before its L2 normalisation (`vpr.learned.pool_cells`). The network is frozen, so each image's
 cell GeMs are computed once, with the same onnxruntime model and preprocessing that indexing uses, and
 cached in the run folder; an epoch is then a few matrix products per training tuple, and CPU training
 takes a minute or two after that extraction.
@@ -45,7 +45,7 @@ MODEL_NAME = "lite0-gem-pyramid-v1-finetuned"
 
 
 class PyramidHead(nn.Module):
-    """Per-part cell GeMs [B, cells, C] -> unit descriptors [B, D]: vpr.netvlad.pool_cells in torch."""
+    """Per-part cell GeMs [B, cells, C] -> unit descriptors [B, D]: vpr.learned.pool_cells in torch."""
 
     def __init__(self, parts: list[dict]):
         super().__init__()
@@ -69,10 +69,10 @@ class PyramidHead(nn.Module):
 def encoder_for(dataset: Dataset):
     """The untrained default model's encoder, in the colour mode an index of this database would use."""
     from vpr.index.build import grey_database
+    from vpr.learned import LearnedEncoder
     from vpr.models import default_model
-    from vpr.netvlad import NetVLADEncoder
 
-    enc = NetVLADEncoder(default_model())
+    enc = LearnedEncoder(default_model())
     enc.colour = enc.colour and not grey_database(dataset.database)
     return enc
 
@@ -314,8 +314,8 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     unless force."""
     import onnx
 
+    from vpr.learned import HEAD_KEY, encode_head
     from vpr.models import DEFAULT_MODEL, default_model
-    from vpr.netvlad import HEAD_KEY, encode_head
 
     record = json.loads((run_dir / "run.json").read_text())
     state = json.loads((run_dir / "state.json").read_text())

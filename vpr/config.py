@@ -1,11 +1,13 @@
 """The index configuration (`DEFAULT`, the named `PRESETS`): what shapes an index on disk, its checks and
 its upgrade from older manifests. Each component keeps its own `default_conf` beside it (features, verification,
-training); the query-time rules that still live here are the tie-break's (`tiebreak`)."""
+training); the `query` section holds the index's recorded defaults of the query options (`vpr.options`),
+which shape no file and enter no cache key."""
 
 from __future__ import annotations
 
 import copy
 
+from . import options, registry
 from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_int, number_rule
 from .features import RootSIFT, get_extractor
 from .registry import Registry
@@ -23,19 +25,12 @@ DEFAULT = {
         "train_max_descriptors": 200_000,
     },
     "local": {"store_descriptors": True},
-    # the learned global descriptor (method `netvlad`): the default network of vpr.models unless
-    # `vpr index --netvlad MODEL`; colour "auto" shows the network grey images when the database is grey
-    "global": {"enabled": True, "colour": "auto"},
-    # the geometric tie-break among the learned descriptor's near-ties (vpr.tiebreak): XFeat features of
-    # every database image (longer side long_side, at most max_keypoints) and the rule's three numbers
-    "tiebreak": {
-        "enabled": True,
-        "long_side": 640,
-        "max_keypoints": 1024,
-        "candidates": 5,
-        "margin_sigma": 1.0,
-        "min_inliers": 12,
-    },
+    # the learned global descriptor (method `learned`): the default network of vpr.models unless
+    # `vpr index --model MODEL`; colour "auto" shows the network grey images when the database is grey
+    "learned": {"enabled": True, "colour": "auto"},
+    # XFeat features of every database image for the tie-break (vpr.tiebreak): longer side long_side, at
+    # most max_keypoints; the rule's numbers are query options (query.tiebreak)
+    "xfeat": {"enabled": True, "long_side": 640, "max_keypoints": 1024},
     # where global descriptors and BoVW vectors are searched: "faiss" (embedded, the default) or "milvus"
     "backend": "faiss",
     "milvus": {
@@ -48,6 +43,8 @@ DEFAULT = {
         "batch": 256,  # rows per insert call
     },
     "seed": 0,
+    # the query options' defaults this index records (vpr.options); a query may override each
+    "query": copy.deepcopy(options.default_conf),
 }
 
 PRESETS: Registry[dict] = Registry(
@@ -65,29 +62,54 @@ PRESETS: Registry[dict] = Registry(
 )
 
 
-def merge(base: dict, override: dict) -> dict:
-    """Recursive dict merge; override's keys must exist in base (typos fail loudly)."""
-    out = copy.deepcopy(base)
-    for key, value in override.items():
-        if key not in out:
-            raise ConfigError(f"unknown configuration key {key!r}; valid: {sorted(out)}")
-        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out[key], dict) else value
-    return out
-
-
 # what builds made before these options were recorded in the manifest used (OpenCV's doubled octave)
 LEGACY_FEATURES = {"rootsift": {"contrast_threshold": 0.02, "first_octave": -1}}
 
 
 def upgrade(conf: dict) -> dict:
     """An index manifest's configuration with the options older versions did not record filled in
-    with the values those versions used, so their queries are extracted the way the index was."""
+    with the values those versions used, so their queries are extracted the way the index was, and the
+    sections renamed since (global -> learned; tiebreak -> xfeat and query.tiebreak) read the new way."""
     legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
     # before the learned descriptor was a default, an index had one only when built with --netvlad
-    glob = conf.get("global", {"enabled": False, "colour": False})
+    learned = conf.get("learned", conf.get("global", {"enabled": False, "colour": False}))
     # before the tie-break, an index had no XFeat features
-    tiebreak = conf.get("tiebreak", {**DEFAULT["tiebreak"], "enabled": False})
-    return {**conf, "features": {**legacy, **conf["features"]}, "global": glob, "tiebreak": tiebreak}
+    old = conf.get("tiebreak", {**DEFAULT["xfeat"], "enabled": False})
+    xfeat = conf.get("xfeat", {k: old.get(k, v) for k, v in DEFAULT["xfeat"].items()})
+    query = conf.get("query", DEFAULT["query"])
+    if "query" not in conf and "candidates" in old:  # the tie-break's rule was recorded with its features
+        rule = {k: old[k] for k in ("candidates", "margin_sigma", "min_inliers")}
+        query = registry.merge(query, {"tiebreak": rule}, "query")
+    rest = {k: v for k, v in conf.items() if k not in ("global", "tiebreak")}
+    return {
+        **rest,
+        "features": {**legacy, **conf["features"]},
+        "learned": learned,
+        "xfeat": xfeat,
+        "query": query,
+    }
+
+
+def canonical(overrides: dict | None) -> dict:
+    """Overrides with the names of older versions spelled the new way: `global` is `learned`; `tiebreak`'s
+    extraction options are `xfeat`, its rule `query.tiebreak`."""
+    out = copy.deepcopy(overrides or {})
+    if "global" in out:
+        out["learned"] = {**out.pop("global"), **out.get("learned", {})}
+    old = out.pop("tiebreak", None)
+    if isinstance(old, dict):
+        extraction = {
+            k: v for k, v in old.items() if k not in options.default_conf["tiebreak"] or k == "enabled"
+        }
+        rule = {k: v for k, v in old.items() if k in options.default_conf["tiebreak"]}
+        if extraction:
+            out["xfeat"] = {**extraction, **out.get("xfeat", {})}
+        if rule:
+            query = out.setdefault("query", {})
+            query["tiebreak"] = {**rule, **query.get("tiebreak", {})}
+    elif old is not None:
+        raise ConfigError(f"tiebreak must be an object, got {old!r}")
+    return out
 
 
 def _text_or_null(what: str):
@@ -106,14 +128,11 @@ RULES = {
     "vlad.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
     "vlad.train_max_descriptors": int_rule(1),
     "local.store_descriptors": FLAG_RULE,
-    "global.enabled": FLAG_RULE,
-    "global.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
-    "tiebreak.enabled": FLAG_RULE,
-    "tiebreak.long_side": int_rule(32),
-    "tiebreak.max_keypoints": int_rule(8),
-    "tiebreak.candidates": int_rule(2),
-    "tiebreak.margin_sigma": number_rule(0, 100),
-    "tiebreak.min_inliers": int_rule(1),
+    "learned.enabled": FLAG_RULE,
+    "learned.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
+    "xfeat.enabled": FLAG_RULE,
+    "xfeat.long_side": int_rule(32),
+    "xfeat.max_keypoints": int_rule(8),
     "backend": (lambda v: isinstance(v, str), "a backend name"),
     "milvus.uri": _text_or_null("a URI or a file path"),
     "milvus.collection": _text_or_null("a collection name"),
@@ -130,6 +149,7 @@ def validate(conf: dict) -> dict:
     """conf itself, once every value is one its component accepts (ConfigError naming the key otherwise):
     checked before any work starts, not deep inside a worker process."""
     check_rules(conf, RULES)
+    options.check(conf["query"])
     features = conf["features"]
     if not isinstance(features, dict) or "name" not in features:
         raise ConfigError(f"features must be an object with a name, got {features!r}")
@@ -143,4 +163,4 @@ def validate(conf: dict) -> dict:
 
 def resolve(preset: str = "default", overrides: dict | None = None) -> dict:
     """The full, validated configuration of a preset with overrides applied."""
-    return validate(merge(merge(DEFAULT, PRESETS.get(preset)), overrides or {}))
+    return validate(registry.merge(registry.merge(DEFAULT, PRESETS.get(preset)), canonical(overrides)))

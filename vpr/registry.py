@@ -3,6 +3,7 @@ which merges a component's `default_conf` with the caller's options. Both fail w
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator
 from importlib import import_module
 from types import SimpleNamespace
@@ -52,3 +53,16 @@ def merge_conf(default_conf: dict, conf: dict | None, what: str) -> SimpleNamesp
     if unknown:
         raise ConfigError(f"unknown {what} options {sorted(unknown)}; valid: {sorted(default_conf)}")
     return SimpleNamespace(**{**default_conf, **conf})
+
+
+def merge(base: dict, override: dict, what: str = "configuration") -> dict:
+    """Recursive dict merge; override's keys must exist in base (typos fail loudly, naming the valid ones)."""
+    out = copy.deepcopy(base)
+    if not isinstance(override, dict):
+        raise ConfigError(f"{what} overrides must be an object, got {override!r}")
+    for key, value in override.items():
+        if key not in out:
+            raise ConfigError(f"unknown {what} key {key!r}; valid: {sorted(out)}")
+        both = isinstance(value, dict) and isinstance(out[key], dict)
+        out[key] = merge(out[key], value, what) if both else value
+    return out

@@ -8,12 +8,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import geo
+from .options import default_conf
 from .verify import Verification
 
-# A verified candidate replaces the retrieval's top-1 only when its inliers are decisive: at least this many
-# times those of every rival (a candidate not within CONSISTENT_M of it) and >= min_inliers.
-DECISIVE_RATIO = 1.5
-CONSISTENT_M = 50.0  # verified matches within this distance of the best one support the same position
+# the defaults of query.decisive_ratio and query.consistent_m (vpr.options), for callers without options
+DECISIVE_RATIO, CONSISTENT_M = default_conf["decisive_ratio"], default_conf["consistent_m"]
 
 
 @dataclass
@@ -39,11 +38,15 @@ class Estimate:
 
 
 def decisive_winner(
-    inliers: list[int], min_inliers: int, ratio: float = DECISIVE_RATIO, latlon: np.ndarray | None = None
+    inliers: list[int],
+    min_inliers: int,
+    ratio: float = DECISIVE_RATIO,
+    latlon: np.ndarray | None = None,
+    consistent_m: float = CONSISTENT_M,
 ) -> int | None:
     """Index of the candidate with the most inliers if they are decisive: >= min_inliers, >= ratio times and
     more than those of every rival, or None (weak or contested geometry never reorders a shortlist). Rivals are the
-    other candidates, except those within CONSISTENT_M of it when latlon [N, 2] (NaN: unknown) says so:
+    other candidates, except those within consistent_m of it when latlon [N, 2] (NaN: unknown) says so:
     neighbouring views of one place support it rather than contest it."""
     if not len(inliers):
         return None
@@ -53,15 +56,18 @@ def decisive_winner(
     if latlon is not None and np.isfinite(latlon[best]).all():
         with np.errstate(invalid="ignore"):
             near = (
-                geo.haversine_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= CONSISTENT_M
+                geo.haversine_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= consistent_m
             )
         rival &= ~near
     rest = float(n[rival].max()) if rival.any() else 0.0
     return best if n[best] >= max(min_inliers, ratio * rest) and n[best] > rest else None
 
 
-def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate | None, str | None]:
-    """Inlier-weighted position of the verified matches that agree with the best one; abstain otherwise."""
+def estimate_position(
+    matches: list[Match], min_inliers: int, consistent_m: float = CONSISTENT_M
+) -> tuple[Estimate | None, str | None]:
+    """Inlier-weighted position of the verified matches within consistent_m of the best one; abstain
+    otherwise."""
     strong = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers]
     verified = [m for m in strong if m.lat is not None]
     if not verified:
@@ -73,7 +79,7 @@ def estimate_position(matches: list[Match], min_inliers: int) -> tuple[Estimate 
     lon = np.array([m.lon for m in verified])
     w = np.array([m.inliers for m in verified], float)
     d_best = geo.haversine_m(best.lat, best.lon, lat, lon)
-    agree = d_best <= CONSISTENT_M
+    agree = d_best <= consistent_m
     rival = float(w[~agree].max()) if (~agree).any() else 0.0
     wa = w[agree]
     est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())

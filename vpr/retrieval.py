@@ -13,19 +13,31 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConfigError
-from .fusion import FUSE_DEPTH, FUSION_K, FUSION_WEIGHTS, RRF_K, rrf
+from .fusion import rrf
 from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.describe import QueryFeatures, describe
+from .options import QueryOptions, resolve
 from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .tiebreak import SPREAD_DEPTH, break_ties
-from .verify import Verification, resolve_mode, verify_conf, verify_pair
+from .verify import Verification, verify_pair
 
-METHODS = ("bovw", "vlad", "netvlad", "fused")
+METHODS = ("bovw", "vlad", "learned", "fused")
+# older names a method is still accepted under (said once in --help): the learned descriptor was "netvlad"
+METHOD_ALIASES = {"netvlad": "learned"}
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
 STAGES = ("exact", "ann")
-__all__ = ["PairCache", "QueryFeatures", "QueryResult", "Reranked", "Retriever", "Shortlist"]
+__all__ = ["PairCache", "QueryFeatures", "QueryResult", "Reranked", "Retriever", "Shortlist", "method_name"]
+
+
+def method_name(method: str) -> str:
+    """The method's current name (an alias such as netvlad -> learned); ConfigError for an unknown one."""
+    method = METHOD_ALIASES.get(method, method)
+    if method not in METHODS:
+        valid = ",".join([*METHODS, *METHOD_ALIASES])
+        raise ConfigError(f"unsupported method {method!r} not in {{{valid}}}")
+    return method
 
 
 @dataclass
@@ -81,41 +93,50 @@ class QueryResult:
 
 
 class Retriever:
-    """Answers queries against one loaded index."""
+    """Answers queries against one loaded index. options: overrides of the query options (vpr.options)
+    over the index's recorded ones, for every query; each call may override them again."""
 
-    def __init__(self, index: Index, verify: dict | None = None, time_budget_ms: float = 5000.0):
+    def __init__(self, index: Index, options: dict | None = None, time_budget_ms: float = 5000.0):
         self.index = index
-        self.verify_conf = verify_conf(verify)
-        self.verify_conf.mode = resolve_mode(
-            self.verify_conf.mode, index.books.bovw.size, index.local.desc is not None
-        )
+        facts = (index.books.bovw.size, index.local.desc is not None)
+        self.options: QueryOptions = resolve(index.conf["query"], options, index_facts=facts)
         self.time_budget_ms = time_budget_ms
+
+    @property
+    def verify_conf(self):
+        """The verification options of this retriever's queries (vpr.verify)."""
+        return self.options.verification
+
+    def _opts(self, options: QueryOptions | dict | None) -> QueryOptions:
+        if isinstance(options, QueryOptions):
+            return options
+        return self.options.with_overrides(options)
 
     def encode(self, img: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
         """Query features of an image (BGR [H, W, 3] or grayscale [H, W]), with per-step timings."""
         return describe(self.index, img)
 
-    def describe(self, gray: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
+    def describe(self, image: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
         """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
-        if kind == "netvlad" and self.index.netvlad is not None:
+        if kind == "learned" and self.index.learned is not None:
             t0 = time.perf_counter()
-            v = self.index.netvlad([gray])[0]
-            return v, {"netvlad": (time.perf_counter() - t0) * 1e3}
-        qf, timings = self.encode(gray)
-        return (qf.netvlad if kind == "netvlad" else qf.vlad), timings
+            v = self.index.learned([image])[0]
+            return v, {"learned": (time.perf_counter() - t0) * 1e3}
+        qf, timings = self.encode(image)
+        return (qf.learned if kind == "learned" else qf.vlad), timings
 
     def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior) -> Shortlist:
-        if kind == "netvlad" and qf.netvlad is None:
+        if kind == "learned" and qf.learned is None:
             raise ConfigError(
-                "this index has no NetVLAD descriptors; build it with `vpr index --netvlad MODEL`"
+                "this index has no learned descriptors (it was built with --no-cnn); rebuild it without"
             )
         if kind == "vlad" and len(qf.kpts) == 0:
             return Shortlist(np.zeros(0, np.float32), np.zeros(0, np.int64))
         scores, pos = self.index.global_search(
-            kind, qf.vlad if kind == "vlad" else qf.netvlad, k, stage, prior
+            kind, qf.vlad if kind == "vlad" else qf.learned, k, stage, prior
         )
         spread = None
-        if kind == "netvlad" and prior is None and (k >= SPREAD_DEPTH or len(scores) >= len(self.index)):
+        if kind == "learned" and prior is None and (k >= SPREAD_DEPTH or len(scores) >= len(self.index)):
             spread = float(np.std(scores[:SPREAD_DEPTH]))  # over the whole database, as the tie-break needs
         return Shortlist(scores, pos, spread)
 
@@ -126,32 +147,34 @@ class Retriever:
         k: int,
         stage: str = "ann",
         prior: tuple[float, float, float] | None = None,
+        options: QueryOptions | dict | None = None,
     ) -> Shortlist:
         """The k best database images by one retrieval method, best first. `fused` fuses every stream at
-        FUSE_DEPTH whatever k, so its order never depends on how deep the shortlist goes: a k beyond
+        the fusion depth whatever k, so its order never depends on how deep the shortlist goes: a k beyond
         what the fusion ranks is filled from the leading stream's deeper candidates, after the fused ones."""
-        if method not in METHODS:
-            raise ConfigError(f"unsupported method {method!r} not in {{{','.join(METHODS)}}}")
+        method = method_name(method)
         if stage not in STAGES:
             raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
-        if method in ("vlad", "netvlad"):
+        if method in ("vlad", "learned"):
             return self._global(method, qf, k, stage, prior)
         if method == "bovw":
             return Shortlist(*self.index.bovw_search(qf.words, k, prior))
-        # fused: BoVW + VLAD, + the learned descriptor when the index has it, each FUSE_DEPTH deep
+        # fused: BoVW + VLAD, + the learned descriptor when the index has it, each fusion.depth deep
+        fusion = self._opts(options).fusion
+        depth = int(fusion["depth"])
         streams = {
-            "bovw": self.index.bovw_search(qf.words, FUSE_DEPTH, prior)[1],
-            "vlad": self._global("vlad", qf, FUSE_DEPTH, stage, prior).positions,
+            "bovw": self.index.bovw_search(qf.words, depth, prior)[1],
+            "vlad": self._global("vlad", qf, depth, stage, prior).positions,
         }
         spread = None
-        if qf.netvlad is not None:
-            learned = self._global("netvlad", qf, FUSE_DEPTH, stage, prior)
-            streams["netvlad"], spread = learned.positions, learned.learned_spread
-        weighted = "netvlad" in streams  # without the learned stream: plain RRF, as before
-        weights = [FUSION_WEIGHTS[m] for m in streams] if weighted else None
-        s, pos = rrf(list(streams.values()), FUSION_K if weighted else RRF_K, weights)
+        if qf.learned is not None:
+            learned = self._global("learned", qf, depth, stage, prior)
+            streams["learned"], spread = learned.positions, learned.learned_spread
+        weighted = "learned" in streams  # without the learned stream: plain RRF, BoVW and VLAD equal
+        weights = [fusion["weights"][m] for m in streams] if weighted else None
+        s, pos = rrf(list(streams.values()), fusion["k"] if weighted else fusion["plain_k"], weights)
         if k > len(pos):  # deeper than the fusion ranks: the leading stream's next candidates, after them
-            lead = "netvlad" if weighted else "vlad"
+            lead = "learned" if weighted else "vlad"
             deeper = self._global(lead, qf, k, stage, prior).positions
             extra = deeper[~np.isin(deeper, pos)][: k - len(pos)]
             floor = float(s[-1]) if len(s) else 0.0
@@ -160,16 +183,22 @@ class Retriever:
         return Shortlist(s[:k], pos[:k], spread)
 
     def verify(
-        self, qf: QueryFeatures, positions: np.ndarray, cache: PairCache | None = None, budget_ms=None
+        self,
+        qf: QueryFeatures,
+        positions: np.ndarray,
+        cache: PairCache | None = None,
+        budget_ms=None,
+        options: QueryOptions | dict | None = None,
     ) -> tuple[list[Verification | None], float]:
         """(RANSAC of each candidate until the time budget runs out, None = not verified in time; the
         milliseconds the verifications cost, cached ones at what they cost when made). cache lets several
-        shortlists of one query share the work."""
+        shortlists of one query share the work (under one set of verification options)."""
+        vc = self._opts(options).verification
         out: list[Verification | None] = []
         spent = 0.0
         budget = self.time_budget_ms if budget_ms is None else budget_ms
         t0 = time.perf_counter()
-        desc_q = qf.desc.astype(np.float32) if self.verify_conf.mode == "descriptors" else None
+        desc_q = qf.desc.astype(np.float32) if vc.mode == "descriptors" else None
         done = cache.verifications if cache is not None else {}
         for i in positions.tolist():
             if i in done:
@@ -181,12 +210,12 @@ class Retriever:
                 continue
             t_pair = time.perf_counter()
             kpts, words, desc = self.index.features(i)
-            if self.verify_conf.mode == "descriptors" and desc is None:
+            if vc.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
             v = verify_pair(
                 qf.kpts,
                 kpts,
-                self.verify_conf,
+                vc,
                 desc_q,
                 None if desc is None else np.asarray(desc, np.float32),
                 qf.words,
@@ -205,6 +234,7 @@ class Retriever:
         verify: int,
         cache: PairCache | None = None,
         method: str = "fused",
+        options: QueryOptions | dict | None = None,
     ) -> Reranked:
         """The shortlist as matches in retrieval order, the first `verify` with their verification; the
         best verified one moves to the top only when its evidence is decisive (see decisive_winner).
@@ -212,26 +242,32 @@ class Retriever:
         (vpr.tiebreak), within what is left of the time budget."""
         if not isinstance(shortlist, Shortlist):
             shortlist = Shortlist(*shortlist)
+        opts = self._opts(options)
         cache = cache if cache is not None else PairCache()
         matches = self._matches(shortlist.positions, shortlist.scores)
-        verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache)
+        verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache, options=opts)
         for m, v in zip(matches, verifications):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
         latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
-        win = decisive_winner([m.inliers or 0 for m in matches], self.verify_conf.min_inliers, latlon=latlon)
+        inliers = [m.inliers or 0 for m in matches]
+        win = decisive_winner(inliers, opts.min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
         out = Reranked(matches, verify_ms)
         if win is not None:
             matches.insert(0, matches.pop(win))
-        elif self.index.xfeat is not None and method in ("netvlad", "fused"):
+        elif (
+            self.index.xfeat is not None
+            and opts.tiebreak["enabled"]
+            and method_name(method) in ("learned", "fused")
+        ):
             left = max(0.0, self.time_budget_ms - verify_ms)
             out.tiebreak_ms = break_ties(
-                self.index, qf, matches, self.index.conf["tiebreak"], cache, shortlist.learned_spread, left
+                self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left
             )
         return out
 
     def query(
         self,
-        gray: np.ndarray,
+        image: np.ndarray,
         method: str = "fused",
         top_k: int = TOP_K,
         shortlist: int = SHORTLIST,
@@ -239,21 +275,25 @@ class Retriever:
         stage: str = "ann",
         prior: tuple[float, float, float] | None = None,
         return_inliers: bool = False,
+        options: QueryOptions | dict | None = None,
     ) -> QueryResult:
-        """The full pipeline for one grayscale image."""
+        """The full pipeline for one image (BGR or grayscale); options: this query's overrides of the
+        retriever's query options (vpr.options)."""
         if top_k < 1 or shortlist < 1:
             raise ConfigError("top_k and shortlist must be >= 1")
-        qf, timings = self.encode(gray)
+        method, opts = method_name(method), self._opts(options)
+        qf, timings = self.encode(image)
         t0 = time.perf_counter()
-        found = self.shortlist(qf, method, max(shortlist, top_k) if rerank else top_k, stage, prior)
+        depth = max(shortlist, top_k) if rerank else top_k
+        found = self.shortlist(qf, method, depth, stage, prior, opts)
         timings["shortlist"] = (time.perf_counter() - t0) * 1e3
         estimate, reason = None, None
         if len(found) == 0:
             matches, reason = [], "no candidates (no features or an empty shortlist)"
         elif rerank:
             t0 = time.perf_counter()
-            matches = self.rerank(qf, found, shortlist, method=method).matches
-            estimate, reason = estimate_position(matches, self.verify_conf.min_inliers)
+            matches = self.rerank(qf, found, shortlist, method=method, options=opts).matches
+            estimate, reason = estimate_position(matches, opts.min_inliers, opts.consistent_m)
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
             matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
@@ -269,8 +309,8 @@ class Retriever:
     def decode(data: bytes, source: str, max_pixels: int = DEFAULT_MAX_PIXELS, allowed=None):
         """(image, decode ms) of uploaded bytes under the limits (ImageError otherwise)."""
         t0 = time.perf_counter()
-        gray = decode_image(data, source, max_pixels, allowed)
-        return gray, (time.perf_counter() - t0) * 1e3
+        image = decode_image(data, source, max_pixels, allowed)
+        return image, (time.perf_counter() - t0) * 1e3
 
     def query_bytes(
         self,
@@ -280,8 +320,8 @@ class Retriever:
         allowed: tuple[str, ...] | None = None,
         **kw,
     ) -> QueryResult:
-        gray, decode_ms = self.decode(data, source, max_pixels, allowed)
-        res = self.query(gray, **kw)
+        image, decode_ms = self.decode(data, source, max_pixels, allowed)
+        res = self.query(image, **kw)
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms
         return res

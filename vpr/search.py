@@ -74,6 +74,16 @@ def bovw_scores(ivf: InvertedFile, live_bovw: list, alive: np.ndarray, words: np
     return np.where(alive, s, 0).astype(np.float32)
 
 
+# The learned descriptor's files (INDEX/vNNNN/netvlad/) and its Milvus field keep the name the format's first
+# versions gave them, so indexes of every version read the same way: the one place a kind's stored name differs.
+STORED_NAMES = {"learned": "netvlad"}
+
+
+def stored(kind: str) -> str:
+    """The on-disk (folder, Milvus field) name of a global descriptor kind (vlad, learned)."""
+    return STORED_NAMES.get(kind, kind)
+
+
 @dataclass
 class SearchView:
     """What a backend may read of a loaded index. The index owns it and updates it in place after every
@@ -82,7 +92,7 @@ class SearchView:
     root: Path  # the index directory
     dir: Path  # the loaded version's directory
     conf: dict
-    vectors: dict[str, np.ndarray]  # kind (vlad, netvlad) -> [N, d] of the version (memory-mapped)
+    vectors: dict[str, np.ndarray]  # kind (vlad, learned) -> [N, d] of the version (memory-mapped)
     ivf: InvertedFile
     pos_of: Callable[[np.ndarray], np.ndarray]  # image ids -> positions (-1: not in the index)
     live_vectors: dict[str, np.ndarray] = field(default_factory=dict)  # kind -> [L, d] of the additions

@@ -119,7 +119,7 @@ class SequenceMatcher:
 
 def sequence_kind(index) -> str:
     """The descriptor sequences are matched on: the learned one when the index has it."""
-    return "netvlad" if "netvlad" in index.kinds else "vlad"
+    return "learned" if "learned" in index.kinds else "vlad"
 
 
 class SequenceStream:
@@ -175,12 +175,12 @@ def rank_sequences(index, kind: str, db_images, qims, descriptors, length: int, 
     return ranked, conf, latency
 
 
-def answer_frame(retriever, stream: SequenceStream, gray: np.ndarray, top_k: int) -> dict:
+def answer_frame(retriever, stream: SequenceStream, image: np.ndarray, top_k: int) -> dict:
     """The next frame of a query sequence (`vpr query --sequence`, the service's sequence endpoints):
     its descriptor pushed onto the stream; the top_k database frames by sequence score (removed images
     left out), the best one's position, and timings."""
     index = retriever.index
-    v, timings = retriever.describe(gray, stream.matcher.kind)
+    v, timings = retriever.describe(image, stream.matcher.kind)
     t0 = time.perf_counter()
     scores, pos = stream.top(v, top_k, ~index.alive)
     timings["sequence"] = (time.perf_counter() - t0) * 1e3

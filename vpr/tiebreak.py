@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import DEFAULT
 from .features.xfeat import mutual_matches
+from .options import default_conf
 from .verify import ransac, verify_conf
 
 SPREAD_DEPTH = 100  # the learned similarities whose spread scales the margin
@@ -51,8 +51,8 @@ def tie_break(
     sims: np.ndarray,
     sigma: float,
     features,
-    margin_sigma: float = DEFAULT["tiebreak"]["margin_sigma"],
-    min_inliers: int = DEFAULT["tiebreak"]["min_inliers"],
+    margin_sigma: float = default_conf["tiebreak"]["margin_sigma"],
+    min_inliers: int = default_conf["tiebreak"]["min_inliers"],
     known: dict[int, int] | None = None,
     budget_ms: float = float("inf"),
 ) -> TieBreakResult:
@@ -83,24 +83,24 @@ def tie_break(
 def learned_spread(index, learned: np.ndarray) -> float:
     """The standard deviation of the query's SPREAD_DEPTH best learned similarities over the whole
     database (no geographic prior, whatever depth the shortlist used): the margin's unit."""
-    return float(np.std(index.global_search("netvlad", learned, SPREAD_DEPTH, "ann")[0][:SPREAD_DEPTH]))
+    return float(np.std(index.global_search("learned", learned, SPREAD_DEPTH, "ann")[0][:SPREAD_DEPTH]))
 
 
 def break_ties(
     index, qf, matches: list, conf: dict, cache, spread: float | None = None, budget_ms: float = float("inf")
 ) -> float:
     """Reorder matches (retrieval order, no decisive verification) in place by the tie-break; sets each
-    matched candidate's `xfeat_inliers`. cache: the query's retrieval.PairCache (its XFeat inliers and
+    matched candidate's `xfeat_inliers`. conf: the query's tie-break options (query.tiebreak). cache: the query's retrieval.PairCache (its XFeat inliers and
     the query's XFeat features, extracted once); spread: the learned similarities' spread when the
     shortlist had it; budget_ms: what is left of the query's verification budget. Returns the
     milliseconds spent (query extraction included)."""
     t0 = time.perf_counter()
     head = matches[: conf["candidates"]]
-    if len(head) < 2 or qf.netvlad is None or budget_ms <= 0:
+    if len(head) < 2 or qf.learned is None or budget_ms <= 0:
         return 0.0
-    sigma = learned_spread(index, qf.netvlad) if spread is None else spread
+    sigma = learned_spread(index, qf.learned) if spread is None else spread
     positions = np.array([m.pos for m in head], np.int64)
-    sims = index.vectors("netvlad", positions) @ qf.netvlad
+    sims = index.vectors("learned", positions) @ qf.learned
 
     def query() -> tuple[np.ndarray, np.ndarray]:
         if cache.query_xfeat is None:  # extracted once per query, and only when there are near-ties

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, UploadFile
 
-from vpr.retrieval import METHODS, SHORTLIST, TOP_K
+from vpr.retrieval import METHOD_ALIASES, METHODS, SHORTLIST, TOP_K
 from vpr.search import PRIOR_RADIUS_M
 from vpr.serialize import result_to_dict
 
@@ -21,15 +22,26 @@ async def query(
     state: StateDep,
     image: Annotated[UploadFile, File(description="query photo (JPEG, PNG or WebP)")],
     top_k: Annotated[int, Form(ge=1, le=100)] = TOP_K,
-    method: Annotated[Literal[METHODS], Form()] = "fused",
+    method: Annotated[
+        Literal[(*METHODS, *METHOD_ALIASES)], Form(description="netvlad: the old name of learned")
+    ] = "fused",
     shortlist: Annotated[int, Form(ge=1, le=500)] = SHORTLIST,
     rerank: Annotated[bool, Form()] = True,
     lat: Annotated[float | None, Form(ge=-90, le=90)] = None,
     lon: Annotated[float | None, Form(ge=-180, le=180)] = None,
     radius_m: Annotated[float, Form(gt=0, le=20_000_000)] = PRIOR_RADIUS_M,
+    options: Annotated[
+        str | None,
+        Form(
+            max_length=4096,
+            description='this query\'s query options (vpr.options) as JSON, e.g. {"tiebreak": {"margin_sigma": 2}}',
+        ),
+    ] = None,
 ) -> dict:
     if (lat is None) != (lon is None):
         raise HTTPException(422, "a position prior needs both lat and lon")
+    overrides = _options(options)
+    state.retriever.options.with_overrides(overrides)  # a bad option fails here, before the upload is read
     prior = (lat, lon, radius_m) if lat is not None else None
     data = await read_upload(image)
 
@@ -45,6 +57,7 @@ async def query(
                 shortlist=shortlist,
                 rerank=rerank,
                 prior=prior,
+                options=overrides,
             )
             return result_to_dict(res, state.index)
 
@@ -52,3 +65,15 @@ async def query(
     for stage, ms in out["timings_ms"].items():
         state.metrics.observe(stage, ms)
     return out
+
+
+def _options(text: str | None) -> dict | None:
+    if not text:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise HTTPException(422, f"options: not valid JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise HTTPException(422, "options: expected a JSON object of query options")
+    return value

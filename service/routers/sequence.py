@@ -25,8 +25,8 @@ SessionId = Annotated[str, Path(max_length=64, description="session id from POST
 def _frame(state, stream, data: bytes, filename: str, top_k: int) -> dict:
     """Decode one frame under the limits and match it as the stream's next frame."""
     settings = state.settings
-    gray, decode_ms = state.retriever.decode(data, filename, settings.max_pixels, settings.allowed_formats)
-    out = answer_frame(state.retriever, stream, gray, top_k)
+    image, decode_ms = state.retriever.decode(data, filename, settings.max_pixels, settings.allowed_formats)
+    out = answer_frame(state.retriever, stream, image, top_k)
     out["timings_ms"] = {"decode": round(decode_ms, 2), **out["timings_ms"]}
     for stage, ms in out["timings_ms"].items():
         state.metrics.observe(stage, ms)

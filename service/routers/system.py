@@ -32,7 +32,7 @@ def readyz(request: Request):
 @router.get("/v1/index", response_model=IndexOut)
 def index_info(state: StateDep) -> dict:
     info = state.index.summary()
-    methods = [m for m in METHODS if m != "netvlad" or "netvlad" in info["kinds"]]
+    methods = [m for m in METHODS if m != "learned" or "learned" in info["kinds"]]
     keys = ("version", "images", "base_images", "added", "removed", "backend", "configuration", "created")
     return {**{k: info[k] for k in keys}, "methods": methods, "tile_url": state.settings.tile_url}
 

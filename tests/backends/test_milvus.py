@@ -18,7 +18,7 @@ from vpr.backends.milvus import connect, disconnect
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
 from vpr.errors import VprIndexError
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.images import read_gray
 from vpr.index import Index, build
 from vpr.index.compact import main as compact
@@ -77,11 +77,11 @@ def test_netvlad_indexed_on_ray_into_milvus_matches_exact_search(trained_model, 
     args = ["--netvlad", str(model), "--backend", "milvus", "--engine", "ray"]
     assert cli(["index", str(city), "--out", str(out), *args]) == 0
     with Index.load(out) as index:
-        assert index.backend.name == "milvus" and "netvlad" in index.kinds
+        assert index.backend.name == "milvus" and "learned" in index.kinds
         r = Retriever(index)
         for q in sorted((city / "images" / "test" / "queries").glob("*.jpg"))[:8]:
             qf, _ = r.encode(read_gray(q))
-            same_up_to_ties(r.shortlist(qf, "netvlad", 10), r.shortlist(qf, "netvlad", 10, stage="exact"))
+            same_up_to_ties(r.shortlist(qf, "learned", 10), r.shortlist(qf, "learned", 10, stage="exact"))
 
 
 def test_milvus_gives_the_faiss_top10(city_index, milvus_index, city):

@@ -94,7 +94,7 @@ def test_a_milvus_without_sparse_vectors_keeps_bovw_local_and_answers_as_faiss(
         for q in query_paths(city)[::4]:
             gray = read_gray(q)
             qa, qb = rf.encode(gray)[0], rm.encode(gray)[0]
-            for method in ("bovw", "vlad", "netvlad", "fused"):
+            for method in ("bovw", "vlad", "learned", "fused"):
                 same_up_to_ties(rf.shortlist(qa, method, 10), rm.shortlist(qb, method, 10))
             row = fa.row(5)
             prior = (row["lat"], row["lon"], 80.0)  # a filtered search on the server

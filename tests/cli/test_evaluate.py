@@ -19,7 +19,7 @@ def test_eval_cli_on_synthetic_city(city_index, city, tmp_path, capsys):
 
 def test_eval_bad_method(city_index, city, tmp_path, capsys):
     assert cli(["eval", str(city_index), str(city), "--out", str(tmp_path), "--methods", "magic"]) == 2
-    assert "unsupported methods ['magic']" in capsys.readouterr().err
+    assert "unsupported method 'magic' not in {bovw,vlad,learned,fused,netvlad}" in capsys.readouterr().err
 
 
 def test_eval_sequence_adds_a_sequence_stage(city_index, city, tmp_path, capsys):
@@ -29,7 +29,7 @@ def test_eval_sequence_adds_a_sequence_stage(city_index, city, tmp_path, capsys)
     report = json.loads((out / "results.json").read_text())
     rows = {r["stage"]: r for r in report["results"]}
     seq = rows["sequence"]
-    assert seq["sequence_length"] == 5 and seq["method"] == "netvlad x5" and seq["latency_ms"]["p50"] > 0
+    assert seq["sequence_length"] == 5 and seq["method"] == "learned x5" and seq["latency_ms"]["p50"] > 0
     # the city's queries are one drive along the database's: five frames find every place
     assert seq["recall"]["1"] == 1.0 >= rows["ann"]["recall"]["1"]
-    assert "| netvlad x5 | sequence |" in capsys.readouterr().out
+    assert "| learned x5 | sequence |" in capsys.readouterr().out

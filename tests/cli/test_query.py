@@ -5,6 +5,8 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
+
 from tests.helpers import query_paths
 from vpr.cli import main as cli
 
@@ -44,14 +46,16 @@ def test_a_folder_of_queries_writes_csv_pairs_and_geojson(city_index, city, tmp_
         f"--{k}={tmp_path / f'out.{e}'}"
         for k, e in (("csv", "csv"), ("pairs", "txt"), ("geojson", "geojson"))
     ]
-    assert cli(["query", str(city_index), str(folder), "--top-k", "2", *out]) == 0
+    root = ["--image-root", str(tmp_path.parent.parent)]  # holds the queries and the city's database
+    assert cli(["query", str(city_index), str(folder), "--top-k", "2", *out, *root]) == 0
     text, err = capsys.readouterr()
     assert len(text.splitlines()) == 3 and "skipped" in err and "broken.jpg" in err
     rows = list(csv.DictReader((tmp_path / "out.csv").open()))
     assert len(rows) == 6 and rows[0]["rank"] == "1" and rows[0]["query"] == query_paths(city)[0].name
     assert rows[0]["id"] == "0"  # the city's query i shows place i
-    pairs = (tmp_path / "out.txt").read_text().splitlines()
-    assert len(pairs) == 6 and pairs[0].split() == [query_paths(city)[0].name, rows[0]["name"]]
+    pairs = [line.split() for line in (tmp_path / "out.txt").read_text().splitlines()]
+    assert len(pairs) == 6 and all((tmp_path.parent.parent / n).is_file() for pair in pairs for n in pair)
+    assert Path(pairs[0][0]).name == query_paths(city)[0].name and Path(pairs[0][1]).name == rows[0]["name"]
     geo = json.loads((tmp_path / "out.geojson").read_text())
     assert geo["type"] == "FeatureCollection" and len(geo["features"]) == 3
     lon, lat = geo["features"][0]["geometry"]["coordinates"]
@@ -87,6 +91,53 @@ def test_an_index_without_positions_answers_similar_images(tmp_path, city, capsy
     out = json.loads(capsys.readouterr().out)
     assert out["matches"][0]["name"] == q.name and out["matches"][0]["lat"] is None
     assert out["estimate"] is None and "none has a position (lat/lon) in the index" in out["abstain_reason"]
+
+
+def test_pairs_of_a_folder_against_its_own_index_feed_hloc_and_colmap_unchanged(tmp_path, city, capsys):
+    """Two images named alike in different subfolders stay two names; every name exists under the root
+    the log states; no image is paired with itself; each query keeps its top-k other images."""
+    folder = tmp_path / "photos"
+    db = sorted((city / "images" / "test" / "database").glob("*.jpg"))[:10]
+    for i, p in enumerate(db):
+        sub = folder / ("a" if i % 2 else "b")
+        sub.mkdir(parents=True, exist_ok=True)
+        shutil.copy(p, sub / ("x.jpg" if i in (0, 1) else f"img{i:02d}.jpg"))
+    assert cli(["index", str(folder), "--out", str(tmp_path / "idx"), "--no-cnn", "--preset", "small"]) == 0
+    pairs_file = tmp_path / "pairs.txt"
+    capsys.readouterr()
+    args = ["query", str(tmp_path / "idx"), str(folder), "--top-k", "3", "--pairs", str(pairs_file)]
+    assert cli(args) == 0
+    assert f"names are relative to {folder.resolve()} (--image-root)" in capsys.readouterr().err
+    # hloc's parser (match_features, pairs_from_retrieval): `q, db = line.split()` per line
+    pairs = [tuple(line.split()) for line in pairs_file.read_text().rstrip("\n").split("\n")]
+    assert all(len(p) == 2 for p in pairs) and len(pairs) == 10 * 3
+    assert all(a != b for a, b in pairs)  # no self-pairs
+    assert all((folder / n).is_file() for p in pairs for n in p)
+    assert {"a/x.jpg", "b/x.jpg"} <= {n for p in pairs for n in p}
+    assert all(sum(a == q for a, _ in pairs) == 3 for q in {a for a, _ in pairs})
+    # --image-root elsewhere: names relative to it; a root that does not hold both sides is refused
+    assert cli([*args, "--image-root", str(tmp_path)]) == 0
+    assert pairs_file.read_text().startswith("photos/")
+    assert cli([*args, "--image-root", str(folder / "a")]) == 2
+    assert "is not under it; give a folder that holds both sides" in capsys.readouterr().err
+    assert cli(["query", str(tmp_path / "idx"), str(folder), "--image-root", str(tmp_path)]) == 2
+    assert "--image-root names the folder of --pairs" in capsys.readouterr().err
+
+
+def test_global_descriptors_in_hlocs_layout(city_index, tmp_path, capsys):
+    h5py = pytest.importorskip("h5py")
+    out = tmp_path / "global.h5"
+    assert cli(["images", "export", str(city_index), "--out", str(out)]) == 0
+    with h5py.File(out, "r") as f:  # hloc's list_h5_names and get_descriptors read it this way
+        names = []
+        f.visititems(
+            lambda name, obj: (
+                names.append(obj.parent.name.strip("/")) if isinstance(obj, h5py.Dataset) else None
+            )
+        )
+        assert len(names) == 40 and all(n.endswith(".jpg") for n in names)
+        v = f[names[0]]["global_descriptor"][()]
+        assert v.dtype == "float32" and v.shape == (1920,) and abs(float((v**2).sum()) - 1) < 1e-3
 
 
 def _near(out, place_of_frame, tol=1):

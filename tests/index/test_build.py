@@ -11,7 +11,7 @@ from vpr import config
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
 from vpr.errors import DatasetError, VprIndexError
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import Index, build, extract
 from vpr.index.store import current_version
 from vpr.parallel import LocalEngine
@@ -25,7 +25,7 @@ def test_recall_on_synthetic_city(city_index, city, tmp_path):
         assert recall[(method, "exact")] >= 0.90, recall
     # the fusion weights follow real photographs, where the learned stream leads; on this synthetic
     # city RootSIFT leads, and decisive verification restores what the weighting gives up
-    for method in ("bovw", "vlad", "netvlad", "fused"):
+    for method in ("bovw", "vlad", "learned", "fused"):
         assert recall[(method, "rerank")] >= 0.95, recall
         assert recall[(method, "rerank")] >= recall[(method, "ann")], recall
 
@@ -40,7 +40,7 @@ def test_manifest_and_layout(city_index):
     # the learned descriptor by default: its model travels with the index, checksummed like the rest
     for rel in ("netvlad/model.onnx", "netvlad/vectors.npy", "netvlad/encoder.json"):
         assert len(manifest["files"][rel]["sha256"]) == 64
-    assert manifest["config"]["global"] == {"enabled": True, "colour": True}  # the city is in colour
+    assert manifest["config"]["learned"] == {"enabled": True, "colour": True}  # the city is in colour
     assert np.load(version / "netvlad" / "vectors.npy").shape == (40, 1920)
     assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
     assert all(r["path"].startswith("/") for r in Index.load(city_index).images)  # usable from any cwd
@@ -50,7 +50,7 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
     ds = load_dataset(city)
     ds.database = ds.database[:12]
     out = tmp_path / "small"
-    conf = config.resolve("default", {"global": {"enabled": False}})
+    conf = config.resolve("default", {"learned": {"enabled": False}})
     version = build.main(conf, ds, out, vocabulary=city_index, workers=1)
     manifest = json.loads((version / "manifest.json").read_text())
     assert manifest["vocabulary_from"] == str(city_index)
@@ -72,19 +72,19 @@ def test_vocabulary_reuse_and_resume(city_index, city, tmp_path, monkeypatch):
 def test_the_same_inputs_build_nothing_new(city, tmp_path, vpr_log):
     ds = load_dataset(city)
     ds.database = ds.database[:12]
-    conf = config.resolve("default", {"global": {"enabled": False}})
+    conf = config.resolve("default", {"learned": {"enabled": False}})
     out = tmp_path / "idx"
     v1 = build.main(conf, ds, out, workers=1)
     assert build.main(conf, ds, out, workers=1) == v1 and not (out / "v0002").exists()
     assert f"{out} is up to date: v0001 indexes the same images" in vpr_log.text
     # another option, another image list, or a changed file: a new version
     assert (
-        build.main(config.resolve("default", {"global": {"enabled": False}, "seed": 1}), ds, out).name
+        build.main(config.resolve("default", {"learned": {"enabled": False}, "seed": 1}), ds, out).name
         == "v0002"
     )
     ds.database = ds.database[:11]
     assert (
-        build.main(config.resolve("default", {"global": {"enabled": False}, "seed": 1}), ds, out).name
+        build.main(config.resolve("default", {"learned": {"enabled": False}, "seed": 1}), ds, out).name
         == "v0003"
     )
 
@@ -153,7 +153,7 @@ def test_a_rebuild_onto_unfolded_live_changes_is_refused_then_discards_them_with
 
     ds = load_dataset(city)
     first, rest = ds.database[:12], ds.database[12:16]
-    conf = config.resolve("small", {"global": {"enabled": False}})
+    conf = config.resolve("small", {"learned": {"enabled": False}})
     out = tmp_path / "idx"
     ds.database = first
     build.main(conf, ds, out, workers=1)

@@ -62,3 +62,36 @@ def test_image_table_reads_rows_on_demand(city_index, tmp_path):
     index = Index.load(city_index)
     assert index.pos_of_ids(np.array([0, 3, 10**9])).tolist() == [0, 3, -1]
     assert index.row(3)["id"] == 3 and index.get(10**9) is None
+
+
+def test_an_index_written_before_the_renames_loads_queries_and_compacts(index_copy, city, capsys):
+    """Manifests of earlier versions: `global` for the learned descriptor, the tie-break's extraction and
+    rule in one `tiebreak` section, no `query` section, `netvlad_from`; the vectors in netvlad/ as ever."""
+    import json
+
+    from vpr.cli import main as cli
+    from vpr.datasets import load_dataset
+    from vpr.index import Index, store
+
+    path = store.current_version(index_copy) / "manifest.json"
+    m = json.loads(path.read_text())
+    conf = m["config"]
+    conf["global"] = conf.pop("learned")
+    conf["tiebreak"] = {**conf.pop("xfeat"), "candidates": 4, "margin_sigma": 0.5, "min_inliers": 12}
+    del conf["query"]
+    m["netvlad_from"] = m.pop("learned_from")
+    path.write_text(json.dumps(m))
+    with Index.load(index_copy) as index:
+        assert "learned" in index.kinds and index.xfeat is not None
+        assert index.conf["query"]["tiebreak"]["margin_sigma"] == 0.5  # the rule it was built with
+    q = str(load_dataset(city).queries[2].path)
+    for method in ("netvlad", "learned"):
+        assert cli(["query", str(index_copy), q, "--method", method, "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["matches"][0]["id"] == 2
+    assert cli(["images", "rm", str(index_copy), "39"]) == 0  # a change to fold
+    assert cli(["compact", str(index_copy)]) == 0
+    new = json.loads((store.current_version(index_copy) / "manifest.json").read_text())
+    assert (
+        new["config"]["learned"] == conf["global"] and new["config"]["query"]["tiebreak"]["candidates"] == 4
+    )
+    assert new["learned_from"] == m["netvlad_from"] and "global" not in new["config"]

@@ -25,7 +25,7 @@ def test_page_headers_and_learned_method_listed(client):
     page = client.get("/")
     csp = page.headers["content-security-policy"]
     assert "default-src 'self'" in csp and "object-src 'none'" in csp
-    assert "netvlad" in client.get("/v1/index").json()["methods"]
+    assert "learned" in client.get("/v1/index").json()["methods"]
     # made-up HTTP methods do not become metric labels
     client.request("BREW", "/v1/query")
     assert 'method="BREW"' not in client.get("/metrics").text

@@ -101,7 +101,7 @@ def test_names_are_shown_as_text_and_every_method_is_listed(browser, city_index,
         wait = WebDriverWait(browser, 60)
         wait.until(ec.text_to_be_present_in_element((By.ID, "index-info"), "41 images"))
         options = [o.text for o in browser.find_elements(By.CSS_SELECTOR, "#method option")]
-        assert options[0] == "fused" and set(options) == {"fused", "bovw", "vlad", "netvlad"}
+        assert options[0] == "fused" and set(options) == {"fused", "bovw", "vlad", "learned"}
         browser.find_element(By.ID, "file").send_keys(str(flipped))
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
         first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]

@@ -39,7 +39,7 @@ def test_onnx_is_single_file_with_metadata_and_matches_torch(trained_model):
     assert parity(model, torch_model.eval(), grays) >= 0.9999
 
 
-def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
+def test_trained_model_index_query_and_serve_under_the_old_names(trained_model, city, tmp_path, capsys):
     from fastapi.testclient import TestClient
 
     from service.config import Settings
@@ -52,7 +52,7 @@ def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
     capsys.readouterr()
     assert cli(["query", str(index), str(q), "--method", "netvlad", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["matches"][0]["id"] == 6 and out["timings_ms"]["netvlad"] > 0
+    assert out["matches"][0]["id"] == 6 and out["timings_ms"]["learned"] > 0  # netvlad: learned's old name
     report_dir = tmp_path / "eval"
     # the model was trained on the city: its queries are refused, or scored with --allow-overlap
     args = ["eval", str(index), str(city), "--out", str(report_dir), "--methods", "netvlad,fused"]
@@ -62,7 +62,7 @@ def test_netvlad_index_query_and_serve(trained_model, city, tmp_path, capsys):
     report = json.loads((report_dir / "results.json").read_text())
     r1 = {(r["method"], r["stage"]): r["recall"]["1"] for r in report["results"]}
     assert report["queries_in_training"] == 40 and report["queries_in_database"] == 0
-    assert r1[("netvlad", "rerank")] >= 0.9 and r1[("fused", "rerank")] >= 0.9
+    assert r1[("learned", "rerank")] >= 0.9 and r1[("fused", "rerank")] >= 0.9
     shutil.copytree(index, tmp_path / "served")
     with TestClient(create_app(Settings(index=str(tmp_path / "served")))) as client:
         r = client.post("/v1/query", files={"image": ("q.jpg", q.read_bytes())}, data={"method": "netvlad"})

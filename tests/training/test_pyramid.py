@@ -10,7 +10,7 @@ from vpr.cli import main as cli
 from vpr.datasets import load_dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
-from vpr.evaluate import main as evaluate
+from vpr.evaluation import main as evaluate
 from vpr.index import Index, build
 
 torch = pytest.importorskip("torch", reason="the train extra (torch) is not installed")
@@ -38,9 +38,16 @@ def tuned(cities, tmp_path_factory):
 
 
 def _learned_recall(held, model, out):
-    conf = config.resolve("default", {"tiebreak": {"enabled": False}})
-    build.main(conf, load_dataset(held), out / "idx", netvlad=model)
-    report = evaluate(out / "idx", load_dataset(held), out / "eval", ("netvlad",), (1, 5), rerank=False)
+    conf = config.resolve("default", {"xfeat": {"enabled": False}})
+    build.main(conf, load_dataset(held), out / "idx", model=model)
+    report = evaluate(
+        out / "idx",
+        load_dataset(held),
+        out / "eval",
+        methods=("learned",),
+        recall_values=(1, 5),
+        rerank=False,
+    )
     row = next(r for r in report["results"] if r["stage"] == "exact")
     return row["recall"], out / "idx"
 
@@ -65,7 +72,7 @@ def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_p
         assert prov["training_set"] == load_dataset(cities[0]).name and prov["epochs"] == 4
         assert prov["training_images"] == 240 and prov["validation"]["recall@1"] == state["best"]["recall@1"]
         assert prov["options"]["head"] == "pyramid" and "validation:" in prov["split"]
-        assert index.netvlad.head is not None and index.netvlad.dim == 1920
+        assert index.learned.head is not None and index.learned.dim == 1920
     # and the evaluator refuses queries the model was trained on, as for any trained model
     assert cli(["eval", str(idx), str(cities[0]), "--out", str(tmp_path / "e"), "--limit", "3"]) == 2
 
@@ -75,7 +82,7 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
 
     from training.pyramid import PyramidHead, encoder_for
     from vpr.images import read_image
-    from vpr.netvlad import NetVLADEncoder
+    from vpr.learned import LearnedEncoder
 
     run, model = tuned
     ds = load_dataset(cities[1])
@@ -85,7 +92,7 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
     head.load_state_dict(load_file(run / "best.safetensors"))
     cells = [plain.cells(img) for img in images]
     expected = head([torch.from_numpy(np.stack([c[i] for c in cells])) for i in range(3)]).detach().numpy()
-    np.testing.assert_allclose(NetVLADEncoder(model)(images), expected, atol=1e-5)
+    np.testing.assert_allclose(LearnedEncoder(model)(images), expected, atol=1e-5)
     assert not np.allclose(plain(images), expected, atol=1e-3)  # the head changed the descriptor
 
 

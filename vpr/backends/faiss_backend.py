@@ -22,7 +22,7 @@ class FaissBackend(SearchBackend):
         super().__init__(view, section)
         self.ann = {}
         for kind in view.kinds():
-            path = view.dir / kind / "ann.faiss"
+            path = view.dir / search.stored(kind) / "ann.faiss"
             try:
                 self.ann[kind] = faiss.read_index(str(path))
             except RuntimeError as exc:
@@ -34,7 +34,7 @@ class FaissBackend(SearchBackend):
     def create(cls, conf, index_dir, staging, ids, latlon, vectors, bovw) -> dict:
         for kind, x in vectors.items():
             index = ann.build(x, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"])
-            faiss.write_index(index, str(Path(staging) / kind / "ann.faiss"))
+            faiss.write_index(index, str(Path(staging) / search.stored(kind) / "ann.faiss"))
         return {"name": cls.name}
 
     def global_search(self, kind: str, v: np.ndarray, k: int, prior: Prior | None):

@@ -21,7 +21,7 @@ import numpy as np
 from .. import ann, search
 from ..errors import BackendError, VprError, VprIndexError
 from ..log import logger
-from ..search import Prior
+from ..search import Prior, stored
 from .base import SearchBackend
 from .milvus_connect import (
     capabilities,
@@ -49,7 +49,8 @@ class MilvusBackend(SearchBackend):
         self.uri, self.collection = uri, section["collection"]
         # the collection of each descriptor kind: one for all (Milvus 2.4+), or one per kind on a Milvus
         # that allows one vector field per collection (2.3); older manifests: one for all
-        self.layout = section.get("collections") or {kind: self.collection for kind in view.vectors}
+        # (keyed by the kinds' stored names, as the fields are: vpr.search.stored)
+        self.layout = section.get("collections") or {stored(k): self.collection for k in view.vectors}
         self.names = sorted(set(self.layout.values()))
         self._pending = False  # a logged change that has not reached Milvus yet
         self.conf = {**section.get("params", {})}
@@ -79,12 +80,12 @@ class MilvusBackend(SearchBackend):
                 )
             self._call("load", self.client.load_collection, name)
         for kind, x in view.vectors.items():
-            name = self.layout.get(kind, self.collection)
+            name = self.layout.get(stored(kind), self.collection)
             fields = {f["name"]: f for f in self.client.describe_collection(name)["fields"]}
-            dim = fields.get(kind, {}).get("params", {}).get("dim")
+            dim = fields.get(stored(kind), {}).get("params", {}).get("dim")
             if dim is None or int(dim) != x.shape[1]:
                 raise VprIndexError(
-                    f"Milvus collection {name!r} has no {x.shape[1]}-d {kind!r} field "
+                    f"Milvus collection {name!r} has no {x.shape[1]}-d {stored(kind)!r} field "
                     f"(found {dim}); it does not belong to {view.dir}"
                 )
 
@@ -130,7 +131,8 @@ class MilvusBackend(SearchBackend):
                     caps.version,
                 )
             spec = {"name": name, "index": kind_index, "conf": mconf, "caps": caps}
-            layout = create_collections(client, pymilvus, spec, created, ids, latlon, vectors, bovw)
+            fields = {stored(k): x for k, x in vectors.items()}  # one field per kind, by its stored name
+            layout = create_collections(client, pymilvus, spec, created, ids, latlon, fields, bovw)
         except BaseException as exc:
             for cname in created:  # no version will refer to a half-filled collection
                 try:
@@ -198,7 +200,7 @@ class MilvusBackend(SearchBackend):
     def global_search(self, kind: str, v: np.ndarray, k: int, prior: Prior | None):
         ef = max(int(self.conf.get("ef", 256)), 2 * k + 16)
         params = {"ef": ef} if self.conf.get("index") == "HNSW" else {}
-        return self._search(kind, np.asarray(v, np.float32).tolist(), k, prior, params)
+        return self._search(stored(kind), np.asarray(v, np.float32).tolist(), k, prior, params)
 
     def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
         if not self.remote_bovw:
@@ -218,7 +220,9 @@ class MilvusBackend(SearchBackend):
             j = pos - view.num_base
             words, weights = view.live_bovw[j]
             for name in self.names:
-                vecs = {k: x[j] for k, x in view.live_vectors.items() if self.layout[k] == name}
+                vecs = {
+                    stored(k): x[j] for k, x in view.live_vectors.items() if self.layout[stored(k)] == name
+                }
                 out[name].append(
                     milvus_row(int(view.live_ids[j]), view.latlon[pos], vecs, words, weights, **flags)
                 )

@@ -85,7 +85,7 @@ def add_dataset_args(p) -> None:
 
 
 def add_verify_args(p) -> None:
-    """Shortlist and geometric re-ranking options, shared by `query` and `eval`."""
+    """Shortlist, re-ranking and query options, shared by `query` and `eval`."""
     from ..retrieval import SHORTLIST
 
     p.add_argument(
@@ -102,21 +102,36 @@ def add_verify_args(p) -> None:
     )
     p.add_argument(
         "--verify-mode",
-        default="auto",
         choices=("auto", "words", "descriptors"),
         help="tentative matches from shared visual words (fast) or descriptor matching; auto (default): "
         "descriptors when the index's vocabulary is too small for words",
     )
     p.add_argument(
         "--model",
-        default="homography",
         choices=("homography", "fundamental"),
-        help="geometric model fitted by RANSAC",
+        help="geometric model fitted by RANSAC (default homography)",
+    )
+    p.add_argument(
+        "--set",
+        metavar="JSON",
+        help='query options over the index\'s recorded ones (vpr.options), e.g. \'{"query": {"tiebreak": '
+        '{"margin_sigma": 2}, "fusion": {"weights": {"bovw": 0.2}}}}\'',
     )
 
 
-def verify_options(args) -> dict:
-    return {"mode": args.verify_mode, "model": args.model}
+def query_options(args) -> dict:
+    """The query options' overrides that --set and the verification flags make."""
+    given = json_option(args.set, "--set")
+    unknown = set(given) - {"query"}
+    if unknown:
+        raise VprError(f'--set: query options go under "query", got {sorted(unknown)}')
+    out = dict(given.get("query") or {})
+    if not isinstance(out, dict):
+        raise VprError('--set: "query" must be an object')
+    flags = {k: v for k, v in (("mode", args.verify_mode), ("model", args.model)) if v is not None}
+    if flags:
+        out["verification"] = {**out.get("verification", {}), **flags}
+    return out
 
 
 def training_module(name: str):

@@ -11,8 +11,8 @@ from .args import (
     add_verify_args,
     load_dataset_arg,
     positive_int,
+    query_options,
     recall_list,
-    verify_options,
 )
 
 
@@ -26,7 +26,11 @@ def register(sub) -> None:
     p.add_argument("index", help="index directory")
     p.add_argument("queries", help="query dataset (folder or file)")
     p.add_argument("--out", required=True, help="output folder for the report")
-    p.add_argument("--methods", help="comma-separated methods (default: all the index supports)")
+    p.add_argument(
+        "--methods",
+        help="comma-separated methods: bovw, vlad, learned, fused (default: all the index supports; "
+        "netvlad is accepted for learned)",
+    )
     recall = ",".join(map(str, RECALL_VALUES))
     p.add_argument(
         "--recall",
@@ -54,22 +58,20 @@ def register(sub) -> None:
 
 
 def run(args) -> None:
-    from .. import evaluate
+    from .. import evaluation
     from ..report import markdown_table
 
-    report = evaluate.main(
-        Path(args.index),
-        load_dataset_arg(args.queries, args),
-        Path(args.out),
-        tuple(args.methods.split(",")) if args.methods else None,
-        args.recall,
-        args.radius_m,
-        args.shortlist,
-        args.rerank,
-        args.limit,
-        verify_options(args),
+    options = evaluation.EvalOptions(
+        methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()) if args.methods else None,
+        recall_values=args.recall,
+        radius_m=args.radius_m,
+        shortlist=args.shortlist,
+        rerank=args.rerank,
+        limit=args.limit,
+        query=query_options(args),
         allow_overlap=args.allow_overlap,
         sequence=args.sequence,
     )
+    report = evaluation.main(Path(args.index), load_dataset_arg(args.queries, args), Path(args.out), options)
     print(markdown_table(report))
     print(f"wrote results.json, results.md, recall.png, pr.png, per_query.csv, failures/ to {args.out}")

@@ -68,15 +68,19 @@ def check_args(args) -> None:
     """Options that mean nothing for a sequence are refused, not ignored."""
     if args.show:
         raise ConfigError("--show draws one query: not with a sequence")
+    if args.pairs:
+        raise ConfigError("--pairs pairs query images with database images: not with a sequence")
     if args.lat is not None:
         raise ConfigError("a position prior (--lat/--lon) is not used when matching a sequence")
 
 
 def answer_sequence(args, index, retriever, source: Path) -> list[tuple[str, dict]]:
     """(frame name, answer) per frame, printed as they come (one JSON object per line with --json)."""
+    from ..retrieval import method_name
     from ..sequence import SequenceMatcher, answer_frame
 
-    kind = args.method if args.method in ("vlad", "netvlad") and args.method in index.kinds else None
+    method = method_name(args.method)
+    kind = method if method in ("vlad", "learned") and method in index.kinds else None
     stream = SequenceMatcher.for_index(index, kind, {"length": args.sequence or 10}).stream()
     if is_video(source):
         frames = ((name, img, "video") for name, img in video_frames(source, args.stride))

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VprError
-from ..log import visible
+from ..log import logger, visible
 from .args import latitude, longitude, positive_int
 
 
@@ -36,8 +36,22 @@ def register(sub) -> None:
     p.set_defaults(func=list_images)
     p = isub.add_parser("export", help="the global descriptors as a .npz of ids and vectors")
     p.add_argument("index", help="index directory")
-    p.add_argument("--kind", default="netvlad", help="vlad or netvlad (default netvlad, the learned one)")
-    p.add_argument("--out", required=True, help="output file (.npz: arrays ids [N], vectors [N, d])")
+    p.add_argument(
+        "--kind",
+        default="learned",
+        help="vlad or learned (default; netvlad is its old name)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output file: .npz (arrays ids [N], vectors [N, d]) or .h5 (hloc's global-features layout: a "
+        "group per image name holding `global_descriptor`, for hloc's pairs_from_retrieval; needs h5py)",
+    )
+    p.add_argument(
+        "--image-root",
+        metavar="DIR",
+        help=".h5: the folder image names are relative to (default: the deepest folder holding them all)",
+    )
     p.set_defaults(func=export)
     p = sub.add_parser(
         "versions",
@@ -60,9 +74,9 @@ def add(args) -> None:
         for path in map(Path, args.images):
             if not path.is_file():
                 raise VprError(f"{path}: no such file; nothing after it was added")
-            pos = None if args.lat is None else (args.lat, args.lon)
+            latlon = None if args.lat is None else (args.lat, args.lon)
             data = path.read_bytes()
-            new = additions.prepare(index, data, str(path), path.name, pos, hint="give --lat and --lon")
+            new = additions.prepare(index, data, str(path), path.name, latlon, hint="give --lat and --lon")
             image_id = index.add_prepared(new, data)
             print(f"added {path} as #{image_id}")
 
@@ -93,16 +107,44 @@ def list_images(args) -> None:
 def export(args) -> None:
     from ..index import Index
 
+    kind = {"netvlad": "learned"}.get(args.kind, args.kind)
     with Index.load(args.index) as index:
-        if args.kind not in index.kinds:
-            raise VprError(f"this index has no {args.kind!r} descriptors; it has {', '.join(index.kinds)}")
+        if kind not in index.kinds:
+            raise VprError(f"this index has no {kind!r} descriptors; it has {', '.join(index.kinds)}")
         live = np.nonzero(index.alive)[0]
         out = Path(args.out)
-        if out.suffix != ".npz" or not out.parent.is_dir():
-            raise VprError(f"--out {out}: needs a .npz file in a folder that exists")
-        vectors = index.vectors(args.kind)[live]
-        np.savez(out, ids=index.ids_of(live), vectors=vectors)
-        print(f"wrote {len(live)} {args.kind} descriptors ({vectors.shape[1]}-d) to {out}")
+        if out.suffix not in (".npz", ".h5", ".hdf5") or not out.parent.is_dir():
+            raise VprError(f"--out {out}: needs a .npz or .h5 file in a folder that exists")
+        vectors = index.vectors(kind)[live]
+        if out.suffix == ".npz":
+            np.savez(out, ids=index.ids_of(live), vectors=vectors)
+        else:
+            paths = [Path(index.row(int(p))["path"]) for p in live]
+            root = write_hloc_global(out, paths, vectors, args.image_root)
+            logger.info("image names in %s are relative to %s (--image-root)", out, root)
+        print(f"wrote {len(live)} {kind} descriptors ({vectors.shape[1]}-d) to {out}")
+
+
+def write_hloc_global(out: Path, paths: list[Path], vectors: np.ndarray, image_root: str | None) -> Path:
+    """hloc's global-features file: one group per image name (relative to the root) with its
+    `global_descriptor`; returns the root."""
+    import os
+
+    try:
+        import h5py
+    except ImportError:
+        raise VprError("an .h5 export needs h5py: pip install h5py (or the hloc extra: pip install -e '.[hloc]')") from None
+    resolved = [p.resolve() for p in paths]
+    root = Path(image_root).resolve() if image_root else Path(os.path.commonpath([str(p.parent) for p in resolved]))
+    outside = next((p for p in resolved if not p.is_relative_to(root)), None)
+    if outside is not None:
+        raise VprError(f"--image-root {image_root}: {outside} is not under it")
+    tmp = out.with_name(out.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for p, v in zip(resolved, vectors):
+            f.create_group(p.relative_to(root).as_posix()).create_dataset("global_descriptor", data=v.astype(np.float32))
+    os.replace(tmp, out)
+    return root
 
 
 def versions(args) -> None:

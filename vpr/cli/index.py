@@ -28,12 +28,16 @@ def register(sub) -> None:
         "image: 2-3x the RANSAC inliers on wide-baseline photos, ~4x the extraction time); small (a "
         "database of tens of images). Default: the preset of the index's current version, else default",
     )
-    p.add_argument("--set", help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'')
+    p.add_argument(
+        "--set",
+        help='JSON overrides, e.g. \'{"vlad": {"pca_dim": 128}}\'; its "query" section records the index\'s '
+        "default query options (vpr.options), which no image is extracted again for",
+    )
     p.add_argument("--vocabulary", help="reuse the vocabulary and PCA of another index (for small databases)")
     p.add_argument(
         "--model",
         "--netvlad",
-        dest="netvlad",
+        dest="model",
         metavar="MODEL.onnx",
         help="learned global descriptor from this model (`vpr train` + `vpr export`: the fine-tuned "
         "default, or a NetVLAD) instead of the default ImageNet EfficientNet-Lite0 GeM pyramid "
@@ -107,11 +111,11 @@ def overrides(args) -> dict:
     if args.address and args.engine != "ray":
         raise ConfigError("--address needs --engine ray")
     if args.no_cnn:
-        if args.netvlad:
+        if args.model:
             raise ConfigError("--no-cnn and --model exclude each other")
-        out["global"] = {**out.get("global", {}), "enabled": False}
+        out["learned"] = {**out.get("learned", {}), "enabled": False}
     if args.no_xfeat or args.no_cnn:
-        out["tiebreak"] = {**out.get("tiebreak", {}), "enabled": False}
+        out["xfeat"] = {**out.get("xfeat", {}), "enabled": False}
     return out
 
 
@@ -127,7 +131,7 @@ def run(args) -> None:
         Path(args.out),
         Path(args.vocabulary) if args.vocabulary else None,
         args.workers,
-        Path(args.netvlad) if args.netvlad else None,
+        Path(args.model) if args.model else None,
         engine=args.engine,
         address=args.address,
         force=args.force,

@@ -11,12 +11,12 @@ from tqdm import tqdm
 from ..errors import ConfigError, VprError
 from ..log import logger, visible
 from ..search import PRIOR_RADIUS_M
-from .args import add_verify_args, latitude, longitude, positive_float, positive_int, verify_options
+from .args import add_verify_args, latitude, longitude, positive_float, positive_int, query_options
 from .frames import answer_sequence, check_args, is_video
 
 
 def register(sub) -> None:
-    from ..retrieval import METHODS, TOP_K
+    from ..retrieval import METHOD_ALIASES, METHODS, TOP_K
 
     p = sub.add_parser(
         "query",
@@ -31,7 +31,12 @@ def register(sub) -> None:
     )
     p.add_argument("index", help="index directory")
     p.add_argument("image", help="query image file, a folder of them, or a video (matched as a sequence)")
-    p.add_argument("--method", default="fused", choices=METHODS, help="retrieval method (default fused)")
+    p.add_argument(
+        "--method",
+        default="fused",
+        choices=(*METHODS, *METHOD_ALIASES),
+        help="retrieval method (default fused; netvlad is the old name of learned)",
+    )
     p.add_argument("--top-k", type=positive_int, default=TOP_K, help=f"matches per query (default {TOP_K})")
     add_verify_args(p)
     p.add_argument("--lat", type=latitude, help="position prior: latitude")
@@ -53,7 +58,18 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (one per line for a folder)")
     p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
     p.add_argument("--csv", metavar="OUT.csv", help="write query, rank, id, name, score, inliers, lat, lon")
-    p.add_argument("--pairs", metavar="OUT.txt", help="write `query database` image pairs, top-k per query")
+    p.add_argument(
+        "--pairs",
+        metavar="OUT.txt",
+        help="write `query database` image pairs, top-k per query without self-pairs, for hloc's "
+        "match_features or COLMAP's matcher; names relative to --image-root",
+    )
+    p.add_argument(
+        "--image-root",
+        metavar="DIR",
+        help="the folder both sides of --pairs are named relative to (default: the deepest folder that "
+        "holds every query and every paired database image; said in the log)",
+    )
     p.add_argument("--geojson", metavar="OUT.geojson", help="write the position estimates as GeoJSON points")
     p.set_defaults(func=run)
 
@@ -68,9 +84,13 @@ def run(args) -> None:
     source = Path(args.image)
     if not source.exists():
         raise VprError(f"{source}: no such file or folder")
+    if args.image_root and not args.pairs:
+        raise ConfigError("--image-root names the folder of --pairs: give --pairs too")
     if args.sequence or is_video(source):
         _query_sequence(args, source)
         return
+    if args.stride != 1:
+        raise ConfigError("--stride picks frames of a sequence: give --sequence L or a video")
     many = source.is_dir()
     paths = list_images(source) if many else [source]
     if many and not paths:
@@ -83,7 +103,7 @@ def run(args) -> None:
         check_drawing_path(Path(args.show))
     _check_output_folders(args)
     index = Index.load(args.index)
-    retriever = Retriever(index, verify_options(args))
+    retriever = Retriever(index, query_options(args))
     answers = _answer(args, index, retriever, paths, source if many else source.parent, many)
     _write_outputs(args, answers)
 
@@ -97,7 +117,7 @@ def _query_sequence(args, source: Path) -> None:
         raise ConfigError(f"{source}: --sequence needs a folder of frames or a video file")
     _check_output_folders(args)
     index = Index.load(args.index)
-    _write_outputs(args, answer_sequence(args, index, Retriever(index, verify_options(args)), source))
+    _write_outputs(args, answer_sequence(args, index, Retriever(index, query_options(args)), source))
 
 
 def _check_output_folders(args) -> None:
@@ -122,14 +142,22 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -
             logger.warning("skipped %s", exc)
             continue
         wants = bool(args.show) or args.inliers
+        # with --pairs, one more than asked: the query's own image is not a pair
+        k = args.top_k + 1 if args.pairs else args.top_k
         res = retriever.query(
-            img, args.method, args.top_k, args.shortlist, args.rerank, prior=prior, return_inliers=wants
+            img, args.method, k, args.shortlist, args.rerank, prior=prior, return_inliers=wants
         )
+        pairs = [
+            Path(index.row(m.pos)["path"])
+            for m in res.matches
+            if not _same_file(path, index.row(m.pos)["path"])
+        ]
+        res.matches = res.matches[: args.top_k]
         if args.show:
             _show(args, index, retriever, img, res)
         out = result_to_dict(res, index, with_inliers=args.inliers)
         name = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
-        answers.append((name, out))
+        answers.append((name, out, path, pairs[: args.top_k]))
         if args.json:
             print(json.dumps({"query": name, **out}) if many else json.dumps(out, indent=2))
         elif many:
@@ -143,24 +171,61 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -
     return answers
 
 
-def _write_outputs(args, answers: list[tuple[str, dict]]) -> None:
+def _write_outputs(args, answers: list[tuple]) -> None:
+    """answers: (query name, answer) per query, with the query's path and its database pair paths when
+    the queries were images."""
     if args.csv:
         with Path(args.csv).open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["query", "rank", "id", "name", "score", "inliers", "lat", "lon"])
-            for name, out in answers:
+            for name, out, *_ in answers:
                 for rank, m in enumerate(out["matches"], 1):
                     w.writerow(
                         [name, rank, m["id"], m["name"], m["score"], m.get("inliers"), m["lat"], m["lon"]]
                     )
         logger.info("wrote the top %d of %d queries to %s", args.top_k, len(answers), args.csv)
     if args.pairs:
-        lines = [f"{name} {m['name']}" for name, out in answers for m in out["matches"]]
-        Path(args.pairs).write_text("".join(line + "\n" for line in lines))
-        logger.info("wrote %d image pairs to %s", len(lines), args.pairs)
+        _write_pairs(Path(args.pairs), [(q, db) for _, _, q, db in answers], args.image_root)
     if args.geojson:
-        Path(args.geojson).write_text(json.dumps(_geojson(answers), indent=1))
+        Path(args.geojson).write_text(json.dumps(_geojson([a[:2] for a in answers]), indent=1))
         logger.info("wrote the estimates of %d queries to %s", len(answers), args.geojson)
+
+
+def _same_file(query: Path, db_path: str) -> bool:
+    try:
+        return Path(db_path).resolve() == query.resolve()
+    except OSError:
+        return False
+
+
+def _write_pairs(out: Path, pairs: list[tuple[Path, list[Path]]], image_root: str | None) -> None:
+    """`query database` per line (hloc's pairs format, COLMAP's image-pairs matching), both names relative
+    to one root: image_root, else the deepest folder holding every image named."""
+    import os
+
+    every = [p.resolve() for q, dbs in pairs for p in (q, *dbs)]
+    if image_root is not None:
+        root = Path(image_root).resolve()
+        if not root.is_dir():
+            raise VprError(f"--image-root {image_root}: no such folder")
+        outside = next((p for p in every if not p.is_relative_to(root)), None)
+        if outside is not None:
+            raise VprError(
+                f"--image-root {image_root}: {outside} is not under it; give a folder that holds both sides"
+            )
+    else:
+        root = Path(os.path.commonpath([str(p.parent) for p in every])) if every else Path.cwd()
+    names = [
+        (q.resolve().relative_to(root).as_posix(), p.resolve().relative_to(root).as_posix())
+        for q, dbs in pairs
+        for p in dbs
+    ]
+    spaced = next((n for pair in names for n in pair if any(c.isspace() for c in n)), None)
+    if spaced is not None:
+        raise VprError(f"--pairs: {spaced!r} has a space, which hloc's and COLMAP's pairs format cannot hold")
+    lines = [f"{a} {b}" for a, b in names]
+    out.write_text("".join(line + "\n" for line in lines))
+    logger.info("wrote %d image pairs to %s; names are relative to %s (--image-root)", len(lines), out, root)
 
 
 def _geojson(answers: list[tuple[str, dict]]) -> dict:

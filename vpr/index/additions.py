@@ -7,12 +7,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ..datasets.exif import gps_from_bytes
 from ..errors import ImageError
 from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
-from .describe import QueryFeatures, describe
+from .describe import describe
+from .record import ImageFeatures
 
 STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
 
@@ -23,12 +22,8 @@ class Addition:
     them) and the extension its bytes are kept under."""
 
     row: dict
-    features: QueryFeatures
-    xfeat: tuple[np.ndarray, np.ndarray] | None
+    features: ImageFeatures
     ext: str
-
-    def __iter__(self):  # row, features, ext (as `prepare` returned them before)
-        yield from (self.row, self.features, self.ext)
 
 
 def prepare(
@@ -53,8 +48,9 @@ def prepare(
     if len(qf.kpts) == 0:
         raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
     xfeat = index.xfeat.extractor()(img) if index.xfeat is not None else None
+    features = ImageFeatures(qf.kpts, qf.desc, qf.learned, xfeat, qf.words, qf.vlad)
     ext = STORED_EXTENSIONS.get(sniff_format(data) or "") or Path(source).suffix.lstrip(".").lower() or "img"
-    return Addition(addition_row(name, latlon[0], latlon[1], heading, key), qf, xfeat, ext)
+    return Addition(addition_row(name, latlon[0], latlon[1], heading, key), features, ext)
 
 
 def addition_row(

@@ -24,9 +24,9 @@ from ..vlad import PCAWhitening
 from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
 from .live import LiveLog, writer_lock
+from .record import ExtractionFailure, ImageFeatures
 from .vocabulary import load_vocabulary, train_codebooks
-from .write import image_rows, search_vectors, version_manifest, write_arrays, write_global
-from .xfeat import XFeatFeatures
+from .write import Models, image_rows, search_vectors, version_manifest, write_version
 
 
 def main(
@@ -35,7 +35,7 @@ def main(
     out: Path,
     vocabulary: Path | None = None,
     workers: int | None = None,
-    netvlad: Path | None = None,
+    model: Path | None = None,
     engine: str = "local",
     address: str | None = None,
     force: bool = False,
@@ -43,8 +43,9 @@ def main(
     discard_changes: bool = False,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
-    With netvlad (an exported ONNX model) the index also holds NetVLAD descriptors. engine `local` runs
-    the per-image work (extraction, encoding, NetVLAD) on a process pool, `ray` as Ray actor calls on a
+    The learned descriptor is the default model's (vpr.models), or model's (an ONNX file of `vpr export`),
+    unless conf's `learned.enabled` is false. engine `local` runs
+    the per-image work (extraction, encoding, the learned descriptor) on a process pool, `ray` as Ray actor calls on a
     cluster (address) or a local Ray instance; both write the same index. When the current version
     already indexes the same images (paths, sizes, times, positions) with the same configuration and
     models, nothing is done and it is returned, unless force. preset: the name conf came from, recorded.
@@ -60,7 +61,7 @@ def main(
     refuse_out_inside(dataset, out)
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, out)
-    model, conf, about = global_model(conf, netvlad, dataset.database)
+    model, conf, about = global_model(conf, model, dataset.database)
     inputs = inputs_key(conf, dataset, vocabulary, model)
     with writer_lock(out, "vpr index", new=True):
         lineage = Lineage.of(out, discard_changes)
@@ -198,35 +199,36 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
     logger.debug("configuration %s", json.dumps(conf))
     work = work_dir(out, [im.path for im in images], work_key(conf, model))
     clock = _Stages()
-    colour = conf["global"]["colour"] if model is not None else None
+    colour = conf["learned"]["colour"] if model is not None else None
     xfeat = xfeat_options(conf, model)
-    paths = [im.path for im in images]
-    feats = extract_features(paths, conf["features"], work, engine, model, colour, xfeat)
+    feats = extract_features([im.path for im in images], conf["features"], work, engine, model, colour, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
-    ids = [i for i, f in zip(ids, feats) if not isinstance(f, str)]  # those of the readable images
-    books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([f[1] for _, f in kept], conf)
+    ids = [i for i, f in zip(ids, feats) if isinstance(f, ImageFeatures)]  # those of the readable images
+    records = [f for _, f in kept]
+    books = load_vocabulary(vocabulary) if vocabulary else train_codebooks([r.desc for r in records], conf)
     clock("vocabulary")
-    encoded = encode_all(engine, [f[:2] for _, f in kept], books)
+    encoded = encode_all(engine, records, books)
     if books.pca is None:
         books.pca = PCAWhitening.fit(np.stack([v for _, v in encoded]), conf["vlad"]["pca_dim"])
+    vlad = books.pca(np.stack([v for _, v in encoded]))
+    records = [r.encoded(w, v) for r, (w, _), v in zip(records, encoded, vlad)]
     clock("encode + PCA")
-    version = _publish(
-        out,
-        conf,
-        dataset,
-        kept,
-        failed,
-        books,
-        encoded,
+    models = Models(
         model,
-        vocabulary,
-        backend,
-        clock,
-        record,
-        xfeat,
-        ids,
+        {"colour": conf["learned"]["colour"]} if model is not None else None,
+        Path(xfeat["model"]) if xfeat else None,
+        {k: xfeat[k] for k in ("long_side", "max_keypoints")} if xfeat else None,
     )
+    provenance = {
+        "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
+        "vocabulary_from": str(vocabulary) if vocabulary else None,
+        "learned_from": str(model) if model else None,
+        "skipped": [f.path for f in failed],
+        **record,  # inputs (what the version was computed from), preset
+    }
+    rows = image_rows([im for im, _ in kept], ids)
+    version = _publish(out, conf, books, rows, records, models, backend, clock, provenance)
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
         "published %s: %d images, %d skipped, in %.1f s (%.1f images/s; %s)%s",
@@ -256,58 +258,39 @@ def _sized_to_data(conf: dict, books) -> str:
 
 
 def _publish(
-    out, conf, dataset, kept, failed, books, encoded, model, vocabulary, backend, clock, record, xfeat, ids
+    out, conf, books, rows, records: list[ImageFeatures], models: Models, backend, clock, provenance
 ) -> Path:
-    """Write the version's files into a staging folder, let the backend index its vectors, publish.
-    xfeat: the tie-break's extraction options (xfeat_options), or None; ids: the kept images' ids."""
+    """Write the version's files into a staging folder, let the backend index its vectors, publish;
+    provenance: what the manifest records of the inputs (dataset, vocabulary_from, learned_from, skipped, ...)."""
     staging = store.staging_dir(out)
     try:
-        rows, words = image_rows([im for im, _ in kept], ids), [w for w, _ in encoded]
-        kpts, desc = [f[0] for _, f in kept], [f[1] for _, f in kept]
-        vectors = {"vlad": books.pca(np.stack([v for _, v in encoded]))}
-        ivf = write_arrays(staging, conf, books, rows, kpts, desc, words, vectors["vlad"])
-        if model is not None:
-            vectors["netvlad"] = np.stack([f[2] for _, f in kept]).astype(np.float32)
-            write_global(staging, "netvlad", vectors["netvlad"], model, {"colour": conf["global"]["colour"]})
-        if xfeat is not None:
-            opts = {k: xfeat[k] for k in ("long_side", "max_keypoints")}
-            XFeatFeatures.write(staging / "xfeat", [f[3] for _, f in kept], Path(xfeat["model"]), opts)
+        ivf, vectors = write_version(staging, conf, books, rows, records, models)
         clock("write")
-        section = backend.create(conf, out, staging, *search_vectors(rows, words, ivf, vectors))
+        section = backend.create(conf, out, staging, *search_vectors(rows, records, ivf, vectors))
         clock(f"{backend.name} index")
         counts = {
-            "images": len(kept),
-            "skipped": len(failed),
-            "keypoints": int(sum(len(k) for k in kpts)),
+            "images": len(records),
+            "skipped": len(provenance["skipped"]),
+            "keypoints": int(sum(len(r.kpts) for r in records)),
             "bovw_words": books.bovw.size,
             "vlad_dim": int(books.pca.dim),
         }
-        manifest = version_manifest(
-            conf,
-            {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
-            counts,
-            section,
-            vocabulary_from=str(vocabulary) if vocabulary else None,
-            netvlad_from=str(model) if model else None,
-            skipped=[str(p) for p, _ in failed],
-            build_seconds={k: round(v, 1) for k, v in clock.times.items()},  # per stage, as logged
-            **record,  # inputs (what the version was computed from), preset
-        )
+        build_seconds = {k: round(v, 1) for k, v in clock.times.items()}  # per stage, as logged
+        manifest = version_manifest(conf, counts, section, build_seconds=build_seconds, **provenance)
         return store.publish(out, staging, manifest)
     except BaseException:
         store.discard(staging)
         raise
 
 
-def _readable(dataset, feats: list) -> tuple[list, list]:
-    """([(image, features)] of the images that could be read, [(path, error)] of the others)."""
-    images = dataset.database
-    failed = [(im.path, f) for im, f in zip(images, feats) if isinstance(f, str)]
-    for _, err in failed[:10]:
-        logger.warning("skipped %s", err)
-    kept = [(im, f) for im, f in zip(images, feats) if not isinstance(f, str)]
+def _readable(dataset, feats: list) -> tuple[list, list[ExtractionFailure]]:
+    """([(image, features)] of the images that could be read, the failures of the others)."""
+    failed = [f for f in feats if isinstance(f, ExtractionFailure)]
+    for f in failed[:10]:
+        logger.warning("skipped %s", f)
+    kept = [(im, f) for im, f in zip(dataset.database, feats) if isinstance(f, ImageFeatures)]
     if not kept:
-        raise DatasetError(f"{dataset.name}: none of the {len(images)} images could be read")
+        raise DatasetError(f"{dataset.name}: none of the {len(dataset.database)} images could be read")
     return kept, failed
 
 
@@ -331,27 +314,27 @@ class _Stages:
         return ", ".join(f"{k} {v:.1f} s" for k, v in self.times.items())
 
 
-def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None, dict, dict | None]:
+def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, dict, dict | None]:
     """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved, what the
     manifest records of the model: its name, whether it was trained, and a trained model's provenance)."""
-    if netvlad is None and not conf["global"]["enabled"]:
+    if model is None and not conf["learned"]["enabled"]:
         return None, conf, None
+    from ..learned import LearnedEncoder
     from ..models import default_model
-    from ..netvlad import NetVLADEncoder
 
-    model = Path(netvlad) if netvlad is not None else default_model()
-    enc = NetVLADEncoder(model)  # fails here, before any work, on a file that is not a model
-    colour = conf["global"]["colour"]
+    model = Path(model) if model is not None else default_model()
+    enc = LearnedEncoder(model)  # fails here, before any work, on a file that is not a model
+    colour = conf["learned"]["colour"]
     if colour == "auto":
         colour = enc.colour and not grey_database(images)
         if enc.colour and not colour:
             logger.info("the database images are greyscale: the learned descriptor sees grey queries too")
-    conf = {**conf, "global": {"enabled": True, "colour": bool(colour)}}
+    conf = {**conf, "learned": {"enabled": True, "colour": bool(colour)}}
     enc.colour = bool(colour)
     logger.info("learned descriptor: %s from %s", enc.describe(), model)
     about = {
-        "name": enc.meta.get("name", enc.kind),
-        "kind": enc.kind,
+        "name": enc.meta.get("name", enc.architecture),
+        "kind": enc.architecture,
         "trained": bool(enc.meta.get("trained")),
     }
     if enc.meta.get("provenance"):
@@ -362,7 +345,7 @@ def global_model(conf: dict, netvlad: Path | None, images) -> tuple[Path | None,
 def xfeat_options(conf: dict, model: Path | None) -> dict | None:
     """What the tie-break's XFeat extraction needs ({model, long_side, max_keypoints}), or None: the
     tie-break is off, or there is no learned descriptor whose near-ties it would break."""
-    t = conf["tiebreak"]
+    t = conf["xfeat"]
     if not t["enabled"] or model is None:
         return None
     from ..models import xfeat_model
@@ -372,7 +355,7 @@ def xfeat_options(conf: dict, model: Path | None) -> dict | None:
 
 def grey_database(images, sample: int = 16) -> bool:
     """Whether the database is greyscale, judged on up to sample images spread over it."""
-    from ..netvlad import is_grey
+    from ..learned import is_grey
 
     picks = images[:: max(1, len(images) // sample)][:sample]
     seen = []

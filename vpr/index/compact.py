@@ -9,11 +9,11 @@ import numpy as np
 
 from ..errors import VprError
 from ..log import logger
+from ..search import stored
 from . import store
 from .live import writer_lock
 from .loaded import Index
-from .write import search_vectors, version_manifest, write_arrays, write_global
-from .xfeat import XFeatFeatures
+from .write import Models, search_vectors, version_manifest, write_version
 
 
 def main(index_dir: Path) -> Path:
@@ -49,34 +49,30 @@ def _compact(index_dir: Path) -> Path:
 def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
     """Write the kept images (positions keep) as a new version of index_dir, through the same writer as
     `vpr index`, and publish it with the last folded sequence number and the next free id."""
-    feats = [index.features(int(p)) for p in keep]
-    vectors = {kind: index.vectors(kind, keep) for kind in index.kinds}
+    records = [index.record(int(p)) for p in keep]
     rows = index.rows([int(p) for p in keep])
-    has_desc = all(d is not None for _, _, d in feats)
+    learned = index.dir / stored("learned")
+    colour = index.learned_colour
+    models = Models(
+        learned / "model.onnx" if "learned" in index.kinds else None,
+        None if colour is None else {"colour": colour},
+        # the tie-break's features travel with their images
+        index.xfeat.folder / "model.onnx" if index.xfeat is not None else None,
+        index.xfeat.options if index.xfeat is not None else None,
+    )
     staging = store.staging_dir(Path(index_dir))
     try:
-        kpts, words = [np.asarray(k) for k, _, _ in feats], [np.asarray(w) for _, w, _ in feats]
-        desc = [np.asarray(d) for _, _, d in feats] if has_desc else None
-        ivf = write_arrays(staging, index.conf, index.books, rows, kpts, desc, words, vectors["vlad"])
-        if "netvlad" in vectors:
-            colour = index.netvlad_colour
-            encoder = None if colour is None else {"colour": colour}
-            write_global(
-                staging, "netvlad", vectors["netvlad"], index.dir / "netvlad" / "model.onnx", encoder
-            )
-        if index.xfeat is not None:  # the tie-break's features travel with their images
-            xfeat = [index.xfeat_features(int(p)) for p in keep]
-            x = index.xfeat
-            XFeatFeatures.write(staging / "xfeat", xfeat, x.folder / "model.onnx", x.options)
-        section = index.backend.fold(staging, *search_vectors(rows, words, ivf, vectors))
+        ivf, vectors = write_version(staging, index.conf, index.books, rows, records, models)
+        section = index.backend.fold(staging, *search_vectors(rows, records, ivf, vectors))
         m = index.manifest
+        keypoints = int(sum(len(r.kpts) for r in records))
         manifest = version_manifest(
-            m["config"],
-            m.get("dataset"),
-            {**m["counts"], "images": len(rows), "keypoints": int(sum(len(k) for k in kpts))},
+            index.conf,  # upgraded: older versions' sections under their current names
+            {**m["counts"], "images": len(rows), "keypoints": keypoints},
             section,
+            dataset=m.get("dataset"),
             vocabulary_from=m.get("vocabulary_from"),
-            netvlad_from=m.get("netvlad_from"),
+            learned_from=m.get("learned_from", m.get("netvlad_from")),
             skipped=m.get("skipped", []),
             compacted_from=index.version,
             folded_seq=index.live.seq,

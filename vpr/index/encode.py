@@ -49,7 +49,7 @@ class Encoded:
     vlad: np.ndarray
 
 
-def extract(extractor, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def extract_local(extractor, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(kpts [N, 4] float32, desc [N, D] uint8) of an image (BGR or grayscale; features see grey)."""
     f: Features = extractor(as_gray(img))
     return f.kpts, quantize_desc(f.desc)

@@ -1,5 +1,6 @@
-"""The per-image work of indexing, on an engine (process pool or Ray): decode once, extract local
-features and the learned global descriptor, then encode words and VLAD; cached in chunks for resume."""
+"""The per-image work of indexing, on an engine (process pool or Ray): decode once, extract the local
+features, the learned global descriptor and XFeat's (one `ImageFeatures` per image), then encode words and
+VLAD; cached in chunks for resume."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from tqdm import tqdm
 from ..errors import VprError
 from ..images import read_image
 from ..log import logger
-from .encode import Codebooks, encode, extract, make_extractor
+from ..ragged import Ragged, pack
+from .encode import Codebooks, encode, extract_local, make_extractor
+from .record import NO_XFEAT, ExtractionFailure, ImageFeatures
 
 CHUNK = 32
 _worker: dict = {}
@@ -33,30 +36,29 @@ def _init_extract(
 ) -> None:
     _single_thread()
     _worker["extractor"] = make_extractor(features_conf)
-    _worker["netvlad"] = _worker["xfeat"] = None
+    _worker["learned"] = _worker["xfeat"] = None
     if model is not None:
-        from ..netvlad import NetVLADEncoder
+        from ..learned import LearnedEncoder
 
-        _worker["netvlad"] = NetVLADEncoder(model, threads=1, colour=colour)
+        _worker["learned"] = LearnedEncoder(model, threads=1, colour=colour)
     if xfeat is not None:
         from ..features.xfeat import XFeatExtractor
 
         _worker["xfeat"] = XFeatExtractor(xfeat["model"], xfeat["long_side"], xfeat["max_keypoints"], 1)
 
 
-def _extract_chunk(paths: list[str]) -> list[tuple | str]:
-    """(kpts, desc uint8, global descriptor or None, XFeat (kpts, desc) or None) per image, from one
-    decode; an error string if the image cannot be read."""
-    out = []
+def _extract_chunk(paths: list[str]) -> list[ImageFeatures | ExtractionFailure]:
+    """Each image's features from one decode, or the failure that says why it cannot be read."""
+    out: list[ImageFeatures | ExtractionFailure] = []
     for p in paths:
         try:
             img = read_image(p)
-            kpts, desc = extract(_worker["extractor"], img)
-            g = _worker["netvlad"]([img])[0] if _worker["netvlad"] is not None else None
-            x = _worker["xfeat"](img) if _worker["xfeat"] is not None else None
-            out.append((kpts, desc, g, x))
+            kpts, desc = extract_local(_worker["extractor"], img)
+            learned = _worker["learned"]([img])[0] if _worker["learned"] is not None else None
+            xfeat = _worker["xfeat"](img) if _worker["xfeat"] is not None else None
+            out.append(ImageFeatures(kpts, desc, learned, xfeat))
         except VprError as exc:
-            out.append(str(exc))
+            out.append(ExtractionFailure(p, str(exc)))
     return out
 
 
@@ -76,10 +78,10 @@ def extract_features(
     model: Path | None = None,
     colour=None,
     xfeat: dict | None = None,
-) -> list:
-    """Per image (kpts, desc uint8, global descriptor or None, XFeat features or None) or an error
-    string; chunks already in work/ are reused (resume). With model (an ONNX global-descriptor model) the
-    same decode feeds the CNN, with xfeat ({model, long_side, max_keypoints}) XFeat."""
+) -> list[ImageFeatures | ExtractionFailure]:
+    """Each image's ImageFeatures (local features; the learned descriptor with model, an ONNX
+    global-descriptor model fed by the same decode; XFeat's with xfeat, {model, long_side, max_keypoints}),
+    or its ExtractionFailure; chunks already in work/ are reused (resume)."""
     work.mkdir(parents=True, exist_ok=True)
     chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
     todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
@@ -98,54 +100,45 @@ def extract_features(
     for i, res in zip(todo, results):
         _save_chunk(work / f"chunk_{i:06d}.npz", res)
     out = []
-    for i in range(len(chunks)):
-        out += _load_chunk(work / f"chunk_{i:06d}.npz")
+    for i, chunk in enumerate(chunks):
+        out += _load_chunk(work / f"chunk_{i:06d}.npz", [str(p) for p in chunk])
     return out
 
 
-def _save_chunk(path: Path, res: list) -> None:
-    ok = [r for r in res if not isinstance(r, str)]
-    counts = [len(r[0]) if not isinstance(r, str) else 0 for r in res]
-    errors = json.dumps([r if isinstance(r, str) else "" for r in res])
-    glob = [r[2] for r in ok if r[2] is not None]
-    xf = [r[3] for r in ok if r[3] is not None]
-    if xf and len(xf) == len(ok):
-        extra = {
-            "xcounts": np.array([len(k) for k, _ in xf], np.int64),
-            "xkpts": np.concatenate([k for k, _ in xf]),
-            "xdesc": np.concatenate([d for _, d in xf]),
-        }
-    else:
-        extra = {}
+def _save_chunk(path: Path, res: list[ImageFeatures | ExtractionFailure]) -> None:
+    """A chunk's records as ragged arrays (one row range per readable image) and the failures' reasons."""
+    ok = [r for r in res if isinstance(r, ImageFeatures)]
+    errors = json.dumps([r.reason if isinstance(r, ExtractionFailure) else "" for r in res])
+    arrays = {"errors": np.array(errors)}
+    arrays["offsets"], arrays["kpts"] = pack([r.kpts for r in ok], np.zeros((0, 4), np.float32))
+    arrays["desc"] = pack([r.desc for r in ok], np.zeros((0, 128), np.uint8))[1]
+    if ok and all(r.learned is not None for r in ok):
+        arrays["learned"] = np.stack([r.learned for r in ok])
+    if ok and all(r.xfeat is not None for r in ok):
+        arrays["xoffsets"], arrays["xkpts"] = pack([r.xfeat[0] for r in ok], NO_XFEAT[0])
+        arrays["xdesc"] = pack([r.xfeat[1] for r in ok], NO_XFEAT[1])[1]
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        counts=np.array(counts, np.int64),
-        errors=np.array(errors),
-        kpts=np.concatenate([r[0] for r in ok]) if ok else np.zeros((0, 4), np.float32),
-        desc=np.concatenate([r[1] for r in ok]) if ok else np.zeros((0, 128), np.uint8),
-        **({"glob": np.stack(glob)} if glob and len(glob) == len(ok) else {}),
-        **extra,
-    )
+    np.savez(tmp, **arrays)
     os.replace(tmp, path)
 
 
-def _load_chunk(path: Path) -> list:
+def _load_chunk(path: Path, paths: list[str]) -> list[ImageFeatures | ExtractionFailure]:
     with np.load(path, allow_pickle=False) as z:
-        counts, errors, kpts, desc = z["counts"], json.loads(str(z["errors"])), z["kpts"], z["desc"]
-        glob = z.get("glob", None)
-        xf = [z[n] for n in ("xcounts", "xkpts", "xdesc")] if "xcounts" in z.files else None
-    out, pos, k, xpos = [], 0, 0, 0
-    for n, err in zip(counts, errors):
+        a = {n: z[n] for n in z.files}
+    errors = json.loads(str(a["errors"]))
+    kpts, desc = Ragged(a["offsets"], a["kpts"]), Ragged(a["offsets"], a["desc"])
+    xfeat = (
+        (Ragged(a["xoffsets"], a["xkpts"]), Ragged(a["xoffsets"], a["xdesc"])) if "xoffsets" in a else None
+    )
+    out: list[ImageFeatures | ExtractionFailure] = []
+    k = 0
+    for p, err in zip(paths, errors):
         if err:
-            out.append(err)
+            out.append(ExtractionFailure(p, err))
             continue
-        x = None
-        if xf is not None:
-            m = int(xf[0][k])
-            x, xpos = (xf[1][xpos : xpos + m], xf[2][xpos : xpos + m]), xpos + m
-        out.append((kpts[pos : pos + n], desc[pos : pos + n], None if glob is None else glob[k], x))
-        pos += n
+        learned = a["learned"][k] if "learned" in a else None
+        x = (xfeat[0][k], xfeat[1][k]) if xfeat is not None else None
+        out.append(ImageFeatures(kpts[k], desc[k], learned, x))
         k += 1
     return out
 
@@ -159,8 +152,9 @@ def _encode_chunk(items: list) -> list:
     return [(e.words, e.vlad) for e in (encode(k, d, _worker["books"]) for k, d in items)]
 
 
-def encode_all(engine, items: list, books: Codebooks) -> list:
-    """(words, VLAD) of every (kpts, desc uint8) item, in order, on the engine."""
+def encode_all(engine, records: list[ImageFeatures], books: Codebooks) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(words, raw VLAD before PCA) of every record's local features, in order, on the engine."""
+    items = [(r.kpts, r.desc) for r in records]
     jobs = [items[i : i + CHUNK] for i in range(0, len(items), CHUNK)]
     out = []
     for res in run_jobs(
@@ -171,8 +165,9 @@ def encode_all(engine, items: list, books: Codebooks) -> list:
 
 
 def work_key(conf: dict, model: Path | None) -> list:
-    """What the cached per-image work depends on: the local features, the learned descriptor, XFeat's."""
-    return [conf["features"], conf["global"], None if model is None else str(model), conf["tiebreak"]]
+    """What the cached per-image work depends on: the local features, the learned descriptor, XFeat's
+    extraction (never a query option: trying another tie-break margin re-extracts nothing)."""
+    return [conf["features"], conf["learned"], None if model is None else str(model), conf["xfeat"]]
 
 
 def work_dir(out: Path, paths: list[Path], key) -> Path:

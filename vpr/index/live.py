@@ -27,6 +27,7 @@ import numpy as np
 from ..bovw import tfidf_vector
 from ..errors import StorageError, VprIndexError
 from ..log import logger
+from .record import NO_XFEAT, ImageFeatures
 from .store import fsync_path
 
 
@@ -96,10 +97,10 @@ class LiveSegment:
     seq: int = 0
     keys: dict[str, int] = field(default_factory=dict)  # idempotency key -> id of the addition it made
 
-    def apply(self, op: dict, feats: dict | None, idf: np.ndarray, sqrt_tf: bool) -> None:
+    def apply(self, op: dict, feats: ImageFeatures | None, idf: np.ndarray, sqrt_tf: bool) -> None:
         """One logged operation; an addition comes with its saved features (LiveLog.load_features)."""
         if op["op"] == "add":
-            missing = [k for k in self.kinds if k not in feats]
+            missing = [k for k in self.kinds if feats.vector(k) is None]
             if missing:
                 raise VprIndexError(
                     f"added image {op['id']} has no {'/'.join(missing)} descriptor; re-add it"
@@ -107,14 +108,13 @@ class LiveSegment:
             self.rows.append(op["row"])
             if op["row"].get("idempotency_key") is not None:
                 self.keys[op["row"]["idempotency_key"]] = int(op["id"])
-            self.kpts.append(feats["kpts"])
-            self.desc.append(feats["desc"])
-            none = (np.zeros((0, 2), np.float32), np.zeros((0, 64), np.int8))
-            self.xfeat.append((feats["xkpts"], feats["xdesc"]) if "xkpts" in feats else none)
-            self.words.append(feats["words"])
+            self.kpts.append(feats.kpts)
+            self.desc.append(feats.desc)
+            self.xfeat.append(feats.xfeat if feats.xfeat is not None else NO_XFEAT)
+            self.words.append(feats.words)
             for kind in self.kinds:
-                self.vectors.setdefault(kind, []).append(feats[kind].astype(np.float32))
-            self.bovw.append(tfidf_vector(feats["words"], idf, sqrt_tf))
+                self.vectors.setdefault(kind, []).append(feats.vector(kind).astype(np.float32))
+            self.bovw.append(tfidf_vector(feats.words, idf, sqrt_tf))
         elif op["op"] == "remove":
             self.removed.add(int(op["id"]))
         self.seq = max(self.seq, int(op["seq"]))
@@ -223,21 +223,18 @@ class LiveLog:
         """The uploaded bytes of an addition, durable before its log line."""
         write_durable(path, data)
 
-    def save_features(self, image_id: int, kpts, desc, words, vlad, netvlad=None, xfeat=None) -> None:
+    def save_features(self, image_id: int, features: ImageFeatures) -> None:
         import io
 
         buf = io.BytesIO()
-        extra = {} if netvlad is None else {"netvlad": netvlad}
-        if xfeat is not None:
-            extra.update(xkpts=xfeat[0], xdesc=xfeat[1])
-        np.savez(buf, kpts=kpts, desc=desc, words=words, vlad=vlad, **extra)
+        np.savez(buf, **features.to_arrays())
         write_durable(self.features_path(image_id), buf.getvalue())
 
-    def load_features(self, image_id: int) -> dict[str, np.ndarray]:
+    def load_features(self, image_id: int) -> ImageFeatures:
         path = self.features_path(image_id)
         try:
             with np.load(path, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
+                return ImageFeatures.from_arrays({k: z[k] for k in z.files})
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
             raise VprIndexError(f"{path}: features of added image {image_id} unreadable ({exc})") from None
 

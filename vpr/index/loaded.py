@@ -21,10 +21,11 @@ from ..backends import SearchBackend, get_backend
 from ..bovw import InvertedFile
 from ..errors import StorageError, VprIndexError
 from ..log import logger
-from ..search import Prior, SearchView
+from ..search import Prior, SearchView, stored
 from . import store
 from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
 from .live import LiveLog, LiveSegment
+from .record import ImageFeatures
 from .xfeat import XFeatFeatures
 
 
@@ -45,18 +46,19 @@ class Index:
             sqrt_tf=self.conf["bovw"]["sqrt_tf"],
         )
         vectors = {"vlad": store.load_array(version_dir / "vlad" / "vectors.npy", mmap=True)}
-        self.netvlad = None
-        if (version_dir / "netvlad").is_dir():
-            from ..netvlad import NetVLADEncoder
+        self.learned = None  # the learned descriptor's encoder, when the index has one
+        if (version_dir / stored("learned")).is_dir():
+            from ..learned import LearnedEncoder
 
-            vectors["netvlad"] = store.load_array(version_dir / "netvlad" / "vectors.npy", mmap=True)
-            self.netvlad = NetVLADEncoder(version_dir / "netvlad" / "model.onnx", colour=self.netvlad_colour)
+            folder = version_dir / stored("learned")
+            vectors["learned"] = store.load_array(folder / "vectors.npy", mmap=True)
+            self.learned = LearnedEncoder(folder / "model.onnx", colour=self.learned_colour)
         self.local = store.local_features(version_dir / "local")
         self.xfeat = XFeatFeatures.load(version_dir / "xfeat")  # the tie-break's features (vpr.tiebreak)
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
         sizes = {self.ivf.num_images, len(vectors["vlad"]), len(self.local.offsets) - 1}
-        sizes |= {len(self.xfeat.offsets) - 1} if self.xfeat is not None else set()
+        sizes |= {len(self.xfeat)} if self.xfeat is not None else set()
         if sizes != {self.num_base}:
             raise VprIndexError(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
@@ -80,9 +82,9 @@ class Index:
                 raise
 
     @property
-    def netvlad_colour(self) -> bool | None:
+    def learned_colour(self) -> bool | None:
         """The colour mode the index's learned descriptor was computed with (None: the model's default)."""
-        path = self.dir / "netvlad" / "encoder.json"
+        path = self.dir / stored("learned") / "encoder.json"
         return json.loads(path.read_text())["colour"] if path.is_file() else None
 
     @classmethod
@@ -265,10 +267,14 @@ class Index:
         if refresh:
             self._refresh()
 
-    def add(self, row, kpts, desc, words, vlad, image_bytes=None, ext="jpg", netvlad=None, xfeat=None) -> int:
-        """Add an image durably (features and bytes first, then the log line); returns its id."""
-        if "netvlad" in self.kinds and netvlad is None:  # refused before anything is written
-            raise VprIndexError("this index holds learned descriptors: an addition needs its netvlad vector")
+    def add(
+        self, row: dict, features: ImageFeatures, image_bytes: bytes | None = None, ext: str = "jpg"
+    ) -> int:
+        """Add an image durably (features and bytes first, then the log line); returns its id. features:
+        encoded with this index (words, VLAD) and carrying every global descriptor kind it holds."""
+        missing = [k for k in self.kinds if features.vector(k) is None]
+        if missing:  # refused before anything is written
+            raise VprIndexError(f"this index holds {'/'.join(missing)} descriptors: an addition needs them")
         image_id = self.next_id()
         row = {**row, "id": image_id}
         written = []
@@ -279,7 +285,7 @@ class Index:
                 self.log.save_image(path, image_bytes)
                 row["path"] = str(path.resolve())
             written.append(self.log.features_path(image_id))
-            self.log.save_features(image_id, kpts, desc, words, vlad, netvlad, xfeat)
+            self.log.save_features(image_id, features)
             op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
             self.log.append(op)
         except StorageError:
@@ -292,8 +298,14 @@ class Index:
 
     def add_prepared(self, new, image_bytes: bytes | None = None) -> int:
         """Add an image prepared by `vpr.index.additions.prepare` (its bytes kept when given); its id."""
-        f = new.features
-        return self.add(new.row, f.kpts, f.desc, f.words, f.vlad, image_bytes, new.ext, f.netvlad, new.xfeat)
+        return self.add(new.row, new.features, image_bytes, new.ext)
+
+    def record(self, pos: int) -> ImageFeatures:
+        """Everything the index keeps of the image at pos (what compaction writes again)."""
+        kpts, words, desc = self.features(pos)
+        vectors = {kind: self.vectors(kind, np.array([pos]))[0] for kind in self.kinds}
+        xfeat = self.xfeat_features(pos) if self.xfeat is not None else None
+        return ImageFeatures(kpts, desc, vectors.get("learned"), xfeat, words, vectors["vlad"])
 
     def added_with_key(self, key: str) -> int | None:
         """The id of the live addition made with this idempotency key, if any (kept until compaction)."""

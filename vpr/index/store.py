@@ -24,6 +24,7 @@ import numpy as np
 
 from ..datasets.exif import is_index_folder as is_index  # noqa: F401 - one definition, layer 0
 from ..errors import StorageError, VprIndexError
+from ..ragged import Ragged
 
 FORMAT = "vpr-index"
 FORMAT_VERSION = 1
@@ -319,23 +320,24 @@ def load_array(path: Path, mmap: bool = False) -> np.ndarray:
 
 @dataclass
 class LocalFeatures:
-    """Database keypoints/words/descriptors, concatenated; image i owns rows offsets[i]:offsets[i+1]."""
+    """Database keypoints/words/descriptors, one ragged array each over the same offsets."""
 
-    offsets: np.ndarray
-    kpts: np.ndarray
-    words: np.ndarray
-    desc: np.ndarray | None
+    kpts: Ragged
+    words: Ragged
+    desc: Ragged | None
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return self.kpts.offsets
 
     def get(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
-        return self.kpts[a:b], self.words[a:b], None if self.desc is None else self.desc[a:b]
+        return self.kpts[i], self.words[i], None if self.desc is None else self.desc[i]
 
 
 def local_features(folder: Path) -> LocalFeatures:
-    desc = folder / "desc.npy"
+    offsets, desc = load_array(folder / "offsets.npy"), folder / "desc.npy"
     return LocalFeatures(
-        load_array(folder / "offsets.npy"),
-        load_array(folder / "kpts.npy", True),
-        load_array(folder / "words.npy", True),
-        load_array(desc, True) if desc.is_file() else None,
+        Ragged(offsets, load_array(folder / "kpts.npy", True)),
+        Ragged(offsets, load_array(folder / "words.npy", True)),
+        Ragged(offsets, load_array(desc, True)) if desc.is_file() else None,
     )

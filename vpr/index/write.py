@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..bovw import InvertedFile, tfidf_vector
+from ..ragged import pack
+from ..search import stored
 from . import store
 from .encode import Codebooks
+from .record import ImageFeatures
+from .xfeat import XFeatFeatures
 
 
 def image_rows(images, ids: list[int] | None = None) -> list[dict]:
@@ -29,73 +33,72 @@ def image_rows(images, ids: list[int] | None = None) -> list[dict]:
     ]
 
 
-def write_arrays(
-    d: Path,
-    conf: dict,
-    books: Codebooks,
-    rows: list[dict],
-    kpts: list,
-    desc: list | None,
-    words: list,
-    vectors: np.ndarray,
-) -> InvertedFile:
-    """Every file of a version but the manifest and the backend's: codebooks, inverted file, VLAD vectors,
-    local features, rows. Returns the inverted file."""
+@dataclass(frozen=True)
+class Models:
+    """The models a version carries beside its arrays: the learned descriptor's ONNX file and the
+    options it ran with (colour), XFeat's ONNX file and its extraction options (long_side, max_keypoints)."""
+
+    learned: Path | None = None
+    learned_encoder: dict | None = None
+    xfeat: Path | None = None
+    xfeat_options: dict | None = None
+
+
+def write_version(
+    d: Path, conf: dict, books: Codebooks, rows: list[dict], records: list[ImageFeatures], models: Models
+) -> tuple[InvertedFile, dict[str, np.ndarray]]:
+    """Every file of a version but the manifest and the backend's: codebooks, inverted file, the global
+    descriptors of each kind, local and XFeat features, the image table; records (encoded, one per row)
+    in position order. Returns the inverted file and the vectors per kind the backend indexes."""
     for name, arr in books.arrays().items():
         store.save_array(d / "vocab" / f"{name}.npy", arr)
+    words = [r.words for r in records]
     ivf = InvertedFile.build(words, books.bovw.size, conf["bovw"]["sqrt_tf"], conf["bovw"]["stop_fraction"])
     for name, arr in ivf.arrays().items():
         store.save_array(d / "bovw" / f"{name}.npy", arr)
-    write_global(d, "vlad", vectors)
-    counts = np.array([len(k) for k in kpts], np.int64)
-    store.save_array(d / "local" / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
-    store.save_array(d / "local" / "kpts.npy", np.concatenate(kpts).astype(np.float32))
-    store.save_array(d / "local" / "words.npy", np.concatenate(words).astype(np.int32))
-    if conf["local"]["store_descriptors"] and desc is not None:
-        store.save_array(d / "local" / "desc.npy", np.concatenate(desc))
+    vectors = {"vlad": np.stack([r.vlad for r in records]).astype(np.float32)}
+    write_global(d, "vlad", vectors["vlad"])
+    if models.learned is not None:
+        vectors["learned"] = np.stack([r.learned for r in records]).astype(np.float32)
+        write_global(d, "learned", vectors["learned"], models.learned, models.learned_encoder)
+    offsets, kpts = pack([r.kpts for r in records], np.zeros((0, 4), np.float32), np.float32)
+    store.save_array(d / "local" / "offsets.npy", offsets)
+    store.save_array(d / "local" / "kpts.npy", kpts)
+    store.save_array(d / "local" / "words.npy", pack(words, np.zeros(0, np.int32), np.int32)[1])
+    if conf["local"]["store_descriptors"] and all(r.desc is not None for r in records):
+        store.save_array(
+            d / "local" / "desc.npy", pack([r.desc for r in records], np.zeros((0, 128), np.uint8))[1]
+        )
+    if models.xfeat is not None:
+        XFeatFeatures.write(d / "xfeat", [r.xfeat for r in records], models.xfeat, models.xfeat_options)
     store.write_images_db(d / "images.sqlite", rows)
-    return ivf
+    return ivf, vectors
 
 
 def write_global(
     d: Path, kind: str, vectors: np.ndarray, model: Path | None = None, encoder: dict | None = None
 ) -> None:
-    """kind/vectors.npy (and, for netvlad, the ONNX model that makes the vectors and the encoder options
-    it was run with); the backend indexes them."""
-    store.save_array(d / kind / "vectors.npy", vectors)
+    """KIND/vectors.npy under the kind's stored name (and, for the learned one, the ONNX model that makes
+    the vectors and the encoder options it was run with); the backend indexes them."""
+    folder = d / stored(kind)
+    store.save_array(folder / "vectors.npy", vectors)
     if model is not None:
-        shutil.copyfile(model, d / kind / "model.onnx")
+        shutil.copyfile(model, folder / "model.onnx")
     if encoder is not None:
-        (d / kind / "encoder.json").write_text(json.dumps(encoder))
+        (folder / "encoder.json").write_text(json.dumps(encoder))
 
 
-def search_vectors(rows: list[dict], words: list[np.ndarray], ivf: InvertedFile, vectors: dict):
+def search_vectors(rows: list[dict], records: list[ImageFeatures], ivf: InvertedFile, vectors: dict):
     """What a backend indexes (create / fold): ids, lat/lon [N, 2] NaN where unknown, the global
     descriptors per kind, and lazily the BoVW (words, unit weights) per image."""
     ids = np.array([r["id"] for r in rows], np.int64)
-    bovw = (tfidf_vector(w, np.asarray(ivf.idf), ivf.sqrt_tf) for w in words)
+    bovw = (tfidf_vector(r.words, np.asarray(ivf.idf), ivf.sqrt_tf) for r in records)
     return ids, store.row_latlon(rows), vectors, bovw
 
 
-def version_manifest(
-    conf: dict,
-    dataset: dict | None,
-    counts: dict,
-    backend: dict,
-    vocabulary_from: str | None = None,
-    netvlad_from: str | None = None,
-    skipped: list[str] | None = None,
-    **extra,
-) -> dict:
+def version_manifest(conf: dict, counts: dict, backend: dict, **provenance) -> dict:
     """The manifest of a version (store.publish adds format, version, packages and the file list);
-    extra: what compaction records (compacted_from, folded_seq, next_id)."""
-    return {
-        "config": conf,
-        "dataset": dataset,
-        "vocabulary_from": vocabulary_from,
-        "netvlad_from": netvlad_from,
-        "counts": counts,
-        "skipped": skipped or [],
-        **extra,
-        "backend": backend,
-    }
+    provenance: dataset, vocabulary_from, learned_from, skipped, and what compaction records
+    (compacted_from, folded_seq, next_id)."""
+    about = {"dataset": None, "vocabulary_from": None, "learned_from": None, "skipped": []} | provenance
+    return {"config": conf, **about, "counts": counts, "backend": backend}

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from ..features.xfeat import XFeatExtractor
+from ..ragged import Ragged, pack
 from . import store
+from .record import NO_XFEAT
 
 
 @dataclass
@@ -20,9 +22,8 @@ class XFeatFeatures:
     """Every database image's XFeat keypoints and int8 descriptors, memory-mapped (INDEX/vNNNN/xfeat/), and
     the options ({long_side, max_keypoints}) they were extracted with."""
 
-    offsets: np.ndarray
-    kpts: np.ndarray  # [total, 2] float32
-    desc: np.ndarray  # [total, 64] int8
+    kpts: Ragged  # [n, 2] float32 per image
+    desc: Ragged  # [n, 64] int8 per image
     folder: Path
     options: dict
     _extractor: XFeatExtractor | None = field(default=None, repr=False)
@@ -34,28 +35,28 @@ class XFeatFeatures:
             self._extractor = XFeatExtractor(self.folder / "model.onnx", o["long_side"], o["max_keypoints"])
         return self._extractor
 
+    def __len__(self) -> int:
+        return len(self.kpts)
+
     def get(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
-        a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
-        return np.asarray(self.kpts[a:b]), np.asarray(self.desc[a:b])
+        return np.asarray(self.kpts[pos]), np.asarray(self.desc[pos])
 
     @classmethod
     def load(cls, folder: Path) -> XFeatFeatures | None:
         if not (folder / "offsets.npy").is_file():
             return None
-        arrays = (store.load_array(folder / f"{n}.npy", mmap=True) for n in ("offsets", "kpts", "desc"))
-        return cls(*arrays, folder=folder, options=json.loads((folder / "extractor.json").read_text()))
+        offsets, kpts, desc = (
+            store.load_array(folder / f"{n}.npy", mmap=True) for n in ("offsets", "kpts", "desc")
+        )
+        options = json.loads((folder / "extractor.json").read_text())
+        return cls(Ragged(offsets, kpts), Ragged(offsets, desc), folder=folder, options=options)
 
     @staticmethod
     def write(folder: Path, feats: list[tuple[np.ndarray, np.ndarray]], model: Path, options: dict) -> None:
         """The arrays of feats (one (kpts, desc) per image, in position order), the model, the options."""
-        counts = np.array([len(k) for k, _ in feats], np.int64)
-        store.save_array(folder / "offsets.npy", np.concatenate([[0], np.cumsum(counts)]))
-        store.save_array(
-            folder / "kpts.npy",
-            np.concatenate([k for k, _ in feats] or [np.zeros((0, 2))]).astype(np.float32),
-        )
-        store.save_array(
-            folder / "desc.npy", np.concatenate([d for _, d in feats] or [np.zeros((0, 64))]).astype(np.int8)
-        )
+        offsets, kpts = pack([k for k, _ in feats], NO_XFEAT[0], np.float32)
+        store.save_array(folder / "offsets.npy", offsets)
+        store.save_array(folder / "kpts.npy", kpts)
+        store.save_array(folder / "desc.npy", pack([d for _, d in feats], NO_XFEAT[1], np.int8)[1])
         shutil.copyfile(model, folder / "model.onnx")
         (folder / "extractor.json").write_text(json.dumps(options))

@@ -24,7 +24,7 @@ def test_a_sequence_of_frames_answers_each_frame(client, city):
     assert [f["sequence_frames"] for f in frames] == [1, 2, 3, 4, 4, 4, 4, 4]
     assert [f["matches"][0]["id"] for f in frames] == list(range(10, 18))  # the city's ids are its places
     assert frames[-1]["position"]["lat"] == frames[-1]["matches"][0]["lat"] and len(frames[0]["matches"]) == 3
-    assert frames[0]["timings_ms"]["decode"] > 0 and frames[0]["timings_ms"]["netvlad"] > 0
+    assert frames[0]["timings_ms"]["decode"] > 0 and frames[0]["timings_ms"]["learned"] > 0
     bad = _frames(city, [1, 2]) + [("image", ("broken.jpg", b"\xff\xd8 not really", "image/jpeg"))]
     r = client.post("/v1/query/sequence", files=bad)
     assert r.status_code == 415 and r.json()["detail"].startswith("frame 3: broken.jpg"), r.text

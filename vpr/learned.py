@@ -131,7 +131,7 @@ def decode_head(text: str, parts: list[dict], where: Path) -> list[np.ndarray]:
     return head
 
 
-class NetVLADEncoder:
+class LearnedEncoder:
     """Images (BGR [H, W, 3] or grayscale [H, W] uint8) -> L2-normalised global descriptors [N, dim]."""
 
     def __init__(self, model_path: str | Path, threads: int | None = None, colour: bool | None = None):
@@ -141,12 +141,12 @@ class NetVLADEncoder:
         if "vpr" not in meta:
             raise ConfigError(f"{path}: not a vpr model export (no 'vpr' metadata)")
         self.meta = json.loads(meta["vpr"])
-        self.kind = self.meta.get("kind", "netvlad")
+        self.architecture = self.meta.get("kind", "netvlad")
         # NetVLAD exports were trained on the grey image; the pyramid sees colour unless told otherwise
-        default = self.kind == "feature-maps"
+        default = self.architecture == "feature-maps"
         self.colour = bool(self.meta.get("colour", default)) if colour is None else colour
         self.head = None  # a fine-tuned pyramid's learned matrices (vpr train), one per part
-        if self.kind == "feature-maps":
+        if self.architecture == "feature-maps":
             self.parts = self.meta["parts"]
             self.long_side = int(self.meta["long_side"])
             self.dim = sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in self.parts)
@@ -158,7 +158,7 @@ class NetVLADEncoder:
         self.path = path
 
     def describe(self) -> str:
-        if self.kind == "feature-maps":
+        if self.architecture == "feature-maps":
             grids = ", ".join(f"block {pt['block']} {pt['grid'][0]}x{pt['grid'][1]}" for pt in self.parts)
             tuned = ", fine-tuned by `vpr train`" if self.head is not None else ""
             return (
@@ -170,7 +170,7 @@ class NetVLADEncoder:
     def __call__(self, images: list[np.ndarray], batch: int = 8) -> np.ndarray:
         if not images:
             return np.zeros((0, self.dim), np.float32)
-        if self.kind == "feature-maps":  # sizes differ with the aspect ratio: one image per run
+        if self.architecture == "feature-maps":  # sizes differ with the aspect ratio: one image per run
             return np.stack([self._pyramid(img) for img in images])
         out = []
         for i in range(0, len(images), batch):

@@ -3,19 +3,19 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 from tqdm import tqdm
 
 from . import geo, holdout
 from .datasets import DEFAULT_RADIUS_M, Dataset, GeoImage, ground_truth
-from .errors import ConfigError, VprError, require_folder
+from .errors import VprError, require_folder
 from .images import read_image
 from .index import Index
 from .log import logger
@@ -28,14 +28,32 @@ from .metrics import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .retrieval import METHODS, SHORTLIST, PairCache, Retriever
+from .retrieval import METHODS, SHORTLIST, PairCache, Retriever, method_name
 from .sequence import rank_sequences, sequence_kind
 
 STAGE_NAMES = ("exact", "ann", "rerank")
 
 
+@dataclass(frozen=True)
+class EvalOptions:
+    """What `vpr eval` measures: the methods (None: every method the index supports), recall@N values,
+    the ground truth's radius, the shortlist re-ranked, whether to re-rank, the first `limit` queries only,
+    the query options' overrides (vpr.options), whether queries may overlap the database or the training
+    set, and a sequence length L for the `sequence` stage."""
+
+    methods: tuple[str, ...] | None = None
+    recall_values: tuple[int, ...] = RECALL_VALUES
+    radius_m: float = DEFAULT_RADIUS_M
+    shortlist: int = SHORTLIST
+    rerank: bool = True
+    limit: int | None = None
+    query: dict | None = None
+    allow_overlap: bool = False
+    sequence: int | None = None
+
+
 @dataclass
-class Run:
+class MethodRun:
     """Per (method, stage): the ranked positions, top-1 confidence and latency of every query."""
 
     method: str
@@ -65,12 +83,12 @@ def memory_report(index: Index) -> dict:
 
 
 def _evaluate_query(
-    retriever: Retriever, gray, runs: dict, methods, depth: int, shortlist: int, rerank: bool
+    retriever: Retriever, image, runs: dict, methods, depth: int, shortlist: int, rerank: bool
 ):
     t0 = time.perf_counter()
-    qf, _ = retriever.encode(gray)
+    qf, _ = retriever.encode(image)
     encode_ms = (time.perf_counter() - t0) * 1e3
-    descriptor = {"vlad": qf.vlad, "netvlad": qf.netvlad}
+    descriptor = {"vlad": qf.vlad, "learned": qf.learned}
     cache = PairCache()  # the methods of one query verify each pair once
     for method in methods:
         found = {}
@@ -91,55 +109,29 @@ def _evaluate_query(
     return descriptor
 
 
-def main(
-    index_path: Path,
-    queries: Dataset,
-    out: Path,
-    methods: tuple[str, ...] | None = None,
-    recall_values=RECALL_VALUES,
-    radius_m: float = DEFAULT_RADIUS_M,
-    shortlist: int = SHORTLIST,
-    rerank: bool = True,
-    limit: int | None = None,
-    verify: dict | None = None,
-    allow_overlap: bool = False,
-    sequence: int | None = None,
-) -> dict:
-    """Evaluate the queries of a dataset against an index; writes the report files into out.
-    methods None: every method the index supports (netvlad only when it holds NetVLAD descriptors).
-    Queries that are database images, or images the index's learned descriptor was trained on, are
-    refused (they would score themselves) unless allow_overlap. sequence L: also rank each query with
-    the L-1 frames before it in its traverse (stage `sequence`, see vpr.sequence)."""
+def main(index_path: Path, queries: Dataset, out: Path, options: EvalOptions | None = None, **fields) -> dict:
+    """Evaluate the queries of a dataset against an index; writes the report files into out. options
+    (or its fields by name): see EvalOptions. Queries that are database images, or images the index's
+    learned descriptor was trained on, are refused (they would score themselves) unless allow_overlap.
+    sequence L: also rank each query with the L-1 frames before it in its traverse (stage `sequence`,
+    see vpr.sequence)."""
+    o = dataclasses.replace(options or EvalOptions(), **fields)
     require_folder(Path(out), "--out")
-    bad = [m for m in methods or () if m not in METHODS]
-    if bad:
-        raise ConfigError(f"unsupported methods {bad}; valid: {{{','.join(METHODS)}}}")
+    methods = tuple(dict.fromkeys(method_name(m) for m in o.methods)) if o.methods else None
     with Index.load(index_path) as index:
-        opts = SimpleNamespace(
-            methods=methods,
-            recall_values=recall_values,
-            radius_m=radius_m,
-            shortlist=shortlist,
-            rerank=rerank,
-            limit=limit,
-            verify=verify,
-            allow_overlap=allow_overlap,
-            sequence=sequence,
-        )
-        return _evaluate(index, queries, out, opts)
+        return _evaluate(index, queries, out, dataclasses.replace(o, methods=methods))
 
 
-def _evaluate(index, queries, out, o: SimpleNamespace) -> dict:
-    """o: main's options (methods, recall_values, radius_m, shortlist, rerank, limit, verify,
-    allow_overlap, sequence)."""
-    methods = o.methods or tuple(m for m in METHODS if m != "netvlad" or index.netvlad is not None)
-    retriever = Retriever(index, o.verify)
+def _evaluate(index, queries, out, o: EvalOptions) -> dict:
+    methods = o.methods or tuple(m for m in METHODS if m != "learned" or index.learned is not None)
+    retriever = Retriever(index, o.query)
     qims = (queries.queries or queries.database)[: o.limit]
     if not qims:
         raise VprError(f"{queries.name}: no query images")
     db_images = index_images(index)
-    trained_on = index.netvlad.meta.get("trained_on", []) if index.netvlad is not None else []
-    overlap = holdout.check(db_images, qims, trained_on, o.allow_overlap)
+    trained_on = index.learned.meta.get("trained_on", []) if index.learned is not None else []
+    alive = [im for im, live in zip(db_images, index.alive.tolist()) if live]  # removed images are no overlap
+    overlap = holdout.check(alive, qims, trained_on, o.allow_overlap)
     gt_set = Dataset(queries.name, queries.format, queries.root, db_images, qims, queries.place_tolerance)
     try:
         positives = ground_truth(gt_set, o.radius_m)
@@ -147,7 +139,7 @@ def _evaluate(index, queries, out, o: SimpleNamespace) -> dict:
         raise VprError(f"cannot compute ground truth: {exc}") from None
     depth = max(o.recall_values)
     stages = STAGE_NAMES if o.rerank else STAGE_NAMES[:2]
-    runs = {(m, s): Run(m, s) for m in methods for s in stages}
+    runs = {(m, s): MethodRun(m, s) for m in methods for s in stages}
     t_start = time.perf_counter()
     failed, descriptors = _run_queries(retriever, qims, runs, methods, depth, o.shortlist, o.rerank)
     if o.sequence:
@@ -168,6 +160,8 @@ def _evaluate(index, queries, out, o: SimpleNamespace) -> dict:
         **overlap,
         "unreadable_queries": failed,
         "shortlist": o.shortlist,
+        # the query options every query ran with (the index's recorded ones with this run's overrides)
+        "query_options": {**retriever.options.conf, "verification": vars(retriever.options.verification)},
         "convention": "recall@N over queries with >= 1 positive; positives within radius_m (UTM metres) "
         "or sharing a place label; ties by lower database id; PR confidence = top-1 score "
         "(rerank: top-1 inliers), recall over all queries with positives",
@@ -186,18 +180,20 @@ def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: in
     failed, descriptors = [], []
     for q in tqdm(qims, desc="eval", unit="query"):
         try:
-            gray = read_image(q.path)
+            image = read_image(q.path)
         except VprError as exc:
             failed.append(str(exc))
-            gray = np.zeros((8, 8), np.uint8)  # no features: counted as a miss, as a real system would answer
-        descriptors.append(_evaluate_query(retriever, gray, runs, methods, depth, shortlist, rerank))
+            image = np.zeros(
+                (8, 8), np.uint8
+            )  # no features: counted as a miss, as a real system would answer
+        descriptors.append(_evaluate_query(retriever, image, runs, methods, depth, shortlist, rerank))
     return failed, descriptors
 
 
-def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, depth: int) -> Run:
+def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, depth: int) -> MethodRun:
     """The `sequence` stage (vpr.sequence) as a run; latency includes the query's own encoding."""
     kind = sequence_kind(index)
-    run = Run(f"{kind} x{length}", "sequence", sequence_length=length)
+    run = MethodRun(f"{kind} x{length}", "sequence", sequence_length=length)
     encode_ms = runs[next(iter(runs))].latency_ms  # the first stage's latency includes the encoding
     run.ranked, run.confidence, run.latency_ms = rank_sequences(
         index, kind, db_images, qims, descriptors, length, depth, encode_ms

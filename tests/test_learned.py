@@ -1,10 +1,10 @@
-"""vpr.netvlad: GeM pooling, the pyramid, resizing, colour detection."""
+"""vpr.learned: GeM pooling, the pyramid, resizing, colour detection."""
 
 import cv2
 import numpy as np
 import pytest
 
-from vpr.netvlad import gem_grid, gem_pyramid, is_grey, l2n, resize_long_side
+from vpr.learned import gem_grid, gem_pyramid, is_grey, l2n, resize_long_side
 
 
 def test_gem_grid_against_a_hand_computed_map():

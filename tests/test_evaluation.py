@@ -1,4 +1,4 @@
-"""vpr.evaluate: recall on real sets, queries without positives."""
+"""vpr.evaluation: recall on real sets, queries without positives."""
 
 import json
 
@@ -32,7 +32,7 @@ def test_real_sets_reach_the_targets_with_the_default_index(tmp_path):
     the XFeat tie-break among the learned descriptor's near-ties reaches (0.5 before re-ranking)."""
     from vpr import config
     from vpr.datasets import load_dataset
-    from vpr.evaluate import main as evaluate
+    from vpr.evaluation import main as evaluate
     from vpr.index import build
 
     targets = {"fordham_places": ("manifest.csv", 16 / 17, "1"), "gardens_point_sample": ("", 0.6, "1")}

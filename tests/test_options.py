@@ -1,0 +1,129 @@
+"""vpr.options: a query's options from the defaults, the index's recorded ones and the call's, each
+checked by name; and what they change in a query without rebuilding anything."""
+
+import json
+
+import pytest
+
+from vpr import config, options
+from vpr.cli import main as cli
+from vpr.datasets import load_dataset
+from vpr.errors import ConfigError
+from vpr.images import read_image
+from vpr.index import Index
+from vpr.index.extract import work_key
+from vpr.retrieval import Retriever
+
+
+def test_layers_apply_in_order_and_the_plain_section_is_kept():
+    recorded = {"tiebreak": {"margin_sigma": 2.0}, "decisive_ratio": 2.0}
+    o = options.resolve(recorded, {"tiebreak": {"margin_sigma": 0.5}})
+    assert o.tiebreak["margin_sigma"] == 0.5 and o.decisive_ratio == 2.0  # the call wins, the rest stays
+    assert o.tiebreak["candidates"] == options.default_conf["tiebreak"]["candidates"]
+    assert o.with_overrides(None) is o and o.with_overrides({}) is o
+    assert o.with_overrides({"consistent_m": 10}).consistent_m == 10.0 and o.consistent_m == 50.0
+    assert json.loads(json.dumps(o.conf)) == o.conf  # what results.json records
+
+
+def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
+    o = options.resolve({"fusion": {"weights": {"netvlad": 0.7}}})
+    assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1}
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ({"tiebreak": {"margin_sigma": -1}}, "query.tiebreak.margin_sigma"),
+        ({"fusion": {"k": 0}}, "query.fusion.k"),
+        ({"fusion": {"weights": {"bovw": -0.1}}}, "query.fusion.weights.bovw"),
+        ({"fusion": {"weights": {"sift": 1}}}, "unknown query key 'sift'"),
+        ({"decisive": 2}, "unknown query key 'decisive'"),
+        ({"verification": {"model": "affine"}}, "unknown geometric model 'affine'"),
+        ({"tiebreak": 3}, "query.tiebreak"),
+    ],
+)
+def test_a_bad_option_is_refused_by_name(bad, message):
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+        options.resolve(bad)
+
+
+def test_the_verification_mode_auto_is_resolved_from_the_index():
+    assert options.resolve(index_facts=(100, True)).verification.mode == "descriptors"
+    assert options.resolve(index_facts=(65536, True)).verification.mode == "words"
+
+
+def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way():
+    a = config.resolve("default")
+    b = config.resolve("default", {"query": {"tiebreak": {"margin_sigma": 3.0}}})
+    assert work_key(a, None) == work_key(b, None)  # another margin re-extracts nothing
+    assert work_key(a, None) != work_key(config.resolve("default", {"xfeat": {"max_keypoints": 512}}), None)
+    old = {k: v for k, v in a.items() if k not in ("learned", "xfeat", "query")}
+    old |= {"global": {"enabled": True, "colour": True}}
+    old |= {
+        "tiebreak": {
+            "enabled": True,
+            "long_side": 640,
+            "max_keypoints": 1024,
+            "candidates": 4,
+            "margin_sigma": 0.75,
+            "min_inliers": 12,
+        }
+    }
+    up = config.upgrade(old)
+    assert up["learned"] == {"enabled": True, "colour": True} and "global" not in up and "tiebreak" not in up
+    assert up["xfeat"] == {"enabled": True, "long_side": 640, "max_keypoints": 1024}
+    assert up["query"]["tiebreak"] == {
+        "enabled": True,
+        "candidates": 4,
+        "margin_sigma": 0.75,
+        "min_inliers": 12,
+    }
+
+
+def test_a_calls_options_change_its_query_only(city_index, city):
+    """The tie-break runs per call with the call's options; the retriever's own stay as they were."""
+    with Index.load(city_index) as index:
+        r = Retriever(index)
+        qf, _ = r.encode(read_image(load_dataset(city).queries[5].path))
+        found = r.shortlist(qf, "fused", 20)
+        # nothing verified (0 candidates), so nothing is decisive and the tie-break decides
+        wide = r.rerank(qf, found, 0, options={"tiebreak": {"margin_sigma": 50.0}})
+        off = r.rerank(qf, found, 0, options={"tiebreak": {"enabled": False}})
+        assert all(m.xfeat_inliers is not None for m in wide.matches[:5]) and wide.tiebreak_ms > 0
+        assert all(m.xfeat_inliers is None for m in off.matches) and off.tiebreak_ms == 0
+        assert r.options.tiebreak["margin_sigma"] == 1.0
+        # the fusion weights reorder fused candidates without a rebuild
+        only_learned = r.shortlist(qf, "fused", 20, options={"fusion": {"weights": {"bovw": 0, "vlad": 0}}})
+        learned = r.shortlist(qf, "learned", 20)
+        assert only_learned.positions.tolist() == learned.positions.tolist()
+
+
+def test_recorded_defaults_per_call_overrides_and_their_record_in_results(index_copy, city, tmp_path, capsys):
+    from vpr.index import store
+
+    manifest = store.current_version(index_copy) / "manifest.json"
+    data = json.loads(manifest.read_text())
+    data["config"]["query"]["decisive_ratio"] = 3.0  # as `vpr index --set '{"query": ...}'` records it
+    manifest.write_text(json.dumps(data))
+    with Index.load(index_copy) as index:
+        assert Retriever(index).options.decisive_ratio == 3.0
+    out = tmp_path / "eval"
+    args = ["eval", str(index_copy), str(city), "--out", str(out), "--limit", "3", "--methods", "learned"]
+    assert cli([*args, "--set", '{"query": {"consistent_m": 20}}', "--verify-mode", "descriptors"]) == 0
+    recorded = json.loads((out / "results.json").read_text())["query_options"]
+    assert recorded["decisive_ratio"] == 3.0 and recorded["consistent_m"] == 20
+    assert recorded["verification"]["mode"] == "descriptors"
+    q = str(load_dataset(city).queries[0].path)
+    capsys.readouterr()
+    assert cli(["query", str(index_copy), q, "--set", '{"query": {"tiebreak": {"margin_sigma": -1}}}']) == 2
+    assert "query.tiebreak.margin_sigma must be" in capsys.readouterr().err
+    assert cli(["query", str(index_copy), q, "--set", '{"tiebreak": {}}']) == 2
+    assert 'query options go under "query"' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["learned", "netvlad"])
+def test_the_learned_method_under_its_name_and_its_old_one(city_index, city, capsys, method):
+    q = str(load_dataset(city).queries[6].path)
+    assert cli(["query", str(city_index), q, "--method", method, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["matches"][0]["id"] == 6 and out["timings_ms"]["learned"] > 0

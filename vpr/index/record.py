@@ -1,0 +1,62 @@
+"""One image's features as the index keeps them, the same record from extraction to the chunk cache, a
+version's arrays, the live log and compaction; and the failure that names an image that could not be read.
+
+Adding a descriptor kind means a field here (and its arrays in `to_arrays`/`from_arrays`), not a parameter
+in every signature along the way."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..search import stored
+
+NO_XFEAT = (np.zeros((0, 2), np.float32), np.zeros((0, 64), np.int8))
+
+
+@dataclass
+class ImageFeatures:
+    """kpts [N, 4] float32 and desc [N, D] uint8 (None: not stored) of the local features; the learned
+    descriptor [d]; XFeat's (kpts [M, 2], desc [M, 64] int8) for the tie-break; and, once encoded with an
+    index's codebooks, the visual words [N] and the PCA-whitened VLAD [d']."""
+
+    kpts: np.ndarray
+    desc: np.ndarray | None
+    learned: np.ndarray | None = None
+    xfeat: tuple[np.ndarray, np.ndarray] | None = None
+    words: np.ndarray | None = None
+    vlad: np.ndarray | None = None
+
+    def encoded(self, words: np.ndarray, vlad: np.ndarray) -> ImageFeatures:
+        return replace(self, words=words, vlad=vlad)
+
+    def vector(self, kind: str) -> np.ndarray | None:
+        """The global descriptor of a kind (vlad, learned)."""
+        return {"vlad": self.vlad, "learned": self.learned}[kind]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The named arrays of one image (an addition's file in the live log); the learned descriptor under
+        its stored name (vpr.search.stored)."""
+        out = {"kpts": self.kpts, "words": self.words, "vlad": self.vlad}
+        out |= {"desc": self.desc} if self.desc is not None else {}
+        out |= {stored("learned"): self.learned} if self.learned is not None else {}
+        out |= {"xkpts": self.xfeat[0], "xdesc": self.xfeat[1]} if self.xfeat is not None else {}
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ImageFeatures:
+        learned = a.get(stored("learned"), a.get("learned"))
+        xfeat = (a["xkpts"], a["xdesc"]) if "xkpts" in a else None
+        return cls(a["kpts"], a.get("desc"), learned, xfeat, a.get("words"), a.get("vlad"))
+
+
+@dataclass(frozen=True)
+class ExtractionFailure:
+    """An image the indexer could not read: its path and why (the error's one line)."""
+
+    path: str
+    reason: str
+
+    def __str__(self) -> str:
+        return self.reason if self.path in self.reason else f"{self.path}: {self.reason}"

@@ -1,0 +1,124 @@
+"""The options of a query: everything the pipeline decides after the search that is not in the index's
+files, in one `query` section with its `default_conf`.
+
+Resolved per query from three layers: these defaults, the index's recorded ones (`vpr index --set
+'{"query": ...}'`, kept in its manifest), and the call's own (`vpr query/eval --set '{"query": ...}'`, the
+service's form field `options`). Changing one never means rebuilding or re-extracting anything;
+`vpr eval` records what it used in results.json, and `python -m bench.run sweep` tries values on cached
+indexes.
+
+- fusion: the `fused` method's weighted reciprocal-rank fusion (vpr.fusion): each stream's weight, its
+  constant k (plain_k without the learned stream: BoVW and VLAD equal), the depth every stream is fused at.
+- decisive_ratio, consistent_m: when a verified candidate may move to the top, and which verified
+  matches support one position (vpr.rerank).
+- tiebreak: XFeat among the learned descriptor's near-ties (vpr.tiebreak): the first `candidates`, the
+  margin in standard deviations, the inliers a winner needs.
+- verification: matching and RANSAC (vpr.verify).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule
+from .registry import merge
+from .verify import default_conf as verify_default
+from .verify import resolve_mode, verify_conf
+
+# the streams `fused` can fuse; "netvlad" is accepted for "learned" (the method's name before 0.9)
+STREAMS = ("learned", "bovw", "vlad")
+ALIASES = {"netvlad": "learned"}
+
+default_conf = {
+    # measured reliability (README, "Quality"): on real photos the learned descriptor is far ahead, so the
+    # local-feature streams only break its near-ties (a small k makes the top ranks dominate); without it
+    # (--no-cnn) BoVW and VLAD weigh the same with the classic k (Cormack et al. 2009)
+    "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
+    "decisive_ratio": 1.5,  # a verified candidate's inliers >= this times every rival's
+    "consistent_m": 50.0,  # verified matches within this distance of the best one support it
+    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12},
+    "verification": dict(verify_default),
+}
+
+RULES = {
+    "fusion.k": number_rule(0, open_lo=True),
+    "fusion.plain_k": number_rule(0, open_lo=True),
+    "fusion.depth": int_rule(1),
+    "decisive_ratio": number_rule(1),
+    "consistent_m": number_rule(0),
+    "tiebreak.enabled": FLAG_RULE,
+    "tiebreak.candidates": int_rule(2),
+    "tiebreak.margin_sigma": number_rule(0, 100),
+    "tiebreak.min_inliers": int_rule(1),
+}
+
+
+def canonical(overrides: dict | None) -> dict:
+    """overrides with the old stream name (netvlad) in fusion weights spelled the new way."""
+    out = copy.deepcopy(overrides or {})
+    weights = out.get("fusion", {}).get("weights") if isinstance(out.get("fusion"), dict) else None
+    if isinstance(weights, dict):
+        out["fusion"]["weights"] = {ALIASES.get(k, k): v for k, v in weights.items()}
+    return out
+
+
+@dataclass(frozen=True)
+class QueryOptions:
+    """One query's resolved options (see the module); `conf` is the plain section, as recorded."""
+
+    conf: dict
+    verification: SimpleNamespace = field(repr=False)
+
+    @property
+    def fusion(self) -> dict:
+        return self.conf["fusion"]
+
+    @property
+    def tiebreak(self) -> dict:
+        return self.conf["tiebreak"]
+
+    @property
+    def decisive_ratio(self) -> float:
+        return float(self.conf["decisive_ratio"])
+
+    @property
+    def consistent_m(self) -> float:
+        return float(self.conf["consistent_m"])
+
+    @property
+    def min_inliers(self) -> int:
+        return int(self.verification.min_inliers)
+
+    def with_overrides(self, overrides: dict | None) -> QueryOptions:
+        """These options with a call's overrides applied (self when there are none)."""
+        return self if not overrides else resolve(self.conf, overrides, index_facts=self._index_facts)
+
+    _index_facts: tuple = field(default=(0, False), repr=False, compare=False)
+
+
+def check(conf: dict) -> dict:
+    """conf, once every value is one its step accepts (ConfigError naming the key `query.KEY` otherwise)."""
+    try:
+        check_rules(conf, RULES)
+    except ConfigError as exc:
+        raise ConfigError(f"query.{exc}") from None
+    weights = conf["fusion"]["weights"]
+    for name, w in weights.items():
+        if not is_number(w, 0):
+            raise ConfigError(f"query.fusion.weights.{name} must be a number >= 0, got {w!r}")
+    verify_conf(conf["verification"])
+    return conf
+
+
+def resolve(*layers: dict | None, index_facts: tuple[int, bool] = (0, False)) -> QueryOptions:
+    """The options of default_conf with each layer's overrides applied in turn (unknown keys fail with the
+    valid ones); index_facts (vocabulary words, stored descriptors) resolve the verification mode `auto`."""
+    conf = default_conf
+    for layer in layers:
+        conf = merge(conf, canonical(layer), "query")
+    check(conf)
+    verification = verify_conf(conf["verification"])
+    verification.mode = resolve_mode(verification.mode, *index_facts)
+    return QueryOptions(conf, verification, index_facts)
