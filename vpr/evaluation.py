@@ -130,13 +130,13 @@ def _evaluate(index, queries, out, o: EvalOptions) -> dict:
         raise VprError(f"{queries.name}: no query images")
     db_images = index_images(index)
     trained_on = index.learned.meta.get("trained_on", []) if index.learned is not None else []
-    alive = [im for im, live in zip(db_images, index.alive.tolist()) if live]  # removed images are no overlap
-    overlap = holdout.check(alive, qims, trained_on, o.allow_overlap)
     gt_set = Dataset(queries.name, queries.format, queries.root, db_images, qims, queries.place_tolerance)
-    try:
+    try:  # first: without ground truth nothing else about the queries matters
         positives = ground_truth(gt_set, o.radius_m)
     except ValueError as exc:
         raise VprError(f"cannot compute ground truth: {exc}") from None
+    alive = [im for im, live in zip(db_images, index.alive.tolist()) if live]  # removed images are no overlap
+    overlap = holdout.check(alive, qims, trained_on, o.allow_overlap)
     depth = max(o.recall_values)
     stages = STAGE_NAMES if o.rerank else STAGE_NAMES[:2]
     runs = {(m, s): MethodRun(m, s) for m in methods for s in stages}

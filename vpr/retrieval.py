@@ -289,7 +289,7 @@ class Retriever:
         timings["shortlist"] = (time.perf_counter() - t0) * 1e3
         estimate, reason = None, None
         if len(found) == 0:
-            matches, reason = [], "no candidates (no features or an empty shortlist)"
+            matches, reason = [], self._why_empty(qf, method, prior)
         elif rerank:
             t0 = time.perf_counter()
             matches = self.rerank(qf, found, shortlist, method=method, options=opts).matches
@@ -297,6 +297,8 @@ class Retriever:
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
             matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
+        if estimate is None and len(matches) and not np.isfinite(self.index.latlon[:, 0]).any():
+            reason = "the index has no positions (lat/lon): it answers similar images, never a position"
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
@@ -325,6 +327,19 @@ class Retriever:
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms
         return res
+
+    def _why_empty(self, qf: QueryFeatures, method: str, prior) -> str:
+        """Why a shortlist came back empty, in the words a user can act on."""
+        if prior is not None:
+            lat, lon, radius = prior
+            return f"no database image within {radius:g} m of the prior ({lat:.6f}, {lon:.6f})"
+        if len(qf.kpts) == 0 and (qf.learned is None or method in ("bovw", "vlad")):
+            return f"the query has no local features, which method {method} needs"
+        return (
+            "no database image shares a visual word with the query"
+            if method == "bovw"
+            else "the index is empty"
+        )
 
     def _matches(self, positions: np.ndarray, scores: np.ndarray) -> list[Match]:
         rows = self.index.rows(positions.tolist())

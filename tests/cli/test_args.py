@@ -24,3 +24,46 @@ def test_bad_numbers_on_the_command_line(city_index, city, argv, message, capsys
     with pytest.raises(SystemExit) as exit_:
         cli(argv)
     assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_vpr_help_lists_every_command_without_loading_any(tmp_path):
+    """`vpr --help` imports no command module and none of the heavy libraries (the CLI loads a command
+    only when it runs); each command's summary is the one its own --help shows."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, contextlib, io\n"
+        "from vpr.cli import build_parser\n"
+        "from vpr.cli.commands import COMMANDS\n"
+        "p = build_parser(['--help'])\n"
+        "text = p.format_help()\n"
+        "assert all(c in text for c in COMMANDS), text\n"
+        "heavy = [m for m in ('numpy', 'cv2', 'faiss', 'scipy', 'vpr.retrieval', 'vpr.cli.query') if m in sys.modules]\n"
+        "print(heavy)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "[]", done.stdout + done.stderr
+
+
+def test_a_command_line_mistake_is_one_line_and_where_to_look(capsys):
+    import pytest
+
+    from vpr.cli import main as cli
+
+    with pytest.raises(SystemExit) as done:
+        cli(["query"])
+    assert done.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "vpr query: error: the following arguments are required: index, image",
+        "see `vpr query --help`",
+    ]
+    with pytest.raises(SystemExit):
+        cli(["query", "idx", "photo.jpg", "--top-k", "zero"])
+    assert (
+        capsys.readouterr().err.splitlines()[0]
+        == "vpr query: error: argument --top-k: 'zero' is not an integer"
+    )

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -53,6 +54,26 @@ def test_split_holds_every_second_image_out_and_eval_refuses_self_matches(city, 
     )
     report = json.loads((out / "results.json").read_text())
     assert report["queries_in_database"] == 20 and report["results"][0]["recall"]["1"] == 1.0
+    # paths relative to the manifest (it moves with its images); `vpr query` takes it and asks its queries
+    assert not Path(back[0]["path"]).is_absolute() and (manifest.parent / back[0]["path"]).is_file()
+    capsys.readouterr()
+    assert cli(["query", str(city_index), str(manifest), "--json", "--top-k", "1", "--no-rerank"]) == 0
+    answers = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(answers) == 20 and all(a["query"] for a in answers)
+
+
+def test_a_folder_holding_a_manifest_is_read_through_it(city, tmp_path, capsys):
+    import shutil
+
+    folder = tmp_path / "places"
+    folder.mkdir()
+    db = sorted((city / "images/test/database").glob("*.jpg"))[:4]
+    for i, p in enumerate(db):
+        shutil.copy(p, folder / f"{i}.jpg")
+    (folder / "manifest.csv").write_text("path,place\n0.jpg,a\n1.jpg,a\n2.jpg,b\n3.jpg,b\n")
+    assert cli(["dataset", "info", str(folder)]) == 0
+    out, err = capsys.readouterr()
+    assert "holds a manifest.csv: reading it" in err and "csv" in out
 
 
 def test_a_renamed_copy_of_a_database_image_is_found_by_its_bytes(city, city_index, tmp_path, capsys):

@@ -14,7 +14,7 @@ def test_images_added_and_removed_from_the_command_line_are_in_the_index(index_c
     assert (
         cli(["images", "add", str(index_copy), str(tmp_path / "nope.jpg"), "--lat", "1", "--lon", "2"]) == 2
     )
-    assert "nope.jpg: no such file" in capsys.readouterr().err
+    assert "nope.jpg: no such file or folder; nothing was added" in capsys.readouterr().err
     assert cli(["images", "add", str(index_copy), str(photo)]) == 2  # no EXIF GPS and no position given
     assert "no EXIF GPS position; give --lat and --lon" in capsys.readouterr().err
     assert cli(["images", "add", str(index_copy), str(photo), "--lat", "55.8", "--lon", "13.3"]) == 0
@@ -59,3 +59,34 @@ def test_names_with_control_or_bidi_characters_are_shown_visibly(index_copy, cit
     assert cli(["images", "list", str(index_copy)]) == 0
     out = capsys.readouterr().out
     assert "<U+202E>gpj.exe" in out and "\u202e" not in out
+
+
+def test_adding_a_folder_to_an_index_without_positions_and_the_same_bytes_twice(tmp_path, city, capsys):
+    """A retrieval-only index grows without positions; a folder adds its images; bytes the index already
+    holds are added again with a warning."""
+    import shutil
+
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    db = sorted((city / "images" / "test" / "database").glob("*.jpg"))
+    for i, p in enumerate(db[:10]):
+        shutil.copy(p, plain / f"img{i:02d}.jpg")
+    idx = tmp_path / "idx"
+    assert cli(["index", str(plain), "--out", str(idx), "--no-cnn", "--preset", "small"]) == 0
+    more = tmp_path / "more"
+    more.mkdir()
+    shutil.copy(db[12], more / "a.jpg")
+    shutil.copy(plain / "img03.jpg", more / "b.jpg")  # the same bytes as image 3
+    (more / "notes.txt").write_text("not an image")
+    capsys.readouterr()
+    assert cli(["images", "add", str(idx), str(more)]) == 0
+    out, err = capsys.readouterr()
+    assert (
+        out.count("added ") == 2
+        and "b.jpg: the index already holds these bytes (id 3); adding them again" in err
+    )
+    with Index.load(idx) as index:
+        assert index.get(10)["lat"] is None and index.get(11)["name"] == "b.jpg"
+    (tmp_path / "empty").mkdir()
+    assert cli(["images", "add", str(idx), str(tmp_path / "empty")]) == 2
+    assert "a folder with no images in it; nothing was added" in capsys.readouterr().err

@@ -53,7 +53,10 @@ def test_a_new_version_keeps_the_preset_of_the_index(city, tmp_path, capsys):
     assert cli(["index", str(small), "--out", str(out), "--no-cnn", "--set", '{"seed": 1}']) == 0
     manifest = json.loads((out / "v0002" / "manifest.json").read_text())
     assert manifest["preset"] == "small" and manifest["config"]["bovw"]["words"] == 4096
-    assert "keeping the preset 'small'" in capsys.readouterr().err
+    out_text, err = capsys.readouterr()
+    assert "keeping the preset 'small'" in err and out_text.strip() == f"published {out / 'v0002'}"
+    assert cli(["index", str(small), "--out", str(out), "--no-cnn", "--set", '{"seed": 1}']) == 0
+    assert capsys.readouterr().out.strip() == f"up to date: {out / 'v0002'}"  # nothing published
 
 
 def test_the_folder_pair_options_are_named_as_typed(tmp_path, capsys):

@@ -11,6 +11,27 @@ from tests.helpers import query_paths
 from vpr.cli import main as cli
 
 
+def test_abstain_reasons_say_what_a_user_can_act_on(city_index, city, capsys, tmp_path):
+    q = str(query_paths(city)[0])
+    far = ["--lat", "48.85", "--lon", "2.35", "--radius-m", "1000", "--json"]  # Paris; the city is in Lund
+    assert cli(["query", str(city_index), q, *far]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (
+        out["matches"] == []
+        and out["abstain_reason"] == "no database image within 1000 m of the prior (48.850000, 2.350000)"
+    )
+    import cv2
+    import numpy as np
+
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((240, 320), 127, np.uint8))
+    assert cli(["query", str(city_index), str(blank), "--method", "bovw", "--json"]) == 0
+    assert (
+        json.loads(capsys.readouterr().out)["abstain_reason"]
+        == "the query has no local features, which method bovw needs"
+    )
+
+
 def test_prior_needs_both_coordinates(city_index, city, capsys):
     q = min((city / "images" / "test" / "queries").glob("*.jpg"))
     assert cli(["query", str(city_index), str(q), "--lat", "55.7"]) == 2
@@ -90,7 +111,11 @@ def test_an_index_without_positions_answers_similar_images(tmp_path, city, capsy
     assert cli(["query", str(tmp_path / "idx"), str(q), "--json", "--top-k", "3"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["matches"][0]["name"] == q.name and out["matches"][0]["lat"] is None
-    assert out["estimate"] is None and "none has a position (lat/lon) in the index" in out["abstain_reason"]
+    assert out["estimate"] is None
+    assert (
+        out["abstain_reason"]
+        == "the index has no positions (lat/lon): it answers similar images, never a position"
+    )
 
 
 def test_pairs_of_a_folder_against_its_own_index_feed_hloc_and_colmap_unchanged(tmp_path, city, capsys):

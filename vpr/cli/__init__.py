@@ -4,18 +4,24 @@ a thin layer over the stage functions; every default is read from the component 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from .. import __version__
-from ..errors import VprError
-from ..log import setup_logging
-from . import compact, dataset, evaluate, images, index, query, serve, synth, train
-
-COMMANDS = (synth, dataset, index, query, evaluate, train, serve, compact, images)
+from .commands import COMMANDS
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+class Parser(argparse.ArgumentParser):
+    """A mistake on the command line is one line and where to look, not the usage block before it."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\nsee `{self.prog} --help`\n")
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with argv, only the command it names is registered in full (its module imported),
+    the others by name and summary, so `vpr --help` and each command's start load no more than needed."""
+    parser = Parser(
         prog="vpr",
         description="Visual place recognition: index a geotagged image "
         "database, find where a photo was taken, evaluate recall@N.",
@@ -23,13 +29,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"vpr {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for command in COMMANDS:
-        command.register(sub)
+    named = next((a for a in argv if not a.startswith("-")), None) if argv is not None else None
+    wanted = [m for c, (m, _) in COMMANDS.items() if argv is None or c == named]
+    for module in dict.fromkeys(wanted):
+        importlib.import_module(f"{__name__}.{module}").register(sub)
+    for command, (_, text) in COMMANDS.items():
+        if command not in sub.choices:
+            sub.add_parser(command, help=text)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
+    from ..errors import VprError
+    from ..log import setup_logging
+
     setup_logging(args.verbose)
     try:
         args.func(args)

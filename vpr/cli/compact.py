@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .commands import summary
+
 
 def register(sub) -> None:
     p = sub.add_parser(
         "compact",
-        help="fold added/removed images into a new index version",
+        help=summary("compact"),
         description="Write a new version holding the index's images after the additions and "
         "removals made through the service, keeping image ids, and empty the log.",
     )

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..errors import VprError
 from .args import add_dataset_args, add_radius_arg, bounded, load_dataset_arg, positive_int
+from .commands import summary
 
 FORMATS_HELP = """dataset formats (detected; --format overrides):
   exif        a folder of photos with EXIF GPS (none with GPS: read without positions, retrieval only)
@@ -27,7 +28,7 @@ FORMATS_HELP = """dataset formats (detected; --format overrides):
 def register(sub) -> None:
     p = sub.add_parser(
         "dataset",
-        help="inspect a dataset, or split one into database and queries",
+        help=summary("dataset"),
         description="Inspect a geotagged image dataset, or hold queries out of one.",
         epilog=FORMATS_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,

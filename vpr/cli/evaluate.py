@@ -14,12 +14,13 @@ from .args import (
     query_options,
     recall_list,
 )
+from .commands import summary
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "eval",
-        help="recall@N, PR and latency of a query set against an index",
+        help=summary("eval"),
         description="Evaluate a query set (any dataset the readers accept: its queries, or all its "
         "images when it has no query split) against an index, per method and stage.",
     )

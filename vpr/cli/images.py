@@ -3,6 +3,7 @@ HTTP), list and prune its versions, export its descriptors."""
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -10,36 +11,58 @@ import numpy as np
 from ..errors import VprError
 from ..log import logger, visible
 from .args import latitude, longitude, positive_int
+from .commands import summary
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "images",
-        help="add, remove, list the images of an index; export its descriptors",
+        help=summary("images"),
         description="Change an index without a rebuild (durable, as over HTTP; refused while `vpr serve` "
         "owns the index), list its images, or export its global descriptors.",
     )
     isub = p.add_subparsers(dest="images_command", required=True, metavar="SUBCOMMAND")
-    p = isub.add_parser("add", help="add photos (positions from --lat/--lon or their EXIF GPS)")
+    p = isub.add_parser(
+        "add",
+        help="add photos (positions from --lat/--lon or their EXIF GPS)",
+        description="Add photos (files, or every image in a folder) to the index's live log, durable when "
+        "it returns; `vpr compact` folds them into a version. Each needs a position (--lat/--lon, or its "
+        "EXIF GPS) unless the index holds none (retrieval only). A photo whose bytes the index already "
+        "holds is added again, with a warning.",
+    )
     p.add_argument("index", help="index directory")
-    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("images", nargs="+", help="image files or folders of them")
     p.add_argument("--lat", type=latitude, help="latitude for every image given (default: EXIF GPS)")
     p.add_argument("--lon", type=longitude, help="longitude for every image given")
     p.set_defaults(func=add)
-    p = isub.add_parser("rm", help="remove images by id")
+    p = isub.add_parser(
+        "rm",
+        help="remove images by id",
+        description="Remove images by id (`vpr images list` shows them); durable when it returns.",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument("ids", nargs="+", type=int, help="image ids")
     p.set_defaults(func=remove)
-    p = isub.add_parser("list", help="id, name, position of every image")
+    p = isub.add_parser(
+        "list",
+        help="id, name, position of every image",
+        description="One line per live image of the index: #id, name, and its position when it has one.",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument("--limit", type=positive_int, help="the first N only")
     p.set_defaults(func=list_images)
-    p = isub.add_parser("export", help="the global descriptors as a .npz of ids and vectors")
+    p = isub.add_parser(
+        "export",
+        help="the global descriptors as .npz (ids, vectors) or hloc's .h5",
+        description="Write the index's global descriptors of one kind, for your own search or to stand in "
+        "for hloc's retrieval step (its global-features HDF5).",
+    )
     p.add_argument("index", help="index directory")
     p.add_argument(
         "--kind",
         default="learned",
-        help="vlad or learned (default; netvlad is its old name)",
+        choices=("learned", "vlad", "netvlad"),
+        help="which descriptors (default learned; netvlad is its old name)",
     )
     p.add_argument(
         "--out",
@@ -55,7 +78,7 @@ def register(sub) -> None:
     p.set_defaults(func=export)
     p = sub.add_parser(
         "versions",
-        help="list the versions of an index, or prune old ones",
+        help=summary("versions"),
         description="List every version of an index (the current one marked); --prune deletes old ones.",
     )
     p.add_argument("index", help="index directory")
@@ -66,19 +89,51 @@ def register(sub) -> None:
 
 
 def add(args) -> None:
+    from ..datasets.exif import list_images
     from ..index import Index, additions, writer_lock
 
     if (args.lat is None) != (args.lon is None):
         raise VprError("give both --lat and --lon, or neither (then the EXIF GPS is used)")
+    paths = []
+    for path in map(Path, args.images):
+        if path.is_dir():
+            found = list_images(path)
+            if not found:
+                raise VprError(f"{path}: a folder with no images in it; nothing was added")
+            paths += found
+        elif path.is_file():
+            paths.append(path)
+        else:
+            raise VprError(f"{path}: no such file or folder; nothing was added")
+    latlon = None if args.lat is None else (args.lat, args.lon)
     with writer_lock(Path(args.index), "vpr images add"), Index.load(args.index) as index:
-        for path in map(Path, args.images):
-            if not path.is_file():
-                raise VprError(f"{path}: no such file; nothing after it was added")
-            latlon = None if args.lat is None else (args.lat, args.lon)
+        held = _held_bytes(index, {p.stat().st_size for p in paths})
+        for path in paths:
             data = path.read_bytes()
+            same = held.get(hashlib.sha256(data).hexdigest())
+            if same is not None:
+                logger.warning(
+                    "%s: the index already holds these bytes (id %d); adding them again", path, same
+                )
             new = additions.prepare(index, data, str(path), path.name, latlon, hint="give --lat and --lon")
             image_id = index.add_prepared(new, data)
+            held[hashlib.sha256(data).hexdigest()] = image_id
             print(f"added {path} as #{image_id}")
+
+
+def _held_bytes(index, sizes: set[int]) -> dict[str, int]:
+    """sha256 -> id of the live images whose files have one of these sizes (only those can be the same
+    bytes, so only they are read)."""
+    out = {}
+    for row in index.all_rows():
+        p = Path(row.get("path") or "")
+        try:
+            size = p.stat().st_size if row.get("path") else -1
+        except OSError:
+            continue
+        if size in sizes and index.get(row["id"]) is not None:
+            out[hashlib.sha256(p.read_bytes()).hexdigest()] = int(row["id"])
+    return out
 
 
 def remove(args) -> None:
@@ -133,16 +188,24 @@ def write_hloc_global(out: Path, paths: list[Path], vectors: np.ndarray, image_r
     try:
         import h5py
     except ImportError:
-        raise VprError("an .h5 export needs h5py: pip install h5py (or the hloc extra: pip install -e '.[hloc]')") from None
+        raise VprError(
+            "an .h5 export needs h5py: pip install h5py (or the hloc extra: pip install -e '.[hloc]')"
+        ) from None
     resolved = [p.resolve() for p in paths]
-    root = Path(image_root).resolve() if image_root else Path(os.path.commonpath([str(p.parent) for p in resolved]))
+    root = (
+        Path(image_root).resolve()
+        if image_root
+        else Path(os.path.commonpath([str(p.parent) for p in resolved]))
+    )
     outside = next((p for p in resolved if not p.is_relative_to(root)), None)
     if outside is not None:
         raise VprError(f"--image-root {image_root}: {outside} is not under it")
     tmp = out.with_name(out.name + ".tmp")
     with h5py.File(tmp, "w") as f:
         for p, v in zip(resolved, vectors):
-            f.create_group(p.relative_to(root).as_posix()).create_dataset("global_descriptor", data=v.astype(np.float32))
+            f.create_group(p.relative_to(root).as_posix()).create_dataset(
+                "global_descriptor", data=v.astype(np.float32)
+            )
     os.replace(tmp, out)
     return root
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from ..errors import ConfigError, VprIndexError
 from ..log import logger
 from .args import add_dataset_args, json_option, load_dataset_arg, positive_int
+from .commands import summary
 
 
 def register(sub) -> None:
@@ -14,7 +15,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "index",
-        help="build a versioned index from a dataset",
+        help=summary("index"),
         description="Extract local features and the learned global descriptor, train vocabularies, build "
         "the BoVW inverted file and VLAD + PCA-whitening + faiss, and publish a new index version. Resumable.",
     )
@@ -125,6 +126,7 @@ def run(args) -> None:
 
     preset = args.preset or _current_preset(Path(args.out))
     conf = config.resolve(preset, overrides(args))
+    before = _current_version(Path(args.out))
     version = build.main(
         conf,
         load_dataset_arg(args.dataset, args),
@@ -138,7 +140,16 @@ def run(args) -> None:
         preset=preset,
         discard_changes=args.discard_changes,
     )
-    print(f"published {version}")
+    print(f"up to date: {version}" if version == before else f"published {version}")
+
+
+def _current_version(out: Path) -> Path | None:
+    from ..index import store
+
+    try:
+        return store.current_version(out) if (out / "CURRENT").is_file() else None
+    except VprIndexError:
+        return None
 
 
 def _current_preset(out: Path) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from ..errors import ConfigError, VprError
 from ..log import logger, visible
 from ..search import PRIOR_RADIUS_M
 from .args import add_verify_args, latitude, longitude, positive_float, positive_int, query_options
+from .commands import summary
 from .frames import answer_sequence, check_args, is_video
 
 
@@ -20,7 +22,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "query",
-        help="find the places that match a photo (or every photo of a folder)",
+        help=summary("query"),
         description="Rank database images for a query photo and estimate its position. With a folder of "
         "photos, every one is queried: --csv writes the top-k of each, --pairs an image-pairs file for "
         "structure from motion (hloc's pairs_from_retrieval format: `query database` per line), --geojson "
@@ -30,7 +32,10 @@ def register(sub) -> None:
         "with, else by name), answered frame by frame with the sequence score.",
     )
     p.add_argument("index", help="index directory")
-    p.add_argument("image", help="query image file, a folder of them, or a video (matched as a sequence)")
+    p.add_argument(
+        "image",
+        help="query image file, a folder of them, a manifest (.csv: its query rows), or a video (matched as a sequence)",
+    )
     p.add_argument(
         "--method",
         default="fused",
@@ -91,8 +96,9 @@ def run(args) -> None:
         return
     if args.stride != 1:
         raise ConfigError("--stride picks frames of a sequence: give --sequence L or a video")
-    many = source.is_dir()
-    paths = list_images(source) if many else [source]
+    manifest = source.is_file() and source.suffix.lower() in (".csv", ".txt")
+    many = source.is_dir() or manifest
+    paths = _manifest_queries(source) if manifest else list_images(source) if many else [source]
     if many and not paths:
         raise VprError(f"{source}: no images found in the folder")
     if args.show:
@@ -104,7 +110,8 @@ def run(args) -> None:
     _check_output_folders(args)
     index = Index.load(args.index)
     retriever = Retriever(index, query_options(args))
-    answers = _answer(args, index, retriever, paths, source if many else source.parent, many)
+    root = source.parent if manifest or not many else source
+    answers = _answer(args, index, retriever, paths, root, many)
     _write_outputs(args, answers)
 
 
@@ -118,6 +125,15 @@ def _query_sequence(args, source: Path) -> None:
     _check_output_folders(args)
     index = Index.load(args.index)
     _write_outputs(args, answer_sequence(args, index, Retriever(index, query_options(args)), source))
+
+
+def _manifest_queries(path: Path) -> list[Path]:
+    """The query images of a manifest (`vpr dataset split` writes them; all its images when it has no
+    query rows)."""
+    from ..datasets import load_dataset
+
+    ds = load_dataset(path, "csv")
+    return [im.path for im in (ds.queries or ds.database)]
 
 
 def _check_output_folders(args) -> None:
@@ -159,12 +175,18 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -
         name = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
         answers.append((name, out, path, pairs[: args.top_k]))
         if args.json:
-            print(json.dumps({"query": name, **out}) if many else json.dumps(out, indent=2))
+            print(
+                json.dumps({"query": name, **out}) if many else json.dumps({"query": name, **out}, indent=2)
+            )
         elif many:
             best = out["matches"][0] if out["matches"] else None
             print(
                 f"{name}: "
-                + (f"#{best['id']} {visible(best['name'])} score {best['score']:.4f}" if best else "no match")
+                + (
+                    f"{visible(best['name'])} (id {best['id']}) score {best['score']:.4f}"
+                    if best
+                    else "no match"
+                )
             )
         else:
             _print(args, res, out)
@@ -272,7 +294,12 @@ def _print(args, res, out: dict) -> None:
         inl = "" if m["inliers"] is None else f"  inliers {m['inliers']:4d}"
         inl += f"  xfeat {m['xfeat_inliers']:4d}" if m.get("xfeat_inliers") is not None else ""
         pos = "" if m["lat"] is None else f"  ({m['lat']:.6f}, {m['lon']:.6f})"
-        print(f"{rank:3d}. #{m['id']:<6d} {visible(m['name'])[:60]:60s} score {m['score']:.4f}{inl}{pos}")
+        print(f"{rank:3d}. id {m['id']:<6d} {visible(m['name'])[:60]:60s} score {m['score']:.4f}{inl}{pos}")
+    scores = [m["score"] for m in out["matches"]]
+    if any(a < b for a, b in itertools.pairwise(scores)):
+        print(
+            "(re-ranked: geometric verification moved a candidate above better-scored ones; see inliers/xfeat)"
+        )
     e = out["estimate"]
     if e:
         where = (

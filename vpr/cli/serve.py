@@ -8,6 +8,7 @@ from pathlib import Path
 from ..errors import VprError
 from ..log import logger
 from .args import bounded, positive_int
+from .commands import summary
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 # `vpr serve` options that override a service setting (their defaults are the settings')
@@ -30,7 +31,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "serve",
-        help="serve an index over HTTP (API + web page)",
+        help=summary("serve"),
         description="Start the HTTP service: POST /v1/query, /v1/query/sequence, /v1/sessions, /v1/images, "
         "GET /v1/index, /metrics, "
         "a web page at /. Limits also come from VPR_* environment variables.",

@@ -6,13 +6,14 @@ from pathlib import Path
 
 from ..datasets.synth import SynthConfig
 from .args import bounded, latitude, longitude, positive_float, positive_int
+from .commands import summary
 
 
 def register(sub) -> None:
     d = SynthConfig()
     p = sub.add_parser(
         "synth",
-        help="render a synthetic geotagged city (database + query traverse)",
+        help=summary("synth"),
         description="Render a synthetic city in the benchmark @UTM@ naming, deterministic per seed.",
     )
     p.add_argument("out", help="output folder (a benchmark root)")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..errors import VprError
 from .args import add_dataset_args, json_option, load_dataset_arg, positive_int, training_module
+from .commands import summary
 
 
 def register(sub) -> None:
@@ -14,7 +15,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "train",
-        help="fine-tune the learned descriptor on your own places (weakly supervised; needs torch)",
+        help=summary("train"),
         description="Teach the learned global descriptor your domain with the weakly supervised ranking "
         f"loss of NetVLAD: positives within {default_conf['pos_radius_m']:g} m (or "
         f"+-{default_conf['pos_places']} place numbers), negatives beyond "
@@ -43,7 +44,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "export",
-        help="export a trained descriptor to a single ONNX file (for vpr index --model)",
+        help=summary("export"),
         description="Export the best epoch of a training run, or with --init-only the k-means-"
         "initialised NetVLAD of a database, to one ONNX file for `vpr index --model`. A fine-tuned "
         "default descriptor whose validation R@1 is below the untrained default's is refused (--force).",

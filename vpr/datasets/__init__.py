@@ -47,6 +47,11 @@ def load_dataset(path: str | Path, format: str | None = None, **options) -> Data
             f"{path}: this is a vpr index, not a dataset (`vpr images list {path}` shows its images, "
             f"`vpr images export` writes them out)"
         )
+    if path.is_dir() and format is None and (path / "manifest.csv").is_file():
+        logger.info(
+            "%s holds a manifest.csv: reading it (--format exif reads the folder's EXIF instead)", path
+        )
+        path = path / "manifest.csv"
     name = format or detect_format(path)
     reader = READERS.get(name)
     dataset = reader.read(path, **{k: v for k, v in options.items() if v is not None})

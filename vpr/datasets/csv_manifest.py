@@ -83,8 +83,10 @@ COLUMNS = ("path", "lat", "lon", "utm_east", "utm_north", "utm_zone", "heading",
 
 
 def write(dataset: Dataset, out: Path) -> Path:
-    """dataset as a manifest this reader reads back (absolute paths, a role per row), atomically."""
+    """dataset as a manifest this reader reads back (paths relative to the manifest's folder, as typed:
+    symlinks are kept, so the manifest moves with its images; a role per row), atomically."""
     import io
+    import os
 
     def cell(v):
         return "" if v is None else v
@@ -95,7 +97,8 @@ def write(dataset: Dataset, out: Path) -> Path:
     for role, images in (("database", dataset.database), ("query", dataset.queries)):
         for im in images:
             fields = (im.lat, im.lon, im.easting, im.northing, im.zone, im.heading, im.timestamp, im.place)
-            w.writerow([str(im.path.resolve()), *map(cell, fields), role])
+            rel = os.path.relpath(os.path.abspath(im.path), os.path.abspath(out.parent))
+            w.writerow([Path(rel).as_posix(), *map(cell, fields), role])
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(buf.getvalue())

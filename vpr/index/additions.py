@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..datasets.exif import gps_from_bytes
 from ..errors import ImageError
 from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
@@ -38,11 +40,12 @@ def prepare(
     allowed: tuple[str, ...] | None = None,
     hint: str = "give its position",
 ) -> Addition:
-    """The addition of an image's bytes to index: at latlon or its EXIF GPS; ImageError 422 when it has
-    no position or could never be matched (no local features)."""
+    """The addition of an image's bytes to index: at latlon or its EXIF GPS (an index that holds no
+    positions, retrieval only, grows without them); ImageError 422 when it has no position though the
+    index has, or could never be matched (no local features)."""
     img = decode_image(data, source, max_pixels, allowed)
     latlon = latlon if latlon is not None else gps_from_bytes(data)
-    if latlon is None:
+    if latlon is None and np.isfinite(index.latlon[:, 0]).any():
         raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
     qf, _ = describe(index, img)
     if len(qf.kpts) == 0:
@@ -50,17 +53,18 @@ def prepare(
     xfeat = index.xfeat.extractor()(img) if index.xfeat is not None else None
     features = ImageFeatures(qf.kpts, qf.desc, qf.learned, xfeat, qf.words, qf.vlad)
     ext = STORED_EXTENSIONS.get(sniff_format(data) or "") or Path(source).suffix.lstrip(".").lower() or "img"
-    return Addition(addition_row(name, latlon[0], latlon[1], heading, key), features, ext)
+    lat, lon = latlon if latlon is not None else (None, None)
+    return Addition(addition_row(name, lat, lon, heading, key), features, ext)
 
 
 def addition_row(
-    name: str, lat: float, lon: float, heading: float | None = None, key: str | None = None
+    name: str, lat: float | None, lon: float | None, heading: float | None = None, key: str | None = None
 ) -> dict:
-    """The metadata row of an image added to a live index; the id and the path of the stored bytes are
-    set by Index.add."""
+    """The metadata row of an image added to a live index (lat/lon None: without a position); the id and
+    the path of the stored bytes are set by Index.add."""
     from .. import geo
 
-    east, north, zone = geo.latlon_to_utm(lat, lon)
+    east, north, zone = geo.latlon_to_utm(lat, lon) if lat is not None else (None, None, None)
     row = {"name": name[:255], "lat": lat, "lon": lon, "easting": east, "northing": north, "zone": zone}
     row |= {"heading": heading, "timestamp": None, "place": None, "path": ""}
     return row | ({"idempotency_key": key} if key is not None else {})
