@@ -55,3 +55,26 @@ def test_a_large_photo_is_downscaled_once_at_decode(tmp_path):
     assert decode_image(png).shape == (WORK_MAX_SIDE, 1707, 3)
     small = cv2.imencode(".png", big[:600, :800])[1].tobytes()
     assert decode_image(small).shape == (600, 800, 3)  # what the pipeline needs is never touched
+
+
+def test_heic_tiff_and_bmp_decode_and_other_photo_formats_are_named_not_dropped(tmp_path, vpr_log):
+    import pillow_heif
+    from PIL import Image
+
+    from vpr.datasets import load_dataset
+    from vpr.images import ALLOWED_FORMATS, read_image, sniff_format
+
+    pillow_heif.register_heif_opener()
+    y, x = np.mgrid[:48, :64]
+    rgb = np.stack([x * 4, y * 5, np.full_like(x, 90)], -1).astype(np.uint8)  # smooth: lossy HEIC keeps it
+    for ext, fmt in (("heic", "heif"), ("tif", "tiff"), ("bmp", "bmp")):
+        path = tmp_path / f"p.{ext}"
+        Image.fromarray(rgb).save(path)
+        assert sniff_format(path.read_bytes()) == fmt and fmt in ALLOWED_FORMATS
+        img = read_image(path)
+        assert img.shape == (48, 64, 3) and np.abs(img[..., ::-1].astype(int) - rgb).mean() < 12  # BGR
+    (tmp_path / "anim.gif").write_bytes(b"GIF89a" + bytes(32))
+    (tmp_path / "raw.dng").write_bytes(bytes(32))
+    ds = load_dataset(tmp_path)
+    assert len(ds.database) == 3
+    assert "skipped 1 .dng, 1 .gif (formats vpr does not read" in vpr_log.text

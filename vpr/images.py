@@ -15,18 +15,35 @@ DEFAULT_MAX_PIXELS = 50_000_000
 # every step of the pipeline works on at most 640 px (local features, XFeat) or 320 px (the CNN): a larger
 # photo is downscaled once, at decode, so no step ever touches 50 Mpx (JPEGs are decoded reduced)
 WORK_MAX_SIDE = 2048
-# magic bytes -> format name; the service accepts only these
-SIGNATURES = {b"\xff\xd8\xff": "jpeg", b"\x89PNG\r\n\x1a\n": "png"}
-ALLOWED_FORMATS = ("jpeg", "png", "webp")
+# magic bytes -> format name
+SIGNATURES = {
+    b"\xff\xd8\xff": "jpeg",
+    b"\x89PNG\r\n\x1a\n": "png",
+    b"II*\x00": "tiff",
+    b"MM\x00*": "tiff",
+    b"BM": "bmp",
+}
+HEIF_BRANDS = (b"heic", b"heix", b"hevc", b"hevx", b"heim", b"heis", b"mif1", b"msf1")
+# the one set of formats vpr reads, from a folder as over HTTP (the service's default too)
+ALLOWED_FORMATS = ("jpeg", "png", "webp", "tiff", "bmp", "heif")
+
+try:  # HEIC/HEIF (phones' photos) through PIL; OpenCV cannot decode them
+    import pillow_heif
+
+    pillow_heif.register_heif_opener()
+except ImportError:  # pragma: no cover - a dependency; without it HEIC is refused in one line
+    pillow_heif = None
 
 
 def sniff_format(data: bytes) -> str | None:
-    """The image format told by the leading bytes (jpeg, png, webp), or None."""
+    """The image format told by the leading bytes (jpeg, png, webp, tiff, bmp, heif), or None."""
     for magic, name in SIGNATURES.items():
         if data.startswith(magic):
             return name
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
         return "webp"
+    if data[4:8] == b"ftyp" and data[8:12] in HEIF_BRANDS:
+        return "heif"
     return None
 
 
@@ -69,11 +86,25 @@ def decode_image(
     w, h = image_size(data, source)
     if w * h > max_pixels:
         raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), _decode_flag(fmt, max(w, h), colour))
+    if fmt == "heif":
+        img = _decode_heif(data, source, colour)
+    else:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), _decode_flag(fmt, max(w, h), colour))
     if img is None or img.size == 0:
         raise ImageError(f"{source}: image data is truncated or corrupt")
     img, _ = resize_max_side(img, WORK_MAX_SIDE)
     return img
+
+
+def _decode_heif(data: bytes, source: str, colour: bool) -> np.ndarray | None:
+    if pillow_heif is None:
+        raise ImageError(f"{source}: a HEIC/HEIF image needs pillow-heif (pip install pillow-heif)", 415)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            rgb = np.asarray(im.convert("RGB"))
+    except (OSError, ValueError):
+        return None
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR if colour else cv2.COLOR_RGB2GRAY)
 
 
 def _decode_flag(fmt: str | None, side: int, colour: bool) -> int:

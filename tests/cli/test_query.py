@@ -229,3 +229,26 @@ def test_sequence_query_errors(city_index, city, tmp_path, capsys):
     fake.write_bytes(b"\0" * 1000)
     assert cli(["query", str(city_index), str(fake)]) == 2
     assert "OpenCV cannot open this video" in capsys.readouterr().err
+
+
+def test_an_interrupted_folder_query_writes_what_it_answered(city_index, city, tmp_path, capsys, monkeypatch):
+    from vpr.retrieval import Retriever
+
+    folder = tmp_path / "q"
+    folder.mkdir()
+    for p in query_paths(city)[:4]:
+        shutil.copy(p, folder / p.name)
+    real, calls = Retriever.query, []
+
+    def query(self, *a, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # Ctrl-C during the third query
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Retriever, "query", query)
+    out = tmp_path / "top.csv"
+    assert cli(["query", str(city_index), str(folder), "--top-k", "2", "--csv", str(out)]) == 130
+    assert "interrupted after 2 of 4 queries: wrote their answers" in capsys.readouterr().err
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 4 and {r["query"] for r in rows} == {p.name for p in query_paths(city)[:2]}

@@ -99,6 +99,13 @@ def run(args) -> None:
     manifest = source.is_file() and source.suffix.lower() in (".csv", ".txt")
     many = source.is_dir() or manifest
     paths = _manifest_queries(source) if manifest else list_images(source) if many else [source]
+    if source.is_dir():
+        from ..datasets.exif import unsupported_files
+
+        other = unsupported_files(source)
+        if other:
+            kinds = ", ".join(f"{n} {ext}" for ext, n in sorted(other.items()))
+            logger.warning("%s: skipped %s (formats vpr does not read)", source, kinds)
     if many and not paths:
         raise VprError(f"{source}: no images found in the folder")
     if args.show:
@@ -111,7 +118,16 @@ def run(args) -> None:
     index = Index.load(args.index)
     retriever = Retriever(index, query_options(args))
     root = source.parent if manifest or not many else source
-    answers = _answer(args, index, retriever, paths, root, many)
+    answers: list[tuple] = []
+    try:
+        _answer(args, index, retriever, paths, root, many, answers)
+    except KeyboardInterrupt:  # what was answered is written, and said
+        if any((args.csv, args.pairs, args.geojson)):
+            _write_outputs(args, answers)
+            logger.warning(
+                "interrupted after %d of %d queries: wrote their answers", len(answers), len(paths)
+            )
+        raise
     _write_outputs(args, answers)
 
 
@@ -142,13 +158,13 @@ def _check_output_folders(args) -> None:
             raise VprError(f"{out}: the folder {Path(out).parent} does not exist")
 
 
-def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -> list[tuple[str, dict]]:
-    """(query name, answer dict) per readable query, printed as they come."""
+def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool, answers: list) -> None:
+    """Appends (query name, answer dict, query path, paired database paths) per readable query to
+    answers, printing each as it comes."""
     from ..images import read_image
     from ..serialize import result_to_dict
 
     prior = (args.lat, args.lon, args.radius_m) if args.lat is not None else None
-    answers = []
     for path in tqdm(paths, desc="query", unit="img", disable=not many):
         try:
             img = read_image(path)
@@ -190,7 +206,6 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool) -
             )
         else:
             _print(args, res, out)
-    return answers
 
 
 def _write_outputs(args, answers: list[tuple]) -> None:

@@ -11,7 +11,21 @@ import numpy as np
 from .. import geo
 from ..errors import DatasetError
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff", ".heic", ".heif")
+# photo formats vpr does not read: counted and named when a folder holds them, never dropped silently
+UNSUPPORTED_EXTENSIONS = (
+    ".gif",
+    ".avif",
+    ".jxl",
+    ".dng",
+    ".cr2",
+    ".cr3",
+    ".nef",
+    ".arw",
+    ".orf",
+    ".raf",
+    ".rw2",
+)
 DEFAULT_RADIUS_M = 25.0
 
 

@@ -10,7 +10,7 @@ from PIL import ExifTags, Image, UnidentifiedImageError
 from ..errors import DatasetError
 from ..images import open_header
 from ..log import logger
-from .base import IMAGE_EXTENSIONS, Dataset, GeoImage, make_image
+from .base import IMAGE_EXTENSIONS, UNSUPPORTED_EXTENSIONS, Dataset, GeoImage, make_image
 
 _GPS_IFD = 0x8825
 
@@ -30,6 +30,16 @@ def list_images(folder: Path, recursive: bool = True) -> list[Path]:
     indexes = {c.parent for c in folder.glob("**/CURRENT" if recursive else "CURRENT")} if found else set()
     indexes = {d for d in indexes if is_index_folder(d)}
     return sorted(p for p in found if not indexes.intersection(p.parents))
+
+
+def unsupported_files(folder: Path) -> dict[str, int]:
+    """Extension -> count of the photo files below folder in a format vpr does not read."""
+    out: dict[str, int] = {}
+    for p in folder.glob("**/*"):
+        ext = p.suffix.lower()
+        if ext in UNSUPPORTED_EXTENSIONS and p.is_file():
+            out[ext] = out.get(ext, 0) + 1
+    return out
 
 
 def _dms(value, ref: str | None) -> float:
@@ -79,6 +89,10 @@ def read(path: Path, **_) -> Dataset:
     """Every photo in the folder (recursively) that carries GPS, the others counted and skipped; a folder
     in which no photo carries GPS is read without positions (retrieval only: similar images, no estimate)."""
     files = list_images(path)
+    other = unsupported_files(path)
+    if other:
+        kinds = ", ".join(f"{n} {ext}" for ext, n in sorted(other.items()))
+        logger.warning("%s: skipped %s (formats vpr does not read; convert them to JPEG)", path, kinds)
     if not files:
         raise DatasetError(f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})")
     images, no_gps, unreadable = [], [], []

@@ -15,7 +15,14 @@ from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
 from .describe import describe
 from .record import ImageFeatures
 
-STORED_EXTENSIONS = {"jpeg": "jpg", "png": "png", "webp": "webp"}  # of the bytes an addition keeps
+STORED_EXTENSIONS = {
+    "jpeg": "jpg",
+    "png": "png",
+    "webp": "webp",
+    "tiff": "tif",
+    "bmp": "bmp",
+    "heif": "heic",
+}  # of the bytes an addition keeps
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.helpers import png_header_bomb, query_bytes
+from tests.helpers import png_header_bomb, query_bytes, query_paths
 
 
 def test_query(client, city):
@@ -93,3 +93,16 @@ def test_extreme_aspect_ratios_are_answered_never_a_500(client, h, w):
     assert r.status_code == 200, r.text
     r = client.post("/v1/images", files={"image": ("sliver.png", img)}, data={"lat": "55.7", "lon": "13.2"})
     assert r.status_code in (201, 422), r.text  # described, or refused for having no local features
+
+
+@pytest.mark.parametrize("ext", ["tif", "heic"])
+def test_the_service_reads_the_formats_the_cli_reads(client, city, ext, tmp_path):
+    import pillow_heif
+    from PIL import Image
+
+    pillow_heif.register_heif_opener()
+    path = tmp_path / f"q.{ext}"
+    Image.open(query_paths(city)[7]).save(path, quality=95)
+    r = client.post("/v1/query", files={"image": (path.name, path.read_bytes())})
+    assert r.status_code == 200, r.text
+    assert r.json()["matches"][0]["id"] == 7
