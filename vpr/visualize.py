@@ -9,40 +9,71 @@ import numpy as np
 
 from . import geo
 from .errors import VprError
-from .images import read_gray, resize_max_side
+from .features.xfeat import mutual_matches
+from .images import read_image, resize_max_side
 
 TILE_H = 320
 
 
-def _tile(gray: np.ndarray, resize_max: int) -> tuple[np.ndarray, float]:
-    """Colour tile of an image and the factor from feature coordinates to tile pixels."""
-    img, _ = resize_max_side(gray, resize_max)
+def _tile(image: np.ndarray, resize_max: int) -> tuple[np.ndarray, float]:
+    """Colour tile of an image (BGR or grey) and the factor from local-feature coordinates (the image at
+    resize_max) to tile pixels."""
+    img, _ = resize_max_side(image, resize_max)
     f = TILE_H / img.shape[0]
-    return cv2.cvtColor(cv2.resize(img, (int(img.shape[1] * f), TILE_H)), cv2.COLOR_GRAY2BGR), f
+    tile = cv2.resize(img, (int(img.shape[1] * f), TILE_H))
+    return (cv2.cvtColor(tile, cv2.COLOR_GRAY2BGR) if tile.ndim == 2 else tile), f
+
+
+def _xfeat_scale(shape: tuple[int, ...], long_side: int, tile_w: int) -> tuple[float, float]:
+    """(fx, fy) from XFeat keypoints (found on the image resized to long_side, sides multiples of 32)
+    to tile pixels."""
+    h0, w0 = shape[:2]
+    s = long_side / max(h0, w0)
+    w, h = max(32, int(w0 * s) // 32 * 32), max(32, int(h0 * s) // 32 * 32)
+    return tile_w / w, TILE_H / h
+
+
+MAX_ROWS = 10
 
 
 def draw_result(
     index,
-    query_path,
-    gray: np.ndarray,
+    image: np.ndarray,
     res,
     out: Path,
     extractor,
-    top: int = 3,
+    top: int | None = None,
     query_latlon: tuple[float, float] | None = None,
     min_inliers: int = 12,
 ) -> Path:
-    """Write a PNG with one row per top match: query | match, with the RANSAC inliers drawn as lines
-    (green for a verified candidate, red below min_inliers) and the distance to the query's position."""
+    """Write a picture with one row per match (every match answered, at most MAX_ROWS): query | match in
+    colour, with the evidence that ranked it drawn as lines: RootSIFT's RANSAC inliers (green when the
+    candidate verified, red below min_inliers), or, for candidates the XFeat tie-break matched, XFeat's
+    inliers (cyan). Labels say rank, id, score, inliers and, when the query's own position is known (its
+    GPS or benchmark name), the distance from it."""
     rmax = extractor.conf.resize_max
-    qtile, qf = _tile(gray, rmax)
+    qtile, qf = _tile(image, rmax)
+    query_xfeat = None
+    if index.xfeat is not None and any(m.xfeat_inliers is not None for m in res.matches):
+        query_xfeat = index.xfeat.extractor()(image)
+    shown = res.matches[: min(top or len(res.matches), MAX_ROWS)]
     rows = [
-        _row(index, m, rank, qtile, qf, res.query_kpts, rmax, query_latlon, min_inliers)
-        for rank, m in enumerate(res.matches[:top], 1)
+        _row(
+            index,
+            m,
+            rank,
+            (qtile, qf, image.shape),
+            res.query_kpts,
+            rmax,
+            query_latlon,
+            min_inliers,
+            query_xfeat,
+        )
+        for rank, m in enumerate(shown, 1)
     ]
     if not rows:
         rows = [np.hstack([qtile, np.zeros_like(qtile)])]
-        cv2.putText(rows[0], "no match", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
+        _label(rows[0], "no match")
     width = max(r.shape[1] for r in rows)
     img = np.vstack([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows])
     check_drawing_path(out)
@@ -55,28 +86,59 @@ def draw_result(
     return out
 
 
-def _row(index, m, rank: int, qtile, qf: float, qkpts, rmax, query_latlon, min_inliers: int) -> np.ndarray:
-    """query | match, the inliers as lines, the match's rank, id, score, inliers and distance."""
+def _label(canvas: np.ndarray, text: str, y: int = 8) -> None:
+    """White text on a black band: readable on bright sky and dark night alike."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
+    cv2.rectangle(canvas, (4, y - 4), (12 + w, y + h + base + 2), (0, 0, 0), -1)
+    cv2.putText(canvas, text, (8, y + h), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _row(index, m, rank: int, query, qkpts, rmax, query_latlon, min_inliers: int, query_xfeat) -> np.ndarray:
+    """query | match with the evidence that ranked the match drawn as lines, and its label."""
+    from .tiebreak import RANSAC
+    from .verify import ransac
+
+    qtile, qf, qshape = query
     row = index.row(m.pos)
     try:
-        dtile, df = _tile(read_gray(row["path"]), rmax)
-    except VprError:  # the database image may have moved: draw a blank tile
-        dtile, df = np.zeros_like(qtile), 1.0
+        dimg = read_image(row["path"])
+        dtile, df = _tile(dimg, rmax)
+    except VprError:  # the database image may have moved: a blank tile, said on it
+        dimg, dtile, df = None, np.zeros_like(qtile), 1.0
     canvas = np.hstack([qtile, dtile])
-    v = m.verification
-    # green when the candidate verified (counts for re-ranking), red when RANSAC's inliers are too few
-    colour = (0, 220, 0) if m.inliers is not None and m.inliers >= min_inliers else (0, 0, 230)
-    if v is not None and len(v.matches):
-        dk = index.features(m.pos)[0]
+    off = qtile.shape[1]
+    text = f"#{rank} id {m.id} score {m.score:.3f}"
+    if m.xfeat_inliers is not None and query_xfeat is not None and dimg is not None:
+        # the tie-break's evidence: XFeat matched again, its RANSAC inliers drawn
+        dk, dd = index.xfeat_features(m.pos)
+        v = ransac(query_xfeat[0], dk, mutual_matches(query_xfeat[1], dd), RANSAC)
+        (qx, qy), (dx, dy) = (
+            _xfeat_scale(qshape, index.xfeat.options["long_side"], off),
+            _xfeat_scale(dimg.shape, index.xfeat.options["long_side"], dtile.shape[1]),
+        )
         for (a, b), inl in zip(v.matches, v.inliers):
             if inl:
-                p0 = tuple(int(c) for c in qkpts[a, :2] * qf)
-                p1 = (int(dk[b, 0] * df) + qtile.shape[1], int(dk[b, 1] * df))
-                cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
-    text = f"#{rank} id {m.id} score {m.score:.3f} inliers {m.inliers}"
+                p0 = (int(query_xfeat[0][a, 0] * qx), int(query_xfeat[0][a, 1] * qy))
+                p1 = (int(dk[b, 0] * dx) + off, int(dk[b, 1] * dy))
+                cv2.line(canvas, p0, p1, (255, 220, 0), 1, cv2.LINE_AA)
+        text += f" xfeat inliers {m.xfeat_inliers} (tie-break)"
+    else:
+        v = m.verification
+        # green when the candidate verified (counts for re-ranking), red when RANSAC's inliers are too few
+        colour = (0, 220, 0) if m.inliers is not None and m.inliers >= min_inliers else (0, 0, 230)
+        if v is not None and len(v.matches):
+            dk = index.features(m.pos)[0]
+            for (a, b), inl in zip(v.matches, v.inliers):
+                if inl:
+                    p0 = tuple(int(c) for c in qkpts[a, :2] * qf)
+                    p1 = (int(dk[b, 0] * df) + off, int(dk[b, 1] * df))
+                    cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+        text += f" inliers {m.inliers}"
     if query_latlon and m.lat is not None:
-        text += f" {float(geo.haversine_m(*query_latlon, m.lat, m.lon)):.0f} m away"
-    cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2, cv2.LINE_AA)
+        text += f", {float(geo.haversine_m(*query_latlon, m.lat, m.lon)):.0f} m from the query's own GPS"
+    if dimg is None:
+        text += " (image file missing)"
+    _label(canvas, text)
     return canvas
 
 

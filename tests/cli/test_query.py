@@ -252,3 +252,20 @@ def test_an_interrupted_folder_query_writes_what_it_answered(city_index, city, t
     assert "interrupted after 2 of 4 queries: wrote their answers" in capsys.readouterr().err
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 4 and {r["query"] for r in rows} == {p.name for p in query_paths(city)[:2]}
+
+
+def test_show_draws_every_match_in_colour_with_the_evidence_that_decided(city_index, city, tmp_path):
+    import cv2
+    import numpy as np
+
+    q = str(query_paths(city)[5])
+    out = tmp_path / "s.png"
+    # nothing decisive for RootSIFT (an unreachable inlier count), every top candidate a near-tie: XFeat decides
+    opts = '{"query": {"verification": {"min_inliers": 100000}, "tiebreak": {"margin_sigma": 50}}}'
+    assert cli(["query", str(city_index), q, "--show", str(out), "--top-k", "4", "--set", opts]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape[0] == 4 * 320  # every match answered, one row each
+    b, g, r = (img[..., i].astype(int) for i in range(3))
+    assert (np.abs(b - r) > 30).mean() > 0.05  # colour, not grey
+    cyan = (b > 200) & (g > 170) & (r < 80)  # XFeat's inlier lines
+    assert cyan.sum() > 200

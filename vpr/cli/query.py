@@ -285,13 +285,11 @@ def _geojson(answers: list[tuple[str, dict]]) -> dict:
 
 
 def _show(args, index, retriever, img, res) -> None:
-    from ..images import as_gray
     from ..visualize import draw_result
 
     draw_result(
         index,
-        args.image,
-        as_gray(img),
+        img,
         res,
         Path(args.show),
         retriever.index.extractor,
