@@ -28,7 +28,7 @@ def test_recall_at_n_beyond_the_database_size_is_flagged():
     assert "database size" not in markdown_table(_report(1000))
 
 
-def test_the_recall_plot_has_one_line_per_method_on_evenly_spaced_n(tmp_path, monkeypatch):
+def test_the_recall_plot_has_a_line_per_method_and_stage_on_evenly_spaced_n(tmp_path, monkeypatch):
     import matplotlib.axes
 
     seen = []
@@ -37,5 +37,18 @@ def test_the_recall_plot_has_one_line_per_method_on_evenly_spaced_n(tmp_path, mo
         matplotlib.axes.Axes, "plot", lambda ax, *a, **k: seen.append((a, k)) or real(ax, *a, **k)
     )
     plot_recall(_report(10), tmp_path / "r.png")
-    assert [k["label"] for _, k in seen] == ["vlad (rerank)", "fused (rerank)"]
-    assert list(seen[0][0][0]) == [0, 1, 2, 3] and (tmp_path / "r.png").stat().st_size > 5000
+    assert [k["label"] for _, k in seen] == ["vlad / ann", "vlad / rerank", "fused / ann", "fused / rerank"]
+    assert [round(x) for x in seen[0][0][0]] == [0, 1, 2, 3] and (tmp_path / "r.png").stat().st_size > 5000
+    assert seen[0][1]["color"] == seen[1][1]["color"] and seen[0][1]["linestyle"] != seen[1][1]["linestyle"]
+
+
+def test_every_curve_has_its_own_colour_and_style():
+    """12 curves in 10 colours read ambiguously: a colour per method, a line style per stage."""
+    from vpr.report import _style
+
+    methods = ["bovw", "vlad", "learned", "fused"]
+    styles = {
+        (m, s): tuple(_style(m, s, methods).values()) for m in methods for s in ("exact", "ann", "rerank")
+    }
+    assert len(set(styles.values())) == 12
+    assert len({v[0] for v in styles.values()}) == 4 and len({v[1] for v in styles.values()}) == 3

@@ -46,36 +46,54 @@ def _plt():
     return plt
 
 
+STAGE_STYLE = {"exact": ":", "ann": "--", "rerank": "-", "sequence": "-."}
+STAGE_MARKER = {"exact": "s", "ann": "o", "rerank": "^", "sequence": "D"}
+
+
+def _style(method: str, stage: str, methods: list[str]) -> dict:
+    """One colour per method, one line style and marker per stage: every curve is told apart."""
+    colour = f"C{methods.index(method) % 10}"
+    return {"color": colour, "linestyle": STAGE_STYLE.get(stage, "-"), "marker": STAGE_MARKER.get(stage, "o")}
+
+
 def plot_recall(report: dict, path: Path) -> None:
-    """recall@N per method, at its final stage (rerank when run, else ann): one line per method."""
+    """recall@N of every method, after the search (ann) and after re-ranking: a colour per method, a
+    line style per stage (markers offset a little, so equal curves stay visible)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    final = {}
-    for r in report["results"]:
-        if r["stage"] != "exact":
-            final[r["method"]] = r  # rerank comes after ann
-    ns = [int(n) for n in next(iter(final.values()))["recall"]] if final else []
-    for r in final.values():
-        label = f"{r['method']} ({r['stage']})"
-        ax.plot(range(len(ns)), [r["recall"][str(n)] * 100 for n in ns], marker="o", label=label)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    rows = [r for r in report["results"] if r["stage"] != "exact"]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    ns = [int(n) for n in rows[0]["recall"]] if rows else []
+    for i, r in enumerate(rows):
+        x = np.arange(len(ns)) + (i - len(rows) / 2) * 0.02
+        ax.plot(
+            x,
+            [r["recall"][str(n)] * 100 for n in ns],
+            label=f"{r['method']} / {r['stage']}",
+            **_style(r["method"], r["stage"], methods),
+        )
     ax.set(xlabel="N", ylabel="recall@N (%)", title=f"{report['queries']}: recall@N", ylim=(0, 101))
     ax.set_xticks(range(len(ns)), [str(n) for n in ns])  # evenly spaced, labelled with N itself
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
 def plot_pr(curves: dict, path: Path) -> None:
-    """curves: (method, stage) -> (precision, recall) as the evaluation computed them."""
+    """curves: (method, stage) -> (precision, recall) as the evaluation computed them; a colour per
+    method, a line style per stage."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    methods = list(dict.fromkeys(m for m, _ in curves))
     for (method, stage), (p, r) in curves.items():
-        ax.step(r, p, where="post", label=f"{method} / {stage}")
+        style = _style(method, stage, methods)
+        style.pop("marker")
+        ax.step(r, p, where="post", label=f"{method} / {stage}", **style)
     ax.set(xlabel="recall", ylabel="precision", title="precision-recall (top-1)", xlim=(0, 1), ylim=(0, 1.02))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -95,3 +95,37 @@ def test_an_index_written_before_the_renames_loads_queries_and_compacts(index_co
         new["config"]["learned"] == conf["global"] and new["config"]["query"]["tiebreak"]["candidates"] == 4
     )
     assert new["learned_from"] == m["netvlad_from"] and "global" not in new["config"]
+
+
+def test_a_moved_dataset_is_said_at_load_and_removed_additions_leave_no_bytes(
+    tmp_path, city, vpr_log, monkeypatch
+):
+    import shutil
+
+    from tests.helpers import query_paths
+    from vpr.cli import main as cli
+    from vpr.index import Index
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in sorted((city / "images" / "test" / "database").glob("*.jpg"))[:10]:
+        shutil.copy(p, photos / p.name)
+    idx = tmp_path / "idx"
+    assert cli(["index", str(photos), "--out", str(idx), "--no-cnn", "--preset", "small"]) == 0
+    assert cli(["images", "add", str(idx), str(query_paths(city)[0]), "--lat", "55.7", "--lon", "13.19"]) == 0
+    assert cli(["images", "rm", str(idx), "10"]) == 0
+    assert (idx / "live" / "images" / "10.jpg").is_file()
+    assert cli(["compact", str(idx)]) == 0
+    assert not (idx / "live" / "images" / "10.jpg").exists()  # its bytes went with it
+    assert all(p.is_file() for p in photos.glob("*.jpg"))  # a removed version image's file is the user's
+    photos.rename(tmp_path / "elsewhere")
+    from vpr.log import logger
+
+    monkeypatch.setattr(logger, "propagate", True)  # the cli() calls above turned it off
+    vpr_log.clear()
+    with Index.load(idx) as index:
+        assert index.missing_files()[:2] == (10, 10)
+    assert (
+        "10 of 10 image files checked are missing" in vpr_log.text
+        and "was the dataset moved?" in vpr_log.text
+    )

@@ -34,6 +34,9 @@ def _compact(index_dir: Path) -> Path:
     # the new manifest's folded_seq already makes the old log lines inert; now drop them
     index.log.reset()
     shutil.rmtree(index.log.dir / "feats", ignore_errors=True)
+    for stored_image in (index.log.dir / "images").glob("*"):  # the bytes of removed additions go too
+        if stored_image.stem.isdigit() and int(stored_image.stem) in index.live.removed:
+            stored_image.unlink(missing_ok=True)
     logger.info(
         "compacted %s into %s: %d images (%d added, %d removed since %s)",
         index_dir,

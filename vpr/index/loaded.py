@@ -105,7 +105,27 @@ class Index:
             index.backend.describe(),
             version_dir,
         )
+        missing, checked, example = index.missing_files()
+        if missing:
+            logger.warning(
+                "%d of %d image files checked are missing (e.g. %s): was the dataset moved? Queries still "
+                "work; thumbnails and `vpr query --show` need the files",
+                missing,
+                checked,
+                example,
+            )
         return index
+
+    def missing_files(self, sample: int = 200) -> tuple[int, int, str | None]:
+        """(missing, checked, an example) over up to `sample` image files spread across the index."""
+        n = self.num_base + len(self.live.rows)
+        positions = np.unique(np.linspace(0, n - 1, min(n, sample)).astype(int)) if n else []
+        missing = [
+            r["path"]
+            for r in self.rows([int(p) for p in positions])
+            if r["path"] and not Path(r["path"]).is_file()
+        ]
+        return len(missing), len(positions), missing[0] if missing else None
 
     # --- metadata ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
