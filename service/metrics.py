@@ -1,56 +1,59 @@
-"""Prometheus text-format metrics without a client library: request counts and latency histograms."""
+"""Prometheus metrics through prometheus-client: request counts, per-stage latency histograms, the index's
+size, and the process metrics operators graph first (resident memory, CPU seconds, open files). One
+registry per app, so several apps in one process (the tests) never share counts."""
 
 from __future__ import annotations
 
 import threading
-from collections import defaultdict
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, ProcessCollector, generate_latest
+from prometheus_client.core import GaugeMetricFamily
 
 BUCKETS_MS = (5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000)
+
+
+class _Gauges:
+    """A collector reading the values it reports at scrape time (the index's size is the index's)."""
+
+    def __init__(self):
+        self.values: dict[str, float] = {}
+
+    def collect(self):
+        for name, value in self.values.items():
+            g = GaugeMetricFamily(name, name.replace("_", " "))
+            g.add_metric([], value)
+            yield g
 
 
 class Metrics:
     def __init__(self):
         self._lock = threading.Lock()
-        self.requests: dict[tuple[str, str, int], int] = defaultdict(int)
-        self.hist: dict[str, list[int]] = defaultdict(lambda: [0] * (len(BUCKETS_MS) + 1))
-        self.sums: dict[str, float] = defaultdict(float)
+        self.registry = CollectorRegistry()
+        self._requests = Counter(
+            "vpr_requests",
+            "HTTP requests by method, route and status.",
+            ("method", "route", "status"),
+            registry=self.registry,
+        )
+        self._latency = Histogram(
+            "vpr_stage_latency_ms",
+            "Query latency per pipeline stage in milliseconds.",
+            ("stage",),
+            buckets=BUCKETS_MS,
+            registry=self.registry,
+        )
+        ProcessCollector(registry=self.registry)  # process_resident_memory_bytes, _cpu_seconds_total, ...
+        self._gauges = _Gauges()
+        self.registry.register(self._gauges)
 
     def count(self, method: str, route: str, status: int) -> None:
-        with self._lock:
-            self.requests[(method, route, status)] += 1
+        self._requests.labels(method, route, str(status)).inc()
 
     def observe(self, stage: str, ms: float) -> None:
-        with self._lock:
-            h = self.hist[stage]
-            for i, b in enumerate(BUCKETS_MS):
-                if ms <= b:
-                    h[i] += 1
-                    break
-            else:
-                h[-1] += 1
-            self.sums[stage] += ms
+        self._latency.labels(stage).observe(ms)
 
     def render(self, gauges: dict[str, float]) -> str:
-        lines = [
-            "# HELP vpr_requests_total HTTP requests by method, route and status.",
-            "# TYPE vpr_requests_total counter",
-        ]
-        with self._lock:
-            for (method, route, status), n in sorted(self.requests.items()):
-                lines.append(f'vpr_requests_total{{method="{method}",route="{route}",status="{status}"}} {n}')
-            lines += [
-                "# HELP vpr_stage_latency_ms Query latency per pipeline stage in milliseconds.",
-                "# TYPE vpr_stage_latency_ms histogram",
-            ]
-            for stage, h in sorted(self.hist.items()):
-                cum = 0
-                for b, n in zip(BUCKETS_MS, h):
-                    cum += n
-                    lines.append(f'vpr_stage_latency_ms_bucket{{stage="{stage}",le="{b}"}} {cum}')
-                cum += h[-1]
-                lines.append(f'vpr_stage_latency_ms_bucket{{stage="{stage}",le="+Inf"}} {cum}')
-                lines.append(f'vpr_stage_latency_ms_sum{{stage="{stage}"}} {self.sums[stage]:.3f}')
-                lines.append(f'vpr_stage_latency_ms_count{{stage="{stage}"}} {cum}')
-        for name, value in gauges.items():
-            lines += [f"# TYPE {name} gauge", f"{name} {value}"]
-        return "\n".join(lines) + "\n"
+        """The Prometheus text exposition, with these gauges at their current values."""
+        with self._lock:  # two scrapes at once must not swap each other's gauge values
+            self._gauges.values = dict(gauges)
+            return generate_latest(self.registry).decode()
