@@ -141,3 +141,19 @@ def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams
     assert fused_top(2) == 99 and fused_top(3) == 99  # a near-tie of the learned stream: broken
     assert fused_top(4) == 0 and fused_top(10) == 0  # clearly behind in the learned stream: it stays behind
     assert fused_top(40, with_learned=False) == 99  # without the learned stream BoVW and VLAD decide alone
+
+
+def test_fused_top5_on_a_real_index_is_the_same_for_every_depth(city_index, city, capsys):
+    """`vpr query --method fused --no-rerank`: the same top-5 for --top-k 5 and 50 and --shortlist 50-500."""
+    import json
+
+    q = str(load_dataset(city).queries[11].path)
+    tops = []
+    for extra in (
+        ["--top-k", "5"],
+        ["--top-k", "50"],
+        *(["--top-k", "5", "--shortlist", s] for s in ("50", "100", "200", "500")),
+    ):
+        assert cli(["query", str(city_index), q, "--method", "fused", "--no-rerank", "--json", *extra]) == 0
+        tops.append([m["id"] for m in json.loads(capsys.readouterr().out)["matches"][:5]])
+    assert all(t == tops[0] for t in tops) and tops[0][0] == 11
