@@ -96,7 +96,7 @@ def run(args) -> None:
         return
     if args.stride != 1:
         raise ConfigError("--stride picks frames of a sequence: give --sequence L or a video")
-    manifest = source.is_file() and source.suffix.lower() in (".csv", ".txt")
+    manifest = source.is_file() and source.suffix.lower() == ".csv"
     many = source.is_dir() or manifest
     paths = _manifest_queries(source) if manifest else list_images(source) if many else [source]
     if source.is_dir():
