@@ -119,3 +119,18 @@ def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_t
         break_ties(index, qf, matches, wide, cache, plain.learned_spread)
         assert cache.query_xfeat is not None and len(cache.xfeat_inliers) >= 2
         assert all(m.xfeat_inliers is not None for m in matches[: wide["candidates"]])
+
+
+def test_xfeat_mutual_matches_equal_a_brute_force_reference():
+    from vpr.features.xfeat import mutual_matches
+
+    rng = np.random.default_rng(5)
+    a = rng.integers(-100, 100, (300, 64)).astype(np.int8)
+    b = np.concatenate([a[:120] + rng.integers(-3, 3, (120, 64)), rng.integers(-100, 100, (200, 64))]).astype(
+        np.int8
+    )
+    sim = a.astype(np.float32) @ b.astype(np.float32).T
+    expected = [
+        (i, int(sim[i].argmax())) for i in range(len(a)) if int(sim[:, sim[i].argmax()].argmax()) == i
+    ]
+    assert [tuple(m) for m in mutual_matches(a, b).tolist()] == expected and len(expected) >= 120

@@ -47,11 +47,15 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     d0 = np.ascontiguousarray(desc0, np.float32)
     d1 = np.ascontiguousarray(desc1, np.float32)
     dist2, nn = _knn(d0, d1, 2)  # squared L2
-    _, back = _knn(d1, d0, 1)
     best = nn[:, 0]
     ok = np.maximum(dist2[:, 0], 0) <= (ratio**2) * np.maximum(dist2[:, 1], 0)
-    mutual = back[best, 0] == np.arange(len(d0))
-    keep = np.nonzero(ok & mutual)[0]
+    # the way back only for the targets of the matches that passed the ratio test (the mutual check needs
+    # nothing else): typically a fifth of desc1, so the second search costs a fifth of the first
+    targets = np.unique(best[ok])
+    back = np.full(len(d1), -1, np.int64)
+    if len(targets):
+        back[targets] = _knn(np.ascontiguousarray(d1[targets]), d0, 1)[1][:, 0]
+    keep = np.nonzero(ok & (back[best] == np.arange(len(d0))))[0]
     return np.stack([keep, best[keep]], axis=1).astype(np.int64)
 
 

@@ -26,7 +26,7 @@ class XFeatExtractor:
         self.path, self.long_side, self.max_keypoints = path, int(long_side), int(max_keypoints)
 
     def __call__(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        grey = img.astype(np.float32).mean(axis=2) if img.ndim == 3 else img.astype(np.float32)
+        grey = _channel_mean(img)
         h0, w0 = grey.shape
         s = self.long_side / max(h0, w0)
         w, h = max(32, int(w0 * s) // 32 * 32), max(32, int(h0 * s) // 32 * 32)
@@ -41,6 +41,15 @@ class XFeatExtractor:
         desc = sample(dense, x / max(w - 1, 1), y / max(h - 1, 1))
         kpts = np.stack([x, y], axis=1).astype(np.float32)
         return kpts, np.round(desc * QUANT).astype(np.int8)
+
+
+def _channel_mean(img: np.ndarray) -> np.ndarray:
+    """The float32 mean of the colour channels (the image itself when grey): the value numpy's float mean
+    gives, from an exact integer sum (4x cheaper on a 2048-px photo)."""
+    if img.ndim == 2:
+        return img.astype(np.float32)
+    total = img[..., 0].astype(np.uint16) + img[..., 1] + img[..., 2]
+    return total.astype(np.float32) / np.float32(3)
 
 
 def sample(dense: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -66,6 +75,10 @@ def mutual_matches(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.int64)
     a, b = desc0.astype(np.float32), desc1.astype(np.float32)
-    ab, ba = (a @ b.T).argmax(1), (b @ a.T).argmax(1)  # two products: a column argmax is 4x slower
+    ab = (a @ b.T).argmax(1)
+    # the way back only for the rows of b that some row of a chose (a column argmax is 4x slower)
+    targets = np.unique(ab)
+    ba = np.full(len(b), -1, np.int64)
+    ba[targets] = (b[targets] @ a.T).argmax(1)
     keep = np.flatnonzero(ba[ab] == np.arange(len(ab)))
     return np.stack([keep, ab[keep]], axis=1).astype(np.int64)
