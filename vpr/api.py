@@ -169,6 +169,8 @@ class Index:
         returns (the live log); `vpr compact` folds additions into a new version."""
         if (lat is None) != (lon is None):
             raise VprError("give both lat and lon, or neither (then the EXIF GPS is used)")
+        if not isinstance(image, bytes) and not Path(image).is_file():
+            raise VprError(f"{image}: no such file")
         data, source = (
             (image, name or "image") if isinstance(image, bytes) else (Path(image).read_bytes(), str(image))
         )

@@ -69,7 +69,8 @@ class QueryOptions:
     """One query's resolved options (see the module); `conf` is the plain section, as recorded."""
 
     conf: dict
-    verification: SimpleNamespace = field(repr=False)
+    verification: SimpleNamespace = field(repr=False)  # vpr.verify's options, its mode resolved
+    _index_facts: tuple = field(default=(0, False), repr=False, compare=False)  # for with_overrides
 
     @property
     def fusion(self) -> dict:
@@ -94,8 +95,6 @@ class QueryOptions:
     def with_overrides(self, overrides: dict | None) -> QueryOptions:
         """These options with a call's overrides applied (self when there are none)."""
         return self if not overrides else resolve(self.conf, overrides, index_facts=self._index_facts)
-
-    _index_facts: tuple = field(default=(0, False), repr=False, compare=False)
 
 
 def check(conf: dict) -> dict:

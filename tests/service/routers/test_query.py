@@ -106,3 +106,23 @@ def test_the_service_reads_the_formats_the_cli_reads(client, city, ext, tmp_path
     r = client.post("/v1/query", files={"image": (path.name, path.read_bytes())})
     assert r.status_code == 200, r.text
     assert r.json()["matches"][0]["id"] == 7
+
+
+def test_a_querys_options_over_http(client, city):
+    files = {"image": ("q.jpg", query_bytes(city, 4))}
+    # nothing decisive for RootSIFT and every top candidate a near-tie: XFeat matches them, unless told not to
+    forced = '{"verification": {"min_inliers": 100000}, "tiebreak": {"margin_sigma": 50%s}}'
+    on = client.post("/v1/query", files=files, data={"options": forced % ""}).json()["matches"]
+    off = client.post("/v1/query", files=files, data={"options": forced % ', "enabled": false'}).json()[
+        "matches"
+    ]
+    assert on[0]["id"] == 4 and all(m["xfeat_inliers"] is not None for m in on[:5])
+    assert all(m.get("xfeat_inliers") is None for m in off)
+    for text, message in (
+        ("{nope", "options: not valid JSON"),
+        ("[1]", "options: expected a JSON object"),
+        ('{"tiebreak": {"margin_sigma": -1}}', "query.tiebreak.margin_sigma must be"),
+    ):
+        r = client.post("/v1/query", files=files, data={"options": text})
+        assert r.status_code in (400, 422) and message in r.json()["detail"], r.text
+    assert client.post("/v1/query", files=files, data={"method": "netvlad"}).json()["matches"][0]["id"] == 4
