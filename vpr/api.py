@@ -31,26 +31,13 @@ from .images import decode_image, read_image
 from .index import Index as _LoadedIndex
 from .index import additions, store, writer_lock
 from .index import build as _build
-from .rerank import Estimate, Match
-from .retrieval import SHORTLIST, TOP_K, QueryResult, Retriever
+from .rerank import Estimate, Match  # noqa: F401 - the types of an answer, re-exported by vpr.__all__
+from .retrieval import SHORTLIST, TOP_K, QueryResult, Retriever, supported_methods
 from .serialize import result_to_dict
 
 Result = QueryResult
 ImageInput = str | Path | bytes | np.ndarray
 Prior = tuple[float, float, float]  # lat, lon, radius in metres
-
-__all__ = [
-    "Dataset",
-    "Estimate",
-    "Index",
-    "Match",
-    "Result",
-    "VprError",
-    "build",
-    "evaluate",
-    "open",
-    "read_dataset",
-]
 
 
 def read_dataset(path: str | Path, format: str | None = None, **options) -> Dataset:
@@ -108,10 +95,11 @@ class Index:
         self.path, self._options = Path(path), options
         self._index = _LoadedIndex.load(self.path)
         self._retriever = Retriever(self._index, options)
+        self._log_bytes = self._log_size()  # what of the log this Index has replayed
 
     # --- what it holds ---------------------------------------------------------------------------
     def __len__(self) -> int:
-        return int(self._index.alive.sum())
+        return len(self._index)
 
     @property
     def version(self) -> str:
@@ -120,14 +108,12 @@ class Index:
     @property
     def methods(self) -> tuple[str, ...]:
         """The retrieval methods this index answers (learned and fused need its learned descriptor)."""
-        learned = "learned" in self._index.kinds
-        return ("bovw", "vlad", "learned", "fused") if learned else ("bovw", "vlad", "fused")
+        return supported_methods(self._index)
 
     def images(self) -> list[dict]:
         """Every live image: id, name, lat, lon (None when unknown), path."""
         keys = ("id", "name", "lat", "lon", "path")
-        rows = (r for r in self._index.all_rows() if self._index.get(r["id"]) is not None)
-        return [{k: r.get(k) for k in keys} for r in rows]
+        return [{k: r.get(k) for k in keys} for r in self._index.live_rows()]
 
     def get(self, image_id: int) -> dict | None:
         return self._index.get(image_id)
@@ -190,10 +176,18 @@ class Index:
         """The index's writer lock, with this Index brought up to date first if another writer changed
         the index since it was loaded (a new version, or log lines it has not replayed)."""
         with writer_lock(self.path, "the vpr Python API"):
-            idx = self._index
-            if store.current_version(self.path) != idx.dir or idx.log.highest()[0] != idx.live.seq:
+            # another writer appended to the log (its size moved) or published a version; reading the
+            # log's size, not the log, keeps a script's thousand additions linear
+            if store.current_version(self.path) != self._index.dir or self._log_size() != self._log_bytes:
                 self._reload()
-            yield
+            try:
+                yield
+            finally:
+                self._log_bytes = self._log_size()
+
+    def _log_size(self) -> int:
+        path = self._index.log.path
+        return path.stat().st_size if path.is_file() else 0
 
     def _reload(self) -> None:
         self._index.close()

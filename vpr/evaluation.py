@@ -28,7 +28,7 @@ from .metrics import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .retrieval import METHODS, SHORTLIST, PairCache, Retriever, method_name
+from .retrieval import SHORTLIST, PairCache, Retriever, method_name, supported_methods
 from .sequence import rank_sequences, sequence_kind
 
 STAGE_NAMES = ("exact", "ann", "rerank")
@@ -123,7 +123,7 @@ def main(index_path: Path, queries: Dataset, out: Path, options: EvalOptions | N
 
 
 def _evaluate(index, queries, out, o: EvalOptions) -> dict:
-    methods = o.methods or tuple(m for m in METHODS if m != "learned" or index.learned is not None)
+    methods = o.methods or supported_methods(index)
     retriever = Retriever(index, o.query)
     qims = (queries.queries or queries.database)[: o.limit]
     if not qims:

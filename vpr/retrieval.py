@@ -28,7 +28,21 @@ METHOD_ALIASES = {"netvlad": "learned"}
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
 STAGES = ("exact", "ann")
-__all__ = ["PairCache", "QueryFeatures", "QueryResult", "Reranked", "Retriever", "Shortlist", "method_name"]
+__all__ = [
+    "PairCache",
+    "QueryFeatures",
+    "QueryResult",
+    "Reranked",
+    "Retriever",
+    "Shortlist",
+    "method_name",
+    "supported_methods",
+]
+
+
+def supported_methods(index) -> tuple[str, ...]:
+    """The methods an index answers: learned (and the learned stream of fused) need its learned descriptor."""
+    return tuple(m for m in METHODS if m != "learned" or "learned" in index.kinds)
 
 
 def method_name(method: str) -> str:
@@ -297,7 +311,7 @@ class Retriever:
             timings["rerank"] = (time.perf_counter() - t0) * 1e3
         else:
             matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
-        if estimate is None and len(matches) and not np.isfinite(self.index.latlon[:, 0]).any():
+        if estimate is None and len(matches) and not self.index.has_positions:
             reason = "the index has no positions (lat/lon): it answers similar images, never a position"
         if not return_inliers:
             for m in matches:

@@ -40,8 +40,8 @@ async def query(
 ) -> dict:
     if (lat is None) != (lon is None):
         raise HTTPException(422, "a position prior needs both lat and lon")
-    overrides = _options(options)
-    state.retriever.options.with_overrides(overrides)  # a bad option fails here, before the upload is read
+    # resolved once: a bad option fails here, before the upload is read, and the query reuses the result
+    opts = state.retriever.options.with_overrides(_options(options))
     prior = (lat, lon, radius_m) if lat is not None else None
     data = await read_upload(image)
 
@@ -57,7 +57,7 @@ async def query(
                 shortlist=shortlist,
                 rerank=rerank,
                 prior=prior,
-                options=overrides,
+                options=opts,
             )
             return result_to_dict(res, state.index)
 

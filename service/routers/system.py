@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 
-from vpr.retrieval import METHODS
+from vpr.retrieval import supported_methods
 
 from ..deps import StateDep
 from ..schemas import IndexOut, errors
@@ -32,7 +32,7 @@ def readyz(request: Request):
 @router.get("/v1/index", response_model=IndexOut)
 def index_info(state: StateDep) -> dict:
     info = state.index.summary()
-    methods = [m for m in METHODS if m != "learned" or "learned" in info["kinds"]]
+    methods = list(supported_methods(state.index))
     keys = ("version", "images", "base_images", "added", "removed", "backend", "configuration", "created")
     return {**{k: info[k] for k in keys}, "methods": methods, "tile_url": state.settings.tile_url}
 

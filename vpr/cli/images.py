@@ -125,13 +125,13 @@ def _held_bytes(index, sizes: set[int]) -> dict[str, int]:
     """sha256 -> id of the live images whose files have one of these sizes (only those can be the same
     bytes, so only they are read)."""
     out = {}
-    for row in index.all_rows():
+    for row in index.live_rows():
         p = Path(row.get("path") or "")
         try:
             size = p.stat().st_size if row.get("path") else -1
         except OSError:
             continue
-        if size in sizes and index.get(row["id"]) is not None:
+        if size in sizes:
             out[hashlib.sha256(p.read_bytes()).hexdigest()] = int(row["id"])
     return out
 
@@ -152,7 +152,7 @@ def list_images(args) -> None:
     from ..index import Index
 
     with Index.load(args.index) as index:
-        for n, row in enumerate(r for r in index.all_rows() if index.get(r["id"]) is not None):
+        for n, row in enumerate(index.live_rows()):
             if args.limit is not None and n >= args.limit:
                 break
             where = "" if row["lat"] is None else f"  {row['lat']:.6f}, {row['lon']:.6f}"

@@ -100,12 +100,9 @@ def run(args) -> None:
     many = source.is_dir() or manifest
     paths = _manifest_queries(source) if manifest else list_images(source) if many else [source]
     if source.is_dir():
-        from ..datasets.exif import unsupported_files
+        from ..datasets.exif import warn_unsupported
 
-        other = unsupported_files(source)
-        if other:
-            kinds = ", ".join(f"{n} {ext}" for ext, n in sorted(other.items()))
-            logger.warning("%s: skipped %s (formats vpr does not read)", source, kinds)
+        warn_unsupported(source)
     if many and not paths:
         raise VprError(f"{source}: no images found in the folder")
     if args.show:
@@ -179,11 +176,10 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool, a
         res = retriever.query(
             img, args.method, k, args.shortlist, args.rerank, prior=prior, return_inliers=wants
         )
-        pairs = [
-            Path(index.row(m.pos)["path"])
-            for m in res.matches
-            if not _same_file(path, index.row(m.pos)["path"])
-        ]
+        pairs = []
+        if args.pairs:  # the database side's files, the query's own left out
+            found = [Path(r["path"]) for r in index.rows([m.pos for m in res.matches])]
+            pairs = [p for p in found if not _same_file(path, p)]
         res.matches = res.matches[: args.top_k]
         if args.show:
             _show(args, index, retriever, img, res)
@@ -228,9 +224,9 @@ def _write_outputs(args, answers: list[tuple]) -> None:
         logger.info("wrote the estimates of %d queries to %s", len(answers), args.geojson)
 
 
-def _same_file(query: Path, db_path: str) -> bool:
+def _same_file(query: Path, db_path: Path) -> bool:
     try:
-        return Path(db_path).resolve() == query.resolve()
+        return db_path.resolve() == query.resolve()
     except OSError:
         return False
 

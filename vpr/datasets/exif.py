@@ -32,14 +32,16 @@ def list_images(folder: Path, recursive: bool = True) -> list[Path]:
     return sorted(p for p in found if not indexes.intersection(p.parents))
 
 
-def unsupported_files(folder: Path) -> dict[str, int]:
-    """Extension -> count of the photo files below folder in a format vpr does not read."""
-    out: dict[str, int] = {}
+def warn_unsupported(folder: Path) -> None:
+    """Name, with counts, the photo files below folder in a format vpr does not read (never dropped silently)."""
+    counts: dict[str, int] = {}
     for p in folder.glob("**/*"):
         ext = p.suffix.lower()
         if ext in UNSUPPORTED_EXTENSIONS and p.is_file():
-            out[ext] = out.get(ext, 0) + 1
-    return out
+            counts[ext] = counts.get(ext, 0) + 1
+    if counts:
+        kinds = ", ".join(f"{n} {ext}" for ext, n in sorted(counts.items()))
+        logger.warning("%s: skipped %s (formats vpr does not read; convert them to JPEG)", folder, kinds)
 
 
 def _dms(value, ref: str | None) -> float:
@@ -89,10 +91,7 @@ def read(path: Path, **_) -> Dataset:
     """Every photo in the folder (recursively) that carries GPS, the others counted and skipped; a folder
     in which no photo carries GPS is read without positions (retrieval only: similar images, no estimate)."""
     files = list_images(path)
-    other = unsupported_files(path)
-    if other:
-        kinds = ", ".join(f"{n} {ext}" for ext, n in sorted(other.items()))
-        logger.warning("%s: skipped %s (formats vpr does not read; convert them to JPEG)", path, kinds)
+    warn_unsupported(path)
     if not files:
         raise DatasetError(f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})")
     images, no_gps, unreadable = [], [], []

@@ -7,8 +7,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ..datasets.exif import gps_from_bytes
 from ..errors import ImageError
 from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
@@ -52,7 +50,7 @@ def prepare(
     index has, or could never be matched (no local features)."""
     img = decode_image(data, source, max_pixels, allowed)
     latlon = latlon if latlon is not None else gps_from_bytes(data)
-    if latlon is None and np.isfinite(index.latlon[:, 0]).any():
+    if latlon is None and index.has_positions:
         raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
     qf, _ = describe(index, img)
     if len(qf.kpts) == 0:

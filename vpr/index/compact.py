@@ -52,7 +52,7 @@ def _compact(index_dir: Path) -> Path:
 def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
     """Write the kept images (positions keep) as a new version of index_dir, through the same writer as
     `vpr index`, and publish it with the last folded sequence number and the next free id."""
-    records = [index.record(int(p)) for p in keep]
+    records = index.records(keep)
     rows = index.rows([int(p) for p in keep])
     learned = index.dir / stored("learned")
     colour = index.learned_colour

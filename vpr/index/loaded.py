@@ -131,6 +131,7 @@ class Index:
     def _refresh(self) -> None:
         v = self.view
         self.latlon = v.latlon = np.concatenate([self.images.latlon, store.row_latlon(self.live.rows)])
+        self.has_positions = bool(np.isfinite(self.latlon[:, 0]).any())  # kept with latlon, not per query
         self._live_pos = {r["id"]: self.num_base + j for j, r in enumerate(self.live.rows)}
         alive = np.ones(len(self.latlon), bool)
         removed = [self.pos_of(i) for i in self.live.removed]
@@ -231,6 +232,10 @@ class Index:
         """Every metadata row in position order, live additions last (the version's read in pages)."""
         return itertools.chain(self.images, self.live.rows)
 
+    def live_rows(self):
+        """The metadata rows of the images not removed, in position order."""
+        return (r for r, alive in zip(self.all_rows(), self.alive.tolist()) if alive)
+
     def file_sizes(self) -> dict[str, int]:
         """Bytes of every file of the version, by path relative to it."""
         return {rel: f["bytes"] for rel, f in self.manifest["files"].items()}
@@ -320,12 +325,17 @@ class Index:
         """Add an image prepared by `vpr.index.additions.prepare` (its bytes kept when given); its id."""
         return self.add(new.row, new.features, image_bytes, new.ext)
 
-    def record(self, pos: int) -> ImageFeatures:
-        """Everything the index keeps of the image at pos (what compaction writes again)."""
-        kpts, words, desc = self.features(pos)
-        vectors = {kind: self.vectors(kind, np.array([pos]))[0] for kind in self.kinds}
-        xfeat = self.xfeat_features(pos) if self.xfeat is not None else None
-        return ImageFeatures(kpts, desc, vectors.get("learned"), xfeat, words, vectors["vlad"])
+    def records(self, positions: np.ndarray) -> list[ImageFeatures]:
+        """Everything the index keeps of the images at positions (what compaction writes again); each
+        kind's vectors gathered once for all of them."""
+        vectors = {kind: self.vectors(kind, positions) for kind in self.kinds}
+        out = []
+        for i, pos in enumerate(np.asarray(positions).tolist()):
+            kpts, words, desc = self.features(pos)
+            xfeat = self.xfeat_features(pos) if self.xfeat is not None else None
+            learned = vectors["learned"][i] if "learned" in vectors else None
+            out.append(ImageFeatures(kpts, desc, learned, xfeat, words, vectors["vlad"][i]))
+        return out
 
     def added_with_key(self, key: str) -> int | None:
         """The id of the live addition made with this idempotency key, if any (kept until compaction)."""
