@@ -130,3 +130,21 @@ def test_mutual_nearest_neighbours_with_ratio_equal_a_brute_force_reference():
             expected.append((i, j))
     got = match_mnn_ratio(d0, d1, 0.85)
     assert [tuple(m) for m in got.tolist()] == expected and len(expected) >= 25
+
+
+def test_mutual_nearest_neighbours_of_stored_rootsift_are_exact():
+    """Integer descriptors as stored (uint8, norm ~512): the float32 product gives exactly the matches of
+    an exact integer search, near-equal distances included."""
+    rng = np.random.default_rng(4)
+    d0 = rng.integers(0, 90, (300, 128)).astype(np.uint8)
+    noise = rng.integers(-3, 4, (150, 128))
+    d1 = np.concatenate([np.clip(d0[:150].astype(int) + noise, 0, 255), rng.integers(0, 90, (200, 128))])
+    d1 = d1.astype(np.uint8)
+    dist = ((d0[:, None].astype(np.int64) - d1[None].astype(np.int64)) ** 2).sum(-1)
+    expected = []
+    for i in range(len(d0)):
+        j, second = np.argsort(dist[i], kind="stable")[:2]
+        if np.argmin(dist[:, j]) == i and dist[i, j] <= 0.85**2 * dist[i, second]:
+            expected.append((i, j))
+    got = match_mnn_ratio(d0, d1, 0.85)
+    assert [tuple(m) for m in got.tolist()] == expected and len(expected) >= 140

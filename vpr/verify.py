@@ -6,7 +6,6 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 import cv2
-import faiss
 import numpy as np
 
 from .errors import ConfigError
@@ -34,28 +33,34 @@ def verify_conf(conf: dict | None = None) -> SimpleNamespace:
     return out
 
 
-def _knn(xq: np.ndarray, xb: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    index = faiss.IndexFlatL2(xb.shape[1])
-    index.add(xb)
-    return index.search(xq, k)
-
-
 def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -> np.ndarray:
-    """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1)."""
+    """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1).
+
+    One matrix product: 2 a.b - |b|^2 is |a|^2 - |a - b|^2, so its row maxima are the nearest neighbours.
+    For descriptors with integer values up to 255 (RootSIFT as stored) every partial sum stays below 2^24,
+    so the distances are exact in float32 and the matches are those of an exact search."""
     if len(desc0) < 1 or len(desc1) < 2:
         return np.zeros((0, 2), np.int64)
-    d0 = np.ascontiguousarray(desc0, np.float32)
-    d1 = np.ascontiguousarray(desc1, np.float32)
-    dist2, nn = _knn(d0, d1, 2)  # squared L2
-    best = nn[:, 0]
-    ok = np.maximum(dist2[:, 0], 0) <= (ratio**2) * np.maximum(dist2[:, 1], 0)
+    d0 = np.asarray(desc0, np.float32)
+    d1 = np.asarray(desc1, np.float32)
+    n0 = np.einsum("ij,ij->i", d0, d0)
+    close = d0 @ d1.T
+    close *= 2
+    close -= np.einsum("ij,ij->i", d1, d1)[None]
+    rows = np.arange(len(d0))
+    best = close.argmax(1)
+    top = close[rows, best]
+    close[rows, best] = -np.inf
+    second = close.max(1)
+    close[rows, best] = top
+    ok = np.maximum(n0 - top, 0) <= (ratio**2) * np.maximum(n0 - second, 0)
     # the way back only for the targets of the matches that passed the ratio test (the mutual check needs
-    # nothing else): typically a fifth of desc1, so the second search costs a fifth of the first
+    # nothing else): the nearest row of desc0 to a column maximises 2 a.b - |a|^2
     targets = np.unique(best[ok])
     back = np.full(len(d1), -1, np.int64)
     if len(targets):
-        back[targets] = _knn(np.ascontiguousarray(d1[targets]), d0, 1)[1][:, 0]
-    keep = np.nonzero(ok & (back[best] == np.arange(len(d0))))[0]
+        back[targets] = (close[:, targets] - n0[:, None]).argmax(0)
+    keep = np.nonzero(ok & (back[best] == rows))[0]
     return np.stack([keep, best[keep]], axis=1).astype(np.int64)
 
 
