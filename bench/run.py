@@ -53,44 +53,72 @@ def bench_index(args) -> dict:
     db = Dataset(ds.name, ds.format, ds.root, ds.database + ds.queries)
     out = Path(args.work) / f"index_{len(db.database)}"
     conf = config.resolve(args.preset)
-    calibration = sift_ms_per_image([im.path for im in db.database[:20]], conf["features"])
+    calibration = calibrate([im.path for im in db.database[:20]], conf, db.database)
     t0 = time.perf_counter()
     version = build.main(conf, db, out)
     wall = time.perf_counter() - t0
     index = Index.load(out)
+    stages = json.loads((Path(version) / "manifest.json").read_text())["build_seconds"]
+    cores = os.cpu_count() or 1
+    # the machine's limit: every core extracting, each image costing one core what the calibration measured
+    limit = cores * 1000 / sum(calibration.values())
+    extract_rate = len(db.database) / stages["extract"]
     res = {
         "images": len(db.database),
         "wall_s": round(wall, 1),
         "images_per_s": round(len(db.database) / wall, 2),
-        "cores": os.cpu_count(),
-        # this machine's speed while the benchmark ran: one core's RootSIFT time per image with the
-        # preset's features (it varies by up to a third on the same machine), to compare runs
-        "sift_ms_per_image_one_core": round(calibration, 1),
+        "cores": cores,
+        "stages_s": stages,
+        # this machine's speed while the benchmark ran: one core's time per image of each extraction step
+        # with the preset's options (it varies by up to a third on the same machine), to compare runs
+        "ms_per_image_one_core": {k: round(v, 1) for k, v in calibration.items()},
+        "limit_images_per_s": round(limit, 2),
+        "extract_images_per_s": round(extract_rate, 2),
+        "extract_of_limit": round(extract_rate / limit, 3),
+        "end_to_end_of_limit": round(len(db.database) / wall / limit, 3),
         "version": str(version),
         **memory_report(index),
     }
     return res
 
 
-def sift_ms_per_image(paths: list[Path], features_conf: dict) -> float:
-    """Mean single-threaded extraction time of an extractor over some images (calibration)."""
-    import cv2
+def calibrate(paths: list[Path], conf: dict, images) -> dict[str, float]:
+    """One core's mean ms per image of each extraction step indexing runs (decode, local features, the
+    learned descriptor, XFeat), in a single-threaded worker as indexing's own."""
+    from vpr.index.build import global_model, xfeat_options
+    from vpr.index.extract import _init_extract
+    from vpr.parallel import process_pool
 
-    from vpr.images import read_gray
-    from vpr.index.encode import make_extractor
+    model, conf, _ = global_model(conf, None, images)
+    colour = conf["learned"]["colour"] if model is not None else None
+    init = (conf["features"], None if model is None else str(model), colour, xfeat_options(conf, model))
+    with process_pool(1, _init_extract, init) as pool:
+        return pool.submit(_time_steps, [str(p) for p in paths]).result()
 
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        ex = make_extractor(features_conf)
-        grays = [read_gray(p) for p in paths]
-        ex(grays[0])
+
+def _time_steps(paths: list[str]) -> dict[str, float]:
+    from vpr.images import read_image
+    from vpr.index.encode import extract_local
+    from vpr.index.extract import _worker
+
+    steps = {
+        "decode": read_image,
+        "local": lambda img: extract_local(_worker["extractor"], img),
+        "learned": _worker["learned"] and (lambda img: _worker["learned"]([img])),
+        "xfeat": _worker["xfeat"],
+    }
+    images = [read_image(p) for p in paths]
+    out = {}
+    for name, step in steps.items():
+        if step is None:
+            continue
+        inputs = paths if name == "decode" else images
+        step(inputs[0])  # warm-up
         t0 = time.perf_counter()
-        for g in grays:
-            ex(g)
-        return (time.perf_counter() - t0) / len(grays) * 1e3
-    finally:
-        cv2.setNumThreads(threads)
+        for x in inputs:
+            step(x)
+        out[name] = (time.perf_counter() - t0) / len(inputs) * 1e3
+    return out
 
 
 def _pcts(a) -> dict:

@@ -134,3 +134,29 @@ def test_xfeat_mutual_matches_equal_a_brute_force_reference():
         (i, int(sim[i].argmax())) for i in range(len(a)) if int(sim[:, sim[i].argmax()].argmax()) == i
     ]
     assert [tuple(m) for m in mutual_matches(a, b).tolist()] == expected and len(expected) >= 120
+
+
+def test_the_query_xfeat_started_beside_verification_changes_nothing_but_when(city_index, city):
+    """With near-ties in the retrieval order, the query's XFeat starts before verification (overlap): the
+    answer is the one the sequential order gives, and no extraction outlives the query, decisive or not."""
+    from vpr.retrieval import PairCache
+
+    with Index.load(city_index) as index:
+        r = Retriever(index)
+        for q in load_dataset(city).queries[:3]:
+            qf, _ = r.encode(read_image(q.path))
+            found = r.shortlist(qf, "fused", 50)
+            answers = []
+            for overlap in (True, False):
+                # a margin wide enough that the first candidates are near-ties; the decisive rule off
+                # (a ratio no verification reaches) so the tie-break itself runs, then on
+                for ratio in (100.0, 1.5):
+                    cache = PairCache()
+                    opts = {"decisive_ratio": ratio, "tiebreak": {"margin_sigma": 50.0, "overlap": overlap}}
+                    done = r.rerank(qf, found, 50, cache, options=opts)
+                    assert cache.pending_xfeat is None
+                    # started ahead, the query's XFeat is extracted even when verification decides
+                    assert (cache.query_xfeat is not None) == (overlap or ratio == 100.0)
+                    answers.append([(m.pos, m.inliers, m.xfeat_inliers) for m in done.matches[:5]])
+            assert answers[:2] == answers[2:]
+            assert any(x is not None for _, _, x in answers[0])  # the tie-break ran and matched

@@ -12,7 +12,8 @@ indexes.
 - decisive_ratio, consistent_m: when a verified candidate may move to the top, and which verified
   matches support one position (vpr.rerank).
 - tiebreak: XFeat among the learned descriptor's near-ties (vpr.tiebreak): the first `candidates`, the
-  margin in standard deviations, the inliers a winner needs.
+  margin in standard deviations, the inliers a winner needs, whether the query's XFeat starts beside
+  verification (`overlap`) when the retrieval order already shows near-ties.
 - verification: matching and RANSAC (vpr.verify).
 """
 
@@ -38,7 +39,8 @@ default_conf = {
     "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
     "decisive_ratio": 1.5,  # a verified candidate's inliers >= this times every rival's
     "consistent_m": 50.0,  # verified matches within this distance of the best one support it
-    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12},
+    # overlap: the query's XFeat starts beside verification when the retrieval order has near-ties
+    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": True},
     "verification": dict(verify_default),
 }
 
@@ -49,6 +51,7 @@ RULES = {
     "decisive_ratio": number_rule(1),
     "consistent_m": number_rule(0),
     "tiebreak.enabled": FLAG_RULE,
+    "tiebreak.overlap": FLAG_RULE,
     "tiebreak.candidates": int_rule(2),
     "tiebreak.margin_sigma": number_rule(0, 100),
     "tiebreak.min_inliers": int_rule(1),

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
+import threading
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
 from .errors import ConfigError, VprError
 from .log import logger
@@ -27,6 +28,21 @@ def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExec
         initializer=initializer,
         initargs=initargs,
     )
+
+
+_threads: ThreadPoolExecutor | None = None
+_threads_lock = threading.Lock()
+
+
+def threads() -> ThreadPoolExecutor:
+    """The process's pool of one thread per core for the parts of one query that run side by side
+    (work that releases the GIL: onnxruntime, OpenCV, numpy products); made on first use, shared by
+    every query of the process (the service's included), so it never holds more threads than cores."""
+    global _threads
+    with _threads_lock:
+        if _threads is None:
+            _threads = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="vpr-query")
+        return _threads
 
 
 class LocalEngine:

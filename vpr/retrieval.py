@@ -8,6 +8,7 @@ one query gathers about database images lives in that query's PairCache."""
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +20,7 @@ from .index import Index
 from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
 from .rerank import Estimate, Match, decisive_winner, estimate_position
-from .tiebreak import SPREAD_DEPTH, break_ties
+from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import Verification, verify_pair
 
 METHODS = ("bovw", "vlad", "learned", "fused")
@@ -76,11 +77,13 @@ class Shortlist:
 class PairCache:
     """What one query has learnt about database images, one map per kind of evidence, so that several
     shortlists of the query (the evaluator's methods) verify each pair once: RANSAC verifications with
-    their milliseconds, XFeat inlier counts, and the query's own XFeat features (extracted once)."""
+    their milliseconds, XFeat inlier counts, and the query's own XFeat features (extracted once; pending
+    while an extraction started beside verification runs)."""
 
     verifications: dict[int, tuple[Verification | None, float]] = field(default_factory=dict)
     xfeat_inliers: dict[int, int] = field(default_factory=dict)
     query_xfeat: tuple[np.ndarray, np.ndarray] | None = None
+    pending_xfeat: Future | None = None
 
 
 @dataclass
@@ -259,6 +262,16 @@ class Retriever:
         opts = self._opts(options)
         cache = cache if cache is not None else PairCache()
         matches = self._matches(shortlist.positions, shortlist.scores)
+        ties = (
+            self.index.xfeat is not None
+            and opts.tiebreak["enabled"]
+            and qf.learned is not None
+            and method_name(method) in ("learned", "fused")
+        )
+        t0 = time.perf_counter()
+        if ties and opts.tiebreak["overlap"]:
+            start_query_xfeat(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread)
+        ahead_ms = (time.perf_counter() - t0) * 1e3
         verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache, options=opts)
         for m, v in zip(matches, verifications):
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
@@ -266,17 +279,15 @@ class Retriever:
         inliers = [m.inliers or 0 for m in matches]
         win = decisive_winner(inliers, opts.min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
         out = Reranked(matches, verify_ms)
+        t0 = time.perf_counter()
         if win is not None:
             matches.insert(0, matches.pop(win))
-        elif (
-            self.index.xfeat is not None
-            and opts.tiebreak["enabled"]
-            and method_name(method) in ("learned", "fused")
-        ):
+        elif ties:
             left = max(0.0, self.time_budget_ms - verify_ms)
-            out.tiebreak_ms = break_ties(
-                self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left
-            )
+            break_ties(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left)
+        finish_query_xfeat(cache)  # an extraction started ahead ends with the query, needed or not
+        if ties:
+            out.tiebreak_ms = ahead_ms + (time.perf_counter() - t0) * 1e3
         return out
 
     def query(

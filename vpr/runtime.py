@@ -16,6 +16,9 @@ def onnx_session(path: Path, threads: int | None, missing: str):
     if not path.is_file():
         raise ConfigError(f"{path}: {missing}")
     opts = ort.SessionOptions()
+    # no busy-waiting between runs: a spinning pool takes the cores that matching and RANSAC need next
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     if threads:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1

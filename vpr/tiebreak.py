@@ -20,6 +20,7 @@ import numpy as np
 
 from .features.xfeat import mutual_matches
 from .options import default_conf
+from .parallel import threads
 from .verify import ransac, verify_conf
 
 SPREAD_DEPTH = 100  # the learned similarities whose spread scales the margin
@@ -66,16 +67,21 @@ def tie_break(
         return TieBreakResult(None, {})
     t0 = time.perf_counter()
     q = query()
-    inliers = np.zeros(len(positions), np.int64)
     known = {} if known is None else known
+
+    def match(p: int) -> int | None:
+        if (time.perf_counter() - t0) * 1e3 > budget_ms:
+            return None  # out of time: this near-tie is not matched (and not remembered)
+        kpts, desc = features(p)
+        return ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
+
+    todo = list(dict.fromkeys(int(positions[i]) for i in ties.tolist() if int(positions[i]) not in known))
+    # side by side, one near-tie a core: MAGSAC is single-threaded and releases the GIL
+    found = threads().map(match, todo) if len(todo) > 1 else map(match, todo)
+    known.update((p, n) for p, n in zip(todo, found) if n is not None)
+    inliers = np.zeros(len(positions), np.int64)
     for i in ties.tolist():
-        p = int(positions[i])
-        if p not in known:
-            if (time.perf_counter() - t0) * 1e3 > budget_ms:
-                continue  # out of time: this near-tie is not matched (and not remembered)
-            kpts, desc = features(p)
-            known[p] = ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
-        inliers[i] = known[p]
+        inliers[i] = known.get(int(positions[i]), 0)
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
     return TieBreakResult(pick(inliers, ties, min_inliers), seen)
 
@@ -86,29 +92,57 @@ def learned_spread(index, learned: np.ndarray) -> float:
     return float(np.std(index.global_search("learned", learned, SPREAD_DEPTH, "ann")[0][:SPREAD_DEPTH]))
 
 
+def head_similarities(index, qf, matches: list, conf: dict, spread: float | None) -> tuple:
+    """(positions, learned similarities, their spread sigma) of the first `candidates` matches."""
+    positions = np.array([m.pos for m in matches[: conf["candidates"]]], np.int64)
+    sigma = learned_spread(index, qf.learned) if spread is None else spread
+    return positions, index.vectors("learned", positions) @ qf.learned, sigma
+
+
+def query_xfeat(index, qf, cache) -> tuple[np.ndarray, np.ndarray]:
+    """The query's XFeat features: once per query (cache), from the extraction started ahead when there
+    was one (start_query_xfeat)."""
+    if cache.query_xfeat is None:
+        pending, cache.pending_xfeat = cache.pending_xfeat, None
+        cache.query_xfeat = pending.result() if pending is not None else index.xfeat.extractor()(qf.image)
+    return cache.query_xfeat
+
+
+def start_query_xfeat(index, qf, matches: list, conf: dict, cache, spread: float | None) -> bool:
+    """Start the query's XFeat extraction on another core when the head of the retrieval order (before
+    verification) has near-ties: it then runs beside RootSIFT verification instead of after it. Returns
+    whether it started. Its result waits in cache for the tie-break (query_xfeat), or is collected by
+    finish_query_xfeat when verification turns out decisive."""
+    if cache.query_xfeat is not None or cache.pending_xfeat is not None or len(matches) < 2:
+        return False
+    _, sims, sigma = head_similarities(index, qf, matches, conf, spread)
+    if len(near_ties(np.asarray(sims, float), sigma, conf["margin_sigma"])) < 2:
+        return False
+    cache.pending_xfeat = threads().submit(index.xfeat.extractor(), qf.image)
+    return True
+
+
+def finish_query_xfeat(cache) -> None:
+    """Wait for an extraction started ahead (no work of a query outlives it) and keep its result."""
+    if cache.pending_xfeat is not None:
+        cache.query_xfeat, cache.pending_xfeat = cache.pending_xfeat.result(), None
+
+
 def break_ties(
     index, qf, matches: list, conf: dict, cache, spread: float | None = None, budget_ms: float = float("inf")
 ) -> float:
     """Reorder matches (retrieval order, no decisive verification) in place by the tie-break; sets each
-    matched candidate's `xfeat_inliers`. conf: the query's tie-break options (query.tiebreak). cache: the query's retrieval.PairCache (its XFeat inliers and
-    the query's XFeat features, extracted once); spread: the learned similarities' spread when the
-    shortlist had it; budget_ms: what is left of the query's verification budget. Returns the
-    milliseconds spent (query extraction included)."""
+    matched candidate's `xfeat_inliers`. conf: the query's tie-break options (query.tiebreak). cache: the
+    query's retrieval.PairCache (its XFeat inliers and the query's XFeat features, extracted once, maybe
+    started ahead); spread: the learned similarities' spread when the shortlist had it; budget_ms: what is
+    left of the query's verification budget. Returns the milliseconds spent (query extraction included)."""
     t0 = time.perf_counter()
     head = matches[: conf["candidates"]]
     if len(head) < 2 or qf.learned is None or budget_ms <= 0:
         return 0.0
-    sigma = learned_spread(index, qf.learned) if spread is None else spread
-    positions = np.array([m.pos for m in head], np.int64)
-    sims = index.vectors("learned", positions) @ qf.learned
-
-    def query() -> tuple[np.ndarray, np.ndarray]:
-        if cache.query_xfeat is None:  # extracted once per query, and only when there are near-ties
-            cache.query_xfeat = index.xfeat.extractor()(qf.image)
-        return cache.query_xfeat
-
+    positions, sims, sigma = head_similarities(index, qf, head, conf, spread)
     res = tie_break(
-        query,
+        lambda: query_xfeat(index, qf, cache),
         positions,
         sims,
         sigma,
