@@ -127,13 +127,17 @@ def _pcts(a) -> dict:
 
 
 def bench_query(args) -> dict:
+    """Per-stage latency of each query; the re-ranking against the query's own features, and queries whose
+    retrieval order had near-ties (the tie-break ran: XFeat of the query) against clear ones."""
+    from vpr.retrieval import PairCache
+
     index = Index.load(args.index)
     queries = sorted(Path(args.queries).rglob("*.jpg"))[: args.n]
     out = {}
-    for mode in ("words", "descriptors"):
+    for mode in args.modes.split(","):
         r = Retriever(index, {"verification": {"mode": mode}})
         stages: dict[str, list] = {}
-        per_candidate = []
+        per_candidate, near_tie = [], []
         for q in queries:
             data = q.read_bytes()
             t0 = time.perf_counter()
@@ -147,7 +151,8 @@ def bench_query(args) -> dict:
             t3 = time.perf_counter()
             found = r.shortlist(qf, "fused", 50)
             t4 = time.perf_counter()
-            done = r.rerank(qf, found, 50)
+            cache = PairCache()
+            done = r.rerank(qf, found, 50, cache)
             t5 = time.perf_counter()
             row = {
                 "decode+extract": t_dec + tim["extract"],
@@ -159,16 +164,30 @@ def bench_query(args) -> dict:
                 "rerank_50": (t5 - t4) * 1e3,
                 "of_which_tiebreak": done.tiebreak_ms,  # XFeat of the query and its near-ties, if any
             }
-            row["total_fused_rerank"] = (
-                row["decode+extract"] + row["encode"] + row["cnn"] + row["fused_shortlist"] + row["rerank_50"]
-            )
+            row["features"] = row["decode+extract"] + row["encode"] + row["cnn"]
+            row["total_fused_rerank"] = row["features"] + row["fused_shortlist"] + row["rerank_50"]
             for k, v in row.items():
                 stages.setdefault(k, []).append(v)
-            per_candidate.append((t5 - t4) * 1e3 / max(len(found), 1))
+            per_candidate.append(done.verify_ms / max(min(len(found), 50), 1))
+            near_tie.append(cache.query_xfeat is not None)  # the query's XFeat ran: near-ties at the top
+        total, ties = np.array(stages["total_fused_rerank"]), np.array(near_tie)
+        split = {
+            name: {"queries": int(sel.sum()), **(_pcts(total[sel]) if sel.any() else {})}
+            for name, sel in (("clear", ~ties), ("near_tie", ties))
+        }
+        if ties.any() and (~ties).any():
+            split["near_tie_over_clear_p50"] = round(
+                float(np.median(total[ties]) / np.median(total[~ties])), 3
+            )
         out[mode] = {
             "images": len(index),
             "queries": len(queries),
+            "verification_mode": r.verify_conf.mode,
             "stages_ms": {k: _pcts(v) for k, v in stages.items()},
+            "rerank_over_features_p50": round(
+                float(np.median(stages["rerank_50"]) / np.median(stages["features"])), 3
+            ),
+            "total_ms": split,
             "verify_ms_per_candidate": _pcts(per_candidate),
         }
     return out
@@ -197,29 +216,34 @@ def bench_ann(args) -> dict:
         return out
 
     xb, xq = vectors(args.n), vectors(args.nq)
-    t0 = time.perf_counter()
-    index = ann.build(
-        xb,
-        ann.resolve_factory("auto", args.n, d) if args.factory == "auto" else args.factory,
-        nprobe=args.nprobe if args.nprobe == "auto" else int(args.nprobe),
-        train_max=160_000,
-    )
-    build_s = time.perf_counter() - t0
     _, Iref = ann.exact_search(xb, xq, 10)
+    factory = ann.resolve_factory("auto", args.n, d) if args.factory == "auto" else args.factory
+    res = {"n": args.n, "d": d, **_time_ann(xb, xq, Iref, factory, args.nprobe, 20)}
+    if args.baseline:  # the previous default, timed in the same run: this machine's speed drifts
+        res["baseline"] = _time_ann(xb, xq, Iref, f"IVF{faiss_nlist(factory)},PQ64", 256, 10)
+    return res
+
+
+def faiss_nlist(factory: str) -> int:
+    return int(factory.split(",")[0][3:]) if factory.startswith("IVF") else 1
+
+
+def _time_ann(xb, xq, Iref, factory: str, nprobe, factor: int) -> dict:
+    t0 = time.perf_counter()
+    index = ann.build(xb, factory, nprobe=nprobe if nprobe == "auto" else int(nprobe), train_max=160_000)
     res = {
-        "n": args.n,
-        "d": d,
-        "factory": args.factory if args.factory != "auto" else ann.resolve_factory("auto", args.n, d),
+        "factory": factory,
         "nprobe": faiss_nprobe(index),
-        "build_s": round(build_s, 1),
+        "refine_factor": factor,
+        "build_s": round(time.perf_counter() - t0, 1),
         "bytes_per_vector": index.sa_code_size(),
     }
     for name, fn in (
         ("pq_only", lambda q: ann.search(index, q, 10)),
-        ("pq_refined", lambda q: ann.search_refined(index, xb, q, 10)),
+        ("pq_refined", lambda q: ann.search_refined(index, xb, q, 10, factor)),
     ):
         lat, found = [], []
-        for q in range(args.nq):
+        for q in range(len(xq)):
             t0 = time.perf_counter()
             _, I = fn(xq[q : q + 1])
             lat.append((time.perf_counter() - t0) * 1e3)
@@ -244,11 +268,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("index")
     p.add_argument("queries", help="folder of query images")
     p.add_argument("--n", type=int, default=100, help="number of queries")
+    p.add_argument(
+        "--modes",
+        default="auto",
+        help="verification modes to time, comma-separated (auto, words, descriptors)",
+    )
     p = sub.add_parser("ann", help="faiss at N synthetic vectors")
     p.add_argument("--n", type=int, default=1_000_000)
     p.add_argument("--nq", type=int, default=200)
     p.add_argument("--factory", default="auto")
-    p.add_argument("--nprobe", default="auto", help="IVF lists probed (default auto: 1/16 of them)")
+    p.add_argument("--nprobe", default="auto", help="IVF lists probed (default auto: 1/12 of them)")
+    p.add_argument(
+        "--baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time the previous default (IVF,PQ64 8-bit, 256 probes, refine 10) in the same run",
+    )
     p = sub.add_parser("scale", help="local vs Ray indexing, faiss vs Milvus Lite search, sizing")
     p.add_argument("--places", type=int, default=250, help="places (x2 images indexed, default 250)")
     p.add_argument("--seed", type=int, default=100)
@@ -336,7 +371,7 @@ def main() -> None:
     if args.what == "all":
         for what, extra in (
             ("index", {"places": 1000, "seed": 100, "preset": "default"}),
-            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": "auto"}),
+            ("ann", {"n": 1_000_000, "nq": 200, "factory": "auto", "nprobe": "auto", "baseline": True}),
         ):
             ns = argparse.Namespace(work=args.work, **extra)
             res = {"index": bench_index, "ann": bench_ann}[what](ns)
@@ -346,6 +381,7 @@ def main() -> None:
                     index=Path(args.work) / f"index_{res['images']}",
                     queries=Path(args.work) / "city_1000_100" / "images" / "test" / "queries",
                     n=100,
+                    modes="auto",
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
         return

@@ -28,6 +28,8 @@ def test_ivfpq_agrees_with_exact_search():
 
 def test_auto_factory_and_bad_factory():
     assert ann.resolve_factory("auto", 1000, 256) == "Flat"
-    assert ann.resolve_factory("auto", 1_000_000, 256) == "IVF4096,PQ64"
+    assert ann.resolve_factory("auto", 1_000_000, 256) == "IVF4096,PQ64x4fs"
+    assert ann.resolve_factory("auto", 100_000, 1920) == "IVF1024,PQ64x4fs"
+    assert ann.resolve_factory("auto", 100_000, 100) == "IVF1024,PQ50x4fs"  # an even divisor of d
     with pytest.raises(ConfigError, match="invalid faiss factory"):
         ann.build(np.ones((10, 8), np.float32), "IVFnonsense")

@@ -11,15 +11,17 @@ from .log import logger
 AUTO_FLAT_MAX = 50_000  # below this an exact Flat index is fast enough and costs no recall
 
 
-def resolve_factory(factory: str, n: int, d: int, pq_bytes: int = 64) -> str:
-    """'auto' -> Flat for small databases, IVF-PQ (pq_bytes a vector) above AUTO_FLAT_MAX."""
+def resolve_factory(factory: str, n: int, d: int, pq_m: int = 64) -> str:
+    """'auto' -> Flat for small databases, above AUTO_FLAT_MAX IVF with 4-bit fast-scan PQ codes (pq_m
+    sub-quantizers, pq_m / 2 bytes a vector), which faiss scans with SIMD lookups: at 1M vectors the
+    same probes cost a third of 8-bit PQ's, and the exact refinement restores the ranking (bench.run ann)."""
     if factory != "auto":
         return factory
     if n < AUTO_FLAT_MAX:
         return "Flat"
     nlist = int(2 ** round(np.log2(4 * np.sqrt(n))))
-    m = pq_bytes if d % pq_bytes == 0 else next(m for m in range(pq_bytes, 0, -1) if d % m == 0)
-    return f"IVF{nlist},PQ{m}"
+    m = next(m for m in range(pq_m, 0, -2) if d % m == 0)
+    return f"IVF{nlist},PQ{m}x4fs"
 
 
 def make_index(factory: str, d: int) -> faiss.Index:
@@ -36,8 +38,9 @@ def build(
 ) -> faiss.Index:
     """A trained faiss index holding xb [N, d] float32 (ids = row numbers).
 
-    nprobe 'auto' probes 1/16 of the inverted lists: at 1M vectors (4096 lists) that is 256 lists,
-    about 2 ms a query on 2 cores, where 32 lists lost half of the exact top-10 in the benchmark."""
+    nprobe 'auto' probes 1/12 of the inverted lists: at 1M vectors (4096 lists) 341, 0.85 ms a query on
+    2 cores with recall@10 0.96 after refinement, where 256 lists found 0.946 and 32 lost half of the
+    exact top-10 (bench.run ann)."""
     xb = np.ascontiguousarray(xb, np.float32)
     n, d = xb.shape
     resolved = resolve_factory(factory, n, d)
@@ -55,7 +58,7 @@ def build(
     index.add(xb)
     ivf = faiss.try_extract_index_ivf(index)
     if nprobe == "auto":
-        nprobe = max(16, ivf.nlist // 16) if ivf is not None else 1
+        nprobe = max(16, ivf.nlist // 12) if ivf is not None else 1
     set_nprobe(index, int(nprobe))
     return index
 
@@ -83,11 +86,12 @@ def search(index: faiss.Index, xq: np.ndarray, k: int) -> tuple[np.ndarray, np.n
 
 
 def search_refined(
-    index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 10
+    index: faiss.Index, xb: np.ndarray, xq: np.ndarray, k: int, factor: int = 20
 ) -> tuple[np.ndarray, np.ndarray]:
-    """ANN candidates (k * factor), re-scored exactly against the stored vectors xb (may be a memmap).
+    """ANN candidates (k * factor), re-scored exactly against the stored vectors xb (may be a memmap);
+    4-bit codes rank coarsely, so 20 candidates per answer (10 lost 4 points of recall@10 at 1M).
 
-    A compressed index (64 B/vector) keeps the search in memory; reading a few hundred full vectors
+    A compressed index (32 B a vector) keeps the search in memory; reading a few hundred full vectors
     per query from disk restores the ranking of exact search at a small cost.
     """
     D, I = search(index, xq, k * factor if not isinstance(index, faiss.IndexFlat) else k)
@@ -98,9 +102,8 @@ def search_refined(
         np.full((len(xq), min(k, I.shape[1])), -1),
     )
     for q in range(len(xq)):
-        cand = I[q][I[q] >= 0]
-        s = np.asarray(xb[np.sort(cand)]) @ xq[q]
-        cand = np.sort(cand)
+        cand = np.sort(I[q][I[q] >= 0])  # in file order: the fewest pages of a memory-mapped xb
+        s = np.asarray(xb[cand]) @ xq[q]
         order = np.lexsort((cand, -s))[: outI.shape[1]]
         outD[q, : len(order)], outI[q, : len(order)] = s[order], cand[order]
     return outD, outI
