@@ -53,10 +53,15 @@ def bench_index(args) -> dict:
     db = Dataset(ds.name, ds.format, ds.root, ds.database + ds.queries)
     out = Path(args.work) / f"index_{len(db.database)}"
     conf = config.resolve(args.preset)
-    calibration = calibrate([im.path for im in db.database[:20]], conf, db.database)
+    # 32 images spread over the database, timed before and after the build: the machine's speed drifts
+    # by up to a third within minutes, so one side alone can misjudge the limit by as much
+    sample = [im.path for im in db.database[:: max(1, len(db.database) // 32)][:32]]
+    before = calibrate(sample, conf, db.database)
     t0 = time.perf_counter()
     version = build.main(conf, db, out)
     wall = time.perf_counter() - t0
+    after = calibrate(sample, conf, db.database)
+    calibration = {k: (before[k] + after[k]) / 2 for k in before}
     index = Index.load(out)
     stages = json.loads((Path(version) / "manifest.json").read_text())["build_seconds"]
     cores = os.cpu_count() or 1
@@ -72,6 +77,7 @@ def bench_index(args) -> dict:
         # this machine's speed while the benchmark ran: one core's time per image of each extraction step
         # with the preset's options (it varies by up to a third on the same machine), to compare runs
         "ms_per_image_one_core": {k: round(v, 1) for k, v in calibration.items()},
+        "calibration_ms_before_after": [round(sum(before.values()), 1), round(sum(after.values()), 1)],
         "limit_images_per_s": round(limit, 2),
         "extract_images_per_s": round(extract_rate, 2),
         "extract_of_limit": round(extract_rate / limit, 3),

@@ -115,6 +115,7 @@ TESTED_THROUGH = {
     "vpr.cli.commands": "tests/cli/test_args.py",  # `vpr --help` lists them without importing any
     "vpr.cli.compact": "tests/index/test_live.py",
     "vpr.cli.frames": "tests/test_sequence.py",
+    "vpr.traverse": "tests/cli/test_loops.py",  # the frames and features of `vpr loops`
     "vpr.cli.synth": "tests/datasets/test_synth.py",
     "vpr.backends.base": "tests/backends/test_milvus.py",
     "vpr.backends.faiss_backend": "tests/test_search.py",

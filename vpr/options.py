@@ -39,8 +39,10 @@ default_conf = {
     "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
     "decisive_ratio": 1.5,  # a verified candidate's inliers >= this times every rival's
     "consistent_m": 50.0,  # verified matches within this distance of the best one support it
-    # overlap: the query's XFeat starts beside verification when the retrieval order has near-ties
-    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": True},
+    # overlap: the tie-break's work (the query's XFeat, the near-ties' inliers) starts beside verification
+    # when the retrieval order has near-ties; it pays where cores are idle during a query (on 2 cores
+    # both already run it: the same latency, measured, and CPU spent when verification decides)
+    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": False},
     "verification": dict(verify_default),
 }
 

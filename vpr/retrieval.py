@@ -7,6 +7,7 @@ one query gathers about database images lives in that query's PairCache."""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -78,12 +79,13 @@ class PairCache:
     """What one query has learnt about database images, one map per kind of evidence, so that several
     shortlists of the query (the evaluator's methods) verify each pair once: RANSAC verifications with
     their milliseconds, XFeat inlier counts, and the query's own XFeat features (extracted once; pending
-    while an extraction started beside verification runs)."""
+    while the tie-break's work started beside verification runs, stop_xfeat stopping it)."""
 
     verifications: dict[int, tuple[Verification | None, float]] = field(default_factory=dict)
     xfeat_inliers: dict[int, int] = field(default_factory=dict)
     query_xfeat: tuple[np.ndarray, np.ndarray] | None = None
     pending_xfeat: Future | None = None
+    stop_xfeat: threading.Event | None = None
 
 
 @dataclass

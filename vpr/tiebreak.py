@@ -12,6 +12,7 @@ on unrelated pairs of repeated structure (README, "Quality")."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -72,8 +73,7 @@ def tie_break(
     def match(p: int) -> int | None:
         if (time.perf_counter() - t0) * 1e3 > budget_ms:
             return None  # out of time: this near-tie is not matched (and not remembered)
-        kpts, desc = features(p)
-        return ransac(q[0], kpts, mutual_matches(q[1], desc), RANSAC).num_inliers
+        return xfeat_inliers(q, features(p))
 
     todo = list(dict.fromkeys(int(positions[i]) for i in ties.tolist() if int(positions[i]) not in known))
     # side by side, one near-tie a core: MAGSAC is single-threaded and releases the GIL
@@ -84,6 +84,11 @@ def tie_break(
         inliers[i] = known.get(int(positions[i]), 0)
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
     return TieBreakResult(pick(inliers, ties, min_inliers), seen)
+
+
+def xfeat_inliers(query: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray]) -> int:
+    """The XFeat inliers of two images' (kpts, desc): mutual nearest neighbours, MAGSAC fundamental."""
+    return ransac(query[0], other[0], mutual_matches(query[1], other[1]), RANSAC).num_inliers
 
 
 def learned_spread(index, learned: np.ndarray) -> float:
@@ -100,32 +105,58 @@ def head_similarities(index, qf, matches: list, conf: dict, spread: float | None
 
 
 def query_xfeat(index, qf, cache) -> tuple[np.ndarray, np.ndarray]:
-    """The query's XFeat features: once per query (cache), from the extraction started ahead when there
-    was one (start_query_xfeat)."""
+    """The query's XFeat features: once per query (cache), from the work started ahead when there was
+    some (start_query_xfeat), whose near-tie inliers then join the cache's."""
     if cache.query_xfeat is None:
-        pending, cache.pending_xfeat = cache.pending_xfeat, None
-        cache.query_xfeat = pending.result() if pending is not None else index.xfeat.extractor()(qf.image)
+        if cache.pending_xfeat is not None:
+            _collect(cache)
+        else:
+            cache.query_xfeat = index.xfeat.extractor()(qf.image)
     return cache.query_xfeat
 
 
 def start_query_xfeat(index, qf, matches: list, conf: dict, cache, spread: float | None) -> bool:
-    """Start the query's XFeat extraction on another core when the head of the retrieval order (before
-    verification) has near-ties: it then runs beside RootSIFT verification instead of after it. Returns
-    whether it started. Its result waits in cache for the tie-break (query_xfeat), or is collected by
-    finish_query_xfeat when verification turns out decisive."""
+    """When the head of the retrieval order (before verification) has near-ties, start on another core
+    what the tie-break will need: the query's XFeat features, then the near-ties' inliers, one after the
+    other, beside RootSIFT verification instead of after it. Returns whether it started. The results wait
+    in cache for the tie-break (query_xfeat); finish_query_xfeat stops and collects them when
+    verification turns out decisive."""
     if cache.query_xfeat is not None or cache.pending_xfeat is not None or len(matches) < 2:
         return False
-    _, sims, sigma = head_similarities(index, qf, matches, conf, spread)
-    if len(near_ties(np.asarray(sims, float), sigma, conf["margin_sigma"])) < 2:
+    positions, sims, sigma = head_similarities(index, qf, matches, conf, spread)
+    ties = near_ties(np.asarray(sims, float), sigma, conf["margin_sigma"])
+    if len(ties) < 2:
         return False
-    cache.pending_xfeat = threads().submit(index.xfeat.extractor(), qf.image)
+    todo = [int(p) for p in dict.fromkeys(positions[ties].tolist()) if int(p) not in cache.xfeat_inliers]
+    stop = cache.stop_xfeat = threading.Event()
+    extractor, features = index.xfeat.extractor(), index.xfeat_features
+
+    def ahead() -> tuple[tuple[np.ndarray, np.ndarray], dict[int, int]]:
+        q, found = extractor(qf.image), {}
+        for p in todo:
+            if stop.is_set():
+                break
+            found[p] = xfeat_inliers(q, features(p))
+        return q, found
+
+    cache.pending_xfeat = threads().submit(ahead)
     return True
 
 
+def _collect(cache) -> None:
+    q, found = cache.pending_xfeat.result()
+    cache.pending_xfeat = None
+    cache.query_xfeat = q
+    for p, n in found.items():
+        cache.xfeat_inliers.setdefault(p, n)
+
+
 def finish_query_xfeat(cache) -> None:
-    """Wait for an extraction started ahead (no work of a query outlives it) and keep its result."""
+    """Stop the work started ahead (it ends after the near-tie it is matching; no work of a query
+    outlives it) and keep what it made."""
     if cache.pending_xfeat is not None:
-        cache.query_xfeat, cache.pending_xfeat = cache.pending_xfeat.result(), None
+        cache.stop_xfeat.set()
+        _collect(cache)
 
 
 def break_ties(

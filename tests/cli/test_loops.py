@@ -1,0 +1,56 @@
+"""vpr.cli.loops (and vpr.traverse): `vpr loops` on a route driven twice, and its bad inputs."""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+
+from vpr.cli import main as cli
+
+
+def test_a_route_driven_twice_closes_its_loops(city, tmp_path, capsys):
+    """The synthetic city's two traverses as one (database folder, then queries): every second-pass frame
+    revisits its place, no first-pass frame does; loops are judged by position."""
+    out = tmp_path / "loops.csv"
+    assert (
+        cli(["loops", str(city), "--out", str(out), "--window", "5", "--plot", str(tmp_path / "pr.png")]) == 0
+    )
+    text = capsys.readouterr().out
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 80 and rows[0]["match"] == ""  # 40 places, twice; the first frames have no candidates
+    pr = json.loads((tmp_path / "loops_pr.json").read_text())
+    assert pr["truth"] == "position" and pr["with_revisit"] >= 40
+    here = pr["at_min_inliers"]
+    assert here["precision"] == 1.0 and here["recall"] >= 0.8, here
+    assert pr["recall_at_100_precision"] >= 0.8
+    second = [r for r in rows[40:] if r["loop"] == "True"]
+    assert len(second) >= 36 and all(int(r["inliers"]) >= 40 for r in second)
+    assert all(r["loop"] == "False" for r in rows[:40])  # the first pass revisits nothing
+    assert all(r["match_name"].startswith("database/") for r in second)
+    assert (
+        "judged by position" in text
+        and (tmp_path / "pr.png").is_file()
+        and (tmp_path / "pr_map.png").is_file()
+    )
+    # a rerun resumes from the cached features and answers the same
+    assert cli(["loops", str(city), "--out", str(tmp_path / "again.json"), "--window", "5"]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())["loops"]
+    assert [(r["match"], r["inliers"]) for r in again] == [
+        (int(r["match"]) if r["match"] else "", int(r["inliers"])) for r in rows
+    ]
+
+
+def test_bad_inputs_are_one_line(tmp_path, capsys):
+    one = tmp_path / "one"
+    one.mkdir()
+    cv2.imwrite(str(one / "a.png"), np.full((64, 64, 3), 90, np.uint8))
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv")]) == 1
+    assert "a traverse needs at least 2 frames, found 1" in capsys.readouterr().err
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.txt")]) == 1
+    assert "name a .csv or .json file" in capsys.readouterr().err
+    cv2.imwrite(str(one / "b.png"), np.full((64, 64, 3), 30, np.uint8))
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window-s", "3"]) == 1
+    assert "--window-s needs a time for every frame" in capsys.readouterr().err
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window", "-2"]) == 2
+    assert "must be >= 0" in capsys.readouterr().err

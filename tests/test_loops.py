@@ -1,0 +1,99 @@
+"""vpr.loops: loop closures over one traverse, judged by place or position."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vpr.datasets.base import GeoImage
+from vpr.errors import ConfigError
+from vpr.index.record import ImageFeatures
+from vpr.loops import (
+    Candidate,
+    at_threshold,
+    detect,
+    loops_conf,
+    precision_recall,
+    revisits,
+    truth_kind,
+    window_limits,
+)
+
+
+def test_the_window_keeps_the_frames_just_before_out():
+    assert window_limits(6, 2).tolist() == [0, 0, 0, 1, 2, 3]
+    times = np.array([0.0, 1.0, 2.0, 10.0, 10.5, 30.0])
+    # frames taken more than 5 s earlier: none for the first three, three for 10 s and 10.5 s, all five at 30
+    assert window_limits(6, 0, times, 5.0).tolist() == [0, 0, 0, 3, 3, 5]
+
+
+def test_bad_options_fail_by_name():
+    with pytest.raises(ConfigError, match=r"loops window must be an integer >= 0, got -1"):
+        loops_conf({"window": -1})
+    with pytest.raises(ConfigError, match=r"unknown loop verifier 'orb'; valid: \{rootsift,xfeat\}"):
+        loops_conf({"verifier": "orb"})
+    with pytest.raises(ConfigError, match="unknown"):
+        loops_conf({"windw": 3})
+
+
+def _frames(places):
+    return [GeoImage(path=Path(f"f{i}.png"), place=p) for i, p in enumerate(places)]
+
+
+def test_revisits_by_place_with_a_tolerance_and_by_position():
+    images = _frames(["a", "b", "c", "a", "x"])
+    assert truth_kind(images) == "place"
+    assert revisits(images, "place", 25.0, 0)[3] == {0}
+    assert revisits(images, "place", 25.0, 1)[3] == {0, 1, 2, 4}  # neighbours of either 'a' frame
+    near = [
+        GeoImage(path=Path(f"p{i}"), lat=55.0 + d, lon=13.0) for i, d in enumerate([0.0, 0.01, 0.0001])
+    ]  # 0 m, ~1.1 km, ~11 m
+    assert truth_kind(near) == "position" and truth_kind(_frames([None, "a"])) is None
+    assert revisits(near, "position", 25.0, 0) == [{2}, set(), {0}]
+
+
+def test_precision_recall_over_the_inlier_threshold():
+    truth = [set(), set(), {0}, {1}, set()]
+    limits = np.array([0, 0, 1, 2, 3])
+    cands = [
+        Candidate(2, 0, 0.9, 80, True),  # right
+        Candidate(3, 0, 0.8, 50, True),  # wrong (frame 1 is its place)
+        Candidate(4, 1, 0.7, 20, False),  # wrong, and frame 4 has no revisit
+    ]
+    pr = precision_recall(cands, truth, limits)
+    assert pr["with_revisit"] == 2 and pr["queries"] == 3
+    assert [(p["min_inliers"], p["precision"], p["recall"]) for p in pr["curve"]] == [
+        (80, 1.0, 0.5),
+        (50, 0.5, 0.5),
+        (20, 1 / 3, 0.5),
+    ]
+    assert pr["recall_at_100_precision"] == 0.5
+    assert at_threshold(pr["curve"], 60) == {"min_inliers": 60, "precision": 1.0, "recall": 0.5}
+    assert at_threshold(pr["curve"], 90)["recall"] == 0.0
+
+
+def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
+    rng = np.random.default_rng(0)
+    pts = rng.random((200, 2)).astype(np.float32) * 600
+    desc = rng.integers(-100, 100, (200, 64)).astype(np.int8)
+    other = (
+        rng.random((200, 2)).astype(np.float32) * 600,
+        rng.integers(-100, 100, (200, 64)).astype(np.int8),
+    )
+    moved = (pts + np.float32([5, 3]), desc)  # the same scene, shifted: a revisit XFeat verifies
+
+    def feats(x):
+        return ImageFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8), None, x)
+
+    features = [feats((pts, desc)), feats(other), feats(other), feats(moved)]
+    learned = np.eye(4, dtype=np.float32)
+    learned[3] = [0.6, 0.8, 0, 0]  # most similar to frame 1 (a false candidate), then frame 0
+    assert loops_conf().min_inliers == 40 and loops_conf({"verifier": "xfeat"}).min_inliers == 100
+    conf = loops_conf({"window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat"})
+    out = detect(learned, features, conf, progress=False)
+    assert [c.match for c in out[:2]] == [None, None]  # nothing outside the window yet
+    last = out[3]
+    assert last.match == 0 and last.loop and last.inliers >= 150  # verification overrules similarity
+    assert not out[2].loop  # frame 2 vs frame 0: unrelated features
+    with pytest.raises(ConfigError, match="XFeat features are missing"):
+        detect(learned, [feats(None)] * 4, conf, progress=False)
