@@ -18,6 +18,8 @@ LAYERS = {
     "vpr.rerank": 2,
     "vpr.tiebreak": 2,
     "vpr.sequence": 2,
+    "vpr.loops": 2,  # loop closures: the tie-break's matching over a traverse's features
+    "vpr.traverse": 2,
     "vpr.evaluation": 2,
     "vpr.holdout": 2,
     "vpr.report": 2,

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from .errors import ImageError
+from .errors import ImageError, VprError
 
 DEFAULT_MAX_PIXELS = 50_000_000
 # every step of the pipeline works on at most 640 px (local features, XFeat) or 320 px (the CNN): a larger
@@ -198,3 +199,32 @@ def resize_max_side(img: np.ndarray, max_side: int | None) -> tuple[np.ndarray, 
     scale = max_side / max(h, w)
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA), scale
+
+
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
+
+
+def is_video(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in VIDEO_EXTENSIONS
+
+
+def video_frames(path: Path, stride: int = 1) -> Iterator[tuple[str, np.ndarray]]:
+    """(name `video#frame`, BGR frame) of every stride-th frame of a video, decoded by OpenCV."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise VprError(f"{path}: OpenCV cannot open this video (unknown container or codec)")
+    i = 0
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if i % stride == 0:
+                yield f"{path.name}#{i}", frame
+            i += 1
+    finally:
+        cap.release()
+    if i == 0:
+        raise VprError(f"{path}: no frame of the video could be decoded")

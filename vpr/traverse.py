@@ -59,8 +59,8 @@ def seconds(stamp) -> float | None:
 def load_traverse(source: Path, work: Path, stride: int = 1, xfeat: bool = True, workers=None) -> Traverse:
     """The frames of source (a folder or a video; a video keeps every stride-th frame) with their learned
     descriptor and local features (XFeat's too with xfeat), extracted into work/ (reused on a rerun)."""
-    from .cli.frames import is_video
     from .datasets import load_dataset
+    from .images import is_video
     from .sequence import traverse_order
 
     source = Path(source)
@@ -92,8 +92,8 @@ def _video_frames(path: Path, folder: Path, stride: int):
     """(GeoImages of every stride-th frame, written once as PNGs into folder; their times in seconds)."""
     import cv2
 
-    from .cli.frames import video_frames
     from .datasets import make_image
+    from .images import video_frames
 
     folder.mkdir(parents=True, exist_ok=True)
     cap = cv2.VideoCapture(str(path))

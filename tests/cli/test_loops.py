@@ -5,6 +5,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from vpr.cli import main as cli
 
@@ -45,12 +46,14 @@ def test_bad_inputs_are_one_line(tmp_path, capsys):
     one = tmp_path / "one"
     one.mkdir()
     cv2.imwrite(str(one / "a.png"), np.full((64, 64, 3), 90, np.uint8))
-    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv")]) == 1
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv")]) == 2
     assert "a traverse needs at least 2 frames, found 1" in capsys.readouterr().err
-    assert cli(["loops", str(one), "--out", str(tmp_path / "l.txt")]) == 1
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.txt")]) == 2
     assert "name a .csv or .json file" in capsys.readouterr().err
     cv2.imwrite(str(one / "b.png"), np.full((64, 64, 3), 30, np.uint8))
-    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window-s", "3"]) == 1
+    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window-s", "3"]) == 2
     assert "--window-s needs a time for every frame" in capsys.readouterr().err
-    assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window", "-2"]) == 2
+    with pytest.raises(SystemExit) as bad:
+        cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window", "-2"])
+    assert bad.value.code == 2
     assert "must be >= 0" in capsys.readouterr().err

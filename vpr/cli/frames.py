@@ -10,35 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, VprError
+from ..images import is_video, video_frames
 from ..log import logger
-
-VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
-
-
-def is_video(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in VIDEO_EXTENSIONS
-
-
-def video_frames(path: Path, stride: int = 1) -> Iterator[tuple[str, np.ndarray]]:
-    """(name `video#frame`, BGR frame) of every stride-th frame of a video, decoded by OpenCV."""
-    import cv2
-
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise VprError(f"{path}: OpenCV cannot open this video (unknown container or codec)")
-    i = 0
-    try:
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if i % stride == 0:
-                yield f"{path.name}#{i}", frame
-            i += 1
-    finally:
-        cap.release()
-    if i == 0:
-        raise VprError(f"{path}: no frame of the video could be decoded")
 
 
 def folder_frames(folder: Path, stride: int = 1) -> Iterator[tuple[str, np.ndarray | None, str]]:
