@@ -274,20 +274,22 @@ class Retriever:
         if ties and opts.tiebreak["overlap"]:
             start_query_xfeat(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread)
         ahead_ms = (time.perf_counter() - t0) * 1e3
-        verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache, options=opts)
-        for m, v in zip(matches, verifications):
-            m.verification, m.inliers = v, (None if v is None else v.num_inliers)
-        latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
-        inliers = [m.inliers or 0 for m in matches]
-        win = decisive_winner(inliers, opts.min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
-        out = Reranked(matches, verify_ms)
-        t0 = time.perf_counter()
-        if win is not None:
-            matches.insert(0, matches.pop(win))
-        elif ties:
-            left = max(0.0, self.time_budget_ms - verify_ms)
-            break_ties(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left)
-        finish_query_xfeat(cache)  # an extraction started ahead ends with the query, needed or not
+        try:
+            verifications, verify_ms = self.verify(qf, shortlist.positions[:verify], cache, options=opts)
+            for m, v in zip(matches, verifications):
+                m.verification, m.inliers = v, (None if v is None else v.num_inliers)
+            latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
+            inliers = [m.inliers or 0 for m in matches]
+            win = decisive_winner(inliers, opts.min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
+            out = Reranked(matches, verify_ms)
+            t0 = time.perf_counter()
+            if win is not None:
+                matches.insert(0, matches.pop(win))
+            elif ties:
+                left = max(0.0, self.time_budget_ms - verify_ms)
+                break_ties(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left)
+        finally:
+            finish_query_xfeat(cache)  # work started ahead ends with the query, needed or not (or failed)
         if ties:
             out.tiebreak_ms = ahead_ms + (time.perf_counter() - t0) * 1e3
         return out
