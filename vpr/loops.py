@@ -23,10 +23,9 @@ from tqdm import tqdm
 
 from . import geo
 from .errors import ConfigError
-from .features.xfeat import mutual_matches
 from .registry import merge_conf
-from .tiebreak import RANSAC as XFEAT_RANSAC
-from .verify import ransac, verify_conf, verify_pair
+from .tiebreak import xfeat_inliers
+from .verify import verify_conf, verify_pair
 
 VERIFIERS = ("rootsift", "xfeat")
 # the inliers a loop needs by default, per verifier: where the synthetic city's route driven twice kept
@@ -81,9 +80,8 @@ def detect(
     def inliers(q: int, d: int) -> int:
         a, b = features[q], features[d]
         if conf.verifier == "xfeat":
-            return _xfeat_inliers(a.xfeat, b.xfeat)
-        v = verify_pair(a.kpts, b.kpts, vconf, a.desc.astype(np.float32), b.desc.astype(np.float32))
-        return v.num_inliers
+            return xfeat_inliers(a.xfeat, b.xfeat)
+        return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # matched as float32 there
 
     out = []
     queries = range(0, len(learned), conf.stride if stride is None else stride)
@@ -111,10 +109,6 @@ def window_limits(n: int, window: int, times: np.ndarray | None = None, window_s
         return np.maximum(np.arange(n) - window, 0)
     t = np.asarray(times, float)
     return np.searchsorted(t, t - window_s, side="left")
-
-
-def _xfeat_inliers(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> int:
-    return ransac(a[0], b[0], mutual_matches(a[1], b[1]), XFEAT_RANSAC).num_inliers
 
 
 def revisits(images, how: str, radius_m: float, tolerance: int) -> list[set[int]]:
