@@ -51,6 +51,25 @@ class EstimateOut(BaseModel):
     support: int
 
 
+class CameraOut(BaseModel):
+    model: str
+    width: int
+    height: int
+    params: list[float]  # fx, fy, cx, cy (COLMAP's PINHOLE, full-image pixels)
+    source: str  # exif, prior, or estimated (the focal length searched from the prior)
+
+
+class PoseOut(BaseModel):
+    qvec: list[float]  # world-to-camera rotation (w, x, y, z), COLMAP's convention
+    tvec: list[float]
+    centre: list[float]  # the camera centre in the model's frame
+    inliers: int
+    correspondences: int
+    reprojection_px: float
+    camera: CameraOut
+    images: list[int] = []  # the database images whose 3D points support it
+
+
 class QueryOut(BaseModel):
     matches: list[MatchOut]
     estimate: EstimateOut | None
@@ -58,6 +77,8 @@ class QueryOut(BaseModel):
     index_version: str
     num_keypoints: int
     timings_ms: dict[str, float]
+    pose: PoseOut | None = None  # asked for (the index has a model, or pose=true) and found
+    pose_reason: str | None = None  # why a pose asked for is missing
 
 
 class ImageOut(BaseModel):
@@ -87,6 +108,7 @@ class IndexOut(BaseModel):
     configuration: dict
     created: str
     tile_url: str | None = None  # the map tile server the page may load tiles from (VPR_TILE_URL)
+    scene: dict | None = None  # {posed_images, model}: the index answers camera poses (`vpr index --sfm`)
 
 
 class SequenceMatchOut(BaseModel):

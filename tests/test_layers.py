@@ -20,6 +20,7 @@ LAYERS = {
     "vpr.sequence": 2,
     "vpr.loops": 2,  # loop closures: the tie-break's matching over a traverse's features
     "vpr.traverse": 2,
+    "vpr.sfm": 2,  # structure from motion: the indexer's features, retrieval pairs, pycolmap's mapper
     "vpr.evaluation": 2,
     "vpr.holdout": 2,
     "vpr.report": 2,
@@ -118,6 +119,9 @@ TESTED_THROUGH = {
     "vpr.cli.compact": "tests/index/test_live.py",
     "vpr.cli.frames": "tests/test_sequence.py",
     "vpr.traverse": "tests/cli/test_loops.py",  # the frames and features of `vpr loops`
+    "vpr.sfm": "tests/cli/test_sfm.py",
+    "vpr.colmap": "tests/test_pose.py",  # reading and writing COLMAP models
+    "vpr.index.scene": "tests/test_pose.py",  # a model-backed index's poses and 3D points
     "vpr.cli.synth": "tests/datasets/test_synth.py",
     "vpr.backends.base": "tests/backends/test_milvus.py",
     "vpr.backends.faiss_backend": "tests/test_search.py",

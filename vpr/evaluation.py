@@ -39,7 +39,7 @@ class EvalOptions:
     """What `vpr eval` measures: the methods (None: every method the index supports), recall@N values,
     the ground truth's radius, the shortlist re-ranked, whether to re-rank, the first `limit` queries only,
     the query options' overrides (vpr.options), whether queries may overlap the database or the training
-    set, and a sequence length L for the `sequence` stage."""
+    set, a sequence length L for the `sequence` stage, and a model of the queries' true poses (poses)."""
 
     methods: tuple[str, ...] | None = None
     recall_values: tuple[int, ...] = RECALL_VALUES
@@ -50,6 +50,7 @@ class EvalOptions:
     query: dict | None = None
     allow_overlap: bool = False
     sequence: int | None = None
+    poses: Path | None = None  # a COLMAP model with the queries' true poses: pose queries are scored too
 
 
 @dataclass
@@ -106,7 +107,7 @@ def _evaluate_query(
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + done.ms)
             run.ranked.append(np.array([m.pos for m in done.matches[:depth]], np.int64))
             run.confidence.append(float(done.matches[0].inliers or 0) if done.matches else -math.inf)
-    return descriptor
+    return descriptor, qf
 
 
 def main(index_path: Path, queries: Dataset, out: Path, options: EvalOptions | None = None, **fields) -> dict:
@@ -135,13 +136,16 @@ def _evaluate(index, queries, out, o: EvalOptions) -> dict:
         positives = ground_truth(gt_set, o.radius_m)
     except ValueError as exc:
         raise VprError(f"cannot compute ground truth: {exc}") from None
+    truth = _pose_truth(index, qims, o.poses) if o.poses is not None else None
     alive = [im for im, live in zip(db_images, index.alive.tolist()) if live]  # removed images are no overlap
     overlap = holdout.check(alive, qims, trained_on, o.allow_overlap)
     depth = max(o.recall_values)
     stages = STAGE_NAMES if o.rerank else STAGE_NAMES[:2]
     runs = {(m, s): MethodRun(m, s) for m in methods for s in stages}
     t_start = time.perf_counter()
-    failed, descriptors = _run_queries(retriever, qims, runs, methods, depth, o.shortlist, o.rerank)
+    failed, descriptors, poses = _run_queries(
+        retriever, qims, runs, methods, depth, o.shortlist, o.rerank, truth
+    )
     if o.sequence:
         seq = _sequence_run(index, db_images, qims, descriptors, runs, o.sequence, depth)
         runs[(seq.method, seq.stage)] = seq
@@ -169,16 +173,19 @@ def _evaluate(index, queries, out, o: EvalOptions) -> dict:
         "memory": memory_report(index),
         "results": results,
     }
+    if truth is not None:
+        report["pose"] = _pose_report(poses, truth, o.poses)
     _write_outputs(out, report, runs, curves, positives, qims, index)
     logger.info("wrote evaluation of %d queries to %s", len(qims), out)
     return report
 
 
-def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: int, rerank: bool):
+def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: int, rerank: bool, truth=None):
     """Every query through every method and stage into runs; (the errors of unreadable queries, each
-    query's global descriptor for the sequence stage)."""
-    failed, descriptors = [], []
-    for q in tqdm(qims, desc="eval", unit="query"):
+    query's global descriptor for the sequence stage, with truth each query's (pose error, rotation error
+    degrees, PnP inliers, ms) of the pose from the last run's ranking)."""
+    failed, descriptors, poses = [], [], []
+    for i, q in enumerate(tqdm(qims, desc="eval", unit="query")):
         try:
             image = read_image(q.path)
         except VprError as exc:
@@ -186,8 +193,65 @@ def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: in
             image = np.zeros(
                 (8, 8), np.uint8
             )  # no features: counted as a miss, as a real system would answer
-        descriptors.append(_evaluate_query(retriever, image, runs, methods, depth, shortlist, rerank))
-    return failed, descriptors
+        descriptor, qf = _evaluate_query(retriever, image, runs, methods, depth, shortlist, rerank)
+        descriptors.append(descriptor)
+        if truth is not None:
+            ranked = list(runs.values())[-1].ranked[-1]
+            poses.append(_pose_errors(retriever, image, qf, q.path, ranked, truth[i]))
+    return failed, descriptors, poses
+
+
+def _pose_truth(index, qims, model_dir: Path) -> list:
+    """Each query's true pose (vpr.colmap.ModelImage, None: not in the model), checked before any query."""
+    from .colmap import read_model
+    from .index.scene import by_name
+
+    if index.scene is None:
+        raise VprError(f"--poses: {index.root} was built without --sfm: no 3D model to compute poses against")
+    model = read_model(model_dir)
+    find = by_name(model)
+    truth = [find(q.path) for q in qims]
+    if not any(t is not None for t in truth):
+        raise VprError(
+            f"--poses {model_dir}: none of the {len(qims)} queries is in the model (matched by name)"
+        )
+    return truth
+
+
+def _pose_errors(retriever, image, qf, path, ranked, gt) -> tuple[float, float, int, float] | None:
+    """(centre error, rotation error in degrees, PnP inliers, ms) of the query's pose from the images
+    ranked, NaN errors when it has none; None when the query is not in the model."""
+    from .colmap import rotation_error_deg
+
+    if gt is None:
+        return None
+    t0 = time.perf_counter()
+    pose, _ = retriever.pose(qf, list(ranked), image.shape[:2], _file_bytes(path))
+    ms = (time.perf_counter() - t0) * 1e3
+    if pose is None:
+        return math.nan, math.nan, 0, ms
+    return float(np.linalg.norm(pose.centre - gt.centre)), rotation_error_deg(pose.R, gt.R), pose.inliers, ms
+
+
+def _file_bytes(path: Path) -> bytes | None:
+    try:
+        return Path(path).read_bytes()
+    except OSError:
+        return None
+
+
+def _pose_report(poses, truth, model_dir) -> dict:
+    from .metrics import pose_recall
+
+    err = [p for p in poses if p is not None]
+    out = pose_recall([e[0] for e in err], [e[1] for e in err])
+    out |= {
+        "model": str(model_dir),
+        "queries_in_model": len(err),
+        "units": "the model's (metres in a metric or geo-registered model)",
+        "latency_ms": latency_summary([e[3] for e in err]),
+    }
+    return out
 
 
 def _sequence_run(index, db_images, qims, descriptors, runs: dict, length: int, depth: int) -> MethodRun:

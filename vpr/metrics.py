@@ -70,3 +70,26 @@ def latency_summary(ms: list[float]) -> dict[str, float]:
         "p95": round(float(np.percentile(a, 95)), 2),
         "max": round(float(a.max()), 2),
     }
+
+
+# the (position, rotation) thresholds outdoor localization benchmarks report (Aachen, RobotCar Seasons)
+POSE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+def pose_recall(pos_err, rot_err_deg, thresholds=POSE_THRESHOLDS) -> dict:
+    """Median position / rotation error and the fraction of queries under each (position, degrees)
+    threshold; a query without a pose (NaN) counts as a miss."""
+    p, r = np.asarray(pos_err, float), np.asarray(rot_err_deg, float)
+    n = max(len(p), 1)
+    out = {
+        "queries": len(p),
+        "localized": int(np.isfinite(p).sum()),
+        "median_position": float(np.median(np.where(np.isfinite(p), p, np.inf))) if len(p) else float("nan"),
+        "median_rotation_deg": float(np.median(np.where(np.isfinite(r), r, np.inf)))
+        if len(r)
+        else float("nan"),
+    }
+    for t, deg in thresholds:
+        ok = np.isfinite(p) & (p < t) & (r < deg)
+        out[f"{t:g}/{deg:g}"] = float(ok.sum() / n)
+    return out

@@ -15,6 +15,7 @@ indexes.
   margin in standard deviations, the inliers a winner needs, whether the query's XFeat starts beside
   verification (`overlap`) when the retrieval order already shows near-ties.
 - verification: matching and RANSAC (vpr.verify).
+- pose: a pose query's candidates, PnP threshold and inliers, the focal-length prior (vpr.pose).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule
+from .pose import default_conf as pose_default
 from .registry import merge
 from .verify import default_conf as verify_default
 from .verify import resolve_mode, verify_conf
@@ -44,6 +46,8 @@ default_conf = {
     # both already run it: the same latency, measured, and CPU spent when verification decides)
     "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": False},
     "verification": dict(verify_default),
+    # a pose query against a model-backed index (vpr.pose): PnP on the matches to the best candidates
+    "pose": dict(pose_default),
 }
 
 RULES = {
@@ -57,6 +61,12 @@ RULES = {
     "tiebreak.candidates": int_rule(2),
     "tiebreak.margin_sigma": number_rule(0, 100),
     "tiebreak.min_inliers": int_rule(1),
+    "pose.candidates": int_rule(1),
+    "pose.threshold_px": number_rule(0, open_lo=True),
+    "pose.min_inliers": int_rule(4),
+    "pose.iterations": int_rule(1),
+    "pose.focal_prior": number_rule(0, open_lo=True),
+    "pose.focal_search": FLAG_RULE,
 }
 
 
@@ -84,6 +94,10 @@ class QueryOptions:
     @property
     def tiebreak(self) -> dict:
         return self.conf["tiebreak"]
+
+    @property
+    def pose(self) -> dict:
+        return self.conf["pose"]
 
     @property
     def decisive_ratio(self) -> float:

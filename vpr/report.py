@@ -34,6 +34,16 @@ def markdown_table(report: dict) -> str:
             f"R@{', R@'.join(trivial)}: N is at least the database size ({size} images), so every query "
             "with a positive is found by construction.\n"
         )
+    pose = report.get("pose")
+    if pose:
+        notes += (
+            f"\nposes ({pose['localized']} of {pose['queries']} queries localized): median position error "
+            f"{pose['median_position']:.3f}, rotation {pose['median_rotation_deg']:.2f} deg; under "
+            + ", ".join(
+                f"{k.replace('/', ' m, ')} deg: {100 * pose[k]:.1f}%" for k in ("0.25/2", "0.5/5", "5/10")
+            )
+            + f"; p50 {pose['latency_ms']['p50']:.0f} ms\n"
+        )
     return "\n".join(rows) + "\n" + notes
 
 

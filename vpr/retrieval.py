@@ -20,6 +20,7 @@ from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
+from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import Verification, verify_pair
@@ -109,6 +110,9 @@ class QueryResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     abstain_reason: str | None = None
     query_kpts: np.ndarray | None = None  # [N, 4], what the inlier correspondences index into
+    pose: Pose | None = None  # the camera pose, when asked for (vpr.pose)
+    pose_reason: str | None = None  # why a pose asked for is missing
+    pose_asked: bool = False
 
 
 class Retriever:
@@ -305,9 +309,12 @@ class Retriever:
         prior: tuple[float, float, float] | None = None,
         return_inliers: bool = False,
         options: QueryOptions | dict | None = None,
+        pose: bool = False,
+        exif: bytes | None = None,
     ) -> QueryResult:
         """The full pipeline for one image (BGR or grayscale); options: this query's overrides of the
-        retriever's query options (vpr.options)."""
+        retriever's query options (vpr.options); pose: the camera pose too (a model-backed index), its
+        focal length from exif (the photo file's bytes) when they have one."""
         if top_k < 1 or shortlist < 1:
             raise ConfigError("top_k and shortlist must be >= 1")
         method, opts = method_name(method), self._opts(options)
@@ -333,8 +340,24 @@ class Retriever:
                 if m.verification is not None:
                     m.verification.matches = m.verification.matches[:0]
                     m.verification.inliers = m.verification.inliers[:0]
+        found_pose, why = None, None
+        if pose:
+            t0 = time.perf_counter()
+            positions = [m.pos for m in matches] if matches else found.positions.tolist()
+            found_pose, why = self.pose(qf, positions, image.shape[:2], exif, opts)
+            timings["pose"] = (time.perf_counter() - t0) * 1e3
         timings["total"] = sum(timings.values())
-        return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts)
+        return QueryResult(
+            matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts, found_pose, why, bool(pose)
+        )
+
+    def pose(self, qf: QueryFeatures, positions, shape, exif: bytes | None = None, options=None):
+        """(Pose or None, why there is none) of a query's camera against the database images at
+        positions, best first (vpr.pose); shape (height, width) of the full image, exif its file's bytes."""
+        opts = self._opts(options)
+        h, w = shape
+        camera = intrinsics(w, h, exif, float(opts.pose["focal_prior"]))
+        return localize(self.index, qf.kpts, qf.desc, positions, camera, opts.pose, opts.verification.ratio)
 
     @staticmethod
     def decode(data: bytes, source: str, max_pixels: int = DEFAULT_MAX_PIXELS, allowed=None):
@@ -352,6 +375,8 @@ class Retriever:
         **kw,
     ) -> QueryResult:
         image, decode_ms = self.decode(data, source, max_pixels, allowed)
+        if kw.get("pose"):
+            kw.setdefault("exif", data)
         res = self.query(image, **kw)
         res.timings_ms = {"decode": decode_ms, **res.timings_ms}
         res.timings_ms["total"] += decode_ms

@@ -42,5 +42,11 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
             "support": est.support,
         },
         "abstain_reason": res.abstain_reason,
+        **(
+            {"pose": None if res.pose is None else res.pose.to_dict(index.ids_of(res.pose.images).tolist())}
+            | ({"pose_reason": res.pose_reason} if res.pose is None else {})
+            if res.pose_asked
+            else {}
+        ),
         "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()},
     }

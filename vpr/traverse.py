@@ -79,7 +79,7 @@ def load_traverse(source: Path, work: Path, stride: int = 1, xfeat: bool = True,
             times = None  # several sub-folders: each restarts its clock, so no one time axis
     if len(images) < 2:
         raise ConfigError(f"{source}: a traverse needs at least 2 frames, found {len(images)}")
-    learned, features, keep = _describe(images, work, xfeat, workers)
+    learned, features, keep = describe_images(images, work, xfeat, workers)
     if len(keep) < len(images):
         logger.warning("%d frames could not be read and are left out", len(images) - len(keep))
         images = [images[i] for i in keep]
@@ -110,16 +110,17 @@ def _video_frames(path: Path, folder: Path, stride: int):
     return images, (numbers / fps if fps > 0 else None)
 
 
-def _describe(images, work: Path, xfeat: bool, workers):
-    """(learned [M, D], ImageFeatures [M], positions of the M readable frames) by the indexer's
-    extraction with the default configuration."""
+def describe_images(images, work: Path, xfeat: bool, workers, features: dict | None = None):
+    """(learned [M, D], ImageFeatures [M], positions of the M readable images) by the indexer's
+        extraction with the default configuration, its features section overridden by features (`vpr sfm`
+    too, so its keypoints are an index's)."""
     from . import config
     from .index.build import global_model, xfeat_options
     from .index.extract import extract_features, work_dir, work_key
     from .index.record import ImageFeatures
     from .parallel import make_engine
 
-    conf = config.resolve("default", {"xfeat": {"enabled": bool(xfeat)}})
+    conf = config.resolve("default", {"xfeat": {"enabled": bool(xfeat)}, "features": features or {}})
     model, conf, _ = global_model(conf, None, images)
     colour = conf["learned"]["colour"]
     opts = xfeat_options(conf, model)

@@ -37,6 +37,13 @@ async def query(
             description='this query\'s query options (vpr.options) as JSON, e.g. {"tiebreak": {"margin_sigma": 2}}',
         ),
     ] = None,
+    pose: Annotated[
+        bool | None,
+        Form(
+            description="the camera's 6-DoF pose in the index's 3D model (`vpr index --sfm`); default: when the "
+            "index has a model"
+        ),
+    ] = None,
 ) -> dict:
     if (lat is None) != (lon is None):
         raise HTTPException(422, "a position prior needs both lat and lon")
@@ -58,6 +65,7 @@ async def query(
                 rerank=rerank,
                 prior=prior,
                 options=opts,
+                pose=state.index.scene is not None if pose is None else pose,
             )
             return result_to_dict(res, state.index)
 

@@ -33,7 +33,17 @@ def readyz(request: Request):
 def index_info(state: StateDep) -> dict:
     info = state.index.summary()
     methods = list(supported_methods(state.index))
-    keys = ("version", "images", "base_images", "added", "removed", "backend", "configuration", "created")
+    keys = (
+        "version",
+        "images",
+        "base_images",
+        "added",
+        "removed",
+        "backend",
+        "configuration",
+        "created",
+        "scene",
+    )
     return {**{k: info[k] for k in keys}, "methods": methods, "tile_url": state.settings.tile_url}
 
 

@@ -7,6 +7,7 @@ COMMANDS = {
     "index": ("index", "build a versioned index from a dataset"),
     "query": ("query", "find the places that match a photo (or every photo of a folder)"),
     "eval": ("evaluate", "recall@N, PR and latency of a query set against an index"),
+    "sfm": ("sfm", "build a COLMAP sparse model from a folder of photos (for vpr index --sfm)"),
     "loops": ("loops", "find where a traverse revisits a place (loop closures, verified geometrically)"),
     "train": (
         "train",

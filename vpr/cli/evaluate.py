@@ -54,6 +54,13 @@ def register(sub) -> None:
         help="score queries that are database images or training images too (refused by default: they "
         "find themselves)",
     )
+    p.add_argument(
+        "--poses",
+        metavar="MODEL",
+        help="a COLMAP model holding the queries' true poses (matched by name; `vpr synth --sfm` writes "
+        "OUT/sparse_queries): pose queries against the index's model (built with --sfm) are scored too: "
+        "median position and rotation errors, the fractions under (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg)",
+    )
     add_dataset_args(p)
     p.set_defaults(func=run)
 
@@ -72,6 +79,7 @@ def run(args) -> None:
         query=query_options(args),
         allow_overlap=args.allow_overlap,
         sequence=args.sequence,
+        poses=Path(args.poses) if args.poses else None,
     )
     report = evaluation.main(Path(args.index), load_dataset_arg(args.queries, args), Path(args.out), options)
     print(markdown_table(report))

@@ -54,6 +54,13 @@ def register(sub) -> None:
         action="store_true",
         help="no XFeat features: the learned descriptor's near-ties are not broken by XFeat geometry",
     )
+    p.add_argument(
+        "--sfm",
+        metavar="MODEL",
+        help="a COLMAP sparse model of the database images (binary or text; `vpr sfm` builds one): their "
+        "poses and 3D points are kept, so `vpr query --pose` answers a camera pose (needs pycolmap). "
+        "Without --preset, a model of `vpr sfm` gives its preset, so the keypoints coincide",
+    )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.add_argument(
         "--force",
@@ -124,7 +131,7 @@ def run(args) -> None:
     from .. import config
     from ..index import build
 
-    preset = args.preset or _current_preset(Path(args.out))
+    preset = args.preset or _model_preset(args.sfm) or _current_preset(Path(args.out))
     conf = config.resolve(preset, overrides(args))
     before = _current_version(Path(args.out))
     version = build.main(
@@ -139,8 +146,21 @@ def run(args) -> None:
         force=args.force,
         preset=preset,
         discard_changes=args.discard_changes,
+        sfm=Path(args.sfm) if args.sfm else None,
     )
     print(f"up to date: {version}" if version == before else f"published {version}")
+
+
+def _model_preset(model: str | None) -> str | None:
+    """The preset `vpr sfm` built a model with (its vpr.json), so the index's keypoints are the model's."""
+    if not model:
+        return None
+    from ..sfm import model_preset
+
+    preset = model_preset(Path(model))
+    if preset:
+        logger.info("preset %r: the one %s was built with (`vpr sfm`)", preset, model)
+    return preset
 
 
 def _current_version(out: Path) -> Path | None:

@@ -62,6 +62,13 @@ def register(sub) -> None:
     p.add_argument("--show", metavar="OUT.png", help="draw the query, top matches and inlier lines")
     p.add_argument("--json", action="store_true", help="print one JSON object (one per line for a folder)")
     p.add_argument("--inliers", action="store_true", help="with --json: include the inlier correspondences")
+    p.add_argument(
+        "--pose",
+        action="store_true",
+        help="the camera's 6-DoF pose in the model's frame too (an index built with --sfm): rotation "
+        "(quaternion, world to camera), centre, PnP inliers, and the intrinsics used (EXIF focal length, "
+        "else estimated from a prior)",
+    )
     p.add_argument("--csv", metavar="OUT.csv", help="write query, rank, id, name, score, inliers, lat, lon")
     p.add_argument(
         "--pairs",
@@ -92,6 +99,8 @@ def run(args) -> None:
     if args.image_root and not args.pairs:
         raise ConfigError("--image-root names the folder of --pairs: give --pairs too")
     if args.sequence or is_video(source):
+        if args.pose:
+            raise ConfigError("--pose answers photos, not a --sequence or a video")
         _query_sequence(args, source)
         return
     if args.stride != 1:
@@ -113,6 +122,10 @@ def run(args) -> None:
         check_drawing_path(Path(args.show))
     _check_output_folders(args)
     index = Index.load(args.index)
+    if args.pose and index.scene is None:
+        raise ConfigError(
+            f"--pose: {args.index} was built without --sfm, so it has no 3D model to compute a pose against"
+        )
     retriever = Retriever(index, query_options(args))
     root = source.parent if manifest or not many else source
     answers: list[tuple] = []
@@ -174,7 +187,15 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool, a
         # with --pairs, one more than asked: the query's own image is not a pair
         k = args.top_k + 1 if args.pairs else args.top_k
         res = retriever.query(
-            img, args.method, k, args.shortlist, args.rerank, prior=prior, return_inliers=wants
+            img,
+            args.method,
+            k,
+            args.shortlist,
+            args.rerank,
+            prior=prior,
+            return_inliers=wants,
+            pose=args.pose,
+            exif=Path(path).read_bytes() if args.pose else None,
         )
         pairs = []
         if args.pairs:  # the database side's files, the query's own left out
@@ -317,6 +338,23 @@ def _print(args, res, out: dict) -> None:
     else:
         where = f"none ({res.abstain_reason})"
     print(f"estimate: {where}")
+    if res.pose_asked:
+        p = out["pose"]
+        if p is None:
+            print(f"pose: none ({res.pose_reason})")
+        else:
+            cam = p["camera"]
+            print(
+                "pose: centre ({}) qvec ({}) {} inliers of {} correspondences, {:.2f} px; focal {:.1f} px ({})".format(
+                    ", ".join(f"{v:.4f}" for v in p["centre"]),
+                    ", ".join(f"{v:.5f}" for v in p["qvec"]),
+                    p["inliers"],
+                    p["correspondences"],
+                    p["reprojection_px"],
+                    cam["params"][0],
+                    cam["source"],
+                )
+            )
 
 
 def _known_position(path: Path) -> tuple[float, float] | None:

@@ -38,6 +38,12 @@ def register(sub) -> None:
         default=d.appearance,
         help="scale of the query appearance change",
     )
+    p.add_argument(
+        "--sfm",
+        action="store_true",
+        help="also write COLMAP models: OUT/sparse (the database's true poses and 3D points, for "
+        "`vpr index --sfm`) and OUT/sparse_queries (the queries' true poses, to score `vpr query --pose`)",
+    )
     p.add_argument("--workers", type=positive_int, help="processes (default: all cores)")
     p.set_defaults(func=run)
 
@@ -54,5 +60,5 @@ def run(args) -> None:
         viewpoint=args.viewpoint,
         appearance=args.appearance,
     )
-    out = main(cfg, Path(args.out), args.workers)
+    out = main(cfg, Path(args.out), args.workers, models=args.sfm)
     print(f"wrote {args.places} places x 2 traverses to {out}/images/test/{{database,queries}}")

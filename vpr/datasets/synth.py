@@ -206,7 +206,8 @@ def place_position(cfg: SynthConfig, place: int) -> tuple[float, float]:
     return t * math.sin(heading), t * math.cos(heading)
 
 
-def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
+def _view_params(cfg: SynthConfig, place: int, query: bool):
+    """(the view's random generator, after its camera's draws; offset, forward, yaw, pitch, roll)."""
     rng = _rng(cfg.seed, place, 2 if query else 1)
     v = cfg.viewpoint if query else 0.25
     offset, forward = rng.uniform(-2.5, 2.5) * v, rng.uniform(-1.5, 1.5) * v
@@ -215,6 +216,43 @@ def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
         math.radians(PITCH_DEG + rng.uniform(-3, 3) * v),
         math.radians(rng.uniform(-2, 2) * v),
     )
+    return rng, (offset, forward, yaw, pitch, roll)
+
+
+def view_camera(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K [3, 3] in OpenCV's pixel convention, R world to camera, centre [3]) of a rendered view, in the
+    street's frame: x along the facades (a place every FACADE_M), y down, z towards them (metres)."""
+    _, (offset, forward, yaw, pitch, roll) = _view_params(cfg, place, query)
+    f = 0.8 * cfg.width
+    K = np.array([[f, 0, cfg.width / 2], [0, f, cfg.height / 2], [0, 0, 1.0]])
+    return K, _rotation(yaw, pitch, roll), np.array([offset + place * FACADE_M, -1.6, forward])
+
+
+def facade_points(cfg: SynthConfig, place: int, xy: np.ndarray, query: bool = False) -> np.ndarray:
+    """The 3D points [N, 3] (street frame; NaN: sky or road) that pixels xy [N, 2] of a view show: each
+    pixel's ray to the nearest facade wall it meets (place's and its neighbours' buildings)."""
+    K, R, C = view_camera(cfg, place, query)
+    rays = (np.linalg.inv(K) @ np.c_[xy, np.ones(len(xy))].T).T @ R  # world directions (R^T d)
+    best = np.full(len(xy), np.inf)
+    out = np.full((len(xy), 3), np.nan)
+    s = FACADE_M / TEX_W
+    for nb in (place - 1, place, place + 1):
+        if not 0 <= nb < cfg.places:
+            continue
+        _, wall, blocks = facade(cfg.seed, nb)
+        x_left = nb * FACADE_M - FACADE_M / 2
+        for x0, x1, depth in blocks:
+            lam = (cfg.street_m + depth - C[2]) / np.where(rays[:, 2] > 1e-9, rays[:, 2], np.nan)
+            X = C + lam[:, None] * rays
+            u, v = (X[:, 0] - x_left) / s, (X[:, 1] + FACADE_H_M) / s
+            ok = (lam > 0) & (u >= x0) & (u < x1) & (v >= 0) & (v < TEX_H) & (lam < best)
+            ok[ok] = wall[v[ok].astype(int), u[ok].astype(int)] > 0
+            best[ok], out[ok] = lam[ok], X[ok]
+    return out
+
+
+def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
+    rng, (offset, forward, yaw, pitch, roll) = _view_params(cfg, place, query)
     img = render_view(cfg, place, offset, forward, yaw, pitch, roll, rng)
     img = _photometric(img, rng, cfg.appearance if query else 0.3)
     e0, n0, zone = geo.latlon_to_utm(cfg.origin_lat, cfg.origin_lon)
@@ -257,8 +295,47 @@ def _write_place(args) -> int:
     return place
 
 
-def main(cfg: SynthConfig, out: Path, workers: int | None = None) -> Path:
-    """Write the city to out (a benchmark root) and return it."""
+def write_models(cfg: SynthConfig, out: Path) -> tuple[Path, Path]:
+    """COLMAP text models of a rendered city: OUT/sparse, the database views with their true poses and a
+    3D point (ray-cast into the facades) for each keypoint of the default RootSIFT extraction, for
+    `vpr index --sfm`; OUT/sparse_queries, the query views' true poses (no points), to score pose queries."""
+    from ..colmap import write_text_model
+    from ..features import get_extractor
+    from ..images import read_image
+
+    extractor = get_extractor("rootsift", {})
+    folder = out / "images" / "test"
+    cams, db, queries, points = [], [], [], []
+    for sub, views in (("database", db), ("queries", queries)):
+        names = {_place_of(p.name): p for p in (folder / sub).iterdir() if p.suffix == ".jpg"}
+        for place in range(cfg.places):
+            path = names[place]
+            K, R, C = view_camera(cfg, place, sub == "queries")
+            obs = []
+            if sub == "database":
+                gray = cv2.cvtColor(read_image(path), cv2.COLOR_BGR2GRAY)
+                feats = extractor(gray)
+                xy = feats.kpts[:, :2].astype(np.float64) * (cfg.width / feats.size[0])
+                X = facade_points(cfg, place, xy)
+                ok = np.nonzero(np.isfinite(X[:, 0]))[0]
+                obs = [(xy[k, 0] + 0.5, xy[k, 1] + 0.5, len(points) + n) for n, k in enumerate(ok)]
+                points += list(X[ok])
+            cams.append((K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5, cfg.width, cfg.height))
+            views.append((f"{sub}/{path.name}", len(cams) - 1, R, -R @ C, obs))
+    write_text_model(out / "sparse", cams, db, np.array(points).reshape(-1, 3))
+    write_text_model(out / "sparse_queries", cams, queries)
+    logger.info("wrote the database's COLMAP model (%d 3D points) to %s", len(points), out / "sparse")
+    return out / "sparse", out / "sparse_queries"
+
+
+def _place_of(name: str) -> int:
+    """The place of a rendered view from its name's pano_id field (s{seed}p{place})."""
+    return int(name.split("@")[7].rsplit("p", 1)[1])
+
+
+def main(cfg: SynthConfig, out: Path, workers: int | None = None, models: bool = False) -> Path:
+    """Write the city to out (a benchmark root) and return it; models: its COLMAP models too
+    (write_models)."""
     if cfg.places < 1:
         from ..errors import ConfigError
 
@@ -274,4 +351,6 @@ def main(cfg: SynthConfig, out: Path, workers: int | None = None) -> Path:
     else:
         with process_pool(workers) as pool:
             list(tqdm(pool.map(_write_place, jobs, chunksize=4), total=len(jobs), desc="synth", unit="place"))
+    if models:
+        write_models(cfg, out)
     return out

@@ -15,6 +15,7 @@ import numpy as np
 
 from .. import config
 from ..backends import get_backend
+from ..colmap import read_model
 from ..datasets import Dataset
 from ..errors import DatasetError, VprError, VprIndexError, require_folder
 from ..images import read_image
@@ -25,6 +26,7 @@ from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
 from .live import LiveLog, writer_lock
 from .record import ExtractionFailure, ImageFeatures
+from .scene import attach as attach_scene
 from .vocabulary import load_vocabulary, train_codebooks
 from .write import Models, image_rows, search_vectors, version_manifest, write_version
 
@@ -41,6 +43,7 @@ def main(
     force: bool = False,
     preset: str | None = None,
     discard_changes: bool = False,
+    sfm: Path | None = None,
 ) -> Path:
     """Index dataset's database images into a new version of the index at out; returns the version dir.
     The learned descriptor is the default model's (vpr.models), or model's (an ONNX file of `vpr export`),
@@ -52,7 +55,8 @@ def main(
     The build holds the index's writer lock (refused while `vpr serve` or another writer has it). Onto an
     index with live changes no version holds it refuses, unless discard_changes; a new version keeps the
     ids of the images it already indexed (by path) and never hands out an id or a log sequence number
-    that the index used before (Lineage)."""
+    that the index used before (Lineage). sfm: a COLMAP model of the database images (`--sfm`): their
+    poses and their keypoints' 3D points are kept for pose queries (vpr.index.scene)."""
     out = Path(out)
     if not dataset.database:
         raise DatasetError(f"{dataset.name}: no database images to index")
@@ -62,7 +66,8 @@ def main(
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, out)
     model, conf, about = global_model(conf, model, dataset.database)
-    inputs = inputs_key(conf, dataset, vocabulary, model)
+    scene_model = read_model(sfm) if sfm is not None else None  # a bad model fails before any work
+    inputs = inputs_key(conf, dataset, vocabulary, model, sfm)
     with writer_lock(out, "vpr index", new=True):
         lineage = Lineage.of(out, discard_changes)
         current = store.version_with_inputs(out, inputs)
@@ -81,7 +86,7 @@ def main(
         runner = make_engine(engine, workers, address)
         try:
             record = {"inputs": inputs, "preset": preset, "model": about, **lineage.record()}
-            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, ids)
+            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, ids, scene_model)
         finally:
             runner.close()
         lineage.empty_log(out)
@@ -174,9 +179,12 @@ class Lineage:
             shutil.rmtree(log.dir / "feats", ignore_errors=True)
 
 
-def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Path | None) -> str:
+def inputs_key(
+    conf: dict, dataset: Dataset, vocabulary: Path | None, model: Path | None, sfm: Path | None = None
+) -> str:
     """A digest of everything a version is computed from: configuration, reused vocabulary, model file,
-    and every database image (path, size, modification time, position, place)."""
+    scene model (its images file), and every database image (path, size, modification time, position,
+    place)."""
 
     def stat(path: Path | None):
         if path is None or not Path(path).exists():
@@ -188,11 +196,16 @@ def inputs_key(conf: dict, dataset: Dataset, vocabulary: Path | None, model: Pat
         [stat(im.path), im.lat, im.lon, im.easting, im.northing, im.zone, im.heading, im.place]
         for im in dataset.database
     ]
+    scene = [stat(f) for f in sorted(Path(sfm).glob("images.*"))] if sfm is not None else None
     text = json.dumps([conf, stat(vocabulary and store.current_version(vocabulary)), stat(model), images])
+    if scene is not None:
+        text += json.dumps(scene)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, ids: list) -> Path:
+def _build(
+    conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, ids: list, scene_model=None
+) -> Path:
     """ids: the database images' ids, in their (id) order."""
     images = dataset.database
     logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
@@ -214,6 +227,15 @@ def _build(conf, dataset, out: Path, vocabulary, model, backend, engine, record:
     vlad = books.pca(np.stack([v for _, v in encoded]))
     records = [r.encoded(w, v) for r, (w, _), v in zip(records, encoded, vlad)]
     clock("encode + PCA")
+    if scene_model is not None:
+        posed, record["scene"] = attach_scene(
+            scene_model,
+            [im.path for im, _ in kept],
+            [r.kpts for r in records],
+            conf["features"]["resize_max"],
+        )
+        records = [dataclasses.replace(r, scene=s) for r, s in zip(records, posed)]
+        clock("scene")
     models = Models(
         model,
         {"colour": conf["learned"]["colour"]} if model is not None else None,

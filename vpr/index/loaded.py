@@ -22,10 +22,11 @@ from ..bovw import InvertedFile
 from ..errors import StorageError, VprIndexError
 from ..log import logger
 from ..search import Prior, SearchView, stored
-from . import store
+from . import scene, store
 from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
 from .live import LiveLog, LiveSegment
 from .record import ImageFeatures
+from .scene import SceneArrays
 from .xfeat import XFeatFeatures
 
 
@@ -55,10 +56,13 @@ class Index:
             self.learned = LearnedEncoder(folder / "model.onnx", colour=self.learned_colour)
         self.local = store.local_features(version_dir / "local")
         self.xfeat = XFeatFeatures.load(version_dir / "xfeat")  # the tie-break's features (vpr.tiebreak)
+        # poses and 3D points from a model (`vpr index --sfm`; vpr.pose), None without one
+        self.scene = SceneArrays.load(version_dir / scene.FOLDER, self.local.offsets)
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
         sizes = {self.ivf.num_images, len(vectors["vlad"]), len(self.local.offsets) - 1}
         sizes |= {len(self.xfeat)} if self.xfeat is not None else set()
+        sizes |= {len(self.scene)} if self.scene is not None else set()
         if sizes != {self.num_base}:
             raise VprIndexError(
                 f"{version_dir}: component sizes disagree; the index is inconsistent, rebuild it"
@@ -218,6 +222,13 @@ class Index:
             "configuration": self.conf,
             "created": self.manifest.get("created", ""),
             "bytes": sum(self.file_sizes().values()),
+            # a model-backed index (`vpr index --sfm`): how many images it poses, from which model
+            "scene": None
+            if self.scene is None
+            else {
+                "posed_images": self.scene.registered,
+                "model": self.manifest.get("scene", {}).get("model"),
+            },
         }
 
     def map_points(self, limit: int) -> list[list]:
@@ -334,7 +345,8 @@ class Index:
             kpts, words, desc = self.features(pos)
             xfeat = self.xfeat_features(pos) if self.xfeat is not None else None
             learned = vectors["learned"][i] if "learned" in vectors else None
-            out.append(ImageFeatures(kpts, desc, learned, xfeat, words, vectors["vlad"][i]))
+            posed = self.scene.get(pos) if self.scene is not None else None
+            out.append(ImageFeatures(kpts, desc, learned, xfeat, words, vectors["vlad"][i], posed))
         return out
 
     def added_with_key(self, key: str) -> int | None:

@@ -19,7 +19,8 @@ NO_XFEAT = (np.zeros((0, 2), np.float32), np.zeros((0, 64), np.int8))
 class ImageFeatures:
     """kpts [N, 4] float32 and desc [N, D] uint8 (None: not stored) of the local features; the learned
     descriptor [d]; XFeat's (kpts [M, 2], desc [M, 64] int8) for the tie-break; and, once encoded with an
-    index's codebooks, the visual words [N] and the PCA-whitened VLAD [d']."""
+    index's codebooks, the visual words [N] and the PCA-whitened VLAD [d']; in a model-backed index, the
+    image's pose and its keypoints' 3D points (scene; never in the live log: an addition has none)."""
 
     kpts: np.ndarray
     desc: np.ndarray | None
@@ -27,6 +28,7 @@ class ImageFeatures:
     xfeat: tuple[np.ndarray, np.ndarray] | None = None
     words: np.ndarray | None = None
     vlad: np.ndarray | None = None
+    scene: object | None = None  # vpr.index.scene.ImageScene: its pose and 3D points (a model-backed index)
 
     def encoded(self, words: np.ndarray, vlad: np.ndarray) -> ImageFeatures:
         return replace(self, words=words, vlad=vlad)

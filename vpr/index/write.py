@@ -13,7 +13,7 @@ import numpy as np
 from ..bovw import InvertedFile, tfidf_vector
 from ..ragged import pack
 from ..search import stored
-from . import store
+from . import scene, store
 from .encode import Codebooks
 from .record import ImageFeatures
 from .xfeat import XFeatFeatures
@@ -69,6 +69,8 @@ def write_version(
         store.save_array(
             d / "local" / "desc.npy", pack([r.desc for r in records], np.zeros((0, 128), np.uint8))[1]
         )
+    if any(r.scene is not None for r in records):
+        scene.write(d / scene.FOLDER, [r.scene for r in records], [len(r.kpts) for r in records])
     if models.xfeat is not None:
         XFeatFeatures.write(d / "xfeat", [r.xfeat for r in records], models.xfeat, models.xfeat_options)
     store.write_images_db(d / "images.sqlite", rows)

@@ -1,0 +1,53 @@
+"""vpr.cli.sfm (and vpr.sfm): `vpr sfm` registers real tourist photos, and its bad inputs."""
+
+import pytest
+
+from tests.helpers import shared
+from vpr.cli import main as cli
+
+pytest.importorskip("pycolmap", reason="vpr sfm runs COLMAP's mapper through pycolmap (the sfm extra)")
+
+
+def test_sfm_registers_sacre_coeur_then_poses_its_photos(tmp_path, capsys):
+    """The 10 photos, one of them stored rotated with an EXIF orientation (as phones write them): all are
+    registered, that one upright as vpr sees it; then indexed with the model and localized."""
+    import shutil
+
+    from PIL import Image
+
+    photos = tmp_path / "photos"
+    shutil.copytree(shared("sacre_coeur"), photos)
+    turned = min(photos.glob("*.jpg"))
+    with Image.open(turned) as im:
+        upright = im.size
+        exif = Image.Exif()
+        exif[274] = 6  # the stored pixels are turned 90 degrees anticlockwise: shown turned clockwise
+        im.transpose(Image.Transpose.ROTATE_90).save(turned, quality=95, exif=exif)
+    model = tmp_path / "model"
+    assert cli(["sfm", str(photos), "--out", str(model)]) == 0
+    out = capsys.readouterr().out
+    assert "10 of 10 photos registered" in out, out
+    from vpr.colmap import read_model
+
+    assert tuple(read_model(model).images[turned.name].camera[3:].astype(int)) == upright
+    assert (model / "images.bin").is_file() and (model / "vpr.json").is_file()
+    # the model's keypoints are the index's: the preset is taken from the model
+    assert cli(["index", str(photos), "--out", str(tmp_path / "idx"), "--sfm", str(model)]) == 0
+    one = min(photos.glob("*.jpg"))
+    assert cli(["query", str(tmp_path / "idx"), str(one), "--pose", "--top-k", "3"]) == 0
+    text = capsys.readouterr().out
+    assert "pose: centre" in text and "(estimated)" in text
+
+
+def test_sfm_bad_inputs(tmp_path, capsys):
+    (tmp_path / "one").mkdir()
+    from PIL import Image
+
+    Image.new("RGB", (64, 48)).save(tmp_path / "one" / "a.jpg")
+    assert cli(["sfm", str(tmp_path / "one"), "--out", str(tmp_path / "m")]) == 2
+    assert "needs at least 2 photos, found 1" in capsys.readouterr().err
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("")
+    assert cli(["sfm", str(tmp_path / "one"), "--out", str(tmp_path / "full")]) == 2
+    err = capsys.readouterr().err
+    assert "needs at least 2 photos" in err or "is not empty" in err

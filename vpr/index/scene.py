@@ -1,0 +1,162 @@
+"""A model-backed index (`vpr index --sfm MODEL`): each database image's camera pose and intrinsics from a
+COLMAP model, and a 3D point for each of its keypoints the model observed, kept beside the version's local
+features (`scene/`: poses, cameras, and xyz per keypoint, NaN where none) so pose queries (vpr.pose) read
+arrays only, never pycolmap.
+
+A keypoint gets the 3D point of the model's observation within `tolerance` pixels of it (feature pixels):
+for a model `vpr sfm` built, with the same features, every triangulated keypoint coincides exactly; for a
+model of other features (COLMAP's SIFT), only those close to one of its observations do, which the log and
+the manifest count."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..colmap import SceneModel, feature_scale, from_colmap
+from ..errors import ConfigError
+from ..log import logger
+from . import store
+
+FOLDER = "scene"
+TOLERANCE_PX = 1.5
+
+
+@dataclass(frozen=True)
+class ImageScene:
+    """One image in the model: R (world to camera) [3, 3], t [3], camera [f, cx, cy, width, height] in the
+    full image (COLMAP's pixel convention), scale (full-image pixels per feature pixel), xyz [N, 3] per
+    keypoint (NaN: no 3D point)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    camera: np.ndarray
+    scale: float
+    xyz: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    def row(self) -> np.ndarray:
+        """[R (9), t (3), camera (5), scale] as stored."""
+        return np.concatenate([self.R.ravel(), self.t, self.camera, [self.scale]])
+
+    @classmethod
+    def from_row(cls, row: np.ndarray, xyz: np.ndarray) -> ImageScene | None:
+        if not np.isfinite(row[0]):
+            return None
+        return cls(row[:9].reshape(3, 3), row[9:12], row[12:17], float(row[17]), xyz)
+
+
+ROW = 18
+
+
+def by_name(model: SceneModel):
+    """A lookup from an image path to the model image of the same relative name (the longest suffix)."""
+    names = model.images
+
+    def find(path: Path):
+        parts = Path(path).resolve().parts
+        for k in range(len(parts)):
+            m = names.get("/".join(parts[k:]))
+            if m is not None:
+                return m
+        return None
+
+    return find
+
+
+def attach(
+    model: SceneModel, paths: list[Path], kpts: list[np.ndarray], max_side: int | None, tolerance=TOLERANCE_PX
+):
+    """(ImageScene or None per image, what the manifest records): each image found in the model by name,
+    its keypoints [N, 4] given their 3D points."""
+    from scipy.spatial import cKDTree
+
+    find = by_name(model)
+    out, found, with_point, total = [], 0, 0, 0
+    for path, k in zip(paths, kpts):
+        m = find(path)
+        if m is None:
+            out.append(None)
+            continue
+        found += 1
+        w, h = int(m.camera[3]), int(m.camera[4])
+        scale = feature_scale((w, h), max_side)
+        xyz = np.full((len(k), 3), np.nan)
+        if len(m.xy) and len(k):
+            dist, j = cKDTree(from_colmap(m.xy, scale)).query(k[:, :2], distance_upper_bound=tolerance)
+            hit = np.isfinite(dist)
+            xyz[hit] = model.points[m.point[j[hit]]]
+            with_point += int(hit.sum())
+        total += len(k)
+        out.append(ImageScene(m.R, m.t, m.camera, scale, xyz))
+    if not found:
+        raise ConfigError(
+            f"{model.source}: none of the {len(paths)} database images is in the model (names are matched by "
+            f"their path under the model's image folder, e.g. {next(iter(model.images), '?')})"
+        )
+    about = {
+        "model": model.source,
+        "images_in_model": found,
+        "images": len(paths),
+        "keypoints_with_3d": with_point,
+        "keypoints": total,
+        "tolerance_px": tolerance,
+        "extent": round(model.extent(), 6),
+    }
+    logger.info(
+        "scene model %s: %d of %d database images posed, %d of their %d keypoints (%.0f%%) with a 3D point",
+        model.source,
+        found,
+        len(paths),
+        with_point,
+        total,
+        100 * with_point / max(total, 1),
+    )
+    if total and with_point < 0.05 * total:
+        logger.warning(
+            "few keypoints coincide with the model's observations: was it built with other features? "
+            "`vpr sfm` builds a model from the index's own (same --preset)"
+        )
+    return out, about
+
+
+def write(folder: Path, scenes: list[ImageScene | None], counts: list[int]) -> None:
+    """scene/poses.npy [N, 18] (NaN rows: not in the model) and scene/xyz.npy (per keypoint, packed with
+    the local features' offsets)."""
+    rows = np.full((len(scenes), ROW), np.nan)
+    xyz = []
+    for i, (s, n) in enumerate(zip(scenes, counts)):
+        if s is not None:
+            rows[i] = s.row()
+        xyz.append(s.xyz if s is not None else np.full((n, 3), np.nan))
+    store.save_array(folder / "poses.npy", rows)
+    store.save_array(folder / "xyz.npy", np.concatenate(xyz) if xyz else np.zeros((0, 3)))
+
+
+class SceneArrays:
+    """The loaded scene/ of a version: what a pose query reads per database image."""
+
+    def __init__(self, folder: Path, offsets: np.ndarray):
+        self.rows = store.load_array(folder / "poses.npy")
+        self.xyz = store.load_array(folder / "xyz.npy", mmap=True)
+        self.offsets = offsets
+        self.registered = int(np.isfinite(self.rows[:, 0]).sum())
+
+    @classmethod
+    def load(cls, folder: Path, offsets: np.ndarray) -> SceneArrays | None:
+        return cls(folder, offsets) if (folder / "poses.npy").is_file() else None
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def get(self, pos: int) -> ImageScene | None:
+        """The image at pos in the model (None: not in it, or a live addition)."""
+        if pos >= len(self.rows):
+            return None
+        a, b = self.offsets[pos], self.offsets[pos + 1]
+        return ImageScene.from_row(self.rows[pos], np.asarray(self.xyz[a:b]))

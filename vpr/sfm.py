@@ -1,0 +1,204 @@
+"""`vpr sfm`: a folder of photos becomes a COLMAP sparse model with vpr's own steps, hloc's recipe: image
+pairs from the learned descriptor's retrieval, tentative matches of the indexer's RootSIFT features (mutual
+nearest neighbours + ratio test, vpr.verify), COLMAP's two-view geometric verification and incremental
+mapping (pycolmap). The model's keypoints are vpr's, so `vpr index --sfm` finds a 3D point for every
+triangulated one of them (vpr.index.scene)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import config
+from .colmap import feature_scale, require_pycolmap, to_colmap
+from .errors import ConfigError, DatasetError
+from .images import image_size
+from .log import logger
+from .verify import default_conf as verify_default
+from .verify import match_mnn_ratio
+
+PAIRS = 20  # retrieval pairs per image (all pairs below this many images)
+# the default preset registered 2 of the 10 Sacre Coeur photos (30-70 matches a pair), `accurate` all 10
+PRESET = "accurate"
+ABOUT = "vpr.json"
+
+
+@dataclass
+class SfmResult:
+    model: Path
+    images: int
+    registered: int
+    points: int
+    pairs: int
+    reprojection_px: float
+
+
+def retrieval_pairs(learned: np.ndarray, k: int) -> list[tuple[int, int]]:
+    """Each image with its k most similar others by the learned descriptor, each pair once (i < j)."""
+    n = len(learned)
+    if n < 2:
+        return []
+    sims = learned @ learned.T
+    np.fill_diagonal(sims, -np.inf)
+    k = min(k, n - 1)
+    best = np.argsort(-sims, axis=1)[:, :k]
+    return sorted({(min(i, int(j)), max(i, int(j))) for i in range(n) for j in best[i]})
+
+
+def model_preset(model: Path) -> str | None:
+    """The preset of the features a model of `vpr sfm` was built with (None: another tool's model)."""
+    try:
+        return json.loads((Path(model) / ABOUT).read_text()).get("preset")
+    except (OSError, ValueError):
+        return None
+
+
+def main(
+    source: Path,
+    out: Path,
+    preset: str = PRESET,
+    pairs_per_image: int = PAIRS,
+    workers=None,
+    min_matches: int = 15,
+) -> SfmResult:
+    """The model of source's photos in out (COLMAP binary: cameras.bin, images.bin, points3D.bin; the
+    matching database in out/database.db; what vpr built it with in out/vpr.json), features of the index
+    preset (`accurate` by default: 2-3x the matches of the default on wide-baseline photos); the largest
+    model when the photos fall into several."""
+    pycolmap = require_pycolmap("vpr sfm")
+    from .datasets import load_dataset
+    from .parallel import threads
+    from .traverse import describe_images
+
+    source, out = Path(source), Path(out)
+    ds = load_dataset(source)
+    images = list(dict.fromkeys([*ds.database, *ds.queries]))
+    if len(images) < 2:
+        raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
+    root = Path(ds.root if Path(ds.root).is_dir() else Path(ds.root).parent).resolve()
+    try:
+        names = [str(im.path.resolve().relative_to(root)) for im in images]
+    except ValueError:
+        raise ConfigError(f"{source}: the photos are not all under {root}") from None
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
+    out.mkdir(parents=True, exist_ok=True)
+    features = config.resolve(preset, {})["features"]
+    learned, feats, keep = describe_images(images, out / "work", False, workers, features)
+    if len(keep) < len(images):
+        logger.warning("%d photos could not be read and are left out", len(images) - len(keep))
+    names = [names[i] for i in keep]
+    paths = [images[i].path for i in keep]
+    pairs = retrieval_pairs(learned, pairs_per_image)
+    logger.info(
+        "%d photos, %d pairs from the learned descriptor's retrieval (%d per photo)",
+        len(names),
+        len(pairs),
+        pairs_per_image,
+    )
+    ratio = verify_default["ratio"]
+    max_side = features["resize_max"]
+
+    def match(pair):
+        i, j = pair
+        return match_mnn_ratio(feats[i].desc, feats[j].desc, ratio)
+
+    matches = list(threads().map(match, pairs))
+    db_path = out / "database.db"
+    quiet = _quiet_glog(pycolmap)
+    quiet.__enter__()
+    pycolmap.set_random_seed(0)
+    pycolmap.Database.open(str(db_path)).close()
+    pycolmap.import_images(
+        str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names
+    )  # one camera per photo, its focal length from EXIF or COLMAP's prior
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        ids = {}
+        for name, path, f in zip(names, paths, feats):
+            image = db.read_image_with_name(name)
+            size = _size(path)
+            camera = db.read_camera(image.camera_id)
+            if (camera.width, camera.height) != size:  # EXIF-rotated: vpr sees the photo upright
+                camera.width, camera.height = size
+                camera.params = [*camera.params[:1], size[0] / 2, size[1] / 2, *camera.params[3:]]
+                db.update_camera(camera)
+            scale = feature_scale(size, max_side)
+            db.write_keypoints(image.image_id, to_colmap(f.kpts, scale).astype(np.float32))
+            ids[name] = image.image_id
+        kept = 0
+        for (i, j), m in zip(pairs, matches):
+            if len(m) >= min_matches:
+                db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
+                kept += 1
+    finally:
+        db.close()
+    pairs_file = out / "pairs.txt"
+    pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    pycolmap.verify_matches(str(db_path), str(pairs_file))
+    models = pycolmap.incremental_mapping(str(db_path), str(root), str(out / "models"))
+    quiet.__exit__()
+    if not models:
+        raise DatasetError(
+            f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
+        )
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    best.write_binary(str(out))
+    (out / ABOUT).write_text(
+        json.dumps({"preset": preset, "features": features, "images": str(root)}, indent=1)
+    )
+    shutil.rmtree(out / "models", ignore_errors=True)
+    shutil.rmtree(out / "work", ignore_errors=True)
+    res = SfmResult(
+        out,
+        len(names),
+        best.num_reg_images(),
+        best.num_points3D(),
+        len(pairs),
+        best.compute_mean_reprojection_error(),
+    )
+    logger.info(
+        "model in %s: %d of %d photos registered, %d 3D points, mean reprojection error %.2f px%s",
+        out,
+        res.registered,
+        res.images,
+        res.points,
+        res.reprojection_px,
+        f" ({len(models)} models; the largest kept)" if len(models) > 1 else "",
+    )
+    return res
+
+
+def _size(path: Path) -> tuple[int, int]:
+    """(width, height) of a photo as vpr decodes it: upright, after its EXIF orientation (OpenCV's)."""
+    from PIL import Image
+
+    with open(path, "rb") as fh:
+        w, h = image_size(fh.read(), str(path))
+    try:
+        with Image.open(path) as im:
+            rotated = im.getexif().get(274) in (5, 6, 7, 8)
+    except OSError:
+        rotated = False
+    return (h, w) if rotated else (w, h)
+
+
+class _quiet_glog:
+    """COLMAP's mapper logs every step through glog on stderr; only its warnings stay on."""
+
+    def __init__(self, pycolmap):
+        self.logging = getattr(pycolmap, "logging", None)
+
+    def __enter__(self):
+        if self.logging is not None:
+            self.level = self.logging.minloglevel
+            self.logging.minloglevel = 1
+        return self
+
+    def __exit__(self, *exc):
+        if self.logging is not None:
+            self.logging.minloglevel = self.level
