@@ -4,6 +4,9 @@
   photo localized with its own image left out of the candidates (so none of its own observations is
   matched; the model's 3D points were triangulated with it), against its pose in the full model: rotation
   error, centre error as a fraction of the scene's extent (vpr.colmap.SceneModel.extent).
+- the same, strictly: for each photo a model and an index of the other nine only (`vpr sfm` on nine), the
+  photo localized against it, and the nine-photo model aligned to the full one by its nine camera centres
+  (a similarity, Umeyama 1991) to compare.
 - a synthetic city rendered with known poses (`vpr synth --sfm`): the index with the database's model, the
   queries' true poses from OUT/sparse_queries: median errors (metres, degrees) and the fractions under
   the (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) thresholds."""
@@ -34,6 +37,7 @@ def bench_pose(args) -> dict:
     photos = Path(args.data) / "sacre_coeur"
     if photos.is_dir():
         out["sacre_coeur"] = _leave_one_out(photos, work / "sacre_coeur")
+        out["sacre_coeur_strict"] = _strict_leave_one_out(photos, work / "sacre_coeur", args.workers)
     else:
         print(f"sacre_coeur skipped: {photos} not found")
     out["synth"] = _synth(work / f"city_{args.places}", args.places)
@@ -123,3 +127,115 @@ def _synth(root: Path, places: int) -> dict:
         f"{100 * res['0.25/2']:.1f}% | {100 * res['0.5/5']:.1f}% | {100 * res['5/10']:.1f}% | {res['pose_ms_p50']:.0f} |"
     )
     return res
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) with dst ~ s R src + t in the least-squares sense (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (a**2).sum(1).mean())
+    return s, R, mu_d - s * R @ mu_s
+
+
+def _without(full_dir: Path, name: str, out: Path) -> None:
+    """The full model with one photo taken out: its observations deleted, the points it leaves with fewer
+    than two observations dropped, then bundle adjustment (pycolmap); written to out."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(full_dir))
+    image = next(im for im in rec.images.values() if im.name == name)
+    rec.deregister_frame(image.frame_id)
+    for pid in list(rec.point3D_ids()):
+        if rec.points3D[pid].track.length() < 2:
+            rec.delete_point3D(pid)
+    pycolmap.bundle_adjustment(rec, pycolmap.BundleAdjustmentOptions())
+    out.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(out))
+
+
+def _strict_leave_one_out(photos: Path, work: Path, workers=None) -> dict:
+    """Two stricter leave-one-outs: the full model with the photo taken out and re-adjusted (`excluded`),
+    and a model `vpr sfm` builds from the other nine (`rebuilt`); each aligned to the full model by the
+    nine camera centres (a similarity) before the photo's pose is compared."""
+    import shutil
+
+    full = read_model(work / "model")
+    extent = full.extent()
+    names = sorted(full.images)
+    out = {}
+    for variant in ("excluded", "rebuilt"):
+        rows, ok = [], 0
+        for name in names:
+            folder = work / variant / name
+            nine = folder / "photos"
+            if not (folder / "model" / "images.bin").is_file():
+                shutil.rmtree(folder, ignore_errors=True)
+                nine.mkdir(parents=True)
+                for other in names:
+                    if other != name:
+                        (nine / other).symlink_to((photos / other).resolve())
+                if variant == "rebuilt":
+                    sfm(nine, folder / "model", workers=workers)
+                else:
+                    _without(work / "model", name, folder / "model")
+                    shutil.copy(work / "model" / "vpr.json", folder / "model" / "vpr.json")
+            model = read_model(folder / "model")
+            idx_dir = folder / "index"
+            if not (idx_dir / "CURRENT").is_file():
+                conf = config.resolve("accurate", {"xfeat": {"enabled": False}})
+                build.main(
+                    conf,
+                    load_dataset(nine),
+                    idx_dir,
+                    preset="accurate",
+                    sfm=folder / "model",
+                    workers=workers,
+                )
+            common = [n for n in model.images if n in full.images and n != name]
+            s, R, t = similarity(
+                np.array([model.images[n].centre for n in common]),
+                np.array([full.images[n].centre for n in common]),
+            )
+            # how far the two models disagree on the photos both hold, after the alignment
+            agree_r = float(
+                np.median([rotation_error_deg(model.images[n].R @ R.T, full.images[n].R) for n in common])
+            )
+            agree_c = float(
+                np.median(
+                    [
+                        np.linalg.norm(s * R @ model.images[n].centre + t - full.images[n].centre) / extent
+                        for n in common
+                    ]
+                )
+            )
+            with Index.load(idx_dir) as index:
+                pose, why, _ = _localize(Retriever(index), photos / name)
+            gt = full.images[name]
+            if pose is None:
+                rows.append((name, len(common), None, None, None, agree_r, agree_c, why))
+                continue
+            re = rotation_error_deg(pose.R @ R.T, gt.R)
+            pe = float(np.linalg.norm(s * R @ pose.centre + t - gt.centre)) / extent
+            ok += re < 2 and pe < 0.05
+            rows.append((name, len(common), pose.inliers, re, pe, agree_r, agree_c, None))
+        print(
+            f"\nsacre_coeur, leave-one-out, {variant} (the model of the other nine aligned by their camera centres):"
+        )
+        print(
+            "| photo | others registered | PnP inliers | rotation error (deg) | centre error (% of extent) | "
+            "the two models on the others: rotation (deg) / centre (%) |"
+        )
+        print("|---|---|---|---|---|---|")
+        for name, reg, inl, re, pe, ar, ac, why in rows:
+            agree = f"{ar:.2f} / {100 * ac:.2f}"
+            if inl is None:
+                print(f"| {name} | {reg} | - | - | {why} | {agree} |")
+            else:
+                print(f"| {name} | {reg} | {inl} | {re:.2f} | {100 * pe:.2f} | {agree} |")
+        print(f"within 2 deg and 5% of the extent: {ok} of {len(rows)}")
+        out[variant] = {"within": ok, "photos": len(rows)}
+    return out

@@ -348,6 +348,7 @@ def _add_real_set_parsers(sub) -> None:
         "--data", default="../shared/data", help="folder of the real sets (default ../shared/data)"
     )
     p.add_argument("--places", type=int, default=60, help="places of the synthetic city (default 60)")
+    p.add_argument("--workers", type=int, help="processes for extraction (default: all cores)")
     p = sub.add_parser("sequence", help="sequence matching R@1 against L on nordland_dev, with a plot")
     _data_arg(p)
     p.add_argument("--lengths", default="1,2,5,10,20", help="sequence lengths (default 1,2,5,10,20)")

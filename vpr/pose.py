@@ -113,9 +113,10 @@ class Pose:
         return out
 
 
-def correspondences(index, qkpts, qdesc, positions, ratio: float):
+def correspondences(index, qkpts, qdesc, positions, ratio: float, known: dict | None = None):
     """(query keypoint indices [M], 3D points [M, 3], database position of each [M]) of the query's matches
-    to keypoints with a 3D point in the images at positions; one per query keypoint (its first)."""
+    to keypoints with a 3D point in the images at positions; one per query keypoint (its first). known:
+    the matches [M, 2] verification already made per position (the same matching: descriptors, ratio)."""
     idx, pts, src = [], [], []
     for pos in positions:
         posed = index.scene.get(int(pos))
@@ -124,10 +125,12 @@ def correspondences(index, qkpts, qdesc, positions, ratio: float):
         has = np.isfinite(posed.xyz[:, 0])
         if not has.any():
             continue
-        _, _, desc = index.features(int(pos))
-        if desc is None:
-            continue
-        m = match_mnn_ratio(qdesc, desc, ratio)
+        m = (known or {}).get(int(pos))
+        if m is None:
+            _, _, desc = index.features(int(pos))
+            if desc is None:
+                continue
+            m = match_mnn_ratio(qdesc, desc, ratio)
         m = m[has[m[:, 1]]]
         idx.append(m[:, 0])
         pts.append(posed.xyz[m[:, 1]])
@@ -171,13 +174,14 @@ def _pnp(p2, p3, K, conf):
     return mask, R, tvec.ravel(), float(np.mean(err[mask])) if mask.any() else np.inf
 
 
-def localize(index, qkpts, qdesc, positions, camera: Intrinsics, conf: dict, ratio: float = 0.85):
+def localize(index, qkpts, qdesc, positions, camera: Intrinsics, conf: dict, ratio: float = 0.85, known=None):
     """(Pose or None, why there is none) of a query (its keypoints in feature pixels, scaled to the full
-    image by camera's size) against the database images at positions (retrieval order)."""
+    image by camera's size) against the database images at positions (retrieval order); known: matches
+    already made per position (correspondences)."""
     if index.scene is None:
         return None, "the index was built without --sfm: it has no 3D model to compute a pose against"
     positions = [int(p) for p in positions[: int(conf["candidates"])]]
-    qi, p3, src = correspondences(index, qkpts, qdesc, positions, ratio)
+    qi, p3, src = correspondences(index, qkpts, qdesc, positions, ratio, known)
     need = max(MIN_CORRESPONDENCES, int(conf["min_inliers"]))
     if len(qi) < need:
         return None, f"too few 2D-3D correspondences: {len(qi)} (a pose needs {need})"

@@ -335,29 +335,34 @@ class Retriever:
             matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
         if estimate is None and len(matches) and not self.index.has_positions:
             reason = "the index has no positions (lat/lon): it answers similar images, never a position"
+        found_pose, why = None, None
+        if pose:
+            t0 = time.perf_counter()
+            positions = [m.pos for m in matches] if matches else found.positions.tolist()
+            known = None
+            if opts.verification.mode == "descriptors":  # verification's matches are the pose's own
+                known = {m.pos: m.verification.matches for m in matches if m.verification is not None}
+            found_pose, why = self.pose(qf, positions, image.shape[:2], exif, opts, known)
+            timings["pose"] = (time.perf_counter() - t0) * 1e3
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:
                     m.verification.matches = m.verification.matches[:0]
                     m.verification.inliers = m.verification.inliers[:0]
-        found_pose, why = None, None
-        if pose:
-            t0 = time.perf_counter()
-            positions = [m.pos for m in matches] if matches else found.positions.tolist()
-            found_pose, why = self.pose(qf, positions, image.shape[:2], exif, opts)
-            timings["pose"] = (time.perf_counter() - t0) * 1e3
         timings["total"] = sum(timings.values())
         return QueryResult(
             matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts, found_pose, why, bool(pose)
         )
 
-    def pose(self, qf: QueryFeatures, positions, shape, exif: bytes | None = None, options=None):
+    def pose(self, qf: QueryFeatures, positions, shape, exif: bytes | None = None, options=None, known=None):
         """(Pose or None, why there is none) of a query's camera against the database images at
-        positions, best first (vpr.pose); shape (height, width) of the full image, exif its file's bytes."""
+        positions, best first (vpr.pose); shape (height, width) of the full image, exif its file's bytes;
+        known: descriptor matches verification made, per position."""
         opts = self._opts(options)
         h, w = shape
         camera = intrinsics(w, h, exif, float(opts.pose["focal_prior"]))
-        return localize(self.index, qf.kpts, qf.desc, positions, camera, opts.pose, opts.verification.ratio)
+        ratio = opts.verification.ratio
+        return localize(self.index, qf.kpts, qf.desc, positions, camera, opts.pose, ratio, known)
 
     @staticmethod
     def decode(data: bytes, source: str, max_pixels: int = DEFAULT_MAX_PIXELS, allowed=None):

@@ -7,6 +7,7 @@ triangulated one of them (vpr.index.scene)."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,9 +80,9 @@ def main(
     images = list(dict.fromkeys([*ds.database, *ds.queries]))
     if len(images) < 2:
         raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
-    root = Path(ds.root if Path(ds.root).is_dir() else Path(ds.root).parent).resolve()
-    try:
-        names = [str(im.path.resolve().relative_to(root)) for im in images]
+    root = Path(os.path.abspath(ds.root if Path(ds.root).is_dir() else Path(ds.root).parent))
+    try:  # names as the folder shows them (a symlinked photo keeps its name in the folder)
+        names = [Path(os.path.abspath(im.path)).relative_to(root).as_posix() for im in images]
     except ValueError:
         raise ConfigError(f"{source}: the photos are not all under {root}") from None
     if out.exists() and any(out.iterdir()):
@@ -188,7 +189,8 @@ def _size(path: Path) -> tuple[int, int]:
 
 
 class _quiet_glog:
-    """COLMAP's mapper logs every step through glog on stderr; only its warnings stay on."""
+    """COLMAP's mapper logs every step (and warns of each partial model it discards) through glog on
+    stderr; only its errors stay on, vpr's log says what came out."""
 
     def __init__(self, pycolmap):
         self.logging = getattr(pycolmap, "logging", None)
@@ -196,7 +198,7 @@ class _quiet_glog:
     def __enter__(self):
         if self.logging is not None:
             self.level = self.logging.minloglevel
-            self.logging.minloglevel = 1
+            self.logging.minloglevel = 2
         return self
 
     def __exit__(self, *exc):
