@@ -103,6 +103,12 @@ def test_cli_and_service_answer_the_pose(posed_city, capsys):
             r.status_code == 200 and r.json()["pose"]["inliers"] >= 15
         )  # the index has a model: on by default
         assert r.json()["pose"]["centre"] == pytest.approx(pose["centre"], abs=1e-3)
+    import vpr
+
+    with vpr.open(index_dir) as index:  # the Python API: the same pose
+        res = index.query(photo, pose=True)
+        assert res.pose.centre == pytest.approx(pose["centre"], abs=1e-3)
+        assert index.to_dict(res)["pose"]["inliers"] == pose["inliers"]
 
 
 def test_compaction_keeps_the_poses(posed_city, tmp_path):

@@ -128,14 +128,28 @@ class Index:
         shortlist: int = SHORTLIST,
         rerank: bool = True,
         options: dict | None = None,
+        pose: bool = False,
     ) -> Result:
         """The matching database images of a photo (a path, encoded bytes, or a decoded BGR/grey uint8
         array) and its estimated position: a Result with matches (Match: id, name, lat, lon, score,
         inliers, xfeat_inliers), estimate (Estimate or None with abstain_reason) and timings_ms. method:
-        bovw, vlad, learned or fused (default); prior: (lat, lon, radius_m) to search near."""
+        bovw, vlad, learned or fused (default); prior: (lat, lon, radius_m) to search near. pose: the
+        camera's pose too (an index built with --sfm): result.pose (R, t, centre, inliers, camera) or
+        None with result.pose_reason; a path's or bytes' EXIF focal length is used when there is one."""
         img = _image(image)
+        exif = None
+        if pose and not isinstance(image, np.ndarray):
+            exif = image if isinstance(image, bytes) else Path(image).read_bytes()
         return self._retriever.query(
-            img, method or "fused", top_k, shortlist, rerank, prior=prior, options=options
+            img,
+            method or "fused",
+            top_k,
+            shortlist,
+            rerank,
+            prior=prior,
+            options=options,
+            pose=pose,
+            exif=exif,
         )
 
     def to_dict(self, result: Result) -> dict:

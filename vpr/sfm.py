@@ -23,8 +23,13 @@ from .verify import default_conf as verify_default
 from .verify import match_mnn_ratio
 
 PAIRS = 20  # retrieval pairs per image (all pairs below this many images)
-# the default preset registered 2 of the 10 Sacre Coeur photos (30-70 matches a pair), `accurate` all 10
+# the index preset a model is for: the default registered 2 of the 10 Sacre Coeur photos (30-70 matches a
+# pair), `accurate` all 10 with ~600 points
 PRESET = "accurate"
+# what the mapper sees without --preset: `accurate` at 1024 px with 8,000 keypoints (~1,700 points for
+# the 10 photos; a model of nine of them is whole 10 times of 10, against 7-8 with `accurate`); an index
+# of `accurate` finds its points where its keypoints coincide with the model's
+DENSE = {"resize_max": 1024, "max_keypoints": 8000}
 ABOUT = "vpr.json"
 
 
@@ -61,15 +66,16 @@ def model_preset(model: Path) -> str | None:
 def main(
     source: Path,
     out: Path,
-    preset: str = PRESET,
+    preset: str | None = None,
     pairs_per_image: int = PAIRS,
     workers=None,
     min_matches: int = 15,
 ) -> SfmResult:
     """The model of source's photos in out (COLMAP binary: cameras.bin, images.bin, points3D.bin; the
-    matching database in out/database.db; what vpr built it with in out/vpr.json), features of the index
-    preset (`accurate` by default: 2-3x the matches of the default on wide-baseline photos); the largest
-    model when the photos fall into several."""
+    matching database in out/database.db; what vpr built it with in out/vpr.json), from the features of
+    an index preset (its keypoints are then exactly an index's), or by default denser ones (DENSE over
+    PRESET, which an index of PRESET is recorded to use); the largest model when the photos fall into
+    several."""
     pycolmap = require_pycolmap("vpr sfm")
     from .datasets import load_dataset
     from .parallel import threads
@@ -88,7 +94,7 @@ def main(
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
     out.mkdir(parents=True, exist_ok=True)
-    features = config.resolve(preset, {})["features"]
+    features = config.resolve(preset or PRESET, {} if preset else {"features": DENSE})["features"]
     learned, feats, keep = describe_images(images, out / "work", False, workers, features)
     if len(keep) < len(images):
         logger.warning("%d photos could not be read and are left out", len(images) - len(keep))
@@ -150,7 +156,7 @@ def main(
     best = max(models.values(), key=lambda r: r.num_reg_images())
     best.write_binary(str(out))
     (out / ABOUT).write_text(
-        json.dumps({"preset": preset, "features": features, "images": str(root)}, indent=1)
+        json.dumps({"preset": preset or PRESET, "features": features, "images": str(root)}, indent=1)
     )
     shutil.rmtree(out / "models", ignore_errors=True)
     shutil.rmtree(out / "work", ignore_errors=True)

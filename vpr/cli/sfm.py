@@ -10,7 +10,7 @@ from .commands import summary
 
 def register(sub) -> None:
     from ..config import PRESETS
-    from ..sfm import PAIRS, PRESET
+    from ..sfm import DENSE, PAIRS, PRESET
 
     p = sub.add_parser(
         "sfm",
@@ -27,10 +27,12 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--preset",
-        default=PRESET,
         choices=sorted(PRESETS),
-        help=f"the index preset whose features the model is built from (default: {PRESET}; `vpr index --sfm` "
-        "picks the same one)",
+        help="build the model from an index preset's features, so every triangulated keypoint of an index of "
+        f"that preset has its 3D point; default: denser ones ({PRESET} at {DENSE['resize_max']} px, "
+        f"{DENSE['max_keypoints']:,} keypoints: more points, steadier models), for an index of {PRESET}, "
+        "which finds its points where its keypoints coincide with the model's. `vpr index --sfm` picks "
+        f"the preset the model is for ({PRESET} by default)",
     )
     p.add_argument(
         "--pairs", type=positive_int, default=PAIRS, help=f"retrieval pairs per photo (default: {PAIRS})"
