@@ -180,6 +180,11 @@ def localize(index, qkpts, qdesc, positions, camera: Intrinsics, conf: dict, rat
     already made per position (correspondences)."""
     if index.scene is None:
         return None, "the index was built without --sfm: it has no 3D model to compute a pose against"
+    if index.local.desc is None:
+        return (
+            None,
+            "the index keeps no local descriptors (local.store_descriptors is false): no 2D-3D matches",
+        )
     positions = [int(p) for p in positions[: int(conf["candidates"])]]
     qi, p3, src = correspondences(index, qkpts, qdesc, positions, ratio, known)
     need = max(MIN_CORRESPONDENCES, int(conf["min_inliers"]))

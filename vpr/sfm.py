@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from . import config
 from .colmap import feature_scale, require_pycolmap, to_colmap
@@ -114,7 +115,7 @@ def main(
         i, j = pair
         return match_mnn_ratio(feats[i].desc, feats[j].desc, ratio)
 
-    matches = list(threads().map(match, pairs))
+    matches = list(tqdm(threads().map(match, pairs), total=len(pairs), desc="match", unit="pair"))
     db_path = out / "database.db"
     quiet = _quiet_glog(pycolmap)
     quiet.__enter__()
@@ -146,6 +147,7 @@ def main(
         db.close()
     pairs_file = out / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
     pycolmap.verify_matches(str(db_path), str(pairs_file))
     models = pycolmap.incremental_mapping(str(db_path), str(root), str(out / "models"))
     quiet.__exit__()

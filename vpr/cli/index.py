@@ -159,7 +159,7 @@ def _model_preset(model: str | None) -> str | None:
 
     preset = model_preset(Path(model))
     if preset:
-        logger.info("preset %r: the one %s was built with (`vpr sfm`)", preset, model)
+        logger.info("preset %r: the one the model %s is for (`vpr sfm`)", preset, model)
     return preset
 
 
