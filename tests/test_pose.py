@@ -84,7 +84,7 @@ def test_pose_bad_cases_say_why(posed_city, city_index, capsys):
     assert "none of the 6 database images is in the model" in capsys.readouterr().err
 
 
-def test_cli_and_service_answer_the_pose(posed_city, capsys):
+def test_cli_and_service_answer_the_pose(posed_city, index_copy, capsys):
     from fastapi.testclient import TestClient
 
     from service.config import Settings
@@ -103,6 +103,18 @@ def test_cli_and_service_answer_the_pose(posed_city, capsys):
             r.status_code == 200 and r.json()["pose"]["inliers"] >= 15
         )  # the index has a model: on by default
         assert r.json()["pose"]["centre"] == pytest.approx(pose["centre"], abs=1e-3)
+        r = client.post(
+            "/v1/query", files={"image": ("q.jpg", photo.read_bytes(), "image/jpeg")}, data={"pose": "false"}
+        )
+        assert r.status_code == 200 and r.json()["pose"] is None and r.json()["pose_reason"] is None
+        assert client.get("/v1/index").json()["scene"]["posed_images"] == 6
+    with TestClient(create_app(Settings(index=str(index_copy)))) as client:  # an index without a model
+        r = client.post(
+            "/v1/query", files={"image": ("q.jpg", photo.read_bytes(), "image/jpeg")}, data={"pose": "true"}
+        )
+        assert r.status_code == 200 and r.json()["pose"] is None
+        assert "built without --sfm" in r.json()["pose_reason"] and r.json()["matches"]
+        assert client.get("/v1/index").json()["scene"] is None
     import vpr
 
     with vpr.open(index_dir) as index:  # the Python API: the same pose
@@ -156,6 +168,8 @@ def test_exif_focal_length_is_used(tmp_path):
     img.save(buf, "JPEG", exif=exif)
     cam = intrinsics(400, 300, buf.getvalue())
     assert cam.source == "exif" and cam.f == pytest.approx(28 / 36 * 400)
+    half = intrinsics(200, 150, buf.getvalue())  # a reduced decode of the same photo
+    assert half.f == pytest.approx(28 / 36 * 200)
     prior = intrinsics(400, 300, None)
     assert prior.source == "prior" and prior.f == pytest.approx(480)
 

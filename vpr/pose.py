@@ -56,23 +56,27 @@ class Intrinsics:
 
 
 def exif_focal_px(data: bytes, width: int, height: int) -> float | None:
-    """The focal length in pixels from a photo's EXIF (35 mm equivalent, else focal length over the focal
-    plane's resolution), or None."""
+    """The focal length in pixels of an image width x height decoded from a photo (which may be a reduced
+    decode of it), from the photo's EXIF (35 mm equivalent, else focal length over the focal plane's
+    resolution), or None."""
     from PIL import Image
 
     try:
         with Image.open(io.BytesIO(data)) as im:
             exif = im.getexif().get_ifd(0x8769)
+            stored = max(im.size)
     except Exception:  # noqa: BLE001 - no EXIF, or one PIL cannot parse: no focal length
         return None
+    f = None
     f35 = exif.get(41989)
     if f35 and float(f35) > 0:
-        return float(f35) / 36.0 * max(width, height)
-    f_mm, xres, unit = exif.get(37386), exif.get(41486), exif.get(41488, 2)
-    if f_mm and xres and float(f_mm) > 0 and float(xres) > 0:
-        mm = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}.get(int(unit), 25.4)
-        return float(f_mm) * float(xres) / mm
-    return None
+        f = float(f35) / 36.0 * stored
+    else:
+        f_mm, xres, unit = exif.get(37386), exif.get(41486), exif.get(41488, 2)
+        if f_mm and xres and float(f_mm) > 0 and float(xres) > 0:
+            mm = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}.get(int(unit), 25.4)
+            f = float(f_mm) * float(xres) / mm
+    return None if f is None else f * max(width, height) / stored
 
 
 def intrinsics(width: int, height: int, data: bytes | None = None, prior: float = 1.2) -> Intrinsics:
