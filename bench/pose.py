@@ -47,15 +47,11 @@ def bench_pose(args) -> dict:
 def _localize(retriever, path: Path, leave_out: str | None = None):
     img = read_image(path)
     t0 = time.perf_counter()
-    res = retriever.query(img, top_k=10, pose=leave_out is None, exif=path.read_bytes())
+    res = retriever.query(img, top_k=10, pose=leave_out is None, exif=path)
     if leave_out is not None:  # the photo's own image is not a candidate
-        from vpr.pose import intrinsics, localize
-
         qf, _ = retriever.encode(img)
         positions = [m.pos for m in res.matches if m.name != leave_out]
-        h, w = img.shape[:2]
-        cam = intrinsics(w, h, path.read_bytes(), retriever.options.pose["focal_prior"])
-        pose, why = localize(retriever.index, qf.kpts, qf.desc, positions, cam, retriever.options.pose)
+        pose, why = retriever.pose(qf, positions, img.shape[:2], path)
         return pose, why, (time.perf_counter() - t0) * 1e3
     return res.pose, res.pose_reason, res.timings_ms.get("pose", 0.0)
 

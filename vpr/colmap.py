@@ -29,6 +29,11 @@ def require_pycolmap(what: str):
     return pycolmap
 
 
+def camera_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The centre [3] of a camera whose world-to-camera transform is x = R X + t."""
+    return -np.asarray(R).T @ np.asarray(t)
+
+
 def to_colmap(xy: np.ndarray, scale: float) -> np.ndarray:
     """vpr keypoints [N, 2] (resized image, OpenCV convention) as COLMAP's (full image)."""
     return (np.asarray(xy, np.float64)[:, :2] + 0.5) * scale
@@ -61,7 +66,7 @@ class ModelImage:
 
     @property
     def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
+        return camera_centre(self.R, self.t)
 
 
 @dataclass

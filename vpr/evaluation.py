@@ -28,7 +28,7 @@ from .metrics import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .retrieval import SHORTLIST, PairCache, Retriever, method_name, supported_methods
+from .retrieval import SHORTLIST, PairCache, Retriever, method_name, supported_methods, verified_matches
 from .sequence import rank_sequences, sequence_kind
 
 STAGE_NAMES = ("exact", "ann", "rerank")
@@ -86,11 +86,14 @@ def memory_report(index: Index) -> dict:
 def _evaluate_query(
     retriever: Retriever, image, runs: dict, methods, depth: int, shortlist: int, rerank: bool
 ):
+    """One query through every method and stage into runs: (its global descriptors for the sequence stage,
+    its features, the last method's re-ranking or None)."""
     t0 = time.perf_counter()
     qf, _ = retriever.encode(image)
     encode_ms = (time.perf_counter() - t0) * 1e3
     descriptor = {"vlad": qf.vlad, "learned": qf.learned}
     cache = PairCache()  # the methods of one query verify each pair once
+    done = None
     for method in methods:
         found = {}
         for stage in ("exact", "ann"):
@@ -107,7 +110,7 @@ def _evaluate_query(
             run.latency_ms.append(runs[(method, "ann")].latency_ms[-1] + done.ms)
             run.ranked.append(np.array([m.pos for m in done.matches[:depth]], np.int64))
             run.confidence.append(float(done.matches[0].inliers or 0) if done.matches else -math.inf)
-    return descriptor, qf
+    return descriptor, qf, done
 
 
 def main(index_path: Path, queries: Dataset, out: Path, options: EvalOptions | None = None, **fields) -> dict:
@@ -193,11 +196,12 @@ def _run_queries(retriever, qims, runs: dict, methods, depth: int, shortlist: in
             image = np.zeros(
                 (8, 8), np.uint8
             )  # no features: counted as a miss, as a real system would answer
-        descriptor, qf = _evaluate_query(retriever, image, runs, methods, depth, shortlist, rerank)
+        descriptor, qf, done = _evaluate_query(retriever, image, runs, methods, depth, shortlist, rerank)
         descriptors.append(descriptor)
-        if truth is not None:
+        if truth is not None:  # from the last method's ranking, with its verification's matches
             ranked = list(runs.values())[-1].ranked[-1]
-            poses.append(_pose_errors(retriever, image, qf, q.path, ranked, truth[i]))
+            known = verified_matches(done.matches, retriever.options) if done is not None else None
+            poses.append(_pose_errors(retriever, image, qf, q.path, ranked, truth[i], known))
     return failed, descriptors, poses
 
 
@@ -218,7 +222,7 @@ def _pose_truth(index, qims, model_dir: Path) -> list:
     return truth
 
 
-def _pose_errors(retriever, image, qf, path, ranked, gt) -> tuple[float, float, int, float] | None:
+def _pose_errors(retriever, image, qf, path, ranked, gt, known) -> tuple[float, float, int, float] | None:
     """(centre error, rotation error in degrees, PnP inliers, ms) of the query's pose from the images
     ranked, NaN errors when it has none; None when the query is not in the model."""
     from .colmap import rotation_error_deg
@@ -226,18 +230,11 @@ def _pose_errors(retriever, image, qf, path, ranked, gt) -> tuple[float, float, 
     if gt is None:
         return None
     t0 = time.perf_counter()
-    pose, _ = retriever.pose(qf, list(ranked), image.shape[:2], _file_bytes(path))
+    pose, _ = retriever.pose(qf, list(ranked), image.shape[:2], path, known=known)
     ms = (time.perf_counter() - t0) * 1e3
     if pose is None:
         return math.nan, math.nan, 0, ms
     return float(np.linalg.norm(pose.centre - gt.centre)), rotation_error_deg(pose.R, gt.R), pose.inliers, ms
-
-
-def _file_bytes(path: Path) -> bytes | None:
-    try:
-        return Path(path).read_bytes()
-    except OSError:
-        return None
 
 
 def _pose_report(poses, truth, model_dir) -> dict:

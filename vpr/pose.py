@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .colmap import feature_scale, quaternion, to_colmap
+from .colmap import camera_centre, feature_scale, quaternion, to_colmap
 from .verify import match_mnn_ratio
 
 default_conf = {
@@ -55,14 +56,14 @@ class Intrinsics:
         }
 
 
-def exif_focal_px(data: bytes, width: int, height: int) -> float | None:
+def exif_focal_px(data: bytes | str | Path, width: int, height: int) -> float | None:
     """The focal length in pixels of an image width x height decoded from a photo (which may be a reduced
     decode of it), from the photo's EXIF (35 mm equivalent, else focal length over the focal plane's
-    resolution), or None."""
+    resolution), or None. data: the photo's bytes or its path (then only its header is read)."""
     from PIL import Image
 
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with Image.open(io.BytesIO(data) if isinstance(data, bytes) else data) as im:
             exif = im.getexif().get_ifd(0x8769)
             stored = max(im.size)
     except Exception:  # noqa: BLE001 - no EXIF, or one PIL cannot parse: no focal length
@@ -79,7 +80,9 @@ def exif_focal_px(data: bytes, width: int, height: int) -> float | None:
     return None if f is None else f * max(width, height) / stored
 
 
-def intrinsics(width: int, height: int, data: bytes | None = None, prior: float = 1.2) -> Intrinsics:
+def intrinsics(
+    width: int, height: int, data: bytes | str | Path | None = None, prior: float = 1.2
+) -> Intrinsics:
     f = exif_focal_px(data, width, height) if data else None
     source = "exif" if f else "prior"
     return Intrinsics(f or prior * max(width, height), width / 2, height / 2, width, height, source)
@@ -100,7 +103,7 @@ class Pose:
 
     @property
     def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
+        return camera_centre(self.R, self.t)
 
     def to_dict(self, ids=None) -> dict:
         out = {
@@ -170,12 +173,21 @@ def _pnp(p2, p3, K, conf):
     except cv2.error:
         pass
     R = cv2.Rodrigues(rvec)[0]
-    # inliers again after refinement: in front of the camera and within the threshold
-    cam = p3 @ R.T + tvec.ravel()
-    proj = cam[:, :2] / np.maximum(cam[:, 2:], 1e-9) * K[0, 0] + K[:2, 2]
+    return _consensus(p2, p3, R, tvec.ravel(), K[0, 0], K[:2, 2], conf)
+
+
+def _project(p3, R, t, f, c) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels [N, 2], depths [N]) of 3D points seen by the pinhole camera (R, t, focal f, centre c)."""
+    cam = p3 @ R.T + t
+    return cam[:, :2] / np.maximum(cam[:, 2:], 1e-9) * f + c, cam[:, 2]
+
+
+def _consensus(p2, p3, R, t, f, c, conf):
+    """(inlier mask, R, t, mean inlier error): the points in front of the camera within the threshold."""
+    proj, depth = _project(p3, R, t, f, c)
     err = np.linalg.norm(proj - p2, axis=1)
-    mask = (cam[:, 2] > 0) & (err < float(conf["threshold_px"]))
-    return mask, R, tvec.ravel(), float(np.mean(err[mask])) if mask.any() else np.inf
+    mask = (depth > 0) & (err < float(conf["threshold_px"]))
+    return mask, R, t, float(np.mean(err[mask])) if mask.any() else np.inf
 
 
 def localize(index, qkpts, qdesc, positions, camera: Intrinsics, conf: dict, ratio: float = 0.85, known=None):
@@ -233,15 +245,12 @@ def _refine_focal(p2, p3, camera: Intrinsics, best, f, conf):
     c = np.array([camera.cx, camera.cy])
 
     def residuals(x):
-        cam = a @ cv2.Rodrigues(x[:3])[0].T + x[3:6]
-        return ((cam[:, :2] / np.maximum(cam[:, 2:], 1e-9)) * np.exp(x[6]) + c - b).ravel()
+        return (_project(a, cv2.Rodrigues(x[:3])[0], x[3:6], np.exp(x[6]), c)[0] - b).ravel()
 
     x0 = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t, [np.log(f)]])
     fit = least_squares(residuals, x0, loss="huber", f_scale=float(conf["threshold_px"]) / 2, max_nfev=200)
-    R1, t1, f1 = cv2.Rodrigues(fit.x[:3])[0], fit.x[3:6], float(np.exp(fit.x[6]))
-    cam = p3 @ R1.T + t1
-    err = np.linalg.norm(cam[:, :2] / np.maximum(cam[:, 2:], 1e-9) * f1 + c - p2, axis=1)
-    keep = (cam[:, 2] > 0) & (err < float(conf["threshold_px"]))
-    if keep.sum() < mask.sum() * 0.9:  # the refinement lost the consensus: keep RANSAC's answer
+    f1 = float(np.exp(fit.x[6]))
+    refined = _consensus(p2, p3, cv2.Rodrigues(fit.x[:3])[0], fit.x[3:6], f1, c, conf)
+    if refined[0].sum() < mask.sum() * 0.9:  # the refinement lost the consensus: keep RANSAC's answer
         return best, f
-    return (keep, R1, t1, float(err[keep].mean())), f1
+    return refined, f1

@@ -43,6 +43,14 @@ __all__ = [
 ]
 
 
+def verified_matches(matches: list[Match], options: QueryOptions) -> dict[int, np.ndarray] | None:
+    """The tentative matches verification made per database position, when they are what a pose query
+    would make itself (descriptor matching with the same ratio test); None otherwise (words mode)."""
+    if options.verification.mode != "descriptors":
+        return None
+    return {m.pos: m.verification.matches for m in matches if m.verification is not None}
+
+
 def supported_methods(index) -> tuple[str, ...]:
     """The methods an index answers: learned (and the learned stream of fused) need its learned descriptor."""
     return tuple(m for m in METHODS if m != "learned" or "learned" in index.kinds)
@@ -111,8 +119,7 @@ class QueryResult:
     abstain_reason: str | None = None
     query_kpts: np.ndarray | None = None  # [N, 4], what the inlier correspondences index into
     pose: Pose | None = None  # the camera pose, when asked for (vpr.pose)
-    pose_reason: str | None = None  # why a pose asked for is missing
-    pose_asked: bool = False
+    pose_reason: str | None = None  # why a pose asked for is missing (None when none was asked for)
 
 
 class Retriever:
@@ -338,11 +345,10 @@ class Retriever:
         found_pose, why = None, None
         if pose:
             t0 = time.perf_counter()
-            positions = [m.pos for m in matches] if matches else found.positions.tolist()
-            known = None
-            if opts.verification.mode == "descriptors":  # verification's matches are the pose's own
-                known = {m.pos: m.verification.matches for m in matches if m.verification is not None}
-            found_pose, why = self.pose(qf, positions, image.shape[:2], exif, opts, known)
+            positions = [m.pos for m in matches]
+            found_pose, why = self.pose(
+                qf, positions, image.shape[:2], exif, opts, verified_matches(matches, opts)
+            )
             timings["pose"] = (time.perf_counter() - t0) * 1e3
         if not return_inliers:
             for m in matches:
@@ -350,14 +356,12 @@ class Retriever:
                     m.verification.matches = m.verification.matches[:0]
                     m.verification.inliers = m.verification.inliers[:0]
         timings["total"] = sum(timings.values())
-        return QueryResult(
-            matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts, found_pose, why, bool(pose)
-        )
+        return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts, found_pose, why)
 
-    def pose(self, qf: QueryFeatures, positions, shape, exif: bytes | None = None, options=None, known=None):
+    def pose(self, qf: QueryFeatures, positions, shape, exif=None, options=None, known=None):
         """(Pose or None, why there is none) of a query's camera against the database images at
-        positions, best first (vpr.pose); shape (height, width) of the full image, exif its file's bytes;
-        known: descriptor matches verification made, per position."""
+        positions, best first (vpr.pose); shape (height, width) of the full image, exif the photo's bytes
+        or path (its EXIF focal length); known: verification's matches per position (verified_matches)."""
         opts = self._opts(options)
         h, w = shape
         camera = intrinsics(w, h, exif, float(opts.pose["focal_prior"]))

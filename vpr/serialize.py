@@ -28,6 +28,11 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
                 v = m.verification
                 d["inlier_matches"] = v.matches[v.inliers].tolist()
         matches.append(d)
+    pose = {}  # only when asked for: the pose, or why there is none
+    if res.pose is not None:
+        pose = {"pose": res.pose.to_dict(index.ids_of(res.pose.images).tolist())}
+    elif res.pose_reason is not None:
+        pose = {"pose": None, "pose_reason": res.pose_reason}
     return {
         "matches": matches,
         "index_version": index.version,
@@ -42,11 +47,6 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
             "support": est.support,
         },
         "abstain_reason": res.abstain_reason,
-        **(
-            {"pose": None if res.pose is None else res.pose.to_dict(index.ids_of(res.pose.images).tolist())}
-            | ({"pose_reason": res.pose_reason} if res.pose is None else {})
-            if res.pose_asked
-            else {}
-        ),
+        **pose,
         "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()},
     }

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +19,6 @@ from tqdm import tqdm
 from . import config
 from .colmap import feature_scale, require_pycolmap, to_colmap
 from .errors import ConfigError, DatasetError
-from .images import image_size
 from .log import logger
 from .verify import default_conf as verify_default
 from .verify import match_mnn_ratio
@@ -57,7 +57,7 @@ def retrieval_pairs(learned: np.ndarray, k: int) -> list[tuple[int, int]]:
 
 
 def model_preset(model: Path) -> str | None:
-    """The preset of the features a model of `vpr sfm` was built with (None: another tool's model)."""
+    """The index preset a model of `vpr sfm` is for (None: another tool's model)."""
     try:
         return json.loads((Path(model) / ABOUT).read_text()).get("preset")
     except (OSError, ValueError):
@@ -117,40 +117,15 @@ def main(
 
     matches = list(tqdm(threads().map(match, pairs), total=len(pairs), desc="match", unit="pair"))
     db_path = out / "database.db"
-    quiet = _quiet_glog(pycolmap)
-    quiet.__enter__()
-    pycolmap.set_random_seed(0)
-    pycolmap.Database.open(str(db_path)).close()
-    pycolmap.import_images(
-        str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names
-    )  # one camera per photo, its focal length from EXIF or COLMAP's prior
-    db = pycolmap.Database.open(str(db_path))
-    try:
-        ids = {}
-        for name, path, f in zip(names, paths, feats):
-            image = db.read_image_with_name(name)
-            size = _size(path)
-            camera = db.read_camera(image.camera_id)
-            if (camera.width, camera.height) != size:  # EXIF-rotated: vpr sees the photo upright
-                camera.width, camera.height = size
-                camera.params = [*camera.params[:1], size[0] / 2, size[1] / 2, *camera.params[3:]]
-                db.update_camera(camera)
-            scale = feature_scale(size, max_side)
-            db.write_keypoints(image.image_id, to_colmap(f.kpts, scale).astype(np.float32))
-            ids[name] = image.image_id
-        kept = 0
-        for (i, j), m in zip(pairs, matches):
-            if len(m) >= min_matches:
-                db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
-                kept += 1
-    finally:
-        db.close()
     pairs_file = out / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-    logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
-    pycolmap.verify_matches(str(db_path), str(pairs_file))
-    models = pycolmap.incremental_mapping(str(db_path), str(root), str(out / "models"))
-    quiet.__exit__()
+    with _quiet_glog(pycolmap):
+        kept = _write_database(
+            pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
+        )
+        logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
+        pycolmap.verify_matches(str(db_path), str(pairs_file))
+        models = pycolmap.incremental_mapping(str(db_path), str(root), str(out / "models"))
     if not models:
         raise DatasetError(
             f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
@@ -182,33 +157,62 @@ def main(
     return res
 
 
+def _write_database(
+    pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
+) -> int:
+    """A COLMAP database of the photos (one camera each, its focal length from EXIF or COLMAP's prior;
+    upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written."""
+    pycolmap.set_random_seed(0)
+    pycolmap.Database.open(str(db_path)).close()
+    pycolmap.import_images(str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names)
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        ids = {}
+        for name, path, f in zip(names, paths, feats):
+            image = db.read_image_with_name(name)
+            size = _size(path)
+            camera = db.read_camera(image.camera_id)
+            if (camera.width, camera.height) != size:  # EXIF-rotated: vpr sees the photo upright
+                camera.width, camera.height = size
+                camera.params = [*camera.params[:1], size[0] / 2, size[1] / 2, *camera.params[3:]]
+                db.update_camera(camera)
+            db.write_keypoints(
+                image.image_id, to_colmap(f.kpts, feature_scale(size, max_side)).astype(np.float32)
+            )
+            ids[name] = image.image_id
+        kept = 0
+        for (i, j), m in zip(pairs, matches):
+            if len(m) >= min_matches:
+                db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
+                kept += 1
+        return kept
+    finally:
+        db.close()
+
+
 def _size(path: Path) -> tuple[int, int]:
-    """(width, height) of a photo as vpr decodes it: upright, after its EXIF orientation (OpenCV's)."""
+    """(width, height) of a photo as vpr decodes it: upright, after its EXIF orientation (OpenCV's); from
+    its header only."""
     from PIL import Image
 
-    with open(path, "rb") as fh:
-        w, h = image_size(fh.read(), str(path))
     try:
         with Image.open(path) as im:
-            rotated = im.getexif().get(274) in (5, 6, 7, 8)
-    except OSError:
-        rotated = False
-    return (h, w) if rotated else (w, h)
+            (w, h), orientation = im.size, im.getexif().get(274)
+    except OSError as exc:
+        raise DatasetError(f"{path}: not a readable image ({exc})") from None
+    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
 
 
-class _quiet_glog:
+@contextmanager
+def _quiet_glog(pycolmap):
     """COLMAP's mapper logs every step (and warns of each partial model it discards) through glog on
-    stderr; only its errors stay on, vpr's log says what came out."""
-
-    def __init__(self, pycolmap):
-        self.logging = getattr(pycolmap, "logging", None)
-
-    def __enter__(self):
-        if self.logging is not None:
-            self.level = self.logging.minloglevel
-            self.logging.minloglevel = 2
-        return self
-
-    def __exit__(self, *exc):
-        if self.logging is not None:
-            self.logging.minloglevel = self.level
+    stderr; only its errors stay on while it runs, vpr's log says what came out."""
+    logging = getattr(pycolmap, "logging", None)
+    if logging is None:
+        yield
+        return
+    level, logging.minloglevel = logging.minloglevel, 2
+    try:
+        yield
+    finally:
+        logging.minloglevel = level

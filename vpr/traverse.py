@@ -112,7 +112,7 @@ def _video_frames(path: Path, folder: Path, stride: int):
 
 def describe_images(images, work: Path, xfeat: bool, workers, features: dict | None = None):
     """(learned [M, D], ImageFeatures [M], positions of the M readable images) by the indexer's
-        extraction with the default configuration, its features section overridden by features (`vpr sfm`
+    extraction with the default configuration, its features section overridden by features (`vpr sfm`
     too, so its keypoints are an index's)."""
     from . import config
     from .index.build import global_model, xfeat_options

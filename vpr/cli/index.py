@@ -152,7 +152,7 @@ def run(args) -> None:
 
 
 def _model_preset(model: str | None) -> str | None:
-    """The preset `vpr sfm` built a model with (its vpr.json), so the index's keypoints are the model's."""
+    """The index preset a model of `vpr sfm` is for (its vpr.json), or None for another tool's model."""
     if not model:
         return None
     from ..sfm import model_preset

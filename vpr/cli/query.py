@@ -195,7 +195,7 @@ def _answer(args, index, retriever, paths: list[Path], root: Path, many: bool, a
             prior=prior,
             return_inliers=wants,
             pose=args.pose,
-            exif=Path(path).read_bytes() if args.pose else None,
+            exif=path,  # read for its EXIF focal length (the header only) when --pose
         )
         pairs = []
         if args.pairs:  # the database side's files, the query's own left out
@@ -338,7 +338,7 @@ def _print(args, res, out: dict) -> None:
     else:
         where = f"none ({res.abstain_reason})"
     print(f"estimate: {where}")
-    if res.pose_asked:
+    if args.pose:
         p = out["pose"]
         if p is None:
             print(f"pose: none ({res.pose_reason})")

@@ -299,9 +299,9 @@ def write_models(cfg: SynthConfig, out: Path) -> tuple[Path, Path]:
     """COLMAP text models of a rendered city: OUT/sparse, the database views with their true poses and a
     3D point (ray-cast into the facades) for each keypoint of the default RootSIFT extraction, for
     `vpr index --sfm`; OUT/sparse_queries, the query views' true poses (no points), to score pose queries."""
-    from ..colmap import write_text_model
+    from ..colmap import to_colmap, write_text_model
     from ..features import get_extractor
-    from ..images import read_image
+    from ..images import as_gray, read_image
 
     extractor = get_extractor("rootsift", {})
     folder = out / "images" / "test"
@@ -313,12 +313,11 @@ def write_models(cfg: SynthConfig, out: Path) -> tuple[Path, Path]:
             K, R, C = view_camera(cfg, place, sub == "queries")
             obs = []
             if sub == "database":
-                gray = cv2.cvtColor(read_image(path), cv2.COLOR_BGR2GRAY)
-                feats = extractor(gray)
-                xy = feats.kpts[:, :2].astype(np.float64) * (cfg.width / feats.size[0])
-                X = facade_points(cfg, place, xy)
+                feats = extractor(as_gray(read_image(path)))  # as the indexer sees it
+                xy = to_colmap(feats.kpts, cfg.width / feats.size[0])  # COLMAP's pixels
+                X = facade_points(cfg, place, xy - 0.5)  # the renderer's (OpenCV's)
                 ok = np.nonzero(np.isfinite(X[:, 0]))[0]
-                obs = [(xy[k, 0] + 0.5, xy[k, 1] + 0.5, len(points) + n) for n, k in enumerate(ok)]
+                obs = [(xy[k, 0], xy[k, 1], len(points) + n) for n, k in enumerate(ok)]
                 points += list(X[ok])
             cams.append((K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5, cfg.width, cfg.height))
             views.append((f"{sub}/{path.name}", len(cams) - 1, R, -R @ C, obs))

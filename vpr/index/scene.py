@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..colmap import SceneModel, feature_scale, from_colmap
+from ..colmap import SceneModel, camera_centre, feature_scale, from_colmap
 from ..errors import ConfigError
 from ..log import logger
 from . import store
@@ -27,31 +27,29 @@ TOLERANCE_PX = 1.5
 @dataclass(frozen=True)
 class ImageScene:
     """One image in the model: R (world to camera) [3, 3], t [3], camera [f, cx, cy, width, height] in the
-    full image (COLMAP's pixel convention), scale (full-image pixels per feature pixel), xyz [N, 3] per
-    keypoint (NaN: no 3D point)."""
+    full image (COLMAP's pixel convention), xyz [N, 3] per keypoint (NaN: no 3D point)."""
 
     R: np.ndarray
     t: np.ndarray
     camera: np.ndarray
-    scale: float
     xyz: np.ndarray
 
     @property
     def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
+        return camera_centre(self.R, self.t)
 
     def row(self) -> np.ndarray:
-        """[R (9), t (3), camera (5), scale] as stored."""
-        return np.concatenate([self.R.ravel(), self.t, self.camera, [self.scale]])
+        """[R (9), t (3), camera (5)] as stored."""
+        return np.concatenate([self.R.ravel(), self.t, self.camera])
 
     @classmethod
     def from_row(cls, row: np.ndarray, xyz: np.ndarray) -> ImageScene | None:
         if not np.isfinite(row[0]):
             return None
-        return cls(row[:9].reshape(3, 3), row[9:12], row[12:17], float(row[17]), xyz)
+        return cls(row[:9].reshape(3, 3), row[9:12], row[12:17], xyz)
 
 
-ROW = 18
+ROW = 17
 
 
 def by_name(model: SceneModel):
@@ -93,7 +91,7 @@ def attach(
             xyz[hit] = model.points[m.point[j[hit]]]
             with_point += int(hit.sum())
         total += len(k)
-        out.append(ImageScene(m.R, m.t, m.camera, scale, xyz))
+        out.append(ImageScene(m.R, m.t, m.camera, xyz))
     if not found:
         raise ConfigError(
             f"{model.source}: none of the {len(paths)} database images is in the model (names are matched by "
@@ -120,13 +118,13 @@ def attach(
     if total and with_point < 0.05 * total:
         logger.warning(
             "few keypoints coincide with the model's observations: was it built with other features? "
-            "`vpr sfm` builds a model from the index's own (same --preset)"
+            "`vpr sfm --preset P` builds a model from the features of an index of preset P"
         )
     return out, about
 
 
 def write(folder: Path, scenes: list[ImageScene | None], counts: list[int]) -> None:
-    """scene/poses.npy [N, 18] (NaN rows: not in the model) and scene/xyz.npy (per keypoint, packed with
+    """scene/poses.npy [N, 17] (NaN rows: not in the model) and scene/xyz.npy (per keypoint, packed with
     the local features' offsets)."""
     rows = np.full((len(scenes), ROW), np.nan)
     xyz = []
