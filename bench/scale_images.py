@@ -91,10 +91,14 @@ def _rss_mb(pid: int) -> dict[str, int]:
     return out
 
 
-def _serve_and_query(idx: Path, queries, n_queries: int) -> dict:
+def _serve_and_query(idx: Path, queries, n_queries: int, ready_s: float = 60.0) -> dict:
+    """A real `vpr serve` of idx (ready within ready_s): seconds to ready, RSS after loading and after
+    n_queries HTTP queries (the queries in turn), per-stage p50/p95 of its timings, R@1 of the first pass."""
     from service.process import Server
 
-    server = Server(idx)
+    t0 = time.perf_counter()
+    server = Server(idx, ready_s=ready_s)
+    ready = time.perf_counter() - t0
     try:
         rss_loaded = _rss_mb(server.proc.pid)
         stages: dict[str, list[float]] = {}
@@ -102,9 +106,9 @@ def _serve_and_query(idx: Path, queries, n_queries: int) -> dict:
         blobs = [q.path.read_bytes() for q in queries]
         for i in tqdm(range(n_queries), desc="queries", unit="q"):
             q = queries[i % len(queries)]
-            out = client.post(
-                server.url + "/v1/query", files={"image": ("q.jpg", blobs[i % len(blobs)])}
-            ).json()
+            answer = client.post(server.url + "/v1/query", files={"image": ("q.jpg", blobs[i % len(blobs)])})
+            answer.raise_for_status()
+            out = answer.json()
             for stage, ms in out["timings_ms"].items():
                 stages.setdefault(stage, []).append(ms)
             if i < len(queries):
@@ -120,6 +124,7 @@ def _serve_and_query(idx: Path, queries, n_queries: int) -> dict:
         for k, v in stages.items()
     }
     return {
+        "ready_s": round(ready, 1),
         "rss_mb_loaded": rss_loaded["rss"],
         "rss_mb_after_queries": rss_after["rss"],
         "rss_detail_mb": {"loaded": rss_loaded, "after_queries": rss_after},

@@ -22,9 +22,10 @@ def free_port() -> int:
 
 
 class Server:
-    """A `vpr serve INDEX ARGS` process on a free loopback port (url), ready once constructed."""
+    """A `vpr serve INDEX ARGS` process on a free loopback port (url), ready once constructed (within
+    ready_s: loading checks every file's checksum, ~1 min for a 1M-image index)."""
 
-    def __init__(self, index: Path, *args: str, env: dict | None = None):
+    def __init__(self, index: Path, *args: str, env: dict | None = None, ready_s: float = 60.0):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         # its stderr, in a file: a pipe nobody reads would fill and block it (closed with the object)
@@ -35,7 +36,7 @@ class Server:
             stderr=self.log,
             env={**os.environ, **(env or {})},
         )
-        deadline = time.time() + 60
+        deadline = time.time() + ready_s
         while time.time() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited: {self.stderr()[-2000:]}")

@@ -31,7 +31,15 @@ def pytest_configure(config) -> None:
     (a cache left by earlier runs would hide an export that no longer works); VPR_MODELS set by the caller
     is kept. Processes the tests start (vpr serve) inherit it."""
     if "VPR_MODELS" not in os.environ:
-        os.environ["VPR_MODELS"] = tempfile.mkdtemp(prefix="vpr-models-")
+        os.environ["VPR_MODELS"] = config._vpr_models = tempfile.mkdtemp(prefix="vpr-models-")
+
+
+def pytest_unconfigure(config) -> None:
+    """The run's own model cache goes with it (one made by pytest_configure, never the caller's)."""
+    made = getattr(config, "_vpr_models", None)
+    if made is not None:
+        shutil.rmtree(made, ignore_errors=True)
+        os.environ.pop("VPR_MODELS", None)
 
 
 @pytest.fixture(scope="session")

@@ -40,3 +40,28 @@ def test_stop_words_are_removed():
     words = [np.array([0, 1, 2]), np.array([0, 3]), np.array([0, 4])]
     ivf = InvertedFile.build(words, 5, stop_fraction=0.2)
     assert ivf.idf[0] == 0 and ivf.ptr[1] - ivf.ptr[0] == 0
+
+
+def test_max_postings_leaves_out_the_query_words_of_longer_lists_only():
+    rng = np.random.default_rng(4)
+    vocab = 300
+    words = [rng.zipf(1.3, rng.integers(20, 200)) % vocab for _ in range(80)]
+    ivf = InvertedFile.build(words, vocab, sqrt_tf=True)
+    lengths = np.diff(ivf.ptr)
+    q = words[7]
+    qw, qv = ivf.query_vector(q)
+    cap = int(np.percentile(lengths[qw], 60))
+    kw, kv = ivf.query_vector(q, cap)
+    assert 0 < len(kw) < len(qw) and set(kw.tolist()) == {w for w in qw.tolist() if lengths[w] <= cap}
+    np.testing.assert_array_equal(kv, qv[np.isin(qw, kw)])  # weights of the full query vector, kept
+    # the walk is the product of what is kept: the database's tf-idf rows against the kept weights
+    db = _tfidf_matrix(words, vocab, True, ivf.idf)
+    dense = np.zeros(vocab)
+    dense[kw] = kv
+    np.testing.assert_allclose(ivf.scores(q, cap), db @ dense, rtol=1e-5, atol=1e-6)
+    assert np.array_equal(ivf.scores(q, 0), ivf.scores(q)) and not np.allclose(
+        ivf.scores(q, cap), ivf.scores(q)
+    )
+    live = [ivf.query_vector(words[3])]  # an addition scores against the same kept words
+    s = search.bovw_scores(ivf, live, np.ones(81, bool), q, cap)
+    np.testing.assert_allclose(s[80], dense[live[0][0]] @ live[0][1], rtol=1e-5)

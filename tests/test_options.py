@@ -35,6 +35,7 @@ def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
     [
         ({"tiebreak": {"margin_sigma": -1}}, "query.tiebreak.margin_sigma"),
         ({"fusion": {"k": 0}}, "query.fusion.k"),
+        ({"bovw_max_postings": -1}, "query.bovw_max_postings must be an integer >= 0"),
         ({"fusion": {"weights": {"bovw": -0.1}}}, "query.fusion.weights.bovw"),
         ({"fusion": {"weights": {"sift": 1}}}, "unknown query key 'sift'"),
         ({"decisive": 2}, "unknown query key 'decisive'"),

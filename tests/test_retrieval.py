@@ -85,7 +85,7 @@ def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
         def __len__(self):
             return n
 
-        def bovw_search(self, words, k, prior=None):
+        def bovw_search(self, words, k, prior=None, max_postings=0):
             return ranked("bovw", k)
 
         def global_search(self, kind, v, k, stage="ann", prior=None):
@@ -126,7 +126,7 @@ def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams
             def __len__(self):
                 return 200
 
-            def bovw_search(self, words, k, prior=None):
+            def bovw_search(self, words, k, prior=None, max_postings=0):
                 return np.ones(k, np.float32), np.array(lists["bovw"][:k])
 
             def global_search(self, kind, v, k, stage="ann", prior=None):

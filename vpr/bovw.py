@@ -80,13 +80,20 @@ class InvertedFile:
         norms = np.sqrt(np.bincount(all_i, weights=weights**2, minlength=n)).astype(np.float32)
         return cls(ptr, all_i[order].astype(np.int32), all_c[order].astype(np.uint8), idf, norms, sqrt_tf)
 
-    def query_vector(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(words, weights) of the L2-normalised tf-idf vector of a query."""
-        return tfidf_vector(words, np.asarray(self.idf), self.sqrt_tf)
+    def query_vector(self, words: np.ndarray, max_postings: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(words, weights) of the L2-normalised tf-idf vector of a query; max_postings (> 0) leaves out
+        the words whose posting lists are longer: the commonest words of a large database, of the lowest
+        idf, which are most of a walk's cost (what is left scores as before, a partial cosine)."""
+        qw, qv = tfidf_vector(words, np.asarray(self.idf), self.sqrt_tf)
+        if max_postings > 0:
+            keep = self.ptr[qw + 1] - self.ptr[qw] <= max_postings
+            qw, qv = qw[keep], qv[keep]
+        return qw, qv
 
-    def scores(self, words: np.ndarray) -> np.ndarray:
-        """Cosine similarity [N] to every database image, walking only the query words' posting lists."""
-        qw, qv = self.query_vector(words)
+    def scores(self, words: np.ndarray, max_postings: int = 0) -> np.ndarray:
+        """Cosine similarity [N] to every database image, walking only the query words' posting lists
+        (none longer than max_postings, when > 0: see query_vector)."""
+        qw, qv = self.query_vector(words, max_postings)
         out = np.zeros(self.num_images, np.float32)
         if len(qw) == 0:
             return out

@@ -9,6 +9,7 @@ indexes.
 
 - fusion: the `fused` method's weighted reciprocal-rank fusion (vpr.fusion): each stream's weight, its
   constant k (plain_k without the learned stream: BoVW and VLAD equal), the depth every stream is fused at.
+- bovw_max_postings: the BoVW search's longest posting list walked (vpr.bovw).
 - decisive_ratio, consistent_m: when a verified candidate may move to the top, and which verified
   matches support one position (vpr.rerank).
 - tiebreak: XFeat among the learned descriptor's near-ties (vpr.tiebreak): the first `candidates`, the
@@ -39,6 +40,10 @@ default_conf = {
     # local-feature streams only break its near-ties (a small k makes the top ranks dominate); without it
     # (--no-cnn) BoVW and VLAD weigh the same with the classic k (Cormack et al. 2009)
     "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
+    # the BoVW search leaves out the query's words whose posting lists are longer (0: none left out):
+    # 2 of 65,536 words at 100k images, 9% at 300k, 64% at 1M, where they were 90% of the walk's time and
+    # changed no answer (README, "Scale-out")
+    "bovw_max_postings": 2000,
     "decisive_ratio": 1.5,  # a verified candidate's inliers >= this times every rival's
     "consistent_m": 50.0,  # verified matches within this distance of the best one support it
     # overlap: the tie-break's work (the query's XFeat, the near-ties' inliers) starts beside verification
@@ -54,6 +59,7 @@ RULES = {
     "fusion.k": number_rule(0, open_lo=True),
     "fusion.plain_k": number_rule(0, open_lo=True),
     "fusion.depth": int_rule(1),
+    "bovw_max_postings": int_rule(0),
     "decisive_ratio": number_rule(1),
     "consistent_m": number_rule(0),
     "tiebreak.enabled": FLAG_RULE,
@@ -102,6 +108,10 @@ class QueryOptions:
     @property
     def decisive_ratio(self) -> float:
         return float(self.conf["decisive_ratio"])
+
+    @property
+    def bovw_max_postings(self) -> int:
+        return int(self.conf["bovw_max_postings"])
 
     @property
     def consistent_m(self) -> float:

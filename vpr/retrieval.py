@@ -188,12 +188,14 @@ class Retriever:
         if method in ("vlad", "learned"):
             return self._global(method, qf, k, stage, prior)
         if method == "bovw":
-            return Shortlist(*self.index.bovw_search(qf.words, k, prior))
+            return Shortlist(
+                *self.index.bovw_search(qf.words, k, prior, self._opts(options).bovw_max_postings)
+            )
         # fused: BoVW + VLAD, + the learned descriptor when the index has it, each fusion.depth deep
         fusion = self._opts(options).fusion
         depth = int(fusion["depth"])
         streams = {
-            "bovw": self.index.bovw_search(qf.words, depth, prior)[1],
+            "bovw": self.index.bovw_search(qf.words, depth, prior, self._opts(options).bovw_max_postings)[1],
             "vlad": self._global("vlad", qf, depth, stage, prior).positions,
         }
         spread = None

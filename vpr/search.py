@@ -60,12 +60,15 @@ def merge_live(scores, pos, live: np.ndarray, alive: np.ndarray, v: np.ndarray, 
     return top_k(s[ok], cand[ok], k)
 
 
-def bovw_scores(ivf: InvertedFile, live_bovw: list, alive: np.ndarray, words: np.ndarray) -> np.ndarray:
+def bovw_scores(
+    ivf: InvertedFile, live_bovw: list, alive: np.ndarray, words: np.ndarray, max_postings: int = 0
+) -> np.ndarray:
     """Cosine similarity [N + L] of a query's visual words to every image: the inverted file for the
-    version, the sparse (words, unit weights) of each live addition; removed images score 0."""
-    s = ivf.scores(words)
+    version, the sparse (words, unit weights) of each live addition; removed images score 0. Query words
+    whose posting lists are longer than max_postings (> 0) count for no image (InvertedFile.query_vector)."""
+    s = ivf.scores(words, max_postings)
     if live_bovw:
-        qw, qv = ivf.query_vector(words)
+        qw, qv = ivf.query_vector(words, max_postings)
         lookup = dict(zip(qw.tolist(), qv.tolist()))
         extra = [
             sum(lookup.get(w, 0.0) * x for w, x in zip(lw.tolist(), lv.tolist())) for lw, lv in live_bovw
@@ -115,10 +118,10 @@ class SearchView:
         return [p for p in range(n, n + len(self.live_ids)) if self.alive[p]]
 
 
-def bovw_search(view: SearchView, words: np.ndarray, k: int, prior: Prior | None):
+def bovw_search(view: SearchView, words: np.ndarray, k: int, prior: Prior | None, max_postings: int = 0):
     """(scores, pos) of the k images of highest BoVW cosine (> 0) in the index's own inverted file (the
     faiss backend's BoVW search, and Milvus's where the server cannot hold sparse vectors)."""
-    s = bovw_scores(view.ivf, view.live_bovw, view.alive, words)
+    s = bovw_scores(view.ivf, view.live_bovw, view.alive, words, max_postings)
     cand = np.nonzero(s > 0)[0]
     if prior is not None:
         cand = np.intersect1d(cand, within(view.latlon, view.alive, prior))

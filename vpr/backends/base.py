@@ -55,8 +55,11 @@ class SearchBackend(ABC):
         """The k nearest images to a global descriptor (inner product on unit vectors)."""
 
     @abstractmethod
-    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None) -> tuple[np.ndarray, np.ndarray]:
-        """The k images of highest BoVW cosine similarity (> 0) to a query's visual words."""
+    def bovw_search(
+        self, words: np.ndarray, k: int, prior: Prior | None, max_postings: int = 0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The k images of highest BoVW cosine similarity (> 0) to a query's visual words, those of
+        posting lists longer than max_postings (> 0) left out (InvertedFile.query_vector)."""
 
     def add(self, pos: int) -> None:
         """The image at pos (a live addition already in the view) becomes searchable."""

@@ -45,8 +45,8 @@ class FaissBackend(SearchBackend):
         D, I = ann.search_refined(self.ann[kind], view.vectors[kind], v[None], k + len(view.removed))
         return search.merge_live(D[0], I[0], view.live_vectors[kind], view.alive, v, k)
 
-    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
-        return search.bovw_search(self.view, words, k, prior)
+    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None, max_postings: int = 0):
+        return search.bovw_search(self.view, words, k, prior, max_postings)
 
     def describe(self) -> str:
         return "faiss " + ", ".join(f"{k} {type(a).__name__}" for k, a in self.ann.items())

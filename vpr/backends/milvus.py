@@ -202,10 +202,10 @@ class MilvusBackend(SearchBackend):
         params = {"ef": ef} if self.conf.get("index") == "HNSW" else {}
         return self._search(stored(kind), np.asarray(v, np.float32).tolist(), k, prior, params)
 
-    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None):
+    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None, max_postings: int = 0):
         if not self.remote_bovw:
-            return search.bovw_search(self.view, words, k, prior)
-        qw, qv = self.view.ivf.query_vector(words)
+            return search.bovw_search(self.view, words, k, prior, max_postings)
+        qw, qv = self.view.ivf.query_vector(words, max_postings)
         if len(qw) == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
         s, pos = self._search("bovw", sparse(qw, qv), k, prior, {})

@@ -281,9 +281,10 @@ class Index:
         D, I = ann.search(self._exact[kind], v[None], k + len(self.live.removed))
         return search.merge_live(D[0], I[0], view.live_vectors[kind], view.alive, v, k)
 
-    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None = None):
-        """(scores, pos) of the k images of highest BoVW cosine similarity (> 0)."""
-        return self.backend.bovw_search(words, k, prior)
+    def bovw_search(self, words: np.ndarray, k: int, prior: Prior | None = None, max_postings: int = 0):
+        """(scores, pos) of the k images of highest BoVW cosine similarity (> 0); the query's words of
+        posting lists longer than max_postings (> 0) left out."""
+        return self.backend.bovw_search(words, k, prior, max_postings)
 
     def features(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(kpts [n, 4], words [n], desc [n, D] uint8 or None) of the image at pos."""

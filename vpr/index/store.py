@@ -71,8 +71,8 @@ def save_array(path: Path, arr: np.ndarray) -> None:
         raise StorageError.of(path, exc) from None
 
 
-def write_images_db(path: Path, rows: list[dict]) -> None:
-    """SQLite table `images` with one row per database image."""
+def write_images_db(path: Path, rows) -> None:
+    """SQLite table `images` with one row (a dict; any iterable of them) per database image."""
     con = sqlite3.connect(path)
     with con:
         con.execute(
@@ -82,7 +82,7 @@ def write_images_db(path: Path, rows: list[dict]) -> None:
         )
         con.executemany(
             f"INSERT INTO images VALUES ({','.join('?' * len(IMAGE_COLUMNS))})",
-            [tuple(r.get(c) for c in IMAGE_COLUMNS) for r in rows],
+            (tuple(r.get(c) for c in IMAGE_COLUMNS) for r in rows),
         )
     con.close()
 
