@@ -42,7 +42,7 @@ default_conf = {
     "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
     # the BoVW search leaves out the query's words whose posting lists are longer (0: none left out):
     # 2 of 65,536 words at 100k images, 9% at 300k, 64% at 1M, where they were 90% of the walk's time and
-    # changed no answer (README, "Scale-out")
+    # lost no query (README, "Scale-out")
     "bovw_max_postings": 2000,
     "decisive_ratio": 1.5,  # a verified candidate's inliers >= this times every rival's
     "consistent_m": 50.0,  # verified matches within this distance of the best one support it
