@@ -79,6 +79,11 @@ def _manifest(city_db, distractors: list[Path], path: Path) -> Path:
     return path
 
 
+def hit(q, lat: float | None, lon: float | None) -> bool:
+    """Whether an answer at (lat, lon) (None: no answer) is within 25 m of query q: R@1's positive."""
+    return lat is not None and geo.haversine_m(q.lat, q.lon, lat, lon) <= 25
+
+
 def _rss_mb(pid: int) -> dict[str, int]:
     """Resident memory of a process (MB): total, anonymous (the heap: what the database costs in RAM)
     and file-backed (pages of the memory-mapped index files, which the kernel may drop)."""
@@ -112,10 +117,8 @@ def _serve_and_query(idx: Path, queries, n_queries: int, ready_s: float = 60.0) 
             for stage, ms in out["timings_ms"].items():
                 stages.setdefault(stage, []).append(ms)
             if i < len(queries):
-                best = out["matches"][0] if out["matches"] else None
-                hits.append(
-                    best is not None and geo.haversine_m(q.lat, q.lon, best["lat"], best["lon"]) <= 25
-                )
+                best = out["matches"][0] if out["matches"] else {"lat": None, "lon": None}
+                hits.append(hit(q, best["lat"], best["lon"]))
         rss_after = _rss_mb(server.proc.pid)
     finally:
         server.stop()

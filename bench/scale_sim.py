@@ -37,19 +37,20 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
-from vpr import ann, config, geo
-from vpr.bovw import MAX_TF, tf_weight
+from vpr import ann, config
+from vpr.bovw import MAX_TF, idf_of, tf_weight
 from vpr.datasets import load_dataset
 from vpr.evaluation import memory_report
 from vpr.images import read_image
 from vpr.index import Index, build, store
 from vpr.index.write import version_manifest
 from vpr.options import default_conf
-from vpr.retrieval import Retriever
+from vpr.retrieval import PairCache, Retriever
 from vpr.search import stored
 from vpr.vlad import l2n
 
-from .scale_images import CITY, POOL, _distractors, _manifest, _serve_and_query
+from .run import _city, _pcts
+from .scale_images import CITY, POOL, _distractors, _manifest, _serve_and_query, hit
 
 REAL_DISTRACTORS = 2000
 REDRAWN_WORDS = 0.2
@@ -60,8 +61,6 @@ CONF = {"local": {"store_descriptors": False}, "xfeat": {"enabled": False}}
 def base_index(work: Path) -> tuple[Path, object]:
     """The real index (cached) of the city's database and REAL_DISTRACTORS augmented distractors, and the
     city dataset (its queries are the real queries)."""
-    from .run import _city
-
     city = load_dataset(_city(*CITY, work))
     pool = load_dataset(_city(*POOL, work))
     distractors = _distractors(
@@ -106,7 +105,6 @@ def simulate(base: Index, n: int, out: Path, real: np.ndarray, seed: int = 0) ->
     staging = store.staging_dir(out)
     shutil.copytree(src_dir / "vocab", staging / "vocab")
     calibration = {}
-    vectors = {}
     for kind in base.kinds:
         folder = staging / stored(kind)
         folder.mkdir()
@@ -123,7 +121,7 @@ def simulate(base: Index, n: int, out: Path, real: np.ndarray, seed: int = 0) ->
             t, u = rng.choice(real, len(s)), rng.choice(real, len(s))
             arr[n0 + i : n0 + i + len(s)] = l2n(x0[s] + a * (x0[t] - x0[u]))
         arr.flush()
-        vectors[kind] = arr
+        del arr
     lap("global descriptors")
     offsets, words = _local(base, staging / "local", source, rng)
     lap("local features")
@@ -133,8 +131,7 @@ def simulate(base: Index, n: int, out: Path, real: np.ndarray, seed: int = 0) ->
     lap("inverted file")
     store.write_images_db(staging / "images.sqlite", _rows(rows0, source, n))
     lap("image table")
-    for kind in list(vectors):
-        del vectors[kind]  # the memmap written; faiss reads it anew into memory
+    for kind in base.kinds:
         x = np.load(staging / stored(kind) / "vectors.npy", mmap_mode="r")
         faiss.write_index(ann.build(x, "auto", "auto"), str(staging / stored(kind) / "ann.faiss"))
         lap(f"faiss {kind}")
@@ -214,7 +211,7 @@ def _inverted_file(folder: Path, words, offsets: np.ndarray, vocab: int, sqrt_tf
     df = np.zeros(vocab, np.int64)
     for i, j in tqdm(chunks, desc="inverted file (1/2)", unit="chunk"):
         df += np.bincount(_terms(words, offsets, i, j, vocab)[1], minlength=vocab)
-    idf = np.where(df > 0, np.log(max(n, 1) / np.maximum(df, 1)), 0).astype(np.float32)
+    idf = idf_of(df, n)
     ptr = np.zeros(vocab + 1, np.int64)
     ptr[1:] = np.cumsum(np.where(idf > 0, df, 0))
     ids = np.lib.format.open_memmap(folder / "ids.npy", "w+", np.int32, (int(ptr[-1]),))
@@ -281,14 +278,6 @@ def _serve(idx: Path, queries, n_queries: int) -> dict:
     }
 
 
-def _hit(q, best: dict | None) -> bool:
-    return best is not None and geo.haversine_m(q.lat, q.lon, best["lat"], best["lon"]) <= 25
-
-
-def _pcts(v) -> dict:
-    return {"p50": round(float(np.percentile(v, 50)), 2), "p95": round(float(np.percentile(v, 95)), 2)}
-
-
 def _stages(idx: Path, queries) -> dict:
     """In process: p50/p95 of each shortlist stage (learned ANN, VLAD ANN, the BoVW walk of every
     posting list and the default capped one, `bovw_max_postings`), and R@1 of the full query with both
@@ -301,8 +290,7 @@ def _stages(idx: Path, queries) -> dict:
         }
         hits: dict[str, list[bool]] = {"walk": [], "capped": []}
         for q in tqdm(queries, desc="stages", unit="q"):
-            image = read_image(q.path)
-            qf, _ = r.encode(image)
+            qf, _ = r.encode(read_image(q.path))
             t0 = time.perf_counter()
             index.global_search("learned", qf.learned, 100)
             t1 = time.perf_counter()
@@ -314,10 +302,12 @@ def _stages(idx: Path, queries) -> dict:
             t4 = time.perf_counter()
             for k, (a, b) in zip(times, ((t0, t1), (t1, t2), (t2, t3), (t3, t4))):
                 times[k].append((b - a) * 1e3)
+            cache = PairCache()  # the two walks' shortlists verify each pair once
             for mode, limit in (("walk", 0), ("capped", cap)):
-                res = r.query(image, options={"bovw_max_postings": limit})
-                best = res.matches[0] if res.matches else None
-                hits[mode].append(_hit(q, None if best is None else {"lat": best.lat, "lon": best.lon}))
+                opts = r.options.with_overrides({"bovw_max_postings": limit})
+                found = r.shortlist(qf, "fused", 50, options=opts)
+                best = r.rerank(qf, found, 50, cache, "fused", opts).matches[0]
+                hits[mode].append(hit(q, best.lat, best.lon))
         lengths = np.diff(np.asarray(index.ivf.ptr))
     return {
         "posting_lengths": {

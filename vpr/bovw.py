@@ -25,6 +25,11 @@ def tf_weight(counts: np.ndarray, sqrt_tf: bool) -> np.ndarray:
     return np.sqrt(counts) if sqrt_tf else counts
 
 
+def idf_of(df: np.ndarray, n: int) -> np.ndarray:
+    """idf [V] float32 of document frequencies df [V] over n images (0 for a word no image has)."""
+    return np.where(df > 0, np.log(max(n, 1) / np.maximum(df, 1)), 0).astype(np.float32)
+
+
 def tfidf_vector(words: np.ndarray, idf: np.ndarray, sqrt_tf: bool) -> tuple[np.ndarray, np.ndarray]:
     """(unique words, L2-normalised tf-idf weights float32) of one image's visual words: the vector a
     query is scored with and a live addition is stored as."""
@@ -66,7 +71,7 @@ class InvertedFile:
         all_c = np.concatenate([c for _, c in counted]) if n else np.zeros(0, np.int64)
         all_i = np.repeat(np.arange(n, dtype=np.int32), [len(w) for w, _ in counted])
         df = np.bincount(all_w, minlength=vocab_size)
-        idf = np.where(df > 0, np.log(max(n, 1) / np.maximum(df, 1)), 0).astype(np.float32)
+        idf = idf_of(df, n)
         if stop_fraction > 0:
             used = np.nonzero(df)[0]
             n_stop = int(len(used) * stop_fraction)

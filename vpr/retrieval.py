@@ -187,15 +187,14 @@ class Retriever:
             raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
         if method in ("vlad", "learned"):
             return self._global(method, qf, k, stage, prior)
+        opts = self._opts(options)
         if method == "bovw":
-            return Shortlist(
-                *self.index.bovw_search(qf.words, k, prior, self._opts(options).bovw_max_postings)
-            )
+            return Shortlist(*self.index.bovw_search(qf.words, k, prior, opts.bovw_max_postings))
         # fused: BoVW + VLAD, + the learned descriptor when the index has it, each fusion.depth deep
-        fusion = self._opts(options).fusion
+        fusion = opts.fusion
         depth = int(fusion["depth"])
         streams = {
-            "bovw": self.index.bovw_search(qf.words, depth, prior, self._opts(options).bovw_max_postings)[1],
+            "bovw": self.index.bovw_search(qf.words, depth, prior, opts.bovw_max_postings)[1],
             "vlad": self._global("vlad", qf, depth, stage, prior).positions,
         }
         spread = None
