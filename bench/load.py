@@ -82,7 +82,12 @@ def main() -> None:
     parser.add_argument("index")
     parser.add_argument("queries", help="folder of query images")
     parser.add_argument("--clients", default="1,8,32", help="concurrency levels; the first should be 1")
-    parser.add_argument("--requests", type=int, default=64, help="requests per concurrency level")
+    parser.add_argument(
+        "--requests",
+        type=int,
+        default=128,
+        help="requests per concurrency level (default 128: the ramp up and down of 32 clients is a small part)",
+    )
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="cores of the machine")
     args = parser.parse_args()
     paths = sorted(p for p in Path(args.queries).rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)[:200]

@@ -140,7 +140,7 @@ def bench_query(args) -> dict:
     from vpr.retrieval import PairCache
 
     index = Index.load(args.index)
-    queries = sorted(Path(args.queries).rglob("*.jpg"))[: args.n]
+    queries = query_paths(args.queries, args.data)[: args.n]
     out = {}
     for mode in args.modes.split(","):
         r = Retriever(index, {"verification": {"mode": mode}})
@@ -199,6 +199,22 @@ def bench_query(args) -> dict:
             "verify_ms_per_candidate": _pcts(per_candidate),
         }
     return out
+
+
+def query_paths(queries: str, data: str) -> list[Path]:
+    """The images of a folder, or the queries of one of bench.quality's sets named (e.g. nordland_dev:
+    its second half's winter frames, those its quality index is evaluated on)."""
+    from vpr.datasets.base import IMAGE_EXTENSIONS
+
+    from .quality import dev_sets, swapped_sets
+
+    if not Path(queries).is_dir():
+        sets = dev_sets(Path(data))
+        sets.update(swapped_sets(sets))
+        if queries not in sets:
+            raise SystemExit(f"{queries}: not a folder, nor one of the sets {sorted(sets)} under {data}")
+        return [im.path for im in sets[queries][0].queries]
+    return sorted(p for p in Path(queries).rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)
 
 
 def faiss_nprobe(index) -> int:
@@ -274,8 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="default")
     p = sub.add_parser("query", help="per-stage query latency against an index")
     p.add_argument("index")
-    p.add_argument("queries", help="folder of query images")
+    p.add_argument(
+        "queries", help="folder of query images, or a set of `quality` (e.g. nordland_dev: its queries)"
+    )
     p.add_argument("--n", type=int, default=100, help="number of queries")
+    _data_arg(p)
     p.add_argument(
         "--modes",
         default="auto",

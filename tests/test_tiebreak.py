@@ -160,3 +160,35 @@ def test_the_query_xfeat_started_beside_verification_changes_nothing_but_when(ci
                     answers.append([(m.pos, m.inliers, m.xfeat_inliers) for m in done.matches[:5]])
             assert answers[:2] == answers[2:]
             assert any(x is not None for _, _, x in answers[0])  # the tie-break ran and matched
+
+
+def test_a_database_of_small_frames_is_not_upsampled_past_max_upsample(tmp_path, caplog, city_index):
+    import cv2
+
+    from vpr.datasets.base import GeoImage
+    from vpr.features.xfeat import XFeatExtractor
+    from vpr.index.build import xfeat_side
+
+    def images(w, h, n=20):
+        out = []
+        for i in range(n):
+            p = tmp_path / f"{w}x{h}_{i}.png"
+            cv2.imwrite(str(p), np.full((h, w), i * 10, np.uint8))
+            out.append(GeoImage(p))
+        return out
+
+    small = images(64, 32)
+    with caplog.at_level("INFO", logger="vpr"):
+        assert xfeat_side(small, 640, 5.0) == 320  # Nordland's 64x32 frames: 5x, not 10x
+    assert "XFeat at 320 px (database images 64 px: at most 5x upsampled, not 640)" in caplog.text
+    assert xfeat_side(small, 640, 20.0) == 640  # the cap above the asked side: the asked side
+    assert xfeat_side(images(960, 540), 640, 5.0) == 640  # photos are only ever downsampled
+    unreadable = [GeoImage(tmp_path / "missing.png")] + small[:3]
+    assert xfeat_side(unreadable, 640, 5.0) == 320  # a missing file is left to the extraction's report
+    assert xfeat_side([GeoImage(tmp_path / "missing.png")], 640, 5.0) == 640
+    # the side recorded is the one queries are resized to: a 64x32 frame is seen at 320x160
+    with Index.load(city_index) as index:
+        model = index.xfeat.folder / "model.onnx"
+    frame = np.random.default_rng(0).integers(0, 255, (32, 64), np.uint8)
+    kpts, _ = XFeatExtractor(model, long_side=320)(frame)
+    assert len(kpts) and kpts[:, 0].max() < 320 and kpts[:, 1].max() < 160

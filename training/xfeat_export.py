@@ -43,11 +43,11 @@ class SparseMaps(nn.Module):
         reliability = n.heatmap_head(feats)
         # XFeat's _unfold2d(x, 8) of a one-channel image is a pixel unshuffle, which ONNX can export
         logits = n.keypoint_head(F.pixel_unshuffle(x, 8))
-        prob = F.softmax(logits, 1)[:, :64]
-        b, _, h, w = prob.shape
-        heat = (
-            prob.permute(0, 2, 3, 1).reshape(b, h, w, 8, 8).permute(0, 1, 3, 2, 4).reshape(b, 1, h * 8, w * 8)
-        )
+        b, _, h, w = logits.shape
+        # the softmax over the last axis, channels moved there first: onnxruntime's softmax over axis 1
+        # of NCHW transposes around it (v1 of this graph: 9% of its time); the same values
+        prob = F.softmax(logits.permute(0, 2, 3, 1), -1)[..., :64]
+        heat = prob.reshape(b, h, w, 8, 8).permute(0, 1, 3, 2, 4).reshape(b, 1, h * 8, w * 8)
         peak = (heat == F.max_pool2d(heat, 5, stride=1, padding=2)) & (heat > DETECTION_THRESHOLD)
         rel = F.interpolate(reliability, size=(h * 8, w * 8), mode="bilinear", align_corners=False)
         return (heat * rel * peak)[0, 0], F.normalize(feats, dim=1)[0]

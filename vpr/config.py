@@ -29,8 +29,10 @@ DEFAULT = {
     # `vpr index --model MODEL`; colour "auto" shows the network grey images when the database is grey
     "learned": {"enabled": True, "colour": "auto"},
     # XFeat features of every database image for the tie-break (vpr.tiebreak): longer side long_side, at
-    # most max_keypoints; the rule's numbers are query options (query.tiebreak)
-    "xfeat": {"enabled": True, "long_side": 640, "max_keypoints": 1024},
+    # most max_keypoints; the rule's numbers are query options (query.tiebreak). A database of small
+    # frames is upsampled at most max_upsample times (its images' median longer side): the side the index
+    # records, which its queries are resized to as well
+    "xfeat": {"enabled": True, "long_side": 640, "max_upsample": 5.0, "max_keypoints": 1024},
     # where global descriptors and BoVW vectors are searched: "faiss" (embedded, the default) or "milvus"
     "backend": "faiss",
     "milvus": {
@@ -75,7 +77,8 @@ def upgrade(conf: dict) -> dict:
     learned = conf.get("learned", conf.get("global", {"enabled": False, "colour": False}))
     # before the tie-break, an index had no XFeat features
     old = conf.get("tiebreak", {**DEFAULT["xfeat"], "enabled": False})
-    xfeat = conf.get("xfeat", {k: old.get(k, v) for k, v in DEFAULT["xfeat"].items()})
+    # (no max_upsample: those versions extracted at long_side whatever the images' size)
+    xfeat = conf.get("xfeat", {k: old.get(k, v) for k, v in DEFAULT["xfeat"].items() if k != "max_upsample"})
     query = conf.get("query", DEFAULT["query"])
     if "query" not in conf and "candidates" in old:  # the tie-break's rule was recorded with its features
         rule = {k: old[k] for k in ("candidates", "margin_sigma", "min_inliers")}
@@ -132,6 +135,7 @@ RULES = {
     "learned.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
     "xfeat.enabled": FLAG_RULE,
     "xfeat.long_side": int_rule(32),
+    "xfeat.max_upsample": number_rule(1),
     "xfeat.max_keypoints": int_rule(8),
     "backend": (lambda v: isinstance(v, str), "a backend name"),
     "milvus.uri": _text_or_null("a URI or a file path"),

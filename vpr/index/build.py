@@ -18,7 +18,7 @@ from ..backends import get_backend
 from ..colmap import read_model
 from ..datasets import Dataset
 from ..errors import DatasetError, VprError, VprIndexError, require_folder
-from ..images import read_image
+from ..images import open_header, read_image
 from ..log import logger
 from ..parallel import make_engine
 from ..vlad import PCAWhitening
@@ -213,7 +213,7 @@ def _build(
     work = work_dir(out, [im.path for im in images], work_key(conf, model))
     clock = _Stages()
     colour = conf["learned"]["colour"] if model is not None else None
-    xfeat = xfeat_options(conf, model)
+    xfeat = xfeat_options(conf, model, images)
     feats = extract_features([im.path for im in images], conf["features"], work, engine, model, colour, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
@@ -364,15 +364,43 @@ def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, d
     return model, conf, about
 
 
-def xfeat_options(conf: dict, model: Path | None) -> dict | None:
+def xfeat_options(conf: dict, model: Path | None, images=None) -> dict | None:
     """What the tie-break's XFeat extraction needs ({model, long_side, max_keypoints}), or None: the
-    tie-break is off, or there is no learned descriptor whose near-ties it would break."""
+    tie-break is off, or there is no learned descriptor whose near-ties it would break. With the database
+    images, long_side is at most max_upsample times their median longer side (xfeat_side)."""
     t = conf["xfeat"]
     if not t["enabled"] or model is None:
         return None
     from ..models import xfeat_model
 
-    return {"model": str(xfeat_model()), "long_side": t["long_side"], "max_keypoints": t["max_keypoints"]}
+    side = t["long_side"] if images is None else xfeat_side(images, t["long_side"], t["max_upsample"])
+    return {"model": str(xfeat_model()), "long_side": side, "max_keypoints": t["max_keypoints"]}
+
+
+def xfeat_side(images, long_side: int, max_upsample: float, sample: int = 16) -> int:
+    """The longer side XFeat sees the database (and its queries) at: long_side, or max_upsample times the
+    median longer side of up to sample images spread over the database when that is smaller. Upsampling
+    a 64-px frame to 640 px adds no detail, and costs XFeat (and the matching) ~4x its time at 320 px."""
+    picks = images[:: max(1, len(images) // sample)][:sample]
+    sides = []
+    for im in picks:
+        try:
+            with open_header(im.path) as header:
+                sides.append(max(header.size))
+        except (OSError, ValueError):  # unreadable here: the extraction says so, image by image
+            continue
+    if not sides:
+        return long_side
+    side = min(long_side, max(32, round(max_upsample * float(np.median(sides)))))
+    if side < long_side:
+        logger.info(
+            "XFeat at %d px (database images %d px: at most %gx upsampled, not %d)",
+            side,
+            int(np.median(sides)),
+            max_upsample,
+            long_side,
+        )
+    return side
 
 
 def grey_database(images, sample: int = 16) -> bool:
