@@ -20,6 +20,7 @@ def test_bad_set_option(city, tmp_path, capsys):
         ('{"vlad": {"pca_dim": "big"}}', "vlad.pca_dim must be an integer >= 1, got 'big'"),
         ('{"vlad": {"factory": "IVFx"}}', "invalid faiss factory string 'IVFx': could not parse"),
         ('{"milvus": {"index": "IVF"}}', "milvus.index must be auto, FLAT or HNSW, got 'IVF'"),
+        ('{"xfeat": {"max_upsample": 0.5}}', "xfeat.max_upsample must be a number >= 1, got 0.5"),
         ('{"bovw": 5}', "bovw must be an object, got 5"),
     ]:
         assert cli(["index", str(city), "--out", str(tmp_path / "i"), "--set", override]) == 2
