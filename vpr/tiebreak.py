@@ -107,7 +107,7 @@ def head_similarities(index, qf, matches: list, conf: dict, spread: float | None
 def query_xfeat(index, qf, cache) -> tuple[np.ndarray, np.ndarray]:
     """The query's XFeat features: once per query (cache), from the work started ahead when there was
     some (start_query_xfeat), whose near-tie inliers then join the cache's. The work ahead stops after
-    the near-tie it is matching: the tie-break matches the rest two at a time, not one after the other."""
+    the near-tie it is matching: the tie-break matches the rest side by side, not one after the other."""
     if cache.query_xfeat is None:
         if cache.pending_xfeat is not None:
             finish_query_xfeat(cache)

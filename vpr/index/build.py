@@ -381,9 +381,8 @@ def xfeat_side(images, long_side: int, max_upsample: float, sample: int = 16) ->
     """The longer side XFeat sees the database (and its queries) at: long_side, or max_upsample times the
     median longer side of up to sample images spread over the database when that is smaller. Upsampling
     a 64-px frame to 640 px adds no detail, and costs XFeat (and the matching) ~4x its time at 320 px."""
-    picks = images[:: max(1, len(images) // sample)][:sample]
     sides = []
-    for im in picks:
+    for im in spread_sample(images, sample):
         try:
             with open_header(im.path) as header:
                 sides.append(max(header.size))
@@ -403,13 +402,17 @@ def xfeat_side(images, long_side: int, max_upsample: float, sample: int = 16) ->
     return side
 
 
+def spread_sample(images: list, sample: int) -> list:
+    """Up to sample images spread evenly over the database (what is judged of it from a few)."""
+    return images[:: max(1, len(images) // sample)][:sample]
+
+
 def grey_database(images, sample: int = 16) -> bool:
     """Whether the database is greyscale, judged on up to sample images spread over it."""
     from ..learned import is_grey
 
-    picks = images[:: max(1, len(images) // sample)][:sample]
     seen = []
-    for im in picks:
+    for im in spread_sample(images, sample):
         try:
             seen.append(is_grey(read_image(im.path)))
         except VprError:
