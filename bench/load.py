@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 
 from service.process import Server
-from vpr.datasets.base import IMAGE_EXTENSIONS
+from vpr.datasets.exif import list_images
 
 
 def cpu_seconds(pid: int) -> float:
@@ -90,7 +90,7 @@ def main() -> None:
     )
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="cores of the machine")
     args = parser.parse_args()
-    paths = sorted(p for p in Path(args.queries).rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)[:200]
+    paths = list_images(Path(args.queries))[:200]
     if not paths:
         parser.error(f"no images in {args.queries}")
     files = [p.read_bytes() for p in paths]

@@ -139,8 +139,8 @@ def bench_query(args) -> dict:
     retrieval order had near-ties (the tie-break ran: XFeat of the query) against clear ones."""
     from vpr.retrieval import PairCache
 
-    index = Index.load(args.index)
     queries = query_paths(args.queries, args.data)[: args.n]
+    index = Index.load(args.index)
     out = {}
     for mode in args.modes.split(","):
         r = Retriever(index, {"verification": {"mode": mode}})
@@ -204,7 +204,7 @@ def bench_query(args) -> dict:
 def query_paths(queries: str, data: str) -> list[Path]:
     """The images of a folder, or the queries of one of bench.quality's sets named (e.g. nordland_dev:
     its second half's winter frames, those its quality index is evaluated on)."""
-    from vpr.datasets.base import IMAGE_EXTENSIONS
+    from vpr.datasets.exif import list_images
 
     from .quality import dev_sets, swapped_sets
 
@@ -214,7 +214,7 @@ def query_paths(queries: str, data: str) -> list[Path]:
         if queries not in sets:
             raise SystemExit(f"{queries}: not a folder, nor one of the sets {sorted(sets)} under {data}")
         return [im.path for im in sets[queries][0].queries]
-    return sorted(p for p in Path(queries).rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)
+    return list_images(Path(queries))
 
 
 def faiss_nprobe(index) -> int:

@@ -390,12 +390,13 @@ def xfeat_side(images, long_side: int, max_upsample: float, sample: int = 16) ->
             continue
     if not sides:
         return long_side
-    side = min(long_side, max(32, round(max_upsample * float(np.median(sides)))))
+    median = float(np.median(sides))
+    side = min(long_side, max(32, round(max_upsample * median)))
     if side < long_side:
         logger.info(
             "XFeat at %d px (database images %d px: at most %gx upsampled, not %d)",
             side,
-            int(np.median(sides)),
+            int(median),
             max_upsample,
             long_side,
         )
