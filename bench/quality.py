@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from vpr import config
+from vpr.cli.args import json_option
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset, ground_truth
+from vpr.errors import VprError
 from vpr.evaluation import main as evaluate
 from vpr.index import build
 from vpr.metrics import recall_at_n
@@ -97,18 +99,28 @@ def naive_baseline(ds: Dataset, radius_m: float, long_side: int = 320) -> dict[s
 
 
 def bench_quality(args) -> dict:
+    try:  # the options first: a bad --set fails before any set loads
+        conf = config.resolve(args.preset, json_option(getattr(args, "set", None), "--set"))
+    except VprError as exc:
+        raise SystemExit(f"error: {exc}") from None
     data = Path(args.data)
     sets = dev_sets(data)
     if not sets:
         raise SystemExit(f"no dev sets under {data} (expected some of {', '.join(SETS)})")
     if getattr(args, "swapped", False):
         sets.update(swapped_sets(sets))
+    if getattr(args, "sets", None):
+        names = args.sets.split(",")
+        unknown = sorted(set(names) - set(sets))
+        if unknown:
+            raise SystemExit(f"unknown set(s) {', '.join(unknown)}; valid: {', '.join(sets)}")
+        sets = {n: sets[n] for n in names}
     work = Path(args.work) / "quality"
     rows = {}
     for name, (ds, radius) in sets.items():
         idx = work / f"{name}.idx"
         if not (idx / "CURRENT").is_file() or args.rebuild:
-            build.main(config.resolve(args.preset), ds, idx, force=args.rebuild)
+            build.main(conf, ds, idx, force=args.rebuild)
         report = evaluate(idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5))
         row = {f"{r['method']}/{r['stage']}": r["recall"] for r in report["results"] if r["stage"] != "exact"}
         row["naive"] = naive_baseline(ds, radius)

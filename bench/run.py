@@ -357,6 +357,12 @@ def _add_real_set_parsers(sub) -> None:
     )
     _data_arg(p)
     p.add_argument("--preset", default="default")
+    p.add_argument(
+        "--set",
+        help='JSON build options for every index, as `vpr index --set` takes them (e.g. \'{"xfeat": '
+        '{"long_side": 480}}\'); use another --work, the cached indexes are not rebuilt for them',
+    )
+    p.add_argument("--sets", help="comma-separated set names to run (default: all)")
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
     p.add_argument(
         "--swapped",

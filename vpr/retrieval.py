@@ -22,6 +22,7 @@ from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
 from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
+from .runtime import query_blas_threads
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import Verification, verify_pair
 
@@ -127,6 +128,7 @@ class Retriever:
     over the index's recorded ones, for every query; each call may override them again."""
 
     def __init__(self, index: Index, options: dict | None = None, time_budget_ms: float = 5000.0):
+        query_blas_threads()
         self.index = index
         facts = (index.books.bovw.size, index.local.desc is not None)
         self.options: QueryOptions = resolve(index.conf["query"], options, index_facts=facts)

@@ -3,6 +3,7 @@ a one-line error for a missing or broken file. Serving needs only this, never to
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from .errors import ConfigError
@@ -26,3 +27,27 @@ def onnx_session(path: Path, threads: int | None, missing: str):
         return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types for bad files
         raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
+
+
+_BLAS_DONE = False
+
+
+def query_blas_threads() -> None:
+    """numpy's and OpenCV's BLAS at one thread each in a process that answers queries (once per process).
+    A query's products are small (XFeat matching: 1,024 x 64 by 64 x 1,024; RootSIFT: ~2,000 x 128) and
+    two of them run at once (vpr.parallel.threads, or two requests of the service): a second BLAS thread
+    each oversubscribes the cores (one XFeat match took 4-10 ms with two threads, 3.4-4.5 ms with one, on
+    2 cores). faiss's own BLAS (k-means when an index is built) keeps its threads; VPR_QUERY_BLAS_THREADS
+    sets another count (0: leave the libraries' own)."""
+    global _BLAS_DONE
+    if _BLAS_DONE:
+        return
+    _BLAS_DONE = True
+    n = int(os.environ.get("VPR_QUERY_BLAS_THREADS", "1"))
+    if n <= 0:
+        return
+    from threadpoolctl import ThreadpoolController
+
+    for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
+        if "faiss" not in Path(lib.filepath).parent.name:
+            lib.set_num_threads(n)

@@ -1,0 +1,37 @@
+"""bench.quality's options: a bad --set or --sets fails in one line, before any index is built."""
+
+import argparse
+
+import pytest
+
+from bench.quality import bench_quality
+
+
+def _args(tmp_path, **kw):
+    base = {"data": str(tmp_path / "data"), "work": str(tmp_path / "work"), "preset": "default"}
+    return argparse.Namespace(**{**base, "swapped": False, "sets": None, "set": None, "rebuild": False, **kw})
+
+
+@pytest.mark.parametrize(
+    ("given", "message"),
+    [
+        ('{"xfeat": {"long_side": 8}}', "error: xfeat.long_side must be an integer >= 32, got 8"),
+        ("{x", "error: --set: not valid JSON"),
+        ('{"xfeat": {"side": 480}}', "error: unknown"),
+    ],
+)
+def test_a_bad_set_option_fails_in_one_line_before_any_set_loads(tmp_path, given, message):
+    with pytest.raises(SystemExit) as exc:
+        bench_quality(_args(tmp_path, set=given))
+    assert str(exc.value).startswith(message) and "\n" not in str(exc.value)
+    assert not (tmp_path / "work").exists()
+
+
+def test_an_unknown_set_name_lists_the_sets(tmp_path, monkeypatch):
+    from bench import quality
+
+    monkeypatch.setattr(
+        quality, "dev_sets", lambda data: {"lund": (None, 25.0), "fordham_places": (None, 25.0)}
+    )
+    with pytest.raises(SystemExit, match=r"^unknown set\(s\) nope; valid: lund, fordham_places$"):
+        bench_quality(_args(tmp_path, sets="lund,nope"))
