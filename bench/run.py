@@ -141,6 +141,7 @@ def bench_query(args) -> dict:
 
     queries = query_paths(args.queries, args.data)[: args.n]
     index = Index.load(args.index)
+    before = cpu_calibration()
     out = {}
     for mode in args.modes.split(","):
         r = Retriever(index, {"verification": {"mode": mode}})
@@ -198,7 +199,24 @@ def bench_query(args) -> dict:
             "total_ms": split,
             "verify_ms_per_candidate": _pcts(per_candidate),
         }
+    out["calibration_ms_before_after"] = [before, cpu_calibration()]
     return out
+
+
+def cpu_calibration(reps: int = 40) -> float:
+    """The machine's speed in this run: one core's ms for a fixed product, 1,024 x 64 by 64 x 1,024 and
+    its row maxima (an XFeat match; numpy's BLAS at one thread as in a query), median of reps."""
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(0)
+    a, b = rng.random((1024, 64), np.float32), rng.random((1024, 64), np.float32)
+    times = []
+    with threadpool_limits(1, "blas"):
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            (a @ b.T).argmax(1)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return round(float(np.median(times)), 2)
 
 
 def query_paths(queries: str, data: str) -> list[Path]:
