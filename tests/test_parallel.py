@@ -21,12 +21,22 @@ from vpr.datasets import load_dataset
 from vpr.index import Index, build
 
 
+def assert_same_vlad(a, b) -> None:
+    """The two indexes' VLAD vectors rank alike: their similarities agree. The vectors themselves are
+    in PCA axes, and with 40 images several eigenvalues are so close that rounding in another process
+    (another BLAS thread count on a Ray node) turns the axes within their span: the coordinates differ,
+    the similarities do not."""
+    va, vb = a.vectors("vlad"), b.vectors("vlad")
+    assert va.shape == vb.shape
+    np.testing.assert_allclose(va @ va.T, vb @ vb.T, atol=2e-3)
+
+
 def test_ray_engine_builds_the_same_index(city, city_index, tmp_path):
     out = tmp_path / "ray"
     build.main(config.resolve("default"), load_dataset(city), out, workers=2, engine="ray")
     with Index.load(city_index) as a, Index.load(out) as b:
         assert list(a.images) == list(b.images)  # same ids, names, paths, positions
-        np.testing.assert_allclose(a.vectors("vlad"), b.vectors("vlad"), atol=1e-5)
+        assert_same_vlad(a, b)
         for x, y in zip(a.ivf.arrays().values(), b.ivf.arrays().values()):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         np.testing.assert_array_equal(a.local.offsets, b.local.offsets)
@@ -129,7 +139,7 @@ def test_a_ray_cluster_of_two_nodes_builds_the_same_index_despite_a_killed_worke
         assert "Ray cluster at " + cluster.address in err
         with Index.load(city_index) as a, Index.load(out) as b:
             assert list(a.images) == list(b.images)
-            np.testing.assert_allclose(a.vectors("vlad"), b.vectors("vlad"), atol=1e-5)
+            assert_same_vlad(a, b)
             np.testing.assert_allclose(a.vectors("learned"), b.vectors("learned"), atol=1e-5)
             assert a.manifest["counts"] == b.manifest["counts"]
     finally:

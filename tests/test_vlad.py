@@ -28,3 +28,13 @@ def test_randomized_pca_whitens_like_the_exact_one(monkeypatch):
     a, b = exact(x[:200]), fast(x[:200])
     # axes may flip sign: compare the whitened vectors' similarity structure
     np.testing.assert_allclose(a @ a.T, b @ b.T, atol=0.02)
+
+
+@pytest.mark.parametrize("n", [30, 200])  # the Gram trick (fewer samples than dimensions) and the direct one
+def test_pca_axes_have_their_largest_component_positive_so_a_build_does_not_depend_on_lapack(n):
+    x = np.random.default_rng(3).standard_normal((n, 64)) * np.linspace(3, 0.5, 64)
+    pca = PCAWhitening.fit(x, 16)
+    rows = np.abs(pca.proj).argmax(1)
+    assert (pca.proj[np.arange(16), rows] > 0).all()
+    # -x has the same axes, up to their signs (the Gram trick's come out negated): the same projection
+    np.testing.assert_allclose(PCAWhitening.fit(-x, 16).proj, pca.proj, atol=1e-5)

@@ -50,6 +50,15 @@ def _randomized_pca(xc: np.ndarray, dim: int, seed: int, oversample: int = 32, p
     return np.maximum(sv[:dim].astype(np.float64) ** 2, 1e-12), vt[:dim].T.astype(np.float64)
 
 
+def _signed(axes: np.ndarray) -> np.ndarray:
+    """Principal axes [D, dim] with each one's largest-magnitude component positive. An eigenvector's
+    sign is arbitrary, and LAPACK's depends on its threads: without this, the same data indexed with one
+    BLAS thread or two (a build in a process that answered queries first) gave other vectors, which
+    rank the same."""
+    rows = np.abs(axes).argmax(0)
+    return axes * np.where(axes[rows, np.arange(axes.shape[1])] < 0, -1.0, 1.0)
+
+
 @dataclass
 class PCAWhitening:
     """y = l2n(P (x - mean)): P [dim, D] holds the principal axes scaled by (eigenvalue + eps)^-1/2."""
@@ -70,6 +79,7 @@ class PCAWhitening:
             x = np.asarray(x, np.float32)
             mean = x.mean(0, dtype=np.float64).astype(np.float32)
             evals, axes = _randomized_pca(x - mean, dim, seed)
+            axes = _signed(axes)
             evals = evals / max(n - 1, 1)
             scale = 1.0 / np.sqrt(evals + eps_fraction * evals.mean())
             return cls(mean, (axes * scale).T.astype(np.float32))
@@ -85,7 +95,7 @@ class PCAWhitening:
             evals, evecs = np.linalg.eigh(xc.T @ xc)
             order = np.argsort(evals)[::-1][:dim]
             evals, axes = np.maximum(evals[order], 1e-12), evecs[:, order]
-        evals = evals / max(len(x) - 1, 1)
+        evals, axes = evals / max(len(x) - 1, 1), _signed(axes)
         scale = 1.0 / np.sqrt(evals + eps_fraction * evals.mean())
         return cls(mean.astype(np.float32), (axes * scale).T.astype(np.float32))
 
