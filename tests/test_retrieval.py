@@ -190,3 +190,12 @@ def test_a_query_process_runs_numpy_and_opencv_blas_at_one_thread_faiss_keeps_it
     assert numpy_blas and all(after[p] == 1 for p in numpy_blas)
     assert all(after[p] == 1 for p in after if "opencv" in p)
     assert all(after[p] == before[p] for p in after if "faiss" in p)
+
+
+def test_a_bad_blas_thread_count_is_a_one_line_error(monkeypatch):
+    from vpr.errors import ConfigError
+    from vpr.runtime import query_blas_threads
+
+    monkeypatch.setenv("VPR_QUERY_BLAS_THREADS", "two")
+    with pytest.raises(ConfigError, match=r"^VPR_QUERY_BLAS_THREADS must be an integer .*got 'two'$"):
+        query_blas_threads.__wrapped__()  # the uncached function: the setting is read once per process

@@ -3,6 +3,7 @@ a one-line error for a missing or broken file. Serving needs only this, never to
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -29,9 +30,7 @@ def onnx_session(path: Path, threads: int | None, missing: str):
         raise ConfigError(f"{path}: not a loadable ONNX model ({exc})") from None
 
 
-_BLAS_DONE = False
-
-
+@functools.cache
 def query_blas_threads() -> None:
     """numpy's and OpenCV's BLAS at one thread each in a process that answers queries (once per process).
     A query's products are small (XFeat matching: 1,024 x 64 by 64 x 1,024; RootSIFT: ~2,000 x 128) and
@@ -39,11 +38,13 @@ def query_blas_threads() -> None:
     each oversubscribes the cores (one XFeat match took 4-10 ms with two threads, 3.4-4.5 ms with one, on
     2 cores). faiss's own BLAS (k-means when an index is built) keeps its threads; VPR_QUERY_BLAS_THREADS
     sets another count (0: leave the libraries' own)."""
-    global _BLAS_DONE
-    if _BLAS_DONE:
-        return
-    _BLAS_DONE = True
-    n = int(os.environ.get("VPR_QUERY_BLAS_THREADS", "1"))
+    given = os.environ.get("VPR_QUERY_BLAS_THREADS", "1")
+    try:
+        n = int(given)
+    except ValueError:
+        raise ConfigError(
+            f"VPR_QUERY_BLAS_THREADS must be an integer (0: the libraries' own), got {given!r}"
+        ) from None
     if n <= 0:
         return
     from threadpoolctl import ThreadpoolController

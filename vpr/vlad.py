@@ -59,6 +59,16 @@ def _signed(axes: np.ndarray) -> np.ndarray:
     return axes * np.where(axes[rows, np.arange(axes.shape[1])] < 0, -1.0, 1.0)
 
 
+def _exact_pca(xc: np.ndarray, dim: int):
+    """(top dim eigenvalues of xc^T xc, their unit axes [D, dim]) from the smaller of the two Gram
+    matrices (with fewer samples than dimensions, the eigenvectors of the N x N one, mapped back)."""
+    gram_trick = xc.shape[0] < xc.shape[1]
+    evals, evecs = np.linalg.eigh(xc @ xc.T if gram_trick else xc.T @ xc)
+    order = np.argsort(evals)[::-1][:dim]
+    evals, evecs = np.maximum(evals[order], 1e-12), evecs[:, order]
+    return evals, ((xc.T @ evecs) / np.sqrt(evals) if gram_trick else evecs)
+
+
 @dataclass
 class PCAWhitening:
     """y = l2n(P (x - mean)): P [dim, D] holds the principal axes scaled by (eigenvalue + eps)^-1/2."""
@@ -79,23 +89,11 @@ class PCAWhitening:
             x = np.asarray(x, np.float32)
             mean = x.mean(0, dtype=np.float64).astype(np.float32)
             evals, axes = _randomized_pca(x - mean, dim, seed)
-            axes = _signed(axes)
-            evals = evals / max(n - 1, 1)
-            scale = 1.0 / np.sqrt(evals + eps_fraction * evals.mean())
-            return cls(mean, (axes * scale).T.astype(np.float32))
-        x = np.asarray(x, np.float64)
-        mean = x.mean(0)
-        xc = x - mean
-        if x.shape[0] < x.shape[1]:  # Gram trick: eigenvectors of the N x N matrix
-            evals, evecs = np.linalg.eigh(xc @ xc.T)
-            order = np.argsort(evals)[::-1][:dim]
-            evals, u = np.maximum(evals[order], 1e-12), evecs[:, order]
-            axes = (xc.T @ u) / np.sqrt(evals)
         else:
-            evals, evecs = np.linalg.eigh(xc.T @ xc)
-            order = np.argsort(evals)[::-1][:dim]
-            evals, axes = np.maximum(evals[order], 1e-12), evecs[:, order]
-        evals, axes = evals / max(len(x) - 1, 1), _signed(axes)
+            x = np.asarray(x, np.float64)
+            mean = x.mean(0)
+            evals, axes = _exact_pca(x - mean, dim)
+        evals, axes = evals / max(n - 1, 1), _signed(axes)
         scale = 1.0 / np.sqrt(evals + eps_fraction * evals.mean())
         return cls(mean.astype(np.float32), (axes * scale).T.astype(np.float32))
 
