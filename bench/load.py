@@ -3,7 +3,11 @@
 Starts `vpr serve INDEX` on loopback, sends a bounded number of queries from N concurrent asyncio
 clients (httpx) for each N, and prints p50/p95/p99 latency, throughput, error counts and the CPU time
 the server spent per query (from /proc). The machine's capacity is cores / CPU-seconds per query of
-the single-client run, measured in the same run; each level's throughput is reported against it.
+the single-client level, measured in the same run; each level's throughput is reported against it.
+
+The levels run in rounds (1, 8, 32, 1, 8, 32, ...) and each level's figures pool its rounds, so a
+machine whose speed drifts over minutes (a shared host) slows the capacity and the load alike instead
+of deciding the ratio; each round's own ratio is printed too (of_capacity_by_round).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ import httpx
 import numpy as np
 
 from service.process import Server
-from vpr.datasets.exif import list_images
+
+from .run import _data_arg, query_paths
 
 
 def cpu_seconds(pid: int) -> float:
@@ -44,35 +49,68 @@ async def _run(url: str, files: list[bytes], clients: int, total: int) -> dict:
         t0 = time.perf_counter()
         await asyncio.gather(*(worker(client) for _ in range(clients)))
         wall = time.perf_counter() - t0
-    a = np.array(lat)
-    return {
-        "clients": clients,
-        "requests": total,
-        "status": codes,
-        "errors": sum(n for code, n in codes.items() if code != 200),
-        "wall_s": wall,
-        "throughput_qps": round(total / wall, 2),
-        "latency_ms": {p: round(float(np.percentile(a, int(p[1:]))), 1) for p in ("p50", "p95", "p99")},
-    }
+    return {"clients": clients, "requests": total, "status": codes, "wall_s": wall, "latencies_ms": lat}
 
 
-def measure(server: Server, files: list[bytes], levels: list[int], requests: int, cores: int) -> list[dict]:
-    """One row per concurrency level; the first level (1 client) gives the capacity of the others."""
-    asyncio.run(_run(server.url, files, 1, min(8, len(files))))  # warm-up: lazy sessions, page cache
-    out, capacity = [], None
-    for clients in levels:
-        cpu0, client0 = cpu_seconds(server.proc.pid), time.process_time()
-        row = asyncio.run(_run(server.url, files, clients, max(requests, clients)))
-        cpu = cpu_seconds(server.proc.pid) - cpu0
-        row["server_cpu_s_per_query"] = round(cpu / row["requests"], 4)
-        row["client_cpu_s_per_query"] = round((time.process_time() - client0) / row["requests"], 4)
-        row["server_busy_cores"] = round(cpu / row.pop("wall_s"), 2)
-        if capacity is None:
-            capacity = cores / row["server_cpu_s_per_query"]
-        row["capacity_qps"] = round(capacity, 2)
-        row["of_capacity"] = round(row["throughput_qps"] / capacity, 3)
-        out.append(row)
+def pooled(runs: dict[int, list[dict]], cores: int) -> list[dict]:
+    """One row per level from its rounds (each a _run result with the server's and the client's CPU
+    seconds): totals over the rounds, the capacity from the first level's pooled CPU per query, and
+    each round's ratio against that round's own first level."""
+    levels = list(runs)
+    first = runs[levels[0]]
+    out = []
+    for clients, rows in runs.items():
+        requests = sum(r["requests"] for r in rows)
+        wall = sum(r["wall_s"] for r in rows)
+        cpu = sum(r["server_cpu_s"] for r in rows)
+        codes: dict[int, int] = {}
+        for r in rows:
+            for code, n in r["status"].items():
+                codes[code] = codes.get(code, 0) + n
+        a = np.concatenate([r["latencies_ms"] for r in rows])
+        capacity = cores * sum(r["requests"] for r in first) / sum(r["server_cpu_s"] for r in first)
+        qps = requests / wall
+        by_round = [
+            (r["requests"] / r["wall_s"]) * (f["server_cpu_s"] / f["requests"]) / cores
+            for r, f in zip(rows, first)
+        ]
+        out.append(
+            {
+                "clients": clients,
+                "rounds": len(rows),
+                "requests": requests,
+                "status": codes,
+                "errors": sum(n for code, n in codes.items() if code != 200),
+                "throughput_qps": round(qps, 2),
+                "latency_ms": {
+                    p: round(float(np.percentile(a, int(p[1:]))), 1) for p in ("p50", "p95", "p99")
+                },
+                "server_cpu_s_per_query": round(cpu / requests, 4),
+                "client_cpu_s_per_query": round(sum(r["client_cpu_s"] for r in rows) / requests, 4),
+                "server_busy_cores": round(cpu / wall, 2),
+                "capacity_qps": round(capacity, 2),
+                "of_capacity": round(qps / capacity, 3),
+                "of_capacity_by_round": [round(x, 3) for x in by_round],
+            }
+        )
     return out
+
+
+def measure(
+    server: Server, files: list[bytes], levels: list[int], requests: int, cores: int, rounds: int = 1
+) -> list[dict]:
+    """One row per concurrency level, its rounds interleaved with the other levels' (see pooled); the
+    first level (1 client) gives the capacity of the others."""
+    asyncio.run(_run(server.url, files, 1, min(8, len(files))))  # warm-up: lazy sessions, page cache
+    runs: dict[int, list[dict]] = {clients: [] for clients in levels}
+    for _ in range(rounds):
+        for clients in levels:
+            cpu0, client0 = cpu_seconds(server.proc.pid), time.process_time()
+            row = asyncio.run(_run(server.url, files, clients, max(requests, clients)))
+            row["server_cpu_s"] = cpu_seconds(server.proc.pid) - cpu0
+            row["client_cpu_s"] = time.process_time() - client0
+            runs[clients].append(row)
+    return pooled(runs, cores)
 
 
 def main() -> None:
@@ -80,24 +118,43 @@ def main() -> None:
         prog="python -m bench.load", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("index")
-    parser.add_argument("queries", help="folder of query images")
+    parser.add_argument(
+        "queries",
+        help="folder of query images, or one of bench.quality's sets (its queries, e.g. fordham_places)",
+    )
+    _data_arg(parser)
     parser.add_argument("--clients", default="1,8,32", help="concurrency levels; the first should be 1")
     parser.add_argument(
         "--requests",
         type=int,
         default=128,
-        help="requests per concurrency level (default 128: the ramp up and down of 32 clients is a small part)",
+        help="requests per level and round (default 128: the ramp up and down of 32 clients is a small part)",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="rounds of all the levels, interleaved (default 3); each level pools its rounds",
     )
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="cores of the machine")
     args = parser.parse_args()
-    paths = list_images(Path(args.queries))[:200]
+    if args.rounds < 1 or args.requests < 1:
+        parser.error("--rounds and --requests must be >= 1")
+    try:
+        levels = [int(c) for c in args.clients.split(",")]
+    except ValueError:
+        parser.error(f"--clients takes comma-separated integers, got {args.clients!r}")
+    if min(levels) < 1 or len(set(levels)) != len(levels):
+        parser.error(f"--clients takes distinct levels >= 1, got {args.clients!r}")
+    if not Path(args.index).is_dir():
+        parser.error(f"{args.index}: no such index directory")
+    paths = query_paths(args.queries, args.data)[:200]
     if not paths:
         parser.error(f"no images in {args.queries}")
     files = [p.read_bytes() for p in paths]
-    levels = [int(c) for c in args.clients.split(",")]
     server = Server(Path(args.index), env={"VPR_MAX_QUEUE": "256"})
     try:
-        out = measure(server, files, levels, args.requests, args.cores)
+        out = measure(server, files, levels, args.requests, args.cores, args.rounds)
     finally:
         server.stop()
     print(json.dumps({"cores": args.cores, "load": out}, indent=2))

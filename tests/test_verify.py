@@ -15,6 +15,7 @@ from vpr.rerank import Match, estimate_position
 from vpr.retrieval import Retriever
 from vpr.verify import (
     AUTO_MIN_WORDS,
+    OnceWords,
     match_mnn_ratio,
     match_words,
     ransac,
@@ -77,6 +78,18 @@ def test_sacre_coeur_vs_unrelated(real_features, mode):
     assert sum(n >= conf.min_inliers for n in same) >= verified_min and np.median(same) >= median_min, same
     assert max(unrelated) < conf.min_inliers, unrelated
     assert np.median(same) > 5 * np.median(unrelated)
+
+
+def test_word_matches_pair_the_words_seen_once_in_each_image_in_word_order():
+    q = np.array([7, 3, 9, 3, 5, 11, 2])  # 3 twice: bursty, left out
+    db = np.array([5, 9, 9, 2, 7, 40, 11, 11])  # 9 and 11 twice
+    expected = np.array([[6, 3], [4, 0], [0, 4]])  # words 2, 5, 7: (query keypoint, database keypoint)
+    assert np.array_equal(match_words(q, db), expected)
+    once = OnceWords.of(q)  # the query's side, made once per query
+    assert once.words.tolist() == [2, 5, 7, 9, 11] and once.index.tolist() == [6, 4, 0, 2, 5]
+    assert np.array_equal(match_words(once, db), expected)
+    assert match_words(once, np.array([3, 3, 40])).shape == (0, 2)
+    assert match_words(OnceWords.of(np.array([1, 1])), db).shape == (0, 2)
 
 
 def test_degenerate_inputs():

@@ -24,7 +24,7 @@ from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .runtime import query_blas_threads
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
-from .verify import Verification, verify_pair
+from .verify import OnceWords, Verification, verify_pair
 
 METHODS = ("bovw", "vlad", "learned", "fused")
 # older names a method is still accepted under (said once in --help): the learned descriptor was "netvlad"
@@ -232,6 +232,7 @@ class Retriever:
         budget = self.time_budget_ms if budget_ms is None else budget_ms
         t0 = time.perf_counter()
         desc_q = qf.desc.astype(np.float32) if vc.mode == "descriptors" else None
+        words_q = OnceWords.of(qf.words) if vc.mode == "words" else qf.words  # one side, sorted once
         done = cache.verifications if cache is not None else {}
         for i in positions.tolist():
             if i in done:
@@ -251,7 +252,7 @@ class Retriever:
                 vc,
                 desc_q,
                 None if desc is None else np.asarray(desc, np.float32),
-                qf.words,
+                words_q,
                 words,
             )
             out.append(v)

@@ -64,23 +64,39 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     return np.stack([keep, best[keep]], axis=1).astype(np.int64)
 
 
-def match_words(words0: np.ndarray, words1: np.ndarray) -> np.ndarray:
-    """Correspondences from visual words that occur exactly once in each image (Philbin et al. 2007).
+@dataclass(frozen=True)
+class OnceWords:
+    """The visual words that occur exactly once in one image, ascending, with their keypoints' indices:
+    one side of match_words, made once per query instead of once per candidate."""
+
+    words: np.ndarray
+    index: np.ndarray
+
+    @classmethod
+    def of(cls, words: np.ndarray) -> OnceWords:
+        order = np.argsort(words, kind="stable")
+        w = np.asarray(words)[order]
+        starts = np.ones(len(w), bool)  # a word's first occurrence in sorted order
+        starts[1:] = w[1:] != w[:-1]
+        once = starts.copy()  # ... that is also its last
+        once[:-1] &= starts[1:]
+        return cls(w[once], order[once])
+
+
+def match_words(words0: np.ndarray | OnceWords, words1: np.ndarray | OnceWords) -> np.ndarray:
+    """Correspondences from visual words that occur exactly once in each image (Philbin et al. 2007),
+    in ascending word order; either side may come as its OnceWords.
 
     With a large vocabulary most words are unique per image, so this costs a sort instead of a
     descriptor match; repeated words (bursty texture) are left out since they give ambiguous pairs.
     """
-    if len(words0) == 0 or len(words1) == 0:
+    a = words0 if isinstance(words0, OnceWords) else OnceWords.of(words0)
+    b = words1 if isinstance(words1, OnceWords) else OnceWords.of(words1)
+    if len(a.words) == 0 or len(b.words) == 0:
         return np.zeros((0, 2), np.int64)
-
-    def unique_once(words):
-        w, idx, counts = np.unique(words, return_index=True, return_counts=True)
-        return w[counts == 1], idx[counts == 1]
-
-    w0, i0 = unique_once(words0)
-    w1, i1 = unique_once(words1)
-    _, a, b = np.intersect1d(w0, w1, assume_unique=True, return_indices=True)
-    return np.stack([i0[a], i1[b]], axis=1).astype(np.int64)
+    at = np.minimum(np.searchsorted(a.words, b.words), len(a.words) - 1)
+    hit = a.words[at] == b.words
+    return np.stack([a.index[at[hit]], b.index[hit]], axis=1).astype(np.int64)
 
 
 def _by_descriptors(conf, desc0, desc1, words0, words1) -> np.ndarray:
