@@ -26,14 +26,17 @@ from pathlib import Path
 import numpy as np
 
 from vpr import ann, config
+from vpr.cli.args import query_options
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
 from vpr.datasets.synth import main as synth_main
+from vpr.errors import VprError
 from vpr.evaluation import memory_report
 from vpr.images import decode_image
 from vpr.index import Index, build
 from vpr.log import setup_logging
+from vpr.options import resolve
 from vpr.retrieval import Retriever
 from vpr.vlad import l2n
 
@@ -139,12 +142,19 @@ def bench_query(args) -> dict:
     retrieval order had near-ties (the tie-break ran: XFeat of the query) against clear ones."""
     from vpr.retrieval import PairCache
 
+    try:
+        given = query_options(
+            argparse.Namespace(set=getattr(args, "set", None), verify_mode=None, model=None)
+        )
+        resolve(given)  # a bad option fails here, before the index loads
+    except VprError as exc:
+        raise SystemExit(f"error: {exc}") from None
     queries = query_paths(args.queries, args.data)[: args.n]
     index = Index.load(args.index)
     before = cpu_calibration()
     out = {}
     for mode in args.modes.split(","):
-        r = Retriever(index, {"verification": {"mode": mode}})
+        r = Retriever(index, {**given, "verification": {**given.get("verification", {}), "mode": mode}})
         stages: dict[str, list] = {}
         per_candidate, near_tie = [], []
         for q in queries:
@@ -318,6 +328,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="verification modes to time, comma-separated (auto, words, descriptors)",
     )
+    p.add_argument(
+        "--set",
+        help="query options over the index's recorded ones, as `vpr query --set` takes them, e.g. "
+        '\'{"query": {"tiebreak": {"overlap": true}}}\'',
+    )
     p = sub.add_parser("ann", help="faiss at N synthetic vectors")
     p.add_argument("--n", type=int, default=1_000_000)
     p.add_argument("--nq", type=int, default=200)
@@ -452,6 +467,7 @@ def main() -> None:
                     queries=Path(args.work) / "city_1000_100" / "images" / "test" / "queries",
                     n=100,
                     modes="auto",
+                    data="../shared/data",
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
         return

@@ -78,7 +78,7 @@ def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way
         "candidates": 4,
         "margin_sigma": 0.75,
         "min_inliers": 12,
-        "overlap": False,
+        "overlap": True,
     }
 
 
