@@ -1,4 +1,4 @@
-"""Load benchmark of the HTTP service: `python -m bench.load INDEX QUERY_DIR [--clients 1,8,32]`.
+"""Load benchmark of the HTTP service: `python -m bench.load INDEX QUERIES [--clients 1,8,32]`.
 
 Starts `vpr serve INDEX` on loopback, sends a bounded number of queries from N concurrent asyncio
 clients (httpx) for each N, and prints p50/p95/p99 latency, throughput, error counts and the CPU time
@@ -7,7 +7,8 @@ the single-client level, measured in the same run; each level's throughput is re
 
 The levels run in rounds (1, 8, 32, 1, 8, 32, ...) and each level's figures pool its rounds, so a
 machine whose speed drifts over minutes (a shared host) slows the capacity and the load alike instead
-of deciding the ratio; each round's own ratio is printed too (of_capacity_by_round).
+of deciding the ratio; each round's own ratio is printed too (of_capacity_by_round), and the machine's
+speed before and after (bench.run's fixed product, ms).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 from service.process import Server
 
-from .run import _data_arg, query_paths
+from .run import _data_arg, cpu_calibration, query_paths
 
 
 def cpu_seconds(pid: int) -> float:
@@ -154,10 +155,16 @@ def main() -> None:
     files = [p.read_bytes() for p in paths]
     server = Server(Path(args.index), env={"VPR_MAX_QUEUE": "256"})
     try:
+        before = cpu_calibration()
         out = measure(server, files, levels, args.requests, args.cores, args.rounds)
+        after = cpu_calibration()
     finally:
         server.stop()
-    print(json.dumps({"cores": args.cores, "load": out}, indent=2))
+    print(
+        json.dumps(
+            {"cores": args.cores, "load": out, "calibration_ms_before_after": [before, after]}, indent=2
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -50,6 +50,6 @@ def test_levels_pool_their_rounds_and_a_slower_round_does_not_decide_the_ratio()
 )
 def test_bad_options_fail_in_one_line_before_a_server_starts(tmp_path, argv, message):
     cmd = [sys.executable, "-m", "bench.load", "no-such-index", str(tmp_path), *argv]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip().splitlines()[-1].endswith(message), r.stderr
