@@ -48,7 +48,7 @@ default_conf = {
     "consistent_m": 50.0,  # verified matches within this distance of the best one support it
     # overlap: the tie-break's work (the query's XFeat, the near-ties' inliers) starts beside verification
     # when the retrieval order has near-ties, on the core that verification (one thread) leaves idle: the
-    # same answers, near-tie queries 3-18% sooner, and no work wasted on the real sets (README, "Speed")
+    # same answers, near-tie queries 3-22% sooner, and no work wasted on the real sets (README, "Benchmarks")
     "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": True},
     "verification": dict(verify_default),
     # a pose query against a model-backed index (vpr.pose): PnP on the matches to the best candidates
