@@ -57,8 +57,9 @@ def pooled(runs: dict[int, list[dict]], cores: int) -> list[dict]:
     """One row per level from its rounds (each a _run result with the server's and the client's CPU
     seconds): totals over the rounds, the capacity from the first level's pooled CPU per query, and
     each round's ratio against that round's own first level."""
-    levels = list(runs)
-    first = runs[levels[0]]
+    first = next(iter(runs.values()))
+    capacity = cores * sum(r["requests"] for r in first) / sum(r["server_cpu_s"] for r in first)
+    first_cpu_per_query = [f["server_cpu_s"] / f["requests"] for f in first]  # each round's own
     out = []
     for clients, rows in runs.items():
         requests = sum(r["requests"] for r in rows)
@@ -69,12 +70,8 @@ def pooled(runs: dict[int, list[dict]], cores: int) -> list[dict]:
             for code, n in r["status"].items():
                 codes[code] = codes.get(code, 0) + n
         a = np.concatenate([r["latencies_ms"] for r in rows])
-        capacity = cores * sum(r["requests"] for r in first) / sum(r["server_cpu_s"] for r in first)
         qps = requests / wall
-        by_round = [
-            (r["requests"] / r["wall_s"]) * (f["server_cpu_s"] / f["requests"]) / cores
-            for r, f in zip(rows, first)
-        ]
+        by_round = [r["requests"] / r["wall_s"] * c / cores for r, c in zip(rows, first_cpu_per_query)]
         out.append(
             {
                 "clients": clients,

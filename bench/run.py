@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from vpr import ann, config
-from vpr.cli.args import query_options
+from vpr.cli.args import set_query_options
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
@@ -143,9 +143,7 @@ def bench_query(args) -> dict:
     from vpr.retrieval import PairCache
 
     try:
-        given = query_options(
-            argparse.Namespace(set=getattr(args, "set", None), verify_mode=None, model=None)
-        )
+        given = set_query_options(getattr(args, "set", None))
         resolve(given)  # a bad option fails here, before the index loads
     except VprError as exc:
         raise SystemExit(f"error: {exc}") from None

@@ -119,15 +119,21 @@ def add_verify_args(p) -> None:
     )
 
 
-def query_options(args) -> dict:
-    """The query options' overrides that --set and the verification flags make."""
-    given = json_option(args.set, "--set")
+def set_query_options(text: str | None) -> dict:
+    """The query options' overrides of a --set JSON text (`{"query": {...}}`)."""
+    given = json_option(text, "--set")
     unknown = set(given) - {"query"}
     if unknown:
         raise VprError(f'--set: query options go under "query", got {sorted(unknown)}')
     out = dict(given.get("query") or {})
     if not isinstance(out, dict):
         raise VprError('--set: "query" must be an object')
+    return out
+
+
+def query_options(args) -> dict:
+    """The query options' overrides that --set and the verification flags make."""
+    out = set_query_options(args.set)
     flags = {k: v for k, v in (("mode", args.verify_mode), ("model", args.model)) if v is not None}
     if flags:
         out["verification"] = {**out.get("verification", {}), **flags}
