@@ -231,7 +231,7 @@ class Retriever:
         spent = 0.0
         budget = self.time_budget_ms if budget_ms is None else budget_ms
         t0 = time.perf_counter()
-        desc_q = qf.desc.astype(np.float32) if vc.mode == "descriptors" else None
+        desc_q = qf.desc if vc.mode == "descriptors" else None  # as stored: the 8-bit products
         words_q = OnceWords.of(qf.words) if vc.mode == "words" else qf.words  # one side, sorted once
         done = cache.verifications if cache is not None else {}
         for i in positions.tolist():
@@ -251,7 +251,7 @@ class Retriever:
                 kpts,
                 vc,
                 desc_q,
-                None if desc is None else np.asarray(desc, np.float32),
+                None if desc is None else np.asarray(desc),
                 words_q,
                 words,
             )

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError
+from .products import dot_uint8
 from .registry import Registry, merge_conf
 
 MIN_MATCHES = {"homography": 4, "fundamental": 8}
@@ -37,27 +38,36 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1).
 
     One matrix product: 2 a.b - |b|^2 is |a|^2 - |a - b|^2, so its row maxima are the nearest neighbours.
-    For descriptors with integer values up to 255 (RootSIFT as stored) every partial sum stays below 2^24,
-    so the distances are exact in float32 and the matches are those of an exact search."""
+    Descriptors as stored (RootSIFT uint8) take the exact 8-bit product (vpr.products); other arrays
+    float32, which is exact too for integer values up to 255 in 128 dimensions (every partial sum stays
+    below 2^24). Either way the distances are exact and the matches are those of an exact search."""
     if len(desc0) < 1 or len(desc1) < 2:
         return np.zeros((0, 2), np.int64)
-    d0 = np.asarray(desc0, np.float32)
-    d1 = np.asarray(desc1, np.float32)
-    n0 = np.einsum("ij,ij->i", d0, d0)
-    close = d0 @ d1.T
+    if desc0.dtype == np.uint8 and desc1.dtype == np.uint8:
+        close, shift = dot_uint8(desc0, desc1)  # close + shift[:, None] == a.b
+        n0 = np.einsum("ij,ij->i", desc0, desc0, dtype=np.int32) - 2 * shift  # shift folded into |a|^2
+        n1 = np.einsum("ij,ij->i", desc1, desc1, dtype=np.int32)
+        lowest = np.iinfo(np.int32).min
+    else:
+        d0 = np.asarray(desc0, np.float32)
+        d1 = np.asarray(desc1, np.float32)
+        close, n0, n1 = d0 @ d1.T, np.einsum("ij,ij->i", d0, d0), np.einsum("ij,ij->i", d1, d1)
+        lowest = -np.inf
     close *= 2
-    close -= np.einsum("ij,ij->i", d1, d1)[None]
-    rows = np.arange(len(d0))
+    close -= n1[None]
+    rows = np.arange(len(desc0))
     best = close.argmax(1)
     top = close[rows, best]
-    close[rows, best] = -np.inf
+    close[rows, best] = lowest
     second = close.max(1)
     close[rows, best] = top
-    ok = np.maximum(n0 - top, 0) <= (ratio**2) * np.maximum(n0 - second, 0)
+    # squared distances, exact integers, compared in float32 whichever product made them
+    near, next_near = (np.maximum(n0 - x, 0).astype(np.float32) for x in (top, second))
+    ok = near <= np.float32(ratio**2) * next_near
     # the way back only for the targets of the matches that passed the ratio test (the mutual check needs
     # nothing else): the nearest row of desc0 to a column maximises 2 a.b - |a|^2
     targets = np.unique(best[ok])
-    back = np.full(len(d1), -1, np.int64)
+    back = np.full(len(desc1), -1, np.int64)
     if len(targets):
         back[targets] = (close[:, targets] - n0[:, None]).argmax(0)
     keep = np.nonzero(ok & (back[best] == rows))[0]

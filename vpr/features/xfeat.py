@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..products import dot_int8
+
 QUANT = 127.0  # unit descriptors are stored as int8 (x 127): 64 bytes a keypoint
 
 
@@ -71,14 +73,14 @@ def sample(dense: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def mutual_matches(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
-    """Mutual nearest neighbours by cosine of two int8 descriptor sets: matches [M, 2]."""
+    """Mutual nearest neighbours by cosine of two int8 descriptor sets: matches [M, 2]. The products are
+    exact integers (vpr.products), so equal similarities go to the first index, as a float argmax would."""
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.int64)
-    a, b = desc0.astype(np.float32), desc1.astype(np.float32)
-    ab = (a @ b.T).argmax(1)
-    # the way back only for the rows of b that some row of a chose (a column argmax is 4x slower)
+    ab = dot_int8(desc0, desc1).argmax(1)
+    # the way back only for the rows of desc1 that some row of desc0 chose (a column argmax is 4x slower)
     targets = np.unique(ab)
-    ba = np.full(len(b), -1, np.int64)
-    ba[targets] = (b[targets] @ a.T).argmax(1)
+    ba = np.full(len(desc1), -1, np.int64)
+    ba[targets] = dot_int8(desc1[targets], desc0).argmax(1)
     keep = np.flatnonzero(ba[ab] == np.arange(len(ab)))
     return np.stack([keep, ab[keep]], axis=1).astype(np.int64)
