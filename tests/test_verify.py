@@ -17,6 +17,7 @@ from vpr.verify import (
     AUTO_MIN_WORDS,
     OnceWords,
     match_mnn_ratio,
+    match_mnn_ratio_many,
     match_words,
     ransac,
     resolve_mode,
@@ -161,3 +162,40 @@ def test_mutual_nearest_neighbours_of_stored_rootsift_are_exact():
             expected.append((i, j))
     got = match_mnn_ratio(d0, d1, 0.85)
     assert [tuple(m) for m in got.tolist()] == expected and len(expected) >= 140
+
+
+def test_small_sets_matched_in_one_product_get_each_pair_s_own_matches():
+    """match_mnn_ratio_many: the matches of every pair alone, sets of 0, 1 and 2 descriptors included
+    (fewer than 2 never match), repeated rows and float inputs too."""
+    rng = np.random.default_rng(12)
+    matched = 0
+    for trial in range(60):
+        hi = [3, 40, 256][trial % 3]
+        query = rng.integers(0, hi, (int(rng.integers(1, 50)), 128)).astype(np.uint8)
+        others = [rng.integers(0, hi, (int(n), 128)).astype(np.uint8) for n in rng.choice([0, 1, 2, 30], 12)]
+        for d in others[::3]:
+            d[: min(len(d), len(query))] = query[: len(d)]
+        if trial % 5 == 0:
+            query, others = query.astype(np.float32), [d.astype(np.float32) for d in others]
+        got = match_mnn_ratio_many(query, others)
+        assert all(np.array_equal(g, match_mnn_ratio(query, d)) for g, d in zip(got, others))
+        assert all(len(g) == 0 for g, d in zip(got, others) if len(d) < 2)
+        matched += sum(len(g) for g in got)
+    assert matched >= 500
+
+
+def test_a_shortlist_of_small_sets_verifies_as_pair_by_pair(city_index, city, monkeypatch):
+    """Retriever.verify matches the whole shortlist in one product when it is small (SMALL_PRODUCT):
+    the same matches and inliers, candidate by candidate, as one pair at a time."""
+    import vpr.retrieval
+
+    retriever = Retriever(Index.load(city_index), {"verification": {"mode": "descriptors"}})
+    qf, _ = retriever.encode(read_gray(load_dataset(city).queries[3].path))
+    positions = np.arange(20)
+    monkeypatch.setattr(vpr.retrieval, "SMALL_PRODUCT", 0)
+    alone, _ = retriever.verify(qf, positions)
+    monkeypatch.setattr(vpr.retrieval, "SMALL_PRODUCT", 10**9)
+    together, _ = retriever.verify(qf, positions)
+    assert [v.num_inliers for v in together] == [v.num_inliers for v in alone]
+    assert all(np.array_equal(a.matches, b.matches) for a, b in zip(alone, together))
+    assert max(v.num_inliers for v in together) >= 30

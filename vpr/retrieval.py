@@ -24,7 +24,7 @@ from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
 from .runtime import query_blas_threads
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
-from .verify import OnceWords, Verification, verify_pair
+from .verify import OnceWords, Verification, match_mnn_ratio_many, ransac, verify_pair
 
 METHODS = ("bovw", "vlad", "learned", "fused")
 # older names a method is still accepted under (said once in --help): the learned descriptor was "netvlad"
@@ -32,6 +32,8 @@ METHOD_ALIASES = {"netvlad": "learned"}
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
 STAGES = ("exact", "ann")
+# a query's descriptor product with all its candidates at most this large (entries) is made at once
+SMALL_PRODUCT = 1_000_000
 __all__ = [
     "PairCache",
     "QueryFeatures",
@@ -234,6 +236,8 @@ class Retriever:
         desc_q = qf.desc if vc.mode == "descriptors" else None  # as stored: the 8-bit products
         words_q = OnceWords.of(qf.words) if vc.mode == "words" else qf.words  # one side, sorted once
         done = cache.verifications if cache is not None else {}
+        # small descriptor sets (a few dozen keypoints an image) are matched all in one product
+        ahead, ahead_ms = self._match_small(desc_q, [i for i in positions.tolist() if i not in done], vc)
         for i in positions.tolist():
             if i in done:
                 out.append(done[i][0])
@@ -246,20 +250,30 @@ class Retriever:
             kpts, words, desc = self.index.features(i)
             if vc.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
-            v = verify_pair(
-                qf.kpts,
-                kpts,
-                vc,
-                desc_q,
-                None if desc is None else np.asarray(desc),
-                words_q,
-                words,
-            )
+            if i in ahead:
+                v = ransac(qf.kpts, kpts, ahead[i], vc)
+            else:
+                v = verify_pair(
+                    qf.kpts, kpts, vc, desc_q, None if desc is None else np.asarray(desc), words_q, words
+                )
             out.append(v)
-            pair_ms = (time.perf_counter() - t_pair) * 1e3
+            pair_ms = (time.perf_counter() - t_pair) * 1e3 + (ahead_ms if i in ahead else 0.0)
             spent += pair_ms
             done[i] = (v, pair_ms)
         return out, spent
+
+    def _match_small(self, desc_q, positions: list[int], vc) -> tuple[dict[int, np.ndarray], float]:
+        """(position -> descriptor matches, the milliseconds a pair they cost) of the candidates at positions,
+        made in one product when the query's and their descriptors are few enough (SMALL_PRODUCT entries
+        in all); nothing otherwise, and each pair is matched on its own (verify_pair)."""
+        if desc_q is None or len(positions) < 2:
+            return {}, 0.0
+        t0 = time.perf_counter()
+        descs = [self.index.features(i)[2] for i in positions]
+        if any(d is None for d in descs) or len(desc_q) * sum(len(d) for d in descs) > SMALL_PRODUCT:
+            return {}, 0.0
+        found = match_mnn_ratio_many(desc_q, [np.asarray(d) for d in descs], vc.ratio)
+        return dict(zip(positions, found)), (time.perf_counter() - t0) * 1e3 / len(positions)
 
     def rerank(
         self,

@@ -41,8 +41,20 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     Descriptors as stored (RootSIFT uint8) take the exact 8-bit product (vpr.products); other arrays
     float32, which is exact too for integer values up to 255 in 128 dimensions (every partial sum stays
     below 2^24). Either way the distances are exact and the matches are those of an exact search."""
-    if len(desc0) < 1 or len(desc1) < 2:
-        return np.zeros((0, 2), np.int64)
+    return match_mnn_ratio_many(desc0, [desc1], ratio)[0]
+
+
+def match_mnn_ratio_many(desc0: np.ndarray, others: list, ratio: float = 0.85) -> list[np.ndarray]:
+    """match_mnn_ratio(desc0, d) for each d of others, from one product of desc0 with all of them: the
+    same matches, in a few calls instead of a few per pair, which is what small sets cost (Nordland's
+    32 x 64 frames: two dozen keypoints an image)."""
+    out = [np.zeros((0, 2), np.int64)] * len(others)
+    used = [c for c, d in enumerate(others) if len(d) >= 2]
+    if len(desc0) < 1 or not used:
+        return out
+    sizes = np.array([len(others[c]) for c in used])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    desc1 = others[used[0]] if len(used) == 1 else np.concatenate([np.asarray(others[c]) for c in used])
     if desc0.dtype == np.uint8 and desc1.dtype == np.uint8:
         close, shift = dot_uint8(desc0, desc1)  # close + shift[:, None] == a.b
         n0 = np.einsum("ij,ij->i", desc0, desc0, dtype=np.int32) - 2 * shift  # shift folded into |a|^2
@@ -55,14 +67,14 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
         lowest = -np.inf
     close *= 2
     close -= n1[None]
-    rows = np.arange(len(desc0))
-    best = close.argmax(1)
+    rows = np.arange(len(desc0))[:, None]
+    best = _segment_argmax(close, starts, sizes)  # [m, candidates], columns of the whole product
     top = close[rows, best]
     close[rows, best] = lowest
-    second = close.max(1)
+    second = close.max(1)[:, None] if len(used) == 1 else np.maximum.reduceat(close, starts, axis=1)
     close[rows, best] = top
     # squared distances, exact integers, compared in float32 whichever product made them
-    near, next_near = (np.maximum(n0 - x, 0).astype(np.float32) for x in (top, second))
+    near, next_near = (np.maximum(n0[:, None] - x, 0).astype(np.float32) for x in (top, second))
     ok = near <= np.float32(ratio**2) * next_near
     # the way back only for the targets of the matches that passed the ratio test (the mutual check needs
     # nothing else): the nearest row of desc0 to a column maximises 2 a.b - |a|^2
@@ -70,8 +82,21 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     back = np.full(len(desc1), -1, np.int64)
     if len(targets):
         back[targets] = (close[:, targets] - n0[:, None]).argmax(0)
-    keep = np.nonzero(ok & (back[best] == rows))[0]
-    return np.stack([keep, best[keep]], axis=1).astype(np.int64)
+    ok &= back[best] == rows
+    for j, c in enumerate(used):
+        keep = np.flatnonzero(ok[:, j])
+        out[c] = np.stack([keep, best[keep, j] - starts[j]], axis=1).astype(np.int64)
+    return out
+
+
+def _segment_argmax(values: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """The column of each row's maximum within each segment of columns (the first of equal maxima, as
+    argmax), [rows, segments]."""
+    if len(starts) == 1:
+        return values.argmax(1)[:, None]
+    top = np.repeat(np.maximum.reduceat(values, starts, axis=1), sizes, axis=1)
+    at = np.where(values == top, np.arange(values.shape[1]), values.shape[1])
+    return np.minimum.reduceat(at, starts, axis=1)
 
 
 @dataclass(frozen=True)
