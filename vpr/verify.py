@@ -200,8 +200,9 @@ def ransac(pts0: np.ndarray, pts1: np.ndarray, matches: np.ndarray, conf: Simple
 def verify_pair(
     kpts0, kpts1, conf: SimpleNamespace, desc0=None, desc1=None, words0=None, words1=None
 ) -> Verification:
-    """Tentative matches in conf.mode (auto, unresolved here: descriptors when given), then RANSAC; the
-    single entry point of geometric verification."""
+    """Tentative matches in conf.mode (auto, unresolved here: descriptors when given), then RANSAC: one
+    pair's geometric verification (a shortlist of small descriptor sets is matched at once by
+    match_mnn_ratio_many, then each pair goes to the same ransac)."""
     mode = resolve_mode(conf.mode, 0, desc0 is not None)
     matches = MATCHERS.get(mode)(conf, desc0, desc1, words0, words1)
     return ransac(kpts0, kpts1, matches, conf)
