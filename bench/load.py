@@ -5,10 +5,12 @@ clients (httpx) for each N, and prints p50/p95/p99 latency, throughput, error co
 the server spent per query (from /proc). The machine's capacity is cores / CPU-seconds per query of
 the single-client level, measured in the same run; each level's throughput is reported against it.
 
-The levels run in rounds (1, 8, 32, 1, 8, 32, ...) and each level's figures pool its rounds, so a
-machine whose speed drifts over minutes (a shared host) slows the capacity and the load alike instead
-of deciding the ratio; each round's own ratio is printed too (of_capacity_by_round), and the machine's
-speed before and after (bench.run's fixed product, ms).
+The levels run in rounds, every other round in reverse (1, 8, 32, 32, 8, 1, 1, 8, 32, 32, 8, 1 with the
+default 4 rounds), and each level's figures pool its rounds, so a machine whose speed drifts over minutes
+(a shared host) slows the capacity and the load alike instead of deciding the ratio: with an even number
+of rounds every level sits at the same mean place in the run, and a steady drift cancels out. Each
+round's own ratio is printed too (of_capacity_by_round), and the machine's speed before and after
+(bench.run's fixed product, ms).
 """
 
 from __future__ import annotations
@@ -94,6 +96,12 @@ def pooled(runs: dict[int, list[dict]], cores: int) -> list[dict]:
     return out
 
 
+def schedule(levels: list[int], rounds: int) -> list[int]:
+    """The order the levels run in: rounds of all of them, every other round reversed (1, 8, 32, 32, 8,
+    1, ...), so that over an even number of rounds each level's mean place in the run is the same."""
+    return [c for r in range(rounds) for c in (levels if r % 2 == 0 else levels[::-1])]
+
+
 def measure(
     server: Server, files: list[bytes], levels: list[int], requests: int, cores: int, rounds: int = 1
 ) -> list[dict]:
@@ -101,13 +109,12 @@ def measure(
     first level (1 client) gives the capacity of the others."""
     asyncio.run(_run(server.url, files, 1, min(8, len(files))))  # warm-up: lazy sessions, page cache
     runs: dict[int, list[dict]] = {clients: [] for clients in levels}
-    for _ in range(rounds):
-        for clients in levels:
-            cpu0, client0 = cpu_seconds(server.proc.pid), time.process_time()
-            row = asyncio.run(_run(server.url, files, clients, max(requests, clients)))
-            row["server_cpu_s"] = cpu_seconds(server.proc.pid) - cpu0
-            row["client_cpu_s"] = time.process_time() - client0
-            runs[clients].append(row)
+    for clients in schedule(levels, rounds):
+        cpu0, client0 = cpu_seconds(server.proc.pid), time.process_time()
+        row = asyncio.run(_run(server.url, files, clients, max(requests, clients)))
+        row["server_cpu_s"] = cpu_seconds(server.proc.pid) - cpu0
+        row["client_cpu_s"] = time.process_time() - client0
+        runs[clients].append(row)
     return pooled(runs, cores)
 
 
@@ -131,8 +138,9 @@ def main() -> None:
     parser.add_argument(
         "--rounds",
         type=int,
-        default=3,
-        help="rounds of all the levels, interleaved (default 3); each level pools its rounds",
+        default=4,
+        help="rounds of all the levels, interleaved, every other one reversed (default 4: an even number "
+        "cancels a steady drift of the machine); each level pools its rounds",
     )
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="cores of the machine")
     args = parser.parse_args()

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from bench.load import pooled
+from bench.load import pooled, schedule
 
 
 def _round(clients, requests, wall_s, cpu_s, status=None, latency=100.0):
@@ -37,6 +37,14 @@ def test_levels_pool_their_rounds_and_a_slower_round_does_not_decide_the_ratio()
     assert eight["status"] == {200: 39, 503: 1}
     assert eight["server_busy_cores"] == pytest.approx(10.8 / 6.0, abs=0.01)
     assert one["latency_ms"]["p50"] == 200.0 and one["latency_ms"]["p99"] == 300.0
+
+
+def test_every_other_round_runs_the_levels_in_reverse_so_a_steady_drift_cancels():
+    order = schedule([1, 8, 32], 4)
+    assert order == [1, 8, 32, 32, 8, 1, 1, 8, 32, 32, 8, 1]
+    places = {c: [i for i, x in enumerate(order) if x == c] for c in (1, 8, 32)}
+    assert {sum(p) / len(p) for p in places.values()} == {5.5}  # the same mean place in the run
+    assert schedule([1, 8], 1) == [1, 8]
 
 
 @pytest.mark.parametrize(
