@@ -43,7 +43,7 @@ def _tensor(name: str, elem_type: int, dims: tuple[str, str]) -> bytes:
 @functools.cache
 def matmul_integer_model() -> bytes:
     """The serialized onnx model c = MatMulInteger(a uint8 [m, k], b int8 [k, n]) int32 [m, n] (opset 13).
-    Written here field by field so that serving needs no `onnx` package: it is ~150 bytes."""
+    Written here field by field so that serving needs no `onnx` package: it is ~110 bytes."""
     node = _field(1, "a") + _field(1, "b") + _field(2, "c") + _field(4, "MatMulInteger")
     graph = (
         _field(1, node)

@@ -272,7 +272,7 @@ class Retriever:
         descs = [self.index.features(i)[2] for i in positions]
         if any(d is None for d in descs) or len(desc_q) * sum(len(d) for d in descs) > SMALL_PRODUCT:
             return {}, 0.0
-        found = match_mnn_ratio_many(desc_q, [np.asarray(d) for d in descs], vc.ratio)
+        found = match_mnn_ratio_many(desc_q, descs, vc.ratio)
         return dict(zip(positions, found)), (time.perf_counter() - t0) * 1e3 / len(positions)
 
     def rerank(

@@ -48,13 +48,14 @@ def match_mnn_ratio_many(desc0: np.ndarray, others: list, ratio: float = 0.85) -
     """match_mnn_ratio(desc0, d) for each d of others, from one product of desc0 with all of them: the
     same matches, in a few calls instead of a few per pair, which is what small sets cost (Nordland's
     32 x 64 frames: two dozen keypoints an image)."""
+    desc0, others = np.asarray(desc0), [np.asarray(d) for d in others]
     out = [np.zeros((0, 2), np.int64)] * len(others)
     used = [c for c, d in enumerate(others) if len(d) >= 2]
     if len(desc0) < 1 or not used:
         return out
     sizes = np.array([len(others[c]) for c in used])
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    desc1 = others[used[0]] if len(used) == 1 else np.concatenate([np.asarray(others[c]) for c in used])
+    desc1 = others[used[0]] if len(used) == 1 else np.concatenate([others[c] for c in used])
     if desc0.dtype == np.uint8 and desc1.dtype == np.uint8:
         close, shift = dot_uint8(desc0, desc1)  # close + shift[:, None] == a.b
         n0 = np.einsum("ij,ij->i", desc0, desc0, dtype=np.int32) - 2 * shift  # shift folded into |a|^2
