@@ -81,7 +81,7 @@ def detect(
         a, b = features[q], features[d]
         if conf.verifier == "xfeat":
             return xfeat_inliers(a.xfeat, b.xfeat)
-        return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # matched as float32 there
+        return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # uint8: the 8-bit products
 
     out = []
     queries = range(0, len(learned), conf.stride if stride is None else stride)
