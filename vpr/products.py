@@ -69,12 +69,17 @@ def _matmul_integer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _session().run(None, {"a": np.ascontiguousarray(a), "b": np.ascontiguousarray(b)})[0]
 
 
+def _small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b.T in float64 (exact for these integers), int32: for products below SMALL entries."""
+    return (a.astype(np.float64) @ b.astype(np.float64).T).astype(np.int32)
+
+
 def dot_uint8(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(p, shift) with p + shift[:, None] == a @ b.T exactly, for uint8 a [m, k] and b [n, k]: p int32
     [m, n], shift int32 [m]. The shift is a per-row constant (it never changes a row's order), so a
     caller that needs only its rows' order or differences adds it to what it keeps, not to all of p."""
     if a.shape[0] * b.shape[0] < SMALL:
-        return (a.astype(np.float64) @ b.astype(np.float64).T).astype(np.int32), np.zeros(len(a), np.int32)
+        return _small(a, b), np.zeros(len(a), np.int32)
     signed = (np.asarray(b) ^ np.uint8(0x80)).view(np.int8)  # b - 128
     return _matmul_integer(a, signed.T), 128 * a.sum(1, dtype=np.int32)
 
@@ -82,7 +87,7 @@ def dot_uint8(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def dot_int8(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b.T exactly, int32 [m, n], for int8 a [m, k] and b [n, k]."""
     if a.shape[0] * b.shape[0] < SMALL:
-        return (a.astype(np.float64) @ b.astype(np.float64).T).astype(np.int32)
+        return _small(a, b)
     shifted = (np.asarray(a) ^ np.int8(-128)).view(np.uint8)  # a + 128
     out = _matmul_integer(shifted, b.T)
     out -= 128 * b.sum(1, dtype=np.int32)[None, :]

@@ -236,8 +236,10 @@ class Retriever:
         desc_q = qf.desc if vc.mode == "descriptors" else None  # as stored: the 8-bit products
         words_q = OnceWords.of(qf.words) if vc.mode == "words" else qf.words  # one side, sorted once
         done = cache.verifications if cache is not None else {}
-        # small descriptor sets (a few dozen keypoints an image) are matched all in one product
-        ahead, ahead_ms = self._match_small(desc_q, [i for i in positions.tolist() if i not in done], vc)
+        # each candidate's features read once (views of the memory-mapped arrays); small descriptor sets
+        # (a few dozen keypoints an image) are matched all in one product
+        feats = {i: self.index.features(i) for i in positions.tolist() if i not in done}
+        ahead, ahead_ms = self._match_small(desc_q, {i: f[2] for i, f in feats.items()}, vc)
         for i in positions.tolist():
             if i in done:
                 out.append(done[i][0])
@@ -247,7 +249,7 @@ class Retriever:
                 out.append(None)
                 continue
             t_pair = time.perf_counter()
-            kpts, words, desc = self.index.features(i)
+            kpts, words, desc = feats[i]
             if vc.mode == "descriptors" and desc is None:
                 raise ConfigError("this index stores no descriptors; use verification mode 'words'")
             if i in ahead:
@@ -262,18 +264,18 @@ class Retriever:
             done[i] = (v, pair_ms)
         return out, spent
 
-    def _match_small(self, desc_q, positions: list[int], vc) -> tuple[dict[int, np.ndarray], float]:
-        """(position -> descriptor matches, the milliseconds a pair they cost) of the candidates at positions,
-        made in one product when the query's and their descriptors are few enough (SMALL_PRODUCT entries
-        in all); nothing otherwise, and each pair is matched on its own (verify_pair)."""
-        if desc_q is None or len(positions) < 2:
+    @staticmethod
+    def _match_small(desc_q, descs: dict[int, np.ndarray | None], vc) -> tuple[dict[int, np.ndarray], float]:
+        """(position -> descriptor matches, the milliseconds a pair they cost) of the candidates' descs
+        (position -> descriptors), made in one product when the query's and theirs are few enough
+        (SMALL_PRODUCT entries in all); nothing otherwise, and each pair is matched on its own (verify_pair)."""
+        if desc_q is None or len(descs) < 2 or any(d is None for d in descs.values()):
+            return {}, 0.0
+        if len(desc_q) * sum(len(d) for d in descs.values()) > SMALL_PRODUCT:
             return {}, 0.0
         t0 = time.perf_counter()
-        descs = [self.index.features(i)[2] for i in positions]
-        if any(d is None for d in descs) or len(desc_q) * sum(len(d) for d in descs) > SMALL_PRODUCT:
-            return {}, 0.0
-        found = match_mnn_ratio_many(desc_q, descs, vc.ratio)
-        return dict(zip(positions, found)), (time.perf_counter() - t0) * 1e3 / len(positions)
+        found = match_mnn_ratio_many(desc_q, list(descs.values()), vc.ratio)
+        return dict(zip(descs, found)), (time.perf_counter() - t0) * 1e3 / len(descs)
 
     def rerank(
         self,

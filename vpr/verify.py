@@ -72,7 +72,7 @@ def match_mnn_ratio_many(desc0: np.ndarray, others: list, ratio: float = 0.85) -
     best = _segment_argmax(close, starts, sizes)  # [m, candidates], columns of the whole product
     top = close[rows, best]
     close[rows, best] = lowest
-    second = close.max(1)[:, None] if len(used) == 1 else np.maximum.reduceat(close, starts, axis=1)
+    second = np.maximum.reduceat(close, starts, axis=1)  # each segment's best but one
     close[rows, best] = top
     # squared distances, exact integers, compared in float32 whichever product made them
     near, next_near = (np.maximum(n0[:, None] - x, 0).astype(np.float32) for x in (top, second))
