@@ -62,7 +62,8 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
     )
-    app.add_middleware(WriteAuthMiddleware, token=settings.api_token)  # outermost: before any body
+    # outside the body limit: a write without the token is refused before a byte of its body is read
+    app.add_middleware(WriteAuthMiddleware, token=settings.api_token)
     for router in (query.router, sequence.router, images.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
@@ -71,9 +72,8 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     def page() -> FileResponse:
         return FileResponse(STATIC / "index.html")
 
-    app.state.csp = csp(settings.tile_url)  # once: every answer carries it
     _add_error_handlers(app)
-    app.middleware("http")(_count_and_secure)
+    app.add_middleware(CountAndSecure, csp=csp(settings.tile_url))  # outermost of the app's own
     return app
 
 
@@ -146,16 +146,37 @@ def _add_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": str(exc)}, status_code=400)
 
 
-async def _count_and_secure(request: Request, call_next):
-    """Count the request for /metrics and set the security headers of the answer."""
-    response = await call_next(request)
-    route = request.scope.get("route")
-    state = getattr(request.app.state, "vpr", None)
-    if state is not None:
-        # only known methods and routes become metric labels: made-up ones must not grow /metrics
-        method = request.method if request.method in KNOWN_METHODS else "other"
-        state.metrics.count(method, getattr(route, "path", "unmatched"), response.status_code)
-    if not request.url.path.startswith(("/docs", "/redoc")):  # Swagger UI is the one page with a CDN
-        response.headers.setdefault("Content-Security-Policy", request.app.state.csp)
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-    return response
+class CountAndSecure:
+    """Pure ASGI middleware, outermost of the app's own: counts every answer for /metrics (method, route,
+    status) and sets the security headers of every page but the API docs (Swagger UI is the one page
+    with a CDN). A BaseHTTPMiddleware costs each request a task group, memory streams and a cancel scope
+    on the event loop, which every query's upload and answer share: 0.6-0.9 ms more CPU a request
+    (GET /healthz), all of it holding the GIL that the queries' threads need between native calls."""
+
+    def __init__(self, app, csp: str):
+        self.app = app
+        self.security = [
+            (b"content-security-policy", csp.encode("latin-1")),
+            (b"x-content-type-options", b"nosniff"),
+        ]
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        secure = not scope.get("path", "").startswith(("/docs", "/redoc"))
+
+        async def answer(message):
+            if message["type"] == "http.response.start":
+                if secure:  # the answer's own values win
+                    headers = message["headers"] = list(message.get("headers", ()))
+                    have = {name.lower() for name, _ in headers}
+                    headers.extend(h for h in self.security if h[0] not in have)
+                state = getattr(scope["app"].state, "vpr", None) if "app" in scope else None
+                if state is not None:
+                    # only known methods and routes become metric labels: made-up ones must not grow /metrics
+                    method = scope.get("method") if scope.get("method") in KNOWN_METHODS else "other"
+                    route = getattr(scope.get("route"), "path", "unmatched")
+                    state.metrics.count(method, route, message["status"])
+            await send(message)
+
+        await self.app(scope, receive, answer)

@@ -51,3 +51,18 @@ def test_favicon_and_map_tiles_only_from_the_configured_server(index_copy):
         )
     with pytest.raises(ValidationError, match=r"must be an http\(s\) URL template with \{z\}"):
         Settings(index="x", tile_url="tiles.example.org/{z}")
+
+
+def test_every_answer_but_the_api_docs_carries_the_security_headers_once_and_is_counted(client):
+    for path in ("/", "/v1/index", "/static/app.js", "/no/such/page"):
+        r = client.get(path)
+        assert r.headers.get_list("x-content-type-options") == ["nosniff"], path
+        assert len(r.headers.get_list("content-security-policy")) == 1, path
+        assert "default-src 'self'" in r.headers["content-security-policy"], path
+    assert "content-security-policy" not in client.get("/docs").headers  # Swagger UI loads from its CDN
+    bad = client.post("/v1/query", files={"image": ("q.jpg", b"not an image")})
+    assert bad.status_code == 415 and bad.headers["x-content-type-options"] == "nosniff"
+    text = client.get("/metrics").text
+    assert 'vpr_requests_total{method="GET",route="unmatched",status="404"} 1.0' in text
+    assert 'vpr_requests_total{method="POST",route="/v1/query",status="415"} 1.0' in text
+    assert 'vpr_requests_total{method="GET",route="/v1/index",status="200"} 1.0' in text
