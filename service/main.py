@@ -167,16 +167,19 @@ class CountAndSecure:
 
         async def answer(message):
             if message["type"] == "http.response.start":
-                if secure:  # the answer's own values win
-                    headers = message["headers"] = list(message.get("headers", ()))
-                    have = {name.lower() for name, _ in headers}
-                    headers.extend(h for h in self.security if h[0] not in have)
-                state = getattr(scope["app"].state, "vpr", None) if "app" in scope else None
-                if state is not None:
-                    # only known methods and routes become metric labels: made-up ones must not grow /metrics
-                    method = scope.get("method") if scope.get("method") in KNOWN_METHODS else "other"
-                    route = getattr(scope.get("route"), "path", "unmatched")
-                    state.metrics.count(method, route, message["status"])
+                self._started(scope, message, secure)
             await send(message)
 
         await self.app(scope, receive, answer)
+
+    def _started(self, scope, message: dict, secure: bool) -> None:
+        """The answer's start: its security headers (its own values win), its count."""
+        if secure:
+            headers = message["headers"] = list(message.get("headers", ()))
+            have = {name.lower() for name, _ in headers}
+            headers.extend(h for h in self.security if h[0] not in have)
+        state = getattr(scope["app"].state, "vpr", None) if "app" in scope else None
+        if state is not None:
+            # only known methods and routes become metric labels: made-up ones must not grow /metrics
+            method = scope.get("method") if scope.get("method") in KNOWN_METHODS else "other"
+            state.metrics.count(method, getattr(scope.get("route"), "path", "unmatched"), message["status"])
