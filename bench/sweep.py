@@ -11,6 +11,7 @@ weight of the local streams (BoVW = VLAD), on the four dev sets (and the swapped
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +41,7 @@ def sweep_set(index: Index, ds, radius_m: float, options: dict[str, dict], limit
     """name -> queries right at rank 1 (of the queries with a positive), for each setting."""
     r = Retriever(index)
     resolved = {name: r.options.with_overrides(o) for name, o in options.items()}
-    queries = ds.queries[:limit]
-    gt_set = type(ds)(ds.name, ds.format, ds.root, ds.database, queries, ds.place_tolerance)
-    positives = ground_truth(gt_set, radius_m)
-    ids = index.ids_of(np.arange(len(index)))
+    queries, positives, ids = truth(index, ds, radius_m, limit)
     right = dict.fromkeys(options, 0)
     counted = 0
     for q, pos in tqdm(list(zip(queries, positives)), desc=ds.name, unit="query"):
@@ -63,26 +61,41 @@ def sweep_set(index: Index, ds, radius_m: float, options: dict[str, dict], limit
     return {"queries": counted, **right}
 
 
-def bench_sweep(args) -> dict:
+def truth(index: Index, ds, radius_m: float, limit: int | None) -> tuple[list, list, np.ndarray]:
+    """(the first `limit` queries of ds, the database positions within radius_m of each, every database
+    image's id)."""
+    queries = ds.queries[:limit]
+    gt_set = type(ds)(ds.name, ds.format, ds.root, ds.database, queries, ds.place_tolerance)
+    return queries, ground_truth(gt_set, radius_m), index.ids_of(np.arange(len(index)))
+
+
+def cached_sets(args) -> Iterator[tuple[str, Index, object, float]]:
+    """(name, loaded index, dataset, radius) of each set of `bench.run quality` (--swapped: and the swapped
+    ones), on the indexes it caches under --work (built with the default configuration when missing)."""
     data = Path(args.data)
     sets = dev_sets(data)
     if not sets:
         raise SystemExit(f"no dev sets under {data}")
     if args.swapped:
         sets.update(swapped_sets(sets))
-    margins = tuple(float(m) for m in args.margins.split(","))
-    weights = tuple(float(w) for w in args.weights.split(","))
-    options = settings(margins, weights)
-    work = Path(args.work) / "quality"  # the indexes `bench.run quality` caches
-    rows = {}
     for name, (ds, radius) in sets.items():
-        idx = work / f"{name}.idx"
+        idx = Path(args.work) / "quality" / f"{name}.idx"
         if not (idx / "CURRENT").is_file():
             build.main(config.resolve("default"), ds, idx)
         with Index.load(idx) as index:
-            rows[name] = sweep_set(index, ds, radius, options, args.limit)
+            yield name, index, ds, radius
+
+
+def bench_sweep(args) -> dict:
+    margins = tuple(float(m) for m in args.margins.split(","))
+    weights = tuple(float(w) for w in args.weights.split(","))
+    options = settings(margins, weights)
+    rows = {
+        name: sweep_set(index, ds, radius, options, args.limit)
+        for name, index, ds, radius in cached_sets(args)
+    }
     print(table(rows, options))
-    (work / "sweep.json").write_text(json.dumps(rows, indent=2))
+    (Path(args.work) / "quality" / "sweep.json").write_text(json.dumps(rows, indent=2))
     return rows
 
 
