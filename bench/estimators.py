@@ -73,12 +73,12 @@ ESTIMATORS: dict[str, Fit] = {
 }
 
 
-def near_tie_pairs(index: Index, qf, order: list, conf: dict, spread) -> tuple[np.ndarray, list]:
+def near_tie_pairs(index: Index, qf, query_xfeat, order: list, conf: dict, spread) -> tuple[np.ndarray, list]:
     """(the near-ties' indices into the retrieval order's head, their (query pts, other pts, similarity)
-    along the XFeat mutual matches), as the tie-break sees them."""
+    along the XFeat mutual matches), as the tie-break sees them; query_xfeat: the query's (kpts, desc)."""
     positions, sims, sigma = head_similarities(index, qf, order, conf, spread)
     ties = near_ties(np.asarray(sims, float), sigma, conf["margin_sigma"])
-    kq, dq = index.xfeat.extractor()(qf.image)
+    kq, dq = query_xfeat
     pairs = []
     for i in ties.tolist():
         ko, do = index.xfeat_features(int(positions[i]))
@@ -113,7 +113,8 @@ def estimators_set(
         right_ids = set(ids[pos].tolist())
         qf, _ = r.encode(read_image(q.path))
         found = r.shortlist(qf, "fused", 50)
-        done = r.rerank(qf, found, 50, PairCache())
+        cache = PairCache()  # keeps the query's XFeat features when the tie-break extracts them
+        done = r.rerank(qf, found, 50, cache)
         top = done.matches[0].pos if done.matches else -1
         if not any(m.xfeat_inliers is not None for m in done.matches):  # no tie-break: every estimator agrees
             for name in estimators:
@@ -121,7 +122,7 @@ def estimators_set(
             continue
         tied += 1
         order = [SimpleNamespace(pos=int(p)) for p in found.positions]  # what the tie-break reorders
-        ties, pairs = near_tie_pairs(index, qf, order, conf, found.learned_spread)
+        ties, pairs = near_tie_pairs(index, qf, cache.query_xfeat, order, conf, found.learned_spread)
         picks = {}
         for name, fit in estimators.items():
             inliers = np.zeros(max(ties.tolist()) + 1, np.int64)
