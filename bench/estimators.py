@@ -35,20 +35,37 @@ Fit = Callable[[np.ndarray, np.ndarray, np.ndarray], int]  # (query pts, other p
 DEFAULT = "MAGSAC++ (default)"
 
 
-def _opencv(method: int, iters: int = int(RANSAC.max_iters), by_similarity: bool = False) -> Fit:
-    """A fundamental-matrix fit by one of OpenCV's estimators at the tie-break's threshold and confidence;
-    by_similarity: the matches best first (the order PROSAC samples in)."""
+def _best_first(p0: np.ndarray, p1: np.ndarray, sim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The matches in descending similarity (the order PROSAC samples in)."""
+    order = np.argsort(-sim, kind="stable")
+    return p0[order], p1[order]
+
+
+def _magsac(iters: int = int(RANSAC.max_iters), by_similarity: bool = False) -> Fit:
+    """The product's own fit (vpr.verify.ransac with the tie-break's options), at iters iterations;
+    by_similarity: the matches best first."""
+    conf = RANSAC if iters == RANSAC.max_iters else SimpleNamespace(**{**vars(RANSAC), "max_iters": iters})
+
+    def fit(p0: np.ndarray, p1: np.ndarray, sim: np.ndarray) -> int:
+        if by_similarity:
+            p0, p1 = _best_first(p0, p1, sim)
+        return ransac(p0, p1, np.stack([np.arange(len(p0))] * 2, axis=1), conf).num_inliers
+
+    return fit
+
+
+def _opencv(method: int) -> Fit:
+    """A fundamental-matrix fit by another of OpenCV's estimators (vpr.verify.ransac is MAGSAC++ only) at
+    the tie-break's threshold, confidence and iterations, the matches best first for PROSAC."""
 
     def fit(p0: np.ndarray, p1: np.ndarray, sim: np.ndarray) -> int:
         if len(p0) < 8:
             return 0
-        if by_similarity:
-            order = np.argsort(-sim, kind="stable")
-            p0, p1 = p0[order], p1[order]
+        if method == cv2.USAC_PROSAC:
+            p0, p1 = _best_first(p0, p1, sim)
+        args = (RANSAC.threshold_px, RANSAC.confidence, int(RANSAC.max_iters))
         try:
-            model, mask = cv2.findFundamentalMat(
-                np.float64(p0), np.float64(p1), method, RANSAC.threshold_px, RANSAC.confidence, iters
-            )
+            model, mask = cv2.findFundamentalMat(np.float64(p0), np.float64(p1), method, *args)
         except cv2.error:
             return 0
         return 0 if model is None or mask is None or model.shape != (3, 3) else int(mask.sum())
@@ -56,18 +73,12 @@ def _opencv(method: int, iters: int = int(RANSAC.max_iters), by_similarity: bool
     return fit
 
 
-def _default(p0: np.ndarray, p1: np.ndarray, sim: np.ndarray) -> int:
-    """The product's own fit (vpr.verify.ransac with the tie-break's options)."""
-    matches = np.stack([np.arange(len(p0))] * 2, axis=1)
-    return ransac(p0, p1, matches, RANSAC).num_inliers
-
-
 ESTIMATORS: dict[str, Fit] = {
-    DEFAULT: _default,
-    "MAGSAC++, 1,000 iterations": _opencv(cv2.USAC_MAGSAC, 1000),
-    "MAGSAC++, 500 iterations": _opencv(cv2.USAC_MAGSAC, 500),
-    "MAGSAC++, best matches first": _opencv(cv2.USAC_MAGSAC, by_similarity=True),
-    "PROSAC": _opencv(cv2.USAC_PROSAC, by_similarity=True),
+    DEFAULT: _magsac(),
+    "MAGSAC++, 1,000 iterations": _magsac(1000),
+    "MAGSAC++, 500 iterations": _magsac(500),
+    "MAGSAC++, best matches first": _magsac(by_similarity=True),
+    "PROSAC": _opencv(cv2.USAC_PROSAC),
     "USAC_FAST": _opencv(cv2.USAC_FAST),
     "GC-RANSAC (USAC_ACCURATE)": _opencv(cv2.USAC_ACCURATE),
 }
