@@ -53,6 +53,36 @@ async def _json(send, status: int, detail: str, headers: list | None = None) -> 
     await send({"type": "http.response.body", "body": body})
 
 
+COMPUTE_PATHS = ("/v1/query", "/v1/images")  # uploads that take a compute slot (the sequence routes too)
+
+
+class AdmissionMiddleware:
+    """Pure ASGI middleware: an upload to a route that computes is admitted before a byte of its body is
+    read, only while fewer than max_concurrency + max_queue such requests are admitted; the others get
+    503 from their headers. So the bodies held at once are at most that many times the body limit (150
+    uploads of 15 MB had taken the server from 345 to 1,830 MB, 82 of them read only to be refused)."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit, self.admitted = app, limit, 0
+
+    async def __call__(self, scope, receive, send):
+        if not (scope["type"] == "http" and scope.get("method") == "POST" and _computes(scope)):
+            return await self.app(scope, receive, send)
+        if self.admitted >= self.limit:
+            detail = f"overloaded: {self.admitted} uploads admitted; retry shortly"
+            return await _json(send, 503, detail, [(b"retry-after", b"1")])
+        self.admitted += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.admitted -= 1
+
+
+def _computes(scope) -> bool:
+    path = scope.get("path", "")
+    return any(path == p or path.startswith(p + "/") for p in COMPUTE_PATHS)
+
+
 class BodyLimitMiddleware:
     """Pure ASGI middleware: refuses by Content-Length at once, and counts streamed bytes otherwise."""
 

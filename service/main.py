@@ -21,11 +21,12 @@ from vpr.errors import BackendError, ImageError, StorageError, VprError
 from vpr.index import Index, writer_lock
 from vpr.log import logger
 from vpr.retrieval import Retriever
+from vpr.runtime import OutOfTime
 
 from . import memory
 from .config import Settings
 from .deps import MISSING_IMAGE
-from .limits import BodyLimitMiddleware, WriteAuthMiddleware
+from .limits import AdmissionMiddleware, BodyLimitMiddleware, WriteAuthMiddleware
 from .routers import images, query, sequence, system
 from .sessions import Sessions
 from .state import State
@@ -62,7 +63,9 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
     )
-    # outside the body limit: a write without the token is refused before a byte of its body is read
+    # outside the body limit: an upload beyond the queue is refused before a byte of its body is read ...
+    app.add_middleware(AdmissionMiddleware, limit=settings.max_concurrency + settings.max_queue)
+    # ... and so is a write without the token (outermost: it answers 401, not 503)
     app.add_middleware(WriteAuthMiddleware, token=settings.api_token)
     for router in (query.router, sequence.router, images.router, system.router):
         app.include_router(router)
@@ -140,6 +143,10 @@ def _add_error_handlers(app: FastAPI) -> None:
     async def storage_error(request: Request, exc: StorageError):
         logger.error("%s", exc)
         return JSONResponse({"detail": str(exc)}, status_code=507)
+
+    @app.exception_handler(OutOfTime)
+    async def out_of_time(request: Request, exc: OutOfTime):
+        return JSONResponse({"detail": str(exc)}, status_code=504, headers={"Retry-After": "5"})
 
     @app.exception_handler(VprError)
     async def vpr_error(request: Request, exc: VprError):

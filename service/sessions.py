@@ -53,6 +53,8 @@ class Sessions:
             return sid, session
 
     def get(self, sid: str) -> Session:
+        """The open session sid (404 otherwise). Looking it up does not renew it: only an answered frame
+        does (touch), so frames that fail (an empty upload, a bad image) cannot hold a session open."""
         with self._lock:
             self._expire()
             session = self._open.get(sid)
@@ -60,8 +62,12 @@ class Sessions:
                 raise HTTPException(
                     404, f"no open session {sid!r} (closed, idle for over {self.ttl_s:g} s, or never opened)"
                 )
-            session.last_used = time.monotonic()
             return session
+
+    def touch(self, session: Session) -> None:
+        """A frame of session was answered: its idle time starts again."""
+        with self._lock:
+            session.last_used = time.monotonic()
 
     def close(self, sid: str) -> None:
         with self._lock:

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from fastapi import HTTPException
 from fastapi.concurrency import run_in_threadpool
 
+from vpr import runtime
 from vpr.index import Index
 from vpr.retrieval import Retriever
 
@@ -97,11 +99,14 @@ class State:
     thumbnails: LRU = field(default_factory=LRU)
     trimmed_at: float = float("-inf")  # loop time of the last malloc trim
 
-    async def compute(self, fn, what: str):
+    async def compute(self, fn, what: str, committing: threading.Event | None = None):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
         max_concurrency + max_queue, 504 past the request timeout, which counts the time waiting for a
         slot as well as computing. A timed-out computation keeps its slot until its thread really ends,
-        so the work in flight never exceeds max_concurrency."""
+        so the work in flight never exceeds max_concurrency; its stages see the deadline (vpr.runtime)
+        and stop at the next one. committing: set by fn when it starts a durable change (an addition),
+        which is then awaited to its end and answered as it ended, never 504 once it may have committed;
+        fn checks the deadline after setting it, so a change that starts too late is never made."""
         if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
             raise HTTPException(
                 503,
@@ -125,7 +130,9 @@ class State:
             self.pending -= 1
             raise
 
-        def finished(_) -> None:  # on the event loop, when the thread is really done
+        def finished(done) -> None:  # on the event loop, when the thread is really done
+            if not done.cancelled():
+                done.exception()  # retrieved: a request answered 504 ends quietly (vpr.runtime.OutOfTime)
             self.slots.release()
             self.pending -= 1
             now = loop.time()
@@ -133,11 +140,17 @@ class State:
                 self.trimmed_at = now  # idle again: what the burst decoded goes back, off the event loop
                 loop.run_in_executor(None, memory.trim)
 
-        work = asyncio.ensure_future(run_in_threadpool(fn))
+        def bounded():  # every stage inside sees what is left of the request's budget (vpr.runtime)
+            with runtime.deadline(time.monotonic() + max(0.0, deadline - loop.time())):
+                return fn()
+
+        work = asyncio.ensure_future(run_in_threadpool(bounded))
         work.add_done_callback(finished)
         try:
             return await asyncio.wait_for(asyncio.shield(work), max(0.0, deadline - loop.time()))
         except TimeoutError:
+            if committing is not None and committing.is_set():
+                return await work  # it may have committed: answer what really happened
             raise HTTPException(
                 504, f"{what} exceeded the time budget of {self.settings.request_timeout_s} s"
             ) from None

@@ -2,6 +2,7 @@
 checked by name; and what they change in a query without rebuilding anything."""
 
 import json
+import re
 
 import pytest
 
@@ -35,17 +36,45 @@ def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
     [
         ({"tiebreak": {"margin_sigma": -1}}, "query.tiebreak.margin_sigma"),
         ({"fusion": {"k": 0}}, "query.fusion.k"),
-        ({"bovw_max_postings": -1}, "query.bovw_max_postings must be an integer >= 0"),
+        ({"bovw_max_postings": -1}, "query.bovw_max_postings must be an integer from 0 to 100000000"),
         ({"fusion": {"weights": {"bovw": -0.1}}}, "query.fusion.weights.bovw"),
         ({"fusion": {"weights": {"sift": 1}}}, "unknown query key 'sift'"),
         ({"decisive": 2}, "unknown query key 'decisive'"),
         ({"verification": {"model": "affine"}}, "unknown geometric model 'affine'"),
         ({"tiebreak": 3}, "query.tiebreak"),
+        # the attack pass's 500s and silently accepted nonsense (issue 41): each a one-line ConfigError
+        ({"fusion": {"weights": 5}}, "query.fusion.weights must be an object"),
+        ({"verification": {"max_iters": "abc"}}, "query.verification.max_iters must be an integer"),
+        (
+            {"verification": {"max_iters": 30_000_000}},
+            "query.verification.max_iters must be an integer from 1 to 10000",
+        ),
+        ({"verification": {"ratio": "x"}}, "query.verification.ratio must be a number > 0 and <= 1"),
+        ({"verification": {"ratio": 1e308}}, "query.verification.ratio must be a number > 0 and <= 1"),
+        ({"verification": {"min_inliers": "a"}}, "query.verification.min_inliers must be an integer"),
+        ({"verification": {"min_inliers": None}}, "query.verification.min_inliers must be an integer"),
+        ({"verification": {"min_inliers": 1.5}}, "query.verification.min_inliers must be an integer"),
+        ({"verification": {"confidence": -1}}, "query.verification.confidence must be a number > 0"),
+        ({"verification": {"model": ["x"]}}, "unknown geometric model ['x']"),
+        ({"verification": 5}, "query.verification must be an object"),
+        ({"pose": {"threshold_px": 1e308}}, "query.pose.threshold_px must be a number > 0 and <= 100"),
+        ({"pose": {"threshold_px": -1}}, "query.pose.threshold_px must be a number > 0"),
+        ({"pose": {"threshold_px": "x"}}, "query.pose.threshold_px must be a number > 0"),
+        ({"pose": {"iterations": 300_000}}, "query.pose.iterations must be an integer from 1 to 10000"),
+        ({"tiebreak": {"candidates": 10_000}}, "query.tiebreak.candidates must be an integer from 2 to 50"),
     ],
 )
 def test_a_bad_option_is_refused_by_name(bad, message):
-    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+    with pytest.raises(ConfigError, match="^" + re.escape(message)):
         options.resolve(bad)
+
+
+def test_nesting_depth_is_measured_without_recursion():
+    deep = []
+    for _ in range(5000):
+        deep = [deep]
+    assert options.depth(deep) == options.MAX_DEPTH + 1  # stops counting past the limit
+    assert options.depth({"a": {"b": [1]}}) == 3 and options.depth(5) == 0
 
 
 def test_the_verification_mode_auto_is_resolved_from_the_index():

@@ -52,18 +52,28 @@ def require(ok: bool, key: str, value, what: str) -> None:
         raise ConfigError(f"{key} must be {what}, got {value!r}")
 
 
-def int_rule(lo: int):
-    """A check_rules rule: an integer >= lo."""
-    return lambda v: is_int(v, lo), f"an integer >= {lo}"
+def int_rule(lo: int, hi: int | None = None):
+    """A check_rules rule: an integer >= lo (and <= hi when hi is given: a bound on what it costs)."""
+    what = f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}"
+    return lambda v: is_int(v, lo) and (hi is None or v <= hi), what
 
 
-def number_rule(lo: float, hi: float | None = None, open_lo: bool = False):
-    """A check_rules rule: a number >= lo (> lo with open_lo), < hi when hi is given."""
-    what = f"a number {'>' if open_lo else '>='} {lo}" + (f" and < {hi}" if hi is not None else "")
+def number_rule(lo: float, hi: float | None = None, open_lo: bool = False, closed_hi: bool = False):
+    """A check_rules rule: a number >= lo (> lo with open_lo), < hi when hi is given (<= with closed_hi)."""
+    what = f"a number {'>' if open_lo else '>='} {lo}"
+    what += f" and {'<=' if closed_hi else '<'} {hi}" if hi is not None else ""
     return (
-        lambda v: is_number(v, lo) and (v > lo or not open_lo) and (hi is None or v < hi),
+        lambda v: (
+            is_number(v, lo) and (v > lo or not open_lo) and (hi is None or v < hi or (closed_hi and v == hi))
+        ),
         what,
     )
+
+
+def one_of_rule(names) -> tuple:
+    """A check_rules rule: one of the strings names."""
+    names = tuple(names)
+    return lambda v: isinstance(v, str) and v in names, f"one of {{{','.join(names)}}}"
 
 
 FLAG_RULE = (lambda v: isinstance(v, bool), "true or false")

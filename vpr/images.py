@@ -59,15 +59,48 @@ def open_header(source) -> Image.Image:
     return Image.open(source)
 
 
+# what decoding does, bounded beside what the header claims: a progressive JPEG is decoded once per scan
+# (ordinary encoders write up to ~12; 12,000 scans of end-of-band runs kept cv2.imdecode busy for 114 s),
+# and a TIFF tile is decoded whole whatever the image's size (a 100 x 100 TIFF holding a 16384 x 16000
+# tile took 3.7 s and 1 GB)
+MAX_JPEG_SCANS = 100
+TILE_SLACK = 16  # TIFF tiles are multiples of 16 px and may overhang the image by less than a tile
+
+
 def image_size(data: bytes, source: str = "image") -> tuple[int, int]:
-    """(width, height) read from the header only, so a decompression bomb is never decoded."""
+    """(width, height) read from the header only, so a decompression bomb is never decoded; a header
+    whose decoding would cost far more than its size says (check_decode_cost) is refused too."""
     try:
         with open_header(io.BytesIO(data)) as im:
+            check_decode_cost(im, data, source)
             return im.size
     except UnidentifiedImageError:
         raise ImageError(f"{source}: not a readable image (unknown or unsupported format)") from None
     except (OSError, ValueError) as exc:
         raise ImageError(f"{source}: not a readable image ({exc})") from None
+
+
+def check_decode_cost(im: Image.Image, data: bytes, source: str) -> None:
+    """ImageError (413) when decoding im would do far more work than its pixel count: more JPEG scans
+    than MAX_JPEG_SCANS (every SOS marker, the EXIF thumbnail's included: entropy-coded data never holds
+    one), or a TIFF tile or strip larger than the image it belongs to (padded to whole 16-px tiles)."""
+    if im.format == "JPEG":
+        scans = data.count(b"\xff\xda")
+        if scans > MAX_JPEG_SCANS:
+            raise ImageError(
+                f"{source}: a JPEG of {scans} scans (the limit is {MAX_JPEG_SCANS}; encoders write ~10)", 413
+            )
+    elif im.format == "TIFF":
+        w, h = im.size
+        tags = getattr(im, "tag_v2", {})
+        tile_w, tile_h = int(tags.get(322, 0) or 0), int(tags.get(323, 0) or 0)  # TileWidth, TileLength
+        pad = lambda n: -(-max(n, 1) // TILE_SLACK) * TILE_SLACK
+        if (tile_w or tile_h) and (tile_w > pad(w) or tile_h > pad(h)):
+            raise ImageError(
+                f"{source}: a TIFF of {w}x{h} pixels with {tile_w}x{tile_h} tiles (a tile larger than its "
+                "image is refused)",
+                413,
+            )
 
 
 def decode_image(

@@ -55,25 +55,28 @@ default_conf = {
     "pose": dict(pose_default),
 }
 
+# every option's type and range (README, "Query options"); the upper bounds bound what a query may cost,
+# since any anonymous request can set them (pose iterations run once per focal step searched)
 RULES = {
-    "fusion.k": number_rule(0, open_lo=True),
-    "fusion.plain_k": number_rule(0, open_lo=True),
-    "fusion.depth": int_rule(1),
-    "bovw_max_postings": int_rule(0),
-    "decisive_ratio": number_rule(1),
-    "consistent_m": number_rule(0),
+    "fusion.k": number_rule(0, 1e6, open_lo=True, closed_hi=True),
+    "fusion.plain_k": number_rule(0, 1e6, open_lo=True, closed_hi=True),
+    "fusion.depth": int_rule(1, 1000),
+    "bovw_max_postings": int_rule(0, 100_000_000),
+    "decisive_ratio": number_rule(1, 1e6, closed_hi=True),
+    "consistent_m": number_rule(0, 1e7, closed_hi=True),
     "tiebreak.enabled": FLAG_RULE,
     "tiebreak.overlap": FLAG_RULE,
-    "tiebreak.candidates": int_rule(2),
+    "tiebreak.candidates": int_rule(2, 50),
     "tiebreak.margin_sigma": number_rule(0, 100),
-    "tiebreak.min_inliers": int_rule(1),
-    "pose.candidates": int_rule(1),
-    "pose.threshold_px": number_rule(0, open_lo=True),
-    "pose.min_inliers": int_rule(4),
-    "pose.iterations": int_rule(1),
-    "pose.focal_prior": number_rule(0, open_lo=True),
+    "tiebreak.min_inliers": int_rule(1, 100_000),
+    "pose.candidates": int_rule(1, 50),
+    "pose.threshold_px": number_rule(0, 100, open_lo=True, closed_hi=True),
+    "pose.min_inliers": int_rule(4, 100_000),
+    "pose.iterations": int_rule(1, 10_000),
+    "pose.focal_prior": number_rule(0, 10, open_lo=True, closed_hi=True),
     "pose.focal_search": FLAG_RULE,
 }
+MAX_DEPTH = 8  # nesting of a call's options: the sections are at most 3 deep
 
 
 def canonical(overrides: dict | None) -> dict:
@@ -133,11 +136,33 @@ def check(conf: dict) -> dict:
     except ConfigError as exc:
         raise ConfigError(f"query.{exc}") from None
     weights = conf["fusion"]["weights"]
+    if not isinstance(weights, dict):
+        raise ConfigError(f"query.fusion.weights must be an object of stream weights, got {weights!r}")
     for name, w in weights.items():
-        if not is_number(w, 0):
-            raise ConfigError(f"query.fusion.weights.{name} must be a number >= 0, got {w!r}")
-    verify_conf(conf["verification"])
+        if name not in STREAMS:
+            raise ConfigError(f"unknown query.fusion.weights stream {name!r}; valid: {sorted(STREAMS)}")
+        if not is_number(w, 0) or w > 1e6:
+            raise ConfigError(f"query.fusion.weights.{name} must be a number from 0 to 1e6, got {w!r}")
+    if not isinstance(conf["verification"], dict):
+        raise ConfigError(f"query.verification must be an object, got {conf['verification']!r}")
+    try:
+        verify_conf(conf["verification"])
+    except ConfigError as exc:
+        raise ConfigError(f"query.{exc}" if str(exc).startswith("verification.") else str(exc)) from None
     return conf
+
+
+def depth(value, limit: int = MAX_DEPTH) -> int:
+    """How deeply value's objects and lists nest (counted up to limit + 1, never recursing past it)."""
+    stack, deepest = [(value, 1)], 0
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (dict, list)):
+            deepest = max(deepest, d)
+            if d > limit:
+                return d
+            stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return deepest
 
 
 def resolve(*layers: dict | None, index_facts: tuple[int, bool] = (0, False)) -> QueryOptions:

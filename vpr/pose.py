@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from .colmap import camera_centre, feature_scale, quaternion, to_colmap
+from .runtime import check_deadline
 from .verify import match_mnn_ratio
 
 default_conf = {
@@ -214,6 +215,7 @@ def localize(index, qkpts, qdesc, positions, camera: Intrinsics, conf: dict, rat
         focals = [camera.f * s for s in FOCAL_STEPS]
     best, best_f = None, camera.f
     for f in focals:
+        check_deadline("the pose's next focal length")  # a request out of time stops between PnP runs
         res = _pnp(p2, p3, camera.K(f), conf)
         if res is not None and (best is None or (res[0].sum(), -res[3]) > (best[0].sum(), -best[3])):
             best, best_f = res, f

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import products
 from .errors import ConfigError
 from .fusion import rrf
 from .images import DEFAULT_MAX_PIXELS, decode_image
@@ -22,7 +23,7 @@ from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
 from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
-from .runtime import query_blas_threads
+from .runtime import check_deadline, query_blas_threads, remaining_ms
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import OnceWords, Verification, match_mnn_ratio_many, ransac, verify_pair
 
@@ -131,6 +132,7 @@ class Retriever:
 
     def __init__(self, index: Index, options: dict | None = None, time_budget_ms: float = 5000.0):
         query_blas_threads()
+        products.kernel()  # checked and chosen now (logged), not inside the first query's budget
         self.index = index
         facts = (index.books.bovw.size, index.local.desc is not None)
         self.options: QueryOptions = resolve(index.conf["query"], options, index_facts=facts)
@@ -231,7 +233,7 @@ class Retriever:
         vc = self._opts(options).verification
         out: list[Verification | None] = []
         spent = 0.0
-        budget = self.time_budget_ms if budget_ms is None else budget_ms
+        budget = min(self.time_budget_ms if budget_ms is None else budget_ms, remaining_ms())
         t0 = time.perf_counter()
         desc_q = qf.desc if vc.mode == "descriptors" else None  # as stored: the 8-bit products
         words_q = OnceWords.of(qf.words) if vc.mode == "words" else qf.words  # one side, sorted once
@@ -317,7 +319,7 @@ class Retriever:
             if win is not None:
                 matches.insert(0, matches.pop(win))
             elif ties:
-                left = max(0.0, self.time_budget_ms - verify_ms)
+                left = max(0.0, min(self.time_budget_ms - verify_ms, remaining_ms()))
                 break_ties(self.index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left)
         finally:
             finish_query_xfeat(cache)  # work started ahead ends with the query, needed or not (or failed)
@@ -346,6 +348,7 @@ class Retriever:
             raise ConfigError("top_k and shortlist must be >= 1")
         method, opts = method_name(method), self._opts(options)
         qf, timings = self.encode(image)
+        check_deadline("the shortlist")
         t0 = time.perf_counter()
         depth = max(shortlist, top_k) if rerank else top_k
         found = self.shortlist(qf, method, depth, stage, prior, opts)
@@ -364,6 +367,7 @@ class Retriever:
             reason = "the index has no positions (lat/lon): it answers similar images, never a position"
         found_pose, why = None, None
         if pose:
+            check_deadline("the pose")
             t0 = time.perf_counter()
             positions = [m.pos for m in matches]
             found_pose, why = self.pose(
@@ -404,6 +408,7 @@ class Retriever:
         **kw,
     ) -> QueryResult:
         image, decode_ms = self.decode(data, source, max_pixels, allowed)
+        check_deadline("feature extraction")
         if kw.get("pose"):
             kw.setdefault("exif", data)
         res = self.query(image, **kw)

@@ -5,9 +5,43 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import ConfigError
+from .errors import ConfigError, VprError
+
+_local = threading.local()
+
+
+class OutOfTime(VprError):
+    """The calling request's deadline passed (vpr.runtime.deadline): its work stops at the next stage."""
+
+
+@contextmanager
+def deadline(at: float | None):
+    """Work on this thread inside the block must end by time.monotonic() == at (None: no deadline): each
+    stage's own budget is capped by what is left (remaining_ms), and check_deadline ends it when none is.
+    The service sets one per request, so a request answered 504 gives its compute slot back promptly."""
+    before = getattr(_local, "deadline", None)
+    _local.deadline = at
+    try:
+        yield
+    finally:
+        _local.deadline = before
+
+
+def remaining_ms() -> float:
+    """Milliseconds left before this thread's deadline (inf without one)."""
+    at = getattr(_local, "deadline", None)
+    return float("inf") if at is None else (at - time.monotonic()) * 1e3
+
+
+def check_deadline(stage: str) -> None:
+    """OutOfTime when this thread's deadline has passed (before `stage`)."""
+    if remaining_ms() <= 0:
+        raise OutOfTime(f"out of the request's time budget before {stage}")
 
 
 def onnx_session(path: Path, threads: int | None, missing: str):

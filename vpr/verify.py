@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, check_rules, int_rule, number_rule
 from .products import dot_uint8
 from .registry import Registry, merge_conf
 
@@ -24,13 +24,30 @@ default_conf = {
 }
 
 
+# every value's type and range; the upper bounds bound what one pair costs (a request cannot ask for
+# 30 million RANSAC iterations: at 10,000 one pair of 2,000 matches stays well under a second)
+MAX_ITERS = 10_000
+RULES = {
+    "threshold_px": number_rule(0, 100, open_lo=True, closed_hi=True),
+    "max_iters": int_rule(1, MAX_ITERS),
+    "confidence": number_rule(0, 1, open_lo=True, closed_hi=True),
+    "ratio": number_rule(0, 1, open_lo=True, closed_hi=True),
+    "min_inliers": int_rule(1, 100_000),
+}
+
+
 def verify_conf(conf: dict | None = None) -> SimpleNamespace:
-    """Defaults merged with conf; unknown keys or values fail with the valid ones."""
+    """Defaults merged with conf; unknown keys or values fail with the valid ones, and every value must
+    be of its type and range (RULES)."""
     out = merge_conf(default_conf, conf, "verification")
-    if out.model not in MIN_MATCHES:
+    if not isinstance(out.model, str) or out.model not in MIN_MATCHES:
         raise ConfigError(f"unknown geometric model {out.model!r}; valid: {{{','.join(MIN_MATCHES)}}}")
-    if out.mode not in MODES:
+    if not isinstance(out.mode, str) or out.mode not in MODES:
         raise ConfigError(f"unknown matching mode {out.mode!r}; valid: {{{','.join(MODES)}}}")
+    try:
+        check_rules(vars(out), RULES)
+    except ConfigError as exc:
+        raise ConfigError(f"verification.{exc}") from None
     return out
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Header, HTTPException, Path, Query, UploadFile
@@ -10,6 +11,7 @@ from fastapi.responses import Response
 from vpr.errors import ImageError
 from vpr.images import thumbnail_jpeg
 from vpr.index import additions
+from vpr.runtime import check_deadline
 
 from ..deps import StateDep, WriterDep, read_upload
 from ..schemas import AddedOut, ImageOut, errors
@@ -46,6 +48,8 @@ async def add_image(
     if (lat is None) != (lon is None):
         raise HTTPException(422, "give both lat and lon, or neither (then the EXIF GPS is used)")
 
+    committing = threading.Event()
+
     def run() -> dict:
         source = image.filename or "upload"
         new = additions.prepare(
@@ -63,10 +67,12 @@ async def add_image(
         with state.lock.write():
             if (earlier := _earlier_answer(state, idempotency_key)) is not None:
                 return earlier  # the same key raced in while this one computed
+            committing.set()  # from here the answer waits for the outcome (State.compute) ...
+            check_deadline("the addition is written")  # ... and an addition out of time is never made
             image_id = state.index.add_prepared(new, data)
         return {"id": image_id, "num_keypoints": len(new.features.kpts)}
 
-    return await state.compute(run, "addition")
+    return await state.compute(run, "addition", committing)
 
 
 def _earlier_answer(state, key: str | None) -> dict | None:

@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, UploadFile
 
+from vpr.options import MAX_DEPTH, depth
 from vpr.retrieval import METHOD_ALIASES, METHODS, SHORTLIST, TOP_K
 from vpr.search import PRIOR_RADIUS_M
 from vpr.serialize import result_to_dict
@@ -82,6 +83,10 @@ def _options(text: str | None) -> dict | None:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
         raise HTTPException(422, f"options: not valid JSON ({exc})") from None
+    except RecursionError:
+        value = None
+    if value is None or depth(value) > MAX_DEPTH:
+        raise HTTPException(422, f"options: nested more than {MAX_DEPTH} levels deep") from None
     if not isinstance(value, dict):
         raise HTTPException(422, "options: expected a JSON object of query options")
     return value

@@ -117,7 +117,9 @@ async def session_frame(
             out = _frame(state, stream, data, image.filename or "frame", top_k)
             return {**out, "restarted": restarted}
 
-    return await state.compute(run, "frame")
+    out = await state.compute(run, "frame")
+    state.sessions.touch(session)  # only an answered frame renews the session
+    return out
 
 
 @router.delete("/sessions/{sid}", status_code=204, responses=errors(404))

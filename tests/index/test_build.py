@@ -184,10 +184,21 @@ def test_a_rebuild_onto_unfolded_live_changes_is_refused_then_discards_them_with
     assert cli(["index", str(city), "--out", str(out), "--no-cnn", "--preset", "small"]) == 2
     last = capsys.readouterr().err.splitlines()[-1]
     assert last.startswith("vpr: error: ") and "`vpr compact" in last and "--discard-changes" in last
-    # after compaction the rebuild goes through, and sequence numbers and ids go on
+    # after compaction a rebuild from a dataset without the addition, or with the removed photo, would
+    # drop acknowledged changes (issue 41): refused, naming them; --discard-changes does it on purpose
     assert cli(["compact", str(out)]) == 0
+    ds.database = first + rest
+    refused = (
+        r"v0003 holds 1 addition\(s\) and 1 removal\(s\) that the dataset does not have \(e\.g\. id 17\)"
+    )
+    with pytest.raises(VprIndexError, match=refused):
+        build.main(conf, ds, out, workers=1)
     ds.database = first
-    build.main(conf, ds, out, workers=1)
+    with pytest.raises(VprIndexError, match=r"1 addition\(s\) and 0 removal\(s\) that the dataset does not"):
+        build.main(conf, ds, out, workers=1)
+    with Index.load(out) as index:
+        assert index.version == "v0003" and index.get(17)["name"] == photo.name
+    build.main(conf, ds, out, workers=1, discard_changes=True)
     with Index.load(out) as index:
         assert [int(i) for i in index.images.ids] == list(range(12)) and index.next_id() == 18
         assert index.manifest["folded_seq"] == 3  # 1 discarded, then one add and one rm

@@ -1,5 +1,8 @@
 """vpr.index.live: the write-ahead log (checksums, torn tails, sequence numbers across compaction)."""
 
+import json
+import re
+
 import pytest
 
 from tests.helpers import add_features
@@ -106,9 +109,9 @@ def test_a_repeated_line_is_applied_once_and_a_reused_sequence_number_is_refused
     log.write_bytes(remove2 + b"\n")  # the old line back after compaction: inert, never re-applied
     with Index.load(index_copy) as index:
         assert index.get(2) is None and len(index) == 39 and index.num_added == 0
-    other = encode_record({"seq": 7, "op": "remove", "id": 5})
-    log.write_bytes(other + b"\n" + encode_record({"seq": 7, "op": "remove", "id": 6}) + b"\n")
-    with pytest.raises(VprIndexError, match="line 2 reuses sequence number 7 for another change"):
+    other = encode_record({"seq": 2, "op": "remove", "id": 5})
+    log.write_bytes(other + b"\n" + encode_record({"seq": 2, "op": "remove", "id": 6}) + b"\n")
+    with pytest.raises(VprIndexError, match="line 2 reuses sequence number 2 for another change"):
         Index.load(index_copy)
 
 
@@ -189,3 +192,87 @@ def test_a_compaction_that_runs_out_of_space_names_the_file_and_leaves_the_index
     assert cli(["compact", str(index_copy)]) == 2
     with Index.load(index_copy) as index:
         assert index.get(2) is None and index.live.seq == 1  # the logged removal is still there
+
+
+@pytest.fixture()
+def logged(index_copy, city):
+    """index_copy with 4 acknowledged additions and 2 removals (one of an addition): 6 log lines."""
+    img = read_image(load_dataset(city).queries[0].path)
+    with Index.load(index_copy) as index:
+        qf = Retriever(index).encode(img)[0]
+        added = [add_features(index, qf, f"added{i}.jpg") for i in range(4)]
+        assert index.remove(added[1]) and index.remove(5)
+    return index_copy, added
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda data: b"", "the log ends at sequence number 0 but 6 was acknowledged (6 acknowledged"),
+        (lambda data: data.split(b"\n")[0] + b"\n", "ends at sequence number 0 but 6 was acknowledged"),
+        (lambda data: data[: len(data) // 2], "acknowledged change(s) missing: the log was emptied, cut"),
+        (lambda data: None, "the log ends at sequence number 0 but 6 was acknowledged"),
+    ],
+    ids=["emptied", "header only", "cut at half", "missing"],
+)
+def test_a_log_that_lost_acknowledged_changes_refuses_to_load(logged, damage, message):
+    """Issue 41: an emptied or header-only log had lost 103 additions silently, a log cut at 50% 59 of them
+    with only a torn-line warning; the mark outside the log now says how many are gone."""
+    index_copy, _ = logged
+    log = index_copy / "live" / "wal.log"
+    data = damage(log.read_bytes())
+    log.unlink() if data is None else log.write_bytes(data)
+    with pytest.raises(VprIndexError, match=re.escape(message)):
+        Index.load(index_copy)
+
+
+def test_a_line_deleted_from_the_middle_is_a_gap_that_names_itself(logged):
+    index_copy, _ = logged
+    log = index_copy / "live" / "wal.log"
+    lines = log.read_bytes().split(b"\n")
+    log.write_bytes(b"\n".join(lines[:3] + lines[4:]))  # the header, seq 1-2, then seq 4...
+    with pytest.raises(
+        VprIndexError, match=r"line 4: sequence number 4 where 3 was expected: 1 change\(s\) missing"
+    ):
+        Index.load(index_copy)
+
+
+def test_without_its_format_line_the_log_still_needs_every_checksum(logged):
+    """Issue 41: deleting the format line turned the CRC rule off, so an edited removal loaded silently."""
+    index_copy, _ = logged
+    log = index_copy / "live" / "wal.log"
+    lines = log.read_bytes().split(b"\n")
+    log.write_bytes(b"\n".join(lines[1:]))
+    with pytest.raises(VprIndexError, match="the log's format line is missing"):
+        Index.load(index_copy)
+    edited = [parse_record(ln, "x") for ln in lines[1:-1]]
+    edited[-1]["id"] = 7  # the removal of #5 moved to #7, written without its crc
+    body = [encode_record(op) for op in edited[:-1]] + [json.dumps(edited[-1]).encode()]
+    log.write_bytes(lines[0] + b"\n" + b"\n".join(body) + b"\n")
+    with pytest.raises(VprIndexError, match="line 7 has no checksum"):
+        Index.load(index_copy)
+
+
+def test_ids_are_never_handed_out_twice_even_when_files_outlive_their_log_line(logged, city, vpr_log):
+    """Issue 41: with wal.log missing, id 40 was handed out again over the acknowledged addition's files.
+    A feature file with no log line (written, never acknowledged) is reported and its id skipped."""
+    index_copy, added = logged
+    feats = index_copy / "live" / "feats"
+    stray = feats / f"{added[-1] + 3}.npz"
+    stray.write_bytes((feats / f"{added[0]}.npz").read_bytes())
+    img = read_image(load_dataset(city).queries[0].path)
+    with Index.load(index_copy) as index:
+        assert "1 feature file(s) with no log line (e.g. feats/" in vpr_log.text
+        new = add_features(index, Retriever(index).encode(img)[0], "new.jpg")
+    assert new == added[-1] + 4 and stray.is_file()
+    with Index.load(index_copy) as index:
+        assert index.get(new)["name"] == "new.jpg" and index.get(added[0])["name"] == "added0.jpg"
+
+
+def test_compaction_keeps_the_mark_consistent(logged):
+    index_copy, added = logged
+    compact(index_copy)
+    assert (index_copy / "live" / "wal.log").read_bytes() == b""
+    with Index.load(index_copy) as index:  # an empty log after compaction is complete: nothing lost
+        assert index.get(added[0]) is not None and index.get(5) is None
+        assert index.next_id() == added[-1] + 1

@@ -48,6 +48,8 @@ def json_option(text: str | None, flag: str) -> dict:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
         raise VprError(f"{flag}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise VprError(f"{flag}: nested too deeply") from None
     if not isinstance(value, dict):
         raise VprError(f"{flag}: expected a JSON object, e.g. '{{\"epochs\": 4}}'")
     return value

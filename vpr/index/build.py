@@ -69,7 +69,7 @@ def main(
     scene_model = read_model(sfm) if sfm is not None else None  # a bad model fails before any work
     inputs = inputs_key(conf, dataset, vocabulary, model, sfm)
     with writer_lock(out, "vpr index", new=True):
-        lineage = Lineage.of(out, discard_changes)
+        lineage = Lineage.of(out, discard_changes, dataset.database)
         current = store.version_with_inputs(out, inputs)
         if current is not None and not force:
             logger.info(
@@ -91,6 +91,23 @@ def main(
             runner.close()
         lineage.empty_log(out)
         return version
+
+
+def _refuse_dropping(out: Path, version: Path, changes: dict, held: list[tuple[int, str]], database) -> None:
+    """VprIndexError when a rebuild from database would drop additions that version holds (held: its
+    (id, path) rows; made through the service or `vpr images`, then compacted) or bring back images
+    removed from it."""
+    paths = {str(Path(im.path).resolve()) for im in database}
+    added = set(changes.get("added", []))
+    dropped = sorted(i for i, p in held if i in added and (not p or str(Path(p).resolve()) not in paths))
+    back = sorted(p for p in changes.get("removed_paths", []) if str(Path(p).resolve()) in paths)
+    if dropped or back:
+        example = f" (e.g. id {dropped[0]})" if dropped else f" (e.g. {back[0]})"
+        raise VprIndexError(
+            f"{out}: {version.name} holds {len(dropped)} addition(s) and {len(back)} removal(s) that the "
+            f"dataset does not have{example}: a rebuild would drop those additions and bring the removed "
+            "images back; add them to the dataset, or pass --discard-changes to rebuild without them"
+        )
 
 
 def refuse_out_inside(dataset: Dataset, out: Path) -> None:
@@ -120,12 +137,13 @@ class Lineage:
     log_lines: bool = False  # the log has lines, to be emptied once the new version is published
 
     @classmethod
-    def of(cls, out: Path, discard_changes: bool) -> Lineage:
-        """The lineage of the index at out (empty for a new one). Live changes that no version holds are
-        refused with what to do, unless discard_changes."""
+    def of(cls, out: Path, discard_changes: bool, database=()) -> Lineage:
+        """The lineage of the index at out (empty for a new one). Live changes that no version holds, and
+        changes a compacted version holds that the dataset (database) does not, are refused with what to
+        do, unless discard_changes."""
         if not store.is_index(out):
             return cls()
-        ids, next_id, folded = {}, 0, 0
+        ids, next_id, folded, changes, held = {}, 0, 0, {}, []
         try:
             version = store.current_version(out)
             manifest = json.loads((version / "manifest.json").read_text())
@@ -133,10 +151,12 @@ class Lineage:
             try:
                 for row in table:
                     ids.setdefault(row["path"], int(row["id"]))
+                    held.append((int(row["id"]), row["path"]))
             finally:
                 table.close()
             next_id = max([int(manifest.get("next_id", 0)), *(i + 1 for i in ids.values())])
             folded = int(manifest.get("folded_seq", 0))
+            changes = manifest.get("changes") or {}
         except (VprIndexError, OSError, ValueError) as exc:
             logger.warning("%s: the current version is unreadable (%s); building a new one", out, exc)
             version = None
@@ -149,6 +169,8 @@ class Lineage:
                     f"`vpr compact {out}` folds them into a version (a rebuild indexes only the dataset's "
                     "images), or pass --discard-changes to rebuild without them"
                 )
+        if not discard_changes and changes:
+            _refuse_dropping(out, version, changes, held, database)
         seq, top_added = log.highest()
         has_lines = log.path.is_file() and log.path.stat().st_size > 0
         if has_lines and discard_changes:

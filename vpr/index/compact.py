@@ -49,6 +49,19 @@ def _compact(index_dir: Path) -> Path:
     return version
 
 
+def _changes(index: Index, kept_rows: list[dict]) -> dict:
+    """What the new version holds that no dataset has, carried on from compaction to compaction: the ids
+    of the additions it keeps and the paths of the dataset images removed (so a rebuild from the dataset
+    can tell what it would drop; vpr.index.build.Lineage)."""
+    before = index.manifest.get("changes") or {}
+    kept = {int(r["id"]) for r in kept_rows}
+    added = (set(before.get("added", [])) | {int(r["id"]) for r in index.live.rows}) & kept
+    removed = set(before.get("removed_paths", []))
+    removed |= {r["path"] for r in index.rows([index.pos_of(i) for i in index.live.removed]) if r.get("path")}
+    added_paths = {r["path"] for r in index.live.rows if r.get("path")}
+    return {"added": sorted(added), "removed_paths": sorted(removed - added_paths)}
+
+
 def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
     """Write the kept images (positions keep) as a new version of index_dir, through the same writer as
     `vpr index`, and publish it with the last folded sequence number and the next free id."""
@@ -80,6 +93,7 @@ def _publish(index: Index, index_dir: Path, keep: np.ndarray) -> Path:
             compacted_from=index.version,
             folded_seq=index.live.seq,
             next_id=index.next_id(),
+            changes=_changes(index, rows),
         )
         return store.publish(Path(index_dir), staging, manifest)
     except BaseException:

@@ -9,6 +9,12 @@ onto it. A corrupt line anywhere else refuses to load, naming the line. `vpr com
 into a new version and records the last folded sequence number; sequence numbers (and image ids) go
 on growing from there, so a crash between publishing and truncating the log cannot apply an operation
 twice, and an operation logged after compaction is never mistaken for a folded one.
+
+The log proves its own completeness: sequence numbers are contiguous (a gap refuses to load, naming it),
+and after each append, before the acknowledgement, a mark outside the log (live/wal.mark) records the last
+acknowledged sequence number and the next free image id. A log that is emptied, cut short or missing
+while the mark says more was acknowledged refuses to load, naming how many changes are gone; ids are
+never handed out twice; once a log has had its format line, the line and every record's CRC are required.
 """
 
 from __future__ import annotations
@@ -55,6 +61,12 @@ def writer_lock(index_dir: Path, who: str, new: bool = False):
     (`vpr index` creating one); otherwise a folder that is not an index is refused and left untouched."""
     from .store import current_version, is_index
 
+    index_dir = Path(index_dir)
+    if (index_dir / "manifest.json").is_file():  # a version folder: its own live/ would be a second log
+        raise VprIndexError(
+            f"{index_dir} is a version folder of the index {index_dir.parent}; changes go through the "
+            f"index folder: give {index_dir.parent}"
+        )
     if not (new and not is_index(index_dir)):
         current_version(index_dir)  # not an index: say so, and create nothing there
     path = Path(index_dir) / "live" / ".writer.lock"
@@ -125,13 +137,42 @@ class LiveSegment:
         return np.stack(rows) if rows else np.zeros((0, dim), np.float32)
 
 
+RESTORE = "restore INDEX/live/wal.log from a backup (or rebuild with --discard-changes to drop them)"
+
+
 class LiveLog:
     """The write-ahead log of one index directory."""
 
     def __init__(self, index_dir: Path, folded_seq: int = 0):
         self.dir = Path(index_dir) / "live"
         self.path = self.dir / "wal.log"
+        self.mark_path = self.dir / "wal.mark"
         self.folded_seq = folded_seq
+
+    def mark(self) -> dict | None:
+        """The completeness mark ({seq, next_id, checked_from}), None for a log written before marks."""
+        if not self.mark_path.is_file():
+            return None
+        try:
+            mark = json.loads(self.mark_path.read_bytes())
+            if not all(isinstance(mark.get(k), int) for k in ("seq", "next_id", "checked_from")):
+                raise ValueError("needs integer seq, next_id and checked_from")
+        except (ValueError, UnicodeDecodeError, AttributeError) as exc:
+            raise VprIndexError(
+                f"{self.mark_path}: the log's completeness mark is damaged ({exc}); it records the last "
+                "acknowledged change: restore it from a backup"
+            ) from None
+        return mark
+
+    def _write_mark(self, op: dict, mark: dict | None, checked_from: int) -> None:
+        """After op is durable in the log and before it is acknowledged: the mark moves on to it."""
+        next_id = int(op["id"]) + 1 if op["op"] == "add" else 0
+        body = {
+            "seq": int(op["seq"]),
+            "next_id": max(next_id, mark["next_id"] if mark else 0),
+            "checked_from": mark["checked_from"] if mark else checked_from,
+        }
+        write_durable(self.mark_path, json.dumps(body, separators=(",", ":")).encode())
 
     def _check_file(self) -> bool:
         """Whether there is a log file; VprIndexError when something else stands in its place."""
@@ -147,21 +188,23 @@ class LiveLog:
     def replay(self) -> list[dict]:
         """The operations not yet folded into the version, in order; a torn last line is dropped. A line
         repeated with the same sequence number is applied once; a log that starts with the format header
-        requires every line's checksum."""
-        if not self._check_file():
-            return []
-        data = self.path.read_bytes()
-        lines = data.split(b"\n")
+        requires every line's checksum. Checked against the mark: contiguous sequence numbers from the
+        folded one, up to at least the last acknowledged one (VprIndexError naming what is missing)."""
+        mark = self.mark()
+        lines = self.path.read_bytes().split(b"\n") if self._check_file() else [b""]
         torn = lines.pop()  # after the last newline: empty, or a line a crash cut short
         if torn.strip():
             logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
         ops, seen = [], {}
         checked = bool(lines) and is_header(lines[0])
+        strict_from = mark["checked_from"] if mark else None  # lines from this seq on need their CRC
+        if strict_from == 0 and any(ln.strip() for ln in lines) and not checked:
+            raise VprIndexError(f"{self.path}: the log's format line is missing (line 1); {RESTORE}")
         for n, line in enumerate(lines[1:] if checked else lines, start=2 if checked else 1):
             if not line.strip():
                 continue
             where = f"{self.path}: line {n}"
-            op = parse_record(line, where, require_crc=checked)
+            op = parse_record(line, where, require_crc=checked or strict_from == 0, crc_from=strict_from)
             if op["seq"] in seen:
                 if seen[op["seq"]] != op:
                     raise VprIndexError(
@@ -172,8 +215,28 @@ class LiveLog:
                 continue
             seen[op["seq"]] = op
             if op["seq"] > self.folded_seq:
+                expected = ops[-1]["seq"] + 1 if ops else self.folded_seq + 1
+                if op["seq"] != expected:
+                    raise VprIndexError(
+                        f"{where}: sequence number {op['seq']} where {expected} was expected: "
+                        f"{abs(op['seq'] - expected)} change(s) missing from the log; {RESTORE}"
+                    )
                 ops.append(op)
+        top = ops[-1]["seq"] if ops else self.folded_seq
+        if mark is not None and mark["seq"] > top:
+            raise VprIndexError(
+                f"{self.path}: the log ends at sequence number {top} but {mark['seq']} was acknowledged "
+                f"({mark['seq'] - top} acknowledged change(s) missing: the log was emptied, cut or "
+                f"removed); {RESTORE}"
+            )
         return ops
+
+    def orphans(self, logged: set[int]) -> list[int]:
+        """Ids of feature files in live/feats that no log line refers to (additions written but never
+        acknowledged: a crash before their log line), lowest first."""
+        feats = self.dir / "feats"
+        found = (int(p.stem) for p in feats.glob("*.npz") if p.stem.isdigit()) if feats.is_dir() else ()
+        return sorted(i for i in found if i not in logged)
 
     def append(self, op: dict) -> None:
         """Append one operation and fsync before returning (the acknowledgement point). A new or emptied
@@ -181,9 +244,12 @@ class LiveLog:
         self.dir.mkdir(parents=True, exist_ok=True)
         exists = self._check_file()
         self._cut_torn_tail()
+        mark = self.mark()
         try:
             with self.path.open("ab") as f:
                 start = f.tell()
+                # a mark made now covers every line from here on, and the whole log when it is new
+                checked_from = 0 if start == 0 else op["seq"]
                 try:
                     if not exists or start == 0:
                         f.write(HEADER + b"\n")
@@ -197,6 +263,7 @@ class LiveLog:
                 fsync_path(self.dir)
         except OSError as exc:
             raise StorageError.of(self.path, exc) from None
+        self._write_mark(op, mark, checked_from)
 
     def _cut_torn_tail(self) -> None:
         """Truncate an unterminated last line (left by a crash mid-append) so the next line starts clean."""
@@ -254,6 +321,12 @@ class LiveLog:
         folded or not, read leniently: a damaged line is skipped (a rebuild that discards the log needs
         only these, so that it never reuses a sequence number or an id)."""
         seq, image_id = self.folded_seq, -1
+        try:
+            mark = self.mark()
+        except VprIndexError:
+            mark = None
+        if mark is not None:
+            seq, image_id = max(seq, mark["seq"]), mark["next_id"] - 1
         lines = self.path.read_bytes().split(b"\n") if self.path.is_file() else []
         for line in lines:
             try:
@@ -296,10 +369,11 @@ def encode_record(op: dict) -> bytes:
     ).encode()
 
 
-def parse_record(line: bytes, where: str, require_crc: bool = False) -> dict:
+def parse_record(line: bytes, where: str, require_crc: bool = False, crc_from: int | None = None) -> dict:
     """The operation of one log line; VprIndexError naming where for anything malformed or failing its CRC.
     A line without a crc is accepted only from a log of format 1 (written before checksums; require_crc
-    False), so that a damaged key name cannot switch the check off."""
+    False) and below crc_from (the sequence number from which the log's mark requires them), so that a
+    damaged key name or a deleted format line cannot switch the check off."""
     recover = (
         "the log is damaged; restore INDEX/live/wal.log from a backup, or delete that line to drop "
         "the change it records"
@@ -319,6 +393,8 @@ def parse_record(line: bytes, where: str, require_crc: bool = False) -> dict:
     seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in (seq, image_id)) or kind not in OPS:
         raise VprIndexError(f"{where} is corrupt (needs integer seq and id, op add or remove); {recover}")
+    if crc is None and crc_from is not None and seq >= crc_from:
+        raise VprIndexError(f"{where} has no checksum; {recover}")
     if kind == "add" and not isinstance(op.get("row"), dict):
         raise VprIndexError(f"{where} is corrupt (an add without its row); {recover}")
     return op

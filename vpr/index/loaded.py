@@ -72,9 +72,11 @@ class Index:
         # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
         self.live = LiveSegment(kinds=tuple(vectors), seq=int(manifest.get("folded_seq", 0)))
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
+        self._id_floor = 0  # ids below this were handed out by an earlier writer (the mark, stray files)
         if live:
             for op in self.log.replay():
                 self._apply(op, refresh=False)
+            self._id_floor = self._check_strays()
         self._refresh()
         section = manifest.get("backend", {"name": "faiss"})
         self.backend: SearchBackend = get_backend(section["name"])(self.view, section)
@@ -205,9 +207,27 @@ class Index:
         return image_id in self._live_pos
 
     def next_id(self) -> int:
-        """A fresh id: never one handed out before, even if that image was removed and compacted away."""
+        """A fresh id: never one handed out before, even if that image was removed and compacted away, or
+        its log line lost (the log's mark), or its files written but never acknowledged."""
         top = max(int(self.images.ids[-1]) if len(self.images) else -1, max(self._live_pos, default=-1))
-        return max(top + 1, int(self.manifest.get("next_id", 0)))
+        return max(top + 1, int(self.manifest.get("next_id", 0)), self._id_floor)
+
+    def _check_strays(self) -> int:
+        """The id floor from the log's mark and the feature files no log line refers to, which are
+        reported (an addition written but not acknowledged: a crash before its log line) and never
+        overwritten."""
+        mark = self.log.mark()
+        logged = {int(r["id"]) for r in self.live.rows}
+        strays = self.log.orphans(logged)
+        if strays:
+            logger.warning(
+                "%s: %d feature file(s) with no log line (e.g. feats/%d.npz): additions that were never "
+                "acknowledged (a crash before their log line); left in place, their ids not reused",
+                self.log.dir,
+                len(strays),
+                strays[0],
+            )
+        return max([mark["next_id"] if mark else 0, *(i + 1 for i in strays)])
 
     def summary(self) -> dict:
         """What the service reports about the index (GET /v1/index, /metrics)."""
