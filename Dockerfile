@@ -1,5 +1,8 @@
 # The vpr service on CPU: docker build -t vpr . && docker run -p 8000:8000 -v $PWD/demo/index:/index vpr
-FROM python:3.11-slim
+# the base image: the official Python one by default; any image with python3 (3.11+) and pip on PATH
+# works (the tests build from a local Debian bookworm image: tests/test_dockerfile.py)
+ARG BASE=python:3.11-slim
+FROM ${BASE}
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY vpr ./vpr

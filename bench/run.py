@@ -422,6 +422,20 @@ def _add_real_set_parsers(sub) -> None:
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")
+    p = sub.add_parser(
+        "compaction", help="vpr serve under 8 query clients and 1 adding one, compacting itself"
+    )
+    p.add_argument("--places", type=int, default=100, help="places of the city indexed (default 100)")
+    p.add_argument("--seconds", type=float, default=300, help="how long the clients run (default 300)")
+    p.add_argument(
+        "--every", type=int, default=100, help="--compact-after-changes of the server (default 100)"
+    )
+    p = sub.add_parser("live", help="query latency under live additions vs compacted; one addition's cost")
+    p.add_argument("--places", type=int, default=100, help="places of the real city (default 100)")
+    p.add_argument("--sizes", default="10000,100000", help="index sizes (default 10000,100000)")
+    p.add_argument("--additions", default="1000,5000", help="live addition counts on the first size")
+    p.add_argument("--queries", type=int, default=40, help="queries timed at each count (default 40)")
+    p.add_argument("--add-sample", type=int, default=200, help="additions timed on the other sizes")
     p = sub.add_parser("local-features", help="RootSIFT vs XFeat inliers on true and false real pairs")
     _data_arg(p)
     p = sub.add_parser("pose", help="pose queries: sacre_coeur leave-one-out, a synthetic city's true poses")
@@ -453,6 +467,8 @@ MODULES = {
     "sequence": ("sequence", "bench_sequence", False),
     "pose": ("pose", "bench_pose", False),
     "products": ("products", "bench_products", False),
+    "live": ("live", "bench_live", False),
+    "compaction": ("compaction", "bench_compaction", False),
     "local-features": ("local_features", "bench_local_features", False),
     "quality": ("quality", "bench_quality", False),
     "sweep": ("sweep", "bench_sweep", False),

@@ -33,6 +33,10 @@ class Settings(BaseSettings):
     tile_url: str | None = None
     # when set, additions and deletions need `Authorization: Bearer <token>` (queries stay open)
     api_token: str | None = None
+    # live changes are folded into a new version in the background after this many additions and
+    # removals (0: only on POST /v1/admin/compact), or once the log is this large (0: no size limit)
+    compact_after_changes: int = 1000
+    compact_after_log_bytes: int = 64 * 1024 * 1024
 
     @field_validator("tile_url")
     @classmethod

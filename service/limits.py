@@ -32,7 +32,7 @@ class WriteAuthMiddleware:
 
 def _is_write(scope) -> bool:
     method = scope.get("method", "").encode()
-    return method in WRITE_METHODS and scope.get("path", "").startswith("/v1/images")
+    return method in WRITE_METHODS and scope.get("path", "").startswith(("/v1/images", "/v1/admin"))
 
 
 async def _json(send, status: int, detail: str, headers: list | None = None) -> None:

@@ -24,10 +24,11 @@ from vpr.retrieval import Retriever
 from vpr.runtime import OutOfTime
 
 from . import memory
+from .compaction import Compactor
 from .config import Settings
 from .deps import MISSING_IMAGE
 from .limits import AdmissionMiddleware, BodyLimitMiddleware, WriteAuthMiddleware
-from .routers import images, query, sequence, system
+from .routers import admin, images, query, sequence, system
 from .sessions import Sessions
 from .state import State
 
@@ -67,7 +68,7 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     app.add_middleware(AdmissionMiddleware, limit=settings.max_concurrency + settings.max_queue)
     # ... and so is a write without the token (outermost: it answers 401, not 503)
     app.add_middleware(WriteAuthMiddleware, token=settings.api_token)
-    for router in (query.router, sequence.router, images.router, system.router):
+    for router in (query.router, sequence.router, images.router, admin.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
@@ -90,6 +91,7 @@ def _lifespan(settings: Settings, index: Index | None):
             state.slots = asyncio.Semaphore(settings.max_concurrency)
             memory.cap_arenas(max(2, settings.max_concurrency))  # see service.memory
             state.sessions = Sessions(settings.max_sessions, settings.session_ttl_s)
+            state.compactor = Compactor(state)
             app.state.vpr = state
             logger.info(
                 "serving index %s (%d images); limits: %d bytes upload, %d pixels, %d concurrent queries",
@@ -99,12 +101,14 @@ def _lifespan(settings: Settings, index: Index | None):
                 settings.max_pixels,
                 settings.max_concurrency,
             )
+            state.compactor.maybe()  # changes logged before a restart count too
             try:
                 yield
             finally:
+                state.compactor.wait()  # a compaction in flight ends (its version published or not)
                 app.state.vpr = None
-                if index is None:  # ours to release (a Milvus Lite folder is then free again)
-                    served.close()
+                if index is None or state.index is not index:  # ours (a compaction's) to release
+                    state.index.close()
 
     return lifespan
 

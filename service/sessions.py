@@ -29,13 +29,16 @@ class Sessions:
         self._lock = threading.Lock()
         self._open: dict[str, Session] = {}
         self._matcher: SequenceMatcher | None = None
+        self._matched: tuple | None = None  # (version, positions) the matcher was built for
 
     def matcher(self, index) -> SequenceMatcher:
         """The matcher of the index as it is now (call under the index's read lock): built on first use,
-        built again when additions have grown the database (removals are left out at answer time)."""
+        built again when additions have grown the database or a compaction made a new version (removals
+        are left out at answer time)."""
+        key = (index.version, len(index.latlon))  # a compaction renumbers positions: a new version
         with self._lock:
-            if self._matcher is None or self._matcher.size != len(index.latlon):
-                self._matcher = SequenceMatcher.for_index(index)
+            if self._matcher is None or self._matched != key:
+                self._matcher, self._matched = SequenceMatcher.for_index(index), key
             return self._matcher
 
     def open(self, length: int) -> tuple[str, Session]:

@@ -98,6 +98,7 @@ class State:
     pending: int = 0  # requests computing or waiting for a slot (touched only on the event loop)
     thumbnails: LRU = field(default_factory=LRU)
     trimmed_at: float = float("-inf")  # loop time of the last malloc trim
+    compactor: object = None  # service.compaction.Compactor: folds live changes in the background
 
     async def compute(self, fn, what: str, committing: threading.Event | None = None):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond

@@ -33,3 +33,15 @@ def test_auto_factory_and_bad_factory():
     assert ann.resolve_factory("auto", 100_000, 100) == "IVF1024,PQ50x4fs"  # an even divisor of d
     with pytest.raises(ConfigError, match="invalid faiss factory"):
         ann.build(np.ones((10, 8), np.float32), "IVFnonsense")
+
+
+def test_auto_factory_for_any_dimension():
+    from vpr.ann import resolve_factory
+
+    assert resolve_factory("auto", 100_000, 256) == "IVF1024,PQ64x4fs"
+    assert resolve_factory("auto", 100_000, 99) == "IVF1024,PQ33x4fs"  # odd: was a StopIteration
+    assert resolve_factory("auto", 100_000, 97) == "IVF1024,Flat"  # prime: no useful split
+    x = np.random.default_rng(0).standard_normal((60_000, 99)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    index = ann.build(x, "auto")
+    assert index.ntotal == 60_000

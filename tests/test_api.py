@@ -1,12 +1,13 @@
 """vpr.api, used only through the public names of `vpr`: the README's example as written, and what a
 script meets (inputs of every kind, changes under the writer lock, errors as one line)."""
 
-import contextlib
 import importlib
-import io
+import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,21 +25,84 @@ def readme_example() -> str:
     return re.search(r"```python\n(.*?)```", section, re.DOTALL).group(1)
 
 
-def test_the_readme_example_runs_as_written(city, tmp_path, monkeypatch):
+def test_the_readme_example_runs_as_written_as_a_script(city, tmp_path):
+    """Saved as example.py and run with `python example.py`, as a user would: no `__main__` guard, so the
+    build's worker processes must not run the script again (they did: the index in use, BrokenProcessPool)."""
     shutil.copytree(city, tmp_path / "city")
     queries = query_paths(city)
     shutil.copyfile(queries[4], tmp_path / "query.jpg")
     shutil.copyfile(queries[7], tmp_path / "new.jpg")
-    monkeypatch.chdir(tmp_path)
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        exec(compile(readme_example(), "README.md", "exec"), {})  # noqa: S102 - the README's own example
-    printed = out.getvalue().splitlines()
+    (tmp_path / "example.py").write_text(readme_example())
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, "example.py"],
+        check=False,
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "in use by" not in out.stderr and "BrokenProcessPool" not in out.stderr
+    printed = out.stdout.splitlines()
     assert printed[0].startswith("4 ") and len(printed) >= 6  # the query's own place first, then the rest
     recall = eval(printed[-1])  # the example prints {(method, stage): R@1}
     assert recall[("fused", "rerank")] >= 0.9 and recall[("fused", "ann")] >= 0.8
-    with vpr.open("city.idx") as index:
+    with vpr.open(tmp_path / "city.idx") as index:
         assert len(index) == 40 and index.get(40) is None  # added, then removed
+
+
+HOST = """
+import json, os, sys
+import cv2, faiss, numpy
+from threadpoolctl import threadpool_info
+import vpr
+
+def host():
+    blas = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+    env = {k: v for k, v in os.environ.items() if k != "VPR_MODELS"}
+    return {"env": env, "blas": blas, "cv2": cv2.getNumThreads(), "omp": faiss.omp_get_max_threads()}
+
+before = host()
+vpr.build(sys.argv[1], "built.idx", options={"learned": {"enabled": False}}, workers=2)
+vpr.build(sys.argv[1], "inline.idx", options={"learned": {"enabled": False}}, workers=1)
+after_build = host()
+from vpr.runtime import query_threads
+with vpr.open(sys.argv[2]) as index:
+    index.query(sys.argv[3])
+    with query_threads():
+        inside = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+print(json.dumps([before, after_build, host(), inside]))
+"""
+
+
+def test_a_library_leaves_its_host_s_environment_and_thread_pools_alone(city, city_index, tmp_path):
+    """import vpr, a build with worker processes, a build in this process and queries: the host's
+    environment, BLAS/OpenMP/OpenCV thread counts are the same after as before; inside a query numpy's and
+    OpenCV's BLAS run one thread each (faiss keeps its own)."""
+    unset = ("VPR_QUERY_BLAS_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    unset += ("OMP_WAIT_POLICY", "OPENBLAS_THREAD_TIMEOUT")
+    env = {k: v for k, v in os.environ.items() if k not in unset} | {"PYTHONPATH": str(ROOT)}
+    (tmp_path / "host.py").write_text(HOST)
+    args = [sys.executable, "host.py", str(city), str(city_index), str(query_paths(city)[3])]
+    out = subprocess.run(
+        args, check=False, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    before, after_build, after, inside = json.loads(out.stdout.strip().splitlines()[-1])
+    for later in (after_build, after):  # libraries loaded later (libgomp of faiss) are not the host's
+        assert {k: v for k, v in later.items() if k != "blas"} == {
+            k: v for k, v in before.items() if k != "blas"
+        }
+        assert all(later["blas"][p] == n for p, n in before["blas"].items())
+    assert not any(k in before["env"] for k in unset)
+    numpy_blas = [p for p in inside if "numpy" in p]
+    if (os.cpu_count() or 1) > 1:
+        assert all(before["blas"][p] > 1 for p in numpy_blas)  # the libraries' own default: one per core
+    assert numpy_blas and all(inside[p] == 1 for p in numpy_blas)
+    assert all(inside[p] == 1 for p in inside if "opencv" in p)
+    assert all(inside[p] == before["blas"][p] for p in inside if "faiss" in p)
 
 
 def test_public_names_are_declared_once_and_resolve():

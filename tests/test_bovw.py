@@ -6,6 +6,7 @@ import scipy.sparse as sp
 
 from vpr import search
 from vpr.bovw import InvertedFile
+from vpr.grow import SparseRows
 
 
 def _tfidf_matrix(words, vocab, sqrt_tf, idf):
@@ -32,7 +33,8 @@ def test_inverted_file_equals_sparse_dot_product(sqrt_tf, stop):
         ref = np.asarray((db @ qv.T).todense()).ravel()
         np.testing.assert_allclose(ivf.scores(q), ref, rtol=1e-5, atol=1e-6)
     assert ivf.ids.dtype == np.int32 and ivf.tf.dtype == np.uint8
-    s, i = search.top_k(search.bovw_scores(ivf, [], np.ones(60, bool), words[3]), np.arange(60), 5)
+    none = SparseRows(len(ivf.idf))
+    s, i = search.top_k(search.bovw_scores(ivf, none, np.ones(60, bool), words[3]), np.arange(60), 5)
     assert i[0] == 3 and np.all(np.diff(s) <= 0)
 
 
@@ -63,5 +65,20 @@ def test_max_postings_leaves_out_the_query_words_of_longer_lists_only():
         ivf.scores(q, cap), ivf.scores(q)
     )
     live = [ivf.query_vector(words[3])]  # an addition scores against the same kept words
-    s = search.bovw_scores(ivf, live, np.ones(81, bool), q, cap)
+    s = search.bovw_scores(ivf, SparseRows.of(live, vocab), np.ones(81, bool), q, cap)
     np.testing.assert_allclose(s[80], dense[live[0][0]] @ live[0][1], rtol=1e-5)
+
+
+def test_idf_is_log_n_over_df_computed_by_hand():
+    """An oracle independent of the code under test: 4 images, df by counting (a wrong idf, e.g. 1, fails)."""
+    words = [np.array([0, 1, 1]), np.array([0, 2]), np.array([0, 1]), np.array([3, 3, 3])]
+    ivf = InvertedFile.build(words, 5, sqrt_tf=False)
+    np.testing.assert_allclose(
+        ivf.idf, [np.log(4 / 3), np.log(4 / 2), np.log(4 / 1), np.log(4 / 1), 0.0], rtol=1e-6
+    )
+    # image 0 as a query against image 2, by hand: tf-idf vectors (word 0: 1 x log 4/3, word 1: 2 x log 2)
+    a = np.array([np.log(4 / 3), 2 * np.log(2), 0, 0])
+    b = np.array([np.log(4 / 3), np.log(2), 0, 0])
+    expected = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
+    assert ivf.scores(words[0])[2] == pytest.approx(expected, rel=1e-5)
+    assert ivf.scores(words[0])[3] == 0  # no shared word

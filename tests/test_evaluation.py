@@ -44,3 +44,22 @@ def test_real_sets_reach_the_targets_with_the_default_index(tmp_path):
         assert got[("fused", "rerank")] >= target - 1e-9, (name, got)
         assert got[("fused", "rerank")] >= got[("fused", "ann")]  # re-ranking never lowers it
     assert got[("fused", "rerank")] > got[("fused", "ann")]  # on gardens it is what reaches the target
+
+
+def test_eval_on_a_living_index_finds_positives_only_among_alive_images(index_copy, city, tmp_path):
+    """Removing a query's only positive makes it a query without positives (not a miss), and the counts
+    say how many images are alive and how many removed."""
+    from vpr.evaluation import main as evaluate
+    from vpr.index import Index
+
+    ds = load_dataset(city)
+    ds.queries = ds.queries[:8]
+    before = evaluate(index_copy, ds, tmp_path / "before", methods=("fused",))
+    assert before["num_queries_without_positives"] == 0 and before["database_images"] == 40
+    with Index.load(index_copy) as index:
+        assert index.remove(3)  # query 3's own place (the city's places are 40 m apart: its only positive)
+    after = evaluate(index_copy, ds, tmp_path / "after", methods=("fused",))
+    assert after["database_images"] == 39 and after["removed_images"] == 1
+    assert after["num_queries_without_positives"] == 1
+    r1 = {(r["method"], r["stage"]): r["recall"]["1"] for r in after["results"]}
+    assert r1[("fused", "rerank")] == 1.0  # the 7 queries with a positive; query 3 is not scored a miss

@@ -142,6 +142,8 @@ TESTED_THROUGH = {
     "service.config": "tests/service/test_deps.py",
     "service.metrics": "tests/service/routers/test_system.py",
     "service.process": "tests/service/test_live_server.py",
+    "service.routers.admin": "tests/service/test_compaction.py",
+    "vpr.cli.models": "tests/training/test_model_export.py",
     "training.model": "tests/training/test_train.py",
     "training.feature_maps": "tests/training/test_pyramid.py",
     "training.data": "tests/training/test_train.py",

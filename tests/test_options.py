@@ -158,3 +158,53 @@ def test_the_learned_method_under_its_name_and_its_old_one(city_index, city, cap
     assert cli(["query", str(city_index), q, "--method", method, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["matches"][0]["id"] == 6 and out["timings_ms"]["learned"] > 0
+
+
+def _paths(conf: dict, prefix=()) -> list[tuple]:
+    out = []
+    for k, v in conf.items():
+        out.append((*prefix, k))
+        if isinstance(v, dict):
+            out += _paths(v, (*prefix, k))
+    return out
+
+
+def test_any_value_at_any_option_is_resolved_or_one_config_error():
+    """Property test over the whole options tree (what the service's `options` field reaches): a value of
+    any JSON type at any key, known or not, is either accepted or a one-line ConfigError; never another
+    exception (a 500 in the service)."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from vpr.options import default_conf as conf0
+    from vpr.options import resolve
+
+    leaf = st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(min_value=-(2**70), max_value=2**70),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.text(max_size=5),
+    )
+    value = st.recursive(
+        leaf,
+        lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=4), c, max_size=3),
+        max_leaves=6,
+    )
+    paths = st.sampled_from(_paths(conf0) + [("nope",), ("verification", "nope")])
+
+    def nest(path, v):
+        for k in reversed(path):
+            v = {k: v}
+        return v
+
+    @given(st.lists(st.tuples(paths, value), min_size=1, max_size=3))
+    @settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck))
+    def run(items):
+        for path, v in items:
+            try:
+                resolve(nest(path, v))
+            except ConfigError as exc:
+                assert "\n" not in str(exc) and str(exc)
+
+    run()

@@ -75,3 +75,45 @@ def test_estimate_weights_the_agreeing_matches_by_their_inliers():
     gap = float(geo.haversine_m(55.0, 13.0, 55.0, 13.0004))
     rms = ((30 * (0.4 * gap) ** 2 + 20 * (0.6 * gap) ** 2) / 50) ** 0.5
     assert est.uncertainty_m == pytest.approx(rms + 5.0, rel=1e-3) and rms > 5.0
+
+
+def test_the_estimate_starts_from_the_answer_s_top_match():
+    # the answer keeps retrieval order (no decisive winner): the top match, 20 inliers, is place A; place
+    # B, 1.1 km away, has more inliers. The estimate is at A (where the answer says), B lowers confidence
+    a, b = (55.0, 13.0), (55.01, 13.0)
+    matches = [Match(0, "a", *a, 0.9, inliers=20), Match(1, "b", *b, 0.8, inliers=25)]
+    est, reason = estimate_position(matches, 12)
+    assert reason is None and (est.lat, est.lon) == pytest.approx(a) and est.support == 1
+    assert est.confidence == pytest.approx(20 / (20 + 25 + 12))
+    # the top match is not verified, a verified view 6 m from it is: the estimate is there
+    near = [Match(0, "a", *a, 0.9, inliers=3), Match(2, "a2", 55.0, 13.0001, 0.85, inliers=30)]
+    near.append(Match(1, "b", *b, 0.8, inliers=40))
+    est, reason = estimate_position(near, 12)
+    assert reason is None and est.lat == pytest.approx(55.0) and est.lon == pytest.approx(13.0001)
+    # the top match is not verified and nothing verified is near it: no estimate at another place
+    est, reason = estimate_position(
+        [Match(0, "a", *a, 0.9, inliers=3), Match(1, "b", *b, 0.8, inliers=40)], 12
+    )
+    assert est is None
+    assert (
+        reason
+        == "the top match (id 0) is not verified with >= 12 inliers and none of the 1 verified candidates is within 50 m of it"
+    )
+
+
+@pytest.mark.parametrize(
+    "points, expected",
+    [
+        ([(10.0, 179.9999), (10.0, -179.9999)], (10.0, 180.0)),  # across the antimeridian: not lon 0
+        ([(89.9999, 0.0), (89.9999, 180.0)], (90.0, None)),  # across the pole: the pole, not lat 89.9999
+        ([(-33.0, -179.99995), (-33.0, 179.99985)], (-33.0, 179.99995)),
+    ],
+)
+def test_positions_are_averaged_on_the_sphere(points, expected):
+    matches = [Match(i, "v", la, lo, 0.9 - i / 10, inliers=30) for i, (la, lo) in enumerate(points)]
+    est, reason = estimate_position(matches, 12)
+    assert reason is None and est.support == 2
+    assert est.lat == pytest.approx(expected[0], abs=1e-6)
+    if expected[1] is not None:
+        assert abs((est.lon - expected[1] + 180) % 360 - 180) < 1e-6
+    assert est.uncertainty_m < 20  # both views are metres from the estimate, not half the globe

@@ -159,43 +159,10 @@ def test_fused_top5_on_a_real_index_is_the_same_for_every_depth(city_index, city
     assert all(t == tops[0] for t in tops) and tops[0][0] == 11
 
 
-def test_a_query_process_runs_numpy_and_opencv_blas_at_one_thread_faiss_keeps_its_own(city_index):
-    """A fresh process: its first Retriever sets the BLAS libraries that a query's products use to one
-    thread (they run two at a time), and leaves faiss's (k-means at build time) as it was."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    code = (
-        "import json, sys\n"
-        "from threadpoolctl import threadpool_info\n"
-        "from vpr.index import Index\n"
-        "from vpr.retrieval import Retriever\n"
-        "def blas(): return {i['filepath']: i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}\n"
-        "before = blas()\n"
-        "Retriever(Index.load(sys.argv[1]))\n"
-        "print(json.dumps([before, blas()]))\n"
-    )
-    unset = ("VPR_QUERY_BLAS_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-    env = {k: v for k, v in os.environ.items() if k not in unset}
-    out = subprocess.run(
-        [sys.executable, "-c", code, str(city_index)], check=False, capture_output=True, text=True, env=env
-    )
-    assert out.returncode == 0, out.stderr
-    before, after = json.loads(out.stdout.strip().splitlines()[-1])
-    numpy_blas = [p for p in after if "numpy" in p]
-    if (os.cpu_count() or 1) > 1:
-        assert all(before[p] > 1 for p in numpy_blas)  # the libraries' own default: one per core
-    assert numpy_blas and all(after[p] == 1 for p in numpy_blas)
-    assert all(after[p] == 1 for p in after if "opencv" in p)
-    assert all(after[p] == before[p] for p in after if "faiss" in p)
-
-
 def test_a_bad_blas_thread_count_is_a_one_line_error(monkeypatch):
     from vpr.errors import ConfigError
-    from vpr.runtime import query_blas_threads
+    from vpr.runtime import _query_blas
 
     monkeypatch.setenv("VPR_QUERY_BLAS_THREADS", "two")
     with pytest.raises(ConfigError, match=r"^VPR_QUERY_BLAS_THREADS must be an integer .*got 'two'$"):
-        query_blas_threads.__wrapped__()  # the uncached function: the setting is read once per process
+        _query_blas.__wrapped__()  # the uncached function: the setting is read once per process

@@ -4,6 +4,7 @@ import numpy as np
 
 from vpr import geo, search
 from vpr.bovw import InvertedFile, tfidf_vector
+from vpr.grow import SparseRows
 
 
 def _unit(x):
@@ -66,7 +67,7 @@ def test_bovw_scores_of_live_additions_equal_the_inverted_file_of_them():
     alive = np.ones(12, bool)
     alive[9] = False
     q = words[10]
-    s = search.bovw_scores(ivf, live, alive, q)
+    s = search.bovw_scores(ivf, SparseRows.of(live, 50), alive, q)
     qw, qv = ivf.query_vector(q)
     dense_q = np.zeros(50)
     dense_q[qw] = qv

@@ -38,3 +38,22 @@ def test_pca_axes_have_their_largest_component_positive_so_a_build_does_not_depe
     assert (pca.proj[np.arange(16), rows] > 0).all()
     # -x has the same axes, up to their signs (the Gram trick's come out negated): the same projection
     np.testing.assert_allclose(PCAWhitening.fit(-x, 16).proj, pca.proj, atol=1e-5)
+
+
+def test_vlad_equals_a_brute_force_residual_reference():
+    """An oracle written from the definition (Jegou et al. 2010; intra-normalisation, Arandjelovic and
+    Zisserman 2013): per centroid the sum of x - c over the descriptors nearest to it, each block
+    L2-normalised, signed square root, then L2 over the whole. Plain per-cluster sums fail it."""
+    rng = np.random.default_rng(5)
+    c = rng.random((6, 8)).astype(np.float32)
+    x = rng.random((300, 8)).astype(np.float32)
+    nearest = np.argmin(((x[:, None] - c[None]) ** 2).sum(-1), 1)
+    blocks = np.zeros((6, 8))
+    for i, k in enumerate(nearest):
+        blocks[k] += x[i] - c[k]
+    for k in range(6):
+        n = np.linalg.norm(blocks[k])
+        blocks[k] = blocks[k] / n if n > 0 else 0
+    v = np.sign(blocks) * np.sqrt(np.abs(blocks))
+    ref = (v / np.linalg.norm(v)).ravel()
+    np.testing.assert_allclose(vlad(x, c), ref, atol=1e-5)

@@ -7,7 +7,53 @@ import json
 
 from safetensors.torch import load_file, save_file
 
+from vpr.errors import ConfigError
 from vpr.log import logger
+
+# what each file of a run folder must hold, by field and type (a damaged folder: one line naming both)
+FIELDS = {
+    "state.json": {"epoch": int, "best": (dict, type(None)), "history": list, "conf": dict},
+    "run.json": {"dataset": str, "trained_on": list},
+}
+
+
+def run_file(run_dir, name: str, *more: str) -> dict:
+    """A run folder's JSON file, checked: ConfigError naming the file and the field when it is missing,
+    not JSON, or lacks a field it must have (FIELDS, and the more ones a reader needs)."""
+    path = run_dir / name
+    if not path.is_file():
+        raise ConfigError(f"{path}: missing (not a training run, or one that never started: see `vpr train`)")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"{path}: unreadable ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: must be a JSON object")
+    need = {**FIELDS.get(name, {}), **{f: object for f in more}}
+    for field, kind in need.items():
+        if field not in data:
+            hint = (
+                " (the run did not finish: `vpr train --out` with this folder resumes it)"
+                if field in more
+                else ""
+            )
+            raise ConfigError(f"{path}: no field {field!r}{hint}")
+        if not isinstance(data[field], kind):
+            raise ConfigError(f"{path}: field {field!r} has the wrong type ({type(data[field]).__name__})")
+    return data
+
+
+def load_weights(module, path) -> None:
+    """A safetensors checkpoint into module; ConfigError naming the file when it is missing, damaged or
+    not this model's."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: missing (the run has no checkpoint yet)")
+    try:
+        module.load_state_dict(load_file(path))
+    except Exception as exc:  # noqa: BLE001 - safetensors and torch raise their own types
+        raise ConfigError(
+            f"{path}: not a checkpoint of this model ({str(exc).splitlines()[0][:200]})"
+        ) from None
 
 
 class Checkpointed:
@@ -22,10 +68,10 @@ class Checkpointed:
         the trained module; whether there was one."""
         state_path, ckpt = self.dir / "state.json", self.dir / "last.safetensors"
         fresh = {"epoch": 0, "best": None, "history": []}
-        self.state = json.loads(state_path.read_text()) if state_path.is_file() else fresh
+        self.state = run_file(self.dir, "state.json") if state_path.is_file() else fresh
         if not ckpt.is_file():
             return False
-        self.trained().load_state_dict(load_file(ckpt))
+        load_weights(self.trained(), ckpt)
         logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
         return True
 

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
 from vpr.datasets import Dataset
 from vpr.log import logger
 
+from .checkpoints import load_weights, run_file
 from .conf import default_conf
 from .data import load_inputs
 from .features import backbone_features, fit_whitening, init_netvlad
@@ -23,8 +22,8 @@ def build_model(run_dir: Path | None, dataset: Dataset | None, conf: dict) -> tu
     """The model of a run (best checkpoint) or, with dataset and no run, the k-means initialised one."""
     model = NetVLADModel(conf["clusters"]).eval()
     if run_dir is not None:
-        model.load_state_dict(load_file(run_dir / "best.safetensors"))
-        db_paths = [Path(p) for p in json.loads((run_dir / "run.json").read_text())["database"]]
+        load_weights(model, run_dir / "best.safetensors")
+        db_paths = [Path(p) for p in run_file(run_dir, "run.json", "database")["database"]]
     else:
         db_paths = [im.path for im in dataset.database]
         init_netvlad(model, backbone_features(model, db_paths, tuple(conf["input_size"])), conf["seed"])
@@ -44,15 +43,16 @@ def main(
     (refused when it validates below the untrained default, unless force). A NetVLAD run, or a
     k-means-initialised NetVLAD of dataset: the whitening fitted on the database descriptors; options
     (training options such as input_size) shape a k-means-initialised model, a run keeps its own."""
-    if run_dir is not None and json.loads((run_dir / "run.json").read_text()).get("head") == "pyramid":
+    record = run_file(run_dir, "run.json", "conf", "head") if run_dir is not None else {}
+    if record.get("head") == "pyramid":
         from .pyramid import export as export_pyramid
 
         return export_pyramid(run_dir, out, force)
     if run_dir is not None:
         from .pyramid import refuse_worse
 
-        refuse_worse(run_dir, json.loads((run_dir / "state.json").read_text()), force)
-    run_conf = json.loads((run_dir / "run.json").read_text())["conf"] if run_dir else {}
+        refuse_worse(run_dir, run_file(run_dir, "state.json", "untrained"), force)
+    run_conf = record.get("conf", {})
     conf = {**default_conf, **(options or {}), **run_conf}
     model, db_paths = build_model(run_dir, dataset, conf)
     size = tuple(conf["input_size"])
@@ -65,7 +65,7 @@ def main(
         "dim": dim,
         "clusters": conf["clusters"],
         "trained": run_dir is not None,
-        "trained_on": json.loads((run_dir / "run.json").read_text()).get("trained_on", []) if run_dir else [],
+        "trained_on": record.get("trained_on", []),
     }
     example = torch.from_numpy(load_inputs(db_paths[:1], size))
     batch = {"image": {0: "batch"}, "descriptor": {0: "batch"}}

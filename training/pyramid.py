@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
@@ -37,7 +37,7 @@ from vpr.errors import VprError
 from vpr.log import logger
 from vpr.metrics import recall_at_n
 
-from .checkpoints import Checkpointed
+from .checkpoints import Checkpointed, load_weights, run_file
 from .loss import ranking_loss
 from .supervision import Split, Supervision
 
@@ -317,12 +317,12 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     from vpr.learned import HEAD_KEY, encode_head
     from vpr.models import DEFAULT_MODEL, default_model
 
-    record = json.loads((run_dir / "run.json").read_text())
-    state = json.loads((run_dir / "state.json").read_text())
+    record = run_file(run_dir, "run.json", "conf", "head")
+    state = run_file(run_dir, "state.json", "untrained")
     best, untrained = state["best"], state["untrained"]
     refuse_worse(run_dir, state, force)
     head = PyramidHead(DEFAULT_MODEL["parts"])
-    head.load_state_dict(load_file(run_dir / "best.safetensors"))
+    load_weights(head, run_dir / "best.safetensors")
     provenance = {
         "training_set": record["dataset"],
         "training_images": len(record["trained_on"]),

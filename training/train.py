@@ -20,7 +20,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from vpr.datasets import Dataset
-from vpr.errors import require_folder
+from vpr.errors import DatasetError, require_folder
 from vpr.log import logger
 
 from .checkpoints import Checkpointed
@@ -105,7 +105,12 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     previous = json.loads(saved.read_text()).get("conf", {}) if saved.is_file() else {}
     conf = validate(with_defaults({**previous, **(conf or {})}))
     torch.manual_seed(conf["seed"])
+    seen = [str(im.path.resolve()) for im in dataset.database + dataset.queries]
+    if saved.is_file():
+        _refuse_other_data(run_dir, dataset, seen)
     run_dir.mkdir(parents=True, exist_ok=True)
+    # what the run is on, written before the first epoch: an interrupted run is resumed on the same images
+    (run_dir / "run.json").write_text(json.dumps({"dataset": dataset.name, "trained_on": seen}, indent=2))
     device = _device(conf["device"])
     record = {"conf": conf, "head": conf["head"], "dataset": dataset.name}
     if conf["head"] == "pyramid":
@@ -118,10 +123,32 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     record |= {
         "database": [str(im.path) for im in dataset.database],
         # every image the model saw: `vpr eval` refuses to score queries among them
-        "trained_on": [str(im.path.resolve()) for im in dataset.database + dataset.queries],
+        "trained_on": seen,
     }
     (run_dir / "run.json").write_text(json.dumps(record, indent=2))
     return run_dir / "best.safetensors"
+
+
+def _refuse_other_data(run_dir: Path, dataset: Dataset, seen: list[str]) -> None:
+    """DatasetError when run_dir holds a run on other images than dataset's: resuming would go on from the
+    run's epoch on images it never mined, and the record of what the model saw would miss the first ones
+    (so `vpr eval`'s overlap guard would too)."""
+    if not (run_dir / "run.json").is_file():
+        logger.warning("%s: resuming a run that does not record what it was trained on", run_dir)
+        return
+    try:
+        before = json.loads((run_dir / "run.json").read_text())
+        earlier = set(before["trained_on"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DatasetError(
+            f"{run_dir}: a training run without a readable run.json (what it was trained on); give a new --out"
+        ) from None
+    if earlier != set(seen):
+        raise DatasetError(
+            f"{run_dir}: this run was trained on {before.get('dataset', '?')!r} ({len(earlier)} images) and "
+            f"{dataset.name!r} is another set ({len(set(seen) - earlier)} of its {len(set(seen))} images are "
+            "new to it); resuming would mix them: give a new --out"
+        )
 
 
 def _train_netvlad(dataset: Dataset, run_dir: Path, conf: dict, device) -> None:

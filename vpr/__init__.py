@@ -7,15 +7,7 @@ The Python API (see README, "Python"): `vpr.read_dataset`, `vpr.build`, `vpr.ope
 use, so `import vpr` (and the CLI's --help) stays fast.
 """
 
-import os as _os
-
 __version__ = "0.1.0"
-
-# Thread pools that busy-wait after their work steal the two cores from the next stage of a query (numpy's
-# OpenBLAS after a matching product slowed the XFeat that followed from 23 to 44 ms, README "Benchmarks"):
-# they sleep at once instead. Read when numpy and faiss load, so set before them; a caller's own value wins.
-_os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __all__ = [
     "Dataset",

@@ -20,7 +20,9 @@ def resolve_factory(factory: str, n: int, d: int, pq_m: int = 64) -> str:
     if n < AUTO_FLAT_MAX:
         return "Flat"
     nlist = int(2 ** round(np.log2(4 * np.sqrt(n))))
-    m = next(m for m in range(pq_m, 0, -2) if d % m == 0)
+    m = next(m for m in range(pq_m, 0, -1) if d % m == 0)  # an odd d too (a PCA fitted on few images)
+    if m < 8:  # a dimension with no useful split (a prime): exact vectors in the lists
+        return f"IVF{nlist},Flat"
     return f"IVF{nlist},PQ{m}x4fs"
 
 
@@ -61,12 +63,6 @@ def build(
         nprobe = max(16, ivf.nlist // 12) if ivf is not None else 1
     set_nprobe(index, int(nprobe))
     return index
-
-
-def top_k(scores: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The k best (scores, ids), best first, ties broken by the lower id (the evaluation convention)."""
-    order = np.lexsort((ids, -scores))[:k]
-    return scores[order].astype(np.float32), ids[order].astype(np.int64)
 
 
 def set_nprobe(index: faiss.Index, nprobe: int) -> None:

@@ -139,8 +139,11 @@ def _evaluate(index, queries, out, o: EvalOptions) -> dict:
         positives = ground_truth(gt_set, o.radius_m)
     except ValueError as exc:
         raise VprError(f"cannot compute ground truth: {exc}") from None
+    live = np.asarray(index.alive, bool)
+    # a removed image is no positive (it can never be answered) and no overlap
+    positives = [np.asarray(p, np.int64)[live[np.asarray(p, np.int64)]] for p in positives]
     truth = _pose_truth(index, qims, o.poses) if o.poses is not None else None
-    alive = [im for im, live in zip(db_images, index.alive.tolist()) if live]  # removed images are no overlap
+    alive = [im for im, keep in zip(db_images, live.tolist()) if keep]
     overlap = holdout.check(alive, qims, trained_on, o.allow_overlap)
     depth = max(o.recall_values)
     stages = STAGE_NAMES if o.rerank else STAGE_NAMES[:2]
@@ -162,7 +165,8 @@ def _evaluate(index, queries, out, o: EvalOptions) -> dict:
         "radius_m": o.radius_m,
         "ground_truth": "radius" if all(im.has_position for im in qims) else "place",
         "num_queries": len(qims),
-        "database_images": len(db_images),
+        "database_images": len(alive),  # alive ones: what the queries are answered from
+        "removed_images": len(db_images) - len(alive),
         "num_queries_without_positives": int((~has_pos).sum()),
         **overlap,
         "unreadable_queries": failed,

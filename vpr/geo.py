@@ -73,6 +73,17 @@ def latlon_to_ecef(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
 EARTH_RADIUS_M = 6371008.8  # mean Earth radius
 
 
+def mean_latlon(lat, lon, w=None) -> tuple[float, float]:
+    """The (weighted) mean of positions on the sphere: the normalised mean of their unit vectors, so it
+    is right across the antimeridian (179.9 and -179.9 average to 180, not 0) and near a pole."""
+    la, lo = np.radians(np.asarray(lat, float)), np.radians(np.asarray(lon, float))
+    w = np.ones_like(la) if w is None else np.asarray(w, float)
+    v = np.stack([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)], 1)
+    x, y, z = (v * w[:, None]).sum(0)
+    out_lon = math.degrees(math.atan2(y, x)) if math.hypot(x, y) > 1e-15 else float(np.degrees(lo[0]))
+    return math.degrees(math.atan2(z, math.hypot(x, y))), out_lon
+
+
 def haversine_m(lat0, lon0, lat1, lon1) -> np.ndarray:
     """Great-circle distance in metres (vectorised)."""
     r = EARTH_RADIUS_M

@@ -17,6 +17,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .runtime import onnx_session
+from .vlad import l2n  # the one L2 normalisation (zero vectors stay zero)
 
 MEAN = np.array((0.485, 0.456, 0.406), np.float32)[:, None, None]
 STD = np.array((0.229, 0.224, 0.225), np.float32)[:, None, None]
@@ -54,10 +55,6 @@ def resize_long_side(img: np.ndarray, long_side: int, stride: int = 16) -> np.nd
     least = max(stride, MIN_SIDE)
     size = (max(least, round(w * s / stride) * stride), max(least, round(h * s / stride) * stride))
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-
-
-def l2n(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return x / (np.linalg.norm(x, axis=axis, keepdims=True) + 1e-12)
 
 
 def gem_cells(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.ndarray:
@@ -131,6 +128,117 @@ def decode_head(text: str, parts: list[dict], where: Path) -> list[np.ndarray]:
     return head
 
 
+MAX_SIDE = 4096  # a longer side or input side from metadata beyond this is refused (memory per image)
+MAX_GRID = 16
+MAX_DIM = 1 << 20
+
+
+def _int_in(v, lo: int, hi: int) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+
+
+CARD_FIELDS = (
+    'input ({"size": [w, h]} or {"long_side": n, "multiple": 16}), colour (rgb or grey), mean, std, dim, name'
+)
+
+
+def _numbers(v, n: int, positive: bool = False) -> bool:
+    ok = isinstance(v, list) and len(v) == n
+    return ok and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and (x > 0 or not positive) for x in v
+    )
+
+
+def _check_card(meta: dict, bad, outputs: int) -> None:
+    """The model card of a user's model (kind `global`, written by `vpr models export`)."""
+    inp = meta.get("input")
+    if not isinstance(inp, dict) or ("size" in inp) == ("long_side" in inp):
+        raise bad("input", 'must be {"size": [w, h]} or {"long_side": n, "multiple": m}')
+    size, side = inp.get("size"), inp.get("long_side")
+    if size is not None and not (
+        isinstance(size, list) and len(size) == 2 and all(_int_in(x, 32, MAX_SIDE) for x in size)
+    ):
+        raise bad("input.size", f"must be [width, height], integers in [32, {MAX_SIDE}], not {size!r}")
+    if side is not None and not _int_in(side, 32, MAX_SIDE):
+        raise bad("input.long_side", f"must be an integer in [32, {MAX_SIDE}], not {side!r}")
+    if side is not None and not _int_in(inp.get("multiple", 16), 1, 256):
+        raise bad("input.multiple", f"must be an integer in [1, 256], not {inp.get('multiple')!r}")
+    if meta.get("colour") not in ("rgb", "grey"):
+        raise bad("colour", f"must be rgb or grey, not {meta.get('colour')!r}")
+    for field, positive in (("mean", False), ("std", True)):
+        if not _numbers(meta.get(field), 3, positive):
+            raise bad(
+                field, f"must be 3 {'positive ' if positive else ''}numbers (of the [0, 1] pixels, RGB order)"
+            )
+    if not _int_in(meta.get("dim"), 1, MAX_DIM):
+        raise bad("dim", f"must be a positive integer, not {meta.get('dim')!r}")
+    if not isinstance(meta.get("name"), str) or not meta["name"]:
+        raise bad("name", "must name the model")
+    if outputs < 1:
+        raise bad("dim", "the model has no output")
+
+
+def card_input(card: dict) -> tuple[int, int]:
+    """(width, height) a card's model sees for a 4:3 landscape image (its fixed size, or its long side)."""
+    inp = card["input"]
+    if "size" in inp:
+        return tuple(inp["size"])
+    m = int(inp.get("multiple", 16))
+    w = int(inp["long_side"])
+    return w, max(m, round(w * 3 / 4 / m) * m)
+
+
+def read_meta(path: Path, text: str, outputs: int) -> dict:
+    """The `vpr` metadata of a global-descriptor model, checked field by field: anything a model file can
+    say wrong (not JSON, a local-feature model, a missing or out-of-range field) is one ConfigError naming
+    the file and the field, and every size that decides memory per image is bounded."""
+
+    def bad(field: str, what: str) -> ConfigError:
+        return ConfigError(f"{path}: vpr metadata {field} {what}")
+
+    try:
+        meta = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: vpr metadata is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{path}: vpr metadata must be a JSON object")
+    kind = meta.get("kind", "netvlad")
+    if kind == "xfeat":
+        raise ConfigError(
+            f"{path}: an XFeat local-feature model, not a global descriptor (give it to --xfeat)"
+        )
+    if kind not in ("feature-maps", "netvlad", "global"):
+        raise bad("kind", f"{kind!r} is not a global-descriptor kind (global, feature-maps or netvlad)")
+    if kind == "global":
+        _check_card(meta, bad, outputs)
+    elif kind == "feature-maps":
+        if not _int_in(meta.get("long_side"), 32, MAX_SIDE):
+            raise bad("long_side", f"must be an integer in [32, {MAX_SIDE}], not {meta.get('long_side')!r}")
+        parts = meta.get("parts")
+        if not isinstance(parts, list) or not parts or not all(isinstance(pt, dict) for pt in parts):
+            raise bad("parts", "must be a non-empty list of objects")
+        if len(parts) != outputs:
+            raise bad("parts", f"lists {len(parts)} part(s) but the model has {outputs} output(s)")
+        for i, pt in enumerate(parts):
+            grid = pt.get("grid")
+            if not (isinstance(grid, list) and len(grid) == 2 and all(_int_in(g, 1, MAX_GRID) for g in grid)):
+                raise bad(
+                    f"parts[{i}].grid", f"must be [rows, cols], integers in [1, {MAX_GRID}], not {grid!r}"
+                )
+            if not _int_in(pt.get("channels"), 1, 1 << 14):
+                raise bad(f"parts[{i}].channels", f"must be a positive integer, not {pt.get('channels')!r}")
+            w = pt.get("weight")
+            if not (isinstance(w, (int, float)) and not isinstance(w, bool) and 0 < w < 1e6):
+                raise bad(f"parts[{i}].weight", f"must be a positive number, not {w!r}")
+    else:
+        size = meta.get("input_size")
+        if not (isinstance(size, list) and len(size) == 2 and all(_int_in(x, 32, MAX_SIDE) for x in size)):
+            raise bad("input_size", f"must be [width, height], integers in [32, {MAX_SIDE}], not {size!r}")
+        if not _int_in(meta.get("dim"), 1, MAX_DIM):
+            raise bad("dim", f"must be a positive integer, not {meta.get('dim')!r}")
+    return meta
+
+
 class LearnedEncoder:
     """Images (BGR [H, W, 3] or grayscale [H, W] uint8) -> L2-normalised global descriptors [N, dim]."""
 
@@ -139,14 +247,23 @@ class LearnedEncoder:
         self.session = onnx_session(path, threads, "no such model (export one with `vpr export`)")
         meta = self.session.get_modelmeta().custom_metadata_map
         if "vpr" not in meta:
-            raise ConfigError(f"{path}: not a vpr model export (no 'vpr' metadata)")
-        self.meta = json.loads(meta["vpr"])
+            raise ConfigError(
+                f"{path}: the model carries no model card (the ONNX metadata key 'vpr'), so vpr cannot tell "
+                f"how to feed it; make one with `vpr models export`, or add a card of kind global: {CARD_FIELDS}"
+            )
+        self.meta = read_meta(path, meta["vpr"], len(self.session.get_outputs()))
         self.architecture = self.meta.get("kind", "netvlad")
         # NetVLAD exports were trained on the grey image; the pyramid sees colour unless told otherwise
         default = self.architecture == "feature-maps"
         self.colour = bool(self.meta.get("colour", default)) if colour is None else colour
         self.head = None  # a fine-tuned pyramid's learned matrices (vpr train), one per part
-        if self.architecture == "feature-maps":
+        if self.architecture == "global":  # a user's model, fed as its card says
+            self.colour = (self.meta["colour"] == "rgb") if colour is None else colour
+            self.dim = int(self.meta["dim"])
+            self._mean = np.array(self.meta["mean"], np.float32)[:, None, None]
+            self._std = np.array(self.meta["std"], np.float32)[:, None, None]
+            self._input = self.session.get_inputs()[0].name
+        elif self.architecture == "feature-maps":
             self.parts = self.meta["parts"]
             self.long_side = int(self.meta["long_side"])
             self.dim = sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in self.parts)
@@ -157,12 +274,34 @@ class LearnedEncoder:
             self.dim = int(self.meta["dim"])
         self.path = path
 
+    def preprocess(self, img: np.ndarray) -> np.ndarray:
+        """[3, H, W] float32 input of a card's model for one image: resized as the card says, colour or
+        grey x3, (pixels / 255 - mean) / std."""
+        inp = self.meta["input"]
+        rgb = to_rgb(img, self.colour)
+        if "size" in inp:
+            rgb = cv2.resize(rgb, tuple(inp["size"]), interpolation=cv2.INTER_AREA)
+        else:
+            rgb = resize_long_side(rgb, int(inp["long_side"]), int(inp.get("multiple", 16)))
+        return (rgb.astype(np.float32).transpose(2, 0, 1) / 255.0 - self._mean) / self._std
+
     def describe(self) -> str:
+        if self.architecture == "global":
+            inp = self.meta["input"]
+            shape = (
+                f"input {inp['size'][0]}x{inp['size'][1]}"
+                if "size" in inp
+                else f"longer side {inp['long_side']} px"
+            )
+            source = f", from {self.meta['source']}" if self.meta.get("source") else ""
+            return (
+                f"{self.meta['name']} ({self.dim}-d, {shape}, {'colour' if self.colour else 'grey'}{source})"
+            )
         if self.architecture == "feature-maps":
             grids = ", ".join(f"block {pt['block']} {pt['grid'][0]}x{pt['grid'][1]}" for pt in self.parts)
             tuned = ", fine-tuned by `vpr train`" if self.head is not None else ""
             return (
-                f"{self.meta['backbone']} GeM pyramid{tuned} ({grids}; {self.dim}-d, longer side "
+                f"{self.meta.get('backbone', 'a')} GeM pyramid{tuned} ({grids}; {self.dim}-d, longer side "
                 f"{self.long_side} px, {'colour' if self.colour else 'grey'})"
             )
         return f"NetVLAD ({self.dim}-d, input {self.size[0]}x{self.size[1]})"
@@ -171,17 +310,40 @@ class LearnedEncoder:
         if not images:
             return np.zeros((0, self.dim), np.float32)
         if self.architecture == "feature-maps":  # sizes differ with the aspect ratio: one image per run
-            return np.stack([self._pyramid(img) for img in images])
-        out = []
-        for i in range(0, len(images), batch):
-            x = np.stack([preprocess(g, self.size, self.colour) for g in images[i : i + batch]])
-            out.append(self.session.run(None, {"image": x})[0])
-        return np.concatenate(out)
+            out = np.stack([self._pyramid(img) for img in images])
+        elif self.architecture == "global":
+            step = batch if "size" in self.meta["input"] else 1  # a long side: sizes differ per image
+            runs = []
+            for i in range(0, len(images), step):
+                x = np.stack([self.preprocess(g) for g in images[i : i + step]])
+                runs.append(self._run({self._input: x})[0])
+            out = l2n(np.concatenate(runs).astype(np.float32))
+        else:
+            runs = []
+            for i in range(0, len(images), batch):
+                x = np.stack([preprocess(g, self.size, self.colour) for g in images[i : i + batch]])
+                runs.append(self._run({"image": x})[0])
+            out = np.concatenate(runs)
+        if out.ndim != 2 or out.shape[1] != self.dim:
+            raise ConfigError(
+                f"{self.path}: the model gives descriptors of shape {out.shape[1:]}, not ({self.dim},)"
+            )
+        if not np.isfinite(out).all():
+            raise ConfigError(f"{self.path}: the model gives descriptors that are not finite (NaN or Inf)")
+        return out
+
+    def _run(self, feeds: dict) -> list[np.ndarray]:
+        """The model's outputs, refused when not finite (checked before any normalisation, which would
+        turn a NaN map into a zero descriptor)."""
+        outs = self.session.run(None, feeds)
+        if not all(np.isfinite(o).all() for o in outs):
+            raise ConfigError(f"{self.path}: the model gives descriptors that are not finite (NaN or Inf)")
+        return outs
 
     def cells(self, img: np.ndarray) -> list[np.ndarray]:
         """A feature-maps model's raw cell GeMs of one image, per part [cells, C] (what training reads)."""
         x = normalise(resize_long_side(to_rgb(img, self.colour), self.long_side))[None]
-        fmaps = [f[0] for f in self.session.run(None, {"image": x})]
+        fmaps = [f[0] for f in self._run({"image": x})]
         return [gem_cells(f, *pt["grid"]) for f, pt in zip(fmaps, self.parts)]
 
     def _pyramid(self, img: np.ndarray) -> np.ndarray:

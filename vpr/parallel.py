@@ -7,9 +7,12 @@ forks workers from a clean server process instead.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.context
 import os
+import sys
 import threading
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from contextlib import contextmanager
 
 from .errors import ConfigError, VprError
 from .log import logger
@@ -18,15 +21,55 @@ from .registry import Registry
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExecutor:
-    """A pool of single-threaded workers: one BLAS/OpenMP thread each, so N workers use N cores."""
-    for var in THREAD_VARS:  # read by the workers' numpy/faiss at import; the parent's are loaded already
+def _single_threaded(initializer, initargs) -> None:
+    """A worker's start: one BLAS/OpenMP/OpenCV thread in it (its own environment and pools, never the
+    parent's), then the pool's own initializer."""
+    for var in THREAD_VARS:  # for anything the worker starts; its numpy is limited below
         os.environ[var] = "1"
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+    if initializer is not None:
+        initializer(*initargs)
+
+
+class _Process(multiprocessing.context.ForkServerProcess):
+    """A forkserver worker that does not run the parent's `__main__` again: vpr's jobs are functions of
+    its own modules, and a script that calls vpr at its top level (no `if __name__ == "__main__":` guard)
+    would otherwise run again in every worker (README, "Python")."""
+
+    def start(self):
+        main = sys.modules.get("__main__")
+        hidden = {k: main.__dict__.pop(k) for k in ("__file__",) if main is not None and k in main.__dict__}
+        spec = getattr(main, "__spec__", None)
+        if main is not None:
+            main.__spec__ = None
+        try:
+            super().start()
+        finally:
+            if main is not None:
+                main.__dict__.update(hidden)
+                main.__spec__ = spec
+
+
+class _Context(multiprocessing.context.ForkServerContext):
+    Process = _Process
+
+
+def process_pool(workers: int, initializer=None, initargs=()) -> ProcessPoolExecutor:
+    """A pool of single-threaded workers: one BLAS/OpenMP thread each, so N workers use N cores; the
+    parent's environment and thread pools are left as they are."""
     return ProcessPoolExecutor(
         workers,
-        mp_context=multiprocessing.get_context("forkserver"),
-        initializer=initializer,
-        initargs=initargs,
+        mp_context=_Context(),
+        initializer=_single_threaded,
+        initargs=(initializer, initargs),
     )
 
 
@@ -45,6 +88,21 @@ def threads() -> ThreadPoolExecutor:
         return _threads
 
 
+@contextmanager
+def _threads_restored():
+    """OpenCV's and faiss's (OpenMP) thread counts as they were before the block (a worker's init that
+    ran inline, in the caller's process, sets them to one)."""
+    import cv2
+    import faiss
+
+    cv, omp = cv2.getNumThreads(), faiss.omp_get_max_threads()
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(cv)
+        faiss.omp_set_num_threads(omp)
+
+
 class LocalEngine:
     """Jobs over a pool of single-threaded processes on this machine (inline for one worker)."""
 
@@ -56,9 +114,10 @@ class LocalEngine:
 
     def map(self, fn, init, init_args: tuple, jobs: list):
         """fn(job) for each job, in order; init(*init_args) runs once in every worker first."""
-        if self.workers <= 1:
-            init(*init_args)
-            yield from map(fn, jobs)
+        if self.workers <= 1:  # in this process: the thread counts the worker's init sets are put back
+            with _threads_restored():
+                init(*init_args)
+                yield from map(fn, jobs)
             return
         with process_pool(max(1, min(self.workers, len(jobs))), init, init_args) as pool:
             yield from pool.map(fn, jobs)

@@ -66,15 +66,31 @@ def decisive_winner(
 def estimate_position(
     matches: list[Match], min_inliers: int, consistent_m: float = CONSISTENT_M
 ) -> tuple[Estimate | None, str | None]:
-    """Inlier-weighted position of the verified matches within consistent_m of the best one; abstain
-    otherwise."""
+    """Inlier-weighted position of the verified matches within consistent_m of the answer's place, so the
+    estimate and the top match tell one story: the place is the top match's when it is verified, else
+    the best verified match within consistent_m of it; when no verified match is near the top one the
+    answer abstains and says why. Positions are averaged on the sphere (geo.mean_latlon)."""
     strong = [m for m in matches if m.inliers is not None and m.inliers >= min_inliers]
     verified = [m for m in strong if m.lat is not None]
     if not verified:
         if strong:  # the geometry is fine: what is missing is where those images were taken
             return None, f"{len(strong)} candidates verified, but none has a position (lat/lon) in the index"
         return None, f"no candidate verified with >= {min_inliers} inliers"
-    best = max(verified, key=lambda m: m.inliers)
+    top = matches[0]
+    if any(m is top for m in verified):
+        best = top
+    else:
+        near = (
+            []
+            if top.lat is None
+            else [m for m in verified if geo.haversine_m(top.lat, top.lon, m.lat, m.lon) <= consistent_m]
+        )
+        if not near:
+            return None, (
+                f"the top match (id {top.id}) is not verified with >= {min_inliers} inliers and none of the "
+                f"{len(verified)} verified candidates is within {consistent_m:g} m of it"
+            )
+        best = max(near, key=lambda m: m.inliers)
     lat = np.array([m.lat for m in verified])
     lon = np.array([m.lon for m in verified])
     w = np.array([m.inliers for m in verified], float)
@@ -82,7 +98,7 @@ def estimate_position(
     agree = d_best <= consistent_m
     rival = float(w[~agree].max()) if (~agree).any() else 0.0
     wa = w[agree]
-    est_lat, est_lon = float((lat[agree] * wa).sum() / wa.sum()), float((lon[agree] * wa).sum() / wa.sum())
+    est_lat, est_lon = geo.mean_latlon(lat[agree], lon[agree], wa)
     spread = geo.haversine_m(est_lat, est_lon, lat[agree], lon[agree])
     uncertainty = float(max(np.sqrt((wa * spread**2).sum() / wa.sum()), 5.0) + 5.0)
     confidence = float(best.inliers / (best.inliers + rival + min_inliers))

@@ -23,7 +23,7 @@ from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
 from .pose import Pose, intrinsics, localize
 from .rerank import Estimate, Match, decisive_winner, estimate_position
-from .runtime import check_deadline, query_blas_threads, remaining_ms
+from .runtime import check_deadline, query_scope, remaining_ms
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import OnceWords, Verification, match_mnn_ratio_many, ransac, verify_pair
 
@@ -131,7 +131,6 @@ class Retriever:
     over the index's recorded ones, for every query; each call may override them again."""
 
     def __init__(self, index: Index, options: dict | None = None, time_budget_ms: float = 5000.0):
-        query_blas_threads()
         products.kernel()  # checked and chosen now (logged), not inside the first query's budget
         self.index = index
         facts = (index.books.bovw.size, index.local.desc is not None)
@@ -148,10 +147,12 @@ class Retriever:
             return options
         return self.options.with_overrides(options)
 
+    @query_scope
     def encode(self, img: np.ndarray) -> tuple[QueryFeatures, dict[str, float]]:
         """Query features of an image (BGR [H, W, 3] or grayscale [H, W]), with per-step timings."""
         return describe(self.index, img)
 
+    @query_scope
     def describe(self, image: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
         """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
         if kind == "learned" and self.index.learned is not None:
@@ -176,6 +177,7 @@ class Retriever:
             spread = float(np.std(scores[:SPREAD_DEPTH]))  # over the whole database, as the tie-break needs
         return Shortlist(scores, pos, spread)
 
+    @query_scope
     def shortlist(
         self,
         qf: QueryFeatures,
@@ -219,6 +221,7 @@ class Retriever:
             pos = np.concatenate([pos, extra])
         return Shortlist(s[:k], pos[:k], spread)
 
+    @query_scope
     def verify(
         self,
         qf: QueryFeatures,
@@ -279,6 +282,7 @@ class Retriever:
         found = match_mnn_ratio_many(desc_q, list(descs.values()), vc.ratio)
         return dict(zip(descs, found)), (time.perf_counter() - t0) * 1e3 / len(descs)
 
+    @query_scope
     def rerank(
         self,
         qf: QueryFeatures,
@@ -327,6 +331,7 @@ class Retriever:
             out.tiebreak_ms = ahead_ms + (time.perf_counter() - t0) * 1e3
         return out
 
+    @query_scope
     def query(
         self,
         image: np.ndarray,
@@ -382,6 +387,7 @@ class Retriever:
         timings["total"] = sum(timings.values())
         return QueryResult(matches[:top_k], estimate, len(qf.kpts), timings, reason, qf.kpts, found_pose, why)
 
+    @query_scope
     def pose(self, qf: QueryFeatures, positions, shape, exif=None, options=None, known=None):
         """(Pose or None, why there is none) of a query's camera against the database images at
         positions, best first (vpr.pose); shape (height, width) of the full image, exif the photo's bytes
@@ -399,6 +405,7 @@ class Retriever:
         image = decode_image(data, source, max_pixels, allowed)
         return image, (time.perf_counter() - t0) * 1e3
 
+    @query_scope
     def query_bytes(
         self,
         data: bytes,

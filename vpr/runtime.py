@@ -65,13 +65,9 @@ def onnx_session(path: Path, threads: int | None, missing: str):
 
 
 @functools.cache
-def query_blas_threads() -> None:
-    """numpy's and OpenCV's BLAS at one thread each in a process that answers queries (once per process).
-    A query's products are small (XFeat matching: 1,024 x 64 by 64 x 1,024; RootSIFT: ~2,000 x 128) and
-    two of them run at once (vpr.parallel.threads, or two requests of the service): a second BLAS thread
-    each oversubscribes the cores (one XFeat match took 4-10 ms with two threads, 3.4-4.5 ms with one, on
-    2 cores). faiss's own BLAS (k-means when an index is built) keeps its threads; VPR_QUERY_BLAS_THREADS
-    sets another count (0: leave the libraries' own)."""
+def _query_blas() -> tuple[int, list]:
+    """(the BLAS thread count of a query, the libraries it applies to: numpy's and OpenCV's, not faiss's);
+    (0, []) when VPR_QUERY_BLAS_THREADS is 0 (leave the libraries' own)."""
     given = os.environ.get("VPR_QUERY_BLAS_THREADS", "1")
     try:
         n = int(given)
@@ -80,9 +76,51 @@ def query_blas_threads() -> None:
             f"VPR_QUERY_BLAS_THREADS must be an integer (0: the libraries' own), got {given!r}"
         ) from None
     if n <= 0:
-        return
+        return 0, []
     from threadpoolctl import ThreadpoolController
 
-    for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
-        if "faiss" not in Path(lib.filepath).parent.name:
-            lib.set_num_threads(n)
+    libs = ThreadpoolController().select(user_api="blas").lib_controllers
+    return n, [lib for lib in libs if "faiss" not in Path(lib.filepath).parent.name]
+
+
+_scope_lock = threading.Lock()
+_scope: dict = {"depth": 0, "saved": []}
+
+
+@contextmanager
+def query_threads():
+    """numpy's and OpenCV's BLAS at one thread each while any query of this process runs, the host's own
+    counts back when the last one ends (a library leaves its host alone). A query's products are small
+    (XFeat matching: 1,024 x 64 by 64 x 1,024; RootSIFT: ~2,000 x 128) and two of them run at once
+    (vpr.parallel.threads, or two requests of the service): a second BLAS thread each oversubscribes the
+    cores (one XFeat match took 4-10 ms with two threads, 3.4-4.5 ms with one, on 2 cores). faiss's own
+    BLAS keeps its threads; VPR_QUERY_BLAS_THREADS sets another count (0: leave the libraries' own)."""
+    n, libs = _query_blas()
+    if not libs:
+        yield
+        return
+    with _scope_lock:
+        if _scope["depth"] == 0:
+            _scope["saved"] = [lib.num_threads for lib in libs]
+            for lib in libs:
+                lib.set_num_threads(n)
+        _scope["depth"] += 1
+    try:
+        yield
+    finally:
+        with _scope_lock:
+            _scope["depth"] -= 1
+            if _scope["depth"] == 0:
+                for lib, k in zip(libs, _scope["saved"]):
+                    lib.set_num_threads(k)
+
+
+def query_scope(fn):
+    """fn run inside query_threads (a Retriever's entry points)."""
+
+    @functools.wraps(fn)
+    def run(*args, **kw):
+        with query_threads():
+            return fn(*args, **kw)
+
+    return run

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import geo
 from .bovw import InvertedFile
+from .grow import SparseRows
 
 Prior = tuple[float, float, float]  # (lat, lon, radius in metres): search only images within it
 PRIOR_RADIUS_M = 1000.0  # the radius of a position prior given without one (CLI and HTTP)
@@ -61,19 +62,15 @@ def merge_live(scores, pos, live: np.ndarray, alive: np.ndarray, v: np.ndarray, 
 
 
 def bovw_scores(
-    ivf: InvertedFile, live_bovw: list, alive: np.ndarray, words: np.ndarray, max_postings: int = 0
+    ivf: InvertedFile, live_bovw, alive: np.ndarray, words: np.ndarray, max_postings: int = 0
 ) -> np.ndarray:
     """Cosine similarity [N + L] of a query's visual words to every image: the inverted file for the
-    version, the sparse (words, unit weights) of each live addition; removed images score 0. Query words
-    whose posting lists are longer than max_postings (> 0) count for no image (InvertedFile.query_vector)."""
+    version, the live additions' sparse matrix (vpr.grow.SparseRows) for them, one vectorised pass;
+    removed images score 0. Query words whose posting lists are longer than max_postings (> 0) count for
+    no image (InvertedFile.query_vector)."""
     s = ivf.scores(words, max_postings)
-    if live_bovw:
-        qw, qv = ivf.query_vector(words, max_postings)
-        lookup = dict(zip(qw.tolist(), qv.tolist()))
-        extra = [
-            sum(lookup.get(w, 0.0) * x for w, x in zip(lw.tolist(), lv.tolist())) for lw, lv in live_bovw
-        ]
-        s = np.concatenate([s, np.array(extra, np.float32)])
+    if len(live_bovw):
+        s = np.concatenate([s, live_bovw.scores(*ivf.query_vector(words, max_postings))])
     return np.where(alive, s, 0).astype(np.float32)
 
 
@@ -99,7 +96,7 @@ class SearchView:
     ivf: InvertedFile
     pos_of: Callable[[np.ndarray], np.ndarray]  # image ids -> positions (-1: not in the index)
     live_vectors: dict[str, np.ndarray] = field(default_factory=dict)  # kind -> [L, d] of the additions
-    live_bovw: list = field(default_factory=list)  # (unique words, unit weights) per addition
+    live_bovw: SparseRows = field(default_factory=lambda: SparseRows(0))  # (words, unit weights) per addition
     live_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [L]
     removed: frozenset = frozenset()  # removed image ids (version or live)
     alive: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [N + L]
@@ -115,7 +112,7 @@ class SearchView:
     def live_positions(self) -> list[int]:
         """Positions of the live additions that are not removed."""
         n = self.num_base
-        return [p for p in range(n, n + len(self.live_ids)) if self.alive[p]]
+        return (n + np.nonzero(self.alive[n : n + len(self.live_ids)])[0]).tolist()
 
 
 def bovw_search(view: SearchView, words: np.ndarray, k: int, prior: Prior | None, max_postings: int = 0):

@@ -70,6 +70,7 @@ async def add_image(
             committing.set()  # from here the answer waits for the outcome (State.compute) ...
             check_deadline("the addition is written")  # ... and an addition out of time is never made
             image_id = state.index.add_prepared(new, data)
+        state.compactor.maybe()
         return {"id": image_id, "num_keypoints": len(new.features.kpts)}
 
     return await state.compute(run, "addition", committing)
@@ -124,6 +125,7 @@ def remove_image(state: StateDep, image_id: ImageId) -> dict:
     with state.lock.write():
         if not state.index.remove(image_id):
             raise HTTPException(404, f"no image with id {image_id}")
+    state.compactor.maybe()
     return {"id": image_id, "removed": True}
 
 

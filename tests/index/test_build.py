@@ -235,7 +235,9 @@ def test_a_build_killed_at_any_point_leaves_the_index_and_its_acknowledged_chang
     assert cli(["compact", str(index_copy)]) == 0  # the removal is in v0002 now
     cmd = [sys.executable, "-m", "vpr.cli", "index", str(city), "--out", str(index_copy), "--workers", "1"]
     for delay in (2.0, 6.0):
-        proc = subprocess.Popen([*cmd, "--force"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [*cmd, "--force", "--discard-changes"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         time.sleep(delay)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -244,7 +246,7 @@ def test_a_build_killed_at_any_point_leaves_the_index_and_its_acknowledged_chang
                 assert index.get(7) is None and len(index) == 39
             else:  # it published before the kill: a complete new version of the dataset
                 assert len(index) == 40 and index.manifest["counts"]["images"] == 40
-    assert cli(["index", str(city), "--out", str(index_copy), "--force"]) == 0
+    assert cli(["index", str(city), "--out", str(index_copy), "--force", "--discard-changes"]) == 0
     assert not list(index_copy.glob(".tmp-*"))
     with Index.load(index_copy) as index:
         # the removed photo is indexed again under a new id: id 7 is never handed out twice

@@ -276,3 +276,28 @@ def test_compaction_keeps_the_mark_consistent(logged):
     with Index.load(index_copy) as index:  # an empty log after compaction is complete: nothing lost
         assert index.get(added[0]) is not None and index.get(5) is None
         assert index.next_id() == added[-1] + 1
+
+
+def test_an_empty_features_file_of_an_addition_is_one_line_naming_it(index_copy, city):
+    img = read_image(load_dataset(city).queries[0].path)
+    with Index.load(index_copy) as index:
+        new = add_features(index, Retriever(index).encode(img)[0], "added.jpg")
+        path = index.log.features_path(new)
+    path.write_bytes(b"")  # a disk that lost the file's blocks
+    with pytest.raises(VprIndexError, match=f"features of added image {new} unreadable") as err:
+        Index.load(index_copy)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_an_addition_whose_exif_position_is_out_of_range_is_refused(index_copy, tmp_path):
+    from tests.helpers import jpg
+    from vpr.errors import ImageError
+    from vpr.index import additions
+
+    path = jpg(
+        tmp_path / "far.jpg", {1: "N", 2: (55.0, 0.0, 0.0), 3: "E", 4: (200.0, 0.0, 0.0)}, size=(320, 240)
+    )
+    with Index.load(index_copy) as index:
+        with pytest.raises(ImageError, match=r"EXIF GPS position \(55, 200\) is out of range") as err:
+            additions.prepare(index, path.read_bytes(), "far.jpg", "far.jpg")
+        assert err.value.status == 422 and len(index) == 40

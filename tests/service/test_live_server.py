@@ -7,6 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import httpx
+import pytest
 
 from service.process import Server
 from tests.helpers import post_image, query_paths
@@ -93,20 +94,25 @@ def test_acknowledged_adds_survive_sigkill_and_compaction(index_copy, city):
     assert index.next_id() == 45  # the removed id 0 and the added 40..44 are never handed out again
 
 
-def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, city):
+@pytest.mark.parametrize("background", [False, True], ids=["vpr-compact", "background-compaction"])
+def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, city, background):
     """Rounds of 3-way concurrent additions and deletions, `kill -9` at a random moment, restart, and
-    a compaction between rounds: every acknowledged change is there, and nothing but what was in flight."""
+    a compaction between rounds (`vpr compact`, or the service's own in the background after every few
+    changes, killed wherever it is): every acknowledged change is there, and nothing but what was in
+    flight; no write is refused while the service compacts."""
     import random
 
     rng = random.Random(7)
+    extra = ("--compact-after-changes", "4") if background else ("--compact-after-changes", "0")
     photos = [
         cv2.imencode(".jpg", cv2.flip(cv2.imread(str(p)), 1))[1].tobytes() for p in query_paths(city)[:6]
     ]
     added, removed = set(), set()  # acknowledged
     in_flight: set[int] = set()  # deletions sent when the server died (either outcome is correct)
-    unexpected: list[tuple[int, int]] = []  # deletions of acknowledged, live images that did not answer 200
+    unexpected: list[tuple[int, int]] = []  # writes that did not answer 201/200 (id -1: an addition)
+    versions = []
     for rnd in range(3):
-        server = Server(index_copy)
+        server = Server(index_copy, *extra)
         stop = time.time() + rng.uniform(2.0, 4.0)
         lock = threading.Lock()
 
@@ -129,9 +135,11 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
                             in_flight.discard(victim)
                     else:
                         r = post_image(server.url, local.choice(photos), "a.jpg", timeout=30)
-                        if r.status_code == 201:
-                            with lock:
+                        with lock:
+                            if r.status_code == 201:
                                 added.add(r.json()["id"])
+                            else:
+                                unexpected.append((-1, r.status_code))
                 except httpx.HTTPError:
                     return  # the server is gone
 
@@ -146,16 +154,17 @@ def test_random_kill9_during_concurrent_adds_deletes_and_compaction(index_copy, 
         assert live >= added - removed - in_flight, f"round {rnd}: acknowledged additions lost"
         assert not unexpected, f"round {rnd}: deletions of live images refused: {unexpected}"
         assert not {i for i in removed if index.get(i) is not None}, f"round {rnd}: deletions lost"
-        present = {r["id"] for r in index.live.rows if index.get(r["id"]) is not None}
-        if rnd == 2:  # after the compaction the additions of rounds 0-1 are in the version
-            present |= {i for i in added if index.get(i) is not None}
+        present = {r["id"] for r in index.all_rows() if r["id"] >= 40 and index.get(r["id"]) is not None}
         # beyond the acknowledged ones, only additions in flight at a kill (one per worker) may exist
         assert len(present - added) <= 3 * (rnd + 1), f"round {rnd}: unexplained images"
         assert all(index.get(i) is not None for i in range(40))  # the published images are untouched
+        versions.append(index.version)
         index.close()
-        if rnd == 1:
+        if rnd == 1 and not background:
             assert cli(["compact", str(index_copy)]) == 0
     assert added, "no addition was acknowledged at all"
+    if background:  # the service compacted itself (kills landed wherever its compactions were)
+        assert versions[-1] > "v0002", versions
 
 
 def test_a_slow_upload_is_cut_off_with_408(index_copy):

@@ -3,6 +3,15 @@ a thin layer over the stage functions; every default is read from the component 
 
 from __future__ import annotations
 
+import os
+
+# The `vpr` command is vpr's own process (a library call leaves its host's environment alone): thread
+# pools that busy-wait after their work steal the two cores from the next stage of a query (numpy's
+# OpenBLAS after a matching product slowed the XFeat that followed from 23 to 44 ms, README "Benchmarks"):
+# they sleep at once instead. Read when numpy and faiss load, so set before them; a caller's own value wins.
+os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import importlib
 import sys

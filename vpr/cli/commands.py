@@ -14,6 +14,10 @@ COMMANDS = {
         "fine-tune the learned descriptor on your own places (weakly supervised; needs torch)",
     ),
     "export": ("train", "export a trained descriptor to a single ONNX file (for vpr index --model)"),
+    "models": (
+        "models",
+        "export a torch global descriptor to ONNX with its model card (for vpr index --model)",
+    ),
     "serve": ("serve", "serve an index over HTTP (API + web page)"),
     "compact": ("compact", "fold added/removed images into a new index version"),
     "images": ("images", "add, remove, list the images of an index; export its descriptors"),

@@ -23,6 +23,11 @@ LIMITS = {
     "session_ttl_s": (bounded(float, 0, open_lo=True), "seconds a sequence session may stay idle"),
     "body_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a whole request body before 408"),
     "header_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a request's headers"),
+    "compact_after_changes": (
+        bounded(int, 0),
+        "live changes folded into a new version in the background (0: only when asked)",
+    ),
+    "compact_after_log_bytes": (bounded(int, 0), "log size that starts a background compaction (0: none)"),
 }
 
 
@@ -33,7 +38,7 @@ def register(sub) -> None:
         "serve",
         help=summary("serve"),
         description="Start the HTTP service: POST /v1/query, /v1/query/sequence, /v1/sessions, /v1/images, "
-        "GET /v1/index, /metrics, "
+        "GET /v1/index, /metrics, POST /v1/admin/compact, "
         "a web page at /. Limits also come from VPR_* environment variables.",
     )
     p.add_argument("index", help="index directory")

@@ -275,7 +275,6 @@ def _view(cfg: SynthConfig, place: int, query: bool) -> tuple[np.ndarray, dict]:
 
 def _write_place(args) -> int:
     cfg_dict, place, out = args
-    cv2.setNumThreads(1)
     cfg = SynthConfig(**cfg_dict)
     for query, sub in ((False, "database"), (True, "queries")):
         img, m = _view(cfg, place, query)
@@ -344,7 +343,7 @@ def main(cfg: SynthConfig, out: Path, workers: int | None = None, models: bool =
     workers = workers or os.cpu_count() or 1
     jobs = [(asdict(cfg), i, str(out)) for i in range(cfg.places)]
     logger.info("rendering a synthetic city of %d places (seed %d) into %s", cfg.places, cfg.seed, out)
-    if workers == 1 or cfg.places < 8:
+    if workers == 1 or cfg.places < 8:  # in this process: its OpenCV threads as they are
         for job in tqdm(jobs, desc="synth", unit="place"):
             _write_place(job)
     else:

@@ -49,7 +49,14 @@ def prepare(
     positions, retrieval only, grows without them); ImageError 422 when it has no position though the
     index has, or could never be matched (no local features)."""
     img = decode_image(data, source, max_pixels, allowed)
-    latlon = latlon if latlon is not None else gps_from_bytes(data)
+    if latlon is None:
+        latlon = gps_from_bytes(data)
+        if latlon is not None and not (-90 <= latlon[0] <= 90 and -180 <= latlon[1] <= 180):
+            raise ImageError(
+                f"{source}: the image's EXIF GPS position ({latlon[0]:g}, {latlon[1]:g}) is out of range "
+                f"(latitude in [-90, 90], longitude in [-180, 180]); {hint}",
+                422,
+            )
     if latlon is None and index.has_positions:
         raise ImageError(f"{source}: the image has no EXIF GPS position; {hint}", 422)
     qf, _ = describe(index, img)

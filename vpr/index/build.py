@@ -17,7 +17,7 @@ from .. import config
 from ..backends import get_backend
 from ..colmap import read_model
 from ..datasets import Dataset
-from ..errors import DatasetError, VprError, VprIndexError, require_folder
+from ..errors import ConfigError, DatasetError, VprError, VprIndexError, require_folder
 from ..images import open_header, read_image
 from ..log import logger
 from ..parallel import make_engine
@@ -358,6 +358,25 @@ class _Stages:
         return ", ".join(f"{k} {v:.1f} s" for k, v in self.times.items())
 
 
+def refuse_external_data(model: Path) -> None:
+    """ConfigError when the model loads only beside the files it was saved with (ONNX external data):
+    an index holds the one model file, so such a model would publish an index no query can load."""
+    import tempfile
+
+    from ..runtime import onnx_session
+
+    with tempfile.TemporaryDirectory(prefix="vpr-model-") as tmp:
+        alone = Path(tmp) / "model.onnx"
+        shutil.copyfile(model, alone)
+        try:
+            onnx_session(alone, 1, "missing")
+        except ConfigError:
+            raise ConfigError(
+                f"{model}: the model keeps its weights in external data files beside it, and an index "
+                "holds one model file; save it as one (onnx.save(m, path, save_as_external_data=False))"
+            ) from None
+
+
 def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, dict, dict | None]:
     """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved, what the
     manifest records of the model: its name, whether it was trained, and a trained model's provenance)."""
@@ -368,6 +387,10 @@ def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, d
 
     model = Path(model) if model is not None else default_model()
     enc = LearnedEncoder(model)  # fails here, before any work, on a file that is not a model
+    refuse_external_data(model)
+    enc(
+        [np.full((96, 128, 3), 128, np.uint8), np.indices((96, 128, 3)).sum(0).astype(np.uint8)]
+    )  # NaN, shape
     colour = conf["learned"]["colour"]
     if colour == "auto":
         colour = enc.colour and not grey_database(images)

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..bovw import tfidf_vector
 from ..errors import StorageError, VprIndexError
+from ..grow import Grow, SparseRows
 from ..log import logger
 from .record import NO_XFEAT, ImageFeatures
 from .store import fsync_path
@@ -77,6 +78,12 @@ def writer_lock(index_dir: Path, who: str, new: bool = False):
         except BlockingIOError:
             f.seek(0)
             holder = f.read().strip() or "another process"
+            if who == "vpr compact" and holder.startswith("vpr serve"):
+                raise VprIndexError(
+                    f"{index_dir} is served by {holder}, which compacts its own additions in the background "
+                    "(--compact-after-changes); to fold them now, ask it: POST /v1/admin/compact (with "
+                    "`Authorization: Bearer <token>` when the service has one)"
+                ) from None
             raise VprIndexError(f"{index_dir} is in use by {holder}; stop it first") from None
         f.seek(0)
         f.truncate()
@@ -98,19 +105,25 @@ class LiveSegment:
     """Images added since the version was built (features in memory) and removed ids: the log replayed."""
 
     kinds: tuple[str, ...] = ("vlad",)  # the global descriptor kinds every addition must carry
+    vocab: int = 0  # BoVW vocabulary size (the columns of the additions' sparse vectors)
     rows: list[dict] = field(default_factory=list)
     kpts: list[np.ndarray] = field(default_factory=list)
     words: list[np.ndarray] = field(default_factory=list)
     desc: list[np.ndarray] = field(default_factory=list)
     xfeat: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # the tie-break's (kpts, desc)
-    bovw: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (unique words, unit weights)
-    vectors: dict[str, list[np.ndarray]] = field(default_factory=dict)  # kind -> one vector per addition
+    bovw: SparseRows = None  # (unique words, unit weights) per addition, one sparse matrix
+    vectors: dict[str, Grow] = field(default_factory=dict)  # kind -> [additions, d], grown in place
     removed: set[int] = field(default_factory=set)
     seq: int = 0
     keys: dict[str, int] = field(default_factory=dict)  # idempotency key -> id of the addition it made
 
+    def __post_init__(self):
+        if self.bovw is None:
+            self.bovw = SparseRows(self.vocab)
+
     def apply(self, op: dict, feats: ImageFeatures | None, idf: np.ndarray, sqrt_tf: bool) -> None:
-        """One logged operation; an addition comes with its saved features (LiveLog.load_features)."""
+        """One logged operation; an addition comes with its saved features (LiveLog.load_features). Its
+        cost does not grow with the index: every structure is appended to in amortised O(1)."""
         if op["op"] == "add":
             missing = [k for k in self.kinds if feats.vector(k) is None]
             if missing:
@@ -125,16 +138,18 @@ class LiveSegment:
             self.xfeat.append(feats.xfeat if feats.xfeat is not None else NO_XFEAT)
             self.words.append(feats.words)
             for kind in self.kinds:
-                self.vectors.setdefault(kind, []).append(feats.vector(kind).astype(np.float32))
-            self.bovw.append(tfidf_vector(feats.words, idf, sqrt_tf))
+                v = feats.vector(kind).astype(np.float32)
+                self.vectors.setdefault(kind, Grow(v.shape, np.float32)).append(v)
+            self.bovw.columns = max(self.bovw.columns, len(idf))
+            self.bovw.append(*tfidf_vector(feats.words, idf, sqrt_tf))
         elif op["op"] == "remove":
             self.removed.add(int(op["id"]))
         self.seq = max(self.seq, int(op["seq"]))
 
     def matrix(self, kind: str, dim: int) -> np.ndarray:
-        """[additions, dim] global descriptors of a kind."""
-        rows = self.vectors.get(kind, [])
-        return np.stack(rows) if rows else np.zeros((0, dim), np.float32)
+        """[additions, dim] global descriptors of a kind (a view of the grown buffer, no copy)."""
+        rows = self.vectors.get(kind)
+        return rows.view() if rows is not None else np.zeros((0, dim), np.float32)
 
 
 RESTORE = "restore INDEX/live/wal.log from a backup (or rebuild with --discard-changes to drop them)"
@@ -302,7 +317,7 @@ class LiveLog:
         try:
             with np.load(path, allow_pickle=False) as z:
                 return ImageFeatures.from_arrays({k: z[k] for k in z.files})
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise VprIndexError(f"{path}: features of added image {image_id} unreadable ({exc})") from None
 
     def unfolded(self) -> tuple[int, int, int]:
@@ -345,6 +360,16 @@ class LiveLog:
         """Empty the log after compaction (the folded sequence number guards against a crash before this)."""
         if self.path.is_file():
             write_durable(self.path, b"")
+
+    def keep_after(self, seq: int) -> None:
+        """The log rewritten (atomically, durably) with only its lines after seq: what a compaction folded
+        up to seq leaves of it (nothing when no change came after). Called under the writer's lock."""
+        if not self._check_file():
+            return
+        rest = [op for op in self.replay() if int(op["seq"]) > seq]
+        write_durable(
+            self.path, b"".join(line + b"\n" for line in [HEADER, *map(encode_record, rest)]) if rest else b""
+        )
 
 
 OPS = ("add", "remove")

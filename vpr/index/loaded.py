@@ -20,6 +20,7 @@ from .. import ann, config, search
 from ..backends import SearchBackend, get_backend
 from ..bovw import InvertedFile
 from ..errors import StorageError, VprIndexError
+from ..grow import Grow
 from ..log import logger
 from ..search import Prior, SearchView, stored
 from . import scene, store
@@ -70,14 +71,23 @@ class Index:
         self._exact: dict[str, faiss.Index] = {}  # built on first use by the `exact` evaluation stage
         self.view = SearchView(index_dir, version_dir, self.conf, vectors, self.ivf, self.pos_of_ids)
         # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
-        self.live = LiveSegment(kinds=tuple(vectors), seq=int(manifest.get("folded_seq", 0)))
+        seq = int(manifest.get("folded_seq", 0))
+        self.live = LiveSegment(kinds=tuple(vectors), vocab=len(self.ivf.idf), seq=seq)
         self.log = LiveLog(index_dir, manifest.get("folded_seq", 0))
         self._id_floor = 0  # ids below this were handed out by an earlier writer (the mark, stray files)
+        # positions' metadata, grown per addition (amortised O(1)), never rebuilt at the size of the index
+        self._latlon = Grow((2,), np.float64, self.images.latlon)
+        self._alive = Grow((), bool, np.ones(self.num_base, bool))
+        self._live_ids = Grow((), np.int64)
+        self._live_pos: dict[int, int] = {}
+        self._top_live_id = -1
+        self._idf = np.asarray(self.ivf.idf)
+        self.has_positions = bool(np.isfinite(self._latlon.view()[:, 0]).any())
         if live:
             for op in self.log.replay():
-                self._apply(op, refresh=False)
+                self._apply(op)
             self._id_floor = self._check_strays()
-        self._refresh()
+        self._publish()
         section = manifest.get("backend", {"name": "faiss"})
         self.backend: SearchBackend = get_backend(section["name"])(self.view, section)
         if live:
@@ -134,19 +144,35 @@ class Index:
         return len(missing), len(positions), missing[0] if missing else None
 
     # --- metadata ---------------------------------------------------------------------------------
-    def _refresh(self) -> None:
+    def _grow(self, op: dict) -> None:
+        """The positions' arrays after one applied operation: an addition appends its row, a removal
+        clears its alive flag (a mask); O(1) whatever the size of the index."""
+        if op["op"] == "add":
+            row = op["row"]
+            latlon = (
+                np.nan if row.get("lat") is None else row["lat"],
+                np.nan if row.get("lon") is None else row["lon"],
+            )
+            self._live_pos[int(op["id"])] = len(self._alive)
+            self._latlon.append(latlon)
+            self._alive.append(int(op["id"]) not in self.live.removed)
+            self._live_ids.append(int(op["id"]))
+            self._top_live_id = max(self._top_live_id, int(op["id"]))
+            self.has_positions = self.has_positions or bool(np.isfinite(latlon[0]))
+        elif op["op"] == "remove":
+            pos = self.pos_of(int(op["id"]))
+            if pos is not None:
+                self._alive.view()[pos] = False
+
+    def _publish(self) -> None:
+        """The view a backend reads, pointed at the current buffers (views, no copies)."""
         v = self.view
-        self.latlon = v.latlon = np.concatenate([self.images.latlon, store.row_latlon(self.live.rows)])
-        self.has_positions = bool(np.isfinite(self.latlon[:, 0]).any())  # kept with latlon, not per query
-        self._live_pos = {r["id"]: self.num_base + j for j, r in enumerate(self.live.rows)}
-        alive = np.ones(len(self.latlon), bool)
-        removed = [self.pos_of(i) for i in self.live.removed]
-        alive[[p for p in removed if p is not None]] = False
-        self.alive = v.alive = alive
+        self.latlon = v.latlon = self._latlon.view()
+        self.alive = v.alive = self._alive.view()
         v.live_vectors = {kind: self.live.matrix(kind, x.shape[1]) for kind, x in v.vectors.items()}
         v.live_bovw = self.live.bovw
-        v.live_ids = np.array([r["id"] for r in self.live.rows], np.int64)
-        v.removed = frozenset(self.live.removed)
+        v.live_ids = self._live_ids.view()
+        v.removed = self.live.removed
 
     def close(self) -> None:
         """Release the backend's connections (a Milvus Lite folder becomes free for another process)."""
@@ -209,7 +235,7 @@ class Index:
     def next_id(self) -> int:
         """A fresh id: never one handed out before, even if that image was removed and compacted away, or
         its log line lost (the log's mark), or its files written but never acknowledged."""
-        top = max(int(self.images.ids[-1]) if len(self.images) else -1, max(self._live_pos, default=-1))
+        top = max(int(self.images.ids[-1]) if len(self.images) else -1, self._top_live_id)
         return max(top + 1, int(self.manifest.get("next_id", 0)), self._id_floor)
 
     def _check_strays(self) -> int:
@@ -218,7 +244,10 @@ class Index:
         overwritten."""
         mark = self.log.mark()
         logged = {int(r["id"]) for r in self.live.rows}
-        strays = self.log.orphans(logged)
+        # a file of an id below the version's next id is a compaction's leftover (one interrupted before
+        # its prune ended: the addition was folded, or removed and folded away), not a stray
+        folded = int(self.manifest.get("next_id", 0)) if self.manifest.get("compacted_from") else 0
+        strays = [i for i in self.log.orphans(logged) if i >= folded]
         if strays:
             logger.warning(
                 "%s: %d feature file(s) with no log line (e.g. feats/%d.npz): additions that were never "
@@ -318,11 +347,14 @@ class Index:
         return self.xfeat.get(pos) if pos < self.num_base else self.live.xfeat[pos - self.num_base]
 
     # --- live updates -----------------------------------------------------------------------------
-    def _apply(self, op: dict, refresh: bool = True) -> None:
-        feats = self.log.load_features(op["id"]) if op["op"] == "add" else None
-        self.live.apply(op, feats, np.asarray(self.ivf.idf), self.ivf.sqrt_tf)
-        if refresh:
-            self._refresh()
+    def _apply(self, op: dict, features: ImageFeatures | None = None) -> None:
+        """One operation into the live segment and the positions' arrays; an addition's features are read
+        from its file unless given (the writer that just saved them)."""
+        if op["op"] == "add" and features is None:
+            features = self.log.load_features(op["id"])
+        self.live.apply(op, features, self._idf, self.ivf.sqrt_tf)
+        self._grow(op)
+        self._publish()
 
     def add(
         self, row: dict, features: ImageFeatures, image_bytes: bytes | None = None, ext: str = "jpg"
