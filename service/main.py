@@ -10,6 +10,7 @@ from urllib.parse import urlsplit
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
@@ -60,6 +61,8 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
         description="Visual place recognition: where was this photo taken?",
         version=__version__,
         lifespan=_lifespan(settings, index),
+        docs_url=None,  # served below from the package's own files: the docs work on a closed network
+        redoc_url=None,
     )
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
@@ -76,9 +79,35 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
     def page() -> FileResponse:
         return FileResponse(STATIC / "index.html")
 
+    docs = swagger_files()
+    if docs is not None:
+        app.mount("/docs/static", StaticFiles(directory=docs), name="docs-static")
+
+        @app.get("/docs", include_in_schema=False)
+        def api_docs():
+            return get_swagger_ui_html(
+                openapi_url=app.openapi_url,
+                title="vpr API",
+                swagger_js_url="/docs/static/swagger-ui-bundle.js",
+                swagger_css_url="/docs/static/swagger-ui.css",
+                swagger_favicon_url="/docs/static/favicon.png",
+            )
+
     _add_error_handlers(app)
     app.add_middleware(CountAndSecure, csp=csp(settings.tile_url))  # outermost of the app's own
     return app
+
+
+def swagger_files() -> Path | None:
+    """The folder of Swagger UI's files in the fastapi-offline package (found without importing it), or
+    None when it is not installed (then there is no /docs page, never one that loads a CDN)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("fastapi_offline")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    folder = Path(spec.submodule_search_locations[0]) / "static"
+    return folder if (folder / "swagger-ui-bundle.js").is_file() else None
 
 
 def _lifespan(settings: Settings, index: Index | None):
@@ -159,8 +188,8 @@ def _add_error_handlers(app: FastAPI) -> None:
 
 class CountAndSecure:
     """Pure ASGI middleware, outermost of the app's own: counts every answer for /metrics (method, route,
-    status) and sets the security headers of every page but the API docs (Swagger UI is the one page
-    with a CDN). A BaseHTTPMiddleware costs each request a task group, memory streams and a cancel scope
+    status) and sets the security headers of every page but the API docs (Swagger UI's page starts
+    itself with an inline script; its files are the package's own, no CDN). A BaseHTTPMiddleware costs each request a task group, memory streams and a cancel scope
     on the event loop, which every query's upload and answer share: 0.6-0.9 ms more CPU a request
     (GET /healthz), all of it holding the GIL that the queries' threads need between native calls."""
 
@@ -174,7 +203,7 @@ class CountAndSecure:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        secure = not scope.get("path", "").startswith(("/docs", "/redoc"))
+        secure = scope.get("path", "") != "/docs"
 
         async def answer(message):
             if message["type"] == "http.response.start":

@@ -38,7 +38,7 @@ def markdown_table(report: dict) -> str:
     if pose:
         notes += (
             f"\nposes ({pose['localized']} of {pose['queries']} queries localized): median position error "
-            f"{pose['median_position']:.3f}, rotation {pose['median_rotation_deg']:.2f} deg; under "
+            f"{pose['median_position']:.3f} model units (the model's own scale), rotation {pose['median_rotation_deg']:.2f} deg; under "
             + ", ".join(
                 f"{k.replace('/', ' m, ')} deg: {100 * pose[k]:.1f}%" for k in ("0.25/2", "0.5/5", "5/10")
             )

@@ -146,7 +146,7 @@ function showMatches(matches) {
     const name = document.createElement("span");
     // text nodes with a <wbr> after each separator: long names wrap between their parts, not mid-number
     const shown = visible(m.name);
-    for (const part of `#${m.id} ${shown}`.split(/(?<=[_\-@\/])/)) name.append(part, document.createElement("wbr"));
+    for (const part of `id ${m.id} · ${shown}`.split(/(?<=[_\-@\/])/)) name.append(part, document.createElement("wbr"));
     name.title = shown; name.className = "name";
     const inliers = m.inliers === undefined ? "" : ` · inliers ${m.inliers ?? "–"}`;
     const facts = `score ${m.score.toFixed(3)}${inliers}` + (m.distance_m !== undefined && m.distance_m !== null ? ` · ${m.distance_m.toFixed(0)} m` : "");
@@ -182,7 +182,7 @@ async function play(fileList) {
     if (!resp.ok) { $("status").textContent = `frame ${i + 1} (${file.name}): ${errorText(resp, out)}`; $("status").className = "error"; continue; }
     const best = out.matches[0];
     $("status").className = "";
-    $("status").textContent = `frame ${i + 1}/${files.length}: ` + (best ? `#${best.id} sequence score ${best.score.toFixed(2)} over ${out.sequence_frames} frames` : "no match");
+    $("status").textContent = `frame ${i + 1}/${files.length}: ` + (best ? `id ${best.id} sequence score ${best.score.toFixed(2)} over ${out.sequence_frames} frames` : "no match");
     showMatches(out.matches);
     drawMap(out.position ? { ...out.position, uncertainty_m: 0 } : null, out.matches);
   }

@@ -57,3 +57,13 @@ def test_bad_inputs_are_one_line(tmp_path, capsys):
         cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window", "-2"])
     assert bad.value.code == 2
     assert "must be >= 0" in capsys.readouterr().err
+
+
+def test_a_walk_without_revisits_says_precision_and_recall_are_undefined(city, tmp_path, capsys):
+    """One pass of the city (no place seen twice): no numbers for undefined values (was: precision 1.000,
+    recall 0.000 over 0 revisits)."""
+    walk = city / "images" / "test" / "database"
+    assert cli(["loops", str(walk), "--out", str(tmp_path / "l.csv"), "--window", "5"]) == 0
+    text = capsys.readouterr().out
+    assert "none of the 34 frames judged revisits a place, so precision and recall are undefined" in text
+    assert "precision 1.000" not in text and "recall 0.000" not in text

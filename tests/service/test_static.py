@@ -3,6 +3,7 @@
 import os
 import shutil
 
+import httpx
 import pytest
 
 from service.process import Server
@@ -64,7 +65,7 @@ def test_upload_through_the_page_shows_matches(page, city, tmp_path):
     wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#matches li")) == 5)
     first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
     assert (
-        first.text.startswith("#9 ")
+        first.text.startswith("id 9 · ")
         and "inliers" in first.text
         and "verified" in first.get_attribute("class")
     )
@@ -122,8 +123,31 @@ def test_the_page_plays_a_sequence_of_frames(page, city):
     length.send_keys("3")
     frames = sorted((city / "images" / "test" / "queries").glob("*.jpg"))[12:18]
     browser.find_element(By.ID, "frames").send_keys("\n".join(str(p) for p in frames))
-    wait.until(ec.text_to_be_present_in_element((By.ID, "status"), "frame 6/6: #17 sequence score"))
+    wait.until(ec.text_to_be_present_in_element((By.ID, "status"), "frame 6/6: id 17 sequence score"))
     assert "over 3 frames" in browser.find_element(By.ID, "status").text
     first = browser.find_elements(By.CSS_SELECTOR, "#matches li")[0]
-    assert first.text.startswith("#17 ") and "inliers" not in first.text
+    assert first.text.startswith("id 17 · ") and "inliers" not in first.text
     wait.until(lambda d: d.find_element(By.ID, "stop").get_attribute("disabled"))  # the session closed
+
+
+def test_the_api_docs_render_offline_from_the_package_s_own_files(browser, index_copy):
+    """/docs loads Swagger UI from the service (no CDN: this machine reaches none), so it renders on a
+    closed network: the operations are listed."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    server = Server(index_copy)
+    try:
+        html = httpx.get(server.url + "/docs").text
+        assert "cdn" not in html.lower() and "/docs/static/swagger-ui-bundle.js" in html
+        browser.get(server.url + "/docs")
+        wait = WebDriverWait(browser, 60)
+        wait.until(ec.presence_of_element_located((By.CSS_SELECTOR, ".opblock-summary-path")))
+        paths = {
+            e.text.replace("\u200b", "")
+            for e in browser.find_elements(By.CSS_SELECTOR, ".opblock-summary-path")
+        }
+        assert {"/v1/query", "/v1/images", "/v1/admin/compact"} <= paths, paths
+    finally:
+        server.stop()

@@ -155,11 +155,17 @@ def judge(args, trav, cands, conf, limits) -> None:
     truth = revisits(trav.images, how, args.radius, args.tolerance)
     pr = precision_recall(cands, truth, limits)
     here = at_threshold(pr["curve"], conf.min_inliers)
-    print(
-        f"judged by {how}: {pr['with_revisit']} of {pr['queries']} frames revisit a place; at >= "
-        f"{conf.min_inliers} inliers precision {here['precision']:.3f}, recall {here['recall']:.3f}; "
-        f"recall at 100% precision {pr['recall_at_100_precision']:.3f}"
-    )
+    if pr["with_revisit"] == 0:  # nothing to find: precision and recall are undefined, not 1 and 0
+        print(
+            f"judged by {how}: none of the {pr['queries']} frames judged revisits a place, so precision and "
+            f"recall are undefined; {sum(bool(c.loop) for c in cands)} loop(s) reported, none of them right"
+        )
+    else:
+        print(
+            f"judged by {how}: {pr['with_revisit']} of {pr['queries']} frames revisit a place; at >= "
+            f"{conf.min_inliers} inliers precision {here['precision']:.3f}, recall {here['recall']:.3f}; "
+            f"recall at 100% precision {pr['recall_at_100_precision']:.3f}"
+        )
     out = args.out.with_name(args.out.stem + "_pr.json")
     out.write_text(json.dumps({"truth": how, "at_min_inliers": here, **pr}, indent=2))
     print(f"precision-recall curve -> {out}")
