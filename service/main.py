@@ -111,11 +111,16 @@ def swagger_files() -> Path | None:
 
 
 def _lifespan(settings: Settings, index: Index | None):
+    # the caller's index is handed over, not kept here: after a background compaction the served index
+    # is another one, and the first must not stay referenced for the life of the service
+    given, external = [index] if index is not None else [], index is not None
+    del index
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         # the server is the only writer of the index's live log while it runs (compaction refuses)
-        with nullcontext() if index is not None else writer_lock(Path(settings.index), "vpr serve"):
-            served = index if index is not None else Index.load(settings.index)
+        with nullcontext() if external else writer_lock(Path(settings.index), "vpr serve"):
+            served = given.pop() if given else Index.load(settings.index)
             state = State(settings, served, Retriever(served, time_budget_ms=settings.verify_budget_ms))
             state.slots = asyncio.Semaphore(settings.max_concurrency)
             memory.cap_arenas(max(2, settings.max_concurrency))  # see service.memory
@@ -130,13 +135,14 @@ def _lifespan(settings: Settings, index: Index | None):
                 settings.max_pixels,
                 settings.max_concurrency,
             )
+            del served  # the state holds the served index; this frame lives as long as the service
             state.compactor.maybe()  # changes logged before a restart count too
             try:
                 yield
             finally:
                 state.compactor.wait()  # a compaction in flight ends (its version published or not)
                 app.state.vpr = None
-                if index is None or state.index is not index:  # ours (a compaction's) to release
+                if not external or state.compactor.compactions:  # ours (a compaction's) to release
                     state.index.close()
 
     return lifespan

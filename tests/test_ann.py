@@ -45,3 +45,41 @@ def test_auto_factory_for_any_dimension():
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     index = ann.build(x, "auto")
     assert index.ntotal == 60_000
+
+
+def test_the_learned_descriptor_has_its_own_faiss_options(tmp_path):
+    """Above 50,000 images `auto` gives the learned kind one 4-bit sub-quantizer per 8 dimensions (at
+    100k its exact top-1 came back for 0.97 of the queries, against 0.83 with VLAD's 64), and each kind
+    reads its own section (a factory given for learned does not change VLAD's)."""
+    from vpr import config
+    from vpr.backends.faiss_backend import FaissBackend
+
+    assert ann.resolve_factory("auto", 100_000, 1920, 1920 // 8) == "IVF1024,PQ240x4fs"
+    rng = np.random.default_rng(0)
+    vectors = {
+        k: l2n(rng.standard_normal((300, d)).astype(np.float32), axis=1)
+        for k, d in (("vlad", 32), ("learned", 48))
+    }
+    conf = config.resolve("default", {"learned": {"factory": "IVF4,Flat", "nprobe": 2}})
+    for kind in vectors:
+        (tmp_path / ("netvlad" if kind == "learned" else kind)).mkdir()
+    FaissBackend.create(conf, tmp_path, tmp_path, None, None, vectors, None)
+    import faiss
+
+    learned = faiss.read_index(str(tmp_path / "netvlad" / "ann.faiss"))
+    vlad_index = faiss.read_index(str(tmp_path / "vlad" / "ann.faiss"))
+    assert faiss.extract_index_ivf(learned).nlist == 4 and faiss.extract_index_ivf(learned).nprobe == 2
+    assert isinstance(vlad_index, faiss.IndexFlat)  # VLAD keeps its own `auto`: exact at 300 images
+
+
+def test_an_older_manifest_reads_its_learned_faiss_options_from_vlad_s():
+    from vpr import config
+
+    old = {k: v for k, v in config.DEFAULT.items()}
+    old = {
+        **old,
+        "learned": {"enabled": True, "colour": True},
+        "vlad": {**old["vlad"], "factory": "IVF64,Flat", "nprobe": 8},
+    }
+    up = config.upgrade(old)["learned"]
+    assert up == {"enabled": True, "colour": True, "factory": "IVF64,Flat", "nprobe": 8}

@@ -100,7 +100,9 @@ def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way
         }
     }
     up = config.upgrade(old)
-    assert up["learned"] == {"enabled": True, "colour": True} and "global" not in up and "tiebreak" not in up
+    assert {k: up["learned"][k] for k in ("enabled", "colour")} == {"enabled": True, "colour": True}
+    assert up["learned"]["factory"] == old["vlad"]["factory"]  # VLAD's faiss options built both then
+    assert "global" not in up and "tiebreak" not in up
     assert up["xfeat"] == {"enabled": True, "long_side": 640, "max_keypoints": 1024}
     assert up["query"]["tiebreak"] == {
         "enabled": True,

@@ -36,16 +36,21 @@ def make_index(factory: str, d: int) -> faiss.Index:
 
 
 def build(
-    xb: np.ndarray, factory: str = "auto", nprobe: int | str = "auto", train_max: int = 200_000, seed: int = 0
+    xb: np.ndarray,
+    factory: str = "auto",
+    nprobe: int | str = "auto",
+    train_max: int = 200_000,
+    seed: int = 0,
+    pq_m: int = 64,
 ) -> faiss.Index:
     """A trained faiss index holding xb [N, d] float32 (ids = row numbers).
 
     nprobe 'auto' probes 1/12 of the inverted lists: at 1M vectors (4096 lists) 341, 0.85 ms a query on
     2 cores with recall@10 0.96 after refinement, where 256 lists found 0.946 and 32 lost half of the
-    exact top-10 (bench.run ann)."""
+    exact top-10 (bench.run ann). pq_m: the sub-quantizers of `auto`'s PQ codes (see resolve_factory)."""
     xb = np.ascontiguousarray(xb, np.float32)
     n, d = xb.shape
-    resolved = resolve_factory(factory, n, d)
+    resolved = resolve_factory(factory, n, d, pq_m)
     index = make_index(resolved, d)
     ivf = faiss.try_extract_index_ivf(index)
     ivf = faiss.downcast_index(ivf) if ivf is not None else None

@@ -27,7 +27,10 @@ DEFAULT = {
     "local": {"store_descriptors": True},
     # the learned global descriptor (method `learned`): the default network of vpr.models unless
     # `vpr index --model MODEL`; colour "auto" shows the network grey images when the database is grey
-    "learned": {"enabled": True, "colour": "auto"},
+    # factory / nprobe: its own faiss index (`auto`: exact below 50,000 images, above them IVF with PQ
+    # codes of one 4-bit sub-quantizer per 8 dimensions: at 100k the 1,920-d descriptor's exact top-1
+    # came back for 0.97 of the queries, against 0.83 with VLAD's 64 sub-quantizers; README "Scale-out")
+    "learned": {"enabled": True, "colour": "auto", "factory": "auto", "nprobe": "auto"},
     # XFeat features of every database image for the tie-break (vpr.tiebreak): longer side long_side, at
     # most max_keypoints; the rule's numbers are query options (query.tiebreak). A database of small
     # frames is upsampled at most max_upsample times (its images' median longer side): the side the index
@@ -75,6 +78,8 @@ def upgrade(conf: dict) -> dict:
     legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
     # before the learned descriptor was a default, an index had one only when built with --netvlad
     learned = conf.get("learned", conf.get("global", {"enabled": False, "colour": False}))
+    # before the learned descriptor had its own faiss options, VLAD's built its index too
+    learned = {"factory": conf["vlad"]["factory"], "nprobe": conf["vlad"]["nprobe"], **learned}
     # before the tie-break, an index had no XFeat features
     old = conf.get("tiebreak", {**DEFAULT["xfeat"], "enabled": False})
     # (no max_upsample: those versions extracted at long_side whatever the images' size)
@@ -132,6 +137,8 @@ RULES = {
     "vlad.train_max_descriptors": int_rule(1),
     "local.store_descriptors": FLAG_RULE,
     "learned.enabled": FLAG_RULE,
+    "learned.factory": (lambda v: isinstance(v, str) and v != "", "a faiss factory string or auto"),
+    "learned.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
     "learned.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
     "xfeat.enabled": FLAG_RULE,
     "xfeat.long_side": int_rule(32),

@@ -84,7 +84,7 @@ def _session(b_type: int):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1  # two queries' products run side by side (vpr.runtime.query_blas_threads)
+    opts.intra_op_num_threads = 1  # two queries' products run side by side (vpr.runtime.query_threads)
     opts.inter_op_num_threads = 1
     model = matmul_integer_model(b_type)
     return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])

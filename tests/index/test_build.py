@@ -40,7 +40,12 @@ def test_manifest_and_layout(city_index):
     # the learned descriptor by default: its model travels with the index, checksummed like the rest
     for rel in ("netvlad/model.onnx", "netvlad/vectors.npy", "netvlad/encoder.json"):
         assert len(manifest["files"][rel]["sha256"]) == 64
-    assert manifest["config"]["learned"] == {"enabled": True, "colour": True}  # the city is in colour
+    assert manifest["config"]["learned"] == {
+        "enabled": True,
+        "colour": True,
+        "factory": "auto",
+        "nprobe": "auto",
+    }  # in colour
     assert np.load(version / "netvlad" / "vectors.npy").shape == (40, 1920)
     assert not list(city_index.glob(".tmp-*")) and not list(city_index.glob(".work-*"))
     assert all(r["path"].startswith("/") for r in Index.load(city_index).images)  # usable from any cwd

@@ -33,7 +33,9 @@ class FaissBackend(SearchBackend):
     @classmethod
     def create(cls, conf, index_dir, staging, ids, latlon, vectors, bovw) -> dict:
         for kind, x in vectors.items():
-            index = ann.build(x, conf["vlad"]["factory"], conf["vlad"]["nprobe"], seed=conf["seed"])
+            own = conf["learned"] if kind == "learned" else conf["vlad"]  # each kind its own faiss options
+            pq_m = max(64, x.shape[1] // 8) if kind == "learned" else 64
+            index = ann.build(x, own["factory"], own["nprobe"], seed=conf["seed"], pq_m=pq_m)
             faiss.write_index(index, str(Path(staging) / search.stored(kind) / "ann.faiss"))
         return {"name": cls.name}
 

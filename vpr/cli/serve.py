@@ -77,8 +77,10 @@ def run(args) -> None:
     with writer_lock(Path(args.index), "vpr serve"):
         index = Index.load(args.index)
         print(f"serving {args.index} on http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
+        app = create_app(settings, index)
+        del index  # the service owns it now (a background compaction replaces and closes it)
         uvicorn.run(
-            create_app(settings, index),
+            app,
             host=args.host,
             port=args.port,
             log_level="info",

@@ -396,7 +396,7 @@ def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, d
         colour = enc.colour and not grey_database(images)
         if enc.colour and not colour:
             logger.info("the database images are greyscale: the learned descriptor sees grey queries too")
-    conf = {**conf, "learned": {"enabled": True, "colour": bool(colour)}}
+    conf = {**conf, "learned": {**conf["learned"], "enabled": True, "colour": bool(colour)}}
     enc.colour = bool(colour)
     logger.info("learned descriptor: %s from %s", enc.describe(), model)
     about = {

@@ -167,7 +167,8 @@ def encode_all(engine, records: list[ImageFeatures], books: Codebooks) -> list[t
 def work_key(conf: dict, model: Path | None) -> list:
     """What the cached per-image work depends on: the local features, the learned descriptor, XFeat's
     extraction (never a query option: trying another tie-break margin re-extracts nothing)."""
-    return [conf["features"], conf["learned"], None if model is None else str(model), conf["xfeat"]]
+    learned = {k: conf["learned"][k] for k in ("enabled", "colour")}  # (not its faiss options)
+    return [conf["features"], learned, None if model is None else str(model), conf["xfeat"]]
 
 
 def work_dir(out: Path, paths: list[Path], key) -> Path:
