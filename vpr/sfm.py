@@ -79,8 +79,6 @@ def main(
     several."""
     pycolmap = require_pycolmap("vpr sfm")
     from .datasets import load_dataset
-    from .parallel import threads
-    from .traverse import describe_images
 
     source, out = Path(source), Path(out)
     ds = load_dataset(source)
@@ -94,7 +92,28 @@ def main(
         raise ConfigError(f"{source}: the photos are not all under {root}") from None
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
+    made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _build(
+            pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root
+        )
+    except BaseException:  # a failed run leaves the output folder as it found it (absent, or empty)
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            for p in out.iterdir():
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        raise
+
+
+def _build(
+    pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root
+) -> SfmResult:
+    """main's work once the output folder is made (main cleans it up when this fails)."""
+    from .parallel import threads
+    from .traverse import describe_images
+
     features = config.resolve(preset or PRESET, {} if preset else {"features": DENSE})["features"]
     learned, feats, keep = describe_images(images, out / "work", False, workers, features)
     if len(keep) < len(images):

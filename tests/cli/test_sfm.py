@@ -51,3 +51,24 @@ def test_sfm_bad_inputs(tmp_path, capsys):
     assert cli(["sfm", str(tmp_path / "one"), "--out", str(tmp_path / "full")]) == 2
     err = capsys.readouterr().err
     assert "needs at least 2 photos" in err or "is not empty" in err
+
+
+def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, capsys):
+    """Photos that share nothing: COLMAP registers no model, the error says so, and neither database.db,
+    models/, pairs.txt nor work/ is left behind (the folder is gone, or empty as it was)."""
+    import numpy as np
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "noise").mkdir()
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(
+            tmp_path / "noise" / f"{i}.jpg"
+        )
+    out = tmp_path / "model"
+    assert cli(["sfm", str(tmp_path / "noise"), "--out", str(out)]) != 0
+    assert "registered no model" in capsys.readouterr().err
+    assert not out.exists()
+    out.mkdir()  # an empty folder given: left empty
+    assert cli(["sfm", str(tmp_path / "noise"), "--out", str(out)]) != 0
+    assert out.is_dir() and not any(out.iterdir())
