@@ -71,6 +71,7 @@ def main(
     pairs_per_image: int = PAIRS,
     workers=None,
     min_matches: int = 15,
+    image_root: Path | None = None,
 ) -> SfmResult:
     """The model of source's photos in out (COLMAP binary: cameras.bin, images.bin, points3D.bin; the
     matching database in out/database.db; what vpr built it with in out/vpr.json), from the features of
@@ -85,11 +86,18 @@ def main(
     images = list(dict.fromkeys([*ds.database, *ds.queries]))
     if len(images) < 2:
         raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
-    root = Path(os.path.abspath(ds.root if Path(ds.root).is_dir() else Path(ds.root).parent))
+    if image_root is not None and not Path(image_root).is_dir():
+        raise ConfigError(f"--image-root {image_root}: not a folder")
+    given = (
+        image_root if image_root is not None else ds.root if Path(ds.root).is_dir() else Path(ds.root).parent
+    )
+    root = Path(os.path.abspath(given))
     try:  # names as the folder shows them (a symlinked photo keeps its name in the folder)
         names = [Path(os.path.abspath(im.path)).relative_to(root).as_posix() for im in images]
     except ValueError:
-        raise ConfigError(f"{source}: the photos are not all under {root}") from None
+        outside = next(im.path for im in images if not Path(os.path.abspath(im.path)).is_relative_to(root))
+        hint = "" if image_root is not None else "; give the folder that holds them all with --image-root"
+        raise ConfigError(f"{source}: the photos are not all under {root} (e.g. {outside}){hint}") from None
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
     made = not out.exists()

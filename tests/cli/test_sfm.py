@@ -72,3 +72,32 @@ def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, caps
     out.mkdir()  # an empty folder given: left empty
     assert cli(["sfm", str(tmp_path / "noise"), "--out", str(out)]) != 0
     assert out.is_dir() and not any(out.iterdir())
+
+
+def test_a_manifest_of_photos_elsewhere_needs_and_takes_an_image_root(tmp_path, capsys):
+    import numpy as np
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    photos = tmp_path / "photos" / "walk"
+    photos.mkdir(parents=True)
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(photos / f"{i}.jpg")
+    manifest = tmp_path / "lists" / "walk.csv"
+    manifest.parent.mkdir()
+    manifest.write_text(
+        "path,lat,lon\n" + "".join(f"{photos / f'{i}.jpg'},55.70{i},13.19\n" for i in range(3))
+    )
+    assert cli(["sfm", str(manifest), "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err
+    assert "the photos are not all under" in err and "--image-root" in err
+    # with the folder that holds them, the run goes on to COLMAP (which finds no model in noise)
+    assert (
+        cli(["sfm", str(manifest), "--out", str(tmp_path / "m"), "--image-root", str(tmp_path / "photos")])
+        != 0
+    )
+    assert "registered no model" in capsys.readouterr().err
+    assert (
+        cli(["sfm", str(manifest), "--out", str(tmp_path / "m"), "--image-root", str(tmp_path / "nope")]) == 2
+    )
+    assert f"--image-root {tmp_path / 'nope'}: not a folder" in capsys.readouterr().err

@@ -21,7 +21,12 @@ def register(sub) -> None:
         "the index's, so `vpr index PHOTOS --out IDX --sfm MODEL` then `vpr query IDX photo.jpg --pose` "
         "answers camera poses. Camera intrinsics: one camera per photo, from EXIF or COLMAP's prior, refined.",
     )
-    p.add_argument("photos", help="folder of photos (any dataset layout vpr reads)")
+    p.add_argument("photos", help="photos: a folder, a CSV manifest or any dataset layout vpr reads")
+    p.add_argument(
+        "--image-root",
+        help="the folder the model names its photos from (default: the dataset's folder, or the manifest's); "
+        "every photo must be under it",
+    )
     p.add_argument(
         "--out", required=True, help="a new folder for the model (cameras.bin, images.bin, points3D.bin)"
     )
@@ -46,7 +51,8 @@ def register(sub) -> None:
 def run(args) -> None:
     from ..sfm import main
 
-    res = main(Path(args.photos), Path(args.out), args.preset, args.pairs, args.workers)
+    root = Path(args.image_root) if args.image_root else None
+    res = main(Path(args.photos), Path(args.out), args.preset, args.pairs, args.workers, image_root=root)
     print(
         f"model {res.model}: {res.registered} of {res.images} photos registered, {res.points} 3D points, "
         f"mean reprojection error {res.reprojection_px:.2f} px"
