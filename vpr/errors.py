@@ -36,9 +36,9 @@ class ConfigError(VprError):
     """A configuration value or a registry name is invalid."""
 
 
-def is_int(v, lo: int) -> bool:
-    """v is an integer (not a bool) >= lo."""
-    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+def is_int(v, lo: int, hi: int | None = None) -> bool:
+    """v is an integer (not a bool) >= lo (and <= hi when given)."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= lo and (hi is None or v <= hi)
 
 
 def is_number(v, lo: float) -> bool:

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, is_int
 from .runtime import onnx_session
 from .vlad import l2n  # the one L2 normalisation (zero vectors stay zero)
 
@@ -133,10 +133,6 @@ MAX_GRID = 16
 MAX_DIM = 1 << 20
 
 
-def _int_in(v, lo: int, hi: int) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
-
-
 CARD_FIELDS = (
     'input ({"size": [w, h]} or {"long_side": n, "multiple": 16}), colour (rgb or grey), mean, std, dim, name'
 )
@@ -156,12 +152,12 @@ def _check_card(meta: dict, bad, outputs: int) -> None:
         raise bad("input", 'must be {"size": [w, h]} or {"long_side": n, "multiple": m}')
     size, side = inp.get("size"), inp.get("long_side")
     if size is not None and not (
-        isinstance(size, list) and len(size) == 2 and all(_int_in(x, 32, MAX_SIDE) for x in size)
+        isinstance(size, list) and len(size) == 2 and all(is_int(x, 32, MAX_SIDE) for x in size)
     ):
         raise bad("input.size", f"must be [width, height], integers in [32, {MAX_SIDE}], not {size!r}")
-    if side is not None and not _int_in(side, 32, MAX_SIDE):
+    if side is not None and not is_int(side, 32, MAX_SIDE):
         raise bad("input.long_side", f"must be an integer in [32, {MAX_SIDE}], not {side!r}")
-    if side is not None and not _int_in(inp.get("multiple", 16), 1, 256):
+    if side is not None and not is_int(inp.get("multiple", 16), 1, 256):
         raise bad("input.multiple", f"must be an integer in [1, 256], not {inp.get('multiple')!r}")
     if meta.get("colour") not in ("rgb", "grey"):
         raise bad("colour", f"must be rgb or grey, not {meta.get('colour')!r}")
@@ -170,7 +166,7 @@ def _check_card(meta: dict, bad, outputs: int) -> None:
             raise bad(
                 field, f"must be 3 {'positive ' if positive else ''}numbers (of the [0, 1] pixels, RGB order)"
             )
-    if not _int_in(meta.get("dim"), 1, MAX_DIM):
+    if not is_int(meta.get("dim"), 1, MAX_DIM):
         raise bad("dim", f"must be a positive integer, not {meta.get('dim')!r}")
     if not isinstance(meta.get("name"), str) or not meta["name"]:
         raise bad("name", "must name the model")
@@ -212,7 +208,7 @@ def read_meta(path: Path, text: str, outputs: int) -> dict:
     if kind == "global":
         _check_card(meta, bad, outputs)
     elif kind == "feature-maps":
-        if not _int_in(meta.get("long_side"), 32, MAX_SIDE):
+        if not is_int(meta.get("long_side"), 32, MAX_SIDE):
             raise bad("long_side", f"must be an integer in [32, {MAX_SIDE}], not {meta.get('long_side')!r}")
         parts = meta.get("parts")
         if not isinstance(parts, list) or not parts or not all(isinstance(pt, dict) for pt in parts):
@@ -221,20 +217,20 @@ def read_meta(path: Path, text: str, outputs: int) -> dict:
             raise bad("parts", f"lists {len(parts)} part(s) but the model has {outputs} output(s)")
         for i, pt in enumerate(parts):
             grid = pt.get("grid")
-            if not (isinstance(grid, list) and len(grid) == 2 and all(_int_in(g, 1, MAX_GRID) for g in grid)):
+            if not (isinstance(grid, list) and len(grid) == 2 and all(is_int(g, 1, MAX_GRID) for g in grid)):
                 raise bad(
                     f"parts[{i}].grid", f"must be [rows, cols], integers in [1, {MAX_GRID}], not {grid!r}"
                 )
-            if not _int_in(pt.get("channels"), 1, 1 << 14):
+            if not is_int(pt.get("channels"), 1, 1 << 14):
                 raise bad(f"parts[{i}].channels", f"must be a positive integer, not {pt.get('channels')!r}")
             w = pt.get("weight")
             if not (isinstance(w, (int, float)) and not isinstance(w, bool) and 0 < w < 1e6):
                 raise bad(f"parts[{i}].weight", f"must be a positive number, not {w!r}")
     else:
         size = meta.get("input_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(_int_in(x, 32, MAX_SIDE) for x in size)):
+        if not (isinstance(size, list) and len(size) == 2 and all(is_int(x, 32, MAX_SIDE) for x in size)):
             raise bad("input_size", f"must be [width, height], integers in [32, {MAX_SIDE}], not {size!r}")
-        if not _int_in(meta.get("dim"), 1, MAX_DIM):
+        if not is_int(meta.get("dim"), 1, MAX_DIM):
             raise bad("dim", f"must be a positive integer, not {meta.get('dim')!r}")
     return meta
 

@@ -25,10 +25,10 @@ def _add(c, data: bytes, name: str, headers=None):
     return r.json()["id"]
 
 
-def _settled(c, version: str, timeout: float = 120.0) -> dict:
+def _settled(c, version: str, headers=None, timeout: float = 120.0) -> dict:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
-        s = c.get("/v1/admin/compact").json()
+        s = c.get("/v1/admin/compact", headers=headers or {}).json()
         if not s["running"] and s["index_version"] == version:
             return s
         time.sleep(0.2)
@@ -74,25 +74,15 @@ def test_changes_made_while_it_compacts_are_kept(index_copy, city, monkeypatch):
         assert client.get("/v1/admin/compact").status_code == 401
         r = client.post("/v1/admin/compact", headers=auth)
         assert r.status_code == 202 and r.json()["started"] is True
-        status = _settled_auth(client, "v0002", auth)
+        status = _settled(client, "v0002", auth)
         assert status["last"]["folded_seq"] == 1 and status["unfolded_changes"] == 1  # the write meanwhile
         for image_id in (first, made["id"]):
             assert client.get(f"/v1/images/{image_id}").status_code == 200
         r = client.post("/v1/admin/compact", headers=auth)  # once more: folds the write made meanwhile
         assert r.status_code == 202
-        assert _settled_auth(client, "v0003", auth)["unfolded_changes"] == 0
+        assert _settled(client, "v0003", auth)["unfolded_changes"] == 0
     with Index.load(index_copy) as index:
         assert index.version == "v0003" and index.num_added == 0 and len(index) == 42
-
-
-def _settled_auth(c, version, auth, timeout=120.0) -> dict:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        s = c.get("/v1/admin/compact", headers=auth).json()
-        if not s["running"] and s["index_version"] == version:
-            return s
-        time.sleep(0.2)
-    raise AssertionError(f"no compaction to {version}: {s}")
 
 
 @pytest.mark.parametrize("crash", ["after publishing", "after the log was pruned"])
