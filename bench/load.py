@@ -27,7 +27,8 @@ import numpy as np
 
 from service.process import Server
 
-from .run import _data_arg, cpu_calibration, query_paths
+from .results import cpu_calibration
+from .run import _data_arg, query_paths
 
 
 def cpu_seconds(pid: int) -> float:

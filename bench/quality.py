@@ -24,6 +24,8 @@ from vpr.evaluation import main as evaluate
 from vpr.index import build
 from vpr.metrics import recall_at_n
 
+from . import results
+
 SETS = ("fordham_places", "gardens_point_sample", "nordland_dev", "lund")
 
 
@@ -122,19 +124,35 @@ def bench_quality(args) -> dict:
         if not (idx / "CURRENT").is_file() or args.rebuild:
             build.main(conf, ds, idx, force=args.rebuild)
         report = evaluate(idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5))
-        row = {f"{r['method']}/{r['stage']}": r["recall"] for r in report["results"] if r["stage"] != "exact"}
-        row["naive"] = naive_baseline(ds, radius)
-        rows[name] = row
-    print(table(rows))
-    (work / "quality.json").write_text(json.dumps(rows, indent=2))
-    return rows
+        n = report["num_queries"] - report["num_queries_without_positives"]
+        row = {
+            f"{r['method']}/{r['stage']}": cell(r["recall"], n)
+            for r in report["results"]
+            if r["stage"] != "exact"
+        }
+        row["naive"] = cell(naive_baseline(ds, radius), n)
+        rows[ds.name] = row
+    cols = list(dict.fromkeys(c for row in rows.values() for c in row))
+    out = {"columns": cols, "rows": rows}
+    name = getattr(args, "results", None)
+    if name:
+        about = {"preset": args.preset, "set": json_option(getattr(args, "set", None), "--set") or {}}
+        print(f"wrote {results.save(name, out, about)} (python -m bench.run readme puts it in the README)")
+    print(
+        results.render(
+            {
+                **out,
+                "bench": name or "quality",
+                "commit": results.commit(),
+                "date": "-",
+                "machine": results.machine(),
+            }
+        )
+    )
+    (work / "quality.json").write_text(json.dumps(out, indent=2))
+    return out
 
 
-def table(rows: dict) -> str:
-    """A markdown table: one row per set, R@1 / R@5 per method and stage."""
-    cols = list(next(iter(rows.values())))
-    lines = ["| set | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for name, row in rows.items():
-        cells = [f"{100 * row[c]['1']:.1f} / {100 * row[c]['5']:.1f}" if c in row else "-" for c in cols]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def cell(recall: dict, n: int) -> dict:
+    """R@1 with its n and 95% interval (bench.results), R@5 beside it."""
+    return {**results.recall_cell(float(recall["1"]), n), "r5": float(recall["5"])}

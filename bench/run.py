@@ -42,6 +42,8 @@ from vpr.options import resolve
 from vpr.retrieval import Retriever
 from vpr.vlad import l2n
 
+from .results import cpu_calibration
+
 
 def _city(places: int, seed: int, root: Path) -> Path:
     city = root / f"city_{places}_{seed}"
@@ -98,13 +100,12 @@ def bench_index(args) -> dict:
 def calibrate(paths: list[Path], conf: dict, images) -> dict[str, float]:
     """One core's mean ms per image of each extraction step indexing runs (decode, local features, the
     learned descriptor, XFeat), in a single-threaded worker as indexing's own."""
-    from vpr.index.build import global_model, xfeat_options
+    from vpr.index.build import global_models, xfeat_options
     from vpr.index.extract import _init_extract
     from vpr.parallel import process_pool
 
-    model, conf, _ = global_model(conf, None, images)
-    colour = conf["learned"]["colour"] if model is not None else None
-    init = (conf["features"], None if model is None else str(model), colour, xfeat_options(conf, model))
+    models, conf, _ = global_models(conf, None, images)
+    init = (conf["features"], {k: (str(m), c) for k, (m, c) in models.items()}, xfeat_options(conf, models))
     with process_pool(1, _init_extract, init) as pool:
         return pool.submit(_time_steps, [str(p) for p in paths]).result()
 
@@ -117,7 +118,7 @@ def _time_steps(paths: list[str]) -> dict[str, float]:
     steps = {
         "decode": read_image,
         "local": lambda img: extract_local(_worker["extractor"], img),
-        "learned": _worker["learned"] and (lambda img: _worker["learned"]([img])),
+        **{kind: (lambda img, enc=enc: enc([img])) for kind, enc in _worker["models"].items()},
         "xfeat": _worker["xfeat"],
     }
     images = [read_image(p) for p in paths]
@@ -212,22 +213,6 @@ def bench_query(args) -> dict:
         }
     out["calibration_ms_before_after"] = [before, cpu_calibration()]
     return out
-
-
-def cpu_calibration(reps: int = 40) -> float:
-    """The machine's speed in this run: one core's ms for a fixed product, 1,024 x 64 by 64 x 1,024 and
-    its row maxima (an XFeat match; numpy's BLAS at one thread as in a query), median of reps."""
-    from threadpoolctl import threadpool_limits
-
-    rng = np.random.default_rng(0)
-    a, b = rng.random((1024, 64), np.float32), rng.random((1024, 64), np.float32)
-    times = []
-    with threadpool_limits(1, "blas"):
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            (a @ b.T).argmax(1)
-            times.append((time.perf_counter() - t0) * 1e3)
-    return round(float(np.median(times)), 2)
 
 
 def query_paths(queries: str, data: str) -> list[Path]:
@@ -398,6 +383,12 @@ def _add_real_set_parsers(sub) -> None:
     )
     p.add_argument("--sets", help="comma-separated set names to run (default: all)")
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
+    p.add_argument(
+        "--results",
+        metavar="NAME",
+        help="write bench/results/NAME.json and .md (the README's tables: quality for the default, "
+        'e.g. quality_lite1 for --set \'{"learned": {"kinds": ["learned", "lite1"]}}\')',
+    )
     p.add_argument(
         "--swapped",
         action="store_true",

@@ -68,7 +68,7 @@ def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
 def add_features(index, qf, name: str = "new") -> int:
     """Add an image to a loaded index from its query features (what the service does after encoding)."""
     row = {"name": name, "lat": 55.8, "lon": 13.3, "path": ""}
-    return index.add(row, ImageFeatures(qf.kpts, qf.desc, qf.learned, None, qf.words, qf.vlad))
+    return index.add(row, ImageFeatures(qf.kpts, qf.desc, qf.descriptors, None, qf.words, qf.vlad))
 
 
 def check_outputs(out: Path, num_queries: int) -> dict:

@@ -83,7 +83,7 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     moved = (pts + np.float32([5, 3]), desc)  # the same scene, shifted: a revisit XFeat verifies
 
     def feats(x):
-        return ImageFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8), None, x)
+        return ImageFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8), {}, x)
 
     features = [feats((pts, desc)), feats(other), feats(other), feats(moved)]
     learned = np.eye(4, dtype=np.float32)

@@ -28,7 +28,7 @@ def test_layers_apply_in_order_and_the_plain_section_is_kept():
 
 def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
     o = options.resolve({"fusion": {"weights": {"netvlad": 0.7}}})
-    assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1}
+    assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1, "lite1": 1.0}
 
 
 @pytest.mark.parametrize(

@@ -93,7 +93,9 @@ def test_fused_order_does_not_depend_on_the_shortlist_depth_beyond_the_fusion():
 
     r = Retriever.__new__(Retriever)
     r.index, r.options = FakeIndex(), resolve()
-    qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), np.zeros(8))
+    qf = QueryFeatures(
+        np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), {"learned": np.zeros(8)}
+    )
     fused = {k: r.shortlist(qf, "fused", k).positions for k in (5, 50, 100, 200, 500)}
     base = fused[5]
     for k, pos in fused.items():
@@ -134,8 +136,8 @@ def test_the_fusion_weights_let_the_local_streams_break_only_the_learned_streams
 
         r = Retriever.__new__(Retriever)
         r.index, r.options = FakeIndex(), resolve()
-        learned_vec = np.zeros(8) if with_learned else None
-        qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), learned_vec)
+        learned = {"learned": np.zeros(8)} if with_learned else {}
+        qf = QueryFeatures(np.zeros((3, 4)), np.zeros((3, 128)), np.zeros(3), np.zeros(8), learned)
         return int(r.shortlist(qf, "fused", 5).positions[0])
 
     assert fused_top(2) == 99 and fused_top(3) == 99  # a near-tie of the learned stream: broken

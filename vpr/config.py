@@ -10,6 +10,7 @@ import copy
 from . import options, registry
 from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_int, number_rule
 from .features import RootSIFT, get_extractor
+from .kinds import model_kinds
 from .registry import Registry
 
 DEFAULT = {
@@ -30,7 +31,9 @@ DEFAULT = {
     # factory / nprobe: its own faiss index (`auto`: exact below 50,000 images, above them IVF with PQ
     # codes of one 4-bit sub-quantizer per 8 dimensions: at 100k the 1,920-d descriptor's exact top-1
     # came back for 0.97 of the queries, against 0.83 with VLAD's 64 sub-quantizers; README "Scale-out")
-    "learned": {"enabled": True, "colour": "auto", "factory": "auto", "nprobe": "auto"},
+    # kinds: the model kinds of vpr.kinds the index computes (`vpr index --kinds learned,lite1`), each
+    # with its own folder and search; `fused` fuses them all
+    "learned": {"enabled": True, "kinds": ["learned"], "colour": "auto", "factory": "auto", "nprobe": "auto"},
     # XFeat features of every database image for the tie-break (vpr.tiebreak): longer side long_side, at
     # most max_keypoints; the rule's numbers are query options (query.tiebreak). A database of small
     # frames is upsampled at most max_upsample times (its images' median longer side): the side the index
@@ -80,6 +83,7 @@ def upgrade(conf: dict) -> dict:
     learned = conf.get("learned", conf.get("global", {"enabled": False, "colour": False}))
     # before the learned descriptor had its own faiss options, VLAD's built its index too
     learned = {"factory": conf["vlad"]["factory"], "nprobe": conf["vlad"]["nprobe"], **learned}
+    learned.setdefault("kinds", ["learned"])  # before vpr.kinds, the one learned kind
     # before the tie-break, an index had no XFeat features
     old = conf.get("tiebreak", {**DEFAULT["xfeat"], "enabled": False})
     # (no max_upsample: those versions extracted at long_side whatever the images' size)
@@ -120,6 +124,10 @@ def canonical(overrides: dict | None) -> dict:
     return out
 
 
+def _model_kinds(v) -> bool:
+    return isinstance(v, list) and 0 < len(v) == len(set(v)) and all(k in model_kinds() for k in v)
+
+
 def _text_or_null(what: str):
     return lambda v: v is None or (isinstance(v, str) and v != ""), f"{what} or null"
 
@@ -139,6 +147,10 @@ RULES = {
     "learned.enabled": FLAG_RULE,
     "learned.factory": (lambda v: isinstance(v, str) and v != "", "a faiss factory string or auto"),
     "learned.nprobe": (lambda v: v == "auto" or is_int(v, 1), "an integer >= 1 or auto"),
+    "learned.kinds": (
+        _model_kinds,
+        f"a non-empty list of distinct model kinds of {{{','.join(model_kinds())}}}",
+    ),
     "learned.colour": (lambda v: v in ("auto", True, False), "auto, true or false"),
     "xfeat.enabled": FLAG_RULE,
     "xfeat.long_side": int_rule(32),

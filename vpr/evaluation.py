@@ -91,7 +91,7 @@ def _evaluate_query(
     t0 = time.perf_counter()
     qf, _ = retriever.encode(image)
     encode_ms = (time.perf_counter() - t0) * 1e3
-    descriptor = {"vlad": qf.vlad, "learned": qf.learned}
+    descriptor = {kind: qf.vector(kind) for kind in retriever.index.kinds}
     cache = PairCache()  # the methods of one query verify each pair once
     done = None
     for method in methods:

@@ -41,12 +41,26 @@ XFEAT_MODEL = {"kind": "xfeat", "name": "xfeat-sparse-v2", "backbone": "XFeat (P
 
 def default_model() -> Path:
     """Path of the default model's ONNX file, exported from the weights wheel the first time."""
+    return network_model(DEFAULT_MODEL)
+
+
+def network_model(network: dict) -> Path:
+    """Path of the ONNX file of a feature-maps network (DEFAULT_MODEL, a vpr.kinds entry's `network`),
+    exported from its ImageNet weights wheel the first time."""
     return _exported(
-        DEFAULT_MODEL,
+        network,
         "training.feature_maps",
-        "the default learned descriptor is exported once from the ImageNet weights wheel",
+        f"the {network['backbone']} descriptor is exported once from its ImageNet weights wheel",
         "pass --no-cnn to index with the classic local-feature methods only",
     )
+
+
+def kind_model(kind: str) -> Path:
+    """The ONNX file a model kind of vpr.kinds computes its descriptor with, when the user gives none."""
+    from .kinds import get
+
+    network = get(kind).network
+    return default_model() if network is None else network_model(network)
 
 
 def xfeat_model() -> Path:

@@ -25,21 +25,29 @@ import copy
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
+from . import kinds
 from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule
 from .pose import default_conf as pose_default
 from .registry import merge
 from .verify import default_conf as verify_default
 from .verify import resolve_mode, verify_conf
 
-# the streams `fused` can fuse; "netvlad" is accepted for "learned" (the method's name before 0.9)
-STREAMS = ("learned", "bovw", "vlad")
-ALIASES = {"netvlad": "learned"}
+# the streams `fused` can fuse: BoVW and every global descriptor kind (vpr.kinds); "netvlad" is accepted
+# for "learned" (the method's name before 0.9)
+STREAMS = ("bovw", *kinds.KINDS)
+ALIASES = dict(kinds.KINDS.aliases)
 
 default_conf = {
     # measured reliability (README, "Quality"): on real photos the learned descriptor is far ahead, so the
     # local-feature streams only break its near-ties (a small k makes the top ranks dominate); without it
     # (--no-cnn) BoVW and VLAD weigh the same with the classic k (Cormack et al. 2009)
-    "fusion": {"weights": {"learned": 1.0, "bovw": 0.1, "vlad": 0.1}, "k": 10, "plain_k": 60, "depth": 100},
+    # (each kind's weight is its registry entry's)
+    "fusion": {
+        "weights": {"bovw": 0.1, **{name: kind.weight for name, kind in kinds.KINDS.items()}},
+        "k": 10,
+        "plain_k": 60,
+        "depth": 100,
+    },
     # the BoVW search leaves out the query's words whose posting lists are longer (0: none left out):
     # 2 of 65,536 words at 100k images, 9% at 300k, 64% at 1M, where they were 90% of the walk's time and
     # lost no query (README, "Scale-out")

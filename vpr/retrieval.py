@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import products
+from . import kinds, products
 from .errors import ConfigError
 from .fusion import rrf
 from .images import DEFAULT_MAX_PIXELS, decode_image
@@ -27,9 +27,10 @@ from .runtime import check_deadline, query_scope, remaining_ms
 from .tiebreak import SPREAD_DEPTH, break_ties, finish_query_xfeat, start_query_xfeat
 from .verify import OnceWords, Verification, match_mnn_ratio_many, ransac, verify_pair
 
-METHODS = ("bovw", "vlad", "learned", "fused")
+# bovw, every global descriptor kind (vpr.kinds: vlad, learned, ...) on its own, and their fusion
+METHODS = ("bovw", *kinds.KINDS, "fused")
 # older names a method is still accepted under (said once in --help): the learned descriptor was "netvlad"
-METHOD_ALIASES = {"netvlad": "learned"}
+METHOD_ALIASES = dict(kinds.KINDS.aliases)
 TOP_K = 10  # matches answered by default
 SHORTLIST = 50  # candidates verified by default
 STAGES = ("exact", "ann")
@@ -47,6 +48,16 @@ __all__ = [
 ]
 
 
+def _no_kind(kind: str, index) -> str:
+    """Why a query of an index cannot use a descriptor kind, and what to do."""
+    if kind == "learned":
+        return "this index has no learned descriptors (it was built with --no-cnn); rebuild it without"
+    return (
+        f"this index has no {kind} descriptors (it holds {', '.join(index.kinds)}); "
+        f"rebuild it with --kinds learned,{kind}"
+    )
+
+
 def verified_matches(matches: list[Match], options: QueryOptions) -> dict[int, np.ndarray] | None:
     """The tentative matches verification made per database position, when they are what a pose query
     would make itself (descriptor matching with the same ratio test); None otherwise (words mode)."""
@@ -56,8 +67,8 @@ def verified_matches(matches: list[Match], options: QueryOptions) -> dict[int, n
 
 
 def supported_methods(index) -> tuple[str, ...]:
-    """The methods an index answers: learned (and the learned stream of fused) need its learned descriptor."""
-    return tuple(m for m in METHODS if m != "learned" or "learned" in index.kinds)
+    """The methods an index answers: bovw, each kind it holds (a model kind needs its folder), fused."""
+    return ("bovw", *index.kinds, "fused")
 
 
 def method_name(method: str) -> str:
@@ -154,24 +165,22 @@ class Retriever:
 
     @query_scope
     def describe(self, image: np.ndarray, kind: str) -> tuple[np.ndarray, dict[str, float]]:
-        """(global descriptor of a kind, timings) of an image: the learned one needs no local features."""
-        if kind == "learned" and self.index.learned is not None:
+        """(global descriptor of a kind, timings) of an image: a model kind needs no local features."""
+        kind = method_name(kind)
+        if kind in self.index.encoders:
             t0 = time.perf_counter()
-            v = self.index.learned([image])[0]
-            return v, {"learned": (time.perf_counter() - t0) * 1e3}
+            v = self.index.encoders[kind]([image])[0]
+            return v, {kind: (time.perf_counter() - t0) * 1e3}
         qf, timings = self.encode(image)
-        return (qf.learned if kind == "learned" else qf.vlad), timings
+        return qf.vector(kind), timings
 
     def _global(self, kind: str, qf: QueryFeatures, k: int, stage: str, prior) -> Shortlist:
-        if kind == "learned" and qf.learned is None:
-            raise ConfigError(
-                "this index has no learned descriptors (it was built with --no-cnn); rebuild it without"
-            )
+        v = qf.vector(kind)
+        if v is None:
+            raise ConfigError(_no_kind(kind, self.index))
         if kind == "vlad" and len(qf.kpts) == 0:
             return Shortlist(np.zeros(0, np.float32), np.zeros(0, np.int64))
-        scores, pos = self.index.global_search(
-            kind, qf.vlad if kind == "vlad" else qf.learned, k, stage, prior
-        )
+        scores, pos = self.index.global_search(kind, v, k, stage, prior)
         spread = None
         if kind == "learned" and prior is None and (k >= SPREAD_DEPTH or len(scores) >= len(self.index)):
             spread = float(np.std(scores[:SPREAD_DEPTH]))  # over the whole database, as the tie-break needs
@@ -193,27 +202,26 @@ class Retriever:
         method = method_name(method)
         if stage not in STAGES:
             raise ConfigError(f"unsupported stage {stage!r} not in {{{','.join(STAGES)}}}")
-        if method in ("vlad", "learned"):
+        if method not in ("bovw", "fused"):
             return self._global(method, qf, k, stage, prior)
         opts = self._opts(options)
         if method == "bovw":
             return Shortlist(*self.index.bovw_search(qf.words, k, prior, opts.bovw_max_postings))
-        # fused: BoVW + VLAD, + the learned descriptor when the index has it, each fusion.depth deep
+        # fused: BoVW and every kind of the index (VLAD, its model kinds), each fusion.depth deep
         fusion = opts.fusion
         depth = int(fusion["depth"])
-        streams = {
-            "bovw": self.index.bovw_search(qf.words, depth, prior, opts.bovw_max_postings)[1],
-            "vlad": self._global("vlad", qf, depth, stage, prior).positions,
-        }
+        streams = {"bovw": self.index.bovw_search(qf.words, depth, prior, opts.bovw_max_postings)[1]}
         spread = None
-        if qf.learned is not None:
-            learned = self._global("learned", qf, depth, stage, prior)
-            streams["learned"], spread = learned.positions, learned.learned_spread
-        weighted = "learned" in streams  # without the learned stream: plain RRF, BoVW and VLAD equal
+        models = list(qf.descriptors)  # the index's model kinds, in vpr.kinds' order (describe)
+        for kind in ("vlad", *models):
+            found = self._global(kind, qf, depth, stage, prior)
+            streams[kind] = found.positions
+            spread = found.learned_spread if kind == "learned" else spread
+        weighted = bool(models)  # without a model kind: plain RRF, BoVW and VLAD equal
         weights = [fusion["weights"][m] for m in streams] if weighted else None
         s, pos = rrf(list(streams.values()), fusion["k"] if weighted else fusion["plain_k"], weights)
         if k > len(pos):  # deeper than the fusion ranks: the leading stream's next candidates, after them
-            lead = "learned" if weighted else "vlad"
+            lead = models[0] if weighted else "vlad"
             deeper = self._global(lead, qf, k, stage, prior).positions
             extra = deeper[~np.isin(deeper, pos)][: k - len(pos)]
             floor = float(s[-1]) if len(s) else 0.0
@@ -428,7 +436,7 @@ class Retriever:
         if prior is not None:
             lat, lon, radius = prior
             return f"no database image within {radius:g} m of the prior ({lat:.6f}, {lon:.6f})"
-        if len(qf.kpts) == 0 and (qf.learned is None or method in ("bovw", "vlad")):
+        if len(qf.kpts) == 0 and (not qf.descriptors or method in ("bovw", "vlad")):
             return f"the query has no local features, which method {method} needs"
         return (
             "no database image shares a visual word with the query"

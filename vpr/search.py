@@ -74,16 +74,6 @@ def bovw_scores(
     return np.where(alive, s, 0).astype(np.float32)
 
 
-# The learned descriptor's files (INDEX/vNNNN/netvlad/) and its Milvus field keep the name the format's first
-# versions gave them, so indexes of every version read the same way: the one place a kind's stored name differs.
-STORED_NAMES = {"learned": "netvlad"}
-
-
-def stored(kind: str) -> str:
-    """The on-disk (folder, Milvus field) name of a global descriptor kind (vlad, learned)."""
-    return STORED_NAMES.get(kind, kind)
-
-
 @dataclass
 class SearchView:
     """What a backend may read of a loaded index. The index owns it and updates it in place after every

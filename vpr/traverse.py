@@ -115,20 +115,19 @@ def describe_images(images, work: Path, xfeat: bool, workers, features: dict | N
     extraction with the default configuration, its features section overridden by features (`vpr sfm`
     too, so its keypoints are an index's)."""
     from . import config
-    from .index.build import global_model, xfeat_options
+    from .index.build import global_models, xfeat_options
     from .index.extract import extract_features, work_dir, work_key
     from .index.record import ImageFeatures
     from .parallel import make_engine
 
     conf = config.resolve("default", {"xfeat": {"enabled": bool(xfeat)}, "features": features or {}})
-    model, conf, _ = global_model(conf, None, images)
-    colour = conf["learned"]["colour"]
-    opts = xfeat_options(conf, model)
+    models, conf, _ = global_models(conf, None, images)
+    opts = xfeat_options(conf, models)
     paths = [im.path for im in images]
-    cache = work_dir(work, paths, work_key(conf, model))
+    cache = work_dir(work, paths, work_key(conf, models))
     engine = make_engine("local", workers)
     try:
-        feats = extract_features(paths, conf["features"], cache, engine, model, colour, opts)
+        feats = extract_features(paths, conf["features"], cache, engine, models, opts)
     finally:
         engine.close()
     keep = [i for i, f in enumerate(feats) if isinstance(f, ImageFeatures)]

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, check_rules, int_rule, number_rule
-from .products import dot_uint8
+from .products import dot_int8, dot_uint8
 from .registry import Registry, merge_conf
 
 MIN_MATCHES = {"homography": 4, "fundamental": 8}
@@ -55,7 +55,8 @@ def match_mnn_ratio(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.85) -
     """Mutual nearest neighbours passing Lowe's ratio test: matches [M, 2] (index in 0, index in 1).
 
     One matrix product: 2 a.b - |b|^2 is |a|^2 - |a - b|^2, so its row maxima are the nearest neighbours.
-    Descriptors as stored (RootSIFT uint8) take the exact 8-bit product (vpr.products); other arrays
+    Descriptors as stored (RootSIFT uint8, a signed feature's int8) take the exact 8-bit product
+    (vpr.products); other arrays
     float32, which is exact too for integer values up to 255 in 128 dimensions (every partial sum stays
     below 2^24). Either way the distances are exact and the matches are those of an exact search."""
     return match_mnn_ratio_many(desc0, [desc1], ratio)[0]
@@ -76,6 +77,11 @@ def match_mnn_ratio_many(desc0: np.ndarray, others: list, ratio: float = 0.85) -
     if desc0.dtype == np.uint8 and desc1.dtype == np.uint8:
         close, shift = dot_uint8(desc0, desc1)  # close + shift[:, None] == a.b
         n0 = np.einsum("ij,ij->i", desc0, desc0, dtype=np.int32) - 2 * shift  # shift folded into |a|^2
+        n1 = np.einsum("ij,ij->i", desc1, desc1, dtype=np.int32)
+        lowest = np.iinfo(np.int32).min
+    elif desc0.dtype == np.int8 and desc1.dtype == np.int8:  # a signed local feature's stored descriptors
+        close = dot_int8(desc0, desc1)
+        n0 = np.einsum("ij,ij->i", desc0, desc0, dtype=np.int32)
         n1 = np.einsum("ij,ij->i", desc1, desc1, dtype=np.int32)
         lowest = np.iinfo(np.int32).min
     else:

@@ -10,7 +10,7 @@ def _record(with_learned=True, with_xfeat=True) -> ImageFeatures:
     return ImageFeatures(
         rng.random((5, 4), np.float32),
         rng.integers(0, 255, (5, 128), dtype=np.uint8),
-        rng.random(16, np.float32) if with_learned else None,
+        {"learned": rng.random(16, np.float32), "lite1": rng.random(4, np.float32)} if with_learned else {},
         (rng.random((3, 2), np.float32), rng.integers(-128, 127, (3, 64), dtype=np.int8))
         if with_xfeat
         else None,
@@ -27,8 +27,10 @@ def test_arrays_round_trip_with_and_without_the_optional_descriptors():
             for name in ("kpts", "desc", "words", "vlad"):
                 np.testing.assert_array_equal(getattr(back, name), getattr(r, name))
             assert (back.learned is None) == (not learned) and (back.xfeat is None) == (not xfeat)
-            if learned:
+            if learned:  # every model kind, each under its stored name
+                assert set(back.descriptors) == {"learned", "lite1"}
                 np.testing.assert_array_equal(back.vector("learned"), r.learned)
+                np.testing.assert_array_equal(back.vector("lite1"), r.descriptors["lite1"])
 
 
 def test_the_learned_descriptor_is_stored_under_the_formats_first_name():

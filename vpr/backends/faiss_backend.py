@@ -9,7 +9,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from .. import ann, search
+from .. import ann, kinds, search
 from ..errors import VprIndexError
 from ..search import Prior
 from .base import SearchBackend
@@ -22,7 +22,7 @@ class FaissBackend(SearchBackend):
         super().__init__(view, section)
         self.ann = {}
         for kind in view.kinds():
-            path = view.dir / search.stored(kind) / "ann.faiss"
+            path = view.dir / kinds.stored(kind) / "ann.faiss"
             try:
                 self.ann[kind] = faiss.read_index(str(path))
             except RuntimeError as exc:
@@ -33,10 +33,12 @@ class FaissBackend(SearchBackend):
     @classmethod
     def create(cls, conf, index_dir, staging, ids, latlon, vectors, bovw) -> dict:
         for kind, x in vectors.items():
-            own = conf["learned"] if kind == "learned" else conf["vlad"]  # each kind its own faiss options
-            pq_m = max(64, x.shape[1] // 8) if kind == "learned" else 64
+            # a model kind has the learned section's faiss options, VLAD its own
+            model = kinds.get(kind).source == "model"
+            own = conf["learned"] if model else conf["vlad"]
+            pq_m = max(64, x.shape[1] // 8) if model else 64
             index = ann.build(x, own["factory"], own["nprobe"], seed=conf["seed"], pq_m=pq_m)
-            faiss.write_index(index, str(Path(staging) / search.stored(kind) / "ann.faiss"))
+            faiss.write_index(index, str(Path(staging) / kinds.stored(kind) / "ann.faiss"))
         return {"name": cls.name}
 
     def global_search(self, kind: str, v: np.ndarray, k: int, prior: Prior | None):

@@ -20,8 +20,9 @@ import numpy as np
 
 from .. import ann, search
 from ..errors import BackendError, VprError, VprIndexError
+from ..kinds import stored
 from ..log import logger
-from ..search import Prior, stored
+from ..search import Prior
 from .base import SearchBackend
 from .milvus_connect import (
     capabilities,
@@ -49,7 +50,7 @@ class MilvusBackend(SearchBackend):
         self.uri, self.collection = uri, section["collection"]
         # the collection of each descriptor kind: one for all (Milvus 2.4+), or one per kind on a Milvus
         # that allows one vector field per collection (2.3); older manifests: one for all
-        # (keyed by the kinds' stored names, as the fields are: vpr.search.stored)
+        # (keyed by the kinds' stored names, as the fields are: vpr.kinds.stored)
         self.layout = section.get("collections") or {stored(k): self.collection for k in view.vectors}
         self.names = sorted(set(self.layout.values()))
         self._pending = False  # a logged change that has not reached Milvus yet

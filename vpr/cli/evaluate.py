@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..kinds import KINDS
 from ..metrics import RECALL_VALUES
 from .args import (
     add_dataset_args,
@@ -29,8 +30,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder for the report")
     p.add_argument(
         "--methods",
-        help="comma-separated methods: bovw, vlad, learned, fused (default: all the index supports; "
-        "netvlad is accepted for learned)",
+        help=f"comma-separated methods: {', '.join(('bovw', *KINDS, 'fused'))} (default: all the index "
+        "supports; netvlad is accepted for learned)",
     )
     recall = ",".join(map(str, RECALL_VALUES))
     p.add_argument(

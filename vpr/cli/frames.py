@@ -53,7 +53,7 @@ def answer_sequence(args, index, retriever, source: Path) -> list[tuple[str, dic
     from ..sequence import SequenceMatcher, answer_frame
 
     method = method_name(args.method)
-    kind = method if method in ("vlad", "learned") and method in index.kinds else None
+    kind = method if method in index.kinds else None
     stream = SequenceMatcher.for_index(index, kind, {"length": args.sequence or 10}).stream()
     if is_video(source):
         frames = ((name, img, "video") for name, img in video_frames(source, args.stride))

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VprError
+from ..kinds import KINDS
 from ..log import logger, visible
 from .args import latitude, longitude, positive_int
 from .commands import summary
@@ -61,8 +62,8 @@ def register(sub) -> None:
     p.add_argument(
         "--kind",
         default="learned",
-        choices=("learned", "vlad", "netvlad"),
-        help="which descriptors (default learned; netvlad is its old name)",
+        choices=KINDS.names(),
+        help="which descriptor kind (default learned; netvlad is its old name)",
     )
     p.add_argument(
         "--out",
@@ -162,7 +163,7 @@ def list_images(args) -> None:
 def export(args) -> None:
     from ..index import Index
 
-    kind = {"netvlad": "learned"}.get(args.kind, args.kind)
+    kind = KINDS.aliases.get(args.kind, args.kind)
     with Index.load(args.index) as index:
         if kind not in index.kinds:
             raise VprError(f"this index has no {kind!r} descriptors; it has {', '.join(index.kinds)}")

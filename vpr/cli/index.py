@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError, VprIndexError
+from ..kinds import KINDS, model_kinds
 from ..log import logger
 from .args import add_dataset_args, json_option, load_dataset_arg, positive_int
 from .commands import summary
@@ -43,6 +44,13 @@ def register(sub) -> None:
         help="learned global descriptor from this model (`vpr train` + `vpr export`: the fine-tuned "
         "default, or a NetVLAD) instead of the default ImageNet EfficientNet-Lite0 GeM pyramid "
         "(--netvlad is the same option)",
+    )
+    p.add_argument(
+        "--kinds",
+        metavar="KIND,KIND",
+        help="the learned descriptor kinds to compute, each searched on its own and fused (default learned; "
+        "e.g. learned,lite1: the default network and an EfficientNet-Lite1 pyramid beside it). Registered: "
+        + ", ".join(f"{k} ({KINDS.get(k).summary})" for k in model_kinds()),
     )
     p.add_argument(
         "--no-cnn",
@@ -118,9 +126,11 @@ def overrides(args) -> dict:
         out["milvus"] = {**out.get("milvus", {}), **milvus}
     if args.address and args.engine != "ray":
         raise ConfigError("--address needs --engine ray")
+    if args.kinds is not None:
+        out["learned"] = {**out.get("learned", {}), "kinds": [k.strip() for k in args.kinds.split(",")]}
     if args.no_cnn:
-        if args.model:
-            raise ConfigError("--no-cnn and --model exclude each other")
+        if args.model or args.kinds:
+            raise ConfigError(f"--no-cnn and {'--model' if args.model else '--kinds'} exclude each other")
         out["learned"] = {**out.get("learned", {}), "enabled": False}
     if args.no_xfeat or args.no_cnn:
         out["xfeat"] = {**out.get("xfeat", {}), "enabled": False}

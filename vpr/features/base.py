@@ -35,10 +35,14 @@ class Features:
 
 
 class Extractor:
-    """Base class: subclasses set name, dim, default_conf and implement _extract(gray image)."""
+    """Base class: subclasses set name, dim, signed, default_conf and implement _extract(gray image).
+    signed: whether descriptor components can be negative (SuperPoint, DISK, ALIKED: unit vectors with
+    components in [-1, 1], stored as int8) or not (RootSIFT: in [0, 0.5], stored as uint8); the index
+    stores, matches and encodes either (quantize_desc)."""
 
     name = "base"
     dim = 0
+    signed = False
     default_conf: ClassVar[dict] = {"resize_max": 640, "max_keypoints": 2000}
 
     def __init__(self, conf: dict):
@@ -64,18 +68,29 @@ class Extractor:
         raise NotImplementedError
 
 
-# Descriptors are stored as uint8 (RootSIFT components are <= ~0.45, so x512 fits a byte). Queries go
-# through the same rounding so that database and query words are assigned from identical values.
+# Descriptors are stored as 8-bit integers: unsigned ones (RootSIFT components are <= ~0.45) as uint8 x512,
+# signed ones (unit vectors, components in [-1, 1]) as int8 x127. Queries go through the same rounding so
+# that database and query words are assigned from identical values.
 DESC_SCALE = 512.0
+SIGNED_SCALE = 127.0
 
 
-def quantize_desc(desc: np.ndarray) -> np.ndarray:
-    """[N, D] float32 in [0, 0.5] -> uint8."""
+def quantize_desc(desc: np.ndarray, signed: bool = False) -> np.ndarray:
+    """[N, D] float32 -> uint8 (unsigned, in [0, 0.5]) or int8 (signed, in [-1, 1]); values beyond the
+    range are clipped to it (a unit vector's components never are)."""
+    if signed:
+        return np.clip(np.rint(desc * SIGNED_SCALE), -127, 127).astype(np.int8)
     return np.clip(np.rint(desc * DESC_SCALE), 0, 255).astype(np.uint8)
 
 
-def dequantize_desc(desc_u8: np.ndarray) -> np.ndarray:
-    """uint8 -> [N, D] float32 (one allocation: scaling in place by the exact 1/512)."""
-    out = np.asarray(desc_u8).astype(np.float32)
-    out *= 1.0 / DESC_SCALE
+def dequantize_desc(desc_q: np.ndarray) -> np.ndarray:
+    """uint8 or int8 -> [N, D] float32 (one allocation: scaling in place by the exact 1/512 or by 1/127)."""
+    desc_q = np.asarray(desc_q)
+    out = desc_q.astype(np.float32)
+    out *= 1.0 / (SIGNED_SCALE if desc_q.dtype == np.int8 else DESC_SCALE)
     return out
+
+
+def empty_desc(extractor: Extractor) -> np.ndarray:
+    """[0, dim] of the type an extractor's descriptors are stored as (what a feature-less image has)."""
+    return np.zeros((0, extractor.dim), np.int8 if extractor.signed else np.uint8)

@@ -63,7 +63,7 @@ def prepare(
     if len(qf.kpts) == 0:
         raise ImageError(f"{source}: the image has no local features, so it could never be matched", 422)
     xfeat = index.xfeat.extractor()(img) if index.xfeat is not None else None
-    features = ImageFeatures(qf.kpts, qf.desc, qf.learned, xfeat, qf.words, qf.vlad)
+    features = ImageFeatures(qf.kpts, qf.desc, qf.descriptors, xfeat, qf.words, qf.vlad)
     ext = STORED_EXTENSIONS.get(sniff_format(data) or "") or Path(source).suffix.lstrip(".").lower() or "img"
     lat, lon = latlon if latlon is not None else (None, None)
     return Addition(addition_row(name, lat, lon, heading, key), features, ext)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import config
+from .. import config, kinds
 from ..backends import get_backend
 from ..colmap import read_model
 from ..datasets import Dataset
@@ -65,9 +65,9 @@ def main(
     refuse_out_inside(dataset, out)
     backend = get_backend(conf["backend"])  # an unknown name or an unreachable engine fails before any work
     backend.preflight(conf, out)
-    model, conf, about = global_model(conf, model, dataset.database)
+    models, conf, about = global_models(conf, model, dataset.database)
     scene_model = read_model(sfm) if sfm is not None else None  # a bad model fails before any work
-    inputs = inputs_key(conf, dataset, vocabulary, model, sfm)
+    inputs = inputs_key(conf, dataset, vocabulary, [m for m, _ in models.values()], sfm)
     with writer_lock(out, "vpr index", new=True):
         lineage = Lineage.of(out, discard_changes, dataset.database)
         current = store.version_with_inputs(out, inputs)
@@ -85,8 +85,11 @@ def main(
         ids = [ids[i] for i in order]
         runner = make_engine(engine, workers, address)
         try:
-            record = {"inputs": inputs, "preset": preset, "model": about, **lineage.record()}
-            version = _build(conf, dataset, out, vocabulary, model, backend, runner, record, ids, scene_model)
+            record = {"inputs": inputs, "preset": preset, "model": about.get("learned"), **lineage.record()}
+            record["models"] = about
+            version = _build(
+                conf, dataset, out, vocabulary, models, backend, runner, record, ids, scene_model
+            )
         finally:
             runner.close()
         lineage.empty_log(out)
@@ -202,9 +205,9 @@ class Lineage:
 
 
 def inputs_key(
-    conf: dict, dataset: Dataset, vocabulary: Path | None, model: Path | None, sfm: Path | None = None
+    conf: dict, dataset: Dataset, vocabulary: Path | None, models: list[Path], sfm: Path | None = None
 ) -> str:
-    """A digest of everything a version is computed from: configuration, reused vocabulary, model file,
+    """A digest of everything a version is computed from: configuration, reused vocabulary, model files,
     scene model (its images file), and every database image (path, size, modification time, position,
     place)."""
 
@@ -219,24 +222,26 @@ def inputs_key(
         for im in dataset.database
     ]
     scene = [stat(f) for f in sorted(Path(sfm).glob("images.*"))] if sfm is not None else None
-    text = json.dumps([conf, stat(vocabulary and store.current_version(vocabulary)), stat(model), images])
+    text = json.dumps(
+        [conf, stat(vocabulary and store.current_version(vocabulary)), [stat(m) for m in models], images]
+    )
     if scene is not None:
         text += json.dumps(scene)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _build(
-    conf, dataset, out: Path, vocabulary, model, backend, engine, record: dict, ids: list, scene_model=None
+    conf, dataset, out: Path, vocabulary, models, backend, engine, record: dict, ids: list, scene_model=None
 ) -> Path:
-    """ids: the database images' ids, in their (id) order."""
+    """models: {kind: (ONNX model, colour)} of the model kinds; ids: the database images' ids, in their
+    (id) order."""
     images = dataset.database
     logger.info("indexing %r into %s (engine %s, %d workers)", dataset, out, engine.name, engine.workers)
     logger.debug("configuration %s", json.dumps(conf))
-    work = work_dir(out, [im.path for im in images], work_key(conf, model))
+    work = work_dir(out, [im.path for im in images], work_key(conf, models))
     clock = _Stages()
-    colour = conf["learned"]["colour"] if model is not None else None
-    xfeat = xfeat_options(conf, model, images)
-    feats = extract_features([im.path for im in images], conf["features"], work, engine, model, colour, xfeat)
+    xfeat = xfeat_options(conf, models, images)
+    feats = extract_features([im.path for im in images], conf["features"], work, engine, models, xfeat)
     clock("extract")
     kept, failed = _readable(dataset, feats)
     ids = [i for i, f in zip(ids, feats) if isinstance(f, ImageFeatures)]  # those of the readable images
@@ -258,21 +263,20 @@ def _build(
         )
         records = [dataclasses.replace(r, scene=s) for r, s in zip(records, posed)]
         clock("scene")
-    models = Models(
-        model,
-        {"colour": conf["learned"]["colour"]} if model is not None else None,
+    carried = Models(
+        {kind: (model, {"colour": colour}) for kind, (model, colour) in models.items()},
         Path(xfeat["model"]) if xfeat else None,
         {k: xfeat[k] for k in ("long_side", "max_keypoints")} if xfeat else None,
     )
     provenance = {
         "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
         "vocabulary_from": str(vocabulary) if vocabulary else None,
-        "learned_from": str(model) if model else None,
+        "learned_from": str(models["learned"][0]) if "learned" in models else None,
         "skipped": [f.path for f in failed],
         **record,  # inputs (what the version was computed from), preset
     }
     rows = image_rows([im for im, _ in kept], ids)
-    version = _publish(out, conf, books, rows, records, models, backend, clock, provenance)
+    version = _publish(out, conf, books, rows, records, carried, backend, clock, provenance)
     shutil.rmtree(work, ignore_errors=True)
     logger.info(
         "published %s: %d images, %d skipped, in %.1f s (%.1f images/s; %s)%s",
@@ -377,44 +381,61 @@ def refuse_external_data(model: Path) -> None:
             ) from None
 
 
-def global_model(conf: dict, model: Path | None, images) -> tuple[Path | None, dict, dict | None]:
-    """(the ONNX model of the learned descriptor or None, conf with its colour mode resolved, what the
-    manifest records of the model: its name, whether it was trained, and a trained model's provenance)."""
+def global_models(conf: dict, model: Path | None, images) -> tuple[dict, dict, dict]:
+    """({kind: (ONNX model, colour)} of the model kinds conf computes (vpr.kinds; empty with
+    learned.enabled false), conf with the colour mode resolved, what the manifest records of each model:
+    its name, whether it was trained, and a trained model's provenance). model: the learned kind's ONNX
+    file (default: vpr.models' network); every other kind has its registered network."""
     if model is None and not conf["learned"]["enabled"]:
-        return None, conf, None
+        return {}, conf, {}
+    from ..models import kind_model
+
+    wanted = list(conf["learned"]["kinds"])
+    if model is not None and "learned" not in wanted:
+        wanted.insert(0, "learned")  # --model gives the learned kind
+    grey = None  # judged once, on the first colour model
+    models, about, colour = {}, {}, conf["learned"]["colour"]
+    for kind in kinds.order(wanted):
+        path = Path(model) if kind == "learned" and model is not None else kind_model(kind)
+        enc = check_model(path)
+        c = colour
+        if c == "auto":
+            grey = grey_database(images) if grey is None and enc.colour else grey
+            c = enc.colour and not grey
+            if enc.colour and not c:
+                logger.info(
+                    "the database images are greyscale: the %s descriptor sees grey queries too", kind
+                )
+        enc.colour = bool(c)
+        models[kind] = (path, bool(c))
+        logger.info("%s descriptor: %s from %s", kind, enc.describe(), path)
+        about[kind] = {"name": enc.meta.get("name", enc.architecture), "kind": enc.architecture}
+        about[kind]["trained"] = bool(enc.meta.get("trained"))
+        if enc.meta.get("provenance"):
+            about[kind]["provenance"] = enc.meta["provenance"]
+    # the recorded colour mode: the learned kind's (another kind's when the index has none)
+    resolved = models["learned"][1] if "learned" in models else next(iter(models.values()))[1]
+    learned = {**conf["learned"], "enabled": True, "kinds": list(models), "colour": resolved}
+    return models, {**conf, "learned": learned}, about
+
+
+def check_model(path: Path):
+    """The LearnedEncoder of an ONNX model, after it loads alone and describes two images (NaN, shape):
+    a bad model fails here, before any work."""
     from ..learned import LearnedEncoder
-    from ..models import default_model
 
-    model = Path(model) if model is not None else default_model()
-    enc = LearnedEncoder(model)  # fails here, before any work, on a file that is not a model
-    refuse_external_data(model)
-    enc(
-        [np.full((96, 128, 3), 128, np.uint8), np.indices((96, 128, 3)).sum(0).astype(np.uint8)]
-    )  # NaN, shape
-    colour = conf["learned"]["colour"]
-    if colour == "auto":
-        colour = enc.colour and not grey_database(images)
-        if enc.colour and not colour:
-            logger.info("the database images are greyscale: the learned descriptor sees grey queries too")
-    conf = {**conf, "learned": {**conf["learned"], "enabled": True, "colour": bool(colour)}}
-    enc.colour = bool(colour)
-    logger.info("learned descriptor: %s from %s", enc.describe(), model)
-    about = {
-        "name": enc.meta.get("name", enc.architecture),
-        "kind": enc.architecture,
-        "trained": bool(enc.meta.get("trained")),
-    }
-    if enc.meta.get("provenance"):
-        about["provenance"] = enc.meta["provenance"]
-    return model, conf, about
+    enc = LearnedEncoder(path)
+    refuse_external_data(path)
+    enc([np.full((96, 128, 3), 128, np.uint8), np.indices((96, 128, 3)).sum(0).astype(np.uint8)])
+    return enc
 
 
-def xfeat_options(conf: dict, model: Path | None, images=None) -> dict | None:
+def xfeat_options(conf: dict, models: dict, images=None) -> dict | None:
     """What the tie-break's XFeat extraction needs ({model, long_side, max_keypoints}), or None: the
     tie-break is off, or there is no learned descriptor whose near-ties it would break. With the database
     images, long_side is at most max_upsample times their median longer side (xfeat_side)."""
     t = conf["xfeat"]
-    if not t["enabled"] or model is None:
+    if not t["enabled"] or "learned" not in models:
         return None
     from ..models import xfeat_model
 

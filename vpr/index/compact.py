@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VprError
+from ..kinds import stored
 from ..log import logger
-from ..search import stored
 from . import store
 from .live import writer_lock
 from .loaded import Index
@@ -108,11 +108,8 @@ def _publish(index: Index, index_dir: Path, snap: Snapshot) -> Path:
     keep = snap.keep
     records = index.records(keep)
     rows = index.rows([int(p) for p in keep])
-    learned = index.dir / stored("learned")
-    colour = index.learned_colour
     models = Models(
-        learned / "model.onnx" if "learned" in index.kinds else None,
-        None if colour is None else {"colour": colour},
+        {k: (index.dir / stored(k) / "model.onnx", index.encoder_options(k)) for k in index.encoders},
         # the tie-break's features travel with their images
         index.xfeat.folder / "model.onnx" if index.xfeat is not None else None,
         index.xfeat.options if index.xfeat is not None else None,

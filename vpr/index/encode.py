@@ -41,7 +41,7 @@ class Codebooks:
 
 @dataclass
 class Encoded:
-    """One image: kpts [N, 4], desc [N, D] uint8, words [N] int32, vlad [K*D] (before PCA)."""
+    """One image: kpts [N, 4], desc [N, D] as stored (uint8 or int8), words [N] int32, vlad [K*D] (before PCA)."""
 
     kpts: np.ndarray
     desc: np.ndarray
@@ -50,9 +50,10 @@ class Encoded:
 
 
 def extract_local(extractor, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(kpts [N, 4] float32, desc [N, D] uint8) of an image (BGR or grayscale; features see grey)."""
+    """(kpts [N, 4] float32, desc [N, D] uint8, or int8 for a signed feature) of an image (BGR or
+    grayscale; features see grey)."""
     f: Features = extractor(as_gray(img))
-    return f.kpts, quantize_desc(f.desc)
+    return f.kpts, quantize_desc(f.desc, extractor.signed)
 
 
 def encode(kpts: np.ndarray, desc_u8: np.ndarray, books: Codebooks) -> Encoded:

@@ -1,6 +1,6 @@
 """The per-image work of indexing, on an engine (process pool or Ray): decode once, extract the local
-features, the learned global descriptor and XFeat's (one `ImageFeatures` per image), then encode words and
-VLAD; cached in chunks for resume."""
+features, each model kind's global descriptor (vpr.kinds) and XFeat's (one `ImageFeatures` per image),
+then encode words and VLAD; cached in chunks for resume."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import VprError
+from ..features.base import empty_desc
 from ..images import read_image
 from ..log import logger
 from ..ragged import Ragged, pack
@@ -31,16 +32,16 @@ def _single_thread() -> None:
     faiss.omp_set_num_threads(1)
 
 
-def _init_extract(
-    features_conf: dict, model: str | None = None, colour: bool | None = None, xfeat: dict | None = None
-) -> None:
+def _init_extract(features_conf: dict, models: dict | None = None, xfeat: dict | None = None) -> None:
     _single_thread()
     _worker["extractor"] = make_extractor(features_conf)
-    _worker["learned"] = _worker["xfeat"] = None
-    if model is not None:
+    _worker["models"], _worker["xfeat"] = {}, None
+    if models:
         from ..learned import LearnedEncoder
 
-        _worker["learned"] = LearnedEncoder(model, threads=1, colour=colour)
+        _worker["models"] = {
+            kind: LearnedEncoder(path, threads=1, colour=colour) for kind, (path, colour) in models.items()
+        }
     if xfeat is not None:
         from ..features.xfeat import XFeatExtractor
 
@@ -54,9 +55,9 @@ def _extract_chunk(paths: list[str]) -> list[ImageFeatures | ExtractionFailure]:
         try:
             img = read_image(p)
             kpts, desc = extract_local(_worker["extractor"], img)
-            learned = _worker["learned"]([img])[0] if _worker["learned"] is not None else None
+            descriptors = {kind: enc([img])[0] for kind, enc in _worker["models"].items()}
             xfeat = _worker["xfeat"](img) if _worker["xfeat"] is not None else None
-            out.append(ImageFeatures(kpts, desc, learned, xfeat))
+            out.append(ImageFeatures(kpts, desc, descriptors, xfeat))
         except VprError as exc:
             out.append(ExtractionFailure(p, str(exc)))
     return out
@@ -75,13 +76,12 @@ def extract_features(
     features_conf: dict,
     work: Path,
     engine,
-    model: Path | None = None,
-    colour=None,
+    models: dict | None = None,
     xfeat: dict | None = None,
 ) -> list[ImageFeatures | ExtractionFailure]:
-    """Each image's ImageFeatures (local features; the learned descriptor with model, an ONNX
-    global-descriptor model fed by the same decode; XFeat's with xfeat, {model, long_side, max_keypoints}),
-    or its ExtractionFailure; chunks already in work/ are reused (resume)."""
+    """Each image's ImageFeatures (local features; each model kind's descriptor with models, {kind: (ONNX
+    model, colour)} fed by the same decode; XFeat's with xfeat, {model, long_side, max_keypoints}), or
+    its ExtractionFailure; chunks already in work/ are reused (resume)."""
     work.mkdir(parents=True, exist_ok=True)
     chunks = [paths[i : i + CHUNK] for i in range(0, len(paths), CHUNK)]
     todo = [i for i in range(len(chunks)) if not (work / f"chunk_{i:06d}.npz").is_file()]
@@ -93,27 +93,28 @@ def extract_features(
             work,
         )
     jobs = [[str(p) for p in chunks[i]] for i in todo]
-    init_args = (features_conf, None if model is None else str(model), colour, xfeat)
+    init_args = (features_conf, {k: (str(m), c) for k, (m, c) in (models or {}).items()}, xfeat)
     results = run_jobs(
         engine, _extract_chunk, _init_extract, init_args, jobs, "extract", [len(j) for j in jobs]
     )
+    empty = empty_desc(make_extractor(features_conf))  # what a chunk of no readable image stores
     for i, res in zip(todo, results):
-        _save_chunk(work / f"chunk_{i:06d}.npz", res)
+        _save_chunk(work / f"chunk_{i:06d}.npz", res, empty)
     out = []
     for i, chunk in enumerate(chunks):
         out += _load_chunk(work / f"chunk_{i:06d}.npz", [str(p) for p in chunk])
     return out
 
 
-def _save_chunk(path: Path, res: list[ImageFeatures | ExtractionFailure]) -> None:
+def _save_chunk(path: Path, res: list[ImageFeatures | ExtractionFailure], empty: np.ndarray) -> None:
     """A chunk's records as ragged arrays (one row range per readable image) and the failures' reasons."""
     ok = [r for r in res if isinstance(r, ImageFeatures)]
     errors = json.dumps([r.reason if isinstance(r, ExtractionFailure) else "" for r in res])
     arrays = {"errors": np.array(errors)}
     arrays["offsets"], arrays["kpts"] = pack([r.kpts for r in ok], np.zeros((0, 4), np.float32))
-    arrays["desc"] = pack([r.desc for r in ok], np.zeros((0, 128), np.uint8))[1]
-    if ok and all(r.learned is not None for r in ok):
-        arrays["learned"] = np.stack([r.learned for r in ok])
+    arrays["desc"] = pack([r.desc for r in ok], empty)[1]
+    for kind in ok[0].descriptors if ok else ():
+        arrays[f"global_{kind}"] = np.stack([r.descriptors[kind] for r in ok])
     if ok and all(r.xfeat is not None for r in ok):
         arrays["xoffsets"], arrays["xkpts"] = pack([r.xfeat[0] for r in ok], NO_XFEAT[0])
         arrays["xdesc"] = pack([r.xfeat[1] for r in ok], NO_XFEAT[1])[1]
@@ -136,9 +137,9 @@ def _load_chunk(path: Path, paths: list[str]) -> list[ImageFeatures | Extraction
         if err:
             out.append(ExtractionFailure(p, err))
             continue
-        learned = a["learned"][k] if "learned" in a else None
+        descriptors = {n[len("global_") :]: v[k] for n, v in a.items() if n.startswith("global_")}
         x = (xfeat[0][k], xfeat[1][k]) if xfeat is not None else None
-        out.append(ImageFeatures(kpts[k], desc[k], learned, x))
+        out.append(ImageFeatures(kpts[k], desc[k], descriptors, x))
         k += 1
     return out
 
@@ -164,11 +165,11 @@ def encode_all(engine, records: list[ImageFeatures], books: Codebooks) -> list[t
     return out
 
 
-def work_key(conf: dict, model: Path | None) -> list:
-    """What the cached per-image work depends on: the local features, the learned descriptor, XFeat's
-    extraction (never a query option: trying another tie-break margin re-extracts nothing)."""
-    learned = {k: conf["learned"][k] for k in ("enabled", "colour")}  # (not its faiss options)
-    return [conf["features"], learned, None if model is None else str(model), conf["xfeat"]]
+def work_key(conf: dict, models: dict | None) -> list:
+    """What the cached per-image work depends on: the local features, the model kinds' models and colour
+    ({kind: (model, colour)}), XFeat's extraction (never a query option: trying another tie-break margin
+    re-extracts nothing; nor the faiss options)."""
+    return [conf["features"], {k: [str(m), c] for k, (m, c) in (models or {}).items()}, conf["xfeat"]]
 
 
 def work_dir(out: Path, paths: list[Path], key) -> Path:

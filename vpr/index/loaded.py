@@ -16,13 +16,14 @@ from typing import Self
 import faiss
 import numpy as np
 
-from .. import ann, config, search
+from .. import ann, config, kinds, search
 from ..backends import SearchBackend, get_backend
 from ..bovw import InvertedFile
 from ..errors import StorageError, VprIndexError
 from ..grow import Grow
+from ..kinds import stored
 from ..log import logger
-from ..search import Prior, SearchView, stored
+from ..search import Prior, SearchView
 from . import scene, store
 from .encode import CODEBOOK_NAMES, Codebooks, make_extractor
 from .live import LiveLog, LiveSegment
@@ -48,20 +49,22 @@ class Index:
             sqrt_tf=self.conf["bovw"]["sqrt_tf"],
         )
         vectors = {"vlad": store.load_array(version_dir / "vlad" / "vectors.npy", mmap=True)}
-        self.learned = None  # the learned descriptor's encoder, when the index has one
-        if (version_dir / stored("learned")).is_dir():
-            from ..learned import LearnedEncoder
+        self.encoders = {}  # each model kind's encoder (vpr.kinds), those the version has a folder of
+        for kind in kinds.model_kinds():
+            folder = version_dir / stored(kind)
+            if folder.is_dir():
+                from ..learned import LearnedEncoder
 
-            folder = version_dir / stored("learned")
-            vectors["learned"] = store.load_array(folder / "vectors.npy", mmap=True)
-            self.learned = LearnedEncoder(folder / "model.onnx", colour=self.learned_colour)
+                vectors[kind] = store.load_array(folder / "vectors.npy", mmap=True)
+                colour = (self.encoder_options(kind) or {}).get("colour")
+                self.encoders[kind] = LearnedEncoder(folder / "model.onnx", colour=colour)
         self.local = store.local_features(version_dir / "local")
         self.xfeat = XFeatFeatures.load(version_dir / "xfeat")  # the tie-break's features (vpr.tiebreak)
         # poses and 3D points from a model (`vpr index --sfm`; vpr.pose), None without one
         self.scene = SceneArrays.load(version_dir / scene.FOLDER, self.local.offsets)
         self.extractor = make_extractor(self.conf["features"])
         self.num_base = len(self.images)
-        sizes = {self.ivf.num_images, len(vectors["vlad"]), len(self.local.offsets) - 1}
+        sizes = {self.ivf.num_images, len(self.local.offsets) - 1, *(len(v) for v in vectors.values())}
         sizes |= {len(self.xfeat)} if self.xfeat is not None else set()
         sizes |= {len(self.scene)} if self.scene is not None else set()
         if sizes != {self.num_base}:
@@ -98,10 +101,15 @@ class Index:
                 raise
 
     @property
-    def learned_colour(self) -> bool | None:
-        """The colour mode the index's learned descriptor was computed with (None: the model's default)."""
-        path = self.dir / stored("learned") / "encoder.json"
-        return json.loads(path.read_text())["colour"] if path.is_file() else None
+    def learned(self):
+        """The learned kind's encoder (what the tie-break, sequences and loops use), None without one."""
+        return self.encoders.get("learned")
+
+    def encoder_options(self, kind: str) -> dict | None:
+        """The options a model kind's descriptors were computed with ({"colour": ...}; None: the model's
+        defaults, an index of an older version)."""
+        path = self.dir / stored(kind) / "encoder.json"
+        return json.loads(path.read_text()) if path.is_file() else None
 
     @classmethod
     def load(cls, path: str | Path, verify: bool = True, live: bool = True) -> Index:
@@ -195,7 +203,7 @@ class Index:
 
     @property
     def kinds(self) -> list[str]:
-        """The global descriptor kinds the index holds (vlad, and netvlad when it has the learned one)."""
+        """The global descriptor kinds the index holds (vlad, then its model kinds: vpr.kinds)."""
         return self.view.kinds()
 
     def row(self, pos: int) -> dict:
@@ -397,9 +405,9 @@ class Index:
         for i, pos in enumerate(np.asarray(positions).tolist()):
             kpts, words, desc = self.features(pos)
             xfeat = self.xfeat_features(pos) if self.xfeat is not None else None
-            learned = vectors["learned"][i] if "learned" in vectors else None
+            descriptors = {kind: vectors[kind][i] for kind in self.encoders}
             posed = self.scene.get(pos) if self.scene is not None else None
-            out.append(ImageFeatures(kpts, desc, learned, xfeat, words, vectors["vlad"][i], posed))
+            out.append(ImageFeatures(kpts, desc, descriptors, xfeat, words, vectors["vlad"][i], posed))
         return out
 
     def added_with_key(self, key: str) -> int | None:

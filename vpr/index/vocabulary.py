@@ -21,7 +21,8 @@ def _sample(descs: list[np.ndarray], n_max: int, seed: int) -> np.ndarray:
     offs = np.concatenate([[0], np.cumsum([len(d) for d in descs], dtype=np.int64)])
     pick = np.random.default_rng(seed).permutation(int(offs[-1]))[:n_max]
     owner = np.searchsorted(offs, pick, side="right") - 1
-    out = np.empty((len(pick), descs[0].shape[1] if descs else 128), np.uint8)
+    like = descs[0] if descs else np.zeros((0, 0), np.uint8)  # the stored type (uint8, or int8: signed)
+    out = np.empty((len(pick), like.shape[1]), like.dtype)
     order = np.argsort(owner, kind="stable")
     bounds = np.searchsorted(owner[order], np.arange(len(descs) + 1))
     for i in np.nonzero(np.diff(bounds))[0]:

@@ -5,16 +5,17 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..bovw import InvertedFile, tfidf_vector
+from ..features.base import empty_desc
+from ..kinds import stored
 from ..ragged import pack
-from ..search import stored
 from . import scene, store
-from .encode import Codebooks
+from .encode import Codebooks, make_extractor
 from .record import ImageFeatures
 from .xfeat import XFeatFeatures
 
@@ -35,11 +36,11 @@ def image_rows(images, ids: list[int] | None = None) -> list[dict]:
 
 @dataclass(frozen=True)
 class Models:
-    """The models a version carries beside its arrays: the learned descriptor's ONNX file and the
-    options it ran with (colour), XFeat's ONNX file and its extraction options (long_side, max_keypoints)."""
+    """The models a version carries beside its arrays: each model kind's ONNX file and the options it ran
+    with ({kind: (model, {"colour": ...})}, vpr.kinds), XFeat's ONNX file and its extraction options
+    (long_side, max_keypoints)."""
 
-    learned: Path | None = None
-    learned_encoder: dict | None = None
+    descriptors: dict[str, tuple[Path, dict | None]] = field(default_factory=dict)
     xfeat: Path | None = None
     xfeat_options: dict | None = None
 
@@ -58,16 +59,17 @@ def write_version(
         store.save_array(d / "bovw" / f"{name}.npy", arr)
     vectors = {"vlad": np.stack([r.vlad for r in records]).astype(np.float32)}
     write_global(d, "vlad", vectors["vlad"])
-    if models.learned is not None:
-        vectors["learned"] = np.stack([r.learned for r in records]).astype(np.float32)
-        write_global(d, "learned", vectors["learned"], models.learned, models.learned_encoder)
+    for kind, (model, encoder) in models.descriptors.items():
+        vectors[kind] = np.stack([r.descriptors[kind] for r in records]).astype(np.float32)
+        write_global(d, kind, vectors[kind], model, encoder)
     offsets, kpts = pack([r.kpts for r in records], np.zeros((0, 4), np.float32), np.float32)
     store.save_array(d / "local" / "offsets.npy", offsets)
     store.save_array(d / "local" / "kpts.npy", kpts)
     store.save_array(d / "local" / "words.npy", pack(words, np.zeros(0, np.int32), np.int32)[1])
     if conf["local"]["store_descriptors"] and all(r.desc is not None for r in records):
         store.save_array(
-            d / "local" / "desc.npy", pack([r.desc for r in records], np.zeros((0, 128), np.uint8))[1]
+            d / "local" / "desc.npy",
+            pack([r.desc for r in records], empty_desc(make_extractor(conf["features"])))[1],
         )
     if any(r.scene is not None for r in records):
         scene.write(d / scene.FOLDER, [r.scene for r in records], [len(r.kpts) for r in records])
@@ -80,7 +82,7 @@ def write_version(
 def write_global(
     d: Path, kind: str, vectors: np.ndarray, model: Path | None = None, encoder: dict | None = None
 ) -> None:
-    """KIND/vectors.npy under the kind's stored name (and, for the learned one, the ONNX model that makes
+    """KIND/vectors.npy under the kind's stored name (and, for a model kind, the ONNX model that makes
     the vectors and the encoder options it was run with); the backend indexes them."""
     folder = d / stored(kind)
     store.save_array(folder / "vectors.npy", vectors)
