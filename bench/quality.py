@@ -10,6 +10,7 @@ search (torch; the `train` extra).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -33,7 +34,8 @@ def dev_sets(data: Path) -> dict[str, tuple[Dataset, float]]:
     """name -> (dataset, radius_m) for every set present under data."""
     out = {}
     if (data / "fordham_places").is_dir():
-        out["fordham_places"] = (load_dataset(data / "fordham_places" / "manifest.csv"), 25.0)
+        ds = load_dataset(data / "fordham_places" / "manifest.csv")
+        out["fordham_places"] = (dataclasses.replace(ds, name="fordham_places"), 25.0)
     if (data / "gardens_point_sample").is_dir():
         out["gardens_point_sample"] = (load_dataset(data / "gardens_point_sample", "places"), 25.0)
     if (data / "nordland_dev").is_dir():

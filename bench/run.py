@@ -411,6 +411,19 @@ def _add_real_set_parsers(sub) -> None:
     _data_arg(p)
     p.add_argument("--limit", type=int, help="the first N queries of each set")
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    sub.add_parser("readme", help="put every bench/results/NAME.md table into the README between its markers")
+    p = sub.add_parser(
+        "seeds", help="the tie-break's decisions under 5 RANSAC seeds: flips, promotions, R@1 (fits 1 and 3)"
+    )
+    _data_arg(p)
+    p.add_argument("--limit", type=int, help="the first N queries of each set")
+    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    p = sub.add_parser(
+        "rules", help="fused R@1 with no re-ranking, the decisive rule only, the tie-break only, and both"
+    )
+    _data_arg(p)
+    p.add_argument("--limit", type=int, help="the first N queries of each set")
+    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")
     p = sub.add_parser(
@@ -464,6 +477,8 @@ MODULES = {
     "quality": ("quality", "bench_quality", False),
     "sweep": ("sweep", "bench_sweep", False),
     "estimators": ("estimators", "bench_estimators", False),
+    "seeds": ("seeds", "bench_seeds", False),
+    "rules": ("rules", "bench_rules", False),
     "scale": ("scale", "bench_scale", True),
 }
 
@@ -489,6 +504,11 @@ def main() -> None:
                     data="../shared/data",
                 )
                 print(json.dumps({"query": bench_query(q)}, indent=2), flush=True)
+        return
+    if args.what == "readme":
+        from .results import update_readme
+
+        print(f"README.md tables regenerated from bench/results: {', '.join(update_readme()) or 'none'}")
         return
     if args.what in MODULES:  # benchmarks in their own modules, imported only when run
         module, fn, prints = MODULES[args.what]

@@ -82,4 +82,4 @@ def test_an_older_manifest_reads_its_learned_faiss_options_from_vlad_s():
         "vlad": {**old["vlad"], "factory": "IVF64,Flat", "nprobe": 8},
     }
     up = config.upgrade(old)["learned"]
-    assert up == {"enabled": True, "colour": True, "factory": "IVF64,Flat", "nprobe": 8}
+    assert up == {"enabled": True, "kinds": ["learned"], "colour": True, "factory": "IVF64,Flat", "nprobe": 8}

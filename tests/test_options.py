@@ -28,7 +28,7 @@ def test_layers_apply_in_order_and_the_plain_section_is_kept():
 
 def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
     o = options.resolve({"fusion": {"weights": {"netvlad": 0.7}}})
-    assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1, "lite1": 1.0}
+    assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1, "lite1": 1.0, "lite2": 1.0}
 
 
 @pytest.mark.parametrize(
@@ -109,6 +109,8 @@ def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way
         "candidates": 4,
         "margin_sigma": 0.75,
         "min_inliers": 12,
+        "fits": 3,  # what the old rule did not record: today's defaults
+        "ratio": 1.2,
         "overlap": True,
     }
 

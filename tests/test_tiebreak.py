@@ -10,7 +10,7 @@ from vpr.images import read_image
 from vpr.index import Index, additions
 from vpr.index.compact import main as compact
 from vpr.retrieval import Retriever
-from vpr.tiebreak import break_ties, near_ties, pick, tie_break
+from vpr.tiebreak import break_ties, confirmed, near_ties, pick, tie_break, xfeat_inliers
 
 
 def test_near_ties_are_within_the_margin_of_the_first():
@@ -25,6 +25,38 @@ def test_pick_needs_enough_inliers_and_more_than_the_first():
     assert pick(np.array([40, 40, 30]), ties, 12) is None  # equal: the retrieval order stands
     assert pick(np.array([3, 10, 11]), ties, 12) is None  # too few to mean anything
     assert pick(np.array([90, 40, 60]), ties, 12) is None  # the first is already the best
+    assert pick(np.array([40, 48, 30]), ties, 12, ratio=1.2) is None  # not more than 1.2 x the first's
+    assert pick(np.array([40, 49, 30]), ties, 12, ratio=1.2) == 1
+
+
+def test_a_promotion_must_hold_in_every_further_fit():
+    """confirmed asks fits - 1 more fits (seeds 1, 2, ...) of the promoted candidate and the top-1; one
+    fit where the promoted one falls below min_inliers or to the top-1's count undoes the promotion."""
+    asked = []
+
+    def refit(table):
+        return lambda i, seed: asked.append((i, seed)) or table[seed][i]
+
+    steady = {1: {0: 20, 2: 40}, 2: {0: 22, 2: 38}}
+    assert confirmed(refit(steady), 2, 3, 12) and asked == [(2, 1), (0, 1), (2, 2), (0, 2)]
+    assert not confirmed(refit({1: {0: 20, 2: 40}, 2: {0: 39, 2: 39}}), 2, 3, 12)  # a draw: no evidence
+    assert not confirmed(refit({1: {0: 2, 2: 11}}), 2, 3, 12)  # too few in one fit
+    assert confirmed(refit({}), 2, 1, 12)  # fits 1: the first fit decides alone
+    assert not confirmed(refit(steady), 2, 3, 12, ratio=1.8)  # 38 is not more than 1.8 x 22
+    assert confirmed(refit(steady), 2, 3, 12, ratio=1.7)
+    asked.clear()
+    assert confirmed(refit({6: {0: 1, 2: 30}, 7: {0: 1, 2: 30}}), 2, 3, 12, seed=5) and asked[0] == (2, 6)
+
+
+def test_a_fit_under_another_seed_draws_other_samples_of_the_same_matches(city_index, city):
+    with Index.load(city_index) as index:
+        query, same, _ = _city_features(index, city)
+        other = index.xfeat_features(same)
+        counts = [xfeat_inliers(query, other, seed) for seed in range(4)]
+        assert (
+            counts[0] == xfeat_inliers(query, other) and min(counts) >= 12
+        )  # a true pair holds in every draw
+        assert max(counts) - min(counts) <= 0.2 * max(counts)
 
 
 def _city_features(index, city):

@@ -57,7 +57,18 @@ default_conf = {
     # overlap: the tie-break's work (the query's XFeat, the near-ties' inliers) starts beside verification
     # when the retrieval order has near-ties, on the core that verification (one thread) leaves idle: the
     # same answers, near-tie queries 3-22% sooner, and no work wasted on the real sets (README, "Benchmarks")
-    "tiebreak": {"enabled": True, "candidates": 5, "margin_sigma": 1.0, "min_inliers": 12, "overlap": True},
+    # fits, ratio: a promotion must hold in this many RANSAC fits of the two pairs, in each with more than
+    # ratio times the top-1's inliers (fits 1 and ratio 1: one fit decides, as before; README, "Retrieval
+    # methods": 5 seeds flipped 280 of Nordland's 712 decisions then, 86 now, at the same R@1)
+    "tiebreak": {
+        "enabled": True,
+        "candidates": 5,
+        "margin_sigma": 1.0,
+        "min_inliers": 12,
+        "fits": 3,
+        "ratio": 1.2,
+        "overlap": True,
+    },
     "verification": dict(verify_default),
     # a pose query against a model-backed index (vpr.pose): PnP on the matches to the best candidates
     "pose": dict(pose_default),
@@ -77,6 +88,8 @@ RULES = {
     "tiebreak.candidates": int_rule(2, 50),
     "tiebreak.margin_sigma": number_rule(0, 100),
     "tiebreak.min_inliers": int_rule(1, 100_000),
+    "tiebreak.fits": int_rule(1, 20),
+    "tiebreak.ratio": number_rule(1, 100, closed_hi=True),
     "pose.candidates": int_rule(1, 50),
     "pose.threshold_px": number_rule(0, 100, open_lo=True, closed_hi=True),
     "pose.min_inliers": int_rule(4, 100_000),

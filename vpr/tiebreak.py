@@ -6,9 +6,13 @@ similarities within a fraction of their spread; RootSIFT rarely verifies across 
 (Potje et al., CVPR 2024) does. Among the first `candidates` of the retrieval order, those whose learned
 similarity is within `margin_sigma` standard deviations (of the similarities of the learned top 100) of
 the top-1's are near-ties; the near-tie with the most XFeat inliers (MNN matches, MAGSAC fundamental
-matrix at 2 px in 640-px images) becomes the top-1 if it has at least `min_inliers` and more than the top-1 has. A
-candidate the learned descriptor clearly ranks lower is never promoted: XFeat also fits tens of inliers
-on unrelated pairs of repeated structure (README, "Quality")."""
+matrix at 2 px in 640-px images) becomes the top-1 if it has at least `min_inliers` and more than `ratio`
+times the top-1's, and keeps both in `fits - 1` more fits of the two pairs (RANSAC on the matches in other
+orders, i.e. other random samples): a promotion that one RANSAC draw makes and another undoes is no
+evidence (README, "Retrieval methods": 5 seeds flipped 280 of 712 Nordland decisions with one fit and no
+ratio). A candidate the
+learned descriptor clearly ranks lower is never promoted: XFeat also fits tens of inliers on unrelated
+pairs of repeated structure (README, "Quality")."""
 
 from __future__ import annotations
 
@@ -33,12 +37,32 @@ def near_ties(sims: np.ndarray, sigma: float, margin_sigma: float) -> np.ndarray
     return np.flatnonzero(sims[0] - sims <= margin_sigma * sigma)
 
 
-def pick(inliers: np.ndarray, ties: np.ndarray, min_inliers: int) -> int | None:
-    """The near-tie to put first (an index into the candidates), or None: the order stands."""
+def pick(inliers: np.ndarray, ties: np.ndarray, min_inliers: int, ratio: float = 1.0) -> int | None:
+    """The near-tie to put first (an index into the candidates), or None: the order stands. It needs at
+    least min_inliers and more than ratio times the top-1's."""
     best = int(ties[np.argmax(inliers[ties])])  # the first of equal maxima: the better-retrieved one
-    if best == 0 or inliers[best] < min_inliers or inliers[best] <= inliers[0]:
+    if best == 0 or inliers[best] < min_inliers or inliers[best] <= ratio * inliers[0]:
         return None
     return best
+
+
+def confirmed(
+    refit: Callable[[int, int], int],
+    best: int,
+    fits: int,
+    min_inliers: int,
+    ratio: float = 1.0,
+    seed: int = 0,
+) -> bool:
+    """Whether candidate best's promotion over the top-1 (candidate 0) holds in fits - 1 more fits:
+    refit(candidate, seed) -> its inliers with RANSAC drawing in the order of that seed; seeds seed + 1 ..
+    seed + fits - 1. It holds when best keeps at least min_inliers and more than ratio times the top-1's
+    in each."""
+    for k in range(1, fits):
+        b = refit(best, seed + k)
+        if b < min_inliers or b <= ratio * refit(0, seed + k):
+            return False
+    return True
 
 
 @dataclass
@@ -57,12 +81,15 @@ def tie_break(
     min_inliers: int = default_conf["tiebreak"]["min_inliers"],
     known: dict[int, int] | None = None,
     budget_ms: float = float("inf"),
+    fits: int = default_conf["tiebreak"]["fits"],
+    ratio: float = default_conf["tiebreak"]["ratio"],
 ) -> TieBreakResult:
     """Decide among positions (the first candidates, retrieval order) with their learned similarities sims
     (sigma: their spread); features(pos) -> (kpts, desc) of a database image; query() -> the query's
     (kpts, desc), asked for only when there are near-ties; known (database position -> inliers) lets
     several shortlists of one query share the matching, and receives what is matched here. Near-ties not
-    matched within budget_ms (query extraction included) count 0 inliers."""
+    matched within budget_ms (query extraction included) count 0 inliers; a promotion not confirmed by
+    fits - 1 more fits within it does not happen."""
     ties = near_ties(np.asarray(sims, float), sigma, margin_sigma)
     if len(ties) < 2:
         return TieBreakResult(None, {})
@@ -83,12 +110,27 @@ def tie_break(
     for i in ties.tolist():
         inliers[i] = known.get(int(positions[i]), 0)
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
-    return TieBreakResult(pick(inliers, ties, min_inliers), seen)
+    moved = pick(inliers, ties, min_inliers, ratio)
+    if moved is not None and fits > 1:
+
+        def refit(i: int, seed: int) -> int:
+            if (time.perf_counter() - t0) * 1e3 > budget_ms:
+                return 0  # out of time: the promotion is not confirmed
+            return xfeat_inliers(q, features(int(positions[i])), seed)
+
+        moved = moved if confirmed(refit, moved, fits, min_inliers, ratio) else None
+    return TieBreakResult(moved, seen)
 
 
-def xfeat_inliers(query: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray]) -> int:
-    """The XFeat inliers of two images' (kpts, desc): mutual nearest neighbours, MAGSAC fundamental."""
-    return ransac(query[0], other[0], mutual_matches(query[1], other[1]), RANSAC).num_inliers
+def xfeat_inliers(
+    query: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray], seed: int = 0
+) -> int:
+    """The XFeat inliers of two images' (kpts, desc): mutual nearest neighbours, MAGSAC fundamental; with
+    seed > 0 on the matches shuffled by it (RANSAC draws other samples: what vpr.tiebreak.confirmed asks)."""
+    matches = mutual_matches(query[1], other[1])
+    if seed:
+        matches = matches[np.random.default_rng(seed).permutation(len(matches))]
+    return ransac(query[0], other[0], matches, RANSAC).num_inliers
 
 
 def learned_spread(index, learned: np.ndarray) -> float:
@@ -183,6 +225,8 @@ def break_ties(
         conf["min_inliers"],
         cache.xfeat_inliers,
         budget_ms - (time.perf_counter() - t0) * 1e3,
+        conf["fits"],
+        conf["ratio"],
     )
     for m in head:
         m.xfeat_inliers = res.inliers.get(m.pos)

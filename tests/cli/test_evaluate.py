@@ -19,7 +19,10 @@ def test_eval_cli_on_synthetic_city(city_index, city, tmp_path, capsys):
 
 def test_eval_bad_method(city_index, city, tmp_path, capsys):
     assert cli(["eval", str(city_index), str(city), "--out", str(tmp_path), "--methods", "magic"]) == 2
-    assert "unsupported method 'magic' not in {bovw,vlad,learned,fused,netvlad}" in capsys.readouterr().err
+    assert (
+        "unsupported method 'magic' not in {bovw,vlad,learned,lite1,lite2,fused,netvlad}"
+        in capsys.readouterr().err
+    )
 
 
 def test_eval_sequence_adds_a_sequence_stage(city_index, city, tmp_path, capsys):

@@ -42,6 +42,7 @@ def test_manifest_and_layout(city_index):
         assert len(manifest["files"][rel]["sha256"]) == 64
     assert manifest["config"]["learned"] == {
         "enabled": True,
+        "kinds": ["learned"],
         "colour": True,
         "factory": "auto",
         "nprobe": "auto",

@@ -104,7 +104,7 @@ def test_export_and_the_refusal_name_the_kind(two_kinds, city, city_index, tmp_p
     capsys.readouterr()
     assert cli(["index", str(city), "--out", str(tmp_path / "x"), "--kinds", "learned,lite9"]) == 2
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if " vpr INFO]" not in ln]
-    want = "learned.kinds must be a non-empty list of distinct model kinds of {learned,lite1}, got"
+    want = "learned.kinds must be a non-empty list of distinct model kinds of {learned,lite1,lite2}, got"
     assert err == [f"vpr: error: {want} ['learned', 'lite9']"]
 
 

@@ -37,7 +37,7 @@ LEARNED = GlobalKind(
 
 KINDS: Registry[GlobalKind] = Registry(
     "descriptor kind",
-    {"vlad": VLAD, "learned": LEARNED, "lite1": "vpr.kinds.lite1:KIND"},
+    {"vlad": VLAD, "learned": LEARNED, "lite1": "vpr.kinds.lite1:KIND", "lite2": "vpr.kinds.lite2:KIND"},
     aliases={"netvlad": "learned"},
 )
 

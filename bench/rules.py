@@ -1,0 +1,72 @@
+"""`python -m bench.run rules`: what each re-ranking rule does on its own, on the cached indexes of
+`bench.run quality`: `fused` without re-ranking, with RootSIFT's decisive rule only (the tie-break off),
+with the XFeat tie-break only (nothing decisive: verification's min_inliers out of reach), and both (the
+default). R@1 with n and its 95% interval, and how many answers each rule fixed and broke against the
+retrieval order."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tqdm import tqdm
+
+from vpr.images import read_image
+from vpr.retrieval import Retriever
+
+from . import results
+from .sweep import cached_sets, truth
+
+VARIANTS = {
+    "decisive only": {"tiebreak": {"enabled": False}},
+    "tie-break only": {"verification": {"min_inliers": 100_000}},
+    "both (default)": {},
+}
+
+
+def rules_set(index, ds, radius_m: float, limit: int | None) -> dict:
+    queries, positives, ids = truth(index, ds, radius_m, limit)
+    retrievers = {name: Retriever(index, opts) for name, opts in VARIANTS.items()}
+    plain = next(iter(retrievers.values()))
+    n, right = 0, {"no re-rank": 0, **dict.fromkeys(VARIANTS, 0)}
+    fixed, broke = dict.fromkeys(VARIANTS, 0), dict.fromkeys(VARIANTS, 0)
+    for q, pos in tqdm(list(zip(queries, positives)), desc=ds.name, unit="query"):
+        if not len(pos):
+            continue
+        n += 1
+        good = set(ids[pos].tolist())
+        qf, _ = plain.encode(read_image(q.path))
+        found = plain.shortlist(qf, "fused", 50)
+        before = int(found.positions[0]) in good if len(found.positions) else False
+        right["no re-rank"] += before
+        for name, r in retrievers.items():
+            done = r.rerank(qf, found, 50)
+            after = bool(done.matches) and done.matches[0].pos in good
+            right[name] += after
+            fixed[name] += after and not before
+            broke[name] += before and not after
+    return {
+        "columns": list(right),
+        "cells": {k: results.recall_cell(v / max(n, 1), n) for k, v in right.items()},
+        "fixed": fixed,
+        "broke": broke,
+    }
+
+
+def bench_rules(args) -> dict:
+    rows = {ds.name: rules_set(index, ds, radius, args.limit) for _, index, ds, radius in cached_sets(args)}
+    print(table(rows))
+    (Path(args.work) / "quality" / "rules.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def table(rows: dict) -> str:
+    cols = next(iter(rows.values()))["columns"]
+    lines = ["| set | n | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for name, row in rows.items():
+        cells = [results.fmt_cell(row["cells"][c]) for c in cols[:1]]
+        cells += [
+            f"{results.fmt_cell(row['cells'][c])} (+{row['fixed'][c]} -{row['broke'][c]})" for c in cols[1:]
+        ]
+        lines.append(f"| {name} | {row['cells'][cols[0]]['n']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

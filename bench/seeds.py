@@ -1,0 +1,142 @@
+"""`python -m bench.run seeds`: how many of the tie-break's decisions RANSAC's sampling alone changes, on
+the cached indexes of `bench.run quality` (built once if missing).
+
+Each query is re-ranked once by the product; where the tie-break ran, its near-ties' XFeat matches are
+kept and the decision is made again under 5 seeds (RANSAC on the matches in the order each seed draws;
+seed 0 is the product's own order), by three rules: one fit decides (`fits 1, ratio 1`, the rule before),
+a promotion must hold in 2 more fits (`fits 3`, vpr.tiebreak.confirmed), and the product's: in each of
+the 3 with more than 1.2 times the top-1's inliers. A query flips when
+its 5 decisions are not all the same. Per set and rule: flips, promotions, R@1 at seed 0 with its 95%
+interval, and R@1's range over the seeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from tqdm import tqdm
+
+from vpr.images import read_image
+from vpr.index import Index
+from vpr.retrieval import PairCache, Retriever
+from vpr.tiebreak import RANSAC, confirmed, pick
+from vpr.verify import ransac
+
+from . import results
+from .estimators import near_tie_pairs
+from .sweep import cached_sets, truth
+
+SEEDS = 5
+RULES = {
+    "fits 1, ratio 1 (before)": (1, 1.0),
+    "fits 3, ratio 1": (3, 1.0),
+    "fits 3, ratio 1.2 (default)": (3, 1.2),
+}
+
+
+def decide(pairs: dict, ties: np.ndarray, fits: int, ratio: float, min_inliers: int, base: int) -> int:
+    """The candidate index the tie-break puts first (0: the order stands) with the fits of base seed
+    base * fits (+ 1, ...); pairs: candidate index -> (query pts, other pts)."""
+
+    def fit(i: int, seed: int) -> int:
+        p0, p1 = pairs[i]
+        m = np.stack([np.arange(len(p0))] * 2, axis=1)
+        if seed:
+            m = m[np.random.default_rng(seed).permutation(len(m))]
+        return ransac(p0, p1, m, RANSAC).num_inliers
+
+    seed = base * fits
+    inliers = np.zeros(max(ties.tolist()) + 1, np.int64)
+    for i in ties.tolist():
+        inliers[i] = fit(i, seed)
+    moved = pick(inliers, ties, min_inliers, ratio)
+    if moved is not None and fits > 1 and not confirmed(fit, moved, fits, min_inliers, ratio, seed):
+        moved = None
+    return 0 if moved is None else moved
+
+
+def seeds_set(index: Index, ds, radius_m: float, limit: int | None) -> dict:
+    r = Retriever(index)
+    conf = r.options.tiebreak
+    queries, positives, ids = truth(index, ds, radius_m, limit)
+    n = tied = replay_wrong = 0
+    flips, promoted = dict.fromkeys(RULES, 0), dict.fromkeys(RULES, 0)
+    right = {rule: np.zeros(SEEDS, int) for rule in RULES}
+    for q, pos in tqdm(list(zip(queries, positives)), desc=ds.name, unit="query"):
+        if not len(pos):
+            continue
+        n += 1
+        good = set(ids[pos].tolist())
+        qf, _ = r.encode(read_image(q.path))
+        found = r.shortlist(qf, "fused", 50)
+        cache = PairCache()
+        done = r.rerank(qf, found, 50, cache)
+        top = done.matches[0].pos if done.matches else -1
+        if not any(m.xfeat_inliers is not None for m in done.matches):  # no tie-break: nothing to flip
+            for rule in RULES:
+                right[rule] += int(top >= 0 and ids[top] in good)
+            continue
+        tied += 1
+        order = [SimpleNamespace(pos=int(p)) for p in found.positions]
+        ties, fitted = near_tie_pairs(index, qf, cache.query_xfeat, order, conf, found.learned_spread)
+        pairs = {i: (p0, p1) for i, (p0, p1, _) in zip(ties.tolist(), fitted)}
+        for rule, (fits, ratio) in RULES.items():
+            picks = [
+                order[decide(pairs, ties, fits, ratio, conf["min_inliers"], s)].pos for s in range(SEEDS)
+            ]
+            flips[rule] += int(len(set(picks)) > 1)
+            promoted[rule] += int(picks[0] != order[0].pos)
+            right[rule] += np.array([int(ids[p] in good) for p in picks])
+            if (fits, ratio) == (conf["fits"], conf["ratio"]):
+                replay_wrong += int(picks[0] != top)
+    return {
+        "queries": n,
+        "tie_break_queries": tied,
+        "replay_differs_from_product": replay_wrong,
+        "rules": {
+            rule: {
+                "flips": flips[rule],
+                "promoted": promoted[rule],
+                "r1": results.recall_cell(right[rule][0] / max(n, 1), n),
+                "r1_over_seeds": [
+                    round(float(right[rule].min()) / max(n, 1), 4),
+                    round(float(right[rule].max()) / max(n, 1), 4),
+                ],
+            }
+            for rule in RULES
+        },
+    }
+
+
+def bench_seeds(args) -> dict:
+    rows = {
+        ds.name: seeds_set(index, ds, radius, args.limit)
+        for _, index, ds, radius in cached_sets(args)
+        if index.xfeat is not None
+    }
+    print(table(rows))
+    (Path(args.work) / "quality" / "seeds.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def table(rows: dict) -> str:
+    lines = [
+        "| set (queries, tie-break queries) | rule | flips over 5 seeds | promoted | R@1 % [95%] | R@1 range over seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, row in rows.items():
+        head = f"{name} ({row['queries']}, {row['tie_break_queries']})"
+        for rule, e in row["rules"].items():
+            lo, hi = e["r1_over_seeds"]
+            lines.append(
+                f"| {head} | {rule} | {e['flips']} | {e['promoted']} | {results.fmt_cell(e['r1'])} | "
+                f"{100 * lo:.1f}-{100 * hi:.1f} |"
+            )
+            head = ""
+        if row["replay_differs_from_product"]:
+            lines.append(
+                f"\n{name}: the replay differs from the product on {row['replay_differs_from_product']} queries"
+            )
+    return "\n".join(lines)
