@@ -10,6 +10,7 @@ from vpr.errors import ConfigError
 from vpr.index.record import ImageFeatures
 from vpr.loops import (
     Candidate,
+    SequenceRows,
     at_threshold,
     detect,
     loops_conf,
@@ -34,6 +35,10 @@ def test_bad_options_fail_by_name():
         loops_conf({"verifier": "orb"})
     with pytest.raises(ConfigError, match="unknown"):
         loops_conf({"windw": 3})
+    with pytest.raises(ConfigError, match=r"loops sequence must be an integer >= 1, got 0"):
+        loops_conf({"sequence": 0})
+    with pytest.raises(ConfigError, match=r"loops min_similarity must be a number, got 'x'"):
+        loops_conf({"min_similarity": "x"})
 
 
 def _frames(places):
@@ -70,6 +75,45 @@ def test_precision_recall_over_the_inlier_threshold():
     assert pr["recall_at_100_precision"] == 0.5
     assert at_threshold(pr["curve"], 60) == {"min_inliers": 60, "precision": 1.0, "recall": 0.5}
     assert at_threshold(pr["curve"], 90)["recall"] == 0.0
+
+
+def test_a_sequence_finds_the_revisit_one_frame_gets_wrong():
+    """A second pass of 10 places whose frame 16 (place 6) looks more like place 2 on its own: the mean
+    over the 4 frames ending at it points at place 6, and it is the mean of z-normalised rows."""
+    rng = np.random.default_rng(0)
+    first = rng.standard_normal((10, 32))
+    second = first + 0.3 * rng.standard_normal((10, 32))
+    second[6] = first[2] + 0.1 * rng.standard_normal(32)  # a frame that resembles another place
+    x = np.concatenate([first, second]).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    limits = window_limits(20, 5)
+    one, four = SequenceRows(x, 1, limits), SequenceRows(x, 4, limits)
+    assert int(np.argmax(one.scores(16, 10))) == 2 and int(np.argmax(four.scores(16, 10))) == 6
+    z = [
+        (x[:l] @ x[q] - (x[:l] @ x[q]).mean()) / ((x[:l] @ x[q]).std() + 1e-6)
+        for q, l in ((16, limits[16]), (15, limits[15]), (14, limits[14]), (13, limits[13]))
+    ]
+    want = np.mean([z[j][6 - j] for j in range(4)])
+    assert four.scores(16, 10)[6] == pytest.approx(want, rel=1e-5)
+    assert len(four.rows) <= 4  # only the last L rows are kept
+
+
+def test_with_sequences_the_curve_is_over_the_similarity_of_verified_loops():
+    truth = [set(), set(), {0}, {1}, set()]
+    limits = np.array([0, 0, 1, 2, 3])
+    cands = [
+        Candidate(2, 0, 3.5, 15, True, True),  # right
+        Candidate(3, 0, 2.0, 90, True, True),  # wrong: many inliers do not make it right
+        Candidate(4, 1, 5.0, 3, False, False),  # never reported: it did not verify
+    ]
+    pr = precision_recall(cands, truth, limits, sequence=5)
+    assert pr["queries"] == 3 and pr["with_revisit"] == 2
+    assert [(p["min_similarity"], p["precision"], p["recall"]) for p in pr["curve"]] == [
+        (3.5, 1.0, 0.5),
+        (2.0, 0.5, 0.5),
+    ]
+    assert pr["recall_at_100_precision"] == 0.5
+    assert at_threshold(pr["curve"], 3.0, "min_similarity")["precision"] == 1.0
 
 
 def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():

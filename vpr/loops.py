@@ -6,6 +6,15 @@ learned descriptor shortlists the `shortlist` most similar earlier frames, each 
 geometrically, and the frame's loop is the candidate with the most inliers, reported only when it has at
 least `min_inliers` (a false loop corrupts a pose graph, so precision matters more than recall).
 
+With `sequence` L > 1 (temporal consistency, as SeqSLAM's sequences and DBoW2's islands): a frame's
+candidates are ranked by the mean learned similarity of the L frames ending at it with the L frames
+ending at the candidate (a revisit at the speed of the first pass, the frames before the candidate
+matching the frames before the query), the best of the shortlist by inliers is the loop when it verifies
+with at least `min_inliers`, and its sequence similarity (in standard deviations: each frame's similarities
+z-normalised over its candidates) is the loop's score: the precision-recall curve is over it, and
+`min_similarity` the threshold a loop needs too (none by default). One frame can look like
+many places; L consecutive frames agreeing on L consecutive places rarely do.
+
 Features come from the indexer's own extraction (vpr.index.extract: one decode per frame, the local
 features, the learned descriptor and XFeat's), cached in the work folder so a rerun resumes. Verification
 is RootSIFT's (the re-ranking's: descriptor matches, a homography) or XFeat's (mutual nearest neighbours,
@@ -31,7 +40,15 @@ VERIFIERS = ("rootsift", "xfeat")
 # the inliers a loop needs by default, per verifier: where the synthetic city's route driven twice kept
 # precision 1.0 (unrelated places reached 9 RootSIFT and 87 XFeat inliers, revisits ~300 of either)
 MIN_INLIERS = {"rootsift": 40, "xfeat": 100}
-default_conf = {"window": 50, "shortlist": 5, "min_inliers": None, "stride": 1, "verifier": "rootsift"}
+default_conf = {
+    "window": 50,
+    "shortlist": 5,
+    "min_inliers": None,
+    "stride": 1,
+    "verifier": "rootsift",
+    "sequence": 1,
+    "min_similarity": None,
+}
 
 
 def loops_conf(conf: dict | None = None) -> SimpleNamespace:
@@ -41,7 +58,10 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
         raise ConfigError(f"unknown loop verifier {c.verifier!r}; valid: {{{','.join(VERIFIERS)}}}")
     if c.min_inliers is None:
         c.min_inliers = MIN_INLIERS[c.verifier]
-    for key, low in (("window", 0), ("shortlist", 1), ("min_inliers", 1), ("stride", 1)):
+    ms = c.min_similarity
+    if ms is not None and not (isinstance(ms, (int, float)) and not isinstance(ms, bool) and abs(ms) < 1e6):
+        raise ConfigError(f"loops min_similarity must be a number, got {ms!r}")
+    for key, low in (("window", 0), ("shortlist", 1), ("min_inliers", 1), ("stride", 1), ("sequence", 1)):
         v = getattr(c, key)
         if not isinstance(v, int) or isinstance(v, bool) or v < low:
             raise ConfigError(f"loops {key} must be an integer >= {low}, got {v!r}")
@@ -54,9 +74,16 @@ class Candidate:
 
     query: int
     match: int | None  # None: no earlier frame outside the window
-    similarity: float
+    similarity: float  # learned similarity of the pair (with sequence > 1: of the two sequences)
     inliers: int
-    loop: bool  # inliers >= min_inliers
+    loop: bool  # inliers >= min_inliers (and similarity >= min_similarity)
+
+    def score(self, sequence: int) -> float:
+        """What the precision-recall curve thresholds: the inliers, or with sequences the similarity of a
+        loop that verified (-inf for one that did not: it is never reported)."""
+        return float(self.inliers) if sequence <= 1 else (self.similarity if self.inliers_ok else -np.inf)
+
+    inliers_ok: bool = True  # verified with >= min_inliers (the geometric check every loop needs)
 
 
 def detect(
@@ -84,21 +111,58 @@ def detect(
         return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # uint8: the 8-bit products
 
     out = []
+    rows = SequenceRows(learned, conf.sequence, limits)
     queries = range(0, len(learned), conf.stride if stride is None else stride)
     for q in tqdm(queries, desc="loops", unit="frame", disable=not progress):
         last = int(limits[q])  # candidates: frames 0 .. last - 1
+        sims = rows.scores(q, last)
         if last <= 0:
-            out.append(Candidate(q, None, 0.0, 0, False))
+            out.append(Candidate(q, None, 0.0, 0, False, False))
             continue
-        sims = learned[:last] @ learned[q]
         k = min(conf.shortlist, last)
         top = np.argpartition(-sims, k - 1)[:k] if k < last else np.arange(last)
         top = top[np.lexsort((top, -sims[top]))]  # best first, ties by the earlier frame
         counts = [inliers(q, int(d)) for d in top]
         best = int(np.argmax(counts))  # the first of equal counts: the more similar one
         d = int(top[best])
-        out.append(Candidate(q, d, float(sims[d]), int(counts[best]), counts[best] >= conf.min_inliers))
+        ok = counts[best] >= conf.min_inliers
+        similar = conf.min_similarity is None or sims[d] >= conf.min_similarity
+        out.append(Candidate(q, d, float(sims[d]), int(counts[best]), ok and similar, ok))
     return out
+
+
+class SequenceRows:
+    """Each frame's learned similarities with every frame, and with sequence L their mean along the
+    diagonal: scores(q, last)[d] = mean over j < L of sim(q - j, d - j) (fewer terms near the start), each
+    frame's similarities z-normalised over its own candidates first (the local contrast normalisation
+    of vpr.sequence: a winter frame's few strong similarities count like a summer frame's many).
+    Rows are made once per frame and the last L kept, so a traverse costs one product per frame."""
+
+    def __init__(self, learned: np.ndarray, sequence: int, limits: np.ndarray):
+        self.learned, self.length, self.limits, self.rows = learned, int(sequence), limits, {}
+
+    def row(self, q: int) -> np.ndarray:
+        if q not in self.rows:
+            r = self.learned @ self.learned[q]
+            if self.length > 1:
+                own = r[: max(int(self.limits[q]), 0)]
+                r = (r - own.mean()) / (own.std() + 1e-6) if len(own) > 1 else np.zeros_like(r)
+            self.rows[q] = r
+            for old in [k for k in self.rows if k <= q - self.length]:
+                del self.rows[old]
+        return self.rows[q]
+
+    def scores(self, q: int, last: int) -> np.ndarray:
+        if last <= 0:
+            return np.zeros(0, np.float32)
+        total = self.row(q)[:last].astype(np.float64)
+        count = np.ones(last)
+        for j in range(1, min(self.length, q + 1)):
+            if last - j <= 0:
+                break
+            total[j:] += self.row(q - j)[: last - j]
+            count[j:] += 1
+        return (total / count).astype(np.float32)
 
 
 def window_limits(n: int, window: int, times: np.ndarray | None = None, window_s: float | None = None):
@@ -145,15 +209,20 @@ def truth_kind(images) -> str | None:
     return None
 
 
-def precision_recall(cands: list[Candidate], truth: list[set[int]], limits: np.ndarray) -> dict:
-    """The precision-recall curve of the loops over their inlier threshold and the recall at 100%
-    precision. A query has a revisit when one of its candidate frames (before limits[q]) shows its
-    place; a loop is correct when its match does."""
-    rows = [c for c in cands if c.match is not None]
-    has = np.array([any(j < limits[c.query] for j in truth[c.query]) for c in rows], bool)
-    correct = np.array([c.match in truth[c.query] for c in rows], bool)
-    score = np.array([c.inliers for c in rows], float)
+def precision_recall(
+    cands: list[Candidate], truth: list[set[int]], limits: np.ndarray, sequence: int = 1
+) -> dict:
+    """The precision-recall curve of the loops over their score's threshold (the inliers; with sequence
+    > 1 the sequence similarity of the verified loops: curve points name it `min_similarity`) and the
+    recall at 100% precision. A query has a revisit when one of its candidate frames (before limits[q])
+    shows its place; a loop is correct when its match does."""
+    all_rows = [c for c in cands if c.match is not None]
+    has = np.array([any(j < limits[c.query] for j in truth[c.query]) for c in all_rows], bool)
     positives = int(has.sum())
+    key = "min_inliers" if sequence <= 1 else "min_similarity"
+    rows = [c for c in all_rows if np.isfinite(c.score(sequence))]  # those that could be reported
+    correct = np.array([c.match in truth[c.query] for c in rows], bool)
+    score = np.array([c.score(sequence) for c in rows], float)
     order = np.lexsort((-np.array([c.similarity for c in rows]), -score))
     tp = np.cumsum(correct[order])
     reported = np.arange(1, len(order) + 1)
@@ -161,22 +230,24 @@ def precision_recall(cands: list[Candidate], truth: list[set[int]], limits: np.n
     recall = tp / max(positives, 1)
     # thresholds: only where the score changes (equal scores are reported together)
     last = np.r_[score[order][1:] != score[order][:-1], True] if len(order) else np.zeros(0, bool)
+    value = int if sequence <= 1 else (lambda x: round(float(x), 5))
     curve = [
-        {"min_inliers": int(score[order][i]), "precision": float(precision[i]), "recall": float(recall[i])}
+        {key: value(score[order][i]), "precision": float(precision[i]), "recall": float(recall[i])}
         for i in np.flatnonzero(last)
     ]
     perfect = [p["recall"] for p in curve if p["precision"] == 1.0]
     return {
-        "queries": len(rows),
+        "queries": len(all_rows),
         "with_revisit": positives,
         "curve": curve,
         "recall_at_100_precision": max(perfect) if perfect else 0.0,
     }
 
 
-def at_threshold(curve: list[dict], min_inliers: int) -> dict:
-    """Precision and recall of the loops reported at min_inliers (the curve's point at or above it)."""
-    above = [p for p in curve if p["min_inliers"] >= min_inliers]
+def at_threshold(curve: list[dict], threshold: float, key: str = "min_inliers") -> dict:
+    """Precision and recall of the loops reported at a threshold of the curve's score (key: min_inliers,
+    or min_similarity with sequences; the curve's point at or above it)."""
+    above = [p for p in curve if p[key] >= threshold]
     if not above:
-        return {"min_inliers": min_inliers, "precision": 1.0, "recall": 0.0}
-    return {**above[-1], "min_inliers": min_inliers}
+        return {key: threshold, "precision": 1.0, "recall": 0.0}
+    return {**above[-1], key: threshold}

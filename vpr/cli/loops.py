@@ -22,7 +22,9 @@ def register(sub) -> None:
         "a video form one traverse; each frame is matched against the frames before it, except the "
         "`--window` frames just before it, by the learned descriptor, and the best of its --shortlist "
         "candidates is verified geometrically. A loop is reported only when verified with "
-        ">= --min-inliers inliers. When the frames have place labels (a manifest's `place`, the "
+        ">= --min-inliers inliers. With --sequence L, candidates are ranked by how well the L frames "
+        "ending at each agree with the L frames ending at the query (temporal consistency), and the "
+        "precision-recall curve is over that sequence similarity. When the frames have place labels (a manifest's `place`, the "
         "`places` layout) or positions, the loops are judged against them: precision, recall and the "
         "precision-recall curve over the inlier threshold.",
     )
@@ -53,6 +55,21 @@ def register(sub) -> None:
         help="inliers a loop needs (default: "
         + ", ".join(f"{n} for {v}" for v, n in MIN_INLIERS.items())
         + "; precision matters more than recall: a false loop corrupts a map)",
+    )
+    p.add_argument(
+        "--sequence",
+        type=positive_int,
+        default=default_conf["sequence"],
+        help="temporal consistency: rank candidates by the mean similarity of the L frames ending at "
+        f"each with the L frames ending at the query (default {default_conf['sequence']}: one frame)",
+    )
+    p.add_argument(
+        "--min-similarity",
+        type=bounded(float, -1e6, 1e6),
+        default=None,
+        help="with --sequence: the sequence similarity (in standard deviations of each frame's "
+        "similarities) a loop needs besides its inliers (default none; the precision-recall curve says "
+        "where precision is 1)",
     )
     p.add_argument(
         "--stride",
@@ -104,6 +121,8 @@ def run(args) -> None:
             "min_inliers": args.min_inliers,
             "stride": args.stride,
             "verifier": args.verifier,
+            "sequence": args.sequence,
+            "min_similarity": args.min_similarity,
         }
     )
     work = args.out.with_name(args.out.stem + ".work")
@@ -114,9 +133,10 @@ def run(args) -> None:
     cands = detect(trav.learned, trav.features, conf, limits=limits, stride=query_stride)
     write(args.out, trav, cands)
     found = sum(c.loop for c in cands)
+    seq = f", sequences of {conf.sequence}" if conf.sequence > 1 else ""
     print(
         f"{len(trav)} frames ({trav.order}), {len(cands)} queried: {found} loops with >= {conf.min_inliers} "
-        f"{conf.verifier} inliers -> {args.out}"
+        f"{conf.verifier} inliers{seq} -> {args.out}"
     )
     judge(args, trav, cands, conf, limits)
 
@@ -153,8 +173,16 @@ def judge(args, trav, cands, conf, limits) -> None:
         print("no place labels or positions: loops reported, not judged")
         return
     truth = revisits(trav.images, how, args.radius, args.tolerance)
-    pr = precision_recall(cands, truth, limits)
-    here = at_threshold(pr["curve"], conf.min_inliers)
+    pr = precision_recall(cands, truth, limits, conf.sequence)
+    if conf.sequence > 1:
+        floor = -float("inf") if conf.min_similarity is None else conf.min_similarity
+        here = at_threshold(pr["curve"], floor, "min_similarity")
+        rule = f">= {conf.min_inliers} inliers" + (
+            f", sequence similarity >= {conf.min_similarity:g}" if conf.min_similarity is not None else ""
+        )
+    else:
+        here = at_threshold(pr["curve"], conf.min_inliers)
+        rule = f">= {conf.min_inliers} inliers"
     if pr["with_revisit"] == 0:  # nothing to find: precision and recall are undefined, not 1 and 0
         print(
             f"judged by {how}: none of the {pr['queries']} frames judged revisits a place, so precision and "
@@ -162,8 +190,8 @@ def judge(args, trav, cands, conf, limits) -> None:
         )
     else:
         print(
-            f"judged by {how}: {pr['with_revisit']} of {pr['queries']} frames revisit a place; at >= "
-            f"{conf.min_inliers} inliers precision {here['precision']:.3f}, recall {here['recall']:.3f}; "
+            f"judged by {how}: {pr['with_revisit']} of {pr['queries']} frames revisit a place; at "
+            f"{rule} precision {here['precision']:.3f}, recall {here['recall']:.3f}; "
             f"recall at 100% precision {pr['recall_at_100_precision']:.3f}"
         )
     out = args.out.with_name(args.out.stem + "_pr.json")
