@@ -79,13 +79,14 @@ def machine() -> dict:
 
 
 def commit() -> str:
-    """The git commit the bench ran on (+dirty with uncommitted changes), or unknown outside a checkout."""
+    """The git commit the bench ran on (+dirty with uncommitted changes, the result files themselves
+    aside), or unknown outside a checkout."""
     try:
         head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!bench/results"],
             cwd=ROOT,
             capture_output=True,
             text=True,
