@@ -32,7 +32,7 @@ VLAD = GlobalKind("vlad", "vlad", "local", 0.1, "VLAD of the local features (PCA
 # its folder and Milvus field keep the name the format's first versions gave them ("netvlad"), so indexes
 # of every version read the same way; `network` None: vpr.models.DEFAULT_MODEL unless --model gives one
 LEARNED = GlobalKind(
-    "learned", "netvlad", "model", 1.0, "the learned descriptor (default network or --model)"
+    "learned", "netvlad", "model", 1.0, "the default EfficientNet-Lite0 pyramid, or --model's"
 )
 
 KINDS: Registry[GlobalKind] = Registry(
