@@ -41,12 +41,16 @@ def recall_cell(recall: float, n: int) -> dict:
     return {"recall": hits / n if n else 0.0, "hits": hits, "n": n, "ci95": [round(lo, 4), round(hi, 4)]}
 
 
-def fmt_cell(cell: dict | None) -> str:
-    """`70.0 [39.7, 89.2]`: R in % and its 95% interval; `-` when the run has no such cell."""
+def fmt_cell(cell) -> str:
+    """`70.0 [40, 89]`: a recall cell's R in % and its 95% interval (with `(+F -B)` when it counts answers
+    fixed and broken); any other value as it is; `-` when the run has no such cell."""
     if cell is None:
         return "-"
+    if not isinstance(cell, dict):
+        return str(cell)
     lo, hi = cell["ci95"]
-    return f"{100 * cell['recall']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+    out = f"{100 * cell['recall']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+    return out + (f" (+{cell['fixed']} -{cell['broke']})" if "fixed" in cell else "")
 
 
 def cpu_calibration(reps: int = 40) -> float:
@@ -121,12 +125,13 @@ def render(record: dict) -> str:
     cols = record["columns"]
     lines = ["| set | n | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for row, cells in record["rows"].items():
-        n = next((c["n"] for c in cells.values() if c is not None), 0)
+        n = next((c["n"] for c in cells.values() if isinstance(c, dict)), 0)
         lines.append(f"| {row} | {n} | " + " | ".join(fmt_cell(cells.get(c)) for c in cols) + " |")
     m = record["machine"]
     lines.append("")
     lines.append(
-        f"R@1 in % [95% Wilson interval]; n: queries with a positive. `{record['bench']}` at commit "
+        f"{record.get('legend', '')}R@1 in % [95% Wilson interval]; n: queries with a positive. "
+        f"`{record['bench']}` at commit "
         f"{record['commit']}, {record['date']}, {m['cpu']} ({m['cores']} cores, calibration "
         f"{m['calibration_ms']} ms)."
     )

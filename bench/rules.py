@@ -57,7 +57,26 @@ def bench_rules(args) -> dict:
     rows = {ds.name: rules_set(index, ds, radius, args.limit) for _, index, ds, radius in cached_sets(args)}
     print(table(rows))
     (Path(args.work) / "quality" / "rules.json").write_text(json.dumps(rows, indent=2))
+    if getattr(args, "results", None):
+        print(f"wrote {results.save(args.results, as_results(rows))}")
     return rows
+
+
+def as_results(rows: dict) -> dict:
+    """The table as bench.results keeps it: each rule's cell with the answers it fixed and broke."""
+    cols = next(iter(rows.values()))["columns"]
+    out = {
+        name: {
+            c: {
+                **row["cells"][c],
+                **({"fixed": row["fixed"][c], "broke": row["broke"][c]} if c in row["fixed"] else {}),
+            }
+            for c in cols
+        }
+        for name, row in rows.items()
+    }
+    legend = "`fused`; (+F -B): answers fixed and broken against the retrieval order. "
+    return {"columns": cols, "rows": out, "legend": legend}
 
 
 def table(rows: dict) -> str:

@@ -418,12 +418,18 @@ def _add_real_set_parsers(sub) -> None:
     _data_arg(p)
     p.add_argument("--limit", type=int, help="the first N queries of each set")
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    p.add_argument(
+        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
+    )
     p = sub.add_parser(
         "rules", help="fused R@1 with no re-ranking, the decisive rule only, the tie-break only, and both"
     )
     _data_arg(p)
     p.add_argument("--limit", type=int, help="the first N queries of each set")
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    p.add_argument(
+        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
+    )
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")
     p = sub.add_parser(

@@ -118,7 +118,28 @@ def bench_seeds(args) -> dict:
     }
     print(table(rows))
     (Path(args.work) / "quality" / "seeds.json").write_text(json.dumps(rows, indent=2))
+    if getattr(args, "results", None):
+        print(f"wrote {results.save(args.results, as_results(rows))}")
     return rows
+
+
+def as_results(rows: dict) -> dict:
+    """The table as bench.results keeps it: a row per set and rule."""
+    cols = ["tie-break queries", "flips over 5 seeds", "promoted", "R@1 at seed 0", "R@1 over the seeds"]
+    out = {}
+    for name, row in rows.items():
+        for rule, e in row["rules"].items():
+            lo, hi = e["r1_over_seeds"]
+            cells = [
+                row["tie_break_queries"],
+                e["flips"],
+                e["promoted"],
+                e["r1"],
+                f"{100 * lo:.1f}-{100 * hi:.1f}",
+            ]
+            out[f"{name}: {rule}"] = dict(zip(cols, cells))
+    legend = "A query flips when its 5 decisions (RANSAC on the matches in 5 orders) are not all the same. "
+    return {"columns": cols, "rows": out, "legend": legend}
 
 
 def table(rows: dict) -> str:
