@@ -430,6 +430,13 @@ def _add_real_set_parsers(sub) -> None:
     p.add_argument(
         "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
     )
+    p = sub.add_parser(
+        "loops", help="vpr loops on two-pass streams: single frames and sequences, both verifiers"
+    )
+    _data_arg(p)
+    p.add_argument(
+        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
+    )
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")
     p = sub.add_parser(
@@ -485,6 +492,7 @@ MODULES = {
     "estimators": ("estimators", "bench_estimators", False),
     "seeds": ("seeds", "bench_seeds", False),
     "rules": ("rules", "bench_rules", False),
+    "loops": ("loops", "bench_loops", False),
     "scale": ("scale", "bench_scale", True),
 }
 

@@ -1,0 +1,64 @@
+"""`python -m bench.run loops`: loop closures (vpr.loops) on two-pass streams, single frames against
+sequences, with either verifier: the synthetic city's route driven twice (its database, then its
+queries), `nordland_dev` summer then winter (place labels, +-1 frame) and Gardens Point's two passes
+(day, then night). Per stream, verifier and sequence length: the loops reported at the default
+threshold, their precision and recall, and recall at 100% precision (the number a pose graph needs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from vpr.datasets.synth import SynthConfig
+from vpr.datasets.synth import main as synth_main
+from vpr.loops import at_threshold, detect, loops_conf, precision_recall, revisits, truth_kind
+from vpr.traverse import load_traverse
+
+from . import results
+
+LENGTHS = (1, 10)
+
+
+def streams(data: Path, work: Path) -> dict[str, tuple[Path, int, int]]:
+    """name -> (folder, window, place tolerance) of each stream present."""
+    city = work / "loops_city_40_11"
+    if not (city / "images").is_dir():
+        synth_main(SynthConfig(places=40, seed=11), city)
+    out = {"synthetic city, route twice (80)": (city, 5, 0)}
+    if (data / "nordland_dev").is_dir():
+        out["nordland_dev summer, then winter (3,576)"] = (data / "nordland_dev", 50, 1)
+    if (data / "gardens_point_sample").is_dir():
+        out["gardens_point_sample day, then night (20)"] = (data / "gardens_point_sample", 5, 0)
+    return out
+
+
+def bench_loops(args) -> dict:
+    work = Path(args.work) / "loops"
+    rows = {}
+    for name, (folder, window, tolerance) in streams(Path(args.data), work).items():
+        trav = load_traverse(folder, work / f"{folder.name}.work", 1, True)
+        limits = trav.window_limits(window, None)
+        truth = revisits(trav.images, truth_kind(trav.images), 25.0, tolerance)
+        for verifier in ("rootsift", "xfeat"):
+            for length in LENGTHS:
+                conf = loops_conf({"window": window, "verifier": verifier, "sequence": length})
+                cands = detect(trav.learned, trav.features, conf, limits=limits, progress=False)
+                pr = precision_recall(cands, truth, limits, length)
+                key = "min_inliers" if length == 1 else "min_similarity"
+                here = at_threshold(pr["curve"], conf.min_inliers if length == 1 else -float("inf"), key)
+                rows[f"{name}: {verifier} >= {conf.min_inliers}, sequence {length}"] = {
+                    "revisits": pr["with_revisit"],
+                    "loops": sum(c.loop for c in cands),
+                    "precision": f"{here['precision']:.2f}",
+                    "recall": f"{here['recall']:.3f}",
+                    "recall at 100% precision": f"{pr['recall_at_100_precision']:.3f}",
+                }
+                print(name, verifier, length, rows[next(reversed(rows))], flush=True)
+    table = {"columns": list(next(iter(rows.values()))), "rows": rows, "legend": "Loop closures. "}
+    if getattr(args, "results", None):
+        print(f"wrote {results.save(args.results, table)}")
+    print(
+        results.render(
+            {**table, "bench": "loops", "commit": results.commit(), "date": "-", "machine": results.machine()}
+        )
+    )
+    return rows
