@@ -123,14 +123,22 @@ def render(record: dict) -> str:
     """The markdown of a results record: a row per set, a cell per column (recall [95% interval]) with n,
     and the line that says where it came from."""
     cols = record["columns"]
-    lines = ["| set | n | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    recalls = any(isinstance(c, dict) for cells in record["rows"].values() for c in cells.values())
+    n_col = "n | " if recalls else ""
+    lines = [f"| set | {n_col}" + " | ".join(cols) + " |", "|---|" + "---|" * (len(cols) + recalls)]
     for row, cells in record["rows"].items():
         n = next((c["n"] for c in cells.values() if isinstance(c, dict)), 0)
-        lines.append(f"| {row} | {n} | " + " | ".join(fmt_cell(cells.get(c)) for c in cols) + " |")
+        lines.append(
+            f"| {row} | "
+            + (f"{n} | " if recalls else "")
+            + " | ".join(fmt_cell(cells.get(c)) for c in cols)
+            + " |"
+        )
     m = record["machine"]
     lines.append("")
+    what = "R@1 in % [95% Wilson interval]; n: queries with a positive. " if recalls else ""
     lines.append(
-        f"{record.get('legend', '')}R@1 in % [95% Wilson interval]; n: queries with a positive. "
+        f"{record.get('legend', '')}{what}"
         f"`{record['bench']}` at commit "
         f"{record['commit']}, {record['date']}, {m['cpu']} ({m['cores']} cores, calibration "
         f"{m['calibration_ms']} ms)."

@@ -68,5 +68,6 @@ def test_the_readme_shows_what_the_results_files_say():
             f"README's {name} table differs: rerun the bench readme"
         )
         for row in record["rows"].values():
-            for cell in row.values():
-                assert cell["n"] > 0 and cell["ci95"][0] <= cell["recall"] <= cell["ci95"][1]
+            for cell in row.values():  # every recall has its n and interval (other cells are counts)
+                if isinstance(cell, dict):
+                    assert cell["n"] > 0 and cell["ci95"][0] <= cell["recall"] <= cell["ci95"][1]
