@@ -29,6 +29,12 @@ def test_layers_apply_in_order_and_the_plain_section_is_kept():
 def test_the_old_stream_name_is_accepted_in_the_fusion_weights():
     o = options.resolve({"fusion": {"weights": {"netvlad": 0.7}}})
     assert o.fusion["weights"] == {"learned": 0.7, "bovw": 0.1, "vlad": 0.1, "lite1": 1.0, "lite2": 1.0}
+    # and in the query section an index records (`vpr index --set`): one translation for both
+    conf = config.resolve("default", {"query": {"fusion": {"weights": {"netvlad": 0.7}}}})
+    assert (
+        conf["query"]["fusion"]["weights"]["learned"] == 0.7
+        and "netvlad" not in conf["query"]["fusion"]["weights"]
+    )
 
 
 @pytest.mark.parametrize(

@@ -104,7 +104,8 @@ def upgrade(conf: dict) -> dict:
 
 def canonical(overrides: dict | None) -> dict:
     """Overrides with the names of older versions spelled the new way: `global` is `learned`; `tiebreak`'s
-    extraction options are `xfeat`, its rule `query.tiebreak`."""
+    extraction options are `xfeat`, its rule `query.tiebreak`; the query section's own old names as a
+    call's options have them (vpr.options.canonical: `netvlad` fusion weights are `learned`'s)."""
     out = copy.deepcopy(overrides or {})
     if "global" in out:
         out["learned"] = {**out.pop("global"), **out.get("learned", {})}
@@ -121,6 +122,8 @@ def canonical(overrides: dict | None) -> dict:
             query["tiebreak"] = {**rule, **query.get("tiebreak", {})}
     elif old is not None:
         raise ConfigError(f"tiebreak must be an object, got {old!r}")
+    if isinstance(out.get("query"), dict):  # the query section: the same translation as a call's options
+        out["query"] = options.canonical(out["query"])
     return out
 
 
