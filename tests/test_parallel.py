@@ -145,3 +145,39 @@ def test_a_ray_cluster_of_two_nodes_builds_the_same_index_despite_a_killed_worke
     finally:
         cluster.stop()
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def test_a_local_ray_that_times_out_starting_is_started_once_more_then_refused_in_one_line(monkeypatch):
+    """Ray raises a bare Exception when its raylet is slow to start on a loaded machine: once more, then a
+    one-line ConfigError (never a traceback); a cluster address is not retried."""
+    from vpr import parallel
+    from vpr.errors import ConfigError
+
+    calls = []
+
+    class FakeRay:
+        def __init__(self, failures):
+            self.failures = failures
+
+        def init(self, **kw):
+            calls.append("init")
+            if len(calls) <= self.failures:
+                raise Exception("The current node timed out during startup. This could happen because ...")  # noqa: TRY002 - as Ray does
+
+        def shutdown(self):
+            calls.append("shutdown")
+
+    parallel._init_ray(FakeRay(1), {"num_cpus": 2}, None)
+    assert calls == ["init", "shutdown", "init"]
+    calls.clear()
+    with pytest.raises(ConfigError) as exc:
+        parallel._init_ray(FakeRay(5), {"num_cpus": 2}, None)
+    assert str(exc.value) == (
+        "cannot start or reach Ray (local): The current node timed out during startup. This could happen "
+        "because ..."
+    )
+    assert calls.count("init") == 2
+    calls.clear()
+    with pytest.raises(ConfigError, match=r"^cannot start or reach Ray \(ray://h:10001\): The current"):
+        parallel._init_ray(FakeRay(5), {"address": "ray://h:10001"}, "ray://h:10001")
+    assert calls.count("init") == 1

@@ -139,6 +139,21 @@ class _RayWorker:
 RAY_RETRIES = 3  # restarts of a Ray worker, and retries of the job it was running
 
 
+def _init_ray(ray, kw: dict, address: str | None, tries: int = 2) -> None:
+    """ray.init, once more when a local instance times out starting (its raylet is slow on a loaded
+    machine: Ray raises a bare Exception then); ConfigError in one line when it cannot start or connect."""
+    for attempt in range(1, tries + 1):
+        try:
+            ray.init(**kw, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+            return
+        except Exception as exc:  # noqa: BLE001 - Ray's own start-up failures are plain Exceptions
+            ray.shutdown()
+            why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            if attempt == tries or address is not None or "timed out" not in why:
+                raise ConfigError(f"cannot start or reach Ray ({address or 'local'}): {why}") from None
+            logger.info("Ray's local instance timed out starting (%s); starting it once more", why)
+
+
 class RayEngine:
     """Jobs as Ray actor calls over a cluster (address) or a Ray instance started on this machine.
 
@@ -157,10 +172,7 @@ class RayEngine:
             _check_reachable(address)
         if not ray.is_initialized():
             kw = {"num_cpus": workers or os.cpu_count()} if address is None else {"address": address}
-            try:
-                ray.init(**kw, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
-            except (ConnectionError, RuntimeError, ValueError) as exc:
-                raise ConfigError(f"cannot start or reach Ray ({address or 'local'}): {exc}") from None
+            _init_ray(ray, kw, address)
             self._owner = True
             logger.info(
                 "Ray %s: %s",
