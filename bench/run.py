@@ -369,6 +369,19 @@ def _data_arg(p) -> None:
     )
 
 
+def _replay_args(p) -> None:
+    """The options of a bench that replays the quality benchmark's cached indexes."""
+    _data_arg(p)
+    p.add_argument("--limit", type=int, help="the first N queries of each set")
+    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+
+
+def _results_arg(p) -> None:
+    p.add_argument(
+        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
+    )
+
+
 def _add_real_set_parsers(sub) -> None:
     """The benchmarks on the real sets of ../shared/data."""
     p = sub.add_parser(
@@ -408,35 +421,23 @@ def _add_real_set_parsers(sub) -> None:
         "estimators",
         help="the tie-break's MAGSAC++ against cheaper estimators: ms a fit, changed decisions, R@1",
     )
-    _data_arg(p)
-    p.add_argument("--limit", type=int, help="the first N queries of each set")
-    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    _replay_args(p)
     sub.add_parser("readme", help="put every bench/results/NAME.md table into the README between its markers")
     p = sub.add_parser(
         "seeds", help="the tie-break's decisions under 5 RANSAC seeds: flips, promotions, R@1 (fits 1 and 3)"
     )
-    _data_arg(p)
-    p.add_argument("--limit", type=int, help="the first N queries of each set")
-    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
-    p.add_argument(
-        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
-    )
+    _replay_args(p)
+    _results_arg(p)
     p = sub.add_parser(
         "rules", help="fused R@1 with no re-ranking, the decisive rule only, the tie-break only, and both"
     )
-    _data_arg(p)
-    p.add_argument("--limit", type=int, help="the first N queries of each set")
-    p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
-    p.add_argument(
-        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
-    )
+    _replay_args(p)
+    _results_arg(p)
     p = sub.add_parser(
         "loops", help="vpr loops on two-pass streams: single frames and sequences, both verifiers"
     )
     _data_arg(p)
-    p.add_argument(
-        "--results", metavar="NAME", help="write bench/results/NAME.json and .md (the README's table)"
-    )
+    _results_arg(p)
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")
     p = sub.add_parser(

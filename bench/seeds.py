@@ -21,8 +21,7 @@ from tqdm import tqdm
 from vpr.images import read_image
 from vpr.index import Index
 from vpr.retrieval import PairCache, Retriever
-from vpr.tiebreak import RANSAC, confirmed, pick
-from vpr.verify import ransac
+from vpr.tiebreak import confirmed, pick, seeded_inliers
 
 from . import results
 from .estimators import near_tie_pairs
@@ -42,10 +41,7 @@ def decide(pairs: dict, ties: np.ndarray, fits: int, ratio: float, min_inliers: 
 
     def fit(i: int, seed: int) -> int:
         p0, p1 = pairs[i]
-        m = np.stack([np.arange(len(p0))] * 2, axis=1)
-        if seed:
-            m = m[np.random.default_rng(seed).permutation(len(m))]
-        return ransac(p0, p1, m, RANSAC).num_inliers
+        return seeded_inliers(p0, p1, np.stack([np.arange(len(p0))] * 2, axis=1), seed)
 
     seed = base * fits
     inliers = np.zeros(max(ties.tolist()) + 1, np.int64)

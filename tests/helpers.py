@@ -106,3 +106,22 @@ def post_image(url: str, data: bytes, filename: str = "n.jpg", timeout: float = 
 
     form = {"lat": "55.8", "lon": "13.3", **fields}
     return httpx.post(url + "/v1/images", files={"image": (filename, data)}, data=form, timeout=timeout)
+
+
+def assert_network_matches_torch(network: dict, shape: tuple[int, int], seed: int = 0) -> None:
+    """A feature-maps card's exported ONNX maps equal torch's on a random [1, 3, H, W] input (the same
+    weights and blocks; needs torch), to 1e-4, with the card's channels."""
+    torch = pytest.importorskip("torch")
+    from training.feature_maps import FeatureMaps
+    from training.model import load_backbone
+    from vpr.models import network_model
+    from vpr.runtime import onnx_session
+
+    x = np.random.default_rng(seed).standard_normal((1, 3, *shape)).astype(np.float32)
+    net = FeatureMaps(load_backbone(True, network["net"]), [pt["block"] for pt in network["parts"]]).eval()
+    with torch.no_grad():
+        want = [t.numpy() for t in net(torch.from_numpy(x))]
+    got = onnx_session(network_model(network), 1, "missing").run(None, {"image": x})
+    assert [g.shape[1] for g in got] == [pt["channels"] for pt in network["parts"]]
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, atol=1e-4, rtol=1e-4)

@@ -112,11 +112,15 @@ def tie_break(
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
     moved = pick(inliers, ties, min_inliers, ratio)
     if moved is not None and fits > 1:
+        pairs: dict[int, tuple] = {}  # candidate -> (its keypoints, the matches): matched once, refitted
 
         def refit(i: int, seed: int) -> int:
             if (time.perf_counter() - t0) * 1e3 > budget_ms:
                 return 0  # out of time: the promotion is not confirmed
-            return xfeat_inliers(q, features(int(positions[i])), seed)
+            if i not in pairs:
+                kpts, desc = features(int(positions[i]))
+                pairs[i] = (kpts, mutual_matches(q[1], desc))
+            return seeded_inliers(q[0], *pairs[i], seed)
 
         moved = moved if confirmed(refit, moved, fits, min_inliers, ratio) else None
     return TieBreakResult(moved, seen)
@@ -127,10 +131,14 @@ def xfeat_inliers(
 ) -> int:
     """The XFeat inliers of two images' (kpts, desc): mutual nearest neighbours, MAGSAC fundamental; with
     seed > 0 on the matches shuffled by it (RANSAC draws other samples: what vpr.tiebreak.confirmed asks)."""
-    matches = mutual_matches(query[1], other[1])
+    return seeded_inliers(query[0], other[0], mutual_matches(query[1], other[1]), seed)
+
+
+def seeded_inliers(kpts0: np.ndarray, kpts1: np.ndarray, matches: np.ndarray, seed: int = 0) -> int:
+    """The tie-break's RANSAC inliers of matches [M, 2]; seed > 0 shuffles them first (another draw)."""
     if seed:
         matches = matches[np.random.default_rng(seed).permutation(len(matches))]
-    return ransac(query[0], other[0], matches, RANSAC).num_inliers
+    return ransac(kpts0, kpts1, matches, RANSAC).num_inliers
 
 
 def learned_spread(index, learned: np.ndarray) -> float:

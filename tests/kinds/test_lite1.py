@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from tests.helpers import add_features, query_paths
+from tests.helpers import add_features, assert_network_matches_torch, query_paths
 from vpr import config
 from vpr.cli import main as cli
 from vpr.datasets import load_dataset
@@ -108,21 +108,6 @@ def test_export_and_the_refusal_name_the_kind(two_kinds, city, city_index, tmp_p
     assert err == [f"vpr: error: {want} ['learned', 'lite9']"]
 
 
-def test_the_onnx_network_equals_torch(tmp_path):
+def test_the_onnx_network_equals_torch():
     """The exported Lite1 cuts give torch's feature maps (the same weights, the same blocks)."""
-    torch = pytest.importorskip("torch")
-    from training.feature_maps import FeatureMaps
-    from training.model import load_backbone
-    from vpr.models import network_model
-    from vpr.runtime import onnx_session
-
-    x = np.random.default_rng(0).standard_normal((1, 3, 96, 128)).astype(np.float32)
-    net = FeatureMaps(
-        load_backbone(True, "efficientnet-lite1"), [pt["block"] for pt in NETWORK["parts"]]
-    ).eval()
-    with torch.no_grad():
-        want = [t.numpy() for t in net(torch.from_numpy(x))]
-    got = onnx_session(network_model(NETWORK), 1, "missing").run(None, {"image": x})
-    assert [g.shape[1] for g in got] == [pt["channels"] for pt in NETWORK["parts"]]
-    for g, w in zip(got, want):
-        np.testing.assert_allclose(g, w, atol=1e-4, rtol=1e-4)
+    assert_network_matches_torch(NETWORK, (96, 128), seed=0)

@@ -28,6 +28,26 @@ class GlobalKind:
     )
 
 
+def gem_pyramid(name: str, net: str, stages: tuple[tuple[int, int], ...]) -> dict:
+    """The feature-maps card of the default pooling over an ImageNet EfficientNet-Lite (net, e.g.
+    "efficientnet-lite1"): stages, (block, channels) of its stride-16 end and the stride-32 blocks
+    before and after the last widening, pooled 2x2, 2x3 and 1x1 at half weight (vpr.models.DEFAULT_MODEL's
+    pyramid), at a longer side of 320 px."""
+    grids = ([2, 2], [2, 3], [1, 1])
+    weights = (1.0, 1.0, 0.5)
+    return {
+        "kind": "feature-maps",
+        "name": name,
+        "backbone": f"{net} (ImageNet)",
+        "net": net,
+        "long_side": 320,
+        "parts": [
+            {"block": b, "channels": c, "grid": g, "weight": w}
+            for (b, c), g, w in zip(stages, grids, weights)
+        ],
+    }
+
+
 VLAD = GlobalKind("vlad", "vlad", "local", 0.1, "VLAD of the local features (PCA-whitened)")
 # its folder and Milvus field keep the name the format's first versions gave them ("netvlad"), so indexes
 # of every version read the same way; `network` None: vpr.models.DEFAULT_MODEL unless --model gives one

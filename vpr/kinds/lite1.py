@@ -6,19 +6,8 @@ channels), stride 32 before and after the last stage's widening (blocks 19 and 2
 Index with it beside the default one: `vpr index DATA --out IDX --kinds learned,lite1`; `fused` then
 fuses both (its weight: fusion.weights.lite1)."""
 
-from . import GlobalKind
+from . import GlobalKind, gem_pyramid
 
-NETWORK = {
-    "kind": "feature-maps",
-    "name": "lite1-gem-pyramid-v1",
-    "backbone": "efficientnet-lite1 (ImageNet)",
-    "net": "efficientnet-lite1",
-    "long_side": 320,
-    "parts": [
-        {"block": 14, "channels": 112, "grid": [2, 2], "weight": 1.0},
-        {"block": 19, "channels": 192, "grid": [2, 3], "weight": 1.0},
-        {"block": 20, "channels": 320, "grid": [1, 1], "weight": 0.5},
-    ],
-}
+NETWORK = gem_pyramid("lite1-gem-pyramid-v1", "efficientnet-lite1", ((14, 112), (19, 192), (20, 320)))
 
 KIND = GlobalKind("lite1", "lite1", "model", 1.0, "EfficientNet-Lite1 GeM pyramid", NETWORK)

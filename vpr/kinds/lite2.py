@@ -5,19 +5,8 @@ blocks). Its cuts are the ends of the same stages as lite1's: stride 16 (block 1
 
 `vpr index DATA --out IDX --kinds learned,lite2` (or `--kinds lite2` alone)."""
 
-from . import GlobalKind
+from . import GlobalKind, gem_pyramid
 
-NETWORK = {
-    "kind": "feature-maps",
-    "name": "lite2-gem-pyramid-v1",
-    "backbone": "efficientnet-lite2 (ImageNet)",
-    "net": "efficientnet-lite2",
-    "long_side": 320,
-    "parts": [
-        {"block": 14, "channels": 120, "grid": [2, 2], "weight": 1.0},
-        {"block": 19, "channels": 208, "grid": [2, 3], "weight": 1.0},
-        {"block": 20, "channels": 352, "grid": [1, 1], "weight": 0.5},
-    ],
-}
+NETWORK = gem_pyramid("lite2-gem-pyramid-v1", "efficientnet-lite2", ((14, 120), (19, 208), (20, 352)))
 
 KIND = GlobalKind("lite2", "lite2", "model", 1.0, "EfficientNet-Lite2 GeM pyramid", NETWORK)
