@@ -103,7 +103,7 @@ class Compactor:
             logger.info("compacting in the background (%s)", reason)
             version = fold(index, Path(index.root), snap)  # queries and writes go on meanwhile
             with st.lock.read():  # writers wait for the load (it replays the log after the snapshot)
-                new = Index.load(index.root, verify=False)
+                new = Index.load(index.root, verify=False, lock=index.lock)
             with st.lock.write():
                 prune(index, snap)
                 st.index, st.retriever = new, Retriever(new, time_budget_ms=st.settings.verify_budget_ms)

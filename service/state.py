@@ -1,11 +1,10 @@
-"""The service's shared state: the loaded index, its retriever, a readers-writer lock, limits."""
+"""The service's shared state: the loaded index (and its lock), its retriever, limits."""
 
 from __future__ import annotations
 
 import asyncio
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from fastapi import HTTPException
@@ -13,52 +12,13 @@ from fastapi.concurrency import run_in_threadpool
 
 from vpr import runtime
 from vpr.index import Index
+from vpr.index.rwlock import RWLock
 from vpr.retrieval import Retriever
 
 from . import memory
 from .config import Settings
 from .metrics import Metrics
 from .sessions import Sessions
-
-
-class RWLock:
-    """Many concurrent queries, or one add/remove: a writer never changes arrays a reader is using.
-    A waiting writer goes before readers that arrive after it, so a stream of queries cannot starve it."""
-
-    def __init__(self):
-        self._cond = threading.Condition()
-        self._readers = 0
-        self._writer = False
-        self._writers_waiting = 0
-
-    @contextmanager
-    def read(self):
-        with self._cond:
-            while self._writer or self._writers_waiting:
-                self._cond.wait()
-            self._readers += 1
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._readers -= 1
-                self._cond.notify_all()
-
-    @contextmanager
-    def write(self):
-        with self._cond:
-            self._writers_waiting += 1
-            while self._writer or self._readers:
-                self._cond.wait()
-            self._writers_waiting -= 1
-            self._writer = True
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._writer = False
-                self._cond.notify_all()
-
 
 TRIM_EVERY_S = 1.0  # a server going idle trims at most this often (sequential clients go idle each time)
 
@@ -91,7 +51,6 @@ class State:
     settings: Settings
     index: Index
     retriever: Retriever
-    lock: RWLock = field(default_factory=RWLock)
     metrics: Metrics = field(default_factory=Metrics)
     sessions: Sessions | None = None
     slots: asyncio.Semaphore | None = None
@@ -99,6 +58,12 @@ class State:
     thumbnails: LRU = field(default_factory=LRU)
     trimmed_at: float = float("-inf")  # loop time of the last malloc trim
     compactor: object = None  # service.compaction.Compactor: folds live changes in the background
+
+    @property
+    def lock(self) -> RWLock:
+        """The index's lock (vpr.index.rwlock): one for every version the service serves, passed on to
+        the version a compaction loads."""
+        return self.index.lock
 
     async def compute(self, fn, what: str, committing: threading.Event | None = None):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond

@@ -127,6 +127,9 @@ TESTED_THROUGH = {
     "vpr.backends.milvus_connect": "tests/backends/test_milvus_server.py",
     "vpr.index.extract": "tests/index/test_build.py",
     "vpr.index.loaded": "tests/index/test_store.py",
+    "vpr.index.version": "tests/index/test_store.py",  # loading a version and its checks
+    "vpr.index.writer": "tests/index/test_live.py",  # durable additions, ids never reissued
+    "vpr.index.searcher": "tests/test_search.py",
     "vpr.index.compact": "tests/index/test_live.py",
     "vpr.index.versions": "tests/cli/test_images.py",
     "vpr.index.encode": "tests/index/test_build.py",

@@ -78,3 +78,28 @@ def test_bovw_scores_of_live_additions_equal_the_inverted_file_of_them():
             assert abs(s[8 + j] - dense @ dense_q) < 1e-6
     np.testing.assert_allclose(s[:8], ivf.scores(q), rtol=1e-6)
     assert s[9] == 0 and s[10] > 0.99  # removed scores 0; the query itself scores 1
+
+
+def test_the_exact_reference_is_built_once_for_concurrent_queries(city_index, monkeypatch):
+    """vpr.index.searcher: the brute-force reference is made on first use; readers arriving together
+    (the service's queries hold the lock to read, concurrently) build it once and get the same answer."""
+    import threading
+
+    from vpr import ann
+    from vpr.index import Index
+
+    built, real = [], ann.build
+    monkeypatch.setattr(ann, "build", lambda *a, **k: built.append(1) or real(*a, **k))
+    with Index.load(city_index) as index:
+        v = np.asarray(index.view.vectors["vlad"][5])
+        out = []
+        threads = [
+            threading.Thread(target=lambda: out.append(index.global_search("vlad", v, 3, "exact")))
+            for _ in range(4)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        assert len(out) == 4 and len(built) == 1
+        assert all(pos.tolist() == out[0][1].tolist() for _, pos in out) and out[0][1][0] == 5

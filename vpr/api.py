@@ -204,8 +204,9 @@ class Index:
         return path.stat().st_size if path.is_file() else 0
 
     def _reload(self) -> None:
-        self._index.close()
-        self._index = _LoadedIndex.load(self.path)
+        old = self._index
+        old.close()
+        self._index = _LoadedIndex.load(self.path, lock=old.lock)
         self._retriever = Retriever(self._index, self._options)
 
     # --- lifetime --------------------------------------------------------------------------------

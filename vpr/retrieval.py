@@ -361,32 +361,33 @@ class Retriever:
             raise ConfigError("top_k and shortlist must be >= 1")
         method, opts = method_name(method), self._opts(options)
         qf, timings = self.encode(image)
-        check_deadline("the shortlist")
-        t0 = time.perf_counter()
-        depth = max(shortlist, top_k) if rerank else top_k
-        found = self.shortlist(qf, method, depth, stage, prior, opts)
-        timings["shortlist"] = (time.perf_counter() - t0) * 1e3
-        estimate, reason = None, None
-        if len(found) == 0:
-            matches, reason = [], self._why_empty(qf, method, prior)
-        elif rerank:
+        with self.index.lock.read():  # the shortlist to the pose see one state of the index
+            check_deadline("the shortlist")
             t0 = time.perf_counter()
-            matches = self.rerank(qf, found, shortlist, method=method, options=opts).matches
-            estimate, reason = estimate_position(matches, opts.min_inliers, opts.consistent_m)
-            timings["rerank"] = (time.perf_counter() - t0) * 1e3
-        else:
-            matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
-        if estimate is None and len(matches) and not self.index.has_positions:
-            reason = "the index has no positions (lat/lon): it answers similar images, never a position"
-        found_pose, why = None, None
-        if pose:
-            check_deadline("the pose")
-            t0 = time.perf_counter()
-            positions = [m.pos for m in matches]
-            found_pose, why = self.pose(
-                qf, positions, image.shape[:2], exif, opts, verified_matches(matches, opts)
-            )
-            timings["pose"] = (time.perf_counter() - t0) * 1e3
+            depth = max(shortlist, top_k) if rerank else top_k
+            found = self.shortlist(qf, method, depth, stage, prior, opts)
+            timings["shortlist"] = (time.perf_counter() - t0) * 1e3
+            estimate, reason = None, None
+            if len(found) == 0:
+                matches, reason = [], self._why_empty(qf, method, prior)
+            elif rerank:
+                t0 = time.perf_counter()
+                matches = self.rerank(qf, found, shortlist, method=method, options=opts).matches
+                estimate, reason = estimate_position(matches, opts.min_inliers, opts.consistent_m)
+                timings["rerank"] = (time.perf_counter() - t0) * 1e3
+            else:
+                matches, reason = self._matches(found.positions, found.scores), "re-ranking disabled"
+            if estimate is None and len(matches) and not self.index.has_positions:
+                reason = "the index has no positions (lat/lon): it answers similar images, never a position"
+            found_pose, why = None, None
+            if pose:
+                check_deadline("the pose")
+                t0 = time.perf_counter()
+                positions = [m.pos for m in matches]
+                found_pose, why = self.pose(
+                    qf, positions, image.shape[:2], exif, opts, verified_matches(matches, opts)
+                )
+                timings["pose"] = (time.perf_counter() - t0) * 1e3
         if not return_inliers:
             for m in matches:
                 if m.verification is not None:

@@ -2,6 +2,7 @@
 
 import json
 import re
+import time
 
 import pytest
 
@@ -301,3 +302,63 @@ def test_an_addition_whose_exif_position_is_out_of_range_is_refused(index_copy, 
         with pytest.raises(ImageError, match=r"EXIF GPS position \(55, 200\) is out of range") as err:
             additions.prepare(index, path.read_bytes(), "far.jpg", "far.jpg")
         assert err.value.status == 422 and len(index) == 40
+
+
+def test_an_addition_that_cannot_be_logged_leaves_no_file_and_no_state(index_copy, city, monkeypatch):
+    """vpr.index.writer: its features are written first, the log line last; a failing log line (a full
+    disk) removes the features again, and nothing was applied in memory or handed an id for good."""
+    from vpr.errors import StorageError
+    from vpr.index.live import LiveLog
+
+    img = read_image(load_dataset(city).queries[0].path)
+    with Index.load(index_copy) as index:
+        qf = Retriever(index).encode(img)[0]
+        before = (len(index), index.next_id())
+
+        def full(self, op):
+            raise StorageError("no space left on device")
+
+        monkeypatch.setattr(LiveLog, "append", full)
+        with pytest.raises(StorageError, match="no space"):
+            add_features(index, qf, "lost.jpg")
+        assert (len(index), index.next_id()) == before
+        assert not list((index_copy / "live" / "feats").glob("*.npz"))
+        monkeypatch.undo()
+        assert add_features(index, qf, "kept.jpg") == before[1]
+    with Index.load(index_copy) as index:
+        assert index.get(before[1])["name"] == "kept.jpg"
+
+
+def test_an_addition_waits_for_the_query_in_flight_and_the_next_query_sees_it(index_copy, city, monkeypatch):
+    """One lock per index (vpr.index.rwlock), taken by the retriever and by Index.add themselves: an
+    addition made from another thread while a query is between its shortlist and its re-ranking waits
+    for that query, so the query never sees the arrays change under it; the next query finds it."""
+    import threading
+
+    img = read_image(load_dataset(city).queries[0].path)
+    order, inside, go_on = [], threading.Event(), threading.Event()
+    with Index.load(index_copy) as index:
+        retriever = Retriever(index)
+        qf = retriever.encode(img)[0]
+        real = Retriever.rerank
+
+        def slow_rerank(self, *a, **k):
+            inside.set()
+            go_on.wait(10)
+            order.append("query re-ranked")
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(Retriever, "rerank", slow_rerank)
+        q = threading.Thread(target=lambda: order.append(len(retriever.query(img).matches)))
+        q.start()
+        inside.wait(10)
+        w = threading.Thread(target=lambda: order.append(("added", add_features(index, qf, "twin.jpg"))))
+        w.start()
+        time.sleep(0.1)
+        assert order == []  # the addition waits for the query's read
+        go_on.set()
+        q.join(30)
+        w.join(30)
+        assert order[:2] == ["query re-ranked", 10] and order[-1][0] == "added"
+        monkeypatch.undo()
+        assert retriever.query(img).matches[0].name == "twin.jpg"  # the same features: it ranks first

@@ -1,48 +1,13 @@
-"""service.state: the readers-writer lock and the shared admission of computations."""
+"""service.state: the shared admission of computations (the lock is the index's: tests/index/test_rwlock.py)."""
 
 import asyncio
-import threading
 import time
 
 import pytest
 from fastapi import HTTPException
 
 from service.config import Settings
-from service.state import RWLock, State
-
-
-def test_a_waiting_writer_goes_before_later_readers():
-    lock, order = RWLock(), []
-    first = lock.read()
-    first.__enter__()
-
-    def writer():
-        with lock.write():
-            order.append("writer")
-
-    def reader():
-        with lock.read():
-            order.append("late reader")
-
-    w = threading.Thread(target=writer)
-    w.start()
-    _until(lambda: lock._writers_waiting == 1)  # the writer now waits for the first reader
-    r = threading.Thread(target=reader)
-    r.start()
-    _until(lambda: r.is_alive() and lock._readers == 1)  # the late reader has arrived, and waits
-    assert order == []  # the late reader does not slip in ahead of the waiting writer
-    first.__exit__(None, None, None)
-    w.join(2)
-    r.join(2)
-    assert order == ["writer", "late reader"]
-
-
-def _until(condition, timeout: float = 5.0) -> None:
-    """Wait for a condition of the other threads (polled), failing after timeout: no fixed sleep."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "condition not reached"
-        time.sleep(0.001)
+from service.state import State
 
 
 def test_timed_out_work_keeps_its_slot_and_the_queue_is_bounded():
