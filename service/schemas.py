@@ -59,6 +59,17 @@ class CameraOut(BaseModel):
     source: str  # exif, prior, or estimated (the focal length searched from the prior)
 
 
+class GeoPositionOut(BaseModel):
+    """A geo-registered model's camera centre: metres east, north, up of the model's UTM origin, and where
+    on Earth that is."""
+
+    east_m: float
+    north_m: float
+    up_m: float
+    lat: float
+    lon: float
+
+
 class PoseOut(BaseModel):
     qvec: list[float]  # world-to-camera rotation (w, x, y, z), COLMAP's convention
     tvec: list[float]
@@ -68,6 +79,7 @@ class PoseOut(BaseModel):
     reprojection_px: float
     camera: CameraOut
     images: list[int] = []  # the database images whose 3D points support it
+    position: GeoPositionOut | None = None  # the centre in metres and lat/lon (a geo-registered model)
 
 
 class QueryOut(BaseModel):

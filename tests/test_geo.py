@@ -77,3 +77,17 @@ def test_the_bounding_box_holds_the_circle(lat, lon, radius_m, lats, lons):
     assert (plat >= lo - 1e-9).all() and (plat <= hi + 1e-9).all()
     if got is not None:
         assert all(any(a - 1e-9 <= x <= b + 1e-9 for a, b in got) for x in plon)
+
+
+def test_a_geo_registered_model_s_point_is_metres_of_its_utm_origin_and_a_lat_lon():
+    """vpr sfm aligns a geotagged walk in metres east/north/up of its first photo's UTM position: a
+    camera centre comes back as those metres and the lat/lon they are (Lund, 33N)."""
+    from vpr.geo import enu_position, haversine_m, latlon_to_utm
+
+    e0, n0, zone = latlon_to_utm(55.7008, 13.1950)
+    frame = {"frame": "enu", "zone": zone, "origin": [e0, n0]}
+    p = enu_position(frame, (30.0, 40.0, 1.5))
+    assert (p["east_m"], p["north_m"], p["up_m"]) == (30.0, 40.0, 1.5)
+    assert abs(float(haversine_m(55.7008, 13.1950, p["lat"], p["lon"])) - 50.0) < 0.2  # a 3-4-5 triangle
+    e, n, _ = latlon_to_utm(p["lat"], p["lon"], zone)
+    assert abs(e - e0 - 30.0) < 0.05 and abs(n - n0 - 40.0) < 0.05

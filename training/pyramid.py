@@ -35,7 +35,7 @@ from tqdm import tqdm
 from vpr.datasets import Dataset
 from vpr.errors import VprError
 from vpr.log import logger
-from vpr.metrics import recall_at_n
+from vpr.metrics import correct_at, recall_at_n
 
 from .checkpoints import Checkpointed, load_weights, run_file
 from .loss import ranking_loss
@@ -211,7 +211,9 @@ def validation_recall(xb: np.ndarray, xq: np.ndarray, positives, selves: np.ndar
             sims[j, own] = -np.inf
     ranked = np.argsort(-sims, axis=1, kind="stable")[:, : min(5, xb.shape[0])]
     r = recall_at_n(list(ranked), positives, (1, 5))
-    return {"recall@1": float(r[1]), "recall@5": float(r[5])}
+    # each query's top answer right or not: the export gate compares two models query by query
+    hits = correct_at(list(ranked), positives)[:, 0].astype(int).tolist() if len(ranked) else []
+    return {"recall@1": float(r[1]), "recall@5": float(r[5]), "hits": hits}
 
 
 @torch.no_grad()
@@ -273,10 +275,12 @@ def fit(run, conf: dict) -> None:
             break
     run.save_state()
     best = run.state["best"]
+    g = gate(run.state)
     verdict = (
-        "better than the untrained default"
-        if better_than_default(run.state)
-        else "NOT better than the untrained default: keep the default (vpr export refuses this model)"
+        f"better than the untrained default ({describe_gate(g)})"
+        if g["passed"]
+        else f"NOT better than the untrained default beyond chance ({describe_gate(g)}): keep the default "
+        "(vpr export refuses this model)"
     )
     logger.info(
         "best epoch %d: validation recall@1 %.3f, recall@5 %.3f, %s (%.3f, %.3f)",
@@ -289,22 +293,61 @@ def fit(run, conf: dict) -> None:
     )
 
 
-def better_than_default(state: dict) -> bool:
-    """Whether a run's best epoch beats the untrained default on validation (R@1, then R@5), having
-    trained at all (epoch 0 of the pyramid head is the default itself)."""
+GATE_P = 0.15  # the export gate: a gain over the default that chance alone gives less often than this
+
+
+def gate(state: dict) -> dict:
+    """Whether a run's best epoch is better than the untrained default on validation beyond what chance
+    gives ({"passed", "fixed", "broken", "p"}): the queries it answers right that the default got wrong
+    (fixed) against the reverse (broken), by a one-sided sign test. The best epoch was chosen on these
+    same queries, so a gain of one or two queries is not evidence (the noise the selection lets through);
+    a run of an older version without per-query answers is judged by its R@1, then R@5."""
     best, u = state["best"], state["untrained"]
-    return best["epoch"] > 0 and (best["recall@1"], best["recall@5"]) > (u["recall@1"], u["recall@5"])
+    if best["epoch"] == 0:  # epoch 0 of the pyramid head is the default itself
+        return {"passed": False, "fixed": 0, "broken": 0, "p": 1.0}
+    if "hits" not in best or "hits" not in u or len(best["hits"]) != len(u["hits"]):
+        passed = (best["recall@1"], best["recall@5"]) > (u["recall@1"], u["recall@5"])
+        return {"passed": passed, "fixed": None, "broken": None, "p": None}
+    from scipy.stats import binomtest
+
+    b, d = np.asarray(best["hits"], bool), np.asarray(u["hits"], bool)
+    fixed, broken = int((b & ~d).sum()), int((~b & d).sum())
+    p = binomtest(fixed, fixed + broken, 0.5, alternative="greater").pvalue if fixed + broken else 1.0
+    return {
+        "passed": bool(fixed > broken and p < GATE_P),
+        "fixed": fixed,
+        "broken": broken,
+        "p": round(float(p), 4),
+    }
+
+
+def better_than_default(state: dict) -> bool:
+    """Whether a run's best epoch passes the export gate (gate)."""
+    return gate(state)["passed"]
+
+
+def describe_gate(g: dict) -> str:
+    """The gate's evidence in words, for the log and the refusal."""
+    if g["p"] is None or g["fixed"] is None:
+        return "by R@1, then R@5"
+    return (
+        f"it answers {g['fixed']} validation queries right that the default got wrong and {g['broken']} "
+        f"the other way (sign test p = {g['p']:.3f}; the gate asks p < {GATE_P:g})"
+    )
 
 
 def refuse_worse(run_dir: Path, state: dict, force: bool) -> None:
-    """VprError naming both numbers when a run's best model is no better than the untrained default."""
+    """VprError naming both numbers when a run's best model is no better than the untrained default
+    beyond chance (gate)."""
     best, u = state["best"], state["untrained"]
-    if force or better_than_default(state):
+    g = gate(state)
+    if force or g["passed"]:
         return
     raise VprError(
         f"{run_dir}: the trained model's validation R@1 {best['recall@1']:.3f} (R@5 {best['recall@5']:.3f}, "
         f"epoch {best['epoch']}) is no better than the untrained default's {u['recall@1']:.3f} "
-        f"({u['recall@5']:.3f}): the default index is as good; --force exports it anyway"
+        f"({u['recall@5']:.3f}) beyond chance ({describe_gate(g)}): the default index is as good; "
+        "--force exports it anyway"
     )
 
 
@@ -329,7 +372,8 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
         "epochs": state["epoch"],
         "best_epoch": best["epoch"],
         "validation": {"recall@1": best["recall@1"], "recall@5": best["recall@5"]},
-        "untrained_validation": untrained,
+        "untrained_validation": {k: untrained[k] for k in ("recall@1", "recall@5")},
+        "gate": gate(state),
         "split": record.get("split"),
         "options": record["conf"],
     }

@@ -63,6 +63,21 @@ def utm_to_latlon(east: float, north: float, zone: str) -> tuple[float, float]:
     return float(lat), float(lon)
 
 
+def enu_position(frame: dict, xyz) -> dict:
+    """A point of a geo-registered model (metres east, north, up of the frame's UTM origin) as
+    {"east_m", "north_m", "up_m", "lat", "lon"}."""
+    e0, n0 = frame["origin"]
+    east, north, up = (float(v) for v in xyz)
+    lat, lon = utm_to_latlon(e0 + east, n0 + north, frame["zone"])
+    return {
+        "east_m": round(east, 3),
+        "north_m": round(north, 3),
+        "up_m": round(up, 3),
+        "lat": round(lat, 7),
+        "lon": round(lon, 7),
+    }
+
+
 def latlon_to_ecef(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     """[N, 3] earth-centred coordinates in metres; chord length equals ground distance to < 1 mm at 1 km."""
     tr = Transformer.from_crs(_WGS84.to_3d(), _ECEF, always_xy=True)

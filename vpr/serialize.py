@@ -31,6 +31,9 @@ def result_to_dict(res: QueryResult, index, with_inliers: bool = False) -> dict:
     pose = {}  # only when asked for: the pose, or why there is none
     if res.pose is not None:
         pose = {"pose": res.pose.to_dict(index.ids_of(res.pose.images).tolist())}
+        frame = index.manifest.get("scene", {}).get("geo")
+        if frame is not None:  # a geo-registered model: the centre is metres east/north/up of an origin
+            pose["pose"]["position"] = geo.enu_position(frame, res.pose.centre)
     elif res.pose_reason is not None:
         pose = {"pose": None, "pose_reason": res.pose_reason}
     return {

@@ -20,6 +20,8 @@ from . import config
 from .colmap import feature_scale, require_pycolmap, to_colmap
 from .errors import ConfigError, DatasetError
 from .log import logger
+from .pose import exif_focal_px
+from .sfm_check import GPS_ALIGN_M, Health, check_model, similarity_to_gps
 from .verify import default_conf as verify_default
 from .verify import match_mnn_ratio
 
@@ -32,6 +34,12 @@ PRESET = "accurate"
 # of `accurate` finds its points where its keypoints coincide with the model's
 DENSE = {"resize_max": 1024, "max_keypoints": 8000}
 ABOUT = "vpr.json"
+# the initial pair's least triangulation angle (degrees; COLMAP's default 16): a walk down a street moves
+# forward, its neighbours see the facades at small angles. On Lund's 29 photos the default kept a model
+# of 23 with 13 cameras collapsed onto one centre (or 5 photos); 6 registers all 29, 3.3 m from GPS
+INIT_MIN_TRI_ANGLE = 6.0
+ATTEMPTS = 5  # mapping runs (seeds) at most, until one is healthy and WHOLE
+WHOLE = 0.9  # of the photos registered
 
 
 @dataclass
@@ -42,6 +50,8 @@ class SfmResult:
     points: int
     pairs: int
     reprojection_px: float
+    health: Health | None = None  # the model against its photos (vpr.sfm_check)
+    geo: dict | None = None  # the frame a geo-registered model is in (metres east/north/up of an origin)
 
 
 def retrieval_pairs(learned: np.ndarray, k: int) -> list[tuple[int, int]]:
@@ -72,6 +82,7 @@ def main(
     workers=None,
     min_matches: int = 15,
     image_root: Path | None = None,
+    attempts: int = ATTEMPTS,
 ) -> SfmResult:
     """The model of source's photos in out (COLMAP binary: cameras.bin, images.bin, points3D.bin; the
     matching database in out/database.db; what vpr built it with in out/vpr.json), from the features of
@@ -104,7 +115,17 @@ def main(
     out.mkdir(parents=True, exist_ok=True)
     try:
         return _build(
-            pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root
+            pycolmap,
+            source,
+            out,
+            preset,
+            pairs_per_image,
+            workers,
+            min_matches,
+            images,
+            names,
+            root,
+            attempts,
         )
     except BaseException:  # a failed run leaves the output folder as it found it (absent, or empty)
         if made:
@@ -116,7 +137,7 @@ def main(
 
 
 def _build(
-    pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root
+    pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root, attempts
 ) -> SfmResult:
     """main's work once the output folder is made (main cleans it up when this fails)."""
     from .parallel import threads
@@ -151,17 +172,18 @@ def _build(
             pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
         )
         logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
-        pycolmap.verify_matches(str(db_path), str(pairs_file))
-        models = pycolmap.incremental_mapping(str(db_path), str(root), str(out / "models"))
-    if not models:
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = 0  # the same input, the same two-view geometries
+        pycolmap.verify_matches(str(db_path), str(pairs_file), verification)
+    kept_images = [images[i] for i in keep]
+    best, geo, health, tried = _map(pycolmap, db_path, root, out, names, kept_images, attempts)
+    if best is None:
         raise DatasetError(
             f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
         )
-    best = max(models.values(), key=lambda r: r.num_reg_images())
     best.write_binary(str(out))
-    (out / ABOUT).write_text(
-        json.dumps({"preset": preset or PRESET, "features": features, "images": str(root)}, indent=1)
-    )
+    about = {"preset": preset or PRESET, "features": features, "images": str(root), "geo": geo}
+    (out / ABOUT).write_text(json.dumps({**about, "health": health.to_dict()}, indent=1))
     shutil.rmtree(out / "models", ignore_errors=True)
     shutil.rmtree(out / "work", ignore_errors=True)
     res = SfmResult(
@@ -171,6 +193,8 @@ def _build(
         best.num_points3D(),
         len(pairs),
         best.compute_mean_reprojection_error(),
+        health,
+        geo,
     )
     logger.info(
         "model in %s: %d of %d photos registered, %d 3D points, mean reprojection error %.2f px%s",
@@ -179,16 +203,133 @@ def _build(
         res.images,
         res.points,
         res.reprojection_px,
-        f" ({len(models)} models; the largest kept)" if len(models) > 1 else "",
+        f" (the best of {tried} mapping attempts)" if tried > 1 else "",
     )
+    for problem in health.problems:
+        logger.warning("the model disagrees with its photos: %s", problem)
     return res
+
+
+def _map(pycolmap, db_path, root, out, names, images, attempts: int):
+    """(model, geo frame, health, attempts made) of COLMAP's incremental mapping, run with another seed
+    while its largest model is not a healthy model of (nearly) every photo, up to attempts times: the
+    mapper's result changes with its seed (on Lund's 29 photos: 29, 19, 6 registered for seeds 0-2),
+    and the check (vpr.sfm_check) tells a good one. The best is kept: healthy first, then the most
+    photos, then the closest to GPS. (None, ...) when no attempt made a model."""
+    best, key, tried = (None, None, None), None, 0
+    for seed in range(attempts):
+        tried += 1
+        options = pycolmap.IncrementalPipelineOptions()
+        options.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
+        options.random_seed = seed
+        pycolmap.set_random_seed(seed)
+        folder = out / "models" / str(seed)
+        folder.mkdir(parents=True, exist_ok=True)
+        with _quiet_glog(pycolmap):
+            models = pycolmap.incremental_mapping(str(db_path), str(root), str(folder), options)
+        if not models:
+            continue
+        model = max(models.values(), key=lambda r: r.num_reg_images())
+        geo = geo_register(pycolmap, model, names, images)
+        health = model_health(model, names, images, geo)
+        error = (health.gps_error_m or {}).get("median", 0.0)
+        this = (health.ok, model.num_reg_images(), -error)
+        logger.info(
+            "mapping attempt %d: %d of %d photos registered%s; %s",
+            seed + 1,
+            model.num_reg_images(),
+            len(names),
+            "" if health.gps_error_m is None else f", {error:.1f} m from GPS at the median",
+            "healthy" if health.ok else f"{len(health.problems)} problem(s)",
+        )
+        if key is None or this > key:
+            best, key = (model, geo, health), this
+        if health.ok and model.num_reg_images() >= WHOLE * len(names):
+            break
+    return (*best, tried)
+
+
+def gps_enu(images) -> tuple[np.ndarray, dict | None]:
+    """[n, 3] positions of photos in metres east, north (and up: 0) of the first geotagged one's UTM
+    position, NaN where a photo has none; the frame ({"frame", "zone", "origin"}), None without GPS."""
+    from . import geo
+
+    out = np.full((len(images), 3), np.nan)
+    first = next((im for im in images if im.lat is not None and im.lon is not None), None)
+    if first is None:
+        return out, None
+    e0, n0, zone = geo.latlon_to_utm(first.lat, first.lon)
+    for i, im in enumerate(images):
+        if im.lat is not None and im.lon is not None:
+            e, n, _ = geo.latlon_to_utm(im.lat, im.lon, zone)
+            out[i] = (e - e0, n - n0, 0.0)
+    return out, {"frame": "enu", "zone": zone, "origin": [round(e0, 3), round(n0, 3)]}
+
+
+def geo_register(pycolmap, model, names: list[str], images) -> dict | None:
+    """Move a model onto its photos' GPS (a robust similarity: metres east, north, up of the walk's first
+    geotagged photo), in place; the frame it is now in with how many photos aligned it, or None (fewer
+    than 3 registered photos with GPS, or no similarity fits them)."""
+    enu, frame = gps_enu(images)
+    if frame is None:
+        return None
+    registered = {model.images[i].name for i in model.reg_image_ids()}
+    use = [i for i, name in enumerate(names) if name in registered and np.isfinite(enu[i]).all()]
+    if len(use) < 3:
+        logger.warning(
+            "%d registered photos have GPS: the model is left in its own frame (3 are needed)", len(use)
+        )
+        return None
+    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
+    reg = [by_name[names[i]] for i in use]
+    centres = np.array([im.projection_center() for im in reg])
+    ups = np.array([-im.cam_from_world().rotation.matrix()[1] for im in reg])  # camera y points down
+    found = similarity_to_gps(centres, ups, enu[use])
+    if found is None:
+        logger.warning("no similarity maps the model onto its photos' GPS: it is left in its own frame")
+        return None
+    scale, rot, shift, inliers = found
+    sim = pycolmap.Sim3d(scale, pycolmap.Rotation3d(rot), shift)
+    model.transform(sim)
+    logger.info(
+        "model aligned onto the GPS of %d of its %d geotagged photos (metres east/north of UTM %s)",
+        int(inliers.sum()),
+        len(use),
+        frame["zone"],
+    )
+    return {**frame, "aligned_photos": int(inliers.sum()), "scale": round(float(scale), 6)}
+
+
+def model_health(model, names: list[str], images, geo: dict | None) -> Health:
+    """check_model on a model's registered photos: their centres (metres when geo-registered) against
+    their GPS, their refined focal lengths against their EXIF ones."""
+    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
+    rows = [i for i, name in enumerate(names) if name in by_name]
+    reg = [by_name[names[i]] for i in rows]
+    centres = np.array([im.projection_center() for im in reg]).reshape(-1, 3)
+    gps = gps_enu(images)[0][rows] if geo is not None else None
+    focal = np.array([model.cameras[im.camera_id].mean_focal_length() for im in reg])
+    exif = []
+    for i, im in zip(rows, reg):
+        cam = model.cameras[im.camera_id]
+        exif.append(exif_focal_px(images[i].path, cam.width, cam.height) or np.nan)
+    exif = np.array(exif, np.float64)
+    health = check_model([names[i] for i in rows], centres, gps, focal, exif, photos=len(names))
+    with_gps = int(np.isfinite(gps_enu([images[i] for i in rows])[0]).all(axis=1).sum())
+    if geo is None and with_gps >= 3:  # geotagged, yet no similarity brings the model onto the walk
+        health.problems.insert(
+            0,
+            f"the model cannot be aligned onto its photos' GPS (no similarity brings 3 of the {with_gps} "
+            f"geotagged photos within {GPS_ALIGN_M:g} m): its shape is not the walk's",
+        )
+    return health
 
 
 def _write_database(
     pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
 ) -> int:
-    """A COLMAP database of the photos (one camera each, its focal length from EXIF or COLMAP's prior;
-    upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written."""
+    """A COLMAP database of the photos (one camera each, its focal length from EXIF, vpr's reading of it:
+    the 35 mm equivalent first, or COLMAP's prior; upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written."""
     pycolmap.set_random_seed(0)
     pycolmap.Database.open(str(db_path)).close()
     pycolmap.import_images(str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names)
@@ -199,9 +340,13 @@ def _write_database(
             image = db.read_image_with_name(name)
             size = _size(path)
             camera = db.read_camera(image.camera_id)
-            if (camera.width, camera.height) != size:  # EXIF-rotated: vpr sees the photo upright
+            exif = exif_focal_px(path, *size)
+            if (camera.width, camera.height) != size or exif is not None:
+                # EXIF-rotated: vpr sees the photo upright; the lens's focal length is the prior
                 camera.width, camera.height = size
-                camera.params = [*camera.params[:1], size[0] / 2, size[1] / 2, *camera.params[3:]]
+                focal = camera.params[0] if exif is None else exif
+                camera.params = [focal, size[0] / 2, size[1] / 2, *camera.params[3:]]
+                camera.has_prior_focal_length = exif is not None or camera.has_prior_focal_length
                 db.update_camera(camera)
             db.write_keypoints(
                 image.image_id, to_colmap(f.kpts, feature_scale(size, max_side)).astype(np.float32)

@@ -31,12 +31,23 @@ def test_sfm_registers_sacre_coeur_then_poses_its_photos(tmp_path, capsys):
 
     assert tuple(read_model(model).images[turned.name].camera[3:].astype(int)) == upright
     assert (model / "images.bin").is_file() and (model / "vpr.json").is_file()
+    import json
+
+    about = json.loads((model / "vpr.json").read_text())
+    assert about["geo"] is None and about["health"]["ok"], about  # no GPS: its own frame, checked
+    assert "checked against the photos: no disagreement found" in out
+    # as if geo-registered (`vpr sfm` of geotagged photos): poses come back in metres and lat/lon
+    about["geo"] = {"frame": "enu", "zone": "31U", "origin": [452000.0, 5412000.0]}
+    (model / "vpr.json").write_text(json.dumps(about))
     # the model's keypoints are the index's: the preset is taken from the model
     assert cli(["index", str(photos), "--out", str(tmp_path / "idx"), "--sfm", str(model)]) == 0
     one = min(photos.glob("*.jpg"))
     assert cli(["query", str(tmp_path / "idx"), str(one), "--pose", "--top-k", "3"]) == 0
     text = capsys.readouterr().out
     assert "pose: centre" in text and "(estimated)" in text
+    line = next(x for x in text.splitlines() if x.startswith("pose position: "))
+    lat, lon = (float(v) for v in line.removeprefix("pose position: ").split(" (")[0].split(", "))
+    assert 48.8 < lat < 48.9 and 2.3 < lon < 2.4 and "m east" in line, line
 
 
 def test_sfm_bad_inputs(tmp_path, capsys):

@@ -131,3 +131,33 @@ def test_a_set_too_small_to_train_on_is_refused_saying_how_much_is_needed(city, 
     assert cli(["train", "--db", str(ds), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.splitlines()[-1]
     assert "too small to train on" in err and "needs 20" in err and "places along the route" in err
+
+
+def test_the_export_gate_asks_for_a_gain_beyond_chance_query_by_query():
+    """A best epoch chosen on the validation queries beats the default there by a query or two by chance
+    alone (what let a worse NetVLAD head through): the gate wants a sign test p < 0.15 on the queries
+    one model gets right and the other wrong, and says both counts when it refuses."""
+    from training.pyramid import describe_gate, gate
+
+    def state(trained, default, epoch=3):
+        r1 = lambda h: sum(h) / len(h)
+        best = {"epoch": epoch, "recall@1": r1(trained), "recall@5": 1.0, "hits": trained}
+        return {"best": best, "untrained": {"recall@1": r1(default), "recall@5": 1.0, "hits": default}}
+
+    default = [1] * 30 + [0] * 30
+    two_better = [1] * 32 + [0] * 28  # R@1 0.533 against 0.500: the old rule passed it
+    g = gate(state(two_better, default))
+    assert (g["fixed"], g["broken"], g["passed"]) == (2, 0, False) and g["p"] == 0.25
+    churn = [0] * 10 + [1] * 20 + [1] * 16 + [0] * 14  # 16 fixed, 10 broken: more right, not beyond chance
+    assert not gate(state(churn, default))["passed"]
+    clear = [1] * 30 + [1] * 8 + [0] * 22  # 8 fixed, none broken: p = 1/256
+    g = gate(state(clear, default))
+    assert g["passed"] and g["p"] == round(0.5**8, 4)
+    assert (
+        "answers 8 validation queries right that the default got wrong and 0 the other way"
+        in describe_gate(g)
+    )
+    assert not gate(state(clear, default, epoch=0))["passed"]  # epoch 0 is the default itself
+    old = state(clear, default)  # a run of an older version: no per-query answers, judged by R@1
+    del old["best"]["hits"], old["untrained"]["hits"]
+    assert gate(old)["passed"] and gate(old)["p"] is None

@@ -355,6 +355,12 @@ def _print(args, res, out: dict) -> None:
                     cam["source"],
                 )
             )
+            if "position" in p:  # a geo-registered model
+                g = p["position"]
+                print(
+                    f"pose position: {g['lat']:.6f}, {g['lon']:.6f} ({g['east_m']:.1f} m east, "
+                    f"{g['north_m']:.1f} m north, {g['up_m']:.1f} m up of the model's origin)"
+                )
 
 
 def _known_position(path: Path) -> tuple[float, float] | None:

@@ -10,7 +10,7 @@ from .commands import summary
 
 def register(sub) -> None:
     from ..config import PRESETS
-    from ..sfm import DENSE, PAIRS, PRESET
+    from ..sfm import ATTEMPTS, DENSE, PAIRS, PRESET, WHOLE
 
     p = sub.add_parser(
         "sfm",
@@ -19,7 +19,11 @@ def register(sub) -> None:
         "retrieval, RootSIFT matches (mutual nearest neighbours + ratio test), then COLMAP's geometric "
         "verification and incremental mapping (pycolmap, an optional dependency). The model's keypoints are "
         "the index's, so `vpr index PHOTOS --out IDX --sfm MODEL` then `vpr query IDX photo.jpg --pose` "
-        "answers camera poses. Camera intrinsics: one camera per photo, from EXIF or COLMAP's prior, refined.",
+        "answers camera poses. Camera intrinsics: one camera per photo, its EXIF focal length the prior (refined). "
+        "Geotagged photos: the model is aligned onto their GPS (metres east, north and up of the first one's UTM "
+        "position; vpr.json says the frame). Every model is checked against its photos (camera centres that "
+        "collapse, GPS that disagrees after alignment, focal lengths far from EXIF) and each disagreement is "
+        "reported instead of a healthy model.",
     )
     p.add_argument("photos", help="photos: a folder, a CSV manifest or any dataset layout vpr reads")
     p.add_argument(
@@ -45,6 +49,13 @@ def register(sub) -> None:
     p.add_argument(
         "--workers", type=positive_int, help="processes for feature extraction (default: all cores)"
     )
+    p.add_argument(
+        "--attempts",
+        type=positive_int,
+        default=ATTEMPTS,
+        help="COLMAP mapping runs at most, each with another seed, until one is healthy and holds "
+        f"{WHOLE:.0%} of the photos; the best is kept (default: {ATTEMPTS})",
+    )
     p.set_defaults(func=run)
 
 
@@ -52,8 +63,34 @@ def run(args) -> None:
     from ..sfm import main
 
     root = Path(args.image_root) if args.image_root else None
-    res = main(Path(args.photos), Path(args.out), args.preset, args.pairs, args.workers, image_root=root)
+    res = main(
+        Path(args.photos),
+        Path(args.out),
+        args.preset,
+        args.pairs,
+        args.workers,
+        image_root=root,
+        attempts=args.attempts,
+    )
     print(
         f"model {res.model}: {res.registered} of {res.images} photos registered, {res.points} 3D points, "
         f"mean reprojection error {res.reprojection_px:.2f} px"
     )
+    h = res.health
+    if res.geo is not None and h.gps_error_m is not None:
+        e = h.gps_error_m
+        print(
+            f"geo-registered on {res.geo['aligned_photos']} photos' GPS (metres east/north of UTM "
+            f"{res.geo['zone']} {res.geo['origin'][0]:.1f} E {res.geo['origin'][1]:.1f} N): camera centres "
+            f"{e['median']:.1f} m from their GPS at the median, {e['max']:.1f} m at worst"
+        )
+    if h.focal_ratio is not None:
+        print(f"focal lengths {h.focal_ratio['min']:.2f}-{h.focal_ratio['max']:.2f}x their EXIF ones")
+    for note in h.notes:
+        print(f"note: {note}")
+    if h.ok:
+        print("checked against the photos: no disagreement found")
+    else:
+        print(f"the model disagrees with its photos in {len(h.problems)} way(s), do not trust it as it is:")
+        for problem in h.problems:
+            print(f"  - {problem}")

@@ -67,6 +67,18 @@ def by_name(model: SceneModel):
     return find
 
 
+def model_about(folder: Path) -> dict:
+    """What `vpr sfm` recorded beside a model (vpr.json: its preset, its geo frame, its health), {} for
+    another tool's model."""
+    import json
+
+    try:
+        about = json.loads((folder / "vpr.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return about if isinstance(about, dict) else {}
+
+
 def attach(
     model: SceneModel, paths: list[Path], kpts: list[np.ndarray], max_side: int | None, tolerance=TOLERANCE_PX
 ):
@@ -106,6 +118,11 @@ def attach(
         "tolerance_px": tolerance,
         "extent": round(model.extent(), 6),
     }
+    recorded = model_about(Path(model.source))
+    if recorded.get("geo") is not None:  # a geo-registered model (`vpr sfm` of geotagged photos)
+        about["geo"] = recorded["geo"]  # {"frame": "enu", "zone", "origin": [E, N]}: poses in metres
+    for problem in (recorded.get("health") or {}).get("problems", []):
+        logger.warning("the scene model disagrees with its photos (vpr sfm's check): %s", problem)
     logger.info(
         "scene model %s: %d of %d database images posed, %d of their %d keypoints (%.0f%%) with a 3D point",
         model.source,
