@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 from safetensors.torch import load_file, save_file
 
 from vpr.errors import ConfigError
@@ -72,8 +73,21 @@ class Checkpointed:
         if not ckpt.is_file():
             return False
         load_weights(self.trained(), ckpt)
+        miner = getattr(self, "miner", None)
+        mined = self.dir / "miner.json"
+        if miner is not None and mined.is_file():  # the hardest negatives of the last epoch, per query
+            hard = json.loads(mined.read_text())
+            miner.previous_hard = {int(q): np.asarray(v, np.int64) for q, v in hard.items()}
         logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
         return True
+
+    def epoch_rng(self, epoch: int) -> np.random.Generator:
+        """The epoch's query order, and the miner's sampling reseeded for it: each epoch's randomness a
+        function of the seed and its number only, so a resumed run repeats an uninterrupted one."""
+        miner = getattr(self, "miner", None)
+        if miner is not None:
+            miner.rng = np.random.default_rng([self.conf["seed"], epoch, 1])
+        return np.random.default_rng([self.conf["seed"], epoch])
 
     def save_extra(self) -> None:
         """What else a run keeps at each epoch (the pyramid head: its optimiser)."""
@@ -85,6 +99,10 @@ class Checkpointed:
         )
         self.state["history"][-1]["seconds"] = round(seconds, 1)
         save_file(self.trained().state_dict(), self.dir / "last.safetensors")
+        miner = getattr(self, "miner", None)
+        if miner is not None:
+            hard = {str(q): v.tolist() for q, v in miner.previous_hard.items()}
+            (self.dir / "miner.json").write_text(json.dumps(hard))
         self.save_extra()
         best = self.state["best"]
         better = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])

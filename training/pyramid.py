@@ -86,12 +86,40 @@ def cell_cache(paths: list[Path], enc, cache: Path) -> list[np.ndarray]:
         with np.load(cache, allow_pickle=False) as z:
             if str(z["key"]) == key:
                 return [z[f"part{i}"] for i in range(len(enc.parts))]
-    per_image = [enc.cells(read_image(p)) for p in tqdm(paths, desc="descriptor cells", unit="image")]
-    parts = [np.stack([c[i] for c in per_image]).astype(np.float32) for i in range(len(enc.parts))]
-    tmp = cache.with_name(f".{cache.name}.tmp.npz")
+    partial = cache.with_name(f".{cache.name}.partial.npz")  # what an interrupted run had computed
+    done: list[np.ndarray] = [np.zeros(0, np.float32)] * len(enc.parts)
+    if partial.is_file():
+        with np.load(partial, allow_pickle=False) as z:
+            if str(z["key"]) == key:
+                done = [z[f"part{i}"] for i in range(len(enc.parts))]
+                logger.info(
+                    "descriptor cells: %d of %d images from an interrupted run", len(done[0]), len(paths)
+                )
+    start = len(done[0]) if done[0].ndim > 1 else 0
+    fresh: list[list[np.ndarray]] = [[] for _ in enc.parts]
+    bar = tqdm(total=len(paths), initial=start, desc="descriptor cells", unit="image")
+    for n, path in enumerate(paths[start:], start + 1):
+        for i, c in enumerate(enc.cells(read_image(path))):
+            fresh[i].append(c.astype(np.float32))
+        bar.update(1)
+        if n % CELLS_SAVED_EVERY == 0 or n == len(paths):
+            done = [
+                np.concatenate([d, np.stack(f)]) if d.ndim > 1 else np.stack(f) for d, f in zip(done, fresh)
+            ]
+            fresh = [[] for _ in enc.parts]
+            _save_cells(partial if n < len(paths) else cache, key, done)
+    bar.close()
+    partial.unlink(missing_ok=True)
+    return done
+
+
+CELLS_SAVED_EVERY = 256  # images: an interrupted extraction loses at most this many
+
+
+def _save_cells(path: Path, key: str, parts: list[np.ndarray]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.npz")
     np.savez(tmp, key=np.array(key), **{f"part{i}": a for i, a in enumerate(parts)})
-    tmp.replace(cache)
-    return parts
+    tmp.replace(path)
 
 
 class PyramidRun(Checkpointed):
@@ -142,7 +170,6 @@ class PyramidRun(Checkpointed):
         opt_path = self.dir / "optimizer.pt"
         if resumed and opt_path.is_file():
             self.opt.load_state_dict(torch.load(opt_path, weights_only=True))
-        self.rng = np.random.default_rng(self.conf["seed"] + self.state["epoch"])
         if self.state["epoch"] == 0:
             r = self.validate()
             self.state["untrained"] = r
@@ -158,7 +185,7 @@ class PyramidRun(Checkpointed):
 
     def epoch(self, epoch: int) -> float:
         c, miner = self.conf, self.miner
-        losses, order = [], self.rng.permutation(self.trainable)
+        losses, order = [], self.epoch_rng(epoch).permutation(self.trainable)
         bs = step_size(c["queries_per_step"], len(order))
         db_cache = None
         bar = tqdm(total=len(order), desc=f"epoch {epoch + 1}", unit="query")

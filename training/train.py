@@ -195,7 +195,9 @@ class Run(Checkpointed):
         self.sched.last_epoch = self.state["epoch"]  # the schedule of the epochs already run
         for group in self.opt.param_groups:
             group["lr"] = self.conf["lr"] * 0.5 ** (self.state["epoch"] // step)
-        self.rng = np.random.default_rng(self.conf["seed"] + self.state["epoch"])
+        opt_path = self.dir / "optimizer.pt"
+        if self.state["epoch"] > 0 and opt_path.is_file():  # Adam's moments: a resumed run goes on as one
+            self.opt.load_state_dict(torch.load(opt_path, weights_only=True))
         if self.state["epoch"] == 0:
             from .pyramid import untrained_validation
 
@@ -217,11 +219,14 @@ class Run(Checkpointed):
                 u["recall@5"],
             )
 
+    def save_extra(self) -> None:
+        torch.save(self.opt.state_dict(), self.dir / "optimizer.pt")
+
     def epoch(self, epoch: int) -> float:
         """One pass over the trainable queries (hard negatives from a descriptor cache refreshed every
         cache_refresh queries); the mean triplet loss."""
         c, desc, miner = self.conf, self.desc, self.miner
-        losses, order = [], self.rng.permutation(self.trainable)
+        losses, order = [], self.epoch_rng(epoch).permutation(self.trainable)
         self.opt.zero_grad()
         for step, q in enumerate(tqdm(order, desc=f"epoch {epoch + 1}", unit="query")):
             if needs_refresh(step, c["cache_refresh"]):

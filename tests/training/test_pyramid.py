@@ -29,11 +29,13 @@ def cities(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tuned(cities, tmp_path_factory):
-    """(run, exported model) of `vpr train` with its defaults (4 epochs) on the training city."""
+    """(run, exported model) of `vpr train` with its defaults (4 epochs) on the training city, exported
+    with --force: its validation stretch has 24 queries, where a gain of 3-5 answers is not beyond chance
+    for the export gate (a sign test); the gain is measured on the held-out city instead."""
     run = tmp_path_factory.mktemp("tuned")
     assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "4"]) == 0
     model = run / "model.onnx"
-    assert cli(["export", str(run), "--out", str(model)]) == 0
+    assert cli(["export", str(run), "--out", str(model), "--force"]) == 0
     return run, model
 
 
@@ -161,3 +163,57 @@ def test_the_export_gate_asks_for_a_gain_beyond_chance_query_by_query():
     old = state(clear, default)  # a run of an older version: no per-query answers, judged by R@1
     del old["best"]["hits"], old["untrained"]["hits"]
     assert gate(old)["passed"] and gate(old)["p"] is None
+
+
+def _history(run):
+    state = json.loads((run / "state.json").read_text())
+    return [{k: v for k, v in h.items() if k != "seconds"} for h in state["history"]], state["best"]
+
+
+def test_a_resumed_run_repeats_the_uninterrupted_one_epoch_for_epoch(cities, tmp_path):
+    """The epoch's query order and the miner's sampling come from the seed and the epoch's number, and
+    the miner's hardest negatives and Adam's moments are kept with the checkpoint: stopping after epoch 1
+    and resuming gives the same losses, validation recalls, best epoch and weights as never stopping."""
+    from safetensors.torch import load_file
+
+    whole, halves = tmp_path / "whole", tmp_path / "halves"
+    assert cli(["train", "--db", str(cities[0]), "--out", str(whole), "--epochs", "3"]) == 0
+    assert cli(["train", "--db", str(cities[0]), "--out", str(halves), "--epochs", "1"]) == 0
+    assert (halves / "miner.json").is_file()
+    assert cli(["train", "--db", str(cities[0]), "--out", str(halves), "--epochs", "3"]) == 0
+    (h_whole, b_whole), (h_halves, b_halves) = _history(whole), _history(halves)
+    assert len(h_whole) == 4 and h_whole == h_halves and b_whole == b_halves
+    a, b = load_file(whole / "best.safetensors"), load_file(halves / "best.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_an_interrupted_cell_extraction_keeps_what_it_computed(cities, tmp_path, monkeypatch, vpr_log):
+    """Killed while caching the descriptor cells, a run finds the images it had done (saved every
+    CELLS_SAVED_EVERY) and computes only the rest; the result equals an uninterrupted extraction."""
+    from training import pyramid
+
+    ds = load_dataset(cities[0])
+    paths = [im.path for im in ds.database[:10]]
+    enc = pyramid.encoder_for(ds)
+    monkeypatch.setattr(pyramid, "CELLS_SAVED_EVERY", 4)
+    real, calls = enc.cells, []
+
+    def dies_at_seven(img):
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(img)
+
+    enc.cells = dies_at_seven
+    with pytest.raises(KeyboardInterrupt):
+        pyramid.cell_cache(paths, enc, tmp_path / "cells.npz")
+    assert not (tmp_path / "cells.npz").exists() and (tmp_path / ".cells.npz.partial.npz").is_file()
+    calls.clear()
+    enc.cells = lambda img: calls.append(1) or real(img)
+    got = pyramid.cell_cache(paths, enc, tmp_path / "cells.npz")
+    assert len(calls) == 6  # images 5-10: the first 4 were saved before the interruption
+    assert "4 of 10 images from an interrupted run" in vpr_log.text
+    assert not (tmp_path / ".cells.npz.partial.npz").exists()
+    enc.cells = real
+    clean = pyramid.cell_cache(paths, enc, tmp_path / "clean.npz")
+    assert all(np.array_equal(g, c) for g, c in zip(got, clean))
