@@ -160,3 +160,38 @@ def test_build_and_evaluate_keep_their_report_when_asked(city, tmp_path):
     assert version.name == "v0001" and os.listdir(tmp_path / "idx")
     report = vpr.evaluate(tmp_path / "idx", ds, out=tmp_path / "report", limit=5, methods=("bovw",))
     assert (tmp_path / "report" / "results.json").is_file() and report["num_queries"] == 5
+
+
+def test_a_reload_for_another_writer_waits_for_the_query_in_flight(index_copy, city, monkeypatch):
+    """Another writer changed the index, so an addition through this Index reloads it first: a query
+    running on the loaded version from another thread ends on it (it is not closed under the query),
+    and the reload and the addition come after."""
+    import threading
+    import time
+
+    from vpr.retrieval import Retriever
+
+    queries = query_paths(city)
+    order, inside, go_on = [], threading.Event(), threading.Event()
+    real = Retriever.rerank
+
+    def slow_rerank(self, *a, **k):
+        inside.set()
+        go_on.wait(10)
+        return real(self, *a, **k)
+
+    with vpr.open(index_copy) as a, vpr.open(index_copy) as b:
+        b.add(queries[8], lat=55.7, lon=13.2)  # a has not replayed this line: its next change reloads
+        monkeypatch.setattr(Retriever, "rerank", slow_rerank)
+        q = threading.Thread(target=lambda: order.append(("query", len(a.query(queries[3]).matches))))
+        q.start()
+        inside.wait(10)
+        w = threading.Thread(target=lambda: order.append(("added", a.add(queries[9], lat=55.7, lon=13.2))))
+        w.start()
+        time.sleep(0.2)
+        assert order == []  # the reload waits for the query's read
+        go_on.set()
+        q.join(30)
+        w.join(30)
+        assert order[0] == ("query", 10) and order[1][0] == "added"
+        assert len(a) == len(b) + 1  # a reloaded b's addition, then made its own

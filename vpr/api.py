@@ -140,17 +140,18 @@ class Index:
         exif = None
         if pose and not isinstance(image, np.ndarray):
             exif = image if isinstance(image, bytes) else Path(image).read_bytes()
-        return self._retriever.query(
-            img,
-            method or "fused",
-            top_k,
-            shortlist,
-            rerank,
-            prior=prior,
-            options=options,
-            pose=pose,
-            exif=exif,
-        )
+        with self._index.lock.read():  # the index it reads is not swapped (a reload) under it
+            return self._retriever.query(
+                img,
+                method or "fused",
+                top_k,
+                shortlist,
+                rerank,
+                prior=prior,
+                options=options,
+                pose=pose,
+                exif=exif,
+            )
 
     def to_dict(self, result: Result) -> dict:
         """A result as the JSON `vpr query --json` and the service answer."""
@@ -205,9 +206,10 @@ class Index:
 
     def _reload(self) -> None:
         old = self._index
-        old.close()
-        self._index = _LoadedIndex.load(self.path, lock=old.lock)
-        self._retriever = Retriever(self._index, self._options)
+        with old.lock.write():  # queries in flight on the old version end first; later ones read the new
+            self._index = _LoadedIndex.load(self.path, lock=old.lock)
+            self._retriever = Retriever(self._index, self._options)
+            old.close()
 
     # --- lifetime --------------------------------------------------------------------------------
     def close(self) -> None:
