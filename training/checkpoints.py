@@ -58,7 +58,7 @@ def load_weights(module, path) -> None:
 
 
 class Checkpointed:
-    """A run with `dir`, `conf` and `state` ({epoch, best, untrained, history}); `trained()` is the module
+    """A run with `dir`, `conf`, `miner` and `state` ({epoch, best, untrained, history}); `trained()` is the module
     whose weights are checkpointed. The best epoch is the one with the highest validation R@1, then R@5."""
 
     def trained(self):
@@ -73,20 +73,17 @@ class Checkpointed:
         if not ckpt.is_file():
             return False
         load_weights(self.trained(), ckpt)
-        miner = getattr(self, "miner", None)
         mined = self.dir / "miner.json"
-        if miner is not None and mined.is_file():  # the hardest negatives of the last epoch, per query
+        if mined.is_file():  # the hardest negatives of the last epoch, per query
             hard = json.loads(mined.read_text())
-            miner.previous_hard = {int(q): np.asarray(v, np.int64) for q, v in hard.items()}
+            self.miner.previous_hard = {int(q): np.asarray(v, np.int64) for q, v in hard.items()}
         logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
         return True
 
     def epoch_rng(self, epoch: int) -> np.random.Generator:
         """The epoch's query order, and the miner's sampling reseeded for it: each epoch's randomness a
         function of the seed and its number only, so a resumed run repeats an uninterrupted one."""
-        miner = getattr(self, "miner", None)
-        if miner is not None:
-            miner.rng = np.random.default_rng([self.conf["seed"], epoch, 1])
+        self.miner.rng = np.random.default_rng([self.conf["seed"], epoch, 1])
         return np.random.default_rng([self.conf["seed"], epoch])
 
     def save_extra(self) -> None:
@@ -99,10 +96,8 @@ class Checkpointed:
         )
         self.state["history"][-1]["seconds"] = round(seconds, 1)
         save_file(self.trained().state_dict(), self.dir / "last.safetensors")
-        miner = getattr(self, "miner", None)
-        if miner is not None:
-            hard = {str(q): v.tolist() for q, v in miner.previous_hard.items()}
-            (self.dir / "miner.json").write_text(json.dumps(hard))
+        hard = {str(q): v.tolist() for q, v in self.miner.previous_hard.items()}
+        (self.dir / "miner.json").write_text(json.dumps(hard))
         self.save_extra()
         best = self.state["best"]
         better = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])

@@ -348,11 +348,6 @@ def gate(state: dict) -> dict:
     }
 
 
-def better_than_default(state: dict) -> bool:
-    """Whether a run's best epoch passes the export gate (gate)."""
-    return gate(state)["passed"]
-
-
 def describe_gate(g: dict) -> str:
     """The gate's evidence in words, for the log and the refusal."""
     if g["p"] is None or g["fixed"] is None:

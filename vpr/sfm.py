@@ -68,10 +68,9 @@ def retrieval_pairs(learned: np.ndarray, k: int) -> list[tuple[int, int]]:
 
 def model_preset(model: Path) -> str | None:
     """The index preset a model of `vpr sfm` is for (None: another tool's model)."""
-    try:
-        return json.loads((Path(model) / ABOUT).read_text()).get("preset")
-    except (OSError, ValueError):
-        return None
+    from .index.scene import model_about
+
+    return model_about(Path(model)).get("preset")
 
 
 def main(
@@ -168,7 +167,7 @@ def _build(
     pairs_file = out / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     with _quiet_glog(pycolmap):
-        kept = _write_database(
+        kept, exif = _write_database(
             pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
         )
         logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
@@ -176,7 +175,7 @@ def _build(
         verification.ransac.random_seed = 0  # the same input, the same two-view geometries
         pycolmap.verify_matches(str(db_path), str(pairs_file), verification)
     kept_images = [images[i] for i in keep]
-    best, geo, health, tried = _map(pycolmap, db_path, root, out, names, kept_images, attempts)
+    best, geo, health, tried = _map(pycolmap, db_path, root, out, names, kept_images, exif, attempts)
     if best is None:
         raise DatasetError(
             f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
@@ -210,13 +209,14 @@ def _build(
     return res
 
 
-def _map(pycolmap, db_path, root, out, names, images, attempts: int):
+def _map(pycolmap, db_path, root, out, names, images, exif: np.ndarray, attempts: int):
     """(model, geo frame, health, attempts made) of COLMAP's incremental mapping, run with another seed
     while its largest model is not a healthy model of (nearly) every photo, up to attempts times: the
     mapper's result changes with its seed (on Lund's 29 photos: 29, 19, 6 registered for seeds 0-2),
     and the check (vpr.sfm_check) tells a good one. The best is kept: healthy first, then the most
     photos, then the closest to GPS. (None, ...) when no attempt made a model."""
     best, key, tried = (None, None, None), None, 0
+    enu, frame = gps_enu(images)  # the same for every attempt
     for seed in range(attempts):
         tried += 1
         options = pycolmap.IncrementalPipelineOptions()
@@ -230,8 +230,8 @@ def _map(pycolmap, db_path, root, out, names, images, attempts: int):
         if not models:
             continue
         model = max(models.values(), key=lambda r: r.num_reg_images())
-        geo = geo_register(pycolmap, model, names, images)
-        health = model_health(model, names, images, geo)
+        geo = geo_register(pycolmap, model, names, enu, frame)
+        health = model_health(model, names, enu, exif, geo)
         error = (health.gps_error_m or {}).get("median", 0.0)
         this = (health.ok, model.num_reg_images(), -error)
         logger.info(
@@ -266,56 +266,54 @@ def gps_enu(images) -> tuple[np.ndarray, dict | None]:
     return out, {"frame": "enu", "zone": zone, "origin": [round(e0, 3), round(n0, 3)]}
 
 
-def geo_register(pycolmap, model, names: list[str], images) -> dict | None:
-    """Move a model onto its photos' GPS (a robust similarity: metres east, north, up of the walk's first
-    geotagged photo), in place; the frame it is now in with how many photos aligned it, or None (fewer
-    than 3 registered photos with GPS, or no similarity fits them)."""
-    enu, frame = gps_enu(images)
+def _registered(model, names: list[str]) -> tuple[list[int], list]:
+    """(indices into names, pycolmap images) of the photos the model registered, in names' order."""
+    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
+    rows = [i for i, name in enumerate(names) if name in by_name]
+    return rows, [by_name[names[i]] for i in rows]
+
+
+def geo_register(pycolmap, model, names: list[str], enu: np.ndarray, frame: dict | None) -> dict | None:
+    """Move a model onto its photos' GPS (enu, frame: gps_enu's; a robust similarity), in place; the
+    frame it is now in with how many photos aligned it, or None (no GPS, fewer than 3 registered photos
+    with GPS, or no similarity fits them)."""
     if frame is None:
         return None
-    registered = {model.images[i].name for i in model.reg_image_ids()}
-    use = [i for i, name in enumerate(names) if name in registered and np.isfinite(enu[i]).all()]
-    if len(use) < 3:
+    rows, reg = _registered(model, names)
+    keep = [j for j, i in enumerate(rows) if np.isfinite(enu[i]).all()]
+    if len(keep) < 3:
         logger.warning(
-            "%d registered photos have GPS: the model is left in its own frame (3 are needed)", len(use)
+            "%d registered photos have GPS: the model is left in its own frame (3 are needed)", len(keep)
         )
         return None
-    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
-    reg = [by_name[names[i]] for i in use]
+    reg = [reg[j] for j in keep]
     centres = np.array([im.projection_center() for im in reg])
     ups = np.array([-im.cam_from_world().rotation.matrix()[1] for im in reg])  # camera y points down
-    found = similarity_to_gps(centres, ups, enu[use])
+    found = similarity_to_gps(centres, ups, enu[[rows[j] for j in keep]])
     if found is None:
         logger.warning("no similarity maps the model onto its photos' GPS: it is left in its own frame")
         return None
     scale, rot, shift, inliers = found
-    sim = pycolmap.Sim3d(scale, pycolmap.Rotation3d(rot), shift)
-    model.transform(sim)
+    model.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(rot), shift))
     logger.info(
         "model aligned onto the GPS of %d of its %d geotagged photos (metres east/north of UTM %s)",
         int(inliers.sum()),
-        len(use),
+        len(keep),
         frame["zone"],
     )
     return {**frame, "aligned_photos": int(inliers.sum()), "scale": round(float(scale), 6)}
 
 
-def model_health(model, names: list[str], images, geo: dict | None) -> Health:
+def model_health(model, names: list[str], enu: np.ndarray, exif: np.ndarray, geo: dict | None) -> Health:
     """check_model on a model's registered photos: their centres (metres when geo-registered) against
-    their GPS, their refined focal lengths against their EXIF ones."""
-    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
-    rows = [i for i, name in enumerate(names) if name in by_name]
-    reg = [by_name[names[i]] for i in rows]
+    their GPS (enu: gps_enu's), their refined focal lengths against their EXIF ones (exif [n] px, NaN:
+    none)."""
+    rows, reg = _registered(model, names)
     centres = np.array([im.projection_center() for im in reg]).reshape(-1, 3)
-    gps = gps_enu(images)[0][rows] if geo is not None else None
     focal = np.array([model.cameras[im.camera_id].mean_focal_length() for im in reg])
-    exif = []
-    for i, im in zip(rows, reg):
-        cam = model.cameras[im.camera_id]
-        exif.append(exif_focal_px(images[i].path, cam.width, cam.height) or np.nan)
-    exif = np.array(exif, np.float64)
-    health = check_model([names[i] for i in rows], centres, gps, focal, exif, photos=len(names))
-    with_gps = int(np.isfinite(gps_enu([images[i] for i in rows])[0]).all(axis=1).sum())
+    gps = enu[rows] if geo is not None else None
+    health = check_model([names[i] for i in rows], centres, gps, focal, exif[rows], photos=len(names))
+    with_gps = int(np.isfinite(enu[rows]).all(axis=1).sum())
     if geo is None and with_gps >= 3:  # geotagged, yet no similarity brings the model onto the walk
         health.problems.insert(
             0,
@@ -329,18 +327,19 @@ def _write_database(
     pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
 ) -> int:
     """A COLMAP database of the photos (one camera each, its focal length from EXIF, vpr's reading of it:
-    the 35 mm equivalent first, or COLMAP's prior; upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written."""
+    the 35 mm equivalent first, or COLMAP's prior; upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written and each photo's EXIF focal length in pixels (NaN: none)."""
     pycolmap.set_random_seed(0)
     pycolmap.Database.open(str(db_path)).close()
     pycolmap.import_images(str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names)
     db = pycolmap.Database.open(str(db_path))
     try:
-        ids = {}
-        for name, path, f in zip(names, paths, feats):
+        ids, exif_px = {}, np.full(len(names), np.nan)
+        for k, (name, path, f) in enumerate(zip(names, paths, feats)):
             image = db.read_image_with_name(name)
             size = _size(path)
             camera = db.read_camera(image.camera_id)
             exif = exif_focal_px(path, *size)
+            exif_px[k] = np.nan if exif is None else exif
             if (camera.width, camera.height) != size or exif is not None:
                 # EXIF-rotated: vpr sees the photo upright; the lens's focal length is the prior
                 camera.width, camera.height = size
@@ -357,7 +356,7 @@ def _write_database(
             if len(m) >= min_matches:
                 db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
                 kept += 1
-        return kept
+        return kept, exif_px
     finally:
         db.close()
 

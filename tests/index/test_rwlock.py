@@ -16,24 +16,26 @@ def _until(condition, timeout: float = 5.0) -> None:
         time.sleep(0.001)
 
 
+def _taker(take, order: list, tag: str) -> threading.Thread:
+    """A started thread that takes the lock (lock.read or lock.write) and notes tag in order inside it."""
+
+    def run():
+        with take():
+            order.append(tag)
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t
+
+
 def test_a_waiting_writer_goes_before_later_readers():
     lock, order = RWLock(), []
     first = lock.read()
     first.__enter__()
 
-    def writer():
-        with lock.write():
-            order.append("writer")
-
-    def reader():
-        with lock.read():
-            order.append("late reader")
-
-    w = threading.Thread(target=writer)
-    w.start()
+    w = _taker(lock.write, order, "writer")
     _until(lambda: lock._writers_waiting == 1)  # the writer now waits for the first reader
-    r = threading.Thread(target=reader)
-    r.start()
+    r = _taker(lock.read, order, "late reader")
     _until(lambda: r.is_alive() and lock._readers == 1)  # the late reader has arrived, and waits
     assert order == []  # the late reader does not slip in ahead of the waiting writer
     first.__exit__(None, None, None)
@@ -56,15 +58,10 @@ def test_a_reader_reads_again_while_a_writer_waits_without_deadlock():
                 order.append("inner read")
         order.append("query done")
 
-    def writer():
-        with lock.write():
-            order.append("writer")
-
     q = threading.Thread(target=query)
     q.start()
     inside.wait(5)
-    w = threading.Thread(target=writer)
-    w.start()
+    w = _taker(lock.write, order, "writer")
     _until(lambda: lock._writers_waiting == 1)
     go_on.set()
     q.join(5)

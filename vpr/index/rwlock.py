@@ -28,14 +28,20 @@ class RWLock:
         return getattr(self._held, "reads", 0), getattr(self._held, "writes", 0)
 
     @contextmanager
+    def _again(self, which: str):
+        """A hold this thread already has, taken once more (counted, released with it)."""
+        setattr(self._held, which, getattr(self._held, which) + 1)
+        try:
+            yield
+        finally:
+            setattr(self._held, which, getattr(self._held, which) - 1)
+
+    @contextmanager
     def read(self):
         reads, writes = self._depth()
         if reads or writes:  # re-entered: this thread already keeps writers out
-            self._held.reads = reads + 1
-            try:
+            with self._again("writes" if writes else "reads"):
                 yield
-            finally:
-                self._held.reads -= 1
             return
         with self._cond:
             while self._writer is not None or self._writers_waiting:
@@ -54,11 +60,8 @@ class RWLock:
     def write(self):
         reads, writes = self._depth()
         if writes:
-            self._held.writes = writes + 1
-            try:
+            with self._again("writes"):
                 yield
-            finally:
-                self._held.writes -= 1
             return
         if reads:
             raise RuntimeError("a thread reading the index cannot write to it inside that read")
