@@ -13,6 +13,7 @@ from vpr.loops import (
     SequenceRows,
     at_threshold,
     detect,
+    local_contrast,
     loops_conf,
     precision_recall,
     revisits,
@@ -132,8 +133,15 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     features = [feats((pts, desc)), feats(other), feats(other), feats(moved)]
     learned = np.eye(4, dtype=np.float32)
     learned[3] = [0.6, 0.8, 0, 0]  # most similar to frame 1 (a false candidate), then frame 0
-    assert loops_conf().min_inliers == 40 and loops_conf({"verifier": "xfeat"}).min_inliers == 100
-    conf = loops_conf({"window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat"})
+    single = {"sequence": 1}
+    assert (
+        loops_conf(single).min_inliers == 40
+        and loops_conf({**single, "verifier": "xfeat"}).min_inliers == 100
+    )
+    # with sequences (the default, 10 frames) the sequence is the evidence and the inliers a lower check
+    assert loops_conf().sequence == 10
+    assert loops_conf().min_inliers == 20 and loops_conf({"verifier": "xfeat"}).min_inliers == 50
+    conf = loops_conf({**single, "window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat"})
     out = detect(learned, features, conf, progress=False)
     assert [c.match for c in out[:2]] == [None, None]  # nothing outside the window yet
     last = out[3]
@@ -141,3 +149,33 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     assert not out[2].loop  # frame 2 vs frame 0: unrelated features
     with pytest.raises(ConfigError, match="XFeat features are missing"):
         detect(learned, [feats(None)] * 4, conf, progress=False)
+    # with sequences the shortlist is verified in the sequence's order and the first that verifies is
+    # the loop, not the one with the most inliers: frame 3's best sequence candidate (frame 1, a copy of
+    # frame 3's scene with fewer points) verifies, so frame 0's larger count is not looked for
+    features[1] = feats((pts[:120] + np.float32([2, 1]), desc[:120]))
+    conf = loops_conf({"window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat", "sequence": 2})
+    last = detect(learned, features, conf, progress=False)[3]
+    assert last.match == 1 and last.loop and 30 <= last.inliers <= 120
+
+
+def test_local_contrast_finds_the_first_pass_under_a_second_pass_that_resembles_itself():
+    """A second pass under other light: every frame of it shares a strong common component (winter), so
+    a frame is more similar to any earlier frame of its own pass than to its place in the first pass.
+    Each row z-normalised over all its candidates keeps that order; against its neighbours (SeqSLAM's
+    local contrast), the first pass's place stands out and the sequence finds every revisit."""
+    rng = np.random.default_rng(1)
+    places = rng.standard_normal((120, 64))
+    places = np.cumsum(places, axis=0) * 0.15 + rng.standard_normal((120, 64))  # neighbours look alike
+    winter = 6.0 * rng.standard_normal(64)
+    x = np.concatenate([places, places + winter + 0.8 * rng.standard_normal((120, 64))]).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    limits = window_limits(240, 10)
+    found = {}
+    for contrast in (0, 10):
+        rows = SequenceRows(x, 10, limits, contrast)
+        found[contrast] = sum(
+            abs(int(np.argmax(rows.scores(q, int(limits[q])))) - (q - 120)) <= 1 for q in range(130, 240)
+        )
+    assert found[0] < 20 and found[10] >= 100, found
+    flat = local_contrast(np.full(50, 0.7), 5)
+    assert np.abs(flat).max() < 1e-3  # a uniformly similar stretch is not a peak

@@ -89,6 +89,9 @@ class Checkpointed:
     def save_extra(self) -> None:
         """What else a run keeps at each epoch (the pyramid head: its optimiser)."""
 
+    def after_epochs(self) -> None:
+        """What a run fits once its best epoch is known (the pyramid head: a learned whitening)."""
+
     def checkpoint(self, epoch: int, loss: float, r: dict, seconds: float) -> bool:
         """Save the last checkpoint and the state, and the best one when it improved (returned)."""
         self.state["history"].append(

@@ -37,6 +37,7 @@ from vpr.errors import VprError
 from vpr.log import logger
 from vpr.metrics import correct_at, recall_at_n
 
+from . import whitening
 from .checkpoints import Checkpointed, load_weights, run_file
 from .loss import ranking_loss
 from .supervision import Split, Supervision
@@ -228,6 +229,48 @@ class PyramidRun(Checkpointed):
     def save_extra(self) -> None:
         torch.save(self.opt.state_dict(), self.dir / "optimizer.pt")
 
+    @torch.no_grad()
+    def after_epochs(self) -> None:
+        """The best epoch's descriptor whitened on the training pairs (training.whitening), the shrinkage
+        chosen on validation; kept (whitening.npz, state["whitening"]) only when it validates better."""
+        load_weights(self.head, self.dir / "best.safetensors")
+        xdb, xq = (self.describe(k).cpu().numpy() for k in ("db", "q"))
+        pairs = [(int(q), int(p)) for q in self.trainable for p in self.miner.positives[int(q)]]
+        qa, pb = (np.array(v, np.int64) for v in zip(*pairs))
+        vdb, vq = (self.describe(k).cpu().numpy() for k in ("val_db", "val_q"))
+        best = self.state["best"]
+        tried, chosen = {}, None
+        for s, (mean, proj) in whitening.fit(xq[qa] - xdb[pb], np.concatenate([xdb, xq])).items():
+            r = validation_recall(
+                whitening.apply(vdb, mean, proj), whitening.apply(vq, mean, proj), self.val_pos, self.val_self
+            )
+            tried[str(s)] = r["recall@1"]
+            if chosen is None or (r["recall@1"], r["recall@5"]) > (
+                chosen[1]["recall@1"],
+                chosen[1]["recall@5"],
+            ):
+                chosen = (s, r, mean, proj)
+        s, r, mean, proj = chosen
+        kept = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])
+        self.state["whitening"] = {"kept": kept, "shrinkage": s, "pairs": len(pairs), "tried": tried, **r}
+        path = self.dir / "whitening.npz"
+        if kept:
+            np.savez(path, mean=mean, proj=proj)
+        else:
+            path.unlink(missing_ok=True)
+        logger.info(
+            "learned whitening on %d training pairs: validation recall@1 %.3f, recall@5 %.3f (shrinkage %g) "
+            "against %.3f, %.3f without: %s",
+            len(pairs),
+            r["recall@1"],
+            r["recall@5"],
+            s,
+            best["recall@1"],
+            best["recall@5"],
+            "kept" if kept else "not kept",
+        )
+        self.save_state()
+
 
 def validation_recall(xb: np.ndarray, xq: np.ndarray, positives, selves: np.ndarray) -> dict[str, float]:
     """R@1 / R@5 by exact cosine search of unit descriptors; selves: a query's own database slot (one
@@ -301,7 +344,8 @@ def fit(run, conf: dict) -> None:
             logger.info("early stopping: no validation gain for %d epochs", stale)
             break
     run.save_state()
-    best = run.state["best"]
+    run.after_epochs()
+    best = final(run.state)
     g = gate(run.state)
     verdict = (
         f"better than the untrained default ({describe_gate(g)})"
@@ -310,8 +354,9 @@ def fit(run, conf: dict) -> None:
         "(vpr export refuses this model)"
     )
     logger.info(
-        "best epoch %d: validation recall@1 %.3f, recall@5 %.3f, %s (%.3f, %.3f)",
+        "best epoch %d%s: validation recall@1 %.3f, recall@5 %.3f, %s (%.3f, %.3f)",
         best["epoch"],
+        ", whitened" if best.get("whitened") else "",
         best["recall@1"],
         best["recall@5"],
         verdict,
@@ -323,14 +368,23 @@ def fit(run, conf: dict) -> None:
 GATE_P = 0.15  # the export gate: a gain over the default that chance alone gives less often than this
 
 
+def final(state: dict) -> dict:
+    """The validation result of the model a run exports: the best epoch, whitened when the whitening
+    was kept."""
+    w = state.get("whitening") or {}
+    if not w.get("kept"):
+        return state["best"]
+    return {**state["best"], **{k: w[k] for k in ("recall@1", "recall@5", "hits")}, "whitened": True}
+
+
 def gate(state: dict) -> dict:
     """Whether a run's best epoch is better than the untrained default on validation beyond what chance
     gives ({"passed", "fixed", "broken", "p"}): the queries it answers right that the default got wrong
     (fixed) against the reverse (broken), by a one-sided sign test. The best epoch was chosen on these
     same queries, so a gain of one or two queries is not evidence (the noise the selection lets through);
     a run of an older version without per-query answers is judged by its R@1, then R@5."""
-    best, u = state["best"], state["untrained"]
-    if best["epoch"] == 0:  # epoch 0 of the pyramid head is the default itself
+    best, u = final(state), state["untrained"]
+    if best["epoch"] == 0 and not best.get("whitened"):  # epoch 0 of the pyramid head is the default itself
         return {"passed": False, "fixed": 0, "broken": 0, "p": 1.0}
     if "hits" not in best or "hits" not in u or len(best["hits"]) != len(u["hits"]):
         passed = (best["recall@1"], best["recall@5"]) > (u["recall@1"], u["recall@5"])
@@ -361,7 +415,7 @@ def describe_gate(g: dict) -> str:
 def refuse_worse(run_dir: Path, state: dict, force: bool) -> None:
     """VprError naming both numbers when a run's best model is no better than the untrained default
     beyond chance (gate)."""
-    best, u = state["best"], state["untrained"]
+    best, u = final(state), state["untrained"]
     g = gate(state)
     if force or g["passed"]:
         return
@@ -379,15 +433,20 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     unless force."""
     import onnx
 
-    from vpr.learned import HEAD_KEY, encode_head
+    from vpr.learned import HEAD_KEY, Head, encode_head
     from vpr.models import DEFAULT_MODEL, default_model
 
     record = run_file(run_dir, "run.json", "conf", "head")
     state = run_file(run_dir, "state.json", "untrained")
-    best, untrained = state["best"], state["untrained"]
+    best, untrained = final(state), state["untrained"]
     refuse_worse(run_dir, state, force)
     head = PyramidHead(DEFAULT_MODEL["parts"])
     load_weights(head, run_dir / "best.safetensors")
+    learned = Head(head.matrices())
+    white = state.get("whitening") or {}
+    if white.get("kept"):
+        with np.load(run_dir / "whitening.npz", allow_pickle=False) as z:
+            learned = Head(learned.maps, z["mean"], z["proj"])
     provenance = {
         "training_set": record["dataset"],
         "training_images": len(record["trained_on"]),
@@ -395,6 +454,7 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
         "best_epoch": best["epoch"],
         "validation": {"recall@1": best["recall@1"], "recall@5": best["recall@5"]},
         "untrained_validation": {k: untrained[k] for k in ("recall@1", "recall@5")},
+        "whitening": {k: v for k, v in white.items() if k != "hits"} or None,
         "gate": gate(state),
         "split": record.get("split"),
         "options": record["conf"],
@@ -410,7 +470,7 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     proto = onnx.load(str(default_model()))
     del proto.metadata_props[:]
     proto.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(meta)))
-    proto.metadata_props.append(onnx.StringStringEntryProto(key=HEAD_KEY, value=encode_head(head.matrices())))
+    proto.metadata_props.append(onnx.StringStringEntryProto(key=HEAD_KEY, value=encode_head(learned)))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     onnx.save_model(proto, str(tmp), save_as_external_data=False)

@@ -10,6 +10,7 @@ Two kinds of exported model, told apart by their `vpr` metadata:
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -79,53 +80,83 @@ def gem_grid(fmap: np.ndarray, rows: int, cols: int, p: float = GEM_P) -> np.nda
     return l2n(gem_cells(fmap, rows, cols, p)).reshape(-1)
 
 
-def pool_cells(
-    cells: list[np.ndarray], parts: list[dict], head: list[np.ndarray] | None = None
-) -> np.ndarray:
+@dataclass
+class Head:
+    """What `vpr train` learned on top of the frozen pyramid: one matrix per part (maps), applied to each
+    cell's GeM before its normalisation, and optionally a learned whitening of the whole descriptor
+    (`training.whitening`: x -> l2n(whiten @ (x - mean)), [D, D] and [D])."""
+
+    maps: list[np.ndarray]
+    mean: np.ndarray | None = None
+    whiten: np.ndarray | None = None
+
+
+def pool_cells(cells: list[np.ndarray], parts: list[dict], head: Head | None = None) -> np.ndarray:
     """[D] unit descriptor from each part's raw cell GeMs [cells, C]: a cell is mapped by its part's
     learned matrix (head, from `vpr train`; none for the untrained default) and L2-normalised, a part's
     cells are unit-normalised together and scaled by sqrt(weight), so the cosine of two descriptors is
-    the weighted mean of the parts' cosines. `training.pyramid.PyramidHead` is the same in torch."""
+    the weighted mean of the parts' cosines; then the head's whitening, if it has one.
+    `training.pyramid.PyramidHead` (and `training.whitening.apply`) is the same in torch."""
     pieces = []
     for i, (x, pt) in enumerate(zip(cells, parts)):
-        y = x if head is None else x @ head[i].T
+        y = x if head is None else x @ head.maps[i].T
         pieces.append(np.sqrt(pt["weight"]) * l2n(l2n(y).reshape(-1)))
-    return l2n(np.concatenate(pieces)).astype(np.float32)
+    d = l2n(np.concatenate(pieces))
+    if head is not None and head.whiten is not None:
+        d = l2n(head.whiten @ (d - head.mean))
+    return d.astype(np.float32)
 
 
-def gem_pyramid(
-    fmaps: list[np.ndarray], parts: list[dict], head: list[np.ndarray] | None = None
-) -> np.ndarray:
+def pyramid_dim(parts: list[dict]) -> int:
+    """The dimension of a pyramid's descriptor: every cell of every part."""
+    return sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in parts)
+
+
+def gem_pyramid(fmaps: list[np.ndarray], parts: list[dict], head: Head | None = None) -> np.ndarray:
     """[D] unit descriptor: the parts' grid GeMs pooled by pool_cells."""
     return pool_cells([gem_cells(f, *pt["grid"]) for f, pt in zip(fmaps, parts)], parts, head)
 
 
-HEAD_KEY = "vpr_head"  # ONNX metadata key of a fine-tuned pyramid's head: base64 of an .npz, part0..partN
+# ONNX metadata key of a fine-tuned pyramid's head: base64 of an .npz, part0..partN (and with a learned
+# whitening, whiten_mean and whiten)
+HEAD_KEY = "vpr_head"
 
 
-def encode_head(head: list[np.ndarray]) -> str:
-    """The metadata value that stores a head's matrices in the model file (read back by decode_head)."""
+def encode_head(head: Head) -> str:
+    """The metadata value that stores a head in the model file (read back by decode_head)."""
     import base64
     import io
 
+    arrays = {f"part{i}": np.asarray(w, np.float32) for i, w in enumerate(head.maps)}
+    if head.whiten is not None:
+        arrays.update(
+            whiten_mean=np.asarray(head.mean, np.float32), whiten=np.asarray(head.whiten, np.float32)
+        )
     buf = io.BytesIO()
-    np.savez(buf, **{f"part{i}": np.asarray(w, np.float32) for i, w in enumerate(head)})
+    np.savez(buf, **arrays)
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def decode_head(text: str, parts: list[dict], where: Path) -> list[np.ndarray]:
+def decode_head(text: str, parts: list[dict], where: Path) -> Head:
     import base64
     import io
 
     try:
         with np.load(io.BytesIO(base64.b64decode(text)), allow_pickle=False) as z:
-            head = [z[f"part{i}"].astype(np.float32) for i in range(len(parts))]
+            maps = [z[f"part{i}"].astype(np.float32) for i in range(len(parts))]
+            white = [z[k].astype(np.float32) for k in ("whiten_mean", "whiten") if k in z.files]
     except (ValueError, KeyError, OSError) as exc:
         raise ConfigError(f"{where}: unreadable fine-tuned head ({exc})") from None
-    for w, pt in zip(head, parts):
+    for w, pt in zip(maps, parts):
         if w.shape != (pt["channels"], pt["channels"]):
             raise ConfigError(f"{where}: a head matrix of shape {w.shape} for {pt['channels']} channels")
-    return head
+    if not white:
+        return Head(maps)
+    dim = pyramid_dim(parts)
+    if len(white) != 2 or white[0].shape != (dim,) or white[1].shape != (dim, dim):
+        shapes = " and ".join(str(w.shape) for w in white)
+        raise ConfigError(f"{where}: a whitening of shape {shapes} for a {dim}-d descriptor")
+    return Head(maps, white[0], white[1])
 
 
 MAX_SIDE = 4096  # a longer side or input side from metadata beyond this is refused (memory per image)
@@ -252,7 +283,7 @@ class LearnedEncoder:
         # NetVLAD exports were trained on the grey image; the pyramid sees colour unless told otherwise
         default = self.architecture == "feature-maps"
         self.colour = bool(self.meta.get("colour", default)) if colour is None else colour
-        self.head = None  # a fine-tuned pyramid's learned matrices (vpr train), one per part
+        self.head: Head | None = None  # what `vpr train` learned for a fine-tuned pyramid
         if self.architecture == "global":  # a user's model, fed as its card says
             self.colour = (self.meta["colour"] == "rgb") if colour is None else colour
             self.dim = int(self.meta["dim"])
@@ -262,7 +293,7 @@ class LearnedEncoder:
         elif self.architecture == "feature-maps":
             self.parts = self.meta["parts"]
             self.long_side = int(self.meta["long_side"])
-            self.dim = sum(pt["grid"][0] * pt["grid"][1] * pt["channels"] for pt in self.parts)
+            self.dim = pyramid_dim(self.parts)
             if HEAD_KEY in meta:
                 self.head = decode_head(meta[HEAD_KEY], self.parts, path)
         else:
@@ -296,6 +327,8 @@ class LearnedEncoder:
         if self.architecture == "feature-maps":
             grids = ", ".join(f"block {pt['block']} {pt['grid'][0]}x{pt['grid'][1]}" for pt in self.parts)
             tuned = ", fine-tuned by `vpr train`" if self.head is not None else ""
+            if self.head is not None and self.head.whiten is not None:
+                tuned += " and whitened"
             return (
                 f"{self.meta.get('backbone', 'a')} GeM pyramid{tuned} ({grids}; {self.dim}-d, longer side "
                 f"{self.long_side} px, {'colour' if self.colour else 'grey'})"

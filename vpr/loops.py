@@ -9,11 +9,19 @@ least `min_inliers` (a false loop corrupts a pose graph, so precision matters mo
 With `sequence` L > 1 (temporal consistency, as SeqSLAM's sequences and DBoW2's islands): a frame's
 candidates are ranked by the mean learned similarity of the L frames ending at it with the L frames
 ending at the candidate (a revisit at the speed of the first pass, the frames before the candidate
-matching the frames before the query), the best of the shortlist by inliers is the loop when it verifies
-with at least `min_inliers`, and its sequence similarity (in standard deviations: each frame's similarities
-z-normalised over its candidates) is the loop's score: the precision-recall curve is over it, and
-`min_similarity` the threshold a loop needs too (none by default). One frame can look like
-many places; L consecutive frames agreeing on L consecutive places rarely do.
+matching the frames before the query; the default, L = 10), the first of the shortlist in that order
+that verifies with at least `min_inliers` (MIN_INLIERS_SEQUENCE by default: verification is the last
+check, not a second ranking) is the loop, and its sequence similarity is the loop's score: the
+precision-recall curve is over it, and `min_similarity` the threshold a loop needs too (none by
+default). One frame can look like many places; L consecutive frames agreeing on L consecutive places
+rarely do.
+
+Each frame's similarities are contrast-enhanced first (SeqSLAM's local contrast normalisation):
+z-normalised against the `contrast` candidates on either side along the traverse, so a candidate counts
+by how much it stands out from its neighbours, not by its absolute similarity. On a revisit under other
+light or another season, the query resembles every frame of its own pass more than the right frame of
+the first pass (a winter frame is closer to all of winter than to its summer place); a place stands out
+from its neighbours in either pass. `contrast` 0 normalises over all of a frame's candidates instead.
 
 Features come from the indexer's own extraction (vpr.index.extract: one decode per frame, the local
 features, the learned descriptor and XFeat's), cached in the work folder so a rerun resumes. Verification
@@ -37,17 +45,22 @@ from .tiebreak import xfeat_inliers
 from .verify import verify_conf, verify_pair
 
 VERIFIERS = ("rootsift", "xfeat")
-# the inliers a loop needs by default, per verifier: where the synthetic city's route driven twice kept
-# precision 1.0 (unrelated places reached 9 RootSIFT and 87 XFeat inliers, revisits ~300 of either)
+# the inliers a single-frame loop needs by default, per verifier: where the synthetic city's route driven
+# twice kept precision 1.0 (unrelated places reached 9 RootSIFT and 87 XFeat inliers, revisits ~300)
 MIN_INLIERS = {"rootsift": 40, "xfeat": 100}
+# with sequences the L frames' agreement is the evidence and verification a check that the two frames
+# share a scene: on nordland_dev summer -> winter a right loop has a median of 77 XFeat inliers (so 100
+# rejects most) and none of the sequence's best candidates above 50 was needed to keep precision
+MIN_INLIERS_SEQUENCE = {"rootsift": 20, "xfeat": 50}
 default_conf = {
     "window": 50,
     "shortlist": 5,
     "min_inliers": None,
     "stride": 1,
     "verifier": "rootsift",
-    "sequence": 1,
+    "sequence": 10,
     "min_similarity": None,
+    "contrast": 25,
 }
 
 
@@ -57,11 +70,19 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
     if c.verifier not in VERIFIERS:
         raise ConfigError(f"unknown loop verifier {c.verifier!r}; valid: {{{','.join(VERIFIERS)}}}")
     if c.min_inliers is None:
-        c.min_inliers = MIN_INLIERS[c.verifier]
+        c.min_inliers = (MIN_INLIERS if c.sequence == 1 else MIN_INLIERS_SEQUENCE)[c.verifier]
     ms = c.min_similarity
     if ms is not None and not (isinstance(ms, (int, float)) and not isinstance(ms, bool) and abs(ms) < 1e6):
         raise ConfigError(f"loops min_similarity must be a number, got {ms!r}")
-    for key, low in (("window", 0), ("shortlist", 1), ("min_inliers", 1), ("stride", 1), ("sequence", 1)):
+    keys = (
+        ("window", 0),
+        ("shortlist", 1),
+        ("min_inliers", 1),
+        ("stride", 1),
+        ("sequence", 1),
+        ("contrast", 0),
+    )
+    for key, low in keys:
         v = getattr(c, key)
         if not isinstance(v, int) or isinstance(v, bool) or v < low:
             raise ConfigError(f"loops {key} must be an integer >= {low}, got {v!r}")
@@ -111,7 +132,7 @@ def detect(
         return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # uint8: the 8-bit products
 
     out = []
-    rows = SequenceRows(learned, conf.sequence, limits)
+    rows = SequenceRows(learned, conf.sequence, limits, conf.contrast)
     queries = range(0, len(learned), conf.stride if stride is None else stride)
     for q in tqdm(queries, desc="loops", unit="frame", disable=not progress):
         last = int(limits[q])  # candidates: frames 0 .. last - 1
@@ -122,8 +143,16 @@ def detect(
         k = min(conf.shortlist, last)
         top = np.argpartition(-sims, k - 1)[:k] if k < last else np.arange(last)
         top = top[np.lexsort((top, -sims[top]))]  # best first, ties by the earlier frame
-        counts = [inliers(q, int(d)) for d in top]
-        best = int(np.argmax(counts))  # the first of equal counts: the more similar one
+        if conf.sequence > 1:  # the sequence ranks; verification checks, in that order, and stops
+            best, counts = 0, []
+            for j, d in enumerate(top):
+                counts.append(inliers(q, int(d)))
+                if counts[-1] >= conf.min_inliers:
+                    best = j
+                    break
+        else:
+            counts = [inliers(q, int(d)) for d in top]
+            best = int(np.argmax(counts))  # the first of equal counts: the more similar one
         d = int(top[best])
         ok = counts[best] >= conf.min_inliers
         similar = conf.min_similarity is None or sims[d] >= conf.min_similarity
@@ -133,20 +162,24 @@ def detect(
 
 class SequenceRows:
     """Each frame's learned similarities with every frame, and with sequence L their mean along the
-    diagonal: scores(q, last)[d] = mean over j < L of sim(q - j, d - j) (fewer terms near the start), each
-    frame's similarities z-normalised over its own candidates first (the local contrast normalisation
-    of vpr.sequence: a winter frame's few strong similarities count like a summer frame's many).
+    diagonal: scores(q, last)[d] = sum over j < L of sim(q - j, d - j) / L (the terms before the start
+    of the traverse count 0).
+    With L > 1 each frame's similarities with its own candidates are contrast-enhanced first
+    (local_contrast over `contrast` candidates either side; 0: z-normalised over all of them).
     Rows are made once per frame and the last L kept, so a traverse costs one product per frame."""
 
-    def __init__(self, learned: np.ndarray, sequence: int, limits: np.ndarray):
+    def __init__(self, learned: np.ndarray, sequence: int, limits: np.ndarray, contrast: int = 0):
         self.learned, self.length, self.limits, self.rows = learned, int(sequence), limits, {}
+        self.contrast = int(contrast)
 
     def row(self, q: int) -> np.ndarray:
         if q not in self.rows:
             r = self.learned @ self.learned[q]
             if self.length > 1:
                 own = r[: max(int(self.limits[q]), 0)]
-                r = (r - own.mean()) / (own.std() + 1e-6) if len(own) > 1 else np.zeros_like(r)
+                r = np.zeros_like(r)
+                if len(own) > 1:
+                    r[: len(own)] = local_contrast(own, self.contrast)
             self.rows[q] = r
             for old in [k for k in self.rows if k <= q - self.length]:
                 del self.rows[old]
@@ -156,13 +189,28 @@ class SequenceRows:
         if last <= 0:
             return np.zeros(0, np.float32)
         total = self.row(q)[:last].astype(np.float64)
-        count = np.ones(last)
         for j in range(1, min(self.length, q + 1)):
             if last - j <= 0:
                 break
             total[j:] += self.row(q - j)[: last - j]
-            count[j:] += 1
-        return (total / count).astype(np.float32)
+        # divided by L, not by the terms there are: a sequence cut short by the start of the traverse
+        # counts its missing frames as no evidence (one frame's similarity is not ten frames' agreement)
+        return (total / self.length).astype(np.float32)
+
+
+def local_contrast(r: np.ndarray, half: int) -> np.ndarray:
+    """r z-normalised element by element against the r within half positions of it (clipped at the
+    ends; half 0: against all of r). A row that is uniformly high or low gives ~0 everywhere; a peak
+    that stands out from its neighbours, a large value."""
+    r = np.asarray(r, np.float64)
+    if half <= 0 or 2 * half + 1 >= len(r):
+        return ((r - r.mean()) / (r.std() + 1e-6)).astype(np.float32)
+    c1, c2 = np.r_[0.0, np.cumsum(r)], np.r_[0.0, np.cumsum(r * r)]
+    i = np.arange(len(r))
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, len(r))
+    mean = (c1[hi] - c1[lo]) / (hi - lo)
+    var = np.maximum((c2[hi] - c2[lo]) / (hi - lo) - mean * mean, 0.0)
+    return ((r - mean) / np.sqrt(var + 1e-4)).astype(np.float32)  # 1e-4: a flat stretch is not a peak
 
 
 def window_limits(n: int, window: int, times: np.ndarray | None = None, window_s: float | None = None):

@@ -56,9 +56,12 @@ def seconds(stamp) -> float | None:
     return (t if t.tzinfo else t.replace(tzinfo=dt.UTC)).timestamp()
 
 
-def load_traverse(source: Path, work: Path, stride: int = 1, xfeat: bool = True, workers=None) -> Traverse:
+def load_traverse(
+    source: Path, work: Path, stride: int = 1, xfeat: bool = True, workers=None, model: Path | None = None
+) -> Traverse:
     """The frames of source (a folder or a video; a video keeps every stride-th frame) with their learned
-    descriptor and local features (XFeat's too with xfeat), extracted into work/ (reused on a rerun)."""
+    descriptor (model's: an ONNX file, a trained one; default vpr's) and local features (XFeat's too with
+    xfeat), extracted into work/ (reused on a rerun)."""
     from .datasets import load_dataset
     from .images import is_video
     from .sequence import traverse_order
@@ -79,7 +82,7 @@ def load_traverse(source: Path, work: Path, stride: int = 1, xfeat: bool = True,
             times = None  # several sub-folders: each restarts its clock, so no one time axis
     if len(images) < 2:
         raise ConfigError(f"{source}: a traverse needs at least 2 frames, found {len(images)}")
-    learned, features, keep = describe_images(images, work, xfeat, workers)
+    learned, features, keep = describe_images(images, work, xfeat, workers, model=model)
     if len(keep) < len(images):
         logger.warning("%d frames could not be read and are left out", len(images) - len(keep))
         images = [images[i] for i in keep]
@@ -110,10 +113,11 @@ def _video_frames(path: Path, folder: Path, stride: int):
     return images, (numbers / fps if fps > 0 else None)
 
 
-def describe_images(images, work: Path, xfeat: bool, workers, features: dict | None = None):
+def describe_images(images, work: Path, xfeat: bool, workers, features: dict | None = None, model=None):
     """(learned [M, D], ImageFeatures [M], positions of the M readable images) by the indexer's
     extraction with the default configuration, its features section overridden by features (`vpr sfm`
-    too, so its keypoints are an index's)."""
+    too, so its keypoints are an index's) and the learned descriptor model's (an ONNX file; None: the
+    default)."""
     from . import config
     from .index.build import global_models, xfeat_options
     from .index.extract import extract_features, work_dir, work_key
@@ -121,7 +125,7 @@ def describe_images(images, work: Path, xfeat: bool, workers, features: dict | N
     from .parallel import make_engine
 
     conf = config.resolve("default", {"xfeat": {"enabled": bool(xfeat)}, "features": features or {}})
-    models, conf, _ = global_models(conf, None, images)
+    models, conf, _ = global_models(conf, model, images)
     opts = xfeat_options(conf, models)
     paths = [im.path for im in images]
     cache = work_dir(work, paths, work_key(conf, models))

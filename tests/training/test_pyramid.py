@@ -72,7 +72,13 @@ def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_p
         assert about["name"] == "lite0-gem-pyramid-v1-finetuned" and about["trained"]
         prov = about["provenance"]
         assert prov["training_set"] == load_dataset(cities[0]).name and prov["epochs"] == 4
-        assert prov["training_images"] == 240 and prov["validation"]["recall@1"] == state["best"]["recall@1"]
+        # the whitening fitted on the training pairs validated better than the best epoch alone: kept,
+        # and what the model reports is the whitened model's validation
+        white = state["whitening"]
+        assert white["kept"] and white["recall@1"] > state["best"]["recall@1"] and white["pairs"] > 0
+        assert white["shrinkage"] in (0.5, 1.0, 2.0, 4.0) and len(white["tried"]) == 4
+        assert prov["training_images"] == 240 and prov["validation"]["recall@1"] == white["recall@1"]
+        assert prov["whitening"]["shrinkage"] == white["shrinkage"] and "hits" not in prov["whitening"]
         assert prov["options"]["head"] == "pyramid" and "validation:" in prov["split"]
         assert index.learned.head is not None and index.learned.dim == 1920
     # and the evaluator refuses queries the model was trained on, as for any trained model
@@ -82,6 +88,7 @@ def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_p
 def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned):
     from safetensors.torch import load_file
 
+    from training import whitening
     from training.pyramid import PyramidHead, encoder_for
     from vpr.images import read_image
     from vpr.learned import LearnedEncoder
@@ -94,6 +101,8 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
     head.load_state_dict(load_file(run / "best.safetensors"))
     cells = [plain.cells(img) for img in images]
     expected = head([torch.from_numpy(np.stack([c[i] for c in cells])) for i in range(3)]).detach().numpy()
+    with np.load(run / "whitening.npz") as z:  # the run's whitening, kept (the test above)
+        expected = whitening.apply(expected, z["mean"], z["proj"])
     np.testing.assert_allclose(LearnedEncoder(model)(images), expected, atol=1e-5)
     assert not np.allclose(plain(images), expected, atol=1e-3)  # the head changed the descriptor
 

@@ -11,7 +11,7 @@ from .commands import summary
 
 
 def register(sub) -> None:
-    from ..loops import MIN_INLIERS, default_conf
+    from ..loops import MIN_INLIERS, MIN_INLIERS_SEQUENCE, default_conf
 
     p = sub.add_parser(
         "loops",
@@ -20,11 +20,14 @@ def register(sub) -> None:
         "pose-graph SLAM). The frames of a folder (ordered as `vpr query --sequence` orders them: sub-"
         "folders one after another, frames by timestamp, else by the number their names end with) or of "
         "a video form one traverse; each frame is matched against the frames before it, except the "
-        "`--window` frames just before it, by the learned descriptor, and the best of its --shortlist "
-        "candidates is verified geometrically. A loop is reported only when verified with "
-        ">= --min-inliers inliers. With --sequence L, candidates are ranked by how well the L frames "
-        "ending at each agree with the L frames ending at the query (temporal consistency), and the "
-        "precision-recall curve is over that sequence similarity. When the frames have place labels (a manifest's `place`, the "
+        "`--window` frames just before it, by the learned descriptor, and its --shortlist candidates are "
+        "verified geometrically. A loop is reported only when verified with >= --min-inliers inliers. "
+        "Candidates are ranked by how well the L frames ending at each agree with the L frames ending at "
+        "the query (--sequence L, temporal consistency; the first that verifies is the loop), and the "
+        "precision-recall curve is over that sequence similarity (each frame's similarities "
+        "contrast-enhanced against its --contrast neighbouring candidates first). A trained model "
+        "(`vpr train` + `vpr export`, --model) describes the frames instead of the default. When the frames "
+        "have place labels (a manifest's `place`, the "
         "`places` layout) or positions, the loops are judged against them: precision, recall and the "
         "precision-recall curve over the inlier threshold.",
     )
@@ -53,15 +56,19 @@ def register(sub) -> None:
         type=positive_int,
         default=None,
         help="inliers a loop needs (default: "
+        + ", ".join(f"{n} for {v}" for v, n in MIN_INLIERS_SEQUENCE.items())
+        + " with sequences, "
         + ", ".join(f"{n} for {v}" for v, n in MIN_INLIERS.items())
-        + "; precision matters more than recall: a false loop corrupts a map)",
+        + " for single frames (--sequence 1); precision matters more than recall: a false loop corrupts "
+        "a map)",
     )
     p.add_argument(
         "--sequence",
         type=positive_int,
         default=default_conf["sequence"],
         help="temporal consistency: rank candidates by the mean similarity of the L frames ending at "
-        f"each with the L frames ending at the query (default {default_conf['sequence']}: one frame)",
+        f"each with the L frames ending at the query (default {default_conf['sequence']}; 1: each frame "
+        "alone, its loop the candidate with the most inliers)",
     )
     p.add_argument(
         "--min-similarity",
@@ -70,6 +77,23 @@ def register(sub) -> None:
         help="with --sequence: the sequence similarity (in standard deviations of each frame's "
         "similarities) a loop needs besides its inliers (default none; the precision-recall curve says "
         "where precision is 1)",
+    )
+    p.add_argument(
+        "--contrast",
+        type=bounded(int, 0),
+        default=default_conf["contrast"],
+        help="with --sequence: z-normalise each frame's similarities against the candidates this many "
+        "frames either side of each (SeqSLAM's local contrast: a place must stand out from its "
+        f"neighbours, not just look like the query's pass; default {default_conf['contrast']}, 0: "
+        "against all its candidates)",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        metavar="MODEL.onnx",
+        help="learned descriptor from this model (a `vpr export`ed one, trained on the robot's own "
+        "route) instead of the default",
     )
     p.add_argument(
         "--stride",
@@ -123,10 +147,11 @@ def run(args) -> None:
             "verifier": args.verifier,
             "sequence": args.sequence,
             "min_similarity": args.min_similarity,
+            "contrast": args.contrast,
         }
     )
     work = args.out.with_name(args.out.stem + ".work")
-    trav = load_traverse(args.frames, work, args.stride, args.verifier == "xfeat", args.workers)
+    trav = load_traverse(args.frames, work, args.stride, args.verifier == "xfeat", args.workers, args.model)
     limits = trav.window_limits(conf.window, args.window_s)
     # a video keeps only its every stride-th frame: those are all queries
     query_stride = 1 if trav.video else conf.stride

@@ -1,0 +1,54 @@
+"""training.whitening: the learned whitening discounts what varies between matching descriptors."""
+
+import numpy as np
+import pytest
+
+from training import whitening
+from vpr.errors import ConfigError
+from vpr.learned import Head, decode_head, encode_head, pool_cells
+
+
+def _seasons(rng, places: int, dim: int = 48):
+    """Unit descriptors of places seen twice: in summer, and in winter, where a few shared directions
+    (snow, low sun) change by more than two places differ."""
+    base = rng.standard_normal((places, dim))
+    nuisance = rng.standard_normal((4, dim)) * 3.0
+    winter = base + rng.standard_normal((places, 4)) @ nuisance + 0.3 * rng.standard_normal((places, dim))
+    unit = [x / np.linalg.norm(x, axis=1, keepdims=True) for x in (base, winter)]
+    return unit[0].astype(np.float32), unit[1].astype(np.float32)
+
+
+def _r1(db: np.ndarray, q: np.ndarray) -> float:
+    return float(np.mean(np.argmax(q @ db.T, axis=1) == np.arange(len(q))))
+
+
+def test_whitening_fitted_on_training_pairs_raises_recall_on_other_places():
+    rng = np.random.default_rng(0)
+    summer, winter = _seasons(rng, 400)
+    train, held = slice(0, 200), slice(200, 400)
+    fits = whitening.fit(winter[train] - summer[train], np.concatenate([summer[train], winter[train]]))
+    assert sorted(fits) == sorted(whitening.SHRINKAGE)
+    before = _r1(summer[held], winter[held])
+    for mean, proj in fits.values():
+        assert proj.shape == (48, 48) and mean.shape == (48,)  # every dimension kept
+        db, q = whitening.apply(summer[held], mean, proj), whitening.apply(winter[held], mean, proj)
+        np.testing.assert_allclose(np.linalg.norm(db, axis=1), 1.0, atol=1e-5)
+        assert _r1(db, q) >= before + 0.15, (_r1(db, q), before)
+
+
+def test_a_head_with_its_whitening_round_trips_through_the_model_file(tmp_path):
+    parts = [{"grid": [1, 2], "channels": 3, "weight": 1.0}]
+    rng = np.random.default_rng(1)
+    head = Head(
+        [np.eye(3, dtype=np.float32)], rng.standard_normal(6).astype(np.float32), np.eye(6, dtype=np.float32)
+    )
+    back = decode_head(encode_head(head), parts, tmp_path / "m.onnx")
+    np.testing.assert_array_equal(back.whiten, head.whiten)
+    np.testing.assert_array_equal(back.mean, head.mean)
+    cells = [rng.random((2, 3)).astype(np.float32)]
+    plain = pool_cells(cells, parts, Head(head.maps))
+    want = (plain - head.mean) / np.linalg.norm(plain - head.mean)
+    np.testing.assert_allclose(pool_cells(cells, parts, back), want, atol=1e-6)
+    wrong = Head(head.maps, head.mean, np.eye(5, dtype=np.float32))
+    with pytest.raises(ConfigError, match=r"m.onnx: a whitening of shape \(6,\) and \(5, 5\) for a 6-d"):
+        decode_head(encode_head(wrong), parts, tmp_path / "m.onnx")
