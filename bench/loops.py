@@ -29,7 +29,7 @@ def streams(data: Path, work: Path) -> dict[str, tuple[Path, int, int, Path | No
     if (data / "nordland_dev").is_dir():
         first, second = nordland_halves(data)
         stream = work / "nordland_2nd_half.csv"  # summer's second half, then winter's: one manifest
-        lines = [f"{im.path},{im.place}" for im in [*second.database, *second.queries]]
+        lines = [f"{im.path.resolve()},{im.place}" for im in [*second.database, *second.queries]]
         stream.write_text("path,place\n" + "\n".join(lines) + "\n")
         name = "nordland_dev 2nd half, summer then winter (1,788)"
         out[name] = (stream, 50, 1, None)
@@ -66,8 +66,13 @@ def bench_loops(args) -> dict:
                 cands = detect(trav.learned, trav.features, conf, limits=limits, progress=False)
                 pr = precision_recall(cands, truth, limits, length)
                 key = "min_inliers" if length == 1 else "min_similarity"
-                here = at_threshold(pr["curve"], conf.min_inliers if length == 1 else -float("inf"), key)
-                rows[f"{name}: {verifier} >= {conf.min_inliers}, sequence {length}"] = {
+                here = at_threshold(
+                    pr["curve"], conf.min_inliers if length == 1 else conf.min_similarity, key
+                )
+                rule = f">= {conf.min_inliers}" + (
+                    f", similarity >= {conf.min_similarity:g}" if length > 1 else ""
+                )
+                rows[f"{name}: {verifier} {rule}, sequence {length}"] = {
                     "revisits": pr["with_revisit"],
                     "loops": sum(c.loop for c in cands),
                     "precision": f"{here['precision']:.2f}",

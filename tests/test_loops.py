@@ -135,12 +135,17 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     learned[3] = [0.6, 0.8, 0, 0]  # most similar to frame 1 (a false candidate), then frame 0
     single = {"sequence": 1}
     assert (
-        loops_conf(single).min_inliers == 40
-        and loops_conf({**single, "verifier": "xfeat"}).min_inliers == 100
+        loops_conf({**single, "verifier": "rootsift"}).min_inliers == 40
+        and loops_conf(single).min_inliers == 100
     )
     # with sequences (the default, 10 frames) the sequence is the evidence and the inliers a lower check
-    assert loops_conf().sequence == 10
-    assert loops_conf().min_inliers == 20 and loops_conf({"verifier": "xfeat"}).min_inliers == 50
+    assert (
+        loops_conf().sequence == 10
+        and loops_conf().verifier == "xfeat"
+        and loops_conf().min_similarity == 2.0
+    )
+    assert loops_conf(single).min_similarity is None
+    assert loops_conf().min_inliers == 50 and loops_conf({"verifier": "rootsift"}).min_inliers == 20
     conf = loops_conf({**single, "window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat"})
     out = detect(learned, features, conf, progress=False)
     assert [c.match for c in out[:2]] == [None, None]  # nothing outside the window yet
@@ -153,7 +158,16 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     # the loop, not the one with the most inliers: frame 3's best sequence candidate (frame 1, a copy of
     # frame 3's scene with fewer points) verifies, so frame 0's larger count is not looked for
     features[1] = feats((pts[:120] + np.float32([2, 1]), desc[:120]))
-    conf = loops_conf({"window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat", "sequence": 2})
+    conf = loops_conf(
+        {
+            "window": 1,
+            "shortlist": 2,
+            "min_inliers": 30,
+            "verifier": "xfeat",
+            "sequence": 2,
+            "min_similarity": 0.0,
+        }
+    )
     last = detect(learned, features, conf, progress=False)[3]
     assert last.match == 1 and last.loop and 30 <= last.inliers <= 120
 

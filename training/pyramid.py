@@ -402,6 +402,22 @@ def gate(state: dict) -> dict:
     }
 
 
+MAX_FUSION_WEIGHT = 10.0
+
+
+def fusion_weight(best: dict, untrained: dict) -> float:
+    """The weight of a trained model's stream in `fused` (the untrained default's is 1): the odds of its
+    validation top answer being right over the untrained default's odds, from 1 to MAX_FUSION_WEIGHT.
+    On Nordland 0.760 against 0.402 validation R@1 gives 4.7, where fusion with the untrained BoVW and
+    VLAD streams no longer costs the trained descriptor an answer (at weight 1 it cost 3 of 894)."""
+
+    def odds(r: float) -> float:
+        return min(max(r, 1e-3), 1 - 1e-3) / (1 - min(max(r, 1e-3), 1 - 1e-3))
+
+    w = odds(best["recall@1"]) / odds(untrained["recall@1"])
+    return round(float(min(max(w, 1.0), MAX_FUSION_WEIGHT)), 3)
+
+
 def describe_gate(g: dict) -> str:
     """The gate's evidence in words, for the log and the refusal."""
     if g["p"] is None or g["fixed"] is None:
@@ -463,6 +479,7 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
         **DEFAULT_MODEL,
         "name": MODEL_NAME,
         "colour": bool(record.get("colour", True)),
+        "fusion_weight": fusion_weight(best, untrained),
         "trained": True,
         "trained_on": record["trained_on"],
         "provenance": provenance,

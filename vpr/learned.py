@@ -236,6 +236,9 @@ def read_meta(path: Path, text: str, outputs: int) -> dict:
         )
     if kind not in ("feature-maps", "netvlad", "global"):
         raise bad("kind", f"{kind!r} is not a global-descriptor kind (global, feature-maps or netvlad)")
+    w = meta.get("fusion_weight")
+    if w is not None and not (isinstance(w, (int, float)) and not isinstance(w, bool) and 0 <= w <= 1e6):
+        raise bad("fusion_weight", f"must be a number from 0 to 1e6, not {w!r}")
     if kind == "global":
         _check_card(meta, bad, outputs)
     elif kind == "feature-maps":

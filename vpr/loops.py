@@ -12,8 +12,8 @@ ending at the candidate (a revisit at the speed of the first pass, the frames be
 matching the frames before the query; the default, L = 10), the first of the shortlist in that order
 that verifies with at least `min_inliers` (MIN_INLIERS_SEQUENCE by default: verification is the last
 check, not a second ranking) is the loop, and its sequence similarity is the loop's score: the
-precision-recall curve is over it, and `min_similarity` the threshold a loop needs too (none by
-default). One frame can look like many places; L consecutive frames agreeing on L consecutive places
+precision-recall curve is over it, and `min_similarity` the threshold a loop needs too
+(MIN_SIMILARITY by default). One frame can look like many places; L consecutive frames agreeing on L consecutive places
 rarely do.
 
 Each frame's similarities are contrast-enhanced first (SeqSLAM's local contrast normalisation):
@@ -25,9 +25,10 @@ from its neighbours in either pass. `contrast` 0 normalises over all of a frame'
 
 Features come from the indexer's own extraction (vpr.index.extract: one decode per frame, the local
 features, the learned descriptor and XFeat's), cached in the work folder so a rerun resumes. Verification
-is RootSIFT's (the re-ranking's: descriptor matches, a homography) or XFeat's (mutual nearest neighbours,
-a MAGSAC fundamental matrix at 2 px, as the tie-break's), which matches across day/night where RootSIFT
-rarely does but also fits tens of inliers between unrelated places, hence its higher default threshold.
+is XFeat's by default (mutual nearest neighbours, a MAGSAC fundamental matrix at 2 px, as the tie-break's),
+which matches across day/night and seasons where RootSIFT rarely does but also fits tens of inliers
+between unrelated places, hence its higher thresholds, or RootSIFT's (the re-ranking's: descriptor
+matches, a homography).
 """
 
 from __future__ import annotations
@@ -52,12 +53,16 @@ MIN_INLIERS = {"rootsift": 40, "xfeat": 100}
 # share a scene: on nordland_dev summer -> winter a right loop has a median of 77 XFeat inliers (so 100
 # rejects most) and none of the sequence's best candidates above 50 was needed to keep precision
 MIN_INLIERS_SEQUENCE = {"rootsift": 20, "xfeat": 50}
+# the sequence similarity a loop needs by default (local-contrast z-scores averaged over the L frames):
+# where every stream measured kept precision 1.0 (bench.run loops: the city's route driven twice keeps
+# 0.90 of its revisits, nordland_dev's seasons 0.74 with a trained model at L = 10)
+MIN_SIMILARITY = 2.0
 default_conf = {
     "window": 50,
     "shortlist": 5,
     "min_inliers": None,
     "stride": 1,
-    "verifier": "rootsift",
+    "verifier": "xfeat",
     "sequence": 10,
     "min_similarity": None,
     "contrast": 25,
@@ -71,6 +76,8 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
         raise ConfigError(f"unknown loop verifier {c.verifier!r}; valid: {{{','.join(VERIFIERS)}}}")
     if c.min_inliers is None:
         c.min_inliers = (MIN_INLIERS if c.sequence == 1 else MIN_INLIERS_SEQUENCE)[c.verifier]
+    if c.min_similarity is None and isinstance(c.sequence, int) and c.sequence > 1:
+        c.min_similarity = MIN_SIMILARITY
     ms = c.min_similarity
     if ms is not None and not (isinstance(ms, (int, float)) and not isinstance(ms, bool) and abs(ms) < 1e6):
         raise ConfigError(f"loops min_similarity must be a number, got {ms!r}")
@@ -155,7 +162,7 @@ def detect(
             best = int(np.argmax(counts))  # the first of equal counts: the more similar one
         d = int(top[best])
         ok = counts[best] >= conf.min_inliers
-        similar = conf.min_similarity is None or sims[d] >= conf.min_similarity
+        similar = conf.min_similarity is None or bool(sims[d] >= conf.min_similarity)
         out.append(Candidate(q, d, float(sims[d]), int(counts[best]), ok and similar, ok))
     return out
 

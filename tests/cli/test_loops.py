@@ -53,6 +53,14 @@ def test_bad_inputs_are_one_line(tmp_path, capsys):
     cv2.imwrite(str(one / "b.png"), np.full((64, 64, 3), 30, np.uint8))
     assert cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window-s", "3"]) == 2
     assert "--window-s needs a time for every frame" in capsys.readouterr().err
+    assert (
+        cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--model", str(tmp_path / "no.onnx")]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "no.onnx: no such model" in err.strip().splitlines()[-1] and "Traceback" not in err
+    with pytest.raises(SystemExit) as bad:
+        cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--contrast", "-1"])
+    assert bad.value.code == 2 and "must be >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit) as bad:
         cli(["loops", str(one), "--out", str(tmp_path / "l.csv"), "--window", "-2"])
     assert bad.value.code == 2

@@ -81,6 +81,12 @@ def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_p
         assert prov["whitening"]["shrinkage"] == white["shrinkage"] and "hits" not in prov["whitening"]
         assert prov["options"]["head"] == "pyramid" and "validation:" in prov["split"]
         assert index.learned.head is not None and index.learned.dim == 1920
+        # the model's stream weighs in fused by its evidence: its validation odds over the default's
+        u, w = state["untrained"]["recall@1"], white["recall@1"]
+        odds = (w / (1 - w)) / (u / (1 - u))
+        assert index.learned.meta["fusion_weight"] == pytest.approx(min(odds, 10.0), abs=1e-3)
+        assert index.learned.meta["fusion_weight"] > 1.0
+        assert index.conf["query"]["fusion"]["weights"]["learned"] == index.learned.meta["fusion_weight"]
     # and the evaluator refuses queries the model was trained on, as for any trained model
     assert cli(["eval", str(idx), str(cities[0]), "--out", str(tmp_path / "e"), "--limit", "3"]) == 2
 

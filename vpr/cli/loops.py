@@ -11,7 +11,7 @@ from .commands import summary
 
 
 def register(sub) -> None:
-    from ..loops import MIN_INLIERS, MIN_INLIERS_SEQUENCE, default_conf
+    from ..loops import MIN_INLIERS, MIN_INLIERS_SEQUENCE, MIN_SIMILARITY, default_conf
 
     p = sub.add_parser(
         "loops",
@@ -74,9 +74,10 @@ def register(sub) -> None:
         "--min-similarity",
         type=bounded(float, -1e6, 1e6),
         default=None,
-        help="with --sequence: the sequence similarity (in standard deviations of each frame's "
-        "similarities) a loop needs besides its inliers (default none; the precision-recall curve says "
-        "where precision is 1)",
+        help="with sequences: the sequence similarity (the mean of the L frames' contrast-enhanced "
+        f"similarities, in standard deviations) a loop needs besides its inliers (default {MIN_SIMILARITY:g}, "
+        "where every stream measured kept precision 1; the precision-recall curve says where it is 1 on "
+        "yours)",
     )
     p.add_argument(
         "--contrast",
@@ -105,8 +106,8 @@ def register(sub) -> None:
         "--verifier",
         choices=tuple(MIN_INLIERS),
         default=default_conf["verifier"],
-        help="geometric verification: RootSIFT (default) or XFeat (matches across day/night, but needs "
-        "more inliers to be sure)",
+        help="geometric verification: XFeat (default: matches across day/night and seasons, but needs "
+        "more inliers to be sure) or RootSIFT (faster; same light only)",
     )
     p.add_argument(
         "--radius",

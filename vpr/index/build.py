@@ -413,10 +413,26 @@ def global_models(conf: dict, model: Path | None, images) -> tuple[dict, dict, d
         about[kind]["trained"] = bool(enc.meta.get("trained"))
         if enc.meta.get("provenance"):
             about[kind]["provenance"] = enc.meta["provenance"]
+        conf = trained_fusion_weight(conf, kind, enc.meta)
     # the recorded colour mode: the learned kind's (another kind's when the index has none)
     resolved = models["learned"][1] if "learned" in models else next(iter(models.values()))[1]
     learned = {**conf["learned"], "enabled": True, "kinds": list(models), "colour": resolved}
     return models, {**conf, "learned": learned}, about
+
+
+def trained_fusion_weight(conf: dict, kind: str, meta: dict) -> dict:
+    """conf with the kind's weight in `fused` set to the one its trained model records (`vpr export`:
+    how much better than the default it validated), when conf leaves the default weight: an index of a
+    trained model fuses by that model's evidence, so the untrained streams do not outvote it."""
+    from ..options import default_conf as query_defaults
+
+    w = meta.get("fusion_weight")
+    weights = conf["query"]["fusion"]["weights"]
+    if w is None or weights.get(kind) != query_defaults["fusion"]["weights"].get(kind):
+        return conf
+    logger.info("the %s descriptor weighs %g in fused (recorded with its trained model)", kind, w)
+    fusion = {**conf["query"]["fusion"], "weights": {**weights, kind: float(w)}}
+    return {**conf, "query": {**conf["query"], "fusion": fusion}}
 
 
 def check_model(path: Path):
