@@ -100,8 +100,8 @@ def bench_index(args) -> dict:
 def calibrate(paths: list[Path], conf: dict, images) -> dict[str, float]:
     """One core's mean ms per image of each extraction step indexing runs (decode, local features, the
     learned descriptor, XFeat), in a single-threaded worker as indexing's own."""
-    from vpr.index.build import global_models, xfeat_options
     from vpr.index.extract import _init_extract
+    from vpr.index.models import global_models, xfeat_options
     from vpr.parallel import process_pool
 
     models, conf, _ = global_models(conf, None, images)

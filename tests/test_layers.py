@@ -133,6 +133,7 @@ TESTED_THROUGH = {
     "vpr.index.compact": "tests/index/test_live.py",
     "vpr.index.versions": "tests/cli/test_images.py",
     "vpr.index.encode": "tests/index/test_build.py",
+    "vpr.index.models": "tests/test_model_files.py",  # the models an index is built with, checked first
     "vpr.index.vocabulary": "tests/index/test_build.py",
     "vpr.index.xfeat": "tests/test_tiebreak.py",
     "vpr.index.describe": "tests/test_retrieval.py",
@@ -152,6 +153,9 @@ TESTED_THROUGH = {
     "training.onnx_file": "tests/training/test_export.py",
     "training.features": "tests/training/test_export.py",
     "training.checkpoints": "tests/training/test_train.py",
+    "training.cells": "tests/training/test_pyramid.py",  # the cell cache (its interruption test)
+    "training.gate": "tests/training/test_pyramid.py",  # the export gate, the fusion weight
+    "training.fit": "tests/training/test_pyramid.py",  # the epochs of both heads
 }
 
 

@@ -199,7 +199,7 @@ def test_a_database_of_small_frames_is_not_upsampled_past_max_upsample(tmp_path,
 
     from vpr.datasets.base import GeoImage
     from vpr.features.xfeat import XFeatExtractor
-    from vpr.index.build import xfeat_side
+    from vpr.index.models import xfeat_side
 
     def images(w, h, n=20):
         out = []

@@ -49,7 +49,7 @@ def main(
 
         return export_pyramid(run_dir, out, force)
     if run_dir is not None:
-        from .pyramid import refuse_worse
+        from .gate import refuse_worse
 
         refuse_worse(run_dir, run_file(run_dir, "state.json", "untrained"), force)
     run_conf = record.get("conf", {})

@@ -19,10 +19,8 @@ provenance in its `vpr` metadata: indexing, queries, the service and Milvus use 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,12 +31,13 @@ from torch import nn
 from tqdm import tqdm
 
 from vpr.datasets import Dataset
-from vpr.errors import VprError
 from vpr.log import logger
-from vpr.metrics import correct_at, recall_at_n
 
 from . import whitening
+from .cells import cell_cache, encoder_for
 from .checkpoints import Checkpointed, load_weights, run_file
+from .fit import fit, validation_recall
+from .gate import final, fusion_weight, gate, refuse_worse
 from .loss import ranking_loss
 from .supervision import Split, Supervision
 
@@ -65,62 +64,6 @@ class PyramidHead(nn.Module):
 
     def matrices(self) -> list[np.ndarray]:
         return [m.weight.detach().cpu().numpy().astype(np.float32) for m in self.maps]
-
-
-def encoder_for(dataset: Dataset):
-    """The untrained default model's encoder, in the colour mode an index of this database would use."""
-    from vpr.index.build import grey_database
-    from vpr.learned import LearnedEncoder
-    from vpr.models import default_model
-
-    enc = LearnedEncoder(default_model())
-    enc.colour = enc.colour and not grey_database(dataset.database)
-    return enc
-
-
-def cell_cache(paths: list[Path], enc, cache: Path) -> list[np.ndarray]:
-    """Each part's cell GeMs of every image, [N, cells, C] per part, computed once per run (cache)."""
-    from vpr.images import read_image
-
-    key = hashlib.sha256(json.dumps([[str(p) for p in paths], enc.meta, enc.colour]).encode()).hexdigest()
-    if cache.is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                return [z[f"part{i}"] for i in range(len(enc.parts))]
-    partial = cache.with_name(f".{cache.name}.partial.npz")  # what an interrupted run had computed
-    done: list[np.ndarray] = [np.zeros(0, np.float32)] * len(enc.parts)
-    if partial.is_file():
-        with np.load(partial, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                done = [z[f"part{i}"] for i in range(len(enc.parts))]
-                logger.info(
-                    "descriptor cells: %d of %d images from an interrupted run", len(done[0]), len(paths)
-                )
-    start = len(done[0]) if done[0].ndim > 1 else 0
-    fresh: list[list[np.ndarray]] = [[] for _ in enc.parts]
-    bar = tqdm(total=len(paths), initial=start, desc="descriptor cells", unit="image")
-    for n, path in enumerate(paths[start:], start + 1):
-        for i, c in enumerate(enc.cells(read_image(path))):
-            fresh[i].append(c.astype(np.float32))
-        bar.update(1)
-        if n % CELLS_SAVED_EVERY == 0 or n == len(paths):
-            done = [
-                np.concatenate([d, np.stack(f)]) if d.ndim > 1 else np.stack(f) for d, f in zip(done, fresh)
-            ]
-            fresh = [[] for _ in enc.parts]
-            _save_cells(partial if n < len(paths) else cache, key, done)
-    bar.close()
-    partial.unlink(missing_ok=True)
-    return done
-
-
-CELLS_SAVED_EVERY = 256  # images: an interrupted extraction loses at most this many
-
-
-def _save_cells(path: Path, key: str, parts: list[np.ndarray]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez(tmp, key=np.array(key), **{f"part{i}": a for i, a in enumerate(parts)})
-    tmp.replace(path)
 
 
 class PyramidRun(Checkpointed):
@@ -272,20 +215,6 @@ class PyramidRun(Checkpointed):
         self.save_state()
 
 
-def validation_recall(xb: np.ndarray, xq: np.ndarray, positives, selves: np.ndarray) -> dict[str, float]:
-    """R@1 / R@5 by exact cosine search of unit descriptors; selves: a query's own database slot (one
-    traverse: a frame is not its own answer), -1 for none."""
-    sims = xq @ xb.T
-    for j, own in enumerate(selves):
-        if own >= 0:
-            sims[j, own] = -np.inf
-    ranked = np.argsort(-sims, axis=1, kind="stable")[:, : min(5, xb.shape[0])]
-    r = recall_at_n(list(ranked), positives, (1, 5))
-    # each query's top answer right or not: the export gate compares two models query by query
-    hits = correct_at(list(ranked), positives)[:, 0].astype(int).tolist() if len(ranked) else []
-    return {"recall@1": float(r[1]), "recall@5": float(r[5]), "hits": hits}
-
-
 @torch.no_grad()
 def untrained_validation(dataset: Dataset, split: Split, run_dir: Path) -> dict[str, float]:
     """The untrained default descriptor's R@1 / R@5 on a run's validation split (what a NetVLAD run must
@@ -319,128 +248,6 @@ def train(dataset: Dataset, run_dir: Path, conf: dict, device: torch.device) -> 
     run = PyramidRun(dataset, run_dir, conf, device)
     fit(run, conf)
     return {**run.state, "colour": run.enc.colour, "split": run.split.describe()}
-
-
-def fit(run, conf: dict) -> None:
-    """The epochs of a run (PyramidRun, or train.Run for NetVLAD) from its state's epoch: validation
-    R@1 / R@5 beside the untrained default's after each, the best kept, early stop; then the verdict."""
-    stale = 0
-    u = run.state["untrained"]
-    for epoch in range(run.state["epoch"], conf["epochs"]):
-        t0 = time.perf_counter()
-        loss = run.epoch(epoch)
-        r = run.validate()
-        logger.info(
-            "epoch %d: loss %.4f, validation recall@1 %.3f, recall@5 %.3f (untrained default %.3f, %.3f)",
-            epoch + 1,
-            loss,
-            r["recall@1"],
-            r["recall@5"],
-            u["recall@1"],
-            u["recall@5"],
-        )
-        stale = 0 if run.checkpoint(epoch + 1, loss, r, time.perf_counter() - t0) else stale + 1
-        if stale >= conf["patience"]:
-            logger.info("early stopping: no validation gain for %d epochs", stale)
-            break
-    run.save_state()
-    run.after_epochs()
-    best = final(run.state)
-    g = gate(run.state)
-    verdict = (
-        f"better than the untrained default ({describe_gate(g)})"
-        if g["passed"]
-        else f"NOT better than the untrained default beyond chance ({describe_gate(g)}): keep the default "
-        "(vpr export refuses this model)"
-    )
-    logger.info(
-        "best epoch %d%s: validation recall@1 %.3f, recall@5 %.3f, %s (%.3f, %.3f)",
-        best["epoch"],
-        ", whitened" if best.get("whitened") else "",
-        best["recall@1"],
-        best["recall@5"],
-        verdict,
-        u["recall@1"],
-        u["recall@5"],
-    )
-
-
-GATE_P = 0.15  # the export gate: a gain over the default that chance alone gives less often than this
-
-
-def final(state: dict) -> dict:
-    """The validation result of the model a run exports: the best epoch, whitened when the whitening
-    was kept."""
-    w = state.get("whitening") or {}
-    if not w.get("kept"):
-        return state["best"]
-    return {**state["best"], **{k: w[k] for k in ("recall@1", "recall@5", "hits")}, "whitened": True}
-
-
-def gate(state: dict) -> dict:
-    """Whether a run's best epoch is better than the untrained default on validation beyond what chance
-    gives ({"passed", "fixed", "broken", "p"}): the queries it answers right that the default got wrong
-    (fixed) against the reverse (broken), by a one-sided sign test. The best epoch was chosen on these
-    same queries, so a gain of one or two queries is not evidence (the noise the selection lets through);
-    a run of an older version without per-query answers is judged by its R@1, then R@5."""
-    best, u = final(state), state["untrained"]
-    if best["epoch"] == 0 and not best.get("whitened"):  # epoch 0 of the pyramid head is the default itself
-        return {"passed": False, "fixed": 0, "broken": 0, "p": 1.0}
-    if "hits" not in best or "hits" not in u or len(best["hits"]) != len(u["hits"]):
-        passed = (best["recall@1"], best["recall@5"]) > (u["recall@1"], u["recall@5"])
-        return {"passed": passed, "fixed": None, "broken": None, "p": None}
-    from scipy.stats import binomtest
-
-    b, d = np.asarray(best["hits"], bool), np.asarray(u["hits"], bool)
-    fixed, broken = int((b & ~d).sum()), int((~b & d).sum())
-    p = binomtest(fixed, fixed + broken, 0.5, alternative="greater").pvalue if fixed + broken else 1.0
-    return {
-        "passed": bool(fixed > broken and p < GATE_P),
-        "fixed": fixed,
-        "broken": broken,
-        "p": round(float(p), 4),
-    }
-
-
-MAX_FUSION_WEIGHT = 10.0
-
-
-def fusion_weight(best: dict, untrained: dict) -> float:
-    """The weight of a trained model's stream in `fused` (the untrained default's is 1): the odds of its
-    validation top answer being right over the untrained default's odds, from 1 to MAX_FUSION_WEIGHT.
-    On Nordland 0.760 against 0.402 validation R@1 gives 4.7, where fusion with the untrained BoVW and
-    VLAD streams no longer costs the trained descriptor an answer (at weight 1 it cost 3 of 894)."""
-
-    def odds(r: float) -> float:
-        return min(max(r, 1e-3), 1 - 1e-3) / (1 - min(max(r, 1e-3), 1 - 1e-3))
-
-    w = odds(best["recall@1"]) / odds(untrained["recall@1"])
-    return round(float(min(max(w, 1.0), MAX_FUSION_WEIGHT)), 3)
-
-
-def describe_gate(g: dict) -> str:
-    """The gate's evidence in words, for the log and the refusal."""
-    if g["p"] is None or g["fixed"] is None:
-        return "by R@1, then R@5"
-    return (
-        f"it answers {g['fixed']} validation queries right that the default got wrong and {g['broken']} "
-        f"the other way (sign test p = {g['p']:.3f}; the gate asks p < {GATE_P:g})"
-    )
-
-
-def refuse_worse(run_dir: Path, state: dict, force: bool) -> None:
-    """VprError naming both numbers when a run's best model is no better than the untrained default
-    beyond chance (gate)."""
-    best, u = final(state), state["untrained"]
-    g = gate(state)
-    if force or g["passed"]:
-        return
-    raise VprError(
-        f"{run_dir}: the trained model's validation R@1 {best['recall@1']:.3f} (R@5 {best['recall@5']:.3f}, "
-        f"epoch {best['epoch']}) is no better than the untrained default's {u['recall@1']:.3f} "
-        f"({u['recall@5']:.3f}) beyond chance ({describe_gate(g)}): the default index is as good; "
-        "--force exports it anyway"
-    )
 
 
 def export(run_dir: Path, out: Path, force: bool = False) -> Path:

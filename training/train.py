@@ -152,7 +152,7 @@ def _refuse_other_data(run_dir: Path, dataset: Dataset, seen: list[str]) -> None
 
 
 def _train_netvlad(dataset: Dataset, run_dir: Path, conf: dict, device) -> None:
-    from .pyramid import fit
+    from .fit import fit
 
     fit(Run(dataset, run_dir, conf, device), conf)
 
@@ -248,7 +248,7 @@ class Run(Checkpointed):
     def validate(self) -> dict[str, float]:
         """R@1 / R@5 of the validation queries against the validation database (a stretch of the route
         no training query or its positives and negatives reach)."""
-        from .pyramid import validation_recall
+        from .fit import validation_recall
 
         return validation_recall(self.desc.all("val_db"), self.desc.all("val"), self.val_pos, self.val_self)
 

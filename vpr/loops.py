@@ -13,8 +13,8 @@ matching the frames before the query; the default, L = 10), the first of the sho
 that verifies with at least `min_inliers` (MIN_INLIERS_SEQUENCE by default: verification is the last
 check, not a second ranking) is the loop, and its sequence similarity is the loop's score: the
 precision-recall curve is over it, and `min_similarity` the threshold a loop needs too
-(MIN_SIMILARITY by default). One frame can look like many places; L consecutive frames agreeing on L consecutive places
-rarely do.
+(MIN_SIMILARITY by default). One frame can look like many places; L consecutive frames agreeing on L
+consecutive places rarely do.
 
 Each frame's similarities are contrast-enhanced first (SeqSLAM's local contrast normalisation):
 z-normalised against the `contrast` candidates on either side along the traverse, so a candidate counts

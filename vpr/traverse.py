@@ -119,8 +119,8 @@ def describe_images(images, work: Path, xfeat: bool, workers, features: dict | N
     too, so its keypoints are an index's) and the learned descriptor model's (an ONNX file; None: the
     default)."""
     from . import config
-    from .index.build import global_models, xfeat_options
     from .index.extract import extract_features, work_dir, work_key
+    from .index.models import global_models, xfeat_options
     from .index.record import ImageFeatures
     from .parallel import make_engine
 

@@ -95,7 +95,8 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
     from safetensors.torch import load_file
 
     from training import whitening
-    from training.pyramid import PyramidHead, encoder_for
+    from training.cells import encoder_for
+    from training.pyramid import PyramidHead
     from vpr.images import read_image
     from vpr.learned import LearnedEncoder
 
@@ -154,7 +155,7 @@ def test_the_export_gate_asks_for_a_gain_beyond_chance_query_by_query():
     """A best epoch chosen on the validation queries beats the default there by a query or two by chance
     alone (what let a worse NetVLAD head through): the gate wants a sign test p < 0.15 on the queries
     one model gets right and the other wrong, and says both counts when it refuses."""
-    from training.pyramid import describe_gate, gate
+    from training.gate import describe_gate, gate
 
     def state(trained, default, epoch=3):
         r1 = lambda h: sum(h) / len(h)
@@ -205,7 +206,7 @@ def test_a_resumed_run_repeats_the_uninterrupted_one_epoch_for_epoch(cities, tmp
 def test_an_interrupted_cell_extraction_keeps_what_it_computed(cities, tmp_path, monkeypatch, vpr_log):
     """Killed while caching the descriptor cells, a run finds the images it had done (saved every
     CELLS_SAVED_EVERY) and computes only the rest; the result equals an uninterrupted extraction."""
-    from training import pyramid
+    from training import cells as pyramid
 
     ds = load_dataset(cities[0])
     paths = [im.path for im in ds.database[:10]]

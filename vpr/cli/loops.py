@@ -75,9 +75,9 @@ def register(sub) -> None:
         type=bounded(float, -1e6, 1e6),
         default=None,
         help="with sequences: the sequence similarity (the mean of the L frames' contrast-enhanced "
-        f"similarities, in standard deviations) a loop needs besides its inliers (default {MIN_SIMILARITY:g}, "
-        "where every stream measured kept precision 1; the precision-recall curve says where it is 1 on "
-        "yours)",
+        "similarities, in standard deviations) a loop needs besides its inliers (default "
+        f"{MIN_SIMILARITY:g}, where every stream measured kept precision 1; the precision-recall curve "
+        "says where it is 1 on yours)",
     )
     p.add_argument(
         "--contrast",
