@@ -57,7 +57,8 @@ def fusion_weight(best: dict, untrained: dict) -> float:
     VLAD streams no longer costs the trained descriptor an answer (at weight 1 it cost 3 of 894)."""
 
     def odds(r: float) -> float:
-        return min(max(r, 1e-3), 1 - 1e-3) / (1 - min(max(r, 1e-3), 1 - 1e-3))
+        r = min(max(r, 1e-3), 1 - 1e-3)
+        return r / (1 - r)
 
     w = odds(best["recall@1"]) / odds(untrained["recall@1"])
     return round(float(min(max(w, 1.0), MAX_FUSION_WEIGHT)), 3)

@@ -31,6 +31,7 @@ from torch import nn
 from tqdm import tqdm
 
 from vpr.datasets import Dataset
+from vpr.learned import whiten
 from vpr.log import logger
 
 from . import whitening
@@ -182,19 +183,19 @@ class PyramidRun(Checkpointed):
         qa, pb = (np.array(v, np.int64) for v in zip(*pairs))
         vdb, vq = (self.describe(k).cpu().numpy() for k in ("val_db", "val_q"))
         best = self.state["best"]
-        tried, chosen = {}, None
-        for s, (mean, proj) in whitening.fit(xq[qa] - xdb[pb], np.concatenate([xdb, xq])).items():
-            r = validation_recall(
-                whitening.apply(vdb, mean, proj), whitening.apply(vq, mean, proj), self.val_pos, self.val_self
-            )
-            tried[str(s)] = r["recall@1"]
-            if chosen is None or (r["recall@1"], r["recall@5"]) > (
-                chosen[1]["recall@1"],
-                chosen[1]["recall@5"],
-            ):
-                chosen = (s, r, mean, proj)
-        s, r, mean, proj = chosen
-        kept = (r["recall@1"], r["recall@5"]) > (best["recall@1"], best["recall@5"])
+        fits = whitening.fit(xq[qa] - xdb[pb], np.concatenate([xdb, xq]))
+        results = {
+            s: validation_recall(whiten(vdb, m, p), whiten(vq, m, p), self.val_pos, self.val_self)
+            for s, (m, p) in fits.items()
+        }
+
+        def rank(r: dict) -> tuple[float, float]:
+            return r["recall@1"], r["recall@5"]
+
+        s = max(results, key=lambda k: rank(results[k]))  # the smallest shrinkage of equal recalls
+        (mean, proj), r = fits[s], results[s]
+        kept = rank(r) > rank(best)
+        tried = {str(k): v["recall@1"] for k, v in results.items()}
         self.state["whitening"] = {"kept": kept, "shrinkage": s, "pairs": len(pairs), "tried": tried, **r}
         path = self.dir / "whitening.npz"
         if kept:

@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from vpr.vlad import l2n
-
 SHRINKAGE = (0.5, 1.0, 2.0, 4.0)
 
 
@@ -37,8 +35,3 @@ def fit(differences: np.ndarray, descriptors: np.ndarray) -> dict[float, tuple[n
         proj = (v / np.sqrt(w + s * max(w.mean(), 1e-12))) @ v.T
         out[s] = (mean.astype(np.float32), proj.astype(np.float32))
     return out
-
-
-def apply(x: np.ndarray, mean: np.ndarray, proj: np.ndarray) -> np.ndarray:
-    """Whitened unit descriptors [N, D] (vpr.learned.pool_cells does the same for one)."""
-    return l2n((np.asarray(x, np.float32) - mean) @ proj.T)

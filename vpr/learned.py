@@ -96,15 +96,20 @@ def pool_cells(cells: list[np.ndarray], parts: list[dict], head: Head | None = N
     learned matrix (head, from `vpr train`; none for the untrained default) and L2-normalised, a part's
     cells are unit-normalised together and scaled by sqrt(weight), so the cosine of two descriptors is
     the weighted mean of the parts' cosines; then the head's whitening, if it has one.
-    `training.pyramid.PyramidHead` (and `training.whitening.apply`) is the same in torch."""
+    `training.pyramid.PyramidHead` is the same in torch (before the whitening)."""
     pieces = []
     for i, (x, pt) in enumerate(zip(cells, parts)):
         y = x if head is None else x @ head.maps[i].T
         pieces.append(np.sqrt(pt["weight"]) * l2n(l2n(y).reshape(-1)))
     d = l2n(np.concatenate(pieces))
     if head is not None and head.whiten is not None:
-        d = l2n(head.whiten @ (d - head.mean))
+        d = whiten(d, head.mean, head.whiten)
     return d.astype(np.float32)
+
+
+def whiten(x: np.ndarray, mean: np.ndarray, proj: np.ndarray) -> np.ndarray:
+    """Whitened unit descriptors, x [D] or [N, D]: l2n(proj (x - mean)) (`training.whitening` fits it)."""
+    return l2n((np.asarray(x, np.float32) - mean) @ proj.T)
 
 
 def pyramid_dim(parts: list[dict]) -> int:

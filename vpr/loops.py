@@ -74,26 +74,24 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
     c = merge_conf(default_conf, conf, "loops")
     if c.verifier not in VERIFIERS:
         raise ConfigError(f"unknown loop verifier {c.verifier!r}; valid: {{{','.join(VERIFIERS)}}}")
+    # the thresholds' defaults depend on the sequence length, so it is checked first
+    for key, low in (("window", 0), ("shortlist", 1), ("stride", 1), ("sequence", 1), ("contrast", 0)):
+        _check_int(c, key, low)
     if c.min_inliers is None:
         c.min_inliers = (MIN_INLIERS if c.sequence == 1 else MIN_INLIERS_SEQUENCE)[c.verifier]
-    if c.min_similarity is None and isinstance(c.sequence, int) and c.sequence > 1:
+    _check_int(c, "min_inliers", 1)
+    if c.min_similarity is None and c.sequence > 1:
         c.min_similarity = MIN_SIMILARITY
     ms = c.min_similarity
     if ms is not None and not (isinstance(ms, (int, float)) and not isinstance(ms, bool) and abs(ms) < 1e6):
         raise ConfigError(f"loops min_similarity must be a number, got {ms!r}")
-    keys = (
-        ("window", 0),
-        ("shortlist", 1),
-        ("min_inliers", 1),
-        ("stride", 1),
-        ("sequence", 1),
-        ("contrast", 0),
-    )
-    for key, low in keys:
-        v = getattr(c, key)
-        if not isinstance(v, int) or isinstance(v, bool) or v < low:
-            raise ConfigError(f"loops {key} must be an integer >= {low}, got {v!r}")
     return c
+
+
+def _check_int(c: SimpleNamespace, key: str, low: int) -> None:
+    v = getattr(c, key)
+    if not isinstance(v, int) or isinstance(v, bool) or v < low:
+        raise ConfigError(f"loops {key} must be an integer >= {low}, got {v!r}")
 
 
 @dataclass

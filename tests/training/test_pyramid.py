@@ -94,11 +94,10 @@ def test_fine_tuning_improves_recall_on_places_it_never_saw(cities, tuned, tmp_p
 def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned):
     from safetensors.torch import load_file
 
-    from training import whitening
     from training.cells import encoder_for
     from training.pyramid import PyramidHead
     from vpr.images import read_image
-    from vpr.learned import LearnedEncoder
+    from vpr.learned import LearnedEncoder, whiten
 
     run, model = tuned
     ds = load_dataset(cities[1])
@@ -109,7 +108,7 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
     cells = [plain.cells(img) for img in images]
     expected = head([torch.from_numpy(np.stack([c[i] for c in cells])) for i in range(3)]).detach().numpy()
     with np.load(run / "whitening.npz") as z:  # the run's whitening, kept (the test above)
-        expected = whitening.apply(expected, z["mean"], z["proj"])
+        expected = whiten(expected, z["mean"], z["proj"])
     np.testing.assert_allclose(LearnedEncoder(model)(images), expected, atol=1e-5)
     assert not np.allclose(plain(images), expected, atol=1e-3)  # the head changed the descriptor
 

@@ -5,7 +5,7 @@ import pytest
 
 from training import whitening
 from vpr.errors import ConfigError
-from vpr.learned import Head, decode_head, encode_head, pool_cells
+from vpr.learned import Head, decode_head, encode_head, pool_cells, whiten
 
 
 def _seasons(rng, places: int, dim: int = 48):
@@ -31,7 +31,7 @@ def test_whitening_fitted_on_training_pairs_raises_recall_on_other_places():
     before = _r1(summer[held], winter[held])
     for mean, proj in fits.values():
         assert proj.shape == (48, 48) and mean.shape == (48,)  # every dimension kept
-        db, q = whitening.apply(summer[held], mean, proj), whitening.apply(winter[held], mean, proj)
+        db, q = whiten(summer[held], mean, proj), whiten(winter[held], mean, proj)
         np.testing.assert_allclose(np.linalg.norm(db, axis=1), 1.0, atol=1e-5)
         assert _r1(db, q) >= before + 0.15, (_r1(db, q), before)
 

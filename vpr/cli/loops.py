@@ -200,12 +200,9 @@ def judge(args, trav, cands, conf, limits) -> None:
         return
     truth = revisits(trav.images, how, args.radius, args.tolerance)
     pr = precision_recall(cands, truth, limits, conf.sequence)
-    if conf.sequence > 1:
-        floor = -float("inf") if conf.min_similarity is None else conf.min_similarity
-        here = at_threshold(pr["curve"], floor, "min_similarity")
-        rule = f">= {conf.min_inliers} inliers" + (
-            f", sequence similarity >= {conf.min_similarity:g}" if conf.min_similarity is not None else ""
-        )
+    if conf.sequence > 1:  # loops_conf gives sequences a similarity floor
+        here = at_threshold(pr["curve"], conf.min_similarity, "min_similarity")
+        rule = f">= {conf.min_inliers} inliers, sequence similarity >= {conf.min_similarity:g}"
     else:
         here = at_threshold(pr["curve"], conf.min_inliers)
         rule = f">= {conf.min_inliers} inliers"
