@@ -25,7 +25,8 @@ from tqdm import tqdm
 from vpr.features.xfeat import mutual_matches
 from vpr.images import read_image
 from vpr.index import Index
-from vpr.retrieval import PairCache, Retriever
+from vpr.rerank import PairCache
+from vpr.retrieval import Retriever
 from vpr.tiebreak import RANSAC, head_similarities, near_ties, pick
 from vpr.verify import ransac
 

@@ -45,7 +45,8 @@ from vpr.images import read_image
 from vpr.index import Index, build, store
 from vpr.index.write import version_manifest
 from vpr.options import default_conf
-from vpr.retrieval import PairCache, Retriever
+from vpr.rerank import PairCache
+from vpr.retrieval import Retriever
 from vpr.search import stored
 from vpr.vlad import l2n
 

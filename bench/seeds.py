@@ -20,7 +20,8 @@ from tqdm import tqdm
 
 from vpr.images import read_image
 from vpr.index import Index
-from vpr.retrieval import PairCache, Retriever
+from vpr.rerank import PairCache
+from vpr.retrieval import Retriever
 from vpr.tiebreak import confirmed, pick, seeded_inliers
 
 from . import results

@@ -8,7 +8,8 @@ from vpr.datasets import load_dataset
 from vpr.datasets.base import ground_truth
 from vpr.images import read_image
 from vpr.index import Index
-from vpr.retrieval import PairCache, Retriever
+from vpr.rerank import PairCache
+from vpr.retrieval import Retriever
 
 N = 12  # queries
 # near-ties at the top of every query, and a decisive rule no verification reaches: the tie-break runs

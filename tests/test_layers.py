@@ -16,6 +16,7 @@ LAYERS = {
     "vpr.index": 1,
     "vpr.retrieval": 2,
     "vpr.rerank": 2,
+    "vpr.shortlist": 2,
     "vpr.tiebreak": 2,
     "vpr.sequence": 2,
     "vpr.loops": 2,  # loop closures: the tie-break's matching over a traverse's features
@@ -137,6 +138,10 @@ TESTED_THROUGH = {
     "vpr.index.vocabulary": "tests/index/test_build.py",
     "vpr.index.xfeat": "tests/test_tiebreak.py",
     "vpr.index.describe": "tests/test_retrieval.py",
+    "vpr.shortlist": "tests/test_retrieval.py",  # the shortlist stage: fusion, depth, methods
+    "vpr.card": "tests/test_model_files.py",  # every field of a model card, refused in one line
+    "vpr.index.wal": "tests/index/test_live.py",  # the log's records, marks and torn tails
+    "vpr.cli.outputs": "tests/cli/test_query.py",  # --csv, --pairs, --geojson
     "vpr.index.additions": "tests/service/routers/test_images.py",
     "vpr.index.write": "tests/index/test_build.py",
     "vpr.models": "tests/training/test_xfeat_export.py",

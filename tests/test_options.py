@@ -119,6 +119,11 @@ def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way
         "ratio": 1.2,
         "overlap": True,
     }
+    # the manifest's renames are the overrides' (config.canonical): a recorded query section that weighs
+    # the learned stream by its old name reads the new one, as a call's options would
+    named = {**a, "query": {**a["query"], "fusion": {**a["query"]["fusion"], "weights": {"netvlad": 0.7}}}}
+    assert config.upgrade(named)["query"]["fusion"]["weights"] == {"learned": 0.7}
+    assert config.upgrade(a) == a  # a current manifest reads as written
 
 
 def test_a_calls_options_change_its_query_only(city_index, city):

@@ -129,7 +129,7 @@ def test_bad_tiebreak_options_are_refused_by_name(bad):
 
 
 def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_the_budget(city_index, city):
-    from vpr.retrieval import PairCache
+    from vpr.rerank import PairCache, matches_of
     from vpr.tiebreak import learned_spread
 
     with Index.load(city_index) as index:
@@ -141,7 +141,7 @@ def test_break_ties_as_a_whole_reads_the_spread_without_the_prior_and_keeps_to_t
         prior = r.shortlist(qf, "fused", 50, prior=(row["lat"], row["lon"], 30.0))
         assert prior.learned_spread is None  # prior-filtered similarities never scale the margin
         # a budget already spent: nothing is matched and the order stands
-        matches = r._matches(plain.positions, plain.scores)
+        matches = matches_of(index, plain.positions, plain.scores)
         before = [m.pos for m in matches]
         cache = PairCache()
         ms = break_ties(index, qf, matches, r.options.tiebreak, cache, plain.learned_spread, 0.0)
@@ -171,7 +171,7 @@ def test_xfeat_mutual_matches_equal_a_brute_force_reference():
 def test_the_query_xfeat_started_beside_verification_changes_nothing_but_when(city_index, city):
     """With near-ties in the retrieval order, the query's XFeat starts before verification (overlap): the
     answer is the one the sequential order gives, and no extraction outlives the query, decisive or not."""
-    from vpr.retrieval import PairCache
+    from vpr.rerank import PairCache
 
     with Index.load(city_index) as index:
         r = Retriever(index)

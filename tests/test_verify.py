@@ -187,14 +187,14 @@ def test_small_sets_matched_in_one_product_get_each_pair_s_own_matches():
 def test_a_shortlist_of_small_sets_verifies_as_pair_by_pair(city_index, city, monkeypatch):
     """Retriever.verify matches the whole shortlist in one product when it is small (SMALL_PRODUCT):
     the same matches and inliers, candidate by candidate, as one pair at a time."""
-    import vpr.retrieval
+    import vpr.rerank
 
     retriever = Retriever(Index.load(city_index), {"verification": {"mode": "descriptors"}})
     qf, _ = retriever.encode(read_gray(load_dataset(city).queries[3].path))
     positions = np.arange(20)
-    monkeypatch.setattr(vpr.retrieval, "SMALL_PRODUCT", 0)
+    monkeypatch.setattr(vpr.rerank, "SMALL_PRODUCT", 0)
     alone, _ = retriever.verify(qf, positions)
-    monkeypatch.setattr(vpr.retrieval, "SMALL_PRODUCT", 10**9)
+    monkeypatch.setattr(vpr.rerank, "SMALL_PRODUCT", 10**9)
     together, _ = retriever.verify(qf, positions)
     assert [v.num_inliers for v in together] == [v.num_inliers for v in alone]
     assert all(np.array_equal(a.matches, b.matches) for a, b in zip(alone, together))

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vpr.card import card_input, read_meta
 from vpr.errors import ConfigError
-from vpr.learned import LearnedEncoder, card_input, read_meta
+from vpr.learned import LearnedEncoder
 from vpr.log import logger
 
 from .onnx_file import write_onnx

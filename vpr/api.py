@@ -32,8 +32,9 @@ from .index import Index as _LoadedIndex
 from .index import additions, store, writer_lock
 from .index import build as _build
 from .rerank import Estimate, Match  # noqa: F401 - the types of an answer, re-exported by vpr.__all__
-from .retrieval import SHORTLIST, TOP_K, QueryResult, Retriever, supported_methods
+from .retrieval import SHORTLIST, TOP_K, QueryResult, Retriever
 from .serialize import result_to_dict
+from .shortlist import supported_methods
 
 Result = QueryResult
 ImageInput = str | Path | bytes | np.ndarray

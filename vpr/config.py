@@ -75,31 +75,25 @@ LEGACY_FEATURES = {"rootsift": {"contrast_threshold": 0.02, "first_octave": -1}}
 
 
 def upgrade(conf: dict) -> dict:
-    """An index manifest's configuration with the options older versions did not record filled in
-    with the values those versions used, so their queries are extracted the way the index was, and the
-    sections renamed since (global -> learned; tiebreak -> xfeat and query.tiebreak) read the new way."""
-    legacy = LEGACY_FEATURES.get(conf["features"]["name"], {})
-    # before the learned descriptor was a default, an index had one only when built with --netvlad
-    learned = conf.get("learned", conf.get("global", {"enabled": False, "colour": False}))
-    # before the learned descriptor had its own faiss options, VLAD's built its index too
-    learned = {"factory": conf["vlad"]["factory"], "nprobe": conf["vlad"]["nprobe"], **learned}
-    learned.setdefault("kinds", ["learned"])  # before vpr.kinds, the one learned kind
-    # before the tie-break, an index had no XFeat features
-    old = conf.get("tiebreak", {**DEFAULT["xfeat"], "enabled": False})
-    # (no max_upsample: those versions extracted at long_side whatever the images' size)
-    xfeat = conf.get("xfeat", {k: old.get(k, v) for k, v in DEFAULT["xfeat"].items() if k != "max_upsample"})
-    query = conf.get("query", DEFAULT["query"])
-    if "query" not in conf and "candidates" in old:  # the tie-break's rule was recorded with its features
-        rule = {k: old[k] for k in ("candidates", "margin_sigma", "min_inliers")}
-        query = registry.merge(query, {"tiebreak": rule}, "query")
-    rest = {k: v for k, v in conf.items() if k not in ("global", "tiebreak")}
-    return {
-        **rest,
-        "features": {**legacy, **conf["features"]},
-        "learned": learned,
-        "xfeat": xfeat,
-        "query": query,
-    }
+    """An index manifest's configuration read the way this version reads it: the sections renamed since
+    through `canonical`, the one table of renames that a call's overrides go through too (global ->
+    learned; tiebreak -> xfeat and query.tiebreak), then the options older versions did not record filled
+    in with the values those versions used, so their queries are extracted the way the index was."""
+    out = canonical(conf)
+    out["features"] = {**LEGACY_FEATURES.get(conf["features"]["name"], {}), **out["features"]}
+    # before the learned descriptor was a default, an index had one only when built with --netvlad;
+    # before it had its own faiss options, VLAD's built its index too; before vpr.kinds, the one kind
+    learned = out.get("learned", {"enabled": False, "colour": False})
+    vlad = out["vlad"]
+    out["learned"] = {"factory": vlad["factory"], "nprobe": vlad["nprobe"], "kinds": ["learned"], **learned}
+    if "xfeat" not in conf:
+        # what an old tiebreak section recorded of the extraction, else no XFeat features (before the
+        # tie-break); no max_upsample: those versions extracted at long_side whatever the images' size
+        recorded = out.get("xfeat", {"enabled": False})
+        out["xfeat"] = {k: recorded.get(k, v) for k, v in DEFAULT["xfeat"].items() if k != "max_upsample"}
+    if "query" not in conf:  # before the query options were recorded: today's, with an old tie-break's rule
+        out["query"] = registry.merge(DEFAULT["query"], out.get("query", {}), "query")
+    return out
 
 
 def canonical(overrides: dict | None) -> dict:

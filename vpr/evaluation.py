@@ -28,8 +28,10 @@ from .metrics import (
     recall_at_full_precision,
     recall_at_n,
 )
-from .retrieval import SHORTLIST, PairCache, Retriever, method_name, supported_methods, verified_matches
+from .rerank import PairCache, verified_matches
+from .retrieval import SHORTLIST, Retriever
 from .sequence import rank_sequences, sequence_kind
+from .shortlist import method_name, supported_methods
 
 STAGE_NAMES = ("exact", "ann", "rerank")
 

@@ -215,7 +215,7 @@ def break_ties(
 ) -> float:
     """Reorder matches (retrieval order, no decisive verification) in place by the tie-break; sets each
     matched candidate's `xfeat_inliers`. conf: the query's tie-break options (query.tiebreak). cache: the
-    query's retrieval.PairCache (its XFeat inliers and the query's XFeat features, extracted once, maybe
+    query's rerank.PairCache (its XFeat inliers and the query's XFeat features, extracted once, maybe
     started ahead); spread: the learned similarities' spread when the shortlist had it; budget_ms: what is
     left of the query's verification budget. Returns the milliseconds spent (query extraction included)."""
     t0 = time.perf_counter()

@@ -8,9 +8,10 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, File, Form, HTTPException, UploadFile
 
 from vpr.options import MAX_DEPTH, depth
-from vpr.retrieval import METHOD_ALIASES, METHODS, SHORTLIST, TOP_K
+from vpr.retrieval import SHORTLIST, TOP_K
 from vpr.search import PRIOR_RADIUS_M
 from vpr.serialize import result_to_dict
+from vpr.shortlist import METHOD_ALIASES, METHODS
 
 from ..deps import StateDep, read_upload
 from ..schemas import QueryOut, errors

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 
-from vpr.retrieval import supported_methods
+from vpr.shortlist import supported_methods
 
 from ..deps import StateDep
 from ..schemas import IndexOut, errors

@@ -1,4 +1,5 @@
-"""vpr.index.live: the write-ahead log (checksums, torn tails, sequence numbers across compaction)."""
+"""vpr.index.live and vpr.index.wal: the write-ahead log (checksums, torn tails, sequence numbers across
+compaction) and its replay."""
 
 import json
 import re
@@ -12,7 +13,7 @@ from vpr.errors import VprIndexError
 from vpr.images import read_image
 from vpr.index import Index
 from vpr.index.compact import main as compact
-from vpr.index.live import encode_record, parse_record
+from vpr.index.wal import encode_record, parse_record
 from vpr.retrieval import Retriever
 
 
@@ -308,7 +309,7 @@ def test_an_addition_that_cannot_be_logged_leaves_no_file_and_no_state(index_cop
     """vpr.index.writer: its features are written first, the log line last; a failing log line (a full
     disk) removes the features again, and nothing was applied in memory or handed an id for good."""
     from vpr.errors import StorageError
-    from vpr.index.live import LiveLog
+    from vpr.index.wal import LiveLog
 
     img = read_image(load_dataset(city).queries[0].path)
     with Index.load(index_copy) as index:

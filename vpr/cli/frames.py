@@ -49,8 +49,8 @@ def check_args(args) -> None:
 
 def answer_sequence(args, index, retriever, source: Path) -> list[tuple[str, dict]]:
     """(frame name, answer) per frame, printed as they come (one JSON object per line with --json)."""
-    from ..retrieval import method_name
     from ..sequence import SequenceMatcher, answer_frame
+    from ..shortlist import method_name
 
     method = method_name(args.method)
     kind = method if method in index.kinds else None

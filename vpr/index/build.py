@@ -23,11 +23,12 @@ from ..parallel import make_engine
 from ..vlad import PCAWhitening
 from . import store
 from .extract import encode_all, extract_features, work_dir, work_key
-from .live import LiveLog, writer_lock
+from .live import writer_lock
 from .models import global_models, xfeat_options
 from .record import ExtractionFailure, ImageFeatures
 from .scene import attach as attach_scene
 from .vocabulary import load_vocabulary, train_codebooks
+from .wal import LiveLog
 from .write import Models, image_rows, search_vectors, version_manifest, write_version
 
 

@@ -23,11 +23,12 @@ from ..log import logger
 from ..search import Prior, SearchView
 from . import store
 from .idmap import IdMap
-from .live import LiveLog, LiveSegment
+from .live import LiveSegment
 from .record import ImageFeatures
 from .rwlock import RWLock
 from .searcher import Searcher
 from .version import Version
+from .wal import LiveLog
 from .writer import Writer
 
 

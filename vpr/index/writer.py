@@ -1,7 +1,7 @@
 """Durable changes to a loaded index: what is written, in which order, and the ids handed out.
 
 An addition's uploaded bytes and features are written and fsync'd first, then its log line; only then
-is it applied in memory and acknowledged (vpr.index.live has the log's guarantees). A removal is one
+is it applied in memory and acknowledged (vpr.index.wal has the log's guarantees). A removal is one
 log line. The writer never applies anything itself: it returns the logged operation, which the index
 applies under its lock (`Index._apply`).
 """
@@ -11,8 +11,9 @@ from __future__ import annotations
 from ..errors import StorageError, VprIndexError
 from ..log import logger
 from .idmap import IdMap
-from .live import LiveLog, LiveSegment
+from .live import LiveSegment
 from .record import ImageFeatures
+from .wal import LiveLog
 
 
 class Writer:
