@@ -3,10 +3,12 @@
 The default descriptor (ImageNet EfficientNet-Lite0, a spatial GeM pyramid over three of its stages,
 `vpr.models.DEFAULT_MODEL`) stays as it is; what is learned is one linear map per pyramid part
 (C x C, initialised as the identity, so epoch 0 *is* the untrained default), applied to each cell's GeM
-vector before its L2 normalisation (`vpr.learned.pool_cells`). The network is frozen, so each image's
-cell GeMs are computed once, with the same onnxruntime model and preprocessing that indexing uses, and
-cached in the run folder; an epoch is then a few matrix products per training tuple, and CPU training
-takes a minute or two after that extraction.
+vector before its L2 normalisation, and a weight per cell and per part (initialised as 1), which scale the
+normalised cells and the parts (`vpr.learned.pool_cells`): a cell that mostly shows what changes between
+visits (on Nordland, the ground beside the tracks) can count for less than one that shows the place.
+The network is frozen, so each image's cell GeMs are computed once, with the same onnxruntime model
+and preprocessing that indexing uses, and cached in the run folder; an epoch is then a few matrix
+products per training tuple, and CPU training takes a minute or two after that extraction.
 
 Trained with the weakly supervised ranking loss of NetVLAD (`training.loss`): the best potential
 positive by current descriptor distance, hard negatives mined from a descriptor cache refreshed every
@@ -46,7 +48,8 @@ MODEL_NAME = "lite0-gem-pyramid-v1-finetuned"
 
 
 class PyramidHead(nn.Module):
-    """Per-part cell GeMs [B, cells, C] -> unit descriptors [B, D]: vpr.learned.pool_cells in torch."""
+    """Per-part cell GeMs [B, cells, C] -> unit descriptors [B, D]: vpr.learned.pool_cells in torch. The
+    cells' and parts' weights are learned as logits (weight = exp(logit), 1 at initialisation)."""
 
     def __init__(self, parts: list[dict]):
         super().__init__()
@@ -54,17 +57,35 @@ class PyramidHead(nn.Module):
         self.maps = nn.ModuleList(nn.Linear(pt["channels"], pt["channels"], bias=False) for pt in parts)
         for m in self.maps:
             nn.init.eye_(m.weight)
+        self.cell_logits = nn.ParameterList(
+            nn.Parameter(torch.zeros(pt["grid"][0] * pt["grid"][1])) for pt in parts
+        )
+        self.part_logits = nn.Parameter(torch.zeros(len(parts)))
         self.scales = [math.sqrt(pt["weight"]) for pt in parts]
 
     def forward(self, cells: list[torch.Tensor]) -> torch.Tensor:
         pieces = []
-        for x, lin, scale in zip(cells, self.maps, self.scales):
-            y = F.normalize(lin(x), p=2, dim=-1).flatten(1)
-            pieces.append(scale * F.normalize(y, p=2, dim=1))
+        for i, (x, lin, scale) in enumerate(zip(cells, self.maps, self.scales)):
+            y = F.normalize(lin(x), p=2, dim=-1) * torch.exp(self.cell_logits[i])[:, None]
+            part = scale * torch.exp(self.part_logits[i])
+            pieces.append(part * F.normalize(y.flatten(1), p=2, dim=1))
         return F.normalize(torch.cat(pieces, 1), p=2, dim=1)
+
+    def load_state_dict(self, state: dict, strict: bool = True):
+        """A checkpoint; one of a version before the cells' weights were learned has none: all 1."""
+        state = dict(state)
+        for i, logits in enumerate(self.cell_logits):
+            state.setdefault(f"cell_logits.{i}", torch.zeros_like(logits))
+        state.setdefault("part_logits", torch.zeros_like(self.part_logits))
+        return super().load_state_dict(state, strict)
 
     def matrices(self) -> list[np.ndarray]:
         return [m.weight.detach().cpu().numpy().astype(np.float32) for m in self.maps]
+
+    def weights(self) -> tuple[list[np.ndarray], np.ndarray]:
+        """(each part's cell weights [cells], the parts' weights [parts]), as vpr.learned.Head holds them."""
+        cells = [torch.exp(w).detach().cpu().numpy().astype(np.float32) for w in self.cell_logits]
+        return cells, torch.exp(self.part_logits).detach().cpu().numpy().astype(np.float32)
 
 
 class PyramidRun(Checkpointed):
@@ -266,11 +287,12 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     refuse_worse(run_dir, state, force)
     head = PyramidHead(DEFAULT_MODEL["parts"])
     load_weights(head, run_dir / "best.safetensors")
-    learned = Head(head.matrices())
+    cells, parts = head.weights()
+    learned = Head(head.matrices(), cell_weights=cells, part_weights=parts)
     white = state.get("whitening") or {}
     if white.get("kept"):
         with np.load(run_dir / "whitening.npz", allow_pickle=False) as z:
-            learned = Head(learned.maps, z["mean"], z["proj"])
+            learned = Head(learned.maps, z["mean"], z["proj"], cells, parts)
     provenance = {
         "training_set": record["dataset"],
         "training_images": len(record["trained_on"]),

@@ -111,6 +111,13 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
         expected = whiten(expected, z["mean"], z["proj"])
     np.testing.assert_allclose(LearnedEncoder(model)(images), expected, atol=1e-5)
     assert not np.allclose(plain(images), expected, atol=1e-3)  # the head changed the descriptor
+    # the cells' and parts' weights were learned (moved from 1), so the match above covers them too
+    cell_weights, part_weights = head.weights()
+    assert max(float(np.abs(w - 1).max()) for w in [*cell_weights, part_weights]) > 1e-3
+    # a checkpoint of a version before they were learned loads, with every weight 1
+    older = PyramidHead(plain.parts)
+    older.load_state_dict({k: v for k, v in head.state_dict().items() if "logits" not in k})
+    assert all(np.array_equal(w, np.ones_like(w)) for w in [*older.weights()[0], older.weights()[1]])
 
 
 def test_resume_continues_from_the_last_epoch_without_extracting_again(cities, tmp_path, capsys):

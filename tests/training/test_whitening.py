@@ -1,4 +1,5 @@
-"""training.whitening: the learned whitening discounts what varies between matching descriptors."""
+"""training.whitening: the learned whitening discounts what varies between matching descriptors; the head
+that carries it (and the cells' weights) through the model file."""
 
 import numpy as np
 import pytest
@@ -52,3 +53,29 @@ def test_a_head_with_its_whitening_round_trips_through_the_model_file(tmp_path):
     wrong = Head(head.maps, head.mean, np.eye(5, dtype=np.float32))
     with pytest.raises(ConfigError, match=r"m.onnx: a whitening of shape \(6,\) and \(5, 5\) for a 6-d"):
         decode_head(encode_head(wrong), parts, tmp_path / "m.onnx")
+
+
+def test_cell_weights_round_trip_and_a_cell_weighed_zero_counts_for_nothing(tmp_path):
+    parts = [{"grid": [1, 2], "channels": 3, "weight": 1.0}, {"grid": [1, 1], "channels": 2, "weight": 2.0}]
+    rng = np.random.default_rng(2)
+    maps = [np.eye(3, dtype=np.float32), np.eye(2, dtype=np.float32)]
+    head = Head(
+        maps,
+        cell_weights=[np.array([1.0, 1e-9], np.float32), np.ones(1, np.float32)],
+        part_weights=np.array([1.0, 2**-0.5], np.float32),
+    )
+    back = decode_head(encode_head(head), parts, tmp_path / "m.onnx")
+    np.testing.assert_array_equal(back.part_weights, head.part_weights)
+    a = [rng.random((2, 3)).astype(np.float32), rng.random((1, 2)).astype(np.float32)]
+    b = [np.stack([a[0][0], rng.random(3).astype(np.float32)]), a[1]]  # the second cell changed alone
+    np.testing.assert_allclose(pool_cells(a, parts, back), pool_cells(b, parts, back), atol=1e-6)
+    assert not np.allclose(pool_cells(a, parts), pool_cells(b, parts), atol=1e-3)  # it counted before
+    # learned weights 1 and 1/sqrt(2) on the parts' sqrt(weight) 1 and sqrt(2): equal shares of the descriptor
+    d = pool_cells(a, parts, back)
+    assert np.linalg.norm(d[:6]) == pytest.approx(np.linalg.norm(d[6:]), rel=1e-5)
+    wrong = Head(maps, cell_weights=[np.ones(3, np.float32), np.ones(1, np.float32)], part_weights=np.ones(2))
+    with pytest.raises(ConfigError, match=r"m.onnx: cell and part weights of shapes \(3,\), \(1,\), \(2,\)"):
+        decode_head(encode_head(wrong), parts, tmp_path / "m.onnx")
+    negative = Head(maps, cell_weights=[np.array([1.0, -1.0]), np.ones(1)], part_weights=np.ones(2))
+    with pytest.raises(ConfigError, match="m.onnx: a cell or part weight that is not a positive number"):
+        decode_head(encode_head(negative), parts, tmp_path / "m.onnx")
