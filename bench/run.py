@@ -6,6 +6,7 @@ ann:   faiss IVF-PQ at N synthetic VLAD-like vectors: bytes/vector, latency, rec
 uploads: peak memory of a live `vpr serve` under 32 concurrent 40-Mpx PNG uploads.
 training: the fine-tuned default and a NetVLAD head vs the untrained default on held-out places.
 quality: R@1/R@5 of every method and stage on the real sets in ../shared/data, beside a naive baseline.
+scales: the default learned descriptor with its input at other longer sides, and at two at once.
 sweep: the tuning tables (tie-break margin, fusion weights) on the cached quality indexes, no rebuild.
 estimators: the tie-break's MAGSAC++ against cheaper estimators on the same XFeat matches: ms, R@1.
 pose: 6-DoF pose queries: sacre_coeur leave-one-out after vpr sfm, a synthetic city's true poses.
@@ -409,6 +410,13 @@ def _add_real_set_parsers(sub) -> None:
         "and queries swapped (a check against tuning to the four sets)",
     )
     p = sub.add_parser(
+        "scales",
+        help="the learned descriptor alone at other input sizes and at two at once, on the real sets",
+    )
+    _data_arg(p)
+    p.add_argument("--sides", default="224,320,480,640", help="longer sides in px (default 224,320,480,640)")
+    _results_arg(p)
+    p = sub.add_parser(
         "sweep",
         help="the README's tuning tables (tie-break margin, fusion weights) on the cached quality indexes",
     )
@@ -489,6 +497,7 @@ MODULES = {
     "compaction": ("compaction", "bench_compaction", False),
     "local-features": ("local_features", "bench_local_features", False),
     "quality": ("quality", "bench_quality", False),
+    "scales": ("scales", "bench_scales", False),
     "sweep": ("sweep", "bench_sweep", False),
     "estimators": ("estimators", "bench_estimators", False),
     "seeds": ("seeds", "bench_seeds", False),
