@@ -26,7 +26,7 @@ from vpr import config
 from vpr.datasets import load_dataset
 from vpr.index import Index, build
 
-from .run import _city
+from .speed import _city
 
 
 def _rss_mb(pid: int) -> float:

@@ -30,8 +30,8 @@ from vpr.index.compact import main as compact
 from vpr.index.record import ImageFeatures
 from vpr.retrieval import Retriever
 
-from .run import _city, _pcts
 from .scale_sim import CONF, simulate
+from .speed import _city, _pcts
 
 SEED = 100
 

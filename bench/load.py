@@ -28,7 +28,8 @@ import numpy as np
 from service.process import Server
 
 from .results import cpu_calibration
-from .run import _data_arg, query_paths
+from .run import _data_arg
+from .speed import query_paths
 
 
 def cpu_seconds(pid: int) -> float:

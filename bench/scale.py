@@ -68,7 +68,7 @@ def sizing(bytes_per_image: dict[str, float], images_per_s_per_core: float) -> d
 
 
 def bench_scale(args) -> dict:
-    from .run import _city
+    from .speed import _city
 
     city = _city(args.places, args.seed, Path(args.work))
     ds = load_dataset(city)

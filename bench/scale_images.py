@@ -137,7 +137,7 @@ def _serve_and_query(idx: Path, queries, n_queries: int, ready_s: float = 60.0) 
 
 
 def bench_scale_images(args) -> dict:
-    from .run import _city
+    from .speed import _city
 
     work = Path(args.work)
     city = load_dataset(_city(*CITY, work))

@@ -50,8 +50,8 @@ from vpr.retrieval import Retriever
 from vpr.search import stored
 from vpr.vlad import l2n
 
-from .run import _city, _pcts
 from .scale_images import CITY, POOL, _distractors, _manifest, _serve_and_query, hit
+from .speed import _city, _pcts
 
 REAL_DISTRACTORS = 2000
 REDRAWN_WORDS = 0.2

@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from bench.run import bench_query
+from bench.speed import bench_query
 
 
 @pytest.mark.parametrize(

@@ -22,6 +22,7 @@ LAYERS = {
     "vpr.loops": 2,  # loop closures: the tie-break's matching over a traverse's features
     "vpr.traverse": 2,
     "vpr.sfm": 2,  # structure from motion: the indexer's features, retrieval pairs, pycolmap's mapper
+    "vpr.sfm_geo": 2,
     "vpr.evaluation": 2,
     "vpr.holdout": 2,
     "vpr.report": 2,
@@ -120,6 +121,7 @@ TESTED_THROUGH = {
     "vpr.cli.frames": "tests/test_sequence.py",
     "vpr.traverse": "tests/cli/test_loops.py",  # the frames and features of `vpr loops`
     "vpr.sfm": "tests/cli/test_sfm.py",
+    "vpr.sfm_geo": "tests/cli/test_sfm.py",  # geo-registration and health of a mapped model
     "vpr.colmap": "tests/test_pose.py",  # reading and writing COLMAP models
     "vpr.index.scene": "tests/test_pose.py",  # a model-backed index's poses and 3D points
     "vpr.cli.synth": "tests/datasets/test_synth.py",
@@ -140,6 +142,7 @@ TESTED_THROUGH = {
     "vpr.index.describe": "tests/test_retrieval.py",
     "vpr.shortlist": "tests/test_retrieval.py",  # the shortlist stage: fusion, depth, methods
     "vpr.card": "tests/test_model_files.py",  # every field of a model card, refused in one line
+    "vpr.head": "tests/training/test_whitening.py",  # the trained head through the model file
     "vpr.index.wal": "tests/index/test_live.py",  # the log's records, marks and torn tails
     "vpr.cli.outputs": "tests/cli/test_query.py",  # --csv, --pairs, --geojson
     "vpr.index.additions": "tests/service/routers/test_images.py",

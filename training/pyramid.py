@@ -33,7 +33,7 @@ from torch import nn
 from tqdm import tqdm
 
 from vpr.datasets import Dataset
-from vpr.learned import whiten
+from vpr.head import whiten
 from vpr.log import logger
 
 from . import whitening
@@ -83,7 +83,7 @@ class PyramidHead(nn.Module):
         return [m.weight.detach().cpu().numpy().astype(np.float32) for m in self.maps]
 
     def weights(self) -> tuple[list[np.ndarray], np.ndarray]:
-        """(each part's cell weights [cells], the parts' weights [parts]), as vpr.learned.Head holds them."""
+        """(each part's cell weights [cells], the parts' weights [parts]), as vpr.head.Head holds them."""
         cells = [torch.exp(w).detach().cpu().numpy().astype(np.float32) for w in self.cell_logits]
         return cells, torch.exp(self.part_logits).detach().cpu().numpy().astype(np.float32)
 
@@ -278,7 +278,7 @@ def export(run_dir: Path, out: Path, force: bool = False) -> Path:
     unless force."""
     import onnx
 
-    from vpr.learned import HEAD_KEY, Head, encode_head
+    from vpr.head import HEAD_KEY, Head, encode_head
     from vpr.models import DEFAULT_MODEL, default_model
 
     record = run_file(run_dir, "run.json", "conf", "head")

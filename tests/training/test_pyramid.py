@@ -96,8 +96,9 @@ def test_the_onnx_model_with_its_head_gives_the_torch_descriptors(cities, tuned)
 
     from training.cells import encoder_for
     from training.pyramid import PyramidHead
+    from vpr.head import whiten
     from vpr.images import read_image
-    from vpr.learned import LearnedEncoder, whiten
+    from vpr.learned import LearnedEncoder
 
     run, model = tuned
     ds = load_dataset(cities[1])

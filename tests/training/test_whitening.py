@@ -6,7 +6,8 @@ import pytest
 
 from training import whitening
 from vpr.errors import ConfigError
-from vpr.learned import Head, decode_head, encode_head, pool_cells, whiten
+from vpr.head import Head, decode_head, encode_head, whiten
+from vpr.learned import pool_cells
 
 
 def _seasons(rng, places: int, dim: int = 48):
