@@ -73,7 +73,7 @@ def bench_scales(args) -> dict:
     for ds, radius in sets.values():
         rows[ds.name], costs[ds.name] = scales_set(ds, radius, sides, pairs)
     cols = [column(s) for s in sides] + [f"{a} + {b}" for a, b in pairs]
-    shown = [n for n in costs if n.startswith(("fordham_places", "nordland_dev (2nd"))]
+    shown = [n for n in costs if n in ("fordham_places", "nordland_dev (2nd half)")]
     per = "; ".join(f"{s} px: " + " / ".join(f"{costs[n][s]:.0f}" for n in shown) for s in sides)
     legend = (
         "`learned` alone, exact search, the database and the queries at each longer side (A + B: both "
