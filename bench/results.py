@@ -105,7 +105,16 @@ def save(name: str, table: dict, about: dict | None = None, folder: Path = RESUL
     """Write NAME.json (table: {"columns": [...], "rows": {row: {column: cell}}}, and about: what was run)
     and NAME.md (render's table) under folder; returns the JSON's path."""
     folder.mkdir(parents=True, exist_ok=True)
-    record = {
+    made = record(name, table, about)
+    path = folder / f"{name}.json"
+    path.write_text(json.dumps(made, indent=1) + "\n")
+    (folder / f"{name}.md").write_text(render(made) + "\n")
+    return path
+
+
+def record(name: str, table: dict, about: dict | None = None) -> dict:
+    """A results record of a bench's table: what ran it (commit, date, machine) and what was run."""
+    return {
         "bench": name,
         "commit": commit(),
         "date": time.strftime("%Y-%m-%d"),
@@ -113,10 +122,6 @@ def save(name: str, table: dict, about: dict | None = None, folder: Path = RESUL
         **(about or {}),
         **table,
     }
-    path = folder / f"{name}.json"
-    path.write_text(json.dumps(record, indent=1) + "\n")
-    (folder / f"{name}.md").write_text(render(record) + "\n")
-    return path
 
 
 def render(record: dict) -> str:

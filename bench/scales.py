@@ -26,9 +26,8 @@ SIDES = (224, 320, 480, 640)
 PAIRS = ((224, 320), (320, 480), (320, 640))
 
 
-def describe_at(images: list[np.ndarray], side: int, colour: bool) -> tuple[np.ndarray, float]:
+def describe_at(enc: LearnedEncoder, images: list[np.ndarray], side: int) -> tuple[np.ndarray, float]:
     """(unit descriptors of images at a longer side, the network's ms per image)."""
-    enc = LearnedEncoder(default_model(), colour=colour)
     enc.long_side = side
     t0 = time.perf_counter()
     out = enc(images)
@@ -42,11 +41,11 @@ def scales_set(ds, radius_m: float, sides, pairs) -> tuple[dict, dict]:
     colour = not grey_database(ds.database)
     db = [read_image(im.path) for im in ds.database]
     qs = [read_image(ds.queries[i].path) for i in asked]
+    enc = LearnedEncoder(default_model(), colour=colour)  # one session, its side changed per run
     found, ms = {}, {}
     for side in tqdm(sides, desc=ds.name, unit="side"):
-        (xdb, db_ms), (xq, q_ms) = describe_at(db, side, colour), describe_at(qs, side, colour)
-        found[side] = (xdb, xq)
-        ms[side] = (db_ms * len(db) + q_ms * len(qs)) / (len(db) + len(qs))
+        both, ms[side] = describe_at(enc, db + qs, side)
+        found[side] = (both[: len(db)], both[len(db) :])
 
     def cell(xdb: np.ndarray, xq: np.ndarray) -> dict:
         top = np.argmax(xq @ xdb.T, axis=1)
@@ -77,21 +76,13 @@ def bench_scales(args) -> dict:
     per = "; ".join(f"{s} px: " + " / ".join(f"{costs[n][s]:.0f}" for n in shown) for s in sides)
     legend = (
         "`learned` alone, exact search, the database and the queries at each longer side (A + B: both "
-        f"sides, the two descriptors summed). The network's ms per image ({' / '.join(shown)}, batches of "
-        f"8 on every core): {per}. "
+        f"sides, the two descriptors summed). The network's ms per image ({' / '.join(shown)}, one image a "
+        f"run on every core): {per}. "
     )
     table = {"columns": cols, "rows": rows, "legend": legend}
-    print(
-        results.render(
-            {
-                **table,
-                "machine": results.machine(),
-                "commit": results.commit(),
-                "bench": "scales",
-                "date": time.strftime("%Y-%m-%d"),
-            }
-        )
-    )
     if getattr(args, "results", None):
-        print(f"wrote {results.save(args.results, table)}")
+        path = results.save(args.results, table)
+        print(path.with_suffix(".md").read_text() + f"wrote {path}")
+    else:
+        print(results.render(results.record("scales", table)))
     return rows
