@@ -40,7 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import geo
-from .errors import ConfigError
+from .errors import ConfigError, is_int
 from .registry import merge_conf
 from .tiebreak import xfeat_inliers
 from .verify import verify_conf, verify_pair
@@ -90,7 +90,7 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
 
 def _check_int(c: SimpleNamespace, key: str, low: int) -> None:
     v = getattr(c, key)
-    if not isinstance(v, int) or isinstance(v, bool) or v < low:
+    if not is_int(v, low):
         raise ConfigError(f"loops {key} must be an integer >= {low}, got {v!r}")
 
 
