@@ -2,11 +2,12 @@
 the cached indexes of `bench.run quality` (built once if missing).
 
 Each query is re-ranked once by the product; where the tie-break ran, its near-ties' XFeat matches are
-kept and the decision is made again under 5 seeds (RANSAC on the matches in the order each seed draws;
-seed 0 is the product's own order), by three rules: one fit decides (`fits 1, ratio 1`, the rule before),
-a promotion must hold in 2 more fits (`fits 3`, vpr.tiebreak.confirmed), and the product's: in each of
-the 3 with more than 1.2 times the top-1's inliers. A query flips when
-its 5 decisions are not all the same. Per set and rule: flips, promotions, R@1 at seed 0 with its 95%
+kept and the decision is made again under 5 seeds (the matches in the order each seed draws; seed 0 is
+the product's own order), by three rules: RANSAC, one fit decides (`ransac: fits 1, ratio 1`, the rule
+of two versions ago); RANSAC, a promotion must hold in 3 fits, in each with more than 1.2 times the
+top-1's inliers (`ransac: fits 3, ratio 1.2`, the rule before); the product's, the matches that agree on
+one displacement, more than 1.2 times the top-1's (vpr.tiebreak.consistent_mask). A query flips when its
+5 decisions are not all the same. Per set and rule: flips, promotions, R@1 at seed 0 with its 95%
 interval, and R@1's range over the seeds."""
 
 from __future__ import annotations
@@ -22,27 +23,35 @@ from vpr.images import read_image
 from vpr.index import Index
 from vpr.rerank import PairCache
 from vpr.retrieval import Retriever
-from vpr.tiebreak import confirmed, pick, seeded_inliers
+from vpr.tiebreak import confirmed, consistent_mask, pick, seeded_inliers
 
 from . import results
 from .estimators import near_tie_pairs
 from .sweep import cached_sets, truth
 
 SEEDS = 5
-RULES = {
-    "fits 1, ratio 1 (before)": (1, 1.0),
-    "fits 3, ratio 1": (3, 1.0),
-    "fits 3, ratio 1.2 (default)": (3, 1.2),
+RULES = {  # name: (evidence, fits, ratio)
+    "ransac: fits 1, ratio 1": ("ransac", 1, 1.0),
+    "ransac: fits 3, ratio 1.2 (before)": ("ransac", 3, 1.2),
+    "displacement, ratio 1.2 (default)": ("displacement", 1, 1.2),
 }
 
 
-def decide(pairs: dict, ties: np.ndarray, fits: int, ratio: float, min_inliers: int, base: int) -> int:
-    """The candidate index the tie-break puts first (0: the order stands) with the fits of base seed
-    base * fits (+ 1, ...); pairs: candidate index -> (query pts, other pts)."""
+def decide(
+    pairs: dict, ties: np.ndarray, rule: tuple, min_inliers: int, base: int, window_px: float = 0.0
+) -> int:
+    """The candidate index the tie-break puts first (0: the order stands) under rule (evidence, fits,
+    ratio), with the fits of base seed base * fits (+ 1, ...); pairs: candidate index -> (query pts, other
+    pts); window_px: the displacement's box."""
+    evidence, fits, ratio = rule
 
     def fit(i: int, seed: int) -> int:
         p0, p1 = pairs[i]
-        return seeded_inliers(p0, p1, np.stack([np.arange(len(p0))] * 2, axis=1), seed)
+        matches = np.stack([np.arange(len(p0))] * 2, axis=1)
+        if evidence == "ransac":
+            return seeded_inliers(p0, p1, matches, seed)
+        order = np.random.default_rng(seed).permutation(len(p0)) if seed else slice(None)
+        return int(consistent_mask(p0, p1, matches[order], window_px).sum())
 
     seed = base * fits
     inliers = np.zeros(max(ties.tolist()) + 1, np.int64)
@@ -79,14 +88,17 @@ def seeds_set(index: Index, ds, radius_m: float, limit: int | None) -> dict:
         order = [SimpleNamespace(pos=int(p)) for p in found.positions]
         ties, fitted = near_tie_pairs(index, qf, cache.query_xfeat, order, conf, found.learned_spread)
         pairs = {i: (p0, p1) for i, (p0, p1, _) in zip(ties.tolist(), fitted)}
-        for rule, (fits, ratio) in RULES.items():
+        window = conf["window"] * index.xfeat.options["long_side"]
+        for rule, spec in RULES.items():
             picks = [
-                order[decide(pairs, ties, fits, ratio, conf["min_inliers"], s)].pos for s in range(SEEDS)
+                order[decide(pairs, ties, spec, conf["min_inliers"], s, window)].pos for s in range(SEEDS)
             ]
             flips[rule] += int(len(set(picks)) > 1)
             promoted[rule] += int(picks[0] != order[0].pos)
             right[rule] += np.array([int(ids[p] in good) for p in picks])
-            if (fits, ratio) == (conf["fits"], conf["ratio"]):
+            if spec[0] == conf["evidence"] and (
+                spec[0] != "ransac" or spec[1:] == (conf["fits"], conf["ratio"])
+            ):
                 replay_wrong += int(picks[0] != top)
     return {
         "queries": n,
@@ -135,7 +147,7 @@ def as_results(rows: dict) -> dict:
                 f"{100 * lo:.1f}-{100 * hi:.1f}",
             ]
             out[f"{name}: {rule}"] = dict(zip(cols, cells))
-    legend = "A query flips when its 5 decisions (RANSAC on the matches in 5 orders) are not all the same. "
+    legend = "A query flips when its 5 decisions (the matches in 5 orders) are not all the same. "
     return {"columns": cols, "rows": out, "legend": legend}
 
 

@@ -115,7 +115,9 @@ def test_query_options_enter_no_extraction_key_and_old_sections_read_the_new_way
         "candidates": 4,
         "margin_sigma": 0.75,
         "min_inliers": 12,
-        "fits": 3,  # what the old rule did not record: today's defaults
+        "evidence": "displacement",  # what the old rule did not record: today's defaults
+        "window": 0.05,
+        "fits": 3,
         "ratio": 1.2,
         "overlap": True,
     }

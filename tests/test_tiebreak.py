@@ -9,8 +9,19 @@ from vpr.datasets import load_dataset
 from vpr.images import read_image
 from vpr.index import Index, additions
 from vpr.index.compact import main as compact
+from vpr.options import default_conf
 from vpr.retrieval import Retriever
-from vpr.tiebreak import break_ties, confirmed, near_ties, pick, tie_break, xfeat_inliers
+from vpr.tiebreak import (
+    break_ties,
+    confirmed,
+    consistent_mask,
+    evidence_count,
+    evidence_matches,
+    near_ties,
+    pick,
+    tie_break,
+    xfeat_inliers,
+)
 
 
 def test_near_ties_are_within_the_margin_of_the_first():
@@ -59,6 +70,46 @@ def test_a_fit_under_another_seed_draws_other_samples_of_the_same_matches(city_i
         assert max(counts) - min(counts) <= 0.2 * max(counts)
 
 
+def test_the_displacement_evidence_counts_the_matches_that_move_together_in_any_order():
+    """consistent_mask: the matches within window / 2 (x and y) of the displacement most of them share;
+    a permutation of the matches permutes the mask and nothing else (no sampling, no seed)."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 640, (300, 2))
+    b = rng.uniform(0, 640, (300, 2))  # 300 unrelated matches ...
+    b[:120] = a[:120] + [40.0, -12.0] + rng.uniform(-7.9, 7.9, (120, 2))  # ... of which 120 move together
+    b[120] = a[120] + [40.0 + 16.5, -12.0]  # just outside a 16-px box around the shift, from its centre
+    matches = np.stack([np.arange(300)] * 2, axis=1)
+    mask = consistent_mask(a, b, matches, 32.0)
+    assert mask[:120].all() and mask.sum() <= 125  # a few of the unrelated may fall in the box by chance
+    for seed in range(5):
+        p = np.random.default_rng(seed).permutation(300)
+        assert np.array_equal(consistent_mask(a, b, matches[p], 32.0), mask[p])
+    assert consistent_mask(a, b, matches[:0], 32.0).shape == (0,)
+    # two equal clusters: the one chosen does not follow the input order either
+    c = a.copy()
+    c[:50], c[50:100] = a[:50] + 100, a[50:100] - 100
+    tied = np.stack([np.arange(100)] * 2, axis=1)
+    first = consistent_mask(a, c, tied, 8.0)
+    assert first.sum() == 50 and np.array_equal(consistent_mask(a, c, tied[::-1], 8.0), first[::-1])
+
+
+def test_the_displacement_evidence_tells_the_same_place_from_another_whatever_the_order(city_index, city):
+    with Index.load(city_index) as index:
+        query, same, far = _city_features(index, city)
+        count = evidence_count(default_conf["tiebreak"], index.xfeat.options["long_side"])
+        right, wrong = count(query, index.xfeat_features(same)), count(query, index.xfeat_features(far))
+        assert right >= 12 and right > 2 * wrong
+        kq, dq = query
+        p = np.random.default_rng(1).permutation(len(kq))
+        assert count((kq[p], dq[p]), index.xfeat_features(same)) == right  # the query's keypoints reordered
+        matches, counted = evidence_matches(
+            query, index.xfeat_features(same), default_conf["tiebreak"], index.xfeat.options["long_side"]
+        )
+        assert counted.sum() == right and len(matches) == len(counted)
+        # evidence `ransac` (the rule before) is RANSAC's inliers, which fits re-asks
+        assert evidence_count({**default_conf["tiebreak"], "evidence": "ransac"}, 640) is None
+
+
 def _city_features(index, city):
     """(XFeat features of a query, position of its place's database image, of a place far from it)."""
     q = load_dataset(city).queries[0]
@@ -82,14 +133,20 @@ def test_index_stores_xfeat_features_and_its_model(city_index):
         }
 
 
-def test_geometry_promotes_a_near_tie_but_never_a_clearly_worse_candidate(city_index, city):
+@pytest.mark.parametrize("evidence", ["displacement", "ransac"])
+def test_geometry_promotes_a_near_tie_but_never_a_clearly_worse_candidate(city_index, city, evidence):
     with Index.load(city_index) as index:
         query, same, other = _city_features(index, city)
         positions = np.array([other, same])
-        res = tie_break(lambda: query, positions, np.array([0.90, 0.899]), 0.01, index.xfeat_features)
+        count = evidence_count({**default_conf["tiebreak"], "evidence": evidence}, 640)
+        res = tie_break(
+            lambda: query, positions, np.array([0.90, 0.899]), 0.01, index.xfeat_features, count=count
+        )
         assert res.moved == 1
         assert res.inliers[same] >= 12 and res.inliers[same] > 2 * res.inliers[other]
-        far = tie_break(lambda: query, positions, np.array([0.90, 0.85]), 0.01, index.xfeat_features)
+        far = tie_break(
+            lambda: query, positions, np.array([0.90, 0.85]), 0.01, index.xfeat_features, count=count
+        )
         assert far.moved is None and far.inliers == {}  # beyond the margin: not even matched
 
 
@@ -117,7 +174,10 @@ def test_without_the_learned_descriptor_there_is_no_tie_break(classic_index):
     assert overrides(args)["xfeat"] == {"enabled": False}
 
 
-@pytest.mark.parametrize("bad", [{"margin_sigma": -1}, {"candidates": 1}, {"enabled": "yes"}])
+@pytest.mark.parametrize(
+    "bad",
+    [{"margin_sigma": -1}, {"candidates": 1}, {"enabled": "yes"}, {"evidence": "hough"}, {"window": 0}],
+)
 def test_bad_tiebreak_options_are_refused_by_name(bad):
     from vpr import config, options
     from vpr.errors import ConfigError

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 from . import kinds
-from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule
+from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule, one_of_rule
 from .pose import default_conf as pose_default
 from .registry import merge
 from .verify import default_conf as verify_default
@@ -57,14 +57,18 @@ default_conf = {
     # overlap: the tie-break's work (the query's XFeat, the near-ties' inliers) starts beside verification
     # when the retrieval order has near-ties, on the core that verification (one thread) leaves idle: the
     # same answers, near-tie queries 3-22% sooner, and no work wasted on the real sets (README, "Benchmarks")
-    # fits, ratio: a promotion must hold in this many RANSAC fits of the two pairs, in each with more than
-    # ratio times the top-1's inliers (fits 1 and ratio 1: one fit decides, as before; README, "Retrieval
-    # methods": 5 seeds flipped 280 of Nordland's 712 decisions then, 86 now, at the same R@1)
+    # evidence: a near-tie's count of XFeat matches that agree on one displacement (in a box of side window
+    # times the XFeat images' longer side; no sampling: no seed changes a decision), or `ransac`, MAGSAC's
+    # inliers, where a promotion must also hold in `fits` fits (README, "Retrieval methods": 5 seeds changed
+    # 134 of Nordland's 687 decisions that way, the displacement none, at a higher R@1 on every set); ratio:
+    # a promotion needs more than ratio times the top-1's count
     "tiebreak": {
         "enabled": True,
         "candidates": 5,
         "margin_sigma": 1.0,
         "min_inliers": 12,
+        "evidence": "displacement",
+        "window": 0.05,
         "fits": 3,
         "ratio": 1.2,
         "overlap": True,
@@ -88,6 +92,8 @@ RULES = {
     "tiebreak.candidates": int_rule(2, 50),
     "tiebreak.margin_sigma": number_rule(0, 100),
     "tiebreak.min_inliers": int_rule(1, 100_000),
+    "tiebreak.evidence": one_of_rule(("displacement", "ransac")),
+    "tiebreak.window": number_rule(0, 1, open_lo=True, closed_hi=True),
     "tiebreak.fits": int_rule(1, 20),
     "tiebreak.ratio": number_rule(1, 100, closed_hi=True),
     "pose.candidates": int_rule(1, 50),

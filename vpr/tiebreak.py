@@ -5,14 +5,18 @@ Neighbouring places of one street or corridor, and one place across day and nigh
 similarities within a fraction of their spread; RootSIFT rarely verifies across those changes, XFeat
 (Potje et al., CVPR 2024) does. Among the first `candidates` of the retrieval order, those whose learned
 similarity is within `margin_sigma` standard deviations (of the similarities of the learned top 100) of
-the top-1's are near-ties; the near-tie with the most XFeat inliers (MNN matches, MAGSAC fundamental
-matrix at 2 px in 640-px images) becomes the top-1 if it has at least `min_inliers` and more than `ratio`
-times the top-1's, and keeps both in `fits - 1` more fits of the two pairs (RANSAC on the matches in other
-orders, i.e. other random samples): a promotion that one RANSAC draw makes and another undoes is no
-evidence (README, "Retrieval methods": 5 seeds flipped 280 of 712 Nordland decisions with one fit and no
-ratio). A candidate the
-learned descriptor clearly ranks lower is never promoted: XFeat also fits tens of inliers on unrelated
-pairs of repeated structure (README, "Quality")."""
+the top-1's are near-ties; the near-tie with the most evidence becomes the top-1 if it has at least
+`min_inliers` and more than `ratio` times the top-1's.
+
+The evidence (`evidence`) is, by default, `displacement`: of a pair's XFeat mutual matches, the most that
+agree on one image displacement, within a box of side `window` times the XFeat images' longer side (the
+weak geometric consistency of Jegou et al., ECCV 2008, on translation). It draws no sample, so a decision
+is the same under any order of the matches or any seed; `ransac`, the rule before, counts MAGSAC
+fundamental-matrix inliers (2 px) and asks a promotion to hold in `fits - 1` more fits of the two pairs
+(RANSAC on the matches in other orders): 5 seeds still changed 134 of Nordland's 687 decisions that way,
+the displacement changes none and loses no set's answer (README, "Retrieval methods"). A candidate the
+learned descriptor clearly ranks lower is never promoted: XFeat also matches unrelated pairs of repeated
+structure (README, "Quality")."""
 
 from __future__ import annotations
 
@@ -83,13 +87,15 @@ def tie_break(
     budget_ms: float = float("inf"),
     fits: int = default_conf["tiebreak"]["fits"],
     ratio: float = default_conf["tiebreak"]["ratio"],
+    count: Callable | None = None,
 ) -> TieBreakResult:
     """Decide among positions (the first candidates, retrieval order) with their learned similarities sims
     (sigma: their spread); features(pos) -> (kpts, desc) of a database image; query() -> the query's
     (kpts, desc), asked for only when there are near-ties; known (database position -> inliers) lets
     several shortlists of one query share the matching, and receives what is matched here. Near-ties not
     matched within budget_ms (query extraction included) count 0 inliers; a promotion not confirmed by
-    fits - 1 more fits within it does not happen."""
+    fits - 1 more fits within it does not happen. count(query, other) -> a pair's evidence (evidence_count);
+    None: RANSAC inliers (xfeat_inliers), the only evidence that fits re-asks."""
     ties = near_ties(np.asarray(sims, float), sigma, margin_sigma)
     if len(ties) < 2:
         return TieBreakResult(None, {})
@@ -100,7 +106,7 @@ def tie_break(
     def match(p: int) -> int | None:
         if (time.perf_counter() - t0) * 1e3 > budget_ms:
             return None  # out of time: this near-tie is not matched (and not remembered)
-        return xfeat_inliers(q, features(p))
+        return (count or xfeat_inliers)(q, features(p))
 
     todo = list(dict.fromkeys(int(positions[i]) for i in ties.tolist() if int(positions[i]) not in known))
     # side by side, one near-tie a core: MAGSAC is single-threaded and releases the GIL
@@ -111,7 +117,7 @@ def tie_break(
         inliers[i] = known.get(int(positions[i]), 0)
     seen = {int(positions[i]): int(inliers[i]) for i in ties.tolist() if int(positions[i]) in known}
     moved = pick(inliers, ties, min_inliers, ratio)
-    if moved is not None and fits > 1:
+    if moved is not None and fits > 1 and count is None:
         pairs: dict[int, tuple] = {}  # candidate -> (its keypoints, the matches): matched once, refitted
 
         def refit(i: int, seed: int) -> int:
@@ -132,6 +138,45 @@ def xfeat_inliers(
     """The XFeat inliers of two images' (kpts, desc): mutual nearest neighbours, MAGSAC fundamental; with
     seed > 0 on the matches shuffled by it (RANSAC draws other samples: what vpr.tiebreak.confirmed asks)."""
     return seeded_inliers(query[0], other[0], mutual_matches(query[1], other[1]), seed)
+
+
+def consistent_mask(
+    kpts0: np.ndarray, kpts1: np.ndarray, matches: np.ndarray, window_px: float
+) -> np.ndarray:
+    """Which of matches [M, 2] are the most that agree on one displacement (kpts1 - kpts0): those within
+    window_px / 2 in x and in y of the displacement of the match that has the most such neighbours (the
+    first of equals in a stable order of the displacements, so any order of the matches gives the same
+    set)."""
+    out = np.zeros(len(matches), bool)
+    if not len(matches):
+        return out
+    d = kpts1[matches[:, 1], :2].astype(np.float64) - kpts0[matches[:, 0], :2].astype(np.float64)
+    order = np.lexsort((d[:, 1], d[:, 0]))  # the centre chosen among equals does not follow the input order
+    near = (np.abs(d[order, None, :] - d[None, order, :]) <= window_px / 2).all(2)
+    out[order] = near[int(np.argmax(near.sum(1)))]
+    return out
+
+
+def evidence_count(conf: dict, long_side: float) -> Callable | None:
+    """The tie-break's count(query, other) for its options conf (query.tiebreak) on XFeat images of longer
+    side long_side: the displacement consensus, or None for RANSAC's inliers (evidence `ransac`)."""
+    if conf["evidence"] == "ransac":
+        return None
+    window = float(conf["window"]) * float(long_side)
+
+    def count(query: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray]) -> int:
+        return int(consistent_mask(query[0], other[0], mutual_matches(query[1], other[1]), window).sum())
+
+    return count
+
+
+def evidence_matches(query, other, conf: dict, long_side: float) -> tuple[np.ndarray, np.ndarray]:
+    """(the XFeat mutual matches [M, 2] of two images' (kpts, desc), which of them are the tie-break's
+    evidence under its options conf): what `vpr query --show` draws."""
+    m = mutual_matches(query[1], other[1])
+    if conf["evidence"] == "ransac":
+        return m, ransac(query[0], other[0], m, RANSAC).inliers
+    return m, consistent_mask(query[0], other[0], m, float(conf["window"]) * float(long_side))
 
 
 def seeded_inliers(kpts0: np.ndarray, kpts1: np.ndarray, matches: np.ndarray, seed: int = 0) -> int:
@@ -181,13 +226,14 @@ def start_query_xfeat(index, qf, matches: list, conf: dict, cache, spread: float
     todo = [int(p) for p in dict.fromkeys(positions[ties].tolist()) if int(p) not in cache.xfeat_inliers]
     stop = cache.stop_xfeat = threading.Event()
     extractor, features = index.xfeat.extractor(), index.xfeat_features
+    count = evidence_count(conf, index.xfeat.options["long_side"]) or xfeat_inliers
 
     def ahead() -> tuple[tuple[np.ndarray, np.ndarray], dict[int, int]]:
         q, found = extractor(qf.image), {}
         for p in todo:
             if stop.is_set():
                 break
-            found[p] = xfeat_inliers(q, features(p))
+            found[p] = count(q, features(p))
         return q, found
 
     cache.pending_xfeat = threads().submit(ahead)
@@ -235,6 +281,7 @@ def break_ties(
         budget_ms - (time.perf_counter() - t0) * 1e3,
         conf["fits"],
         conf["ratio"],
+        evidence_count(conf, index.xfeat.options["long_side"]),
     )
     for m in head:
         m.xfeat_inliers = res.inliers.get(m.pos)

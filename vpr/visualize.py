@@ -9,8 +9,8 @@ import numpy as np
 
 from . import geo
 from .errors import VprError
-from .features.xfeat import mutual_matches
 from .images import read_image, resize_max_side
+from .options import default_conf
 
 TILE_H = 320
 
@@ -45,11 +45,12 @@ def draw_result(
     top: int | None = None,
     query_latlon: tuple[float, float] | None = None,
     min_inliers: int = 12,
+    tiebreak: dict | None = None,
 ) -> Path:
     """Write a picture with one row per match (every match answered, at most MAX_ROWS): query | match in
     colour, with the evidence that ranked it drawn as lines: RootSIFT's RANSAC inliers (green when the
-    candidate verified, red below min_inliers), or, for candidates the XFeat tie-break matched, XFeat's
-    inliers (cyan). Labels say rank, id, score, inliers and, when the query's own position is known (its
+    candidate verified, red below min_inliers), or, for candidates the XFeat tie-break matched, the XFeat
+    matches it counted (cyan; tiebreak: the query's tie-break options, default the query defaults'). Labels say rank, id, score, inliers and, when the query's own position is known (its
     GPS or benchmark name), the distance from it."""
     rmax = extractor.conf.resize_max
     qtile, qf = _tile(image, rmax)
@@ -68,6 +69,7 @@ def draw_result(
             query_latlon,
             min_inliers,
             query_xfeat,
+            tiebreak or default_conf["tiebreak"],
         )
         for rank, m in enumerate(shown, 1)
     ]
@@ -93,10 +95,11 @@ def _label(canvas: np.ndarray, text: str, y: int = 8) -> None:
     cv2.putText(canvas, text, (8, y + h), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-def _row(index, m, rank: int, query, qkpts, rmax, query_latlon, min_inliers: int, query_xfeat) -> np.ndarray:
+def _row(
+    index, m, rank: int, query, qkpts, rmax, query_latlon, min_inliers: int, query_xfeat, tiebreak: dict
+) -> np.ndarray:
     """query | match with the evidence that ranked the match drawn as lines, and its label."""
-    from .tiebreak import RANSAC
-    from .verify import ransac
+    from .tiebreak import evidence_matches
 
     qtile, qf, qshape = query
     row = index.row(m.pos)
@@ -109,19 +112,19 @@ def _row(index, m, rank: int, query, qkpts, rmax, query_latlon, min_inliers: int
     off = qtile.shape[1]
     text = f"#{rank} id {m.id} score {m.score:.3f}"
     if m.xfeat_inliers is not None and query_xfeat is not None and dimg is not None:
-        # the tie-break's evidence: XFeat matched again, its RANSAC inliers drawn
+        # the tie-break's evidence: XFeat matched again, the matches it counted drawn
         dk, dd = index.xfeat_features(m.pos)
-        v = ransac(query_xfeat[0], dk, mutual_matches(query_xfeat[1], dd), RANSAC)
+        matches, counted = evidence_matches(query_xfeat, (dk, dd), tiebreak, index.xfeat.options["long_side"])
         (qx, qy), (dx, dy) = (
             _xfeat_scale(qshape, index.xfeat.options["long_side"], off),
             _xfeat_scale(dimg.shape, index.xfeat.options["long_side"], dtile.shape[1]),
         )
-        for (a, b), inl in zip(v.matches, v.inliers):
+        for (a, b), inl in zip(matches, counted):
             if inl:
                 p0 = (int(query_xfeat[0][a, 0] * qx), int(query_xfeat[0][a, 1] * qy))
                 p1 = (int(dk[b, 0] * dx) + off, int(dk[b, 1] * dy))
                 cv2.line(canvas, p0, p1, (255, 220, 0), 1, cv2.LINE_AA)
-        text += f" xfeat inliers {m.xfeat_inliers} (tie-break)"
+        text += f" xfeat {m.xfeat_inliers} (tie-break)"
     else:
         v = m.verification
         # green when the candidate verified (counts for re-ranking), red when RANSAC's inliers are too few

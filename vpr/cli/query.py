@@ -237,6 +237,7 @@ def _show(args, index, retriever, img, res) -> None:
         retriever.index.extractor,
         query_latlon=_known_position(Path(args.image)),
         min_inliers=retriever.verify_conf.min_inliers,
+        tiebreak=retriever.options.tiebreak,
     )
     logger.info("wrote %s", args.show)
 
