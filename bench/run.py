@@ -171,7 +171,8 @@ def _add_real_set_parsers(sub) -> None:
     _replay_args(p)
     sub.add_parser("readme", help="put every bench/results/NAME.md table into the README between its markers")
     p = sub.add_parser(
-        "seeds", help="the tie-break's decisions under 5 seeds (match orders): flips, promotions, R@1, per rule"
+        "seeds",
+        help="the tie-break's decisions under 5 seeds (match orders): flips, promotions, R@1, per rule",
     )
     _replay_args(p)
     _results_arg(p)
