@@ -4,6 +4,10 @@ baseline, on the real sets in ../shared/data that have ground truth, computed in
 Sets (their README says where they come from): fordham_places (day/night phone photos, by place),
 gardens_point_sample (night database, day queries, by place), nordland_dev second half (summer database,
 winter queries, +-1 frame), lund alternate frames (EXIF GPS, 25 m).
+With --city N, also a synthetic city of N places whose queries are rendered with strong appearance change
+(`SynthConfig.appearance` 2.5: night-like gamma, colour casts, blur, noise and occluders; seed 7), one
+database and one query image per place, a query right when it answers its own place (25 m; places are 30 m
+apart).
 Naive baseline: ImageNet EfficientNet-Lite0, global average pooling of its last feature map, exact cosine
 search (torch; the `train` extra).
 """
@@ -28,6 +32,22 @@ from vpr.metrics import recall_at_n
 from . import results
 
 SETS = ("fordham_places", "gardens_point_sample", "nordland_dev", "lund")
+CITY_APPEARANCE, CITY_SEED = 2.5, 7
+
+
+def city_set(work: Path, places: int) -> dict[str, tuple[Dataset, float]]:
+    """{"city": (the --city set, its radius)}, rendered under work once (nothing when places is 0)."""
+    if not places:
+        return {}
+    from vpr.datasets.synth import SynthConfig
+    from vpr.datasets.synth import main as render
+
+    root = work / f"city_{places}_appearance_{CITY_APPEARANCE}"
+    queries = root / "images" / "test" / "queries"
+    if not queries.is_dir() or len(list(queries.glob("*.jpg"))) < places:
+        render(SynthConfig(places=places, seed=CITY_SEED, appearance=CITY_APPEARANCE), root)
+    ds = load_dataset(root)
+    return {"city": (dataclasses.replace(ds, name=f"synthetic city ({places} places, appearance 2.5)"), 25.0)}
 
 
 def dev_sets(data: Path) -> dict[str, tuple[Dataset, float]]:
@@ -113,6 +133,7 @@ def bench_quality(args) -> dict:
         raise SystemExit(f"no dev sets under {data} (expected some of {', '.join(SETS)})")
     if getattr(args, "swapped", False):
         sets.update(swapped_sets(sets))
+    sets.update(city_set(Path(args.work), getattr(args, "city", 0) or 0))
     if getattr(args, "sets", None):
         names = args.sets.split(",")
         unknown = sorted(set(names) - set(sets))

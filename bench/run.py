@@ -114,6 +114,17 @@ def _replay_args(p) -> None:
     _data_arg(p)
     p.add_argument("--limit", type=int, help="the first N queries of each set")
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    _city_arg(p)
+
+
+def _city_arg(p) -> None:
+    p.add_argument(
+        "--city",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also a synthetic city of N places with strong appearance change (rendered once under --work)",
+    )
 
 
 def _results_arg(p) -> None:
@@ -135,6 +146,7 @@ def _add_real_set_parsers(sub) -> None:
         '{"long_side": 480}}\'); use another --work, the cached indexes are not rebuilt for them',
     )
     p.add_argument("--sets", help="comma-separated set names to run (default: all)")
+    _city_arg(p)
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached indexes")
     p.add_argument(
         "--results",
@@ -164,6 +176,7 @@ def _add_real_set_parsers(sub) -> None:
     p.add_argument("--weights", default="0,0.05,0.1,0.2,0.5", help="fusion weights of BoVW and VLAD")
     p.add_argument("--limit", type=int, help="the first N queries of each set")
     p.add_argument("--swapped", action="store_true", help="also the swapped sets of `quality --swapped`")
+    _city_arg(p)
     p = sub.add_parser(
         "estimators",
         help="the tie-break's MAGSAC++ against cheaper estimators: ms a fit, changed decisions, R@1",

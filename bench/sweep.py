@@ -23,7 +23,7 @@ from vpr.images import read_image
 from vpr.index import Index, build
 from vpr.retrieval import PairCache, Retriever
 
-from .quality import dev_sets, swapped_sets
+from .quality import city_set, dev_sets, swapped_sets
 
 MARGINS = (0.25, 0.5, 0.75, 1.0, 1.5)
 WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.5)
@@ -78,6 +78,7 @@ def cached_sets(args) -> Iterator[tuple[str, Index, object, float]]:
         raise SystemExit(f"no dev sets under {data}")
     if args.swapped:
         sets.update(swapped_sets(sets))
+    sets.update(city_set(Path(args.work), getattr(args, "city", 0) or 0))
     for name, (ds, radius) in sets.items():
         idx = Path(args.work) / "quality" / f"{name}.idx"
         if not (idx / "CURRENT").is_file():
