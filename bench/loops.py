@@ -60,7 +60,7 @@ def bench_loops(args) -> dict:
         trav = load_traverse(folder, cache, 1, True, model=model)
         limits = trav.window_limits(window, None)
         truth = revisits(trav.images, truth_kind(trav.images), 25.0, tolerance)
-        for verifier in ("rootsift", "xfeat"):
+        for verifier in ("rootsift", "xfeat-ransac", "xfeat"):
             for length in LENGTHS:
                 conf = loops_conf({"window": window, "verifier": verifier, "sequence": length})
                 cands = detect(trav.learned, trav.features, conf, limits=limits, progress=False)

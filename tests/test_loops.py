@@ -32,7 +32,9 @@ def test_the_window_keeps_the_frames_just_before_out():
 def test_bad_options_fail_by_name():
     with pytest.raises(ConfigError, match=r"loops window must be an integer >= 0, got -1"):
         loops_conf({"window": -1})
-    with pytest.raises(ConfigError, match=r"unknown loop verifier 'orb'; valid: \{rootsift,xfeat\}"):
+    with pytest.raises(
+        ConfigError, match=r"unknown loop verifier 'orb'; valid: \{rootsift,xfeat,xfeat-ransac\}"
+    ):
         loops_conf({"verifier": "orb"})
     with pytest.raises(ConfigError, match="unknown"):
         loops_conf({"windw": 3})
@@ -145,7 +147,10 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
         and loops_conf().min_similarity == 2.0
     )
     assert loops_conf(single).min_similarity is None
-    assert loops_conf().min_inliers == 50 and loops_conf({"verifier": "rootsift"}).min_inliers == 20
+    assert loops_conf().min_inliers == 20 and loops_conf({"verifier": "rootsift"}).min_inliers == 20
+    # XFeat with MAGSAC's inliers (the rule before) keeps its own thresholds
+    assert loops_conf({"verifier": "xfeat-ransac"}).min_inliers == 50
+    assert loops_conf({**single, "verifier": "xfeat-ransac"}).min_inliers == 100
     conf = loops_conf({**single, "window": 1, "shortlist": 2, "min_inliers": 30, "verifier": "xfeat"})
     out = detect(learned, features, conf, progress=False)
     assert [c.match for c in out[:2]] == [None, None]  # nothing outside the window yet
@@ -154,6 +159,9 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     assert not out[2].loop  # frame 2 vs frame 0: unrelated features
     with pytest.raises(ConfigError, match="XFeat features are missing"):
         detect(learned, [feats(None)] * 4, conf, progress=False)
+    # MAGSAC's inliers on the same frames: the same loop (both count the copy's matches)
+    ransac = detect(learned, features, loops_conf({**vars(conf), "verifier": "xfeat-ransac"}), progress=False)
+    assert ransac[3].match == 0 and ransac[3].loop and not ransac[2].loop
     # with sequences the shortlist is verified in the sequence's order and the first that verifies is
     # the loop, not the one with the most inliers: frame 3's best sequence candidate (frame 1, a copy of
     # frame 3's scene with fewer points) verifies, so frame 0's larger count is not looked for

@@ -107,7 +107,8 @@ def register(sub) -> None:
         choices=tuple(MIN_INLIERS),
         default=default_conf["verifier"],
         help="geometric verification: XFeat (default: matches across day/night and seasons, but needs "
-        "more inliers to be sure) or RootSIFT (faster; same light only)",
+        "more inliers to be sure; counts the matches that agree on one displacement), xfeat-ransac (XFeat, "
+        "MAGSAC fundamental-matrix inliers: the rule before) or RootSIFT (faster; same light only)",
     )
     p.add_argument(
         "--radius",
@@ -152,7 +153,8 @@ def run(args) -> None:
         }
     )
     work = args.out.with_name(args.out.stem + ".work")
-    trav = load_traverse(args.frames, work, args.stride, args.verifier == "xfeat", args.workers, args.model)
+    xfeat = args.verifier.startswith("xfeat")
+    trav = load_traverse(args.frames, work, args.stride, xfeat, args.workers, args.model)
     limits = trav.window_limits(conf.window, args.window_s)
     # a video keeps only its every stride-th frame: those are all queries
     query_stride = 1 if trav.video else conf.stride
