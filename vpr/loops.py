@@ -44,16 +44,15 @@ from tqdm import tqdm
 from . import geo
 from .config import DEFAULT
 from .errors import ConfigError, is_int
-from .features.xfeat import mutual_matches
 from .options import default_conf as query_default
 from .registry import merge_conf
-from .tiebreak import consistent_mask, xfeat_inliers
+from .tiebreak import evidence_count, xfeat_inliers
 from .verify import verify_conf, verify_pair
 
 VERIFIERS = ("rootsift", "xfeat", "xfeat-ransac")
-# the displacement's box in a traverse's XFeat images (extracted at the default longer side): the
-# tie-break's fraction of it
-WINDOW_PX = query_default["tiebreak"]["window"] * DEFAULT["xfeat"]["long_side"]
+# the displacement count of the tie-break's default options, on a traverse's XFeat images (extracted at
+# the default longer side)
+DISPLACEMENT = evidence_count(query_default["tiebreak"], DEFAULT["xfeat"]["long_side"])
 # the inliers a single-frame loop needs by default, per verifier: where the synthetic city's route driven
 # twice kept precision 1.0 (unrelated places reached 9 RootSIFT inliers, 87 MAGSAC and 58 displacement
 # XFeat matches; revisits ~300)
@@ -144,11 +143,7 @@ def detect(
     def inliers(q: int, d: int) -> int:
         a, b = features[q], features[d]
         if conf.verifier == "xfeat":
-            return int(
-                consistent_mask(
-                    a.xfeat[0], b.xfeat[0], mutual_matches(a.xfeat[1], b.xfeat[1]), WINDOW_PX
-                ).sum()
-            )
+            return DISPLACEMENT(a.xfeat, b.xfeat)
         if conf.verifier == "xfeat-ransac":
             return xfeat_inliers(a.xfeat, b.xfeat)
         return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # uint8: the 8-bit products

@@ -162,10 +162,9 @@ def evidence_count(conf: dict, long_side: float) -> Callable | None:
     side long_side: the displacement consensus, or None for RANSAC's inliers (evidence `ransac`)."""
     if conf["evidence"] == "ransac":
         return None
-    window = float(conf["window"]) * float(long_side)
 
     def count(query: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray]) -> int:
-        return int(consistent_mask(query[0], other[0], mutual_matches(query[1], other[1]), window).sum())
+        return int(evidence_matches(query, other, conf, long_side)[1].sum())
 
     return count
 
