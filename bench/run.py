@@ -223,6 +223,9 @@ def _add_real_set_parsers(sub) -> None:
     )
     p.add_argument("--places", type=int, default=60, help="places of the synthetic city (default 60)")
     p.add_argument("--workers", type=int, help="processes for extraction (default: all cores)")
+    p = sub.add_parser("sfm", help="vpr sfm on lund and sacre_coeur: each mapper with 5 seeds, against GPS")
+    _data_arg(p)
+    _results_arg(p)
     p = sub.add_parser("sequence", help="sequence matching R@1 against L on nordland_dev, with a plot")
     _data_arg(p)
     p.add_argument("--lengths", default="1,2,5,10,20", help="sequence lengths (default 1,2,5,10,20)")
@@ -245,6 +248,7 @@ MODULES = {
     "training": ("training", "bench_training", False),
     "sequence": ("sequence", "bench_sequence", False),
     "pose": ("pose", "bench_pose", False),
+    "sfm": ("sfm", "bench_sfm", False),
     "products": ("products", "bench_products", False),
     "live": ("live", "bench_live", False),
     "compaction": ("compaction", "bench_compaction", False),

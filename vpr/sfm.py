@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,11 +16,11 @@ import numpy as np
 from tqdm import tqdm
 
 from . import config
-from .colmap import feature_scale, require_pycolmap, to_colmap
+from .colmap import require_pycolmap
 from .errors import ConfigError, DatasetError
 from .log import logger
-from .pose import exif_focal_px
 from .sfm_check import Health
+from .sfm_db import quiet_glog, write_database
 from .sfm_geo import geo_register, gps_enu, model_health
 from .verify import default_conf as verify_default
 from .verify import match_mnn_ratio
@@ -35,10 +34,19 @@ PRESET = "accurate"
 # of `accurate` finds its points where its keypoints coincide with the model's
 DENSE = {"resize_max": 1024, "max_keypoints": 8000}
 ABOUT = "vpr.json"
-# the initial pair's least triangulation angle (degrees; COLMAP's default 16): a walk down a street moves
-# forward, its neighbours see the facades at small angles. On Lund's 29 photos the default kept a model
-# of 23 with 13 cameras collapsed onto one centre (or 5 photos); 6 registers all 29, 3.3 m from GPS
+# how COLMAP maps the verified pairs: `global` (GLOMAP: rotation averaging, then global positioning and
+# bundle adjustment) or `incremental` (one photo at a time from an initial pair). On Lund's forward walk
+# (29 photos, 180 m) the incremental mapper's model changes with its seed (2 to 29 photos registered, a
+# stretch collapsed or 130-160 m off GPS in every one-camera model), the global one gives the walk for
+# every seed (29 of 29, 3.4 m from GPS at the median); Sacre Coeur's 10 photos: 10 of 10 either way
+MAPPERS = ("global", "incremental")
+MAPPER = "global"
+# the initial pair's least triangulation angle for the incremental mapper (degrees; COLMAP's default
+# 16): a walk down a street moves forward, its neighbours see the facades at small angles
 INIT_MIN_TRI_ANGLE = 6.0
+# the inliers a pair's two-view geometry needs to count (COLMAP's default 15): on Lund, pairs 100-180 m
+# apart verify with 16-30 chance inliers, and they put a photo 160 m from its place in the global model
+MIN_INLIERS = 30
 ATTEMPTS = 5  # mapping runs (seeds) at most, until one is healthy and WHOLE
 WHOLE = 0.9  # of the photos registered
 
@@ -53,6 +61,7 @@ class SfmResult:
     reprojection_px: float
     health: Health | None = None  # the model against its photos (vpr.sfm_check)
     geo: dict | None = None  # the frame a geo-registered model is in (metres east/north/up of an origin)
+    attempts: list | None = None  # each mapping attempt: seed, registered, points, ok, GPS error, focal
 
 
 def retrieval_pairs(learned: np.ndarray, k: int) -> list[tuple[int, int]]:
@@ -83,6 +92,8 @@ def main(
     min_matches: int = 15,
     image_root: Path | None = None,
     attempts: int = ATTEMPTS,
+    mapper: str = MAPPER,
+    every: bool = False,
 ) -> SfmResult:
     """The model of source's photos in out (COLMAP binary: cameras.bin, images.bin, points3D.bin; the
     matching database in out/database.db; what vpr built it with in out/vpr.json), from the features of
@@ -95,6 +106,8 @@ def main(
     source, out = Path(source), Path(out)
     ds = load_dataset(source)
     images = list(dict.fromkeys([*ds.database, *ds.queries]))
+    if mapper not in MAPPERS:
+        raise ConfigError(f"mapper must be one of {{{','.join(MAPPERS)}}}, not {mapper!r}")
     if len(images) < 2:
         raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
     if image_root is not None and not Path(image_root).is_dir():
@@ -126,6 +139,8 @@ def main(
             names,
             root,
             attempts,
+            mapper,
+            every,
         )
     except BaseException:  # a failed run leaves the output folder as it found it (absent, or empty)
         if made:
@@ -137,7 +152,19 @@ def main(
 
 
 def _build(
-    pycolmap, source, out, preset, pairs_per_image, workers, min_matches, images, names, root, attempts
+    pycolmap,
+    source,
+    out,
+    preset,
+    pairs_per_image,
+    workers,
+    min_matches,
+    images,
+    names,
+    root,
+    attempts,
+    mapper,
+    every,
 ) -> SfmResult:
     """main's work once the output folder is made (main cleans it up when this fails)."""
     from .parallel import threads
@@ -167,22 +194,31 @@ def _build(
     db_path = out / "database.db"
     pairs_file = out / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-    with _quiet_glog(pycolmap):
-        kept, exif = _write_database(
+    with quiet_glog(pycolmap):
+        kept, exif = write_database(
             pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
         )
-        logger.info("COLMAP: geometric verification of %d matched pairs, then incremental mapping", kept)
+        logger.info("COLMAP: geometric verification of %d matched pairs, then %s mapping", kept, mapper)
         verification = pycolmap.TwoViewGeometryOptions()
         verification.ransac.random_seed = 0  # the same input, the same two-view geometries
+        verification.min_num_inliers = MIN_INLIERS
         pycolmap.verify_matches(str(db_path), str(pairs_file), verification)
     kept_images = [images[i] for i in keep]
-    best, geo, health, tried = _map(pycolmap, db_path, root, out, names, kept_images, exif, attempts)
+    best, geo, health, runs = _map(
+        pycolmap, db_path, root, out, names, kept_images, exif, attempts, mapper, every
+    )
     if best is None:
         raise DatasetError(
             f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
         )
     best.write_binary(str(out))
-    about = {"preset": preset or PRESET, "features": features, "images": str(root), "geo": geo}
+    about = {
+        "preset": preset or PRESET,
+        "features": features,
+        "images": str(root),
+        "mapper": mapper,
+        "geo": geo,
+    }
     (out / ABOUT).write_text(json.dumps({**about, "health": health.to_dict()}, indent=1))
     shutil.rmtree(out / "models", ignore_errors=True)
     shutil.rmtree(out / "work", ignore_errors=True)
@@ -195,6 +231,7 @@ def _build(
         best.compute_mean_reprojection_error(),
         health,
         geo,
+        runs,
     )
     logger.info(
         "model in %s: %d of %d photos registered, %d 3D points, mean reprojection error %.2f px%s",
@@ -203,37 +240,52 @@ def _build(
         res.images,
         res.points,
         res.reprojection_px,
-        f" (the best of {tried} mapping attempts)" if tried > 1 else "",
+        f" (the best of {len(runs)} mapping attempts)" if len(runs) > 1 else "",
     )
     for problem in health.problems:
         logger.warning("the model disagrees with its photos: %s", problem)
     return res
 
 
-def _map(pycolmap, db_path, root, out, names, images, exif: np.ndarray, attempts: int):
-    """(model, geo frame, health, attempts made) of COLMAP's incremental mapping, run with another seed
-    while its largest model is not a healthy model of (nearly) every photo, up to attempts times: the
-    mapper's result changes with its seed (on Lund's 29 photos: 29, 19, 6 registered for seeds 0-2),
-    and the check (vpr.sfm_check) tells a good one. The best is kept: healthy first, then the most
-    photos, then the closest to GPS. (None, ...) when no attempt made a model."""
-    best, key, tried = (None, None, None), None, 0
+def _map(pycolmap, db_path, root, out, names, images, exif, attempts: int, mapper: str, every: bool):
+    """(model, geo frame, health, the attempts: a dict each) of COLMAP's mapping (MAPPERS), run with
+    another seed while its largest model is not a healthy model of (nearly) every photo (every: all
+    attempts, the benchmark's repeatability), up to attempts times: the
+    mapper's result can change with its seed (the incremental mapper's on Lund's 29 photos: 29, 19, 6
+    registered for seeds 0-2), and the check (vpr.sfm_check) tells a good one. The best is kept: healthy
+    first, then the most photos, then the closest to GPS. (None, ...) when no attempt made a model."""
+    best, key, runs = (None, None, None), None, []
     enu, frame = gps_enu(images)  # the same for every attempt
     for seed in range(attempts):
-        tried += 1
-        options = pycolmap.IncrementalPipelineOptions()
-        options.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
+        if mapper == "global":
+            options = pycolmap.GlobalPipelineOptions()
+        else:
+            options = pycolmap.IncrementalPipelineOptions()
+            options.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
         options.random_seed = seed
         pycolmap.set_random_seed(seed)
         folder = out / "models" / str(seed)
         folder.mkdir(parents=True, exist_ok=True)
-        with _quiet_glog(pycolmap):
-            models = pycolmap.incremental_mapping(str(db_path), str(root), str(folder), options)
+        run = pycolmap.global_mapping if mapper == "global" else pycolmap.incremental_mapping
+        with quiet_glog(pycolmap):
+            models = run(str(db_path), str(root), str(folder), options)
         if not models:
+            runs.append({"seed": seed, "registered": 0, "ok": False})
             continue
         model = max(models.values(), key=lambda r: r.num_reg_images())
         geo = geo_register(pycolmap, model, names, enu, frame)
         health = model_health(model, names, enu, exif, geo)
         error = (health.gps_error_m or {}).get("median", 0.0)
+        runs.append(
+            {
+                "seed": seed,
+                "registered": model.num_reg_images(),
+                "points": model.num_points3D(),
+                "ok": health.ok,
+                "gps_error_m": health.gps_error_m,
+                "focal_ratio": health.focal_ratio,
+            }
+        )
         this = (health.ok, model.num_reg_images(), -error)
         logger.info(
             "mapping attempt %d: %d of %d photos registered%s; %s",
@@ -245,72 +297,6 @@ def _map(pycolmap, db_path, root, out, names, images, exif: np.ndarray, attempts
         )
         if key is None or this > key:
             best, key = (model, geo, health), this
-        if health.ok and model.num_reg_images() >= WHOLE * len(names):
+        if health.ok and model.num_reg_images() >= WHOLE * len(names) and not every:
             break
-    return (*best, tried)
-
-
-def _write_database(
-    pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
-) -> int:
-    """A COLMAP database of the photos (one camera each, its focal length from EXIF, vpr's reading of it:
-    the 35 mm equivalent first, or COLMAP's prior; upright as vpr decodes them), their keypoints and the pairs' matches; returns the pairs written and each photo's EXIF focal length in pixels (NaN: none)."""
-    pycolmap.set_random_seed(0)
-    pycolmap.Database.open(str(db_path)).close()
-    pycolmap.import_images(str(db_path), str(root), pycolmap.CameraMode.PER_IMAGE, image_names=names)
-    db = pycolmap.Database.open(str(db_path))
-    try:
-        ids, exif_px = {}, np.full(len(names), np.nan)
-        for k, (name, path, f) in enumerate(zip(names, paths, feats)):
-            image = db.read_image_with_name(name)
-            size = _size(path)
-            camera = db.read_camera(image.camera_id)
-            exif = exif_focal_px(path, *size)
-            exif_px[k] = np.nan if exif is None else exif
-            if (camera.width, camera.height) != size or exif is not None:
-                # EXIF-rotated: vpr sees the photo upright; the lens's focal length is the prior
-                camera.width, camera.height = size
-                focal = camera.params[0] if exif is None else exif
-                camera.params = [focal, size[0] / 2, size[1] / 2, *camera.params[3:]]
-                camera.has_prior_focal_length = exif is not None or camera.has_prior_focal_length
-                db.update_camera(camera)
-            db.write_keypoints(
-                image.image_id, to_colmap(f.kpts, feature_scale(size, max_side)).astype(np.float32)
-            )
-            ids[name] = image.image_id
-        kept = 0
-        for (i, j), m in zip(pairs, matches):
-            if len(m) >= min_matches:
-                db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
-                kept += 1
-        return kept, exif_px
-    finally:
-        db.close()
-
-
-def _size(path: Path) -> tuple[int, int]:
-    """(width, height) of a photo as vpr decodes it: upright, after its EXIF orientation (OpenCV's); from
-    its header only."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            (w, h), orientation = im.size, im.getexif().get(274)
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable image ({exc})") from None
-    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
-
-
-@contextmanager
-def _quiet_glog(pycolmap):
-    """COLMAP's mapper logs every step (and warns of each partial model it discards) through glog on
-    stderr; only its errors stay on while it runs, vpr's log says what came out."""
-    logging = getattr(pycolmap, "logging", None)
-    if logging is None:
-        yield
-        return
-    level, logging.minloglevel = logging.minloglevel, 2
-    try:
-        yield
-    finally:
-        logging.minloglevel = level
+    return (*best, runs)

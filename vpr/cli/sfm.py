@@ -10,16 +10,17 @@ from .commands import summary
 
 def register(sub) -> None:
     from ..config import PRESETS
-    from ..sfm import ATTEMPTS, DENSE, PAIRS, PRESET, WHOLE
+    from ..sfm import ATTEMPTS, DENSE, MAPPER, MAPPERS, PAIRS, PRESET, WHOLE
 
     p = sub.add_parser(
         "sfm",
         help=summary("sfm"),
         description="Structure from motion with vpr's own steps: image pairs from the learned descriptor's "
         "retrieval, RootSIFT matches (mutual nearest neighbours + ratio test), then COLMAP's geometric "
-        "verification and incremental mapping (pycolmap, an optional dependency). The model's keypoints are "
+        "verification and global mapping (GLOMAP, in pycolmap, an optional dependency). The model's keypoints are "
         "the index's, so `vpr index PHOTOS --out IDX --sfm MODEL` then `vpr query IDX photo.jpg --pose` "
-        "answers camera poses. Camera intrinsics: one camera per photo, its EXIF focal length the prior (refined). "
+        "answers camera poses. Camera intrinsics: one camera per camera body, focal length and size that the "
+        "photos' EXIF names (one per photo without EXIF), its EXIF focal length the prior (refined). "
         "Geotagged photos: the model is aligned onto their GPS (metres east, north and up of the first one's UTM "
         "position; vpr.json says the frame). Every model is checked against its photos (camera centres that "
         "collapse, GPS that disagrees after alignment, focal lengths far from EXIF) and each disagreement is "
@@ -50,6 +51,14 @@ def register(sub) -> None:
         "--workers", type=positive_int, help="processes for feature extraction (default: all cores)"
     )
     p.add_argument(
+        "--mapper",
+        choices=MAPPERS,
+        default=MAPPER,
+        help="COLMAP's global mapper (GLOMAP: rotations, then positions, of all photos at once; steady on a "
+        "forward walk) or its incremental one (a photo at a time from an initial pair) "
+        f"(default: {MAPPER})",
+    )
+    p.add_argument(
         "--attempts",
         type=positive_int,
         default=ATTEMPTS,
@@ -71,6 +80,7 @@ def run(args) -> None:
         args.workers,
         image_root=root,
         attempts=args.attempts,
+        mapper=args.mapper,
     )
     print(
         f"model {res.model}: {res.registered} of {res.images} photos registered, {res.points} 3D points, "
