@@ -1,8 +1,9 @@
 """`vpr sfm`: a folder of photos becomes a COLMAP sparse model with vpr's own steps, hloc's recipe: image
 pairs from the learned descriptor's retrieval, tentative matches of the indexer's RootSIFT features (mutual
-nearest neighbours + ratio test, vpr.verify), COLMAP's two-view geometric verification and incremental
-mapping (pycolmap). The model's keypoints are vpr's, so `vpr index --sfm` finds a 3D point for every
-triangulated one of them (vpr.index.scene)."""
+nearest neighbours + ratio test, vpr.verify), COLMAP's two-view geometric verification and its global
+(GLOMAP) or incremental mapping (pycolmap), on a database of one camera per EXIF camera (vpr.sfm_db). The
+model's keypoints are vpr's, so `vpr index --sfm` finds a 3D point for every triangulated one of them
+(vpr.index.scene)."""
 
 from __future__ import annotations
 
