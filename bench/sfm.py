@@ -75,7 +75,7 @@ def bench_sfm(args) -> dict:
     legend = (
         f"`vpr sfm` with each mapper, {SEEDS} seeds each (all run). GPS error: camera centres against their "
         "photos' GPS after the similarity alignment, the range over the seeds that aligned; lund's last "
-        "3 photos carry one GPS position (the phone's fix stuck while the walk went on), so 10-15 m at "
+        "3 photos carry one GPS position (the phone's fix stuck while the walk went on), so 10-16 m at "
         "worst is the GPS's. "
     )
     table = {"columns": list(next(iter(rows.values()))), "rows": rows, "legend": legend}

@@ -62,6 +62,14 @@ def test_sfm_bad_inputs(tmp_path, capsys):
     assert cli(["sfm", str(tmp_path / "one"), "--out", str(tmp_path / "full")]) == 2
     err = capsys.readouterr().err
     assert "needs at least 2 photos" in err or "is not empty" in err
+    with pytest.raises(SystemExit):
+        cli(["sfm", str(tmp_path / "one"), "--out", str(tmp_path / "m"), "--mapper", "magic"])
+    assert "invalid choice: 'magic'" in capsys.readouterr().err
+    from vpr.errors import ConfigError
+    from vpr.sfm import main as sfm
+
+    with pytest.raises(ConfigError, match=r"mapper must be one of \{global,incremental\}, not 'magic'"):
+        sfm(tmp_path / "one", tmp_path / "m", mapper="magic")
 
 
 def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, capsys):
@@ -112,3 +120,27 @@ def test_a_manifest_of_photos_elsewhere_needs_and_takes_an_image_root(tmp_path, 
         cli(["sfm", str(manifest), "--out", str(tmp_path / "m"), "--image-root", str(tmp_path / "nope")]) == 2
     )
     assert f"--image-root {tmp_path / 'nope'}: not a folder" in capsys.readouterr().err
+
+
+def test_sfm_maps_a_street_walk_onto_its_gps_with_one_camera(tmp_path, capsys):
+    """Lund's 15 alternate frames (a forward walk down one street, one phone, EXIF GPS in each): every
+    photo is registered, in one shared camera, and the model follows the walk's GPS after alignment
+    (before the global mapper and the shared camera COLMAP registered no model from them)."""
+    import json
+
+    lund = shared("lund")
+    photos = tmp_path / "walk"
+    photos.mkdir()
+    for p in sorted(lund.glob("*.jpg"))[::2]:
+        (photos / p.name).symlink_to(p.resolve())
+    model = tmp_path / "model"
+    assert cli(["sfm", str(photos), "--out", str(model)]) == 0
+    out = capsys.readouterr().out
+    assert "15 of 15 photos registered" in out and "checked against the photos: no disagreement" in out, out
+    about = json.loads((model / "vpr.json").read_text())
+    assert about["mapper"] == "global" and about["geo"]["frame"] == "enu" and about["geo"]["zone"] == "33U"
+    error = about["health"]["gps_error_m"]
+    assert error["median"] < 6.0 and error["max"] < 30.0, error
+    import pycolmap
+
+    assert pycolmap.Reconstruction(str(model)).num_cameras() == 1  # one phone, one camera
