@@ -3,7 +3,8 @@ baseline, on the real sets in ../shared/data that have ground truth, computed in
 
 Sets (their README says where they come from): fordham_places (day/night phone photos, by place),
 gardens_point_sample (night database, day queries, by place), nordland_dev second half (summer database,
-winter queries, +-1 frame), lund alternate frames (EXIF GPS, 25 m).
+winter queries, +-1 frame; also as sequences of 10 frames, the learned descriptor's `sequence` stage),
+lund alternate frames (EXIF GPS, 25 m).
 With --city N, also a synthetic city of N places whose queries are rendered with strong appearance change
 (`SynthConfig.appearance` 2.5: night-like gamma, colour casts, blur, noise and occluders; seed 7), one
 database and one query image per place, a query right when it answers its own place (25 m; places are 30 m
@@ -32,6 +33,9 @@ from vpr.metrics import recall_at_n
 from . import results
 
 SETS = ("fordham_places", "gardens_point_sample", "nordland_dev", "lund")
+# nordland_dev's halves are traverses: their rows also rank each winter frame with the 9 before it
+# (the `sequence` stage of `vpr eval --sequence 10`, the learned descriptor's), a column of its own
+SEQUENCE = 10
 CITY_APPEARANCE, CITY_SEED = 2.5, 7
 
 
@@ -146,7 +150,10 @@ def bench_quality(args) -> dict:
         idx = work / f"{name}.idx"
         if not (idx / "CURRENT").is_file() or args.rebuild:
             build.main(conf, ds, idx, force=args.rebuild)
-        report = evaluate(idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5))
+        sequence = SEQUENCE if name.startswith("nordland_dev") else None
+        report = evaluate(
+            idx, ds, work / f"{name}.eval", radius_m=radius, recall_values=(1, 5), sequence=sequence
+        )
         n = report["num_queries"] - report["num_queries_without_positives"]
         row = {
             f"{r['method']}/{r['stage']}": cell(r["recall"], n)
@@ -155,7 +162,7 @@ def bench_quality(args) -> dict:
         }
         row["naive"] = cell(naive_baseline(ds, radius), n)
         rows[ds.name] = row
-    cols = list(dict.fromkeys(c for row in rows.values() for c in row))
+    cols = list(dict.fromkeys(c for row in rows.values() for c in row if c != "naive")) + ["naive"]
     out = {"columns": cols, "rows": rows}
     name = getattr(args, "results", None)
     if name:

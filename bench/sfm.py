@@ -10,7 +10,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from vpr.sfm import MAPPERS
 from vpr.sfm import main as sfm
 
 from . import results
@@ -66,7 +65,7 @@ def bench_sfm(args) -> dict:
     rows = {}
     for name, folder in photo_sets(Path(args.data), work).items():
         photos = len(list(folder.glob("*.jpg")))
-        for mapper in MAPPERS:
+        for mapper in ("global", "incremental"):
             out = work / "models" / f"{folder.name}_{mapper}"
             shutil.rmtree(out, ignore_errors=True)
             res = sfm(folder, out, attempts=SEEDS, mapper=mapper, every=True)

@@ -36,12 +36,16 @@ PRESET = "accurate"
 DENSE = {"resize_max": 1024, "max_keypoints": 8000}
 ABOUT = "vpr.json"
 # how COLMAP maps the verified pairs: `global` (GLOMAP: rotation averaging, then global positioning and
-# bundle adjustment) or `incremental` (one photo at a time from an initial pair). On Lund's forward walk
-# (29 photos, 180 m) the incremental mapper's model changes with its seed (2 to 29 photos registered, a
-# stretch collapsed or 130-160 m off GPS in every one-camera model), the global one gives the walk for
-# every seed (29 of 29, 3.4 m from GPS at the median); Sacre Coeur's 10 photos: 10 of 10 either way
-MAPPERS = ("global", "incremental")
-MAPPER = "global"
+# bundle adjustment) or `incremental` (one photo at a time from an initial pair); `auto` picks global for
+# geotagged photos (AUTO_GPS of them or more) and incremental otherwise. Measured (bench.run sfm, 5
+# seeds): on Lund's forward walk (29 photos, 180 m) the incremental mapper's models put a stretch 145-160
+# m off GPS for every seed, the global one gives the walk for every seed (3.4 m from GPS at the median);
+# on Sacre Coeur's tourist photos (no GPS, nothing to check a model's shape against) both register all
+# 10, but models of nine of them (bench.run pose) came out wrong by 12 and 133 degrees for 2 of 10 with
+# the global mapper, partial (3 photos, which the check reports) for 1 of 10 with the incremental one
+MAPPERS = ("auto", "global", "incremental")
+MAPPER = "auto"
+AUTO_GPS = 3
 # the initial pair's least triangulation angle for the incremental mapper (degrees; COLMAP's default
 # 16): a walk down a street moves forward, its neighbours see the facades at small angles
 INIT_MIN_TRI_ANGLE = 6.0
@@ -109,6 +113,10 @@ def main(
     images = list(dict.fromkeys([*ds.database, *ds.queries]))
     if mapper not in MAPPERS:
         raise ConfigError(f"mapper must be one of {{{','.join(MAPPERS)}}}, not {mapper!r}")
+    if mapper == "auto":
+        geotagged = sum(im.lat is not None and im.lon is not None for im in images)
+        mapper = "global" if geotagged >= AUTO_GPS else "incremental"
+        logger.info("mapper: %s (%d of the %d photos are geotagged)", mapper, geotagged, len(images))
     if len(images) < 2:
         raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
     if image_root is not None and not Path(image_root).is_dir():

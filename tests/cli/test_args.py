@@ -67,3 +67,18 @@ def test_a_command_line_mistake_is_one_line_and_where_to_look(capsys):
         capsys.readouterr().err.splitlines()[0]
         == "vpr query: error: argument --top-k: 'zero' is not an integer"
     )
+
+
+def test_every_command_shows_its_help(capsys):
+    """Each command's --help renders (argparse expands % in help texts: `vpr sfm --help` once failed on
+    a bare "90%") with its options."""
+    import pytest
+
+    from vpr.cli import main as cli
+    from vpr.cli.commands import COMMANDS
+
+    for command in COMMANDS:
+        with pytest.raises(SystemExit) as done:
+            cli([command, "--help"])
+        text = capsys.readouterr().out
+        assert done.value.code == 0 and f"usage: vpr {command}" in text and "-h, --help" in text, command

@@ -10,14 +10,15 @@ from .commands import summary
 
 def register(sub) -> None:
     from ..config import PRESETS
-    from ..sfm import ATTEMPTS, DENSE, MAPPER, MAPPERS, PAIRS, PRESET, WHOLE
+    from ..sfm import ATTEMPTS, AUTO_GPS, DENSE, MAPPER, MAPPERS, PAIRS, PRESET, WHOLE
 
     p = sub.add_parser(
         "sfm",
         help=summary("sfm"),
         description="Structure from motion with vpr's own steps: image pairs from the learned descriptor's "
         "retrieval, RootSIFT matches (mutual nearest neighbours + ratio test), then COLMAP's geometric "
-        "verification and global mapping (GLOMAP, in pycolmap, an optional dependency). The model's keypoints are "
+        "verification and mapping (pycolmap, an optional dependency: GLOMAP's global mapper for geotagged photos, "
+        "the incremental one otherwise). The model's keypoints are "
         "the index's, so `vpr index PHOTOS --out IDX --sfm MODEL` then `vpr query IDX photo.jpg --pose` "
         "answers camera poses. Camera intrinsics: one camera per camera body, focal length and size that the "
         "photos' EXIF names (one per photo without EXIF), its EXIF focal length the prior (refined). "
@@ -55,7 +56,8 @@ def register(sub) -> None:
         choices=MAPPERS,
         default=MAPPER,
         help="COLMAP's global mapper (GLOMAP: rotations, then positions, of all photos at once; steady on a "
-        "forward walk) or its incremental one (a photo at a time from an initial pair) "
+        "forward walk), its incremental one (a photo at a time from an initial pair), or auto: global when "
+        f"{AUTO_GPS} or more photos are geotagged (their GPS then checks the model), else incremental "
         f"(default: {MAPPER})",
     )
     p.add_argument(
@@ -63,7 +65,7 @@ def register(sub) -> None:
         type=positive_int,
         default=ATTEMPTS,
         help="COLMAP mapping runs at most, each with another seed, until one is healthy and holds "
-        f"{WHOLE:.0%} of the photos; the best is kept (default: {ATTEMPTS})",
+        f"{round(WHOLE * 100)}%% of the photos; the best is kept (default: {ATTEMPTS})",
     )
     p.set_defaults(func=run)
 
