@@ -7,6 +7,9 @@
 - the same, strictly: for each photo a model and an index of the other nine only (`vpr sfm` on nine), the
   photo localized against it, and the nine-photo model aligned to the full one by its nine camera centres
   (a similarity, Umeyama 1991) to compare.
+- lund leave-one-out: the same on Lund's 29 geotagged photos, whose `vpr sfm` model is in metres (errors
+  in metres), with the query's focal length the model's for the same camera (vpr.pose.calibrated) and the
+  EXIF one.
 - a synthetic city rendered with known poses (`vpr synth --sfm`): the index with the database's model, the
   queries' true poses from OUT/sparse_queries: median errors (metres, degrees) and the fractions under
   the (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) thresholds."""
@@ -40,6 +43,8 @@ def bench_pose(args) -> dict:
         out["sacre_coeur_strict"] = _strict_leave_one_out(photos, work / "sacre_coeur", args.workers)
     else:
         print(f"sacre_coeur skipped: {photos} not found")
+    if (Path(args.data) / "lund").is_dir():
+        out["lund"] = _lund(Path(args.data) / "lund", work / "lund")
     out["synth"] = _synth(work / f"city_{args.places}", args.places)
     return out
 
@@ -151,6 +156,57 @@ def _without(full_dir: Path, name: str, out: Path) -> None:
     pycolmap.bundle_adjustment(rec, pycolmap.BundleAdjustmentOptions())
     out.mkdir(parents=True, exist_ok=True)
     rec.write_binary(str(out))
+
+
+def _lund(photos: Path, work: Path) -> dict:
+    """Lund's 29 geotagged photos: `vpr sfm` (geo-registered, metres), an `accurate` index with it, each
+    photo localized with its own image left out, against its pose in the model; the query's focal length
+    the model's own for the camera (vpr.pose.calibrated, the default) and the EXIF one (as before it)."""
+    model_dir = work / "model"
+    if not (model_dir / "images.bin").is_file():
+        sfm(photos, model_dir)
+    model = read_model(model_dir)
+    ds = load_dataset(photos)
+    idx_dir = work / "index"
+    if not (idx_dir / "CURRENT").is_file():
+        build.main(config.resolve("accurate", {}), ds, idx_dir, preset="accurate", sfm=model_dir)
+    rows, out = {}, {}
+    with Index.load(idx_dir) as index:
+        r = Retriever(index)
+        for focal in ("model", "exif"):
+            if focal == "exif":  # as an index without the photos' EXIF focal lengths: no calibration
+                index.scene.exif_focal = np.full(len(index.scene), np.nan)
+            errors = []
+            for im in ds.database:
+                pose, why, _ = _localize(r, im.path, leave_out=im.name)
+                gt = model.images.get(im.name)
+                if gt is None or pose is None:
+                    rows.setdefault(im.name, {})[focal] = why or "not in the model"
+                    continue
+                re = rotation_error_deg(pose.R, gt.R)
+                pe = float(np.linalg.norm(pose.centre - gt.centre))
+                errors.append((re, pe))
+                rows.setdefault(im.name, {})[focal] = (
+                    f"{pose.inliers} / {re:.2f} / {pe:.2f} ({pose.camera.source})"
+                )
+            e = np.array(errors).reshape(-1, 2)
+            out[focal] = {
+                "localized": len(e),
+                "median_m": float(np.median(e[:, 1])) if len(e) else None,
+                "max_m": float(e[:, 1].max()) if len(e) else None,
+                "within_2deg_1m": int(((e[:, 0] < 2) & (e[:, 1] < 1)).sum()),
+            }
+    print(f"\nlund leave-one-out ({len(model.images)} of {len(ds.database)} registered, metres of UTM):")
+    print("| photo | the model's focal: PnP inliers / rotation (deg) / centre (m) | EXIF's focal: the same |")
+    print("|---|---|---|")
+    for name, cells in rows.items():
+        print(f"| {name} | {cells.get('model', '-')} | {cells.get('exif', '-')} |")
+    for focal, o in out.items():
+        print(
+            f"{focal} focal: {o['localized']} localized, centre error median {o['median_m']:.2f} m, max "
+            f"{o['max_m']:.2f} m, {o['within_2deg_1m']} within (2 deg, 1 m)"
+        )
+    return out
 
 
 def _strict_leave_one_out(photos: Path, work: Path, workers=None) -> dict:

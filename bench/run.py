@@ -42,6 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--places", type=int, default=1000, help="places (x2 images indexed, default 1000)")
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--preset", default="default")
+    p.add_argument(
+        "--set",
+        help='JSON build options, as `vpr index --set` takes them (e.g. \'{"learned": {"kinds": ["learned", '
+        '"lite1"]}}\'); the index is then index_N_<hash of the options>',
+    )
     p = sub.add_parser("query", help="per-stage query latency against an index")
     p.add_argument("index")
     p.add_argument(

@@ -3,6 +3,7 @@ image on a synthetic city, per-stage query latency, and faiss IVF-PQ against exa
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from vpr import ann, config, products
-from vpr.cli.args import set_query_options
+from vpr.cli.args import json_option, set_query_options
 from vpr.datasets import load_dataset
 from vpr.datasets.base import Dataset
 from vpr.datasets.synth import SynthConfig
@@ -42,8 +43,10 @@ def bench_index(args) -> dict:
     ds = load_dataset(city)
     # both traverses form the database: 2 images per place
     db = Dataset(ds.name, ds.format, ds.root, ds.database + ds.queries)
-    out = Path(args.work) / f"index_{len(db.database)}"
-    conf = config.resolve(args.preset)
+    given = json_option(getattr(args, "set", None), "--set") or {}
+    tag = "_" + hashlib.sha1(json.dumps(given, sort_keys=True).encode()).hexdigest()[:8] if given else ""
+    out = Path(args.work) / f"index_{len(db.database)}{tag}"
+    conf = config.resolve(args.preset, given)
     # 32 images spread over the database, timed before and after the build: the machine's speed drifts
     # by up to a third within minutes, so one side alone can misjudge the limit by as much
     sample = [im.path for im in db.database[:: max(1, len(db.database) // 32)][:32]]

@@ -56,7 +56,7 @@ class CameraOut(BaseModel):
     width: int
     height: int
     params: list[float]  # fx, fy, cx, cy (COLMAP's PINHOLE, full-image pixels)
-    source: str  # exif, prior, or estimated (the focal length searched from the prior)
+    source: str  # exif, prior, estimated (searched from the prior) or model (the scene model's, same camera)
 
 
 class GeoPositionOut(BaseModel):

@@ -223,3 +223,39 @@ def test_correspondences_without_a_consistent_pose_are_refused(posed_city, monke
         cam = intrinsics(640, 480, None)
         pose, why = pose_mod.localize(index, kpts, None, [0], cam, pose_mod.default_conf)
     assert pose is None and why.startswith("no reliable pose: ") and f"of {n} correspondences" in why, why
+
+
+def test_a_query_from_a_camera_of_the_model_gets_its_refined_focal_length(tmp_path):
+    """A query whose EXIF focal length and aspect are a database camera's is posed with the focal length
+    the model refined for that camera (Lund: 749 px for EXIF's 996), at any size and upright or not;
+    another setting, no EXIF, or an index without the database photos' EXIF keeps the query's camera."""
+    from vpr.index.scene import ImageScene, SceneArrays, write
+    from vpr.pose import Intrinsics, calibrated
+
+    eye, zero = np.eye(3), np.zeros(3)
+    nominal = 996 / 1024  # EXIF's focal length over the longer side
+    scenes = [
+        ImageScene(eye, zero, np.array([749.0, 512, 384, 1024, 768]), np.zeros((2, 3)), nominal),
+        ImageScene(eye, zero, np.array([751.0, 512, 384, 1024, 768]), np.zeros((1, 3)), nominal),
+        ImageScene(eye, zero, np.array([300.0, 320, 240, 640, 480]), np.zeros((1, 3)), np.nan),
+        None,
+    ]
+    write(tmp_path, scenes, [2, 1, 1, 3])
+    offsets = np.array([0, 2, 3, 4, 7])
+    arrays = SceneArrays.load(tmp_path, offsets)
+    assert arrays.get(1).exif_focal == pytest.approx(nominal) and np.isnan(arrays.get(2).exif_focal)
+    exif = Intrinsics(996.0, 512, 384, 1024, 768, "exif")
+    cam = calibrated(exif, arrays)
+    assert cam.source == "model" and cam.f == pytest.approx(750) and (cam.cx, cam.cy) == (512, 384)
+    assert calibrated(Intrinsics(1992.0, 1024, 768, 2048, 1536, "exif"), arrays).f == pytest.approx(1500)
+    upright = calibrated(Intrinsics(996.0, 384, 512, 768, 1024, "exif"), arrays)
+    assert upright.source == "model" and upright.f == pytest.approx(750)
+    for other in (
+        Intrinsics(1494.0, 512, 384, 1024, 768, "exif"),  # zoomed: another setting
+        Intrinsics(996.0, 512, 288, 1024, 576, "exif"),  # 16:9: another crop of the sensor
+        Intrinsics(1228.8, 512, 384, 1024, 768, "prior"),  # no EXIF
+    ):
+        assert calibrated(other, arrays) is other
+    assert calibrated(exif, None) is exif
+    (tmp_path / "exif_focal.npy").unlink()  # an index built before the EXIF focal lengths were kept
+    assert calibrated(exif, SceneArrays.load(tmp_path, offsets)) is exif

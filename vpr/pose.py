@@ -34,7 +34,8 @@ MIN_CORRESPONDENCES = 6
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """A pinhole camera in the full image (COLMAP's pixel convention); source: exif, prior or estimated."""
+    """A pinhole camera in the full image (COLMAP's pixel convention); source: exif, prior, estimated or
+    model (the scene model's focal length of the same camera, vpr.pose.calibrated)."""
 
     f: float
     cx: float
@@ -87,6 +88,21 @@ def intrinsics(
     f = exif_focal_px(data, width, height) if data else None
     source = "exif" if f else "prior"
     return Intrinsics(f or prior * max(width, height), width / 2, height / 2, width, height, source)
+
+
+def calibrated(camera: Intrinsics, scene) -> Intrinsics:
+    """camera with the model's focal length when its EXIF one is a database camera's (scene: the index's
+    vpr.index.scene.SceneArrays): `vpr sfm` refined that camera's focal length on every photo it took,
+    which a forward walk can move far from the lens's nominal one (Lund: 749 px for EXIF's 996), and a pose
+    computed with the nominal one is off along the view by as much (10 m there). source `model`; camera
+    unchanged otherwise."""
+    if camera.source != "exif" or scene is None:
+        return camera
+    long_side = max(camera.width, camera.height)
+    found = scene.calibrated_focal(camera.f / long_side, long_side / min(camera.width, camera.height))
+    if found is None:
+        return camera
+    return Intrinsics(found * long_side, camera.cx, camera.cy, camera.width, camera.height, "model")
 
 
 @dataclass

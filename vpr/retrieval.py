@@ -21,7 +21,7 @@ from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.describe import QueryFeatures, describe
 from .options import QueryOptions, resolve
-from .pose import Pose, intrinsics, localize
+from .pose import Pose, calibrated, intrinsics, localize
 from .rerank import (
     Estimate,
     Match,
@@ -204,7 +204,7 @@ class Retriever:
         or path (its EXIF focal length); known: verification's matches per position (verified_matches)."""
         opts = self._opts(options)
         h, w = shape
-        camera = intrinsics(w, h, exif, float(opts.pose["focal_prior"]))
+        camera = calibrated(intrinsics(w, h, exif, float(opts.pose["focal_prior"])), self.index.scene)
         ratio = opts.verification.ratio
         return localize(self.index, qf.kpts, qf.desc, positions, camera, opts.pose, ratio, known)
 

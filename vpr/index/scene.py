@@ -22,17 +22,21 @@ from . import store
 
 FOLDER = "scene"
 TOLERANCE_PX = 1.5
+CAMERA_MATCH = 0.005  # a query's EXIF focal length and aspect within 0.5% of a database photo's: one camera
 
 
 @dataclass(frozen=True)
 class ImageScene:
     """One image in the model: R (world to camera) [3, 3], t [3], camera [f, cx, cy, width, height] in the
-    full image (COLMAP's pixel convention), xyz [N, 3] per keypoint (NaN: no 3D point)."""
+    full image (COLMAP's pixel convention), xyz [N, 3] per keypoint (NaN: no 3D point), and the focal
+    length its photo's EXIF gives, over its longer side (NaN: none), which tells a query taken with the
+    same camera (vpr.pose.calibrated)."""
 
     R: np.ndarray
     t: np.ndarray
     camera: np.ndarray
     xyz: np.ndarray
+    exif_focal: float = float("nan")
 
     @property
     def centre(self) -> np.ndarray:
@@ -43,10 +47,12 @@ class ImageScene:
         return np.concatenate([self.R.ravel(), self.t, self.camera])
 
     @classmethod
-    def from_row(cls, row: np.ndarray, xyz: np.ndarray) -> ImageScene | None:
+    def from_row(
+        cls, row: np.ndarray, xyz: np.ndarray, exif_focal: float = float("nan")
+    ) -> ImageScene | None:
         if not np.isfinite(row[0]):
             return None
-        return cls(row[:9].reshape(3, 3), row[9:12], row[12:17], xyz)
+        return cls(row[:9].reshape(3, 3), row[9:12], row[12:17], xyz, float(exif_focal))
 
 
 ROW = 17
@@ -86,6 +92,8 @@ def attach(
     its keypoints [N, 4] given their 3D points."""
     from scipy.spatial import cKDTree
 
+    from ..pose import exif_focal_px
+
     find = by_name(model)
     out, found, with_point, total = [], 0, 0, 0
     for path, k in zip(paths, kpts):
@@ -103,7 +111,8 @@ def attach(
             xyz[hit] = model.points[m.point[j[hit]]]
             with_point += int(hit.sum())
         total += len(k)
-        out.append(ImageScene(m.R, m.t, m.camera, xyz))
+        exif = exif_focal_px(path, w, h)
+        out.append(ImageScene(m.R, m.t, m.camera, xyz, np.nan if exif is None else exif / max(w, h)))
     if not found:
         raise ConfigError(
             f"{model.source}: none of the {len(paths)} database images is in the model (names are matched by "
@@ -141,15 +150,16 @@ def attach(
 
 
 def write(folder: Path, scenes: list[ImageScene | None], counts: list[int]) -> None:
-    """scene/poses.npy [N, 17] (NaN rows: not in the model) and scene/xyz.npy (per keypoint, packed with
-    the local features' offsets)."""
-    rows = np.full((len(scenes), ROW), np.nan)
+    """scene/poses.npy [N, 17] (NaN rows: not in the model), scene/exif_focal.npy [N] (NaN: none) and
+    scene/xyz.npy (per keypoint, packed with the local features' offsets)."""
+    rows, exif = np.full((len(scenes), ROW), np.nan), np.full(len(scenes), np.nan)
     xyz = []
     for i, (s, n) in enumerate(zip(scenes, counts)):
         if s is not None:
-            rows[i] = s.row()
+            rows[i], exif[i] = s.row(), s.exif_focal
         xyz.append(s.xyz if s is not None else np.full((n, 3), np.nan))
     store.save_array(folder / "poses.npy", rows)
+    store.save_array(folder / "exif_focal.npy", exif)
     store.save_array(folder / "xyz.npy", np.concatenate(xyz) if xyz else np.zeros((0, 3)))
 
 
@@ -159,6 +169,8 @@ class SceneArrays:
     def __init__(self, folder: Path, offsets: np.ndarray):
         self.rows = store.load_array(folder / "poses.npy")
         self.xyz = store.load_array(folder / "xyz.npy", mmap=True)
+        exif = folder / "exif_focal.npy"  # absent in an index built before it: no calibrated queries
+        self.exif_focal = store.load_array(exif) if exif.is_file() else np.full(len(self.rows), np.nan)
         self.offsets = offsets
         self.registered = int(np.isfinite(self.rows[:, 0]).sum())
 
@@ -174,4 +186,22 @@ class SceneArrays:
         if pos >= len(self.rows):
             return None
         a, b = self.offsets[pos], self.offsets[pos + 1]
-        return ImageScene.from_row(self.rows[pos], np.asarray(self.xyz[a:b]))
+        return ImageScene.from_row(self.rows[pos], np.asarray(self.xyz[a:b]), self.exif_focal[pos])
+
+    def calibrated_focal(
+        self, exif_focal: float, aspect: float, tolerance: float = CAMERA_MATCH
+    ) -> float | None:
+        """The model's focal length, over the longer side, of the database cameras whose photos' EXIF gives
+        exif_focal (over the longer side) at the same aspect (longer over shorter side: a photo turned
+        upright is the same camera) within tolerance (relative): a query taken with the same camera and
+        setting gets the model's refined focal length, not the lens's nominal one (median over those
+        images); None when no such image is in the model."""
+        cams = self.rows[:, 12:17]
+        long_side, short_side = np.maximum(cams[:, 3], cams[:, 4]), np.minimum(cams[:, 3], cams[:, 4])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            same = (
+                np.isfinite(self.rows[:, 0])
+                & (np.abs(self.exif_focal / exif_focal - 1) < tolerance)
+                & (np.abs(long_side / short_side / aspect - 1) < tolerance)
+            )
+        return float(np.median(cams[same, 0] / long_side[same])) if same.any() else None
