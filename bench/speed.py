@@ -21,6 +21,7 @@ from vpr.errors import VprError
 from vpr.evaluation import memory_report
 from vpr.images import decode_image
 from vpr.index import Index, build
+from vpr.kinds import model_kinds
 from vpr.options import resolve
 from vpr.retrieval import Retriever
 from vpr.vlad import l2n
@@ -162,7 +163,9 @@ def bench_query(args) -> dict:
             row = {
                 "decode+extract": t_dec + tim["extract"],
                 "encode": tim["encode"],
-                "cnn": tim.get("learned", 0.0),  # the learned descriptor's network
+                "cnn": sum(
+                    tim.get(k, 0.0) for k in model_kinds()
+                ),  # every kind's network (learned, lite1...)
                 "bovw": (t2 - t1) * 1e3,
                 "vlad_ann": (t3 - t2) * 1e3,
                 "fused_shortlist": (t4 - t3) * 1e3,

@@ -128,6 +128,8 @@ def test_sfm_maps_a_street_walk_onto_its_gps_with_one_camera(tmp_path, capsys):
     (before the global mapper and the shared camera COLMAP registered no model from them)."""
     import json
 
+    import numpy as np
+
     lund = shared("lund")
     photos = tmp_path / "walk"
     photos.mkdir()
@@ -143,4 +145,14 @@ def test_sfm_maps_a_street_walk_onto_its_gps_with_one_camera(tmp_path, capsys):
     assert error["median"] < 6.0 and error["max"] < 30.0, error
     import pycolmap
 
-    assert pycolmap.Reconstruction(str(model)).num_cameras() == 1  # one phone, one camera
+    rec = pycolmap.Reconstruction(str(model))
+    assert rec.num_cameras() == 1  # one phone, one camera
+    # an index on the model poses a photo of that phone with the focal length the model refined for it
+    assert cli(["index", str(photos), "--out", str(tmp_path / "idx"), "--sfm", str(model)]) == 0
+    assert cli(["query", str(tmp_path / "idx"), str(photos / "15.jpg"), "--pose", "--top-k", "3"]) == 0
+    text = capsys.readouterr().out
+    assert " px (model)" in text, text
+    line = next(x for x in text.splitlines() if x.startswith("pose position: "))
+    east, north = (float(line.split("(")[1].split(" m ")[k].split(", ")[-1]) for k in (0, 1))
+    centre = next(im for im in rec.images.values() if im.name == "15.jpg").projection_center()
+    assert np.hypot(east - centre[0], north - centre[1]) < 0.5, (line, centre)
