@@ -42,7 +42,7 @@ ABOUT = "vpr.json"
 # m off GPS for every seed, the global one gives the walk for every seed (3.4 m from GPS at the median);
 # on Sacre Coeur's tourist photos (no GPS, nothing to check a model's shape against) both register all
 # 10, but models of nine of them (bench.run pose) came out wrong by 12 and 133 degrees for 2 of 10 with
-# the global mapper, partial (3 photos, which the check reports) for 1 of 10 with the incremental one
+# the global mapper (nothing without GPS tells), whole and right for 10 of 10 with the incremental one
 MAPPERS = ("auto", "global", "incremental")
 MAPPER = "auto"
 AUTO_GPS = 3

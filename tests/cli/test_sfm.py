@@ -68,7 +68,7 @@ def test_sfm_bad_inputs(tmp_path, capsys):
     from vpr.errors import ConfigError
     from vpr.sfm import main as sfm
 
-    with pytest.raises(ConfigError, match=r"mapper must be one of \{global,incremental\}, not 'magic'"):
+    with pytest.raises(ConfigError, match=r"mapper must be one of \{auto,global,incremental\}, not 'magic'"):
         sfm(tmp_path / "one", tmp_path / "m", mapper="magic")
 
 
