@@ -276,9 +276,10 @@ def _map(pycolmap, db_path, root, out, names, images, exif, attempts: int, mappe
         folder = out / "models" / str(seed)
         folder.mkdir(parents=True, exist_ok=True)
         run = pycolmap.global_mapping if mapper == "global" else pycolmap.incremental_mapping
-        with quiet_glog(pycolmap):
+        with quiet_glog(pycolmap, 3):
             models = run(str(db_path), str(root), str(folder), options)
         if not models:
+            logger.info("mapping attempt %d: no model", seed + 1)
             runs.append({"seed": seed, "registered": 0, "ok": False})
             continue
         model = max(models.values(), key=lambda r: r.num_reg_images())

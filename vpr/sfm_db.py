@@ -104,15 +104,17 @@ def photo_size(path: Path) -> tuple[int, int]:
 
 
 @contextmanager
-def quiet_glog(pycolmap):
-    """COLMAP's mapper logs every step (and warns of each partial model it discards) through glog on
-    stderr; only its errors stay on while it runs, vpr's log says what came out."""
+def quiet_glog(pycolmap, level: int = 2):
+    """COLMAP logs every step (and warns of each partial model it discards) through glog on stderr; only
+    its errors (level 2) stay on while it runs, vpr's log says what came out. The mapping runs at level 3
+    (fatal only): its "errors" are outcomes ("Failed to create any sparse model", "Global mapping
+    failed"), which vpr reports itself, attempt by attempt."""
     logging = getattr(pycolmap, "logging", None)
     if logging is None:
         yield
         return
-    level, logging.minloglevel = logging.minloglevel, 2
+    before, logging.minloglevel = logging.minloglevel, level
     try:
         yield
     finally:
-        logging.minloglevel = level
+        logging.minloglevel = before

@@ -72,9 +72,10 @@ def test_sfm_bad_inputs(tmp_path, capsys):
         sfm(tmp_path / "one", tmp_path / "m", mapper="magic")
 
 
-def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, capsys):
+def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, capfd):
     """Photos that share nothing: COLMAP registers no model, the error says so, and neither database.db,
-    models/, pairs.txt nor work/ is left behind (the folder is gone, or empty as it was)."""
+        models/, pairs.txt nor work/ is left behind (the folder is gone, or empty as it was); COLMAP's own "Failed
+    to create any sparse model" stays off stderr (capfd: glog writes there from C++), vpr's line says it."""
     import numpy as np
     from PIL import Image
 
@@ -86,7 +87,8 @@ def test_a_failed_sfm_run_leaves_the_output_folder_as_it_found_it(tmp_path, caps
         )
     out = tmp_path / "model"
     assert cli(["sfm", str(tmp_path / "noise"), "--out", str(out)]) != 0
-    assert "registered no model" in capsys.readouterr().err
+    err = capfd.readouterr().err
+    assert "registered no model" in err and "Failed to create" not in err, err
     assert not out.exists()
     out.mkdir()  # an empty folder given: left empty
     assert cli(["sfm", str(tmp_path / "noise"), "--out", str(out)]) != 0
