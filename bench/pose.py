@@ -61,15 +61,21 @@ def _localize(retriever, path: Path, leave_out: str | None = None):
     return res.pose, res.pose_reason, res.timings_ms.get("pose", 0.0)
 
 
-def _leave_one_out(photos: Path, work: Path) -> dict:
+def _model_and_index(photos: Path, work: Path):
+    """(the model, the dataset, the index folder) of `vpr sfm` on photos and an `accurate` index with it,
+    built under work once (reused on a rerun)."""
     model_dir = work / "model"
     if not (model_dir / "images.bin").is_file():
         sfm(photos, model_dir)
-    model = read_model(model_dir)
     ds = load_dataset(photos)
     idx_dir = work / "index"
     if not (idx_dir / "CURRENT").is_file():
         build.main(config.resolve("accurate", {}), ds, idx_dir, preset="accurate", sfm=model_dir)
+    return read_model(model_dir), ds, idx_dir
+
+
+def _leave_one_out(photos: Path, work: Path) -> dict:
+    model, ds, idx_dir = _model_and_index(photos, work)
     extent = model.extent()
     rows, ok = [], 0
     with Index.load(idx_dir) as index:
@@ -162,14 +168,7 @@ def _lund(photos: Path, work: Path) -> dict:
     """Lund's 29 geotagged photos: `vpr sfm` (geo-registered, metres), an `accurate` index with it, each
     photo localized with its own image left out, against its pose in the model; the query's focal length
     the model's own for the camera (vpr.pose.calibrated, the default) and the EXIF one (as before it)."""
-    model_dir = work / "model"
-    if not (model_dir / "images.bin").is_file():
-        sfm(photos, model_dir)
-    model = read_model(model_dir)
-    ds = load_dataset(photos)
-    idx_dir = work / "index"
-    if not (idx_dir / "CURRENT").is_file():
-        build.main(config.resolve("accurate", {}), ds, idx_dir, preset="accurate", sfm=model_dir)
+    model, ds, idx_dir = _model_and_index(photos, work)
     rows, out = {}, {}
     with Index.load(idx_dir) as index:
         r = Retriever(index)

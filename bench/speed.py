@@ -163,9 +163,8 @@ def bench_query(args) -> dict:
             row = {
                 "decode+extract": t_dec + tim["extract"],
                 "encode": tim["encode"],
-                "cnn": sum(
-                    tim.get(k, 0.0) for k in model_kinds()
-                ),  # every kind's network (learned, lite1...)
+                # every kind's network (learned, and lite1... when the index has them)
+                "cnn": sum(tim.get(k, 0.0) for k in model_kinds()),
                 "bovw": (t2 - t1) * 1e3,
                 "vlad_ann": (t3 - t2) * 1e3,
                 "fused_shortlist": (t4 - t3) * 1e3,

@@ -10,7 +10,7 @@ equivalent, or focal length and focal-plane resolution) when the photo has one; 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -100,9 +100,7 @@ def calibrated(camera: Intrinsics, scene) -> Intrinsics:
         return camera
     long_side = max(camera.width, camera.height)
     found = scene.calibrated_focal(camera.f / long_side, long_side / min(camera.width, camera.height))
-    if found is None:
-        return camera
-    return Intrinsics(found * long_side, camera.cx, camera.cy, camera.width, camera.height, "model")
+    return camera if found is None else replace(camera, f=found * long_side, source="model")
 
 
 @dataclass

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,19 +105,106 @@ def main(
     matching database in out/database.db; what vpr built it with in out/vpr.json), from the features of
     an index preset (its keypoints are then exactly an index's), or by default denser ones (DENSE over
     PRESET, which an index of PRESET is recorded to use); the largest model when the photos fall into
-    several."""
+    several. mapper: one of MAPPERS; every: run all the attempts (the benchmark's repeatability)."""
     pycolmap = require_pycolmap("vpr sfm")
-    from .datasets import load_dataset
-
     source, out = Path(source), Path(out)
-    ds = load_dataset(source)
-    images = list(dict.fromkeys([*ds.database, *ds.queries]))
     if mapper not in MAPPERS:
         raise ConfigError(f"mapper must be one of {{{','.join(MAPPERS)}}}, not {mapper!r}")
+    images, names, root = _photos(source, image_root)
     if mapper == "auto":
         geotagged = sum(im.lat is not None and im.lon is not None for im in images)
         mapper = "global" if geotagged >= AUTO_GPS else "incremental"
         logger.info("mapper: %s (%d of the %d photos are geotagged)", mapper, geotagged, len(images))
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
+    with _left_as_found(out):
+        from .parallel import threads
+        from .traverse import describe_images
+
+        features = config.resolve(preset or PRESET, {} if preset else {"features": DENSE})["features"]
+        learned, feats, keep = describe_images(images, out / "work", False, workers, features)
+        if len(keep) < len(images):
+            logger.warning("%d photos could not be read and are left out", len(images) - len(keep))
+        names = [names[i] for i in keep]
+        paths = [images[i].path for i in keep]
+        pairs = retrieval_pairs(learned, pairs_per_image)
+        logger.info(
+            "%d photos, %d pairs from the learned descriptor's retrieval (%d per photo)",
+            len(names),
+            len(pairs),
+            pairs_per_image,
+        )
+        ratio = verify_default["ratio"]
+        max_side = features["resize_max"]
+
+        def match(pair):
+            i, j = pair
+            return match_mnn_ratio(feats[i].desc, feats[j].desc, ratio)
+
+        matches = list(tqdm(threads().map(match, pairs), total=len(pairs), desc="match", unit="pair"))
+        db_path = out / "database.db"
+        pairs_file = out / "pairs.txt"
+        pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+        with quiet_glog(pycolmap):
+            kept, exif = write_database(
+                pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
+            )
+            logger.info("COLMAP: geometric verification of %d matched pairs, then %s mapping", kept, mapper)
+            verification = pycolmap.TwoViewGeometryOptions()
+            verification.ransac.random_seed = 0  # the same input, the same two-view geometries
+            verification.min_num_inliers = MIN_INLIERS
+            pycolmap.verify_matches(str(db_path), str(pairs_file), verification)
+        kept_images = [images[i] for i in keep]
+        best, geo, health, runs = _map(
+            pycolmap, db_path, root, out, names, kept_images, exif, attempts, mapper, every
+        )
+        if best is None:
+            raise DatasetError(
+                f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
+            )
+        best.write_binary(str(out))
+        about = {
+            "preset": preset or PRESET,
+            "features": features,
+            "images": str(root),
+            "mapper": mapper,
+            "geo": geo,
+        }
+        (out / ABOUT).write_text(json.dumps({**about, "health": health.to_dict()}, indent=1))
+        shutil.rmtree(out / "models", ignore_errors=True)
+        shutil.rmtree(out / "work", ignore_errors=True)
+        res = SfmResult(
+            out,
+            len(names),
+            best.num_reg_images(),
+            best.num_points3D(),
+            len(pairs),
+            best.compute_mean_reprojection_error(),
+            health,
+            geo,
+            runs,
+        )
+        logger.info(
+            "model in %s: %d of %d photos registered, %d 3D points, mean reprojection error %.2f px%s",
+            out,
+            res.registered,
+            res.images,
+            res.points,
+            res.reprojection_px,
+            f" (the best of {len(runs)} mapping attempts)" if len(runs) > 1 else "",
+        )
+        for problem in health.problems:
+            logger.warning("the model disagrees with its photos: %s", problem)
+        return res
+
+
+def _photos(source: Path, image_root: Path | None):
+    """(images, their names under root, root) of a dataset's photos (database then queries, once each),
+    named from the dataset's folder or image_root; refused in one line when they cannot be."""
+    from .datasets import load_dataset
+
+    ds = load_dataset(source)
+    images = list(dict.fromkeys([*ds.database, *ds.queries]))
     if len(images) < 2:
         raise DatasetError(f"{source}: structure from motion needs at least 2 photos, found {len(images)}")
     if image_root is not None and not Path(image_root).is_dir():
@@ -131,129 +219,23 @@ def main(
         outside = next(im.path for im in images if not Path(os.path.abspath(im.path)).is_relative_to(root))
         hint = "" if image_root is not None else "; give the folder that holds them all with --image-root"
         raise ConfigError(f"{source}: the photos are not all under {root} (e.g. {outside}){hint}") from None
-    if out.exists() and any(out.iterdir()):
-        raise ConfigError(f"{out} exists and is not empty: choose a new folder for the model")
+    return images, names, root
+
+
+@contextmanager
+def _left_as_found(out: Path):
+    """Make the output folder; a failed run leaves it as it found it (absent, or empty)."""
     made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        return _build(
-            pycolmap,
-            source,
-            out,
-            preset,
-            pairs_per_image,
-            workers,
-            min_matches,
-            images,
-            names,
-            root,
-            attempts,
-            mapper,
-            every,
-        )
-    except BaseException:  # a failed run leaves the output folder as it found it (absent, or empty)
+        yield
+    except BaseException:
         if made:
             shutil.rmtree(out, ignore_errors=True)
         else:
             for p in out.iterdir():
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
         raise
-
-
-def _build(
-    pycolmap,
-    source,
-    out,
-    preset,
-    pairs_per_image,
-    workers,
-    min_matches,
-    images,
-    names,
-    root,
-    attempts,
-    mapper,
-    every,
-) -> SfmResult:
-    """main's work once the output folder is made (main cleans it up when this fails)."""
-    from .parallel import threads
-    from .traverse import describe_images
-
-    features = config.resolve(preset or PRESET, {} if preset else {"features": DENSE})["features"]
-    learned, feats, keep = describe_images(images, out / "work", False, workers, features)
-    if len(keep) < len(images):
-        logger.warning("%d photos could not be read and are left out", len(images) - len(keep))
-    names = [names[i] for i in keep]
-    paths = [images[i].path for i in keep]
-    pairs = retrieval_pairs(learned, pairs_per_image)
-    logger.info(
-        "%d photos, %d pairs from the learned descriptor's retrieval (%d per photo)",
-        len(names),
-        len(pairs),
-        pairs_per_image,
-    )
-    ratio = verify_default["ratio"]
-    max_side = features["resize_max"]
-
-    def match(pair):
-        i, j = pair
-        return match_mnn_ratio(feats[i].desc, feats[j].desc, ratio)
-
-    matches = list(tqdm(threads().map(match, pairs), total=len(pairs), desc="match", unit="pair"))
-    db_path = out / "database.db"
-    pairs_file = out / "pairs.txt"
-    pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-    with quiet_glog(pycolmap):
-        kept, exif = write_database(
-            pycolmap, db_path, root, names, paths, feats, pairs, matches, max_side, min_matches
-        )
-        logger.info("COLMAP: geometric verification of %d matched pairs, then %s mapping", kept, mapper)
-        verification = pycolmap.TwoViewGeometryOptions()
-        verification.ransac.random_seed = 0  # the same input, the same two-view geometries
-        verification.min_num_inliers = MIN_INLIERS
-        pycolmap.verify_matches(str(db_path), str(pairs_file), verification)
-    kept_images = [images[i] for i in keep]
-    best, geo, health, runs = _map(
-        pycolmap, db_path, root, out, names, kept_images, exif, attempts, mapper, every
-    )
-    if best is None:
-        raise DatasetError(
-            f"{source}: COLMAP registered no model from {kept} matched pairs: too little overlap between the photos"
-        )
-    best.write_binary(str(out))
-    about = {
-        "preset": preset or PRESET,
-        "features": features,
-        "images": str(root),
-        "mapper": mapper,
-        "geo": geo,
-    }
-    (out / ABOUT).write_text(json.dumps({**about, "health": health.to_dict()}, indent=1))
-    shutil.rmtree(out / "models", ignore_errors=True)
-    shutil.rmtree(out / "work", ignore_errors=True)
-    res = SfmResult(
-        out,
-        len(names),
-        best.num_reg_images(),
-        best.num_points3D(),
-        len(pairs),
-        best.compute_mean_reprojection_error(),
-        health,
-        geo,
-        runs,
-    )
-    logger.info(
-        "model in %s: %d of %d photos registered, %d 3D points, mean reprojection error %.2f px%s",
-        out,
-        res.registered,
-        res.images,
-        res.points,
-        res.reprojection_px,
-        f" (the best of {len(runs)} mapping attempts)" if len(runs) > 1 else "",
-    )
-    for problem in health.problems:
-        logger.warning("the model disagrees with its photos: %s", problem)
-    return res
 
 
 def _map(pycolmap, db_path, root, out, names, images, exif, attempts: int, mapper: str, every: bool):
@@ -267,15 +249,14 @@ def _map(pycolmap, db_path, root, out, names, images, exif, attempts: int, mappe
     enu, frame = gps_enu(images)  # the same for every attempt
     for seed in range(attempts):
         if mapper == "global":
-            options = pycolmap.GlobalPipelineOptions()
+            options, run = pycolmap.GlobalPipelineOptions(), pycolmap.global_mapping
         else:
-            options = pycolmap.IncrementalPipelineOptions()
+            options, run = pycolmap.IncrementalPipelineOptions(), pycolmap.incremental_mapping
             options.mapper.init_min_tri_angle = INIT_MIN_TRI_ANGLE
         options.random_seed = seed
         pycolmap.set_random_seed(seed)
         folder = out / "models" / str(seed)
         folder.mkdir(parents=True, exist_ok=True)
-        run = pycolmap.global_mapping if mapper == "global" else pycolmap.incremental_mapping
         with quiet_glog(pycolmap, 3):
             models = run(str(db_path), str(root), str(folder), options)
         if not models:
