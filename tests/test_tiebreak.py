@@ -93,6 +93,34 @@ def test_the_displacement_evidence_counts_the_matches_that_move_together_in_any_
     assert first.sum() == 50 and np.array_equal(consistent_mask(a, c, tied[::-1], 8.0), first[::-1])
 
 
+def _all_pairs_consistent_mask(kpts0, kpts1, matches, window_px):
+    """consistent_mask's definition, every pair of matches compared (what it computed before it tested
+    only the pairs within the window in x)."""
+    out = np.zeros(len(matches), bool)
+    d = kpts1[matches[:, 1]].astype(np.float64) - kpts0[matches[:, 0]].astype(np.float64)
+    order = np.lexsort((d[:, 1], d[:, 0]))
+    near = (np.abs(d[order, None, :] - d[None, order, :]) <= window_px / 2).all(2)
+    out[order] = near[int(np.argmax(near.sum(1)))]
+    return out
+
+
+@pytest.mark.parametrize("grid", ["integer", "float"])
+def test_the_displacement_evidence_is_its_all_pairs_definition(grid):
+    """Matches exactly on the window's edge, equal displacements, one match, a window of 0 or wider than
+    the image: the same mask as comparing every pair."""
+    rng = np.random.default_rng(11)
+    for case in range(150):
+        n0, n1 = rng.integers(1, 200, 2)
+        if grid == "integer":  # XFeat's keypoints: whole pixels, so many displacements sit on the edge
+            a, b = (rng.integers(0, 24, (n, 2)).astype(np.float32) for n in (n0, n1))
+        else:
+            a, b = (rng.uniform(0, 60, (n, 2)).astype(np.float32) for n in (n0, n1))
+        matches = np.stack([rng.integers(0, n0, 300), rng.integers(0, n1, 300)], 1)[: rng.integers(1, 300)]
+        for window in (0.0, 1.0, 2.0, 7.5, 32.0, 1e6):
+            want = _all_pairs_consistent_mask(a, b, matches, window)
+            assert np.array_equal(consistent_mask(a, b, matches, window), want), (case, window)
+
+
 def test_the_displacement_evidence_tells_the_same_place_from_another_whatever_the_order(city_index, city):
     with Index.load(city_index) as index:
         query, same, far = _city_features(index, city)
@@ -226,6 +254,25 @@ def test_xfeat_mutual_matches_equal_a_brute_force_reference():
         (i, int(sim[i].argmax())) for i in range(len(a)) if int(sim[:, sim[i].argmax()].argmax()) == i
     ]
     assert [tuple(m) for m in mutual_matches(a, b).tolist()] == expected and len(expected) >= 120
+
+
+@pytest.mark.parametrize("dim", [64, 300])
+def test_xfeat_mutual_matches_keep_the_first_of_equal_similarities(dim):
+    """Rows repeated on both sides and products at the int8 extremes: each row's best column and each
+    column's best row are the first of equals, as float argmax gives them, with XFeat's 64 dimensions
+    (one product) and with descriptors too long for that (a second product for the way back)."""
+    from vpr.features.xfeat import mutual_matches
+
+    rng = np.random.default_rng(dim)
+    for case in range(60):
+        lo, hi = [(-2, 3), (-128, 128), (-128, -127), (127, 128)][case % 4]
+        a = rng.integers(lo, hi, (int(rng.integers(1, 1025 if case % 10 == 0 else 300)), dim)).astype(np.int8)
+        b = rng.integers(lo, hi, (int(rng.integers(1, 300)), dim)).astype(np.int8)
+        a[: len(a) // 2] = a[0]
+        sim = a.astype(np.float64) @ b.astype(np.float64).T
+        back = sim.argmax(0)
+        expected = [(i, int(j)) for i, j in enumerate(sim.argmax(1)) if back[j] == i]
+        assert [tuple(m) for m in mutual_matches(a, b).tolist()] == expected, case
 
 
 def test_the_query_xfeat_started_beside_verification_changes_nothing_but_when(city_index, city):

@@ -77,8 +77,20 @@ def mutual_matches(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
     exact integers (vpr.products), so equal similarities go to the first index, as a float argmax would."""
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.int64)
-    ab = dot_int8(desc0, desc1).argmax(1)
-    # the way back only for the rows of desc1 that some row of desc0 chose (a column argmax is 4x slower)
+    p = dot_int8(desc0, desc1)
+    bits = max(1, (len(desc0) - 1).bit_length())
+    if (desc0.shape[1] * 128 * 128 + 1) << bits < 2**31:  # |a . b| <= 128^2 per dimension
+        # each product times 2^bits plus (rows - 1 - its row), in place: the row maxima stay where they
+        # were, and a column's maximum is now unique, at the first row that had it (what argmax(0)
+        # gives, at a tenth of its cost: no strided reduction and no second product)
+        p <<= bits
+        p += np.arange(len(p) - 1, -1, -1, dtype=p.dtype)[:, None]
+        ab = p.argmax(1)
+        keep = np.flatnonzero(p[np.arange(len(p)), ab] == p.max(0)[ab])
+        return np.stack([keep, ab[keep]], axis=1).astype(np.int64)
+    # descriptors too long (or too many rows) to leave int32 room for the row: the way back by a second
+    # product, only for the rows of desc1 that some row of desc0 chose (a column argmax is 4x slower)
+    ab = p.argmax(1)
     targets = np.unique(ab)
     ba = np.full(len(desc1), -1, np.int64)
     ba[targets] = dot_int8(desc1[targets], desc0).argmax(1)
