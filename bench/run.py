@@ -200,6 +200,15 @@ def _add_real_set_parsers(sub) -> None:
     _replay_args(p)
     _results_arg(p)
     p = sub.add_parser(
+        "query-xfeat",
+        help="the tie-break with the query's XFeat smaller than the index's: R@1, extraction ms",
+    )
+    _replay_args(p)
+    p.add_argument(
+        "--fractions", default="1,0.7,0.6,0.5", help="of the index's XFeat long side (default 1,0.7,0.6,0.5)"
+    )
+    _results_arg(p)
+    p = sub.add_parser(
         "loops", help="vpr loops on two-pass streams: single frames and sequences, both verifiers"
     )
     _data_arg(p)
@@ -264,6 +273,7 @@ MODULES = {
     "estimators": ("estimators", "bench_estimators", False),
     "seeds": ("seeds", "bench_seeds", False),
     "rules": ("rules", "bench_rules", False),
+    "query-xfeat": ("query_xfeat", "bench_query_xfeat", False),
     "loops": ("loops", "bench_loops", False),
     "scale": ("scale", "bench_scale", True),
 }

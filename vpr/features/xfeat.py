@@ -29,10 +29,9 @@ class XFeatExtractor:
 
     def __call__(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         grey = _channel_mean(img)
-        h0, w0 = grey.shape
-        s = self.long_side / max(h0, w0)
-        w, h = max(32, int(w0 * s) // 32 * 32), max(32, int(h0 * s) // 32 * 32)
-        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        w, h = self.frame_size(*grey.shape)
+        down = self.long_side < max(grey.shape)
+        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA if down else cv2.INTER_LINEAR)
         scores, dense = self.session.run(None, {"image": grey[None, None]})
         flat = scores.ravel()
         idx = np.flatnonzero(flat > 0)
@@ -43,6 +42,11 @@ class XFeatExtractor:
         desc = sample(dense, x / max(w - 1, 1), y / max(h - 1, 1))
         kpts = np.stack([x, y], axis=1).astype(np.float32)
         return kpts, np.round(desc * QUANT).astype(np.int8)
+
+    def frame_size(self, h0: int, w0: int) -> tuple[int, int]:
+        """(width, height) of the image the network sees for an h0 x w0 one: its keypoints' frame."""
+        s = self.long_side / max(h0, w0)
+        return max(32, int(w0 * s) // 32 * 32), max(32, int(h0 * s) // 32 * 32)
 
 
 def _channel_mean(img: np.ndarray) -> np.ndarray:
