@@ -157,7 +157,7 @@ def consistent_mask(
     # so rounding leaves none out) are the only ones tested, not all M^2 (6x faster at 300 matches)
     pad = half + 1e-9 * (1.0 + abs(half) + float(np.abs(d[:, 0]).max()))
     lo = np.searchsorted(d[:, 0], d[:, 0] - pad, "left")
-    runs = np.searchsorted(d[:, 0], d[:, 0] + pad, "right") - lo
+    runs = np.maximum(np.searchsorted(d[:, 0], d[:, 0] + pad, "right") - lo, 0)  # none for a negative window
     a = np.repeat(np.arange(len(d)), runs)
     b = np.arange(len(a)) - np.repeat(np.cumsum(runs) - runs - lo, runs)
     near = (np.abs(d[a] - d[b]) <= half).all(1)
