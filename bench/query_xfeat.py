@@ -15,15 +15,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from tqdm import tqdm
 
 from vpr.features.xfeat import XFeatExtractor
-from vpr.images import read_image
 from vpr.retrieval import Retriever
 
 from . import results
-from .rules import as_results, table
-from .sweep import cached_sets, truth
+from .rules import as_results, replay, table
+from .sweep import cached_sets
 
 
 def scaled(extractor: XFeatExtractor, frame: XFeatExtractor):
@@ -41,50 +39,33 @@ def query_xfeat_set(
     index, ds, radius_m: float, limit: int | None, fractions: list[float], options: dict | None = None
 ) -> dict:
     """One set's row; options: query options over the index's (a test forces near-ties with them)."""
-    queries, positives, ids = truth(index, ds, radius_m, limit)
     o = index.xfeat.options
     frame = index.xfeat.extractor()
-    sizes = {f: max(32, round(o["long_side"] * f)) for f in fractions}
     extractors = {
-        f: XFeatExtractor(index.xfeat.folder / "model.onnx", side, o["max_keypoints"])
-        for f, side in sizes.items()
-    }
-    columns = {f: f"query XFeat x{f:g}" for f in fractions}  # of 640 px (Nordland's index: 320)
+        f"query XFeat x{f:g}": XFeatExtractor(
+            index.xfeat.folder / "model.onnx", max(32, round(o["long_side"] * f)), o["max_keypoints"]
+        )
+        for f in fractions
+    }  # of 640 px (Nordland's index: 320)
     r = Retriever(index, options)
-    n, right = 0, {"no re-rank": 0, **dict.fromkeys(columns.values(), 0)}
-    fixed, broke = dict.fromkeys(columns.values(), 0), dict.fromkeys(columns.values(), 0)
-    ms: dict[str, list[float]] = {c: [] for c in columns.values()}
+    ms: dict[str, list[float]] = {c: [] for c in extractors}
+
+    def rerank_with(col: str):
+        def rerank(qf, found):
+            if len(ms[col]) < 20:  # the extraction alone, on the first queries
+                t0 = time.perf_counter()
+                extractors[col](qf.image)
+                ms[col].append((time.perf_counter() - t0) * 1e3)
+            index.xfeat._extractor = scaled(extractors[col], frame)
+            return r.rerank(qf, found, 50)
+
+        return rerank
+
     try:
-        for q, pos in tqdm(list(zip(queries, positives)), desc=ds.name, unit="query"):
-            if not len(pos):
-                continue
-            n += 1
-            good = set(ids[pos].tolist())
-            img = read_image(q.path)
-            qf, _ = r.encode(img)
-            found = r.shortlist(qf, "fused", 50)
-            before = int(found.positions[0]) in good if len(found.positions) else False
-            right["no re-rank"] += before
-            for f, col in columns.items():
-                if len(ms[col]) < 20:
-                    t0 = time.perf_counter()
-                    extractors[f](img)
-                    ms[col].append((time.perf_counter() - t0) * 1e3)
-                index.xfeat._extractor = scaled(extractors[f], frame)
-                done = r.rerank(qf, found, 50)
-                after = bool(done.matches) and done.matches[0].pos in good
-                right[col] += after
-                fixed[col] += after and not before
-                broke[col] += before and not after
+        row = replay(index, ds, radius_m, limit, r, {col: rerank_with(col) for col in extractors})
     finally:
         index.xfeat._extractor = frame
-    return {
-        "columns": list(right),
-        "cells": {k: results.recall_cell(v / max(n, 1), n) for k, v in right.items()},
-        "fixed": fixed,
-        "broke": broke,
-        "extract_ms": {c: round(float(np.median(v)), 1) for c, v in ms.items() if v},
-    }
+    return {**row, "extract_ms": {c: round(float(np.median(v)), 1) for c, v in ms.items() if v}}
 
 
 def bench_query_xfeat(args) -> dict:

@@ -25,11 +25,19 @@ VARIANTS = {
 
 
 def rules_set(index, ds, radius_m: float, limit: int | None) -> dict:
-    queries, positives, ids = truth(index, ds, radius_m, limit)
     retrievers = {name: Retriever(index, opts) for name, opts in VARIANTS.items()}
     plain = next(iter(retrievers.values()))
-    n, right = 0, {"no re-rank": 0, **dict.fromkeys(VARIANTS, 0)}
-    fixed, broke = dict.fromkeys(VARIANTS, 0), dict.fromkeys(VARIANTS, 0)
+    variants = {name: (lambda qf, found, r=r: r.rerank(qf, found, 50)) for name, r in retrievers.items()}
+    return replay(index, ds, radius_m, limit, plain, variants)
+
+
+def replay(index, ds, radius_m: float, limit: int | None, plain: Retriever, variants: dict) -> dict:
+    """R@1 of `fused` without re-ranking (plain's shortlist of 50) and re-ranked by each of variants
+    (name -> rerank(qf, shortlist) -> Reranked), with the answers each fixed and broke against the
+    retrieval order: the row of a set in `table`."""
+    queries, positives, ids = truth(index, ds, radius_m, limit)
+    n, right = 0, {"no re-rank": 0, **dict.fromkeys(variants, 0)}
+    fixed, broke = dict.fromkeys(variants, 0), dict.fromkeys(variants, 0)
     for q, pos in tqdm(list(zip(queries, positives)), desc=ds.name, unit="query"):
         if not len(pos):
             continue
@@ -39,8 +47,8 @@ def rules_set(index, ds, radius_m: float, limit: int | None) -> dict:
         found = plain.shortlist(qf, "fused", 50)
         before = int(found.positions[0]) in good if len(found.positions) else False
         right["no re-rank"] += before
-        for name, r in retrievers.items():
-            done = r.rerank(qf, found, 50)
+        for name, rerank in variants.items():
+            done = rerank(qf, found)
             after = bool(done.matches) and done.matches[0].pos in good
             right[name] += after
             fixed[name] += after and not before

@@ -62,20 +62,22 @@ def exif_focal_px(data: bytes | str | Path, width: int, height: int) -> float | 
     """The focal length in pixels of an image width x height decoded from a photo (which may be a reduced
     decode of it), from the photo's EXIF (35 mm equivalent, else focal length over the focal plane's
     resolution), or None. data: the photo's bytes or its path (then only its header is read)."""
-    from PIL import Image
+    from PIL import ExifTags, Image
 
+    tag = ExifTags.Base
     try:
         with Image.open(io.BytesIO(data) if isinstance(data, bytes) else data) as im:
-            exif = im.getexif().get_ifd(0x8769)
+            exif = im.getexif().get_ifd(ExifTags.IFD.Exif)
             stored = max(im.size)
     except Exception:  # noqa: BLE001 - no EXIF, or one PIL cannot parse: no focal length
         return None
     f = None
-    f35 = exif.get(41989)
+    f35 = exif.get(tag.FocalLengthIn35mmFilm)
     if f35 and float(f35) > 0:
         f = float(f35) / 36.0 * stored
     else:
-        f_mm, xres, unit = exif.get(37386), exif.get(41486), exif.get(41488, 2)
+        f_mm, xres = exif.get(tag.FocalLength), exif.get(tag.FocalPlaneXResolution)
+        unit = exif.get(tag.FocalPlaneResolutionUnit, 2)
         if f_mm and xres and float(f_mm) > 0 and float(xres) > 0:
             mm = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}.get(int(unit), 25.4)
             f = float(f_mm) * float(xres) / mm

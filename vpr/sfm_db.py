@@ -11,26 +11,25 @@ import numpy as np
 from .errors import DatasetError
 from .pose import exif_focal_px
 
-# EXIF tags (PIL's numbers): the body in IFD0, the lens setting in the Exif IFD
-MAKE, MODEL, ORIENTATION, EXIF_IFD = 271, 272, 274, 0x8769
-FOCAL_MM, FOCAL_35MM = 37386, 41989
-
 
 def camera_key(path: Path, size: tuple[int, int]) -> tuple | None:
     """What identifies the camera that took a photo: its EXIF body (make, model) and focal length (mm and
     35 mm equivalent) with the photo's upright size; photos with the same key share a camera in the
     model. None (a camera of its own) when EXIF gives no focal length. The body may be missing (Lund's
     phone wrote none): photos of two cameras alike in focal length, equivalent and size share one."""
-    from PIL import Image
+    from PIL import ExifTags, Image
 
     try:
         with Image.open(path) as im:
             exif = im.getexif()
-            sub = exif.get_ifd(EXIF_IFD)
+            sub = exif.get_ifd(ExifTags.IFD.Exif)  # the lens setting; the body is in IFD0
     except Exception:  # noqa: BLE001 - no EXIF, or one PIL cannot parse: a camera of its own
         return None
-    body = tuple(str(exif.get(t, "")).strip().strip("\x00") for t in (MAKE, MODEL))
-    focal = tuple(float(sub[t]) if sub.get(t) else 0.0 for t in (FOCAL_MM, FOCAL_35MM))
+    body = tuple(
+        str(exif.get(t, "")).strip().strip("\x00") for t in (ExifTags.Base.Make, ExifTags.Base.Model)
+    )
+    lens = (ExifTags.Base.FocalLength, ExifTags.Base.FocalLengthIn35mmFilm)
+    focal = tuple(float(sub[t]) if sub.get(t) else 0.0 for t in lens)
     if not any(focal):
         return None
     return (*body, *focal, *size)
@@ -93,11 +92,11 @@ def write_database(
 def photo_size(path: Path) -> tuple[int, int]:
     """(width, height) of a photo as vpr decodes it: upright, after its EXIF orientation (OpenCV's); from
     its header only."""
-    from PIL import Image
+    from PIL import ExifTags, Image
 
     try:
         with Image.open(path) as im:
-            (w, h), orientation = im.size, im.getexif().get(ORIENTATION)
+            (w, h), orientation = im.size, im.getexif().get(ExifTags.Base.Orientation)
     except OSError as exc:
         raise DatasetError(f"{path}: not a readable image ({exc})") from None
     return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
