@@ -9,8 +9,14 @@ authenticated `POST /v1/admin/compact`, a thread here:
    writes go on (the published version's folded_seq is S: the log lines after S stay live);
 3. loads the new version under the read lock (queries go on; writers wait the load), which replays
    the log lines after S;
-4. under the write lock: the log keeps only its lines after S, the folded additions' files go, and the
-   service swaps to the new index and its retriever.
+4. under the write lock, in one critical section: the new index replays the lines logged between its
+   load and now (a writer that was waiting for step 3's lock wrote them into the outgoing index), the
+   service swaps to it and its retriever (the outgoing index hands any later write of a caller that
+   resolved it before the swap to the new one), the log keeps only its lines after S and the folded
+   additions' files go.
+
+A new version that cannot be loaded or caught up is unpublished (CURRENT back to the served version,
+its folder removed), so a compaction that keeps failing never fills the disk with versions nobody serves.
 
 Kill -9 anywhere loses nothing acknowledged: before step 2's publish the old version and the whole log
 stand; after it, the new version and the log lines after S (the earlier lines are inert, and a leftover
@@ -23,7 +29,8 @@ import threading
 import time
 from pathlib import Path
 
-from vpr.index import Index
+from vpr.errors import StorageError
+from vpr.index import Index, store
 from vpr.index.compact import Snapshot, fold, prune
 from vpr.log import logger
 from vpr.retrieval import Retriever
@@ -102,12 +109,7 @@ class Compactor:
                 return
             logger.info("compacting in the background (%s)", reason)
             version = fold(index, Path(index.root), snap)  # queries and writes go on meanwhile
-            with st.lock.read():  # writers wait for the load (it replays the log after the snapshot)
-                new = Index.load(index.root, verify=False, lock=index.lock)
-            with st.lock.write():
-                prune(index, snap)
-                st.index, st.retriever = new, Retriever(new, time_budget_ms=st.settings.verify_budget_ms)
-            index.close()
+            new = self._swap(index, snap, version)
             self.compactions += 1
             self._failed_at = None
             self.last = {
@@ -133,3 +135,34 @@ class Compactor:
             logger.error(
                 "background compaction failed (the service goes on with %s): %s", st.index.version, exc
             )
+
+    def _swap(self, index: Index, snap: Snapshot, version: Path) -> Index:
+        """Serve the published version in index's place. It is loaded under the read lock (queries go on,
+        writers wait), and made the served one under the write lock after replaying the changes logged
+        since its load, so that no acknowledged write is left behind in the outgoing index. A version
+        that cannot be loaded is unpublished (CURRENT back to the served one, its folder removed)."""
+        st = self.state
+        try:
+            with st.lock.read():  # writers wait for the load (it replays the log after the snapshot)
+                new = Index.load(index.root, verify=False, lock=index.lock)
+        except Exception:
+            store.unpublish(Path(index.root), version, index.version)
+            raise
+        try:
+            with st.lock.write():  # nothing is written from here to the swap
+                caught = new.catch_up()  # the changes made between the load and now
+                index.replaced_by = new  # a writer that resolved the old index before the swap writes here
+                st.index, st.retriever = new, Retriever(new, time_budget_ms=st.settings.verify_budget_ms)
+                try:  # served now: from here nothing is unpublished, whatever fails
+                    prune(index, snap)
+                except (OSError, StorageError) as exc:  # the folded lines are inert: they go next time
+                    logger.warning("the folded log lines stay until the next compaction: %s", exc)
+        except BaseException:
+            if st.index is not new:
+                new.close()
+                store.unpublish(Path(index.root), version, index.version)
+            raise
+        if caught:
+            logger.info("replayed %d change(s) logged while %s was loaded", caught, new.version)
+        index.close()
+        return new

@@ -17,7 +17,14 @@ from vpr.index.wal import encode_record, parse_record
 from vpr.retrieval import Retriever
 
 
-def test_torn_log_line_is_ignored(index_copy):
+@pytest.fixture()
+def legacy(monkeypatch):
+    """Logs written by hand below have no completeness mark, as logs written before marks: loading them
+    needs the operator's word (--accept-missing-mark)."""
+    monkeypatch.setenv("VPR_ACCEPT_MISSING_MARK", "1")
+
+
+def test_torn_log_line_is_ignored(index_copy, legacy):
     log = index_copy / "live" / "wal.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     log.write_bytes(b'{"seq":1,"op":"remove","id":2}\n{"seq":2,"op":"rem')
@@ -42,7 +49,7 @@ def test_changes_after_compaction_survive_a_restart(index_copy, city):
     assert compact(index_copy).name == "v0003"
 
 
-def test_a_torn_tail_is_cut_before_the_next_append(index_copy, city):
+def test_a_torn_tail_is_cut_before_the_next_append(index_copy, city, legacy):
     log = index_copy / "live" / "wal.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     log.write_bytes(b'{"seq":1,"op":"remove","id":2}\n{"seq":3,"op":"add","id":42,"row":{"na')
@@ -56,7 +63,7 @@ def test_a_torn_tail_is_cut_before_the_next_append(index_copy, city):
         assert index.get(new)["name"] == "added.jpg" and index.live.removed == {2}
 
 
-def test_a_damaged_record_is_refused_by_line(index_copy):
+def test_a_damaged_record_is_refused_by_line(index_copy, legacy):
     good = encode_record({"seq": 1, "op": "remove", "id": 2})
     flipped = good.replace(b'"id":2', b'"id":3')  # still valid JSON, but not what was written
     log = index_copy / "live" / "wal.log"
@@ -72,7 +79,12 @@ def test_a_damaged_record_is_refused_by_line(index_copy):
     "line, problem",
     [
         (b"[]", "not an operation"),
-        (b"{}", "needs integer seq and id"),
+        (b"{}", "needs integer seq from 1 and id from 0"),
+        (b'{"seq":0,"op":"remove","id":5}', "needs integer seq from 1"),
+        (
+            b'{"seq":1,"op":"remove","id":9223372036854775808}',
+            "needs integer seq from 1 and id from 0, both to 9223372036854775807",
+        ),
         (b'{"seq":1,"op":"add","id":5}', "an add without its row"),
         (b"\xff\xfe", "not JSON"),
     ],
@@ -100,7 +112,7 @@ def test_a_new_log_starts_with_its_format_and_then_every_line_needs_its_checksum
         Index.load(index_copy)
 
 
-def test_a_repeated_line_is_applied_once_and_a_reused_sequence_number_is_refused(index_copy):
+def test_a_repeated_line_is_applied_once_and_a_reused_sequence_number_is_refused(index_copy, legacy):
     remove2 = encode_record({"seq": 1, "op": "remove", "id": 2})
     log = index_copy / "live" / "wal.log"
     log.parent.mkdir(parents=True, exist_ok=True)

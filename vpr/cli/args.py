@@ -164,3 +164,23 @@ def add_radius_arg(p) -> None:
         default=DEFAULT_RADIUS_M,
         help=f"positive radius in metres (default {DEFAULT_RADIUS_M:g})",
     )
+
+
+def accept_missing_mark_option(p) -> None:
+    """--accept-missing-mark: load a live log whose completeness mark (live/wal.mark) is gone."""
+    p.add_argument(
+        "--accept-missing-mark",
+        action="store_true",
+        help="load the live log although its completeness mark (live/wal.mark) is missing: changes cut "
+        "from its end would go unnoticed (VPR_ACCEPT_MISSING_MARK=1 for any command)",
+    )
+
+
+def accept_missing_mark(args) -> None:
+    """The option, for every load in this process (vpr.index.wal reads it)."""
+    import os
+
+    from ..index.wal import ACCEPT_MISSING_MARK
+
+    if getattr(args, "accept_missing_mark", False):
+        os.environ[ACCEPT_MISSING_MARK] = "1"

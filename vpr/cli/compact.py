@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .args import accept_missing_mark, accept_missing_mark_option
 from .commands import summary
 
 
@@ -15,10 +16,12 @@ def register(sub) -> None:
         "removals made through the service, keeping image ids, and empty the log.",
     )
     p.add_argument("index", help="index directory")
+    accept_missing_mark_option(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> None:
     from ..index import compact
 
+    accept_missing_mark(args)
     print(f"current version: {compact.main(Path(args.index))}")

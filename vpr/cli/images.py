@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import VprError
 from ..kinds import KINDS
 from ..log import logger, visible
-from .args import latitude, longitude, positive_int
+from .args import accept_missing_mark, accept_missing_mark_option, latitude, longitude, positive_int
 from .commands import summary
 
 
@@ -35,6 +35,7 @@ def register(sub) -> None:
     p.add_argument("images", nargs="+", help="image files or folders of them")
     p.add_argument("--lat", type=latitude, help="latitude for every image given (default: EXIF GPS)")
     p.add_argument("--lon", type=longitude, help="longitude for every image given")
+    accept_missing_mark_option(p)
     p.set_defaults(func=add)
     p = isub.add_parser(
         "rm",
@@ -43,6 +44,7 @@ def register(sub) -> None:
     )
     p.add_argument("index", help="index directory")
     p.add_argument("ids", nargs="+", type=int, help="image ids")
+    accept_missing_mark_option(p)
     p.set_defaults(func=remove)
     p = isub.add_parser(
         "list",
@@ -107,6 +109,7 @@ def add(args) -> None:
         else:
             raise VprError(f"{path}: no such file or folder; nothing was added")
     latlon = None if args.lat is None else (args.lat, args.lon)
+    accept_missing_mark(args)
     with writer_lock(Path(args.index), "vpr images add"), Index.load(args.index) as index:
         held = _held_bytes(index, {p.stat().st_size for p in paths})
         for path in paths:
@@ -140,6 +143,7 @@ def _held_bytes(index, sizes: set[int]) -> dict[str, int]:
 def remove(args) -> None:
     from ..index import Index, writer_lock
 
+    accept_missing_mark(args)
     with writer_lock(Path(args.index), "vpr images rm"), Index.load(args.index) as index:
         missing = [i for i in args.ids if index.get(i) is None]
         if missing:

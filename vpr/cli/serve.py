@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import VprError
 from ..log import logger
-from .args import bounded, positive_int
+from .args import accept_missing_mark, accept_missing_mark_option, bounded, positive_int
 from .commands import summary
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -46,6 +46,7 @@ def register(sub) -> None:
     p.add_argument(
         "--port", type=bounded(int, 0, 65535), default=8000, help="port (default 8000; 0: any free)"
     )
+    accept_missing_mark_option(p)
     for name, (kind, what) in LIMITS.items():
         default = Settings.model_fields[name].default
         shown = f"{default:g}" if isinstance(default, float) else str(default)
@@ -64,6 +65,7 @@ def run(args) -> None:
 
     from ..index import Index, writer_lock
 
+    accept_missing_mark(args)
     given = {name: getattr(args, name) for name in LIMITS if getattr(args, name) is not None}
     settings = Settings(index=str(args.index), **given)
     if not settings.api_token and args.host not in LOOPBACK:

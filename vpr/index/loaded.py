@@ -57,6 +57,7 @@ class Index:
             base.extractor,
         )
         self.num_base = len(base)
+        self.replaced_by: Index | None = None  # the version a compaction swapped in: it takes the writes
         # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
         self.live = LiveSegment(
             kinds=tuple(base.vectors), vocab=len(self.ivf.idf), seq=int(manifest.get("folded_seq", 0))
@@ -322,6 +323,8 @@ class Index:
         """Add an image durably (features and bytes first, then the log line); returns its id. features:
         encoded with this index (words, VLAD) and carrying every global descriptor kind it holds."""
         with self.lock.write():
+            if self.replaced_by is not None:  # a caller that resolved this index before a compaction's swap
+                return self.replaced_by.add(row, features, image_bytes, ext)
             op = self.writer.add(row, features, self.kinds, image_bytes, ext)
             self._apply(op)
             self.backend.add(self.pos_of(op["id"]))
@@ -334,9 +337,24 @@ class Index:
     def remove(self, image_id: int) -> bool:
         """Remove an image durably; False when there is no such (live) image."""
         with self.lock.write():
+            if self.replaced_by is not None:
+                return self.replaced_by.remove(image_id)
             op = self.writer.remove(int(image_id))
             if op is None:
                 return False
             self._apply(op)
             self.backend.remove(int(image_id))
             return True
+
+    def catch_up(self) -> int:
+        """Apply the log lines written after this index was loaded, by the index it is about to replace
+        (a compaction's new version: changes made between its load and the swap); how many. Under the
+        write lock, so that nothing is written meanwhile."""
+        ops = [op for op in self.log.replay() if int(op["seq"]) > self.live.seq]
+        for op in ops:
+            self._apply(op)
+            if op["op"] == "add":
+                self.backend.add(self.pos_of(op["id"]))
+            else:
+                self.backend.remove(int(op["id"]))
+        return len(ops)

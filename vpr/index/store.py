@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import sqlite3
 import tempfile
@@ -221,14 +222,44 @@ def publish(index_dir: Path, staging: Path, manifest: dict) -> Path:
     fsync_tree(staging)
     target = index_dir / version
     os.replace(staging, target)
-    fsync_path(index_dir)
-    tmp = index_dir / f".CURRENT.{os.getpid()}"
-    tmp.write_text(version + "\n")
-    with tmp.open("rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, index_dir / "CURRENT")
-    fsync_path(index_dir)
+    try:
+        fsync_path(index_dir)
+        point_current(index_dir, version)
+    except OSError:  # unless CURRENT names it already (only an fsync failed), this version is nobody's
+        if _current_name(index_dir) != version:
+            shutil.rmtree(target, ignore_errors=True)
+        raise
     return target
+
+
+def _current_name(index_dir: Path) -> str | None:
+    try:
+        return (index_dir / "CURRENT").read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def point_current(index_dir: Path, version: str) -> None:
+    """Point CURRENT at a version folder's name, durably (a temporary file, fsync'd, renamed, the folder
+    fsync'd): a crash leaves the old name or the new one, never a torn file."""
+    tmp = index_dir / f".CURRENT.{os.getpid()}"
+    try:
+        tmp.write_text(version + "\n")
+        with tmp.open("rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, index_dir / "CURRENT")
+        fsync_path(index_dir)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def unpublish(index_dir: Path, version_dir: Path, previous: str) -> None:
+    """Undo a publish that its caller could not serve: CURRENT back to previous, the version folder
+    gone (so a compaction that keeps failing never fills the disk with versions nobody serves)."""
+    point_current(index_dir, previous)
+    if _current_name(index_dir) == previous:
+        shutil.rmtree(version_dir, ignore_errors=True)
 
 
 def staging_dir(index_dir: Path) -> Path:
@@ -261,7 +292,16 @@ def current_version(index_dir: Path) -> Path:
     current = index_dir / "CURRENT"
     if not current.is_file():
         raise VprIndexError(f"{index_dir}: not a vpr index (no CURRENT file); build one with `vpr index`")
-    version = index_dir / current.read_text().strip()
+    try:
+        name = current.read_bytes().decode("ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        name = None
+    if name is None or not re.fullmatch(r"v[0-9]{4,}", name):
+        raise VprIndexError(
+            f"{current}: does not name a version of this folder (v0001, v0002, ...); write the name of "
+            f"the version to serve into it (the folders {index_dir}/v*)"
+        )
+    version = index_dir / name
     if not (version / "manifest.json").is_file():
         raise VprIndexError(f"{current}: names {version.name}, which has no manifest.json")
     return version
@@ -286,13 +326,16 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
     path = version_dir / "manifest.json"
     try:
         manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8
         raise VprIndexError(f"{path}: unreadable manifest ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise VprIndexError(f"{path}: unreadable manifest (not a JSON object)")
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise VprIndexError(
             f"{path}: index format {manifest.get('format')} v{manifest.get('format_version')} "
             f"is not {FORMAT} v{FORMAT_VERSION}; rebuild the index with this vpr"
         )
+    _check_manifest(path, manifest)
     listed = manifest.get("files", {})
     for f in version_dir.rglob("*"):  # a file the manifest does not vouch for would load unchecked
         rel = f.relative_to(version_dir).as_posix()
@@ -309,6 +352,36 @@ def load_manifest(version_dir: Path, verify: bool = True) -> dict:
                 f"{f}: checksum mismatch, the index is corrupt; rebuild it or restore the file"
             )
     return manifest
+
+
+def _check_manifest(path: Path, manifest: dict) -> None:
+    """The manifest's sections that loading reads, of the right types (one line naming what is wrong)."""
+    problems = []
+    conf = manifest.get("config")
+    if not isinstance(conf, dict) or not isinstance(conf.get("bovw"), dict):
+        problems.append("config and config.bovw must be objects")
+    for key in ("folded_seq", "next_id"):
+        v = manifest.get(key, 0)
+        if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**63 - 1):
+            problems.append(f"{key} must be an integer from 0 to 2**63-1, got {json.dumps(v)[:40]}")
+    for key in ("files", "counts"):
+        if not isinstance(manifest.get(key, {}), dict):
+            problems.append(f"{key} must be an object")
+    files = manifest.get("files", {})
+    if isinstance(files, dict):
+        bad = [
+            rel
+            for rel, info in files.items()
+            if not (
+                isinstance(info, dict)
+                and isinstance(info.get("bytes"), int)
+                and isinstance(info.get("sha256"), str)
+            )
+        ]
+        if bad:
+            problems.append(f"files.{bad[0]} must hold bytes and sha256")
+    if problems:
+        raise VprIndexError(f"{path}: damaged manifest ({'; '.join(problems)}); rebuild or restore the index")
 
 
 def load_array(path: Path, mmap: bool = False) -> np.ndarray:

@@ -52,6 +52,13 @@ def write_durable(path: Path, data: bytes) -> None:
 
 
 RESTORE = "restore INDEX/live/wal.log from a backup (or rebuild with --discard-changes to drop them)"
+ACCEPT_MISSING_MARK = "VPR_ACCEPT_MISSING_MARK"  # set (to 1) by `--accept-missing-mark`
+MAX_ID = 2**63 - 1  # ids and sequence numbers are SQLite integers (int64)
+
+
+def accepts_missing_mark() -> bool:
+    """Whether the operator said to load a log whose completeness mark is gone (`--accept-missing-mark`)."""
+    return os.environ.get(ACCEPT_MISSING_MARK, "").strip().lower() in ("1", "true", "yes")
 
 
 class LiveLog:
@@ -62,15 +69,23 @@ class LiveLog:
         self.path = self.dir / "wal.log"
         self.mark_path = self.dir / "wal.mark"
         self.folded_seq = folded_seq
+        self.failed: str | None = None  # why appends are refused (a failed append that could not be undone)
 
     def mark(self) -> dict | None:
         """The completeness mark ({seq, next_id, checked_from}), None for a log written before marks."""
         if not self.mark_path.is_file():
+            if self.mark_path.exists() or self.mark_path.is_symlink():
+                raise VprIndexError(
+                    f"{self.mark_path}: the log's completeness mark is not a regular file; move it away and "
+                    "restore the mark (it records the last acknowledged change)"
+                )
             return None
         try:
             mark = json.loads(self.mark_path.read_bytes())
-            if not all(isinstance(mark.get(k), int) for k in ("seq", "next_id", "checked_from")):
-                raise ValueError("needs integer seq, next_id and checked_from")
+            if not all(_is_count(mark.get(k)) for k in ("seq", "next_id", "checked_from")):
+                raise ValueError(f"needs integer seq, next_id and checked_from from 0 to {MAX_ID}")
+            if mark["checked_from"] > mark["seq"] + 1:
+                raise ValueError("checked_from beyond the last acknowledged sequence number")
         except (ValueError, UnicodeDecodeError, AttributeError) as exc:
             raise VprIndexError(
                 f"{self.mark_path}: the log's completeness mark is damaged ({exc}); it records the last "
@@ -109,6 +124,8 @@ class LiveLog:
         torn = lines.pop()  # after the last newline: empty, or a line a crash cut short
         if torn.strip():
             logger.warning("%s: ignoring a torn last line (an unacknowledged write)", self.path)
+        if mark is None:
+            self._without_mark(lines)
         ops, seen = [], {}
         checked = bool(lines) and is_header(lines[0])
         strict_from = mark["checked_from"] if mark else None  # lines from this seq on need their CRC
@@ -145,6 +162,27 @@ class LiveLog:
             )
         return ops
 
+    def _without_mark(self, lines: list[bytes]) -> None:
+        """A log read without its mark: nothing can tell a log cut short or emptied from a complete one,
+        so an index that has had changes (lines, a folded sequence number, added images' files) loads
+        only when the operator says so, with a warning of what cannot be checked."""
+        feats = self.dir / "feats"
+        had = sum(bool(ln.strip()) and not is_header(ln) for ln in lines)
+        if not (had or self.folded_seq > 0 or (feats.is_dir() and any(feats.glob("*.npz")))):
+            return  # an index that never had a change: there is nothing to lose
+        if not accepts_missing_mark():
+            raise VprIndexError(
+                f"{self.mark_path} is missing, so the log cannot be checked for completeness (changes cut "
+                "from its end, or a log emptied, would go unnoticed); restore the mark from a backup, or "
+                "start with --accept-missing-mark (VPR_ACCEPT_MISSING_MARK=1) to load the log as it is"
+            )
+        logger.warning(
+            "%s: loading without its completeness mark (--accept-missing-mark): %d change(s) as the log "
+            "holds them; changes lost from its end cannot be detected; the next change writes a new mark",
+            self.path,
+            had,
+        )
+
     def orphans(self, logged: set[int]) -> list[int]:
         """Ids of feature files in live/feats that no log line refers to (additions written but never
         acknowledged: a crash before their log line), lowest first."""
@@ -153,31 +191,66 @@ class LiveLog:
         return sorted(i for i in found if i not in logged)
 
     def append(self, op: dict) -> None:
-        """Append one operation and fsync before returning (the acknowledgement point). A new or emptied
-        log starts with the format header."""
+        """Append one operation and move the mark on to it, durably, before returning (the acknowledgement
+        point). A new or emptied log starts with the format header. When any of it cannot be written (a
+        full disk, an unwritable mark) the log is cut back to where it was and StorageError raised: a
+        change that was not acknowledged leaves no line, so the next change takes its sequence number
+        and a restart loads. Should even the cut fail, the log refuses every later append (the line it
+        could not remove may be replayed on restart, as an answer lost in transit would be)."""
+        if self.failed is not None:
+            raise StorageError(self.failed)
         self.dir.mkdir(parents=True, exist_ok=True)
         exists = self._check_file()
         self._cut_torn_tail()
         mark = self.mark()
+        start = self.path.stat().st_size if exists else 0
+        # a mark made now covers every line from here on, and the whole log when it is new
+        checked_from = 0 if start == 0 else op["seq"]
         try:
             with self.path.open("ab") as f:
-                start = f.tell()
-                # a mark made now covers every line from here on, and the whole log when it is new
-                checked_from = 0 if start == 0 else op["seq"]
                 try:
-                    if not exists or start == 0:
+                    if start == 0:
                         f.write(HEADER + b"\n")
                     f.write(encode_record(op) + b"\n")
                     f.flush()
                     os.fsync(f.fileno())
-                except OSError:
-                    f.truncate(start)  # no part of an unacknowledged line stays behind
+                    if not exists:
+                        fsync_path(self.dir)
+                    self._write_mark(op, mark, checked_from)
+                except (OSError, StorageError):
+                    if self._marked(op):  # the new mark is in place (only its folder's fsync failed)
+                        logger.warning(
+                            "%s: the mark's folder could not be fsync'd; the change stands", self.path
+                        )
+                        return
+                    self._cut_back(f, start)  # no part of an unacknowledged change stays behind
                     raise
-            if not exists:
-                fsync_path(self.dir)
         except OSError as exc:
             raise StorageError.of(self.path, exc) from None
-        self._write_mark(op, mark, checked_from)
+
+    def _marked(self, op: dict) -> bool:
+        """Whether the mark on disk records op (its rename went through though a later step failed)."""
+        try:
+            mark = self.mark()
+        except VprIndexError:
+            return False
+        return mark is not None and mark["seq"] == int(op["seq"])
+
+    def _cut_back(self, f, size: int) -> None:
+        """Truncate the log to size after a failed append (no disk space is needed to shrink a file)."""
+        try:
+            os.ftruncate(f.fileno(), size)  # the file's own descriptor: nothing buffered is left to write
+        except OSError as exc:
+            self.failed = (
+                f"{self.path}: a change that could not be acknowledged could not be cut off the log either "
+                f"({exc.strerror or exc}); no change is taken until the service or command is restarted"
+            )
+            logger.error("%s", self.failed)
+            return
+        try:  # the next append's fsync makes the cut durable if this one cannot
+            os.fsync(f.fileno())
+        except OSError:
+            pass
 
     def _cut_torn_tail(self) -> None:
         """Truncate an unterminated last line (left by a crash mid-append) so the next line starts clean."""
@@ -315,10 +388,18 @@ def parse_record(line: bytes, where: str, require_crc: bool = False, crc_from: i
     if crc is not None and crc != zlib.crc32(body):
         raise VprIndexError(f"{where} fails its checksum; {recover}")
     seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (seq, image_id)) or kind not in OPS:
-        raise VprIndexError(f"{where} is corrupt (needs integer seq and id, op add or remove); {recover}")
+    if not (_is_count(seq) and seq >= 1 and _is_count(image_id)) or kind not in OPS:
+        raise VprIndexError(
+            f"{where} is corrupt (needs integer seq from 1 and id from 0, both to {MAX_ID}, op add or "
+            f"remove); {recover}"
+        )
     if crc is None and crc_from is not None and seq >= crc_from:
         raise VprIndexError(f"{where} has no checksum; {recover}")
     if kind == "add" and not isinstance(op.get("row"), dict):
         raise VprIndexError(f"{where} is corrupt (an add without its row); {recover}")
     return op
+
+
+def _is_count(v) -> bool:
+    """v is an integer (not a bool) from 0 to MAX_ID."""
+    return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_ID

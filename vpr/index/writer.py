@@ -13,7 +13,7 @@ from ..log import logger
 from .idmap import IdMap
 from .live import LiveSegment
 from .record import ImageFeatures
-from .wal import LiveLog
+from .wal import MAX_ID, LiveLog
 
 
 class Writer:
@@ -39,12 +39,19 @@ class Writer:
         folded = int(self.manifest.get("next_id", 0)) if self.manifest.get("compacted_from") else 0
         strays = [i for i in self.log.orphans(logged) if i >= folded]
         if strays:
+            why = (
+                "additions that were never acknowledged (a crash before their log line)"
+                if mark is not None
+                else "additions never acknowledged, or acknowledged ones whose log lines are gone (without "
+                "the log's mark, which cannot be told)"
+            )
             logger.warning(
-                "%s: %d feature file(s) with no log line (e.g. feats/%d.npz): additions that were never "
-                "acknowledged (a crash before their log line); left in place, their ids not reused",
+                "%s: %d feature file(s) with no log line (e.g. feats/%d.npz): %s; left in place, their ids "
+                "not reused",
                 self.log.dir,
                 len(strays),
                 strays[0],
+                why,
             )
         self.id_floor = max([mark["next_id"] if mark else 0, *(i + 1 for i in strays)])
 
@@ -57,6 +64,8 @@ class Writer:
         if missing:
             raise VprIndexError(f"this index holds {'/'.join(missing)} descriptors: an addition needs them")
         image_id = self.next_id()
+        if image_id > MAX_ID:
+            raise VprIndexError(f"{self.log.dir}: every image id up to {MAX_ID} has been handed out")
         row = {**row, "id": image_id}
         written = []
         try:
@@ -70,8 +79,9 @@ class Writer:
             op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
             self.log.append(op)
         except StorageError:
-            for p in written:  # never acknowledged: nothing of it stays behind
-                p.unlink(missing_ok=True)
+            if self.log.failed is None:  # never acknowledged and not in the log: nothing of it stays behind
+                for p in written:
+                    p.unlink(missing_ok=True)
             raise
         return op
 
