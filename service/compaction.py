@@ -49,10 +49,18 @@ class Compactor:
         index = self.state.index
         return int(index.live.seq) - int(index.manifest.get("folded_seq", 0))
 
+    def nothing_to_fold(self) -> str | None:
+        """Why a compaction asked for now would do nothing (None when it would fold something)."""
+        if self.unfolded() == 0:
+            return "no live changes to fold"
+        if len(self.state.index) == 0:
+            return "every image was removed: a version must hold at least one (add images first)"
+        return None
+
     def due(self) -> str | None:
         """Why a compaction is due now (a threshold passed), or None."""
         s, n = self.state.settings, self.unfolded()
-        if n == 0 or (self._failed_at is not None and n < 2 * self._failed_at):
+        if self.nothing_to_fold() or (self._failed_at is not None and n < 2 * self._failed_at):
             return None
         if s.compact_after_changes and n >= s.compact_after_changes:
             return f"{n} changes since {self.state.index.version}"

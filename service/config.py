@@ -20,6 +20,12 @@ class Settings(BaseSettings):
     max_queue: int = 64  # queries waiting for a slot; beyond this they are answered 503 at once
     request_timeout_s: float = 30.0  # per-request budget; over it the answer is 504
     body_timeout_s: float = 30.0  # the whole request body must arrive within this; else 408
+    # after its first 5 s a body must average this many bytes a second (else 408): a trickling client
+    # is cut off in seconds, not after the whole body timeout
+    min_body_bytes_per_s: float = 4096.0
+    # bytes of the uploads being received at once, all requests together (beyond: 503); a slow client
+    # holds the bytes it sent, never a compute slot
+    max_receiving_bytes: int = 512 * 1024 * 1024
     header_timeout_s: float = 10.0  # a connection that sends no complete request headers is closed
     verify_budget_ms: float = 5000.0  # RANSAC time budget of one query
     max_sequence_frames: int = 100  # frames of one POST /v1/query/sequence (longer runs: sessions)
@@ -37,6 +43,15 @@ class Settings(BaseSettings):
     # removals (0: only on POST /v1/admin/compact), or once the log is this large (0: no size limit)
     compact_after_changes: int = 1000
     compact_after_log_bytes: int = 64 * 1024 * 1024
+
+    @field_validator("api_token")
+    @classmethod
+    def _token(cls, v: str | None) -> str | None:
+        # a Bearer token travels in a header, which carries printable ASCII: any other token could never
+        # be sent, so every change would be refused with nothing saying why
+        if v is not None and (not v or not all(33 <= ord(c) <= 126 for c in v)):
+            raise ValueError("VPR_API_TOKEN must be printable ASCII without spaces (it is sent as a header)")
+        return v
 
     @field_validator("tile_url")
     @classmethod

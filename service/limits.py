@@ -10,6 +10,7 @@ import time
 from fastapi import HTTPException
 
 WRITE_METHODS = (b"POST", b"DELETE", b"PUT", b"PATCH")
+BODY_GRACE_S = 5.0  # a body's first seconds are not held to the minimum rate (a connection warming up)
 
 
 class WriteAuthMiddleware:
@@ -57,37 +58,63 @@ COMPUTE_PATHS = ("/v1/query", "/v1/images")  # uploads that take a compute slot 
 
 
 class AdmissionMiddleware:
-    """Pure ASGI middleware: an upload to a route that computes is admitted before a byte of its body is
-    read, only while fewer than max_concurrency + max_queue such requests are admitted; the others get
-    503 from their headers. So the bodies held at once are at most that many times the body limit (150
-    uploads of 15 MB had taken the server from 345 to 1,830 MB, 82 of them read only to be refused)."""
+    """Pure ASGI middleware over the uploads to a route that computes (queries, sequences, a session's
+    frames, additions). Two bounds, neither of which a slow client can exhaust:
 
-    def __init__(self, app, limit: int):
-        self.app, self.limit, self.admitted = app, limit, 0
+    - from the headers, before a byte of the body is read: 503 while the compute queue is full
+      (`busy()`: max_concurrency + max_queue requests computing or waiting for a slot), so no body is
+      received only to be refused (150 uploads of 15 MB had taken the server from 345 to 1,830 MB);
+    - while bodies arrive: the bytes received and not yet answered, all uploads together, stay within
+      max_bytes (503 past it). A trickling body holds the few bytes it sent, not a slot: 66 connections
+      sending one byte every 5 s had kept every normal query at 503 when admission counted uploads.
+    """
+
+    def __init__(self, app, busy, max_bytes: int):
+        self.app, self.busy, self.max_bytes = app, busy, max_bytes
+        self.held = 0  # bytes of the bodies received by requests not yet answered
 
     async def __call__(self, scope, receive, send):
         if not (scope["type"] == "http" and scope.get("method") == "POST" and _computes(scope)):
             return await self.app(scope, receive, send)
-        if self.admitted >= self.limit:
-            detail = f"overloaded: {self.admitted} uploads admitted; retry shortly"
-            return await _json(send, 503, detail, [(b"retry-after", b"1")])
-        self.admitted += 1
+        if (why := self.busy()) is not None:
+            return await _json(send, 503, f"overloaded: {why}; retry shortly", [(b"retry-after", b"1")])
+        mine = 0
+
+        async def counted():
+            nonlocal mine
+            message = await receive()
+            if message["type"] == "http.request":
+                n = len(message.get("body", b""))
+                if self.held + n > self.max_bytes:
+                    raise HTTPException(
+                        503,
+                        f"overloaded: {self.held} bytes of uploads are being received (the limit is "
+                        f"{self.max_bytes}); retry shortly",
+                        headers={"Retry-After": "1"},
+                    )
+                self.held += n
+                mine += n
+            return message
+
         try:
-            await self.app(scope, receive, send)
+            await self.app(scope, counted, send)
         finally:
-            self.admitted -= 1
+            self.held -= mine
 
 
 def _computes(scope) -> bool:
     path = scope.get("path", "")
+    if path.startswith("/v1/sessions/") and path.endswith("/frames"):
+        return True
     return any(path == p or path.startswith(p + "/") for p in COMPUTE_PATHS)
 
 
 class BodyLimitMiddleware:
     """Pure ASGI middleware: refuses by Content-Length at once, and counts streamed bytes otherwise."""
 
-    def __init__(self, app, max_bytes: int, body_timeout_s: float = 30.0):
+    def __init__(self, app, max_bytes: int, body_timeout_s: float = 30.0, min_rate: float = 0.0):
         self.app, self.max_bytes, self.body_timeout_s = app, max_bytes, body_timeout_s
+        self.min_rate = min_rate  # bytes per second a body must average after BODY_GRACE_S
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -96,13 +123,25 @@ class BodyLimitMiddleware:
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
             return await self._too_large(send)
         received = 0
-        deadline = time.monotonic() + self.body_timeout_s
+        start = time.monotonic()
+        deadline = start + self.body_timeout_s
+
+        def slow_at() -> float:
+            """When the body falls below the minimum rate unless more of it arrives."""
+            return start + max(BODY_GRACE_S, received / self.min_rate) if self.min_rate else float("inf")
 
         async def limited_receive():
             nonlocal received
             try:
-                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+                until = min(deadline, slow_at())
+                message = await asyncio.wait_for(receive(), max(0.0, until - time.monotonic()))
             except TimeoutError:
+                if time.monotonic() < deadline - 1e-3:
+                    raise HTTPException(
+                        408,
+                        f"request body arriving at {received / (time.monotonic() - start):.0f} bytes/s, "
+                        f"below the minimum of {self.min_rate:g} bytes/s",
+                    ) from None
                 raise HTTPException(
                     408, f"request body not received within {self.body_timeout_s} s"
                 ) from None

@@ -65,10 +65,21 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
         redoc_url=None,
     )
     app.add_middleware(
-        BodyLimitMiddleware, max_bytes=settings.max_upload_bytes, body_timeout_s=settings.body_timeout_s
+        BodyLimitMiddleware,
+        max_bytes=settings.max_upload_bytes,
+        body_timeout_s=settings.body_timeout_s,
+        min_rate=settings.min_body_bytes_per_s,
     )
+
+    def busy() -> str | None:  # the compute queue is full: an upload now would be read only to be refused
+        state = getattr(app.state, "vpr", None)
+        limit = settings.max_concurrency + settings.max_queue
+        if state is not None and state.pending >= limit:
+            return f"{state.pending} requests in flight or waiting"
+        return None
+
     # outside the body limit: an upload beyond the queue is refused before a byte of its body is read ...
-    app.add_middleware(AdmissionMiddleware, limit=settings.max_concurrency + settings.max_queue)
+    app.add_middleware(AdmissionMiddleware, busy=busy, max_bytes=settings.max_receiving_bytes)
     # ... and so is a write without the token (outermost: it answers 401, not 503)
     app.add_middleware(WriteAuthMiddleware, token=settings.api_token)
     for router in (query.router, sequence.router, images.router, admin.router, system.router):

@@ -84,7 +84,7 @@ def test_a_model_that_gives_nan_is_refused_before_an_index_is_built(city, tmp_pa
     out = tmp_path / "idx"
     assert cli(["index", str(city), "--out", str(out), "--model", str(path), "--no-xfeat"]) != 0
     err = capsys.readouterr().err.strip()
-    assert "descriptors that are not finite (NaN or Inf)" in err and "Traceback" not in err
+    assert "holds 3 NaN or Inf value(s)" in err and "Traceback" not in err  # its weights say so first
     assert not (out / "manifest.json").exists() and not list(out.glob("v*"))
 
 
@@ -97,3 +97,54 @@ def test_a_model_with_external_data_is_refused_not_published(city, tmp_path, cap
     err = capsys.readouterr().err.strip()  # ... but an index holds one model file
     assert "keeps its weights in external data files" in err and "Traceback" not in err
     assert not list(out.glob("v*"))
+
+
+def _clipped_model(path, w: np.ndarray):
+    """image * w, then Clip(0, 6) as ReLU6 does: an Inf weight gives 6, finite outputs that hide it."""
+    lo, hi = (numpy_helper.from_array(np.array(v, np.float32), n) for v, n in ((0.0, "lo"), (6.0, "hi")))
+    nodes = [
+        helper.make_node("Mul", ["image", "w"], ["m"]),
+        helper.make_node("Clip", ["m", "lo", "hi"], ["map0"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, None, None])],
+        [helper.make_tensor_value_info("map0", TensorProto.FLOAT, None)],
+        [numpy_helper.from_array(w, "w"), lo, hi],
+    )
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    m.metadata_props.append(onnx.StringStringEntryProto(key="vpr", value=json.dumps(GOOD)))
+    onnx.save(m, str(path))
+    return path
+
+
+def test_a_weight_that_is_not_finite_is_refused_though_the_outputs_hide_it(city, tmp_path, capsys):
+    """Issue 54 item 7: one Inf in a conv weight was accepted and published (a clipping activation turns
+    it into a finite output); the weights themselves are checked."""
+    from vpr.index.models import check_model
+
+    w = np.ones((1, 3, 1, 1), np.float32)
+    w[0, 1] = np.inf
+    path = _clipped_model(tmp_path / "inf.onnx", w)
+    enc = LearnedEncoder(path)
+    assert np.isfinite(enc([np.full((64, 64, 3), 128, np.uint8)])).all()  # the outputs say nothing
+    with pytest.raises(ConfigError, match=r"weight 'w' holds 1 NaN or Inf value\(s\); not a usable model"):
+        check_model(path)
+    out = tmp_path / "idx"
+    assert cli(["index", str(city), "--out", str(out), "--model", str(path), "--no-xfeat"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "weight 'w' holds 1 NaN or Inf" in err and "Traceback" not in err and not list(out.glob("v*"))
+    check_model(_clipped_model(tmp_path / "ok.onnx", np.ones((1, 3, 1, 1), np.float32)))  # finite: used
+
+
+def test_a_fine_tuned_head_that_is_not_finite_is_refused():
+    """Issue 54 item 7: a head matrix of NaN was accepted (its cells normalised to zero, silently)."""
+    from vpr.head import Head, decode_head, encode_head
+
+    parts = [{"block": 0, "channels": 3, "grid": [1, 1], "weight": 1}]
+    good = Head([np.eye(3, dtype=np.float32)])
+    assert np.array_equal(decode_head(encode_head(good), parts, "m.onnx").maps[0], np.eye(3))
+    with pytest.raises(ConfigError, match="m.onnx: the fine-tuned head holds NaN or Inf values"):
+        decode_head(encode_head(Head([np.full((3, 3), np.nan, np.float32)])), parts, "m.onnx")

@@ -75,6 +75,28 @@ def test_a_bad_option_is_refused_by_name(bad, message):
         options.resolve(bad)
 
 
+HUGE = 10**400  # issue 54: a 401-digit integer in any numeric option answered 500 (OverflowError)
+
+
+@pytest.mark.parametrize(
+    "key",
+    [k for k, (_, what) in options.RULES.items() if what.startswith("a number")] + ["fusion.weights.bovw"],
+)
+def test_an_integer_of_any_size_is_refused_in_one_short_line(key):
+    bad = HUGE
+    for part in reversed(key.split(".")):
+        bad = {part: bad}
+    with pytest.raises(ConfigError, match="^" + re.escape(f"query.{key} must be a number")) as err:
+        options.resolve(bad)
+    assert len(str(err.value)) < 200 and "\n" not in str(err.value)
+
+
+def test_fusion_weights_that_are_all_zero_are_refused():
+    zero = {name: 0 for name in options.default_conf["fusion"]["weights"]}
+    with pytest.raises(ConfigError, match="query.fusion.weights are all 0"):
+        options.resolve({"fusion": {"weights": zero}})
+
+
 def test_nesting_depth_is_measured_without_recursion():
     deep = []
     for _ in range(5000):
@@ -199,7 +221,7 @@ def test_any_value_at_any_option_is_resolved_or_one_config_error():
     leaf = st.one_of(
         st.none(),
         st.booleans(),
-        st.integers(min_value=-(2**70), max_value=2**70),
+        st.integers(min_value=-(10**401), max_value=10**401),  # past a float's range: issue 54
         st.floats(allow_nan=True, allow_infinity=True),
         st.text(max_size=5),
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -25,24 +26,38 @@ def encoder_for(dataset: Dataset):
     return enc
 
 
+def _cached_cells(path: Path, key: str, parts: int) -> list[np.ndarray] | None:
+    """The cells a cache file holds for key, or None (no file, another key, or a damaged file: a
+    truncated cache is computed again, with a warning, never a traceback)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            cells = [z[f"part{i}"] for i in range(parts)]
+        if len({len(c) for c in cells}) > 1 or any(c.ndim != 3 for c in cells):
+            raise ValueError("its parts disagree")
+        return cells
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        logger.warning("%s: unreadable (%s); computing its cells again", path, str(exc).splitlines()[0][:120])
+        return None
+
+
 def cell_cache(paths: list[Path], enc, cache: Path) -> list[np.ndarray]:
     """Each part's cell GeMs of every image, [N, cells, C] per part, computed once per run (cache)."""
     from vpr.images import read_image
 
     key = hashlib.sha256(json.dumps([[str(p) for p in paths], enc.meta, enc.colour]).encode()).hexdigest()
-    if cache.is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                return [z[f"part{i}"] for i in range(len(enc.parts))]
+    cached = _cached_cells(cache, key, len(enc.parts))
+    if cached is not None:
+        return cached
     partial = cache.with_name(f".{cache.name}.partial.npz")  # what an interrupted run had computed
     done: list[np.ndarray] = [np.zeros(0, np.float32)] * len(enc.parts)
-    if partial.is_file():
-        with np.load(partial, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                done = [z[f"part{i}"] for i in range(len(enc.parts))]
-                logger.info(
-                    "descriptor cells: %d of %d images from an interrupted run", len(done[0]), len(paths)
-                )
+    earlier = _cached_cells(partial, key, len(enc.parts))
+    if earlier is not None:
+        done = earlier
+        logger.info("descriptor cells: %d of %d images from an interrupted run", len(done[0]), len(paths))
     start = len(done[0]) if done[0].ndim > 1 else 0
     fresh: list[list[np.ndarray]] = [[] for _ in enc.parts]
     bar = tqdm(total=len(paths), initial=start, desc="descriptor cells", unit="image")

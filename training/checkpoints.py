@@ -39,9 +39,39 @@ def run_file(run_dir, name: str, *more: str) -> dict:
                 else ""
             )
             raise ConfigError(f"{path}: no field {field!r}{hint}")
-        if not isinstance(data[field], kind):
+        if not isinstance(data[field], kind) or (kind is int and isinstance(data[field], bool)):
             raise ConfigError(f"{path}: field {field!r} has the wrong type ({type(data[field]).__name__})")
+    if name == "state.json" and data["epoch"] < 0:
+        raise ConfigError(f"{path}: field 'epoch' must be 0 or more, got {data['epoch']}")
     return data
+
+
+def load_optimizer(opt, path) -> None:
+    """An optimiser's saved state (Adam's moments) into opt; ConfigError naming the file when it is
+    damaged or not this run's (delete it to resume with a fresh optimiser)."""
+    import torch
+
+    try:
+        opt.load_state_dict(torch.load(path, weights_only=True))
+    except Exception as exc:  # noqa: BLE001 - torch's unpickler and load_state_dict raise their own types
+        raise ConfigError(
+            f"{path}: not this run's optimiser state ({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}); "
+            "delete it to resume with a fresh optimiser"
+        ) from None
+
+
+def load_hard_negatives(path) -> dict:
+    """The miner's hardest negatives of the last epoch ({query: [database positions]}); ConfigError naming
+    the file when it is damaged (delete it: the next epoch mines afresh)."""
+    try:
+        hard = json.loads(path.read_text())
+        if not isinstance(hard, dict):
+            raise TypeError("not a JSON object")
+        return {int(q): np.asarray(v, np.int64).reshape(-1) for q, v in hard.items()}
+    except (OSError, UnicodeDecodeError, ValueError, TypeError, OverflowError) as exc:
+        raise ConfigError(
+            f"{path}: unreadable ({str(exc).splitlines()[0][:160]}); delete it (the next epoch mines afresh)"
+        ) from None
 
 
 def load_weights(module, path) -> None:
@@ -75,8 +105,7 @@ class Checkpointed:
         load_weights(self.trained(), ckpt)
         mined = self.dir / "miner.json"
         if mined.is_file():  # the hardest negatives of the last epoch, per query
-            hard = json.loads(mined.read_text())
-            self.miner.previous_hard = {int(q): np.asarray(v, np.int64) for q, v in hard.items()}
+            self.miner.previous_hard = load_hard_negatives(mined)
         logger.info("resuming from %s at epoch %d", ckpt, self.state["epoch"])
         return True
 

@@ -38,7 +38,7 @@ from vpr.log import logger
 
 from . import whitening
 from .cells import cell_cache, encoder_for
-from .checkpoints import Checkpointed, load_weights, run_file
+from .checkpoints import Checkpointed, load_optimizer, load_weights, run_file
 from .fit import fit, validation_recall
 from .gate import final, fusion_weight, gate, refuse_worse
 from .loss import ranking_loss
@@ -135,7 +135,7 @@ class PyramidRun(Checkpointed):
         self.opt = torch.optim.Adam(self.head.parameters(), lr=self.conf["lr"])
         opt_path = self.dir / "optimizer.pt"
         if resumed and opt_path.is_file():
-            self.opt.load_state_dict(torch.load(opt_path, weights_only=True))
+            load_optimizer(self.opt, opt_path)
         if self.state["epoch"] == 0:
             r = self.validate()
             self.state["untrained"] = r

@@ -23,7 +23,7 @@ from vpr.datasets import Dataset
 from vpr.errors import DatasetError, require_folder
 from vpr.log import logger
 
-from .checkpoints import Checkpointed
+from .checkpoints import Checkpointed, load_optimizer, run_file
 from .conf import default_conf, validate, with_defaults
 from .data import load_inputs
 from .features import backbone_features, init_netvlad
@@ -102,7 +102,7 @@ def main(dataset: Dataset, run_dir: Path, conf: dict | None = None) -> Path:
     own settings (and head); the options given override them."""
     require_folder(Path(run_dir), "--out")
     saved = run_dir / "state.json"
-    previous = json.loads(saved.read_text()).get("conf", {}) if saved.is_file() else {}
+    previous = run_file(run_dir, "state.json")["conf"] if saved.is_file() else {}
     conf = validate(with_defaults({**previous, **(conf or {})}))
     torch.manual_seed(conf["seed"])
     seen = [str(im.path.resolve()) for im in dataset.database + dataset.queries]
@@ -197,7 +197,7 @@ class Run(Checkpointed):
             group["lr"] = self.conf["lr"] * 0.5 ** (self.state["epoch"] // step)
         opt_path = self.dir / "optimizer.pt"
         if self.state["epoch"] > 0 and opt_path.is_file():  # Adam's moments: a resumed run goes on as one
-            self.opt.load_state_dict(torch.load(opt_path, weights_only=True))
+            load_optimizer(self.opt, opt_path)
         if self.state["epoch"] == 0:
             from .pyramid import untrained_validation
 

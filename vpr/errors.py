@@ -1,6 +1,7 @@
 """User-facing errors: each carries a message that says what is wrong and where; the checks that raise them."""
 
 import math
+import sys
 
 
 class VprError(Exception):
@@ -42,14 +43,28 @@ def is_int(v, lo: int, hi: int | None = None) -> bool:
 
 
 def is_number(v, lo: float) -> bool:
-    """v is a finite number (not a bool) >= lo."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= lo
+    """v is a finite number (not a bool) >= lo. An integer of any size is compared exactly, never turned
+    into a float (a 401-digit one overflowed math.isfinite), and must be one a float can hold."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    if isinstance(v, int):
+        return lo <= v <= sys.float_info.max
+    return math.isfinite(v) and v >= lo
+
+
+def shown(value, limit: int = 60) -> str:
+    """repr(value), cut to limit characters (an error message names a value, never pastes a huge one)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer past Python's digit limit for str()
+        return f"an integer of over {sys.get_int_max_str_digits()} digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def require(ok: bool, key: str, value, what: str) -> None:
     """ConfigError `key must be what, got value` unless ok."""
     if not ok:
-        raise ConfigError(f"{key} must be {what}, got {value!r}")
+        raise ConfigError(f"{key} must be {what}, got {shown(value)}")
 
 
 def int_rule(lo: int, hi: int | None = None):

@@ -77,6 +77,8 @@ def decode_head(text: str, parts: list[dict], where: Path) -> Head:
     for w, pt in zip(maps, parts):
         if w.shape != (pt["channels"], pt["channels"]):
             raise ConfigError(f"{where}: a head matrix of shape {w.shape} for {pt['channels']} channels")
+    if not all(np.isfinite(w).all() for w in [*maps, *white]):
+        raise ConfigError(f"{where}: the fine-tuned head holds NaN or Inf values; not a usable model")
     if weighted:
         _check_weights(cells, part_weights, parts, where)
     if not white:

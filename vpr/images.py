@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import struct
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -103,6 +105,56 @@ def check_decode_cost(im: Image.Image, data: bytes, source: str) -> None:
             )
 
 
+PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # by colour type: grey, RGB, palette, grey + alpha, RGBA
+
+
+ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def png_data_bytes(width: int, height: int, depth: int, colour_type: int, interlaced: bool) -> int:
+    """The bytes a PNG's image data inflates to (PNG spec 7.2, 8.2): each row's filter byte and its
+    packed pixels, of the whole image or of each of Adam7's seven passes."""
+    bits = PNG_CHANNELS.get(colour_type, 4) * depth
+    passes = ADAM7 if interlaced else ((0, 0, 1, 1),)
+    total = 0
+    for x0, y0, dx, dy in passes:
+        w, h = -(-(width - x0) // dx), -(-(height - y0) // dy)
+        if w > 0 and h > 0:
+            total += h * (1 + -(-w * bits // 8))
+    return total
+
+
+def check_png_inflation(data: bytes, source: str, piece: int = 1 << 20) -> None:
+    """ImageError (413) when a PNG's IDAT stream inflates to more than its header's image can hold:
+    decoders inflate it all, so a 1 MB file declared 64 x 64 whose IDAT inflates to 1 GB took 2.8 s (a
+    19.8 MB one, 75 s). The stream is inflated here piece by piece, nothing kept, and stopped as soon as
+    it passes what the image needs, so the work is bounded by the header's pixels (the pixel cap)."""
+    pos, limit, out = 8, None, 0
+    inflate = zlib.decompressobj()
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos : pos + 8])
+        body = data[pos + 8 : pos + 8 + length]
+        pos += 12 + length
+        if kind == b"IHDR" and len(body) >= 13:
+            w, h, depth, colour_type, _, _, interlace = struct.unpack(">IIBBBBB", body[:13])
+            limit = png_data_bytes(w, h, depth, colour_type, interlace == 1)
+        elif kind == b"IDAT" and limit is not None and not inflate.eof:
+            try:
+                while body and not inflate.eof:
+                    out += len(inflate.decompress(body, piece))
+                    body = inflate.unconsumed_tail
+                    if out > limit:
+                        raise ImageError(
+                            f"{source}: a PNG of {w}x{h} pixels whose image data inflates past the "
+                            f"{limit} bytes they need (a decompression bomb)",
+                            413,
+                        )
+            except zlib.error:
+                return  # corrupt data: the decoder says so
+        elif kind == b"IEND":
+            return
+
+
 def decode_image(
     data: bytes,
     source: str = "image",
@@ -120,6 +172,8 @@ def decode_image(
     w, h = image_size(data, source)
     if w * h > max_pixels:
         raise ImageError(f"{source}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", 413)
+    if fmt == "png":  # after the pixel cap: the check inflates up to what those pixels need
+        check_png_inflation(data, source)
     if fmt == "heif":
         img = _decode_heif(data, source, colour)
     else:

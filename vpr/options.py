@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 from . import kinds
-from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule, one_of_rule
+from .errors import FLAG_RULE, ConfigError, check_rules, int_rule, is_number, number_rule, one_of_rule, shown
 from .pose import default_conf as pose_default
 from .registry import merge
 from .verify import default_conf as verify_default
@@ -169,7 +169,11 @@ def check(conf: dict) -> dict:
         if name not in STREAMS:
             raise ConfigError(f"unknown query.fusion.weights stream {name!r}; valid: {sorted(STREAMS)}")
         if not is_number(w, 0) or w > 1e6:
-            raise ConfigError(f"query.fusion.weights.{name} must be a number from 0 to 1e6, got {w!r}")
+            raise ConfigError(f"query.fusion.weights.{name} must be a number from 0 to 1e6, got {shown(w)}")
+    if weights and not any(w > 0 for w in weights.values()):
+        raise ConfigError(
+            "query.fusion.weights are all 0, so every fused score would be 0; give one stream a weight above 0"
+        )
     if not isinstance(conf["verification"], dict):
         raise ConfigError(f"query.verification must be an object, got {conf['verification']!r}")
     try:

@@ -98,6 +98,11 @@ def fused(
         spread = found.learned_spread if kind == "learned" else spread
     weighted = bool(models)  # without a model kind: plain RRF, BoVW and VLAD equal
     weights = [fusion["weights"][m] for m in streams] if weighted else None
+    if weights is not None and not any(w > 0 for w in weights):
+        raise ConfigError(
+            f"query.fusion.weights of {', '.join(streams)} (the streams this index fuses) are all 0, so "
+            "every fused score would be 0; give one a weight above 0"
+        )
     s, pos = rrf(list(streams.values()), fusion["k"] if weighted else fusion["plain_k"], weights)
     if k > len(pos):  # deeper than the fusion ranks: the leading stream's next candidates, after them
         lead = models[0] if weighted else "vlad"

@@ -16,8 +16,13 @@ def compact(state: StateDep):
     """Fold the live additions and removals into a new version now, in the background (queries and
     writes go on; the service swaps to the new version when it is ready). 202 with the status; `started`
     is false when one was running already or there is nothing to fold."""
-    started = state.compactor.unfolded() > 0 and state.compactor.start("asked for (POST /v1/admin/compact)")
-    return JSONResponse({"started": started, **state.compactor.status()}, status_code=202)
+    why = state.compactor.nothing_to_fold()
+    started = why is None and state.compactor.start("asked for (POST /v1/admin/compact)")
+    if why is None and not started:
+        why = "a compaction is running already"
+    return JSONResponse(
+        {"started": started, **({"reason": why} if why else {}), **state.compactor.status()}, status_code=202
+    )
 
 
 @router.get("/compact", dependencies=[WriterDep], responses=errors(401))

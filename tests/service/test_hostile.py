@@ -9,6 +9,7 @@ import zlib
 
 import numpy as np
 import pytest
+from fastapi import HTTPException
 from fastapi.testclient import TestClient
 from PIL import Image
 
@@ -111,7 +112,8 @@ def test_a_query_past_its_deadline_verifies_nothing_and_stops(index_copy, city):
 
 
 def test_uploads_beyond_the_queue_are_refused_before_their_body_is_read():
-    """The admission check comes from the headers: a refused upload's body is never received."""
+    """The admission check comes from the headers: while the compute queue is full an upload's body is
+    never received; otherwise the bytes being received by all uploads together stay within the limit."""
     received = []
     entered = asyncio.Event()
     release = asyncio.Event()
@@ -123,7 +125,10 @@ def test_uploads_beyond_the_queue_are_refused_before_their_body_is_read():
         await send({"type": "http.response.start", "status": 200, "headers": []})
         await send({"type": "http.response.body", "body": b"ok"})
 
-    mw = AdmissionMiddleware(app, limit=1)
+    queue = {"full": False}
+    mw = AdmissionMiddleware(
+        app, busy=lambda: "66 requests in flight" if queue["full"] else None, max_bytes=15
+    )
     sent = []
 
     async def scenario():
@@ -136,11 +141,41 @@ def test_uploads_beyond_the_queue_are_refused_before_their_body_is_read():
         scope = {"type": "http", "method": "POST", "path": "/v1/query", "headers": []}
         first = asyncio.ensure_future(mw(scope, receive, send))
         await entered.wait()
-        await mw(scope, receive, send)  # the second: refused at once
-        assert sent[0]["status"] == 503 and b"1 uploads admitted" in sent[1]["body"]
+        queue["full"] = True
+        frames = {**scope, "path": "/v1/sessions/abc/frames"}
+        await mw(frames, receive, send)  # a session's frame too: refused at once, from its headers
+        assert sent[0]["status"] == 503 and b"overloaded: 66 requests in flight" in sent[1]["body"]
+        queue["full"] = False
         release.set()
         await first
-        assert received == [b"x" * 10] and mw.admitted == 0
+        assert received == [b"x" * 10] and mw.held == 0  # its bytes are given back when it is answered
+
+        async def holds():  # a body that stays unanswered holds its bytes ...
+            await receive_counted["fn"]()
+            await release2.wait()
+
+        release2 = asyncio.Event()
+        receive_counted = {}
+
+        async def app2(scope, receive, send):
+            receive_counted["fn"] = receive
+            await holds()
+
+        mw.app = app2
+        held = asyncio.ensure_future(mw(scope, receive, send))
+        await asyncio.sleep(0)
+        assert mw.held == 10
+
+        async def app3(scope, receive, send):
+            await receive()
+
+        mw.app = app3
+        with pytest.raises(HTTPException) as err:  # ... and the next 10 would pass the limit of 15
+            await mw(scope, receive, send)
+        assert err.value.status_code == 503 and "10 bytes of uploads are being received" in err.value.detail
+        release2.set()
+        await held
+        assert mw.held == 0
         await mw({**scope, "path": "/v1/images/3", "method": "GET"}, receive, send)  # not an upload
 
     asyncio.run(scenario())

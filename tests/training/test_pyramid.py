@@ -240,3 +240,50 @@ def test_an_interrupted_cell_extraction_keeps_what_it_computed(cities, tmp_path,
     enc.cells = real
     clean = pyramid.cell_cache(paths, enc, tmp_path / "clean.npz")
     assert all(np.array_equal(g, c) for g, c in zip(got, clean))
+
+
+@pytest.fixture(scope="module")
+def one_epoch(cities, tmp_path_factory):
+    """A run folder after one epoch of `vpr train` on the training city."""
+    run = tmp_path_factory.mktemp("one-epoch") / "run"
+    assert cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "1"]) == 0
+    return run
+
+
+@pytest.mark.parametrize(
+    "name, damage, message",
+    [
+        ("state.json", b"\xff\x00 not json", "state.json: unreadable"),
+        ("state.json", "epoch -1", "field 'epoch' must be 0 or more, got -1"),
+        ("optimizer.pt", b"garbage", "optimizer.pt: not this run's optimiser state"),
+        ("miner.json", b"[1, 2", "miner.json: unreadable"),
+        ("miner.json", b'{"3": [[1], "x"]}', "miner.json: unreadable"),
+        ("cells.npz", "truncated", None),
+    ],
+)
+def test_resuming_a_damaged_run_is_one_line_or_recomputes_a_cache(
+    cities, one_epoch, tmp_path, capsys, name, damage, message
+):
+    """Issue 54 item 6: a garbage state.json, epoch -1, a garbage optimizer.pt or miner.json ended the
+    resume in a traceback; a truncated cell cache (a cache: computed again) too."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(one_epoch, run)
+    path = run / name
+    if damage == "epoch -1":
+        state = json.loads(path.read_text())
+        path.write_text(json.dumps({**state, "epoch": -1}))
+    elif damage == "truncated":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        path.write_bytes(damage)
+    capsys.readouterr()
+    code = cli(["train", "--db", str(cities[0]), "--out", str(run), "--epochs", "2"])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    if message is None:
+        assert code == 0 and "unreadable" in err and "computing its cells again" in err
+        assert json.loads((run / "state.json").read_text())["epoch"] == 2
+    else:
+        assert code == 2 and message in err.strip().splitlines()[-1] and str(run) in err, err

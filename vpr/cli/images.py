@@ -221,8 +221,12 @@ def versions(args) -> None:
     if args.prune is not None:
         if args.prune < 0:
             raise VprError("--prune KEEP must be 0 or more")
-        for name in store.prune(Path(args.index), args.prune):
-            print(f"deleted {name}")
+        from ..index import writer_lock
+
+        # the writer's lock: a build, a compaction or a service may be publishing (or serving) a version
+        with writer_lock(Path(args.index), "vpr versions --prune"):
+            for name in store.prune(Path(args.index), args.prune):
+                print(f"deleted {name}")
     for v in store.versions(Path(args.index)):
         mark = "*" if v["current"] else " "
         print(f"{mark} {v['version']}  {v['created']}  {v['images']} images  {v['bytes'] / 1e6:.1f} MB")

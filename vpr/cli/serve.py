@@ -67,7 +67,7 @@ def run(args) -> None:
 
     accept_missing_mark(args)
     given = {name: getattr(args, name) for name in LIMITS if getattr(args, name) is not None}
-    settings = Settings(index=str(args.index), **given)
+    settings = settings_or_error(Settings, index=str(args.index), **given)
     if not settings.api_token and args.host not in LOOPBACK:
         logger.warning(
             "additions and deletions are open to anyone who can reach %s; set VPR_API_TOKEN to require "
@@ -88,6 +88,20 @@ def run(args) -> None:
             log_level="info",
             http=with_header_timeout(settings.header_timeout_s),
         )
+
+
+def settings_or_error(cls, **given):
+    """The service's settings (options and VPR_* variables), or a VprError of one line per bad value."""
+    from pydantic import ValidationError
+
+    try:
+        return cls(**given)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg'].removeprefix('Value error, ')}"
+            for e in exc.errors()
+        )
+        raise VprError(f"invalid service settings: {problems}") from None
 
 
 def _check_port(host: str, port: int) -> None:

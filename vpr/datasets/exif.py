@@ -44,10 +44,20 @@ def warn_unsupported(folder: Path) -> None:
         logger.warning("%s: skipped %s (formats vpr does not read; convert them to JPEG)", folder, kinds)
 
 
-def _dms(value, ref: str | None) -> float:
+class GpsTagError(ValueError):
+    """An image's EXIF GPS tags are present but not a position (a reference other than N/S or E/W)."""
+
+
+def _dms(value, ref, tag: str, signs: tuple[str, str]) -> float:
+    """Degrees from EXIF's (degrees, minutes, seconds) and its reference (signs: the positive and the
+    negative one; a missing reference reads as the positive one, as most readers do)."""
     deg, minutes, seconds = (float(v) for v in value)
     out = deg + minutes / 60.0 + seconds / 3600.0
-    return -out if ref in ("S", "W") else out
+    if ref is not None:
+        ref = (ref.decode("latin-1") if isinstance(ref, bytes) else str(ref)).strip("\x00 ").upper()
+        if ref not in signs and ref != "":
+            raise GpsTagError(f"EXIF {tag}Ref {ref[:8]!r} is neither {signs[0]} nor {signs[1]}")
+    return -out if ref == signs[1] else out
 
 
 def _gps(img: Image.Image) -> dict | None:
@@ -59,8 +69,8 @@ def _gps(img: Image.Image) -> dict | None:
     if "GPSLatitude" not in tags or "GPSLongitude" not in tags:
         return None
     return {
-        "lat": _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef")),
-        "lon": _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef")),
+        "lat": _dms(tags["GPSLatitude"], tags.get("GPSLatitudeRef"), "GPSLatitude", ("N", "S")),
+        "lon": _dms(tags["GPSLongitude"], tags.get("GPSLongitudeRef"), "GPSLongitude", ("E", "W")),
         "heading": float(tags["GPSImgDirection"]) if "GPSImgDirection" in tags else None,
         "timestamp": str(stamp) if stamp else None,
     }
@@ -78,6 +88,8 @@ def gps_from_bytes(data: bytes) -> tuple[float, float] | None:
     try:
         with open_header(io.BytesIO(data)) as img:
             fields = _gps(img)
+    except GpsTagError:
+        raise
     except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError):
         return None
     return None if fields is None else (fields["lat"], fields["lon"])
@@ -94,10 +106,13 @@ def read(path: Path, **_) -> Dataset:
     warn_unsupported(path)
     if not files:
         raise DatasetError(f"{path}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})")
-    images, no_gps, unreadable = [], [], []
+    images, no_gps, unreadable, bad_gps = [], [], [], []
     for f in files:
         try:
             rec = read_exif_gps(f)
+        except GpsTagError as exc:
+            bad_gps.append(f"{f.name}: {exc}")
+            continue
         except (UnidentifiedImageError, OSError, ValueError, ZeroDivisionError, TypeError):
             unreadable.append(f.name)
             continue
@@ -108,6 +123,14 @@ def read(path: Path, **_) -> Dataset:
             path,
             len(unreadable),
             ", ".join(unreadable[:5]),
+        )
+    if bad_gps:
+        logger.warning(
+            "%s: skipped %d images whose EXIF GPS is not a position (e.g. %s); give their positions in a "
+            "CSV manifest",
+            path,
+            len(bad_gps),
+            bad_gps[0],
         )
     if not images:
         logger.warning(

@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..datasets.exif import gps_from_bytes
+from ..datasets.exif import GpsTagError, gps_from_bytes
 from ..errors import ImageError
 from ..images import DEFAULT_MAX_PIXELS, decode_image, sniff_format
 from .describe import describe
@@ -50,7 +50,10 @@ def prepare(
     index has, or could never be matched (no local features)."""
     img = decode_image(data, source, max_pixels, allowed)
     if latlon is None:
-        latlon = gps_from_bytes(data)
+        try:
+            latlon = gps_from_bytes(data)
+        except GpsTagError as exc:
+            raise ImageError(f"{source}: {exc}; {hint}", 422) from None
         if latlon is not None and not (-90 <= latlon[0] <= 90 and -180 <= latlon[1] <= 180):
             raise ImageError(
                 f"{source}: the image's EXIF GPS position ({latlon[0]:g}, {latlon[1]:g}) is out of range "

@@ -97,7 +97,8 @@ def _changes(index: Index, kept_rows: list[dict], snap: Snapshot) -> dict:
     kept = {int(r["id"]) for r in kept_rows}
     added = (set(before.get("added", [])) | {int(r["id"]) for r in snap.live_rows}) & kept
     removed = set(before.get("removed_paths", []))
-    removed |= {r["path"] for r in index.rows([index.pos_of(i) for i in snap.removed]) if r.get("path")}
+    gone = index.rows([index.pos_of(i) for i in snap.removed], resolve=False)
+    removed |= {r["path"] for r in gone if r.get("path")}
     added_paths = {r["path"] for r in snap.live_rows if r.get("path")}
     return {"added": sorted(added), "removed_paths": sorted(removed - added_paths)}
 
@@ -107,7 +108,7 @@ def _publish(index: Index, index_dir: Path, snap: Snapshot) -> Path:
     `vpr index`, and publish it with the last folded sequence number and the next free id."""
     keep = snap.keep
     records = index.records(keep)
-    rows = index.rows([int(p) for p in keep])
+    rows = index.rows([int(p) for p in keep], resolve=False)  # the index's own files stay relative
     models = Models(
         {k: (index.dir / stored(k) / "model.onnx", index.encoder_options(k)) for k in index.encoders},
         # the tie-break's features travel with their images

@@ -212,12 +212,39 @@ class Index:
             return self.ids.map_points(limit)
 
     def row(self, pos: int) -> dict:
-        return self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
+        return self._resolved(
+            self.images[pos] if pos < self.num_base else self.live.rows[pos - self.num_base]
+        )
 
-    def rows(self, positions: list[int]) -> list[dict]:
-        """The metadata rows of many positions (one SQLite query for the version's)."""
+    def rows(self, positions: list[int], resolve: bool = True) -> list[dict]:
+        """The metadata rows of many positions (one SQLite query for the version's); resolve False: the
+        paths of the index's own files as stored (relative to the index folder), for writing."""
         base = iter(self.images.rows([p for p in positions if p < self.num_base]))
-        return [next(base) if p < self.num_base else self.live.rows[p - self.num_base] for p in positions]
+        out = [next(base) if p < self.num_base else self.live.rows[p - self.num_base] for p in positions]
+        return [self._resolved(r) for r in out] if resolve else [self._stored(r) for r in out]
+
+    def _resolved(self, row: dict) -> dict:
+        """row with the path of a file the index keeps itself (an addition's uploaded bytes, stored
+        relative to the index folder) made absolute for this folder, wherever it was moved."""
+        path = row.get("path") or ""
+        if not path or (path.startswith("/") and self._owned(path) is None):
+            return row
+        return {**row, "path": str(Path(self.root).resolve() / (self._owned(path) or path))}
+
+    def _stored(self, row: dict) -> dict:
+        """row as written to a version: an index-owned file's path relative to the index folder."""
+        owned = self._owned(row.get("path") or "")
+        return row if owned is None else {**row, "path": owned}
+
+    def _owned(self, path: str) -> str | None:
+        """live/images/NAME when path (absolute, as written before paths were relative) is an addition's
+        stored bytes of this index, here or under the folder it was moved from; None otherwise."""
+        parts = Path(path).parts
+        if not path.startswith("/") or len(parts) < 3 or parts[-3:-1] != ("live", "images"):
+            return None
+        rel = f"live/images/{parts[-1]}"
+        here = Path(self.root).resolve() / rel
+        return rel if Path(path) == here or (not Path(path).is_file() and here.is_file()) else None
 
     def get(self, image_id: int) -> dict | None:
         """The metadata row of a live image id, or None."""
@@ -227,7 +254,7 @@ class Index:
 
     def all_rows(self):
         """Every metadata row in position order, live additions last (the version's read in pages)."""
-        return itertools.chain(self.images, self.live.rows)
+        return map(self._resolved, itertools.chain(self.images, self.live.rows))
 
     def live_rows(self):
         """The metadata rows of the images not removed, in position order."""

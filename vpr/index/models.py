@@ -95,8 +95,26 @@ def check_model(path: Path):
 
     enc = LearnedEncoder(path)
     refuse_external_data(path)
+    refuse_nonfinite_weights(path)
     enc([np.full((96, 128, 3), 128, np.uint8), np.indices((96, 128, 3)).sum(0).astype(np.uint8)])
     return enc
+
+
+def refuse_nonfinite_weights(path: Path) -> None:
+    """ConfigError naming the first weight of an ONNX model that holds NaN or Inf (an activation that
+    clips, or a normalisation of a zero vector, can hide it from the model's outputs)."""
+    from ..onnx_weights import nonfinite
+
+    try:
+        bad = nonfinite(path)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not a readable ONNX file ({exc})") from None
+    if bad:
+        name, count = bad[0]
+        more = f" (and {len(bad) - 1} more tensors)" if len(bad) > 1 else ""
+        raise ConfigError(
+            f"{path}: weight {name!r} holds {count} NaN or Inf value(s){more}; not a usable model"
+        )
 
 
 def xfeat_options(conf: dict, models: dict, images=None) -> dict | None:

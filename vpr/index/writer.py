@@ -73,7 +73,7 @@ class Writer:
                 path = self.log.image_path(image_id, ext)
                 written.append(path)
                 self.log.save_image(path, image_bytes)
-                row["path"] = str(path.resolve())
+                row["path"] = path.relative_to(self.log.dir.parent).as_posix()  # the index folder may move
             written.append(self.log.features_path(image_id))
             self.log.save_features(image_id, features)
             op = {"seq": self.live.seq + 1, "op": "add", "id": image_id, "row": row}
