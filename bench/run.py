@@ -104,6 +104,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clients", type=int, default=32)
     p.add_argument("--side", type=int, default=6300, help="side of the square PNG (default 6300)")
     p.add_argument("--storms", type=int, default=3, help="storms one after another (default 3)")
+    p = sub.add_parser("attacks", help="normal queries' p50/p99 while slow bodies and inflate bombs attack")
+    p.add_argument("index")
+    p.add_argument("queries", help="a folder of query photos, or a quality set's name")
+    p.add_argument("--seconds", type=float, default=30.0, help="each attack's length (default 30)")
+    p.add_argument("--slow", type=int, default=66, help="slow-body connections (default 66)")
+    p.add_argument("--bomb-mb", type=float, default=19.8, help="the inflate bomb's upload (default 19.8 MB)")
+    _data_arg(p)
+    p = sub.add_parser("rss", help="a live server's RSS over thousands of additions, compaction off and on")
+    p.add_argument("index")
+    p.add_argument("queries", help="a folder of query photos (added flipped), or a quality set's name")
+    p.add_argument("--additions", default="1500,5000", help="milestones (default 1500,5000)")
+    p.add_argument("--clients", type=int, default=2, help="concurrent adding clients (default 2)")
+    _data_arg(p)
     sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     return parser
 
@@ -259,6 +272,8 @@ def _add_real_set_parsers(sub) -> None:
 # name -> (module, function, whether its result is printed as JSON; the others print their own tables)
 MODULES = {
     "uploads": ("uploads", "bench_uploads", True),
+    "attacks": ("attacks", "bench_attacks", False),
+    "rss": ("rss", "bench_rss", False),
     "training": ("training", "bench_training", False),
     "sequence": ("sequence", "bench_sequence", False),
     "pose": ("pose", "bench_pose", False),

@@ -82,3 +82,21 @@ def test_idf_is_log_n_over_df_computed_by_hand():
     expected = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
     assert ivf.scores(words[0])[2] == pytest.approx(expected, rel=1e-5)
     assert ivf.scores(words[0])[3] == 0  # no shared word
+
+
+def test_stop_words_are_the_most_frequent_words_by_a_brute_force_count():
+    """Issue 55 item 4: the stop words reversed (the rarest dropped) passed the suite. Word w is in
+    exactly w + 1 of 40 images (so every document frequency differs): the top quarter of the words
+    used, by a count written here, are the ones dropped, and every other word keeps log(N / df)."""
+    vocab, n = 40, 40
+    words = [
+        np.array([w for w in range(vocab) if i <= w] + [vocab - 1] * (i % 3), np.int64) for i in range(n)
+    ]
+    df = np.array([sum(w in set(im.tolist()) for im in words) for w in range(vocab)])
+    assert sorted(df.tolist()) == list(range(1, 41))
+    ivf = InvertedFile.build(words, vocab, stop_fraction=0.25)
+    commonest = sorted(range(vocab), key=lambda w: -df[w])[:10]
+    assert set(np.flatnonzero(ivf.idf == 0).tolist()) == set(commonest)
+    kept = [w for w in range(vocab) if w not in commonest]
+    np.testing.assert_allclose(ivf.idf[kept], np.log(n / df[kept]), rtol=1e-6)
+    assert all(ivf.ptr[w + 1] == ivf.ptr[w] for w in commonest)  # no postings for a stop word

@@ -331,3 +331,46 @@ def test_a_database_of_small_frames_is_not_upsampled_past_max_upsample(tmp_path,
     frame = np.random.default_rng(0).integers(0, 255, (32, 64), np.uint8)
     kpts, _ = XFeatExtractor(model, long_side=320)(frame)
     assert len(kpts) and kpts[:, 0].max() < 320 and kpts[:, 1].max() < 160
+
+
+def _scene():
+    """A query of 90 XFeat points and two near-tie candidates (issue 55 item 4): the top-1's 60 matches
+    scatter over a 100-px box of displacements (another place seen through chance matches), the
+    second's 30 matches all move by one displacement (the same place, shifted)."""
+    rng = np.random.default_rng(5)
+    q = rng.uniform(0, 640, (90, 2)).astype(np.float32)
+    desc = rng.integers(-127, 128, (90, 64)).astype(np.int8)
+    scattered = (q[:60] + rng.uniform(-50, 50, (60, 2))).astype(np.float32)
+    shifted = (q[60:] + np.float32([37.0, -12.0])).astype(np.float32)
+    return (q, desc), {0: (scattered, desc[:60]), 1: (shifted, desc[60:])}
+
+
+def _decide(tiebreak: dict, sims=(0.80, 0.785), sigma=0.02):
+    query, cands = _scene()
+    t = tiebreak
+    return tie_break(
+        lambda: query,
+        np.array([0, 1]),
+        np.array(sims),
+        sigma,
+        cands.__getitem__,
+        t["margin_sigma"],
+        t["min_inliers"],
+        fits=t["fits"],
+        ratio=t["ratio"],
+        count=evidence_count(t, 640),
+    ).moved
+
+
+def test_the_default_window_and_margin_decide_a_near_tie_that_x4_or_a_half_would_not():
+    """The default tie-break promotes the candidate whose matches agree on one displacement over the
+    top-1 whose matches scatter: its window (0.05 of the side: 32 px) sees 30 against a few; a window
+    x4 (128 px) gathers most of the scattered ones and keeps the order. The second is 0.75 sigma behind:
+    a near-tie under the default margin (1 sigma), not under half of it."""
+    t = default_conf["tiebreak"]
+    assert _decide(t) == 1
+    assert _decide({**t, "window": 4 * t["window"]}) is None
+    assert _decide({**t, "margin_sigma": t["margin_sigma"] / 2}) is None
+    query, cands = _scene()
+    count = evidence_count(t, 640)
+    assert count(query, cands[1]) == 30 and count(query, cands[0]) < 30 / t["ratio"]

@@ -199,3 +199,42 @@ def test_a_shortlist_of_small_sets_verifies_as_pair_by_pair(city_index, city, mo
     assert [v.num_inliers for v in together] == [v.num_inliers for v in alone]
     assert all(np.array_equal(a.matches, b.matches) for a, b in zip(alone, together))
     assert max(v.num_inliers for v in together) >= 30
+
+
+def _two_views(seed: int, noise_px: float = 1.2, n: int = 150, outliers: int = 150):
+    """Matches of n 3D points seen by two cameras (general scene: a fundamental matrix), with Gaussian
+    noise of noise_px on every point, then outliers random matches."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    x = np.c_[rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.uniform(8, 20, n)]
+    k = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
+
+    def project(r, t):
+        p = (k @ (r @ x.T + t[:, None])).T
+        return p[:, :2] / p[:, 2:]
+
+    r2, _ = cv2.Rodrigues(np.array([0.05, 0.2, 0.02]))
+    p0 = project(np.eye(3), np.zeros(3)) + rng.normal(0, noise_px, (n, 2))
+    p1 = project(r2, np.array([1.0, 0.1, 0.2])) + rng.normal(0, noise_px, (n, 2))
+    q0 = np.r_[p0, rng.uniform(0, 640, (outliers, 2))]
+    q1 = np.r_[p1, rng.uniform(0, 480, (outliers, 2))]
+    return q0, q1, np.c_[np.arange(n + outliers), np.arange(n + outliers)]
+
+
+def test_verification_is_magsac_keeping_the_true_matches_a_hard_threshold_loses():
+    """Issue 55 item 4: replacing MAGSAC++ by plain RANSAC passed the suite. Against an independent
+    contrast (OpenCV's plain RANSAC at the same 2 px threshold): with 1.2 px noise on every point, MAGSAC++'s
+    marginalisation over the noise scale keeps at least 5/6 of the 150 true matches on each of 5 scenes,
+    where a hard threshold keeps fewer on every one; both keep almost no outlier."""
+    import cv2
+
+    from vpr.verify import ransac, verify_conf
+
+    conf = verify_conf({"model": "fundamental", "threshold_px": 2.0})
+    for seed in range(5):
+        q0, q1, m = _two_views(seed)
+        v = ransac(q0, q1, m, conf)
+        assert v.inliers[:150].sum() >= 125 and v.inliers[150:].sum() <= 10, (seed, v.inliers[:150].sum())
+        _, mask = cv2.findFundamentalMat(q0, q1, cv2.RANSAC, 2.0, 0.999, 2000)
+        assert mask.ravel()[:150].sum() < 125, seed  # the contrast: the rule the claim is about

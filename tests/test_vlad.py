@@ -57,3 +57,29 @@ def test_vlad_equals_a_brute_force_residual_reference():
     v = np.sign(blocks) * np.sqrt(np.abs(blocks))
     ref = (v / np.linalg.norm(v)).ravel()
     np.testing.assert_allclose(vlad(x, c), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.05])
+@pytest.mark.parametrize("n", [40, 400])  # fewer samples than dimensions (the Gram trick), and more
+def test_pca_whitening_equals_an_independent_eigh_reference(eps, n):
+    """Issue 55 item 4: removing the whitening (plain PCA) or not subtracting the mean passed the suite.
+    The oracle: numpy's covariance and eigh, written from the definition (Jegou & Chum 2012), on data whose
+    mean is far from 0 and whose axes have very different spreads; compared through the whitened vectors'
+    cosines (axis signs are arbitrary). And the whitened training data has zero mean and, without eps,
+    unit variance along every kept axis."""
+    rng = np.random.default_rng(7)
+    d, dim = 60, 12
+    x = (rng.standard_normal((n, d)) * np.geomspace(8, 0.1, d)) @ np.linalg.qr(rng.standard_normal((d, d)))[0]
+    x = (x + 3.0).astype(np.float32)
+    pca = PCAWhitening.fit(x, dim, eps_fraction=eps)
+    mu = x.astype(np.float64).mean(0)
+    evals, evecs = np.linalg.eigh(np.cov(x - mu, rowvar=False))
+    top = np.argsort(evals)[::-1][: min(dim, n - 1)]
+    lam = evals[top]
+    ref = l2n(((x - mu) @ evecs[:, top]) / np.sqrt(lam + eps * lam.mean()))
+    got = pca(x)
+    np.testing.assert_allclose(got @ got.T, ref @ ref.T, atol=2e-4)
+    z = (x - pca.mean).astype(np.float64) @ pca.proj.T.astype(np.float64)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-3)
+    if eps == 0:
+        np.testing.assert_allclose(z.var(0, ddof=1), 1, rtol=1e-3)

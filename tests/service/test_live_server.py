@@ -210,3 +210,21 @@ def test_a_client_that_never_finishes_its_headers_is_disconnected(index_copy):
         assert httpx.get(server.url + "/healthz").status_code == 200  # normal clients are fine
     finally:
         server.stop()
+
+
+def test_slow_bodies_and_inflate_bombs_leave_normal_queries_answered(index_copy, city):
+    """Issue 54 items 4-5, the attacks of bench.attacks in small: 12 connections trickling a body one byte
+    a second (twice the old admission limit of 2 slots + 4 queued) kept every normal query at 503; two
+    clients posting a PNG declared 64 x 64 whose data inflates 1000x held the compute slots. Now every
+    normal query is answered, and each bomb is refused at once."""
+    from bench.attacks import run_attacks
+
+    photos = [p.read_bytes() for p in query_paths(city)[:5]]
+    res = run_attacks(index_copy, photos, 6.0, 12, 2.0, every_s=1.0, server_args=("--max-queue", "4"))
+    for phase, r in res.items():
+        assert r["queries"] >= 3 and r["answered_200"] == r["queries"], (phase, r)
+    slow = res["12 slow bodies"]
+    assert slow["attackers_got"] and all(a.startswith("HTTP/1.1 408") for a in slow["attackers_got"]), slow
+    bombs = next(r for phase, r in res.items() if "bombs" in phase)
+    assert bombs["attackers_got"] and all(a.startswith("413") for a in bombs["attackers_got"]), bombs
+    assert bombs["bombs_answered_max_s"] < 3.0, bombs

@@ -16,7 +16,7 @@ from ..bovw import tfidf_vector
 from ..errors import VprIndexError
 from ..grow import Grow, SparseRows
 from ..log import logger
-from .record import NO_XFEAT, ImageFeatures
+from .record import ImageFeatures
 
 
 @contextmanager
@@ -66,15 +66,14 @@ def writer_lock(index_dir: Path, who: str, new: bool = False):
 
 @dataclass
 class LiveSegment:
-    """Images added since the version was built (features in memory) and removed ids: the log replayed."""
+    """Images added since the version was built and removed ids: the log replayed. What search reads of
+    an addition is in memory (its global descriptors, its BoVW vector, its row); its local features
+    (keypoints, descriptors, words, XFeat's) stay in its file and are read when verification asks for
+    them (Index.features), so the heap does not grow by ~0.2 MB an addition."""
 
     kinds: tuple[str, ...] = ("vlad",)  # the global descriptor kinds every addition must carry
     vocab: int = 0  # BoVW vocabulary size (the columns of the additions' sparse vectors)
     rows: list[dict] = field(default_factory=list)
-    kpts: list[np.ndarray] = field(default_factory=list)
-    words: list[np.ndarray] = field(default_factory=list)
-    desc: list[np.ndarray] = field(default_factory=list)
-    xfeat: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # the tie-break's (kpts, desc)
     bovw: SparseRows = None  # (unique words, unit weights) per addition, one sparse matrix
     vectors: dict[str, Grow] = field(default_factory=dict)  # kind -> [additions, d], grown in place
     removed: set[int] = field(default_factory=set)
@@ -97,10 +96,6 @@ class LiveSegment:
             self.rows.append(op["row"])
             if op["row"].get("idempotency_key") is not None:
                 self.keys[op["row"]["idempotency_key"]] = int(op["id"])
-            self.kpts.append(feats.kpts)
-            self.desc.append(feats.desc)
-            self.xfeat.append(feats.xfeat if feats.xfeat is not None else NO_XFEAT)
-            self.words.append(feats.words)
             for kind in self.kinds:
                 v = feats.vector(kind).astype(np.float32)
                 self.vectors.setdefault(kind, Grow(v.shape, np.float32)).append(v)

@@ -13,6 +13,8 @@ by id.
 from __future__ import annotations
 
 import itertools
+import threading
+from collections import OrderedDict
 from pathlib import Path
 from typing import Self
 
@@ -24,12 +26,14 @@ from ..search import Prior, SearchView
 from . import store
 from .idmap import IdMap
 from .live import LiveSegment
-from .record import ImageFeatures
+from .record import NO_XFEAT, ImageFeatures
 from .rwlock import RWLock
 from .searcher import Searcher
 from .version import Version
 from .wal import LiveLog
 from .writer import Writer
+
+LIVE_CACHE = 256  # additions whose local features are kept in memory once read (~0.2 MB each)
 
 
 class Index:
@@ -58,6 +62,8 @@ class Index:
         )
         self.num_base = len(base)
         self.replaced_by: Index | None = None  # the version a compaction swapped in: it takes the writes
+        self._cache: OrderedDict[int, ImageFeatures] = OrderedDict()  # additions' features read lately
+        self._cache_lock = threading.Lock()
         # sequence numbers go on from the last folded one, so a change logged after compaction is replayed
         self.live = LiveSegment(
             kinds=tuple(base.vectors), vocab=len(self.ivf.idf), seq=int(manifest.get("folded_seq", 0))
@@ -308,12 +314,30 @@ class Index:
         """(kpts [n, 4], words [n], desc [n, D] or None) of the image at pos."""
         if pos < self.num_base:
             return self.base.features(pos)
-        j = pos - self.num_base
-        return self.live.kpts[j], self.live.words[j], self.live.desc[j]
+        f = self._live_features(int(self.live.rows[pos - self.num_base]["id"]))
+        return f.kpts, f.words, f.desc
 
     def xfeat_features(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
         """(XFeat kpts [n, 2], desc [n, 64] int8) of the image at pos (none for an addition made without)."""
-        return self.base.xfeat_features(pos) if pos < self.num_base else self.live.xfeat[pos - self.num_base]
+        if pos < self.num_base:
+            return self.base.xfeat_features(pos)
+        xfeat = self._live_features(int(self.live.rows[pos - self.num_base]["id"])).xfeat
+        return xfeat if xfeat is not None else NO_XFEAT
+
+    def _live_features(self, image_id: int) -> ImageFeatures:
+        """An addition's features from its file in the live log; the latest LIVE_CACHE read kept (a query
+        verifies a shortlist of ~10-100 images, and the next query often the same ones)."""
+        with self._cache_lock:
+            f = self._cache.get(image_id)
+            if f is not None:
+                self._cache.move_to_end(image_id)
+                return f
+        f = self.log.load_features(image_id)
+        with self._cache_lock:
+            self._cache[image_id] = f
+            while len(self._cache) > LIVE_CACHE:
+                self._cache.popitem(last=False)
+        return f
 
     def num_keypoints(self, image_id: int) -> int:
         pos = self.pos_of(image_id)
