@@ -65,6 +65,22 @@ def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
     )
 
 
+def log_changes(index_dir, city, adds: int, removed) -> list[int]:
+    """Log `adds` additions (named a0.jpg, a1.jpg, ...; one city query's features) and then the removals
+    removed(added ids) -> ids; the added ids."""
+    from vpr.datasets import load_dataset
+    from vpr.images import read_image
+    from vpr.index import Index
+    from vpr.retrieval import Retriever
+
+    img = read_image(load_dataset(city).queries[0].path)
+    with Index.load(index_dir) as index:
+        qf = Retriever(index).encode(img)[0]
+        added = [add_features(index, qf, f"a{i}.jpg") for i in range(adds)]
+        assert all(index.remove(i) for i in removed(added))
+    return added
+
+
 def add_features(index, qf, name: str = "new") -> int:
     """Add an image to a loaded index from its query features (what the service does after encoding)."""
     row = {"name": name, "lat": 55.8, "lon": 13.3, "path": ""}

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from tests.helpers import add_features
+from tests.helpers import add_features, log_changes
 from vpr.datasets import load_dataset
 from vpr.errors import VprIndexError
 from vpr.images import read_image
@@ -211,12 +211,7 @@ def test_a_compaction_that_runs_out_of_space_names_the_file_and_leaves_the_index
 @pytest.fixture()
 def logged(index_copy, city):
     """index_copy with 4 acknowledged additions and 2 removals (one of an addition): 6 log lines."""
-    img = read_image(load_dataset(city).queries[0].path)
-    with Index.load(index_copy) as index:
-        qf = Retriever(index).encode(img)[0]
-        added = [add_features(index, qf, f"added{i}.jpg") for i in range(4)]
-        assert index.remove(added[1]) and index.remove(5)
-    return index_copy, added
+    return index_copy, log_changes(index_copy, city, 4, lambda added: [added[1], 5])
 
 
 @pytest.mark.parametrize(
@@ -280,7 +275,7 @@ def test_ids_are_never_handed_out_twice_even_when_files_outlive_their_log_line(l
         new = add_features(index, Retriever(index).encode(img)[0], "new.jpg")
     assert new == added[-1] + 4 and stray.is_file()
     with Index.load(index_copy) as index:
-        assert index.get(new)["name"] == "new.jpg" and index.get(added[0])["name"] == "added0.jpg"
+        assert index.get(new)["name"] == "new.jpg" and index.get(added[0])["name"] == "a0.jpg"
 
 
 def test_compaction_keeps_the_mark_consistent(logged):

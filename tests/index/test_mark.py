@@ -7,13 +7,10 @@ import re
 
 import pytest
 
-from tests.helpers import add_features
+from tests.helpers import log_changes
 from vpr.cli import main as cli
-from vpr.datasets import load_dataset
 from vpr.errors import VprIndexError
-from vpr.images import read_image
 from vpr.index import Index
-from vpr.retrieval import Retriever
 
 MISSING = "wal.mark is missing, so the log cannot be checked for completeness"
 
@@ -21,12 +18,7 @@ MISSING = "wal.mark is missing, so the log cannot be checked for completeness"
 @pytest.fixture()
 def changed(index_copy, city):
     """index_copy with 8 additions and 2 removals logged (10 lines after the header), mark and all."""
-    img = read_image(load_dataset(city).queries[0].path)
-    with Index.load(index_copy) as index:
-        qf = Retriever(index).encode(img)[0]
-        added = [add_features(index, qf, f"a{i}.jpg") for i in range(8)]
-        assert index.remove(added[2]) and index.remove(3)
-    return index_copy, added
+    return index_copy, log_changes(index_copy, city, 8, lambda added: [added[2], 3])
 
 
 @pytest.mark.parametrize(
