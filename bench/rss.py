@@ -112,7 +112,7 @@ def bench_rss(args) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     res = {
         mode: _one_mode(Path(args.index), work, photos, milestones, args.clients, mode == "on")
-        for mode in ("off", "on")
+        for mode in args.modes.split(",")
     }
     cols = ["0", *map(str, milestones), "compacted"]
     print(

@@ -116,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("queries", help="a folder of query photos (added flipped), or a quality set's name")
     p.add_argument("--additions", default="1500,5000", help="milestones (default 1500,5000)")
     p.add_argument("--clients", type=int, default=2, help="concurrent adding clients (default 2)")
+    p.add_argument("--modes", default="off,on", help="background compaction off, on, or both (default)")
     _data_arg(p)
     sub.add_parser("all", help="index (1000 places), query on it, ann at 1M")
     return parser

@@ -25,6 +25,7 @@ file of a folded addition is recognised as one).
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ from vpr.index import Index, store
 from vpr.index.compact import Snapshot, fold, prune
 from vpr.log import logger
 from vpr.retrieval import Retriever
+
+from . import memory
 
 
 class Compactor:
@@ -173,4 +176,7 @@ class Compactor:
         if caught:
             logger.info("replayed %d change(s) logged while %s was loaded", caught, new.version)
         index.close()
+        del index  # the outgoing version's arrays and search structures go back to the system now
+        gc.collect()
+        memory.trim()
         return new
