@@ -22,12 +22,14 @@ def test_the_default_models_weights_are_onnx_s_own():
     assert nonfinite(path) == []
 
 
-@pytest.mark.parametrize("raw", [True, False], ids=["raw_data", "float_data"])
-@pytest.mark.parametrize("dtype", [TensorProto.FLOAT, TensorProto.DOUBLE, TensorProto.FLOAT16])
+@pytest.mark.parametrize(
+    "dtype, raw",
+    # float16 values outside raw_data are stored in int32_data, not a float field: raw only
+    [(TensorProto.FLOAT, True), (TensorProto.FLOAT, False), (TensorProto.DOUBLE, True)]
+    + [(TensorProto.DOUBLE, False), (TensorProto.FLOAT16, True)],
+)
 def test_a_tensor_in_each_layout_reads_as_onnx_reads_it(raw, dtype):
     values = np.array([1.5, np.nan, -2.0, np.inf], {1: np.float32, 11: np.float64, 10: np.float16}[dtype])
-    if dtype == TensorProto.FLOAT16 and not raw:
-        pytest.skip("onnx stores float16 values outside raw_data in int32_data (not a float field)")
     t = helper.make_tensor("t", dtype, [4], values.tobytes() if raw else values.tolist(), raw=raw)
     name, got = _tensor(memoryview(t.SerializeToString()))
     assert name == "t" and np.array_equal(got, numpy_helper.to_array(t), equal_nan=True)

@@ -23,6 +23,8 @@ LIMITS = {
     "session_ttl_s": (bounded(float, 0, open_lo=True), "seconds a sequence session may stay idle"),
     "body_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a whole request body before 408"),
     "header_timeout_s": (bounded(float, 0, open_lo=True), "seconds for a request's headers"),
+    "min_body_bytes_per_s": (bounded(float, 0), "bytes a second a body must average after 5 s (0: none)"),
+    "max_receiving_bytes": (positive_int, "bytes of the uploads being received at once, before 503"),
     "compact_after_changes": (
         bounded(int, 0),
         "live changes folded into a new version in the background (0: only when asked)",
