@@ -214,6 +214,13 @@ def _add_real_set_parsers(sub) -> None:
     _replay_args(p)
     _results_arg(p)
     p = sub.add_parser(
+        "holdout", help="re-ranking's decisions chosen by leave-one-set-out: each set scored held out"
+    )
+    _replay_args(p)
+    p.add_argument(
+        "--decisions", help="which (default all): decisive_ratio,tiebreak.margin_sigma,tiebreak.window"
+    )
+    p = sub.add_parser(
         "query-xfeat",
         help="the tie-break with the query's XFeat smaller than the index's: R@1, extraction ms",
     )
@@ -289,6 +296,7 @@ MODULES = {
     "estimators": ("estimators", "bench_estimators", False),
     "seeds": ("seeds", "bench_seeds", False),
     "rules": ("rules", "bench_rules", False),
+    "holdout": ("holdout", "bench_holdout", False),
     "query-xfeat": ("query_xfeat", "bench_query_xfeat", False),
     "loops": ("loops", "bench_loops", False),
     "scale": ("scale", "bench_scale", True),

@@ -161,7 +161,7 @@ def test_a_calls_options_change_its_query_only(city_index, city):
         off = r.rerank(qf, found, 0, options={"tiebreak": {"enabled": False}})
         assert all(m.xfeat_inliers is not None for m in wide.matches[:5]) and wide.tiebreak_ms > 0
         assert all(m.xfeat_inliers is None for m in off.matches) and off.tiebreak_ms == 0
-        assert r.options.tiebreak["margin_sigma"] == 1.0
+        assert r.options.tiebreak["margin_sigma"] == options.default_conf["tiebreak"]["margin_sigma"]
         # the fusion weights reorder fused candidates without a rebuild
         only_learned = r.shortlist(qf, "fused", 20, options={"fusion": {"weights": {"bovw": 0, "vlad": 0}}})
         learned = r.shortlist(qf, "learned", 20)

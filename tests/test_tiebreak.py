@@ -345,7 +345,7 @@ def _scene():
     return (q, desc), {0: (scattered, desc[:60]), 1: (shifted, desc[60:])}
 
 
-def _decide(tiebreak: dict, sims=(0.80, 0.785), sigma=0.02):
+def _decide(tiebreak: dict, sims=(0.80, 0.77), sigma=0.02):
     query, cands = _scene()
     t = tiebreak
     return tie_break(
@@ -365,8 +365,8 @@ def _decide(tiebreak: dict, sims=(0.80, 0.785), sigma=0.02):
 def test_the_default_window_and_margin_decide_a_near_tie_that_x4_or_a_half_would_not():
     """The default tie-break promotes the candidate whose matches agree on one displacement over the
     top-1 whose matches scatter: its window (0.05 of the side: 32 px) sees 30 against a few; a window
-    x4 (128 px) gathers most of the scattered ones and keeps the order. The second is 0.75 sigma behind:
-    a near-tie under the default margin (1 sigma), not under half of it."""
+    x4 (128 px) gathers most of the scattered ones and keeps the order. The second is 1.5 sigma behind:
+    a near-tie under the default margin (2 sigma), not under half of it."""
     t = default_conf["tiebreak"]
     assert _decide(t) == 1
     assert _decide({**t, "window": 4 * t["window"]}) is None

@@ -65,7 +65,9 @@ default_conf = {
     "tiebreak": {
         "enabled": True,
         "candidates": 5,
-        "margin_sigma": 1.0,
+        # chosen by leave-one-set-out (`bench.run holdout --swapped`): 2 on 6 of the 7 folds and on all
+        # the sets, Nordland's halves +125 -8 and +67 -3 held out against +90 -9 and +50 -2 at 1
+        "margin_sigma": 2.0,
         "min_inliers": 12,
         "evidence": "displacement",
         "window": 0.05,
