@@ -129,3 +129,24 @@ def test_a_moved_dataset_is_said_at_load_and_removed_additions_leave_no_bytes(
         "10 of 10 image files checked are missing" in vpr_log.text
         and "was the dataset moved?" in vpr_log.text
     )
+
+
+def test_a_compaction_links_the_models_of_the_version_it_replaces(index_copy, city):
+    """The models a compacted version holds are the ones of the version before: hard links (no 17 MB
+    written again per compaction), which pruning the old version leaves in place; a model from outside the
+    index is copied (its owner may change it)."""
+    from vpr.cli import main as cli
+    from vpr.index import Index
+    from vpr.index.compact import main as compact
+
+    with Index.load(index_copy) as index:
+        assert index.remove(3)
+    new = compact(index_copy)
+    for rel in ("netvlad/model.onnx", "xfeat/model.onnx"):
+        old, now = index_copy / "v0001" / rel, new / rel
+        assert now.stat().st_ino == old.stat().st_ino and now.stat().st_nlink == 2, rel
+    assert cli(["versions", str(index_copy), "--prune", "0"]) == 0
+    with Index.load(index_copy) as index:  # verified against its checksums: whole
+        assert index.version == "v0002" and index.get(3) is None and len(index) == 39
+    assert (new / "netvlad/model.onnx").stat().st_nlink == 1
+    assert (index_copy / "v0001" / "netvlad").exists() is False

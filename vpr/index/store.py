@@ -262,6 +262,22 @@ def unpublish(index_dir: Path, version_dir: Path, previous: str) -> None:
         shutil.rmtree(version_dir, ignore_errors=True)
 
 
+def place_model(src: Path, dst: Path) -> None:
+    """A version's model file: a hard link when src is a file of another version of the same index (a
+    compaction's models are the ones it replaces: ~17 MB a version not written again), a copy otherwise
+    (a model from outside the index, which its owner may change, or another file system). Versions are
+    never written in place, and each one's checksums vouch for its files."""
+    index_dir = next((d for d in Path(dst).resolve().parents if (d / "CURRENT").is_file()), None)
+    src = Path(src)
+    if index_dir is not None and src.resolve().is_relative_to(index_dir):
+        try:
+            os.link(src, dst)
+            return
+        except OSError:  # another file system, or links not allowed: a copy
+            pass
+    shutil.copyfile(src, dst)
+
+
 def staging_dir(index_dir: Path) -> Path:
     index_dir.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=".tmp-", dir=index_dir))

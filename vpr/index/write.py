@@ -4,7 +4,6 @@ features, the image table) and its manifest; shared by `vpr index` and `vpr comp
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -87,7 +86,7 @@ def write_global(
     folder = d / stored(kind)
     store.save_array(folder / "vectors.npy", vectors)
     if model is not None:
-        shutil.copyfile(model, folder / "model.onnx")
+        store.place_model(model, folder / "model.onnx")
     if encoder is not None:
         (folder / "encoder.json").write_text(json.dumps(encoder))
 

@@ -5,7 +5,6 @@ arrays (INDEX/vNNNN/xfeat/), written by `vpr index` and `vpr compact`, read by t
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,5 +57,5 @@ class XFeatFeatures:
         store.save_array(folder / "offsets.npy", offsets)
         store.save_array(folder / "kpts.npy", kpts)
         store.save_array(folder / "desc.npy", pack([d for _, d in feats], NO_XFEAT[1], np.int8)[1])
-        shutil.copyfile(model, folder / "model.onnx")
+        store.place_model(model, folder / "model.onnx")
         (folder / "extractor.json").write_text(json.dumps(options))
