@@ -117,43 +117,40 @@ def run_attacks(
 ) -> dict:
     """Each phase's normal-query summary (and what its attackers got), on a fresh `vpr serve index`."""
     server = Server(index, *server_args)
-    out = {}
     try:
-        stop = time.monotonic() + seconds
-        out["no attack"] = _summary(*_normal(server.url, photos, stop))
-        answers: list = []
-        stop = time.monotonic() + seconds
-        threads = [
-            threading.Thread(target=_slow_client, args=(server.port, stop, every_s, answers), daemon=True)
-            for _ in range(slow)
-        ]
-        for t in threads:
-            t.start()
-        time.sleep(1.0)  # the connections are open before the normal client starts
-        out[f"{slow} slow bodies"] = _summary(*_normal(server.url, photos, stop))
-        for t in threads:
-            t.join(every_s + 5)
-        out[f"{slow} slow bodies"]["attackers_got"] = sorted(set(answers))
-        png, answers = bomb_png(bomb_mb), []
-        stop = time.monotonic() + seconds
-        threads = [
-            threading.Thread(target=_bomber, args=(server.url, png, stop, answers), daemon=True)
-            for _ in range(2)
-        ]
-        for t in threads:
-            t.start()
-        out[f"2 inflate bombs of {len(png) / 1e6:.1f} MB"] = _summary(*_normal(server.url, photos, stop))
-        for t in threads:
-            t.join(130)
-        out[f"2 inflate bombs of {len(png) / 1e6:.1f} MB"]["attackers_got"] = sorted(
-            {f"{c} in {t:.2f} s" if i < 3 else str(c) for i, (c, t) in enumerate(answers)}
-        )[:6]
-        out[f"2 inflate bombs of {len(png) / 1e6:.1f} MB"]["bombs_answered_max_s"] = round(
-            max((t for _, t in answers), default=0.0), 2
-        )
+        out = {"no attack": _phase(server.url, photos, seconds, None, 0, 0)[0]}
+        trickle = lambda stop, got: _slow_client(server.port, stop, every_s, got)
+        # the slow connections are open for a second before the normal client starts
+        slow_out, got = _phase(server.url, photos, seconds, trickle, slow, every_s + 5, warmup_s=1.0)
+        out[f"{slow} slow bodies"] = {**slow_out, "attackers_got": sorted(set(got))}
+        png = bomb_png(bomb_mb)
+        bomb = lambda stop, got: _bomber(server.url, png, stop, got)
+        bomb_out, got = _phase(server.url, photos, seconds, bomb, 2, 130)
+        shown = sorted({f"{c} in {t:.2f} s" if i < 3 else str(c) for i, (c, t) in enumerate(got)})[:6]
+        slowest = round(max((t for _, t in got), default=0.0), 2)
+        out[f"2 inflate bombs of {len(png) / 1e6:.1f} MB"] = {
+            **bomb_out,
+            "attackers_got": shown,
+            "bombs_answered_max_s": slowest,
+        }
     finally:
         server.stop()
     return out
+
+
+def _phase(url: str, photos: list[bytes], seconds: float, attacker, count: int, join_s: float, warmup_s=0.0):
+    """(the normal queries' summary, what the attackers got) of count attacker(stop, got) threads and
+    the normal client together for seconds."""
+    got: list = []
+    stop = time.monotonic() + seconds
+    threads = [threading.Thread(target=attacker, args=(stop, got), daemon=True) for _ in range(count)]
+    for t in threads:
+        t.start()
+    time.sleep(warmup_s)
+    summary = _summary(*_normal(url, photos, stop))
+    for t in threads:
+        t.join(join_s)
+    return summary, got
 
 
 def bench_attacks(args) -> dict:

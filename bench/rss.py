@@ -13,6 +13,7 @@ from __future__ import annotations
 import shutil
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -27,6 +28,26 @@ def _warm(url: str, photos: list[bytes], n: int = 20) -> None:
 
     for i in range(n):
         httpx.post(url + "/v1/query", files={"image": ("q.jpg", photos[i % len(photos)])}, timeout=60)
+
+
+def _add_until(url: str, photos: list[bytes], k: int, target: int, added: list, failed: list, lock) -> None:
+    """Client k's additions (flipped photos, positions a metre apart) until target are acknowledged."""
+    import httpx
+
+    n = 0
+    while True:
+        with lock:
+            if len(added) >= target:
+                return
+        form = {"lat": f"{55.8 + 1e-5 * n:.6f}", "lon": "13.3"}
+        data = photos[(k + n) % len(photos)]
+        r = httpx.post(url + "/v1/images", files={"image": ("a.jpg", data)}, data=form, timeout=120)
+        n += 1
+        with lock:
+            if r.status_code == 201:
+                added.append(r.json()["id"])
+            else:
+                failed.append(r.status_code)
 
 
 def _one_mode(
@@ -47,31 +68,13 @@ def _one_mode(
         rows["0"] = round(_rss_mb(server.proc.pid), 1)
         t0 = time.monotonic()
         for target in milestones:
-
-            def adder(k: int, target=target) -> None:
-                n = 0
-                while True:
-                    with lock:
-                        if len(added) >= target:
-                            return
-                    data = photos[(k + n) % len(photos)]
-                    form = {"lat": f"{55.8 + 1e-5 * n:.6f}", "lon": "13.3"}
-                    r = httpx.post(
-                        server.url + "/v1/images", files={"image": ("a.jpg", data)}, data=form, timeout=120
-                    )
-                    n += 1
-                    with lock:
-                        (
-                            added.append(r.json()["id"])
-                            if r.status_code == 201
-                            else failed.append(r.status_code)
-                        )
-
-            threads = [threading.Thread(target=adder, args=(k,)) for k in range(clients)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
+            with ThreadPoolExecutor(clients) as pool:
+                jobs = [
+                    pool.submit(_add_until, server.url, photos, k, target, added, failed, lock)
+                    for k in range(clients)
+                ]
+                for job in jobs:
+                    job.result()
             _warm(server.url, photos)
             rows[str(target)] = round(_rss_mb(server.proc.pid), 1)
             print(

@@ -73,10 +73,7 @@ def create_app(settings: Settings | None = None, index: Index | None = None) -> 
 
     def busy() -> str | None:  # the compute queue is full: an upload now would be read only to be refused
         state = getattr(app.state, "vpr", None)
-        limit = settings.max_concurrency + settings.max_queue
-        if state is not None and state.pending >= limit:
-            return f"{state.pending} requests in flight or waiting"
-        return None
+        return None if state is None else state.queue_full()
 
     # outside the body limit: an upload beyond the queue is refused before a byte of its body is read ...
     app.add_middleware(AdmissionMiddleware, busy=busy, max_bytes=settings.max_receiving_bytes)

@@ -65,6 +65,13 @@ class State:
         the version a compaction loads."""
         return self.index.lock
 
+    def queue_full(self) -> str | None:
+        """Why a new request would be refused now (max_concurrency + max_queue computing or waiting for a
+        slot), or None: what compute refuses with 503, and the admission of uploads from their headers."""
+        if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
+            return f"{self.pending} requests in flight or waiting"
+        return None
+
     async def compute(self, fn, what: str, committing: threading.Event | None = None):
         """Run fn in a worker thread under the shared limits (queries and additions alike): 503 beyond
         max_concurrency + max_queue, 504 past the request timeout, which counts the time waiting for a
@@ -73,12 +80,8 @@ class State:
         and stop at the next one. committing: set by fn when it starts a durable change (an addition),
         which is then awaited to its end and answered as it ended, never 504 once it may have committed;
         fn checks the deadline after setting it, so a change that starts too late is never made."""
-        if self.pending >= self.settings.max_concurrency + self.settings.max_queue:
-            raise HTTPException(
-                503,
-                f"overloaded: {self.pending} requests in flight or waiting; retry shortly",
-                headers={"Retry-After": "1"},
-            )
+        if (why := self.queue_full()) is not None:
+            raise HTTPException(503, f"overloaded: {why}; retry shortly", headers={"Retry-After": "1"})
         self.pending += 1
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.settings.request_timeout_s  # the budget counts the wait too

@@ -45,24 +45,20 @@ def jpg(path: Path, exif_gps=None, size=(32, 24)) -> Path:
     return path
 
 
+def png_file(w: int, h: int, raw: bytes, depth: int = 8, colour_type: int = 2, interlace: int = 0) -> bytes:
+    """A PNG written by hand: its IHDR, one IDAT of raw (rows with their filter bytes) deflated, IEND."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, colour_type, 0, 0, interlace)
+    idat = zlib.compress(raw, 9)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
 def png_header_bomb(w: int = 8000, h: int = 8000) -> bytes:
     """A small PNG whose header claims 64 Mpx: must be refused before decoding."""
-
-    def chunk(kind, data):
-        return (
-            struct.pack(">I", len(data))
-            + kind
-            + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-        )
-
-    raw = zlib.compress(b"\x00" * (w // 8 + 1) * 64)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0))
-        + chunk(b"IDAT", raw)
-        + chunk(b"IEND", b"")
-    )
+    return png_file(w, h, b"\x00" * (w // 8 + 1) * 64, depth=1, colour_type=0)
 
 
 def log_changes(index_dir, city, adds: int, removed) -> list[int]:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from tests.helpers import png_file
 from vpr.errors import ImageError
 
 
@@ -80,27 +81,6 @@ def test_heic_tiff_and_bmp_decode_and_other_photo_formats_are_named_not_dropped(
     assert "skipped 1 .dng, 1 .gif (formats vpr does not read" in vpr_log.text
 
 
-def _chunk(kind: bytes, body: bytes) -> bytes:
-    import struct
-    import zlib
-
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-
-def _png(w: int, h: int, raw: bytes, colour_type: int = 2, interlace: int = 0) -> bytes:
-    """A PNG written by hand: IHDR (8-bit), one IDAT of raw (rows with their filter bytes), IEND."""
-    import struct
-    import zlib
-
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, colour_type, 0, 0, interlace)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _chunk(b"IHDR", ihdr)
-        + _chunk(b"IDAT", zlib.compress(raw, 9))
-        + _chunk(b"IEND", b"")
-    )
-
-
 def _adam7(img: np.ndarray) -> bytes:
     """An RGB image's rows in Adam7 order (PNG spec 8.2), filter 0: an independent interlaced encoder."""
     out = b""
@@ -126,17 +106,17 @@ def test_a_png_whose_data_inflates_past_its_image_is_refused_before_decoding():
 
     from vpr.images import decode_image
 
-    bomb = _png(64, 64, b"\0" * 400_000_000)
+    bomb = png_file(64, 64, b"\0" * 400_000_000)
     t0 = time.perf_counter()
     with pytest.raises(
         ImageError, match=r"a PNG of 64x64 pixels whose image data inflates past the 12352 bytes"
     ) as err:
         decode_image(bomb, "bomb.png")
     assert err.value.status == 413 and time.perf_counter() - t0 < 1.0
-    exact = _png(64, 64, b"\0" * (64 * (1 + 64 * 3)))  # exactly what the image needs: decoded
+    exact = png_file(64, 64, b"\0" * (64 * (1 + 64 * 3)))  # exactly what the image needs: decoded
     assert decode_image(exact, "exact.png").shape == (64, 64, 3)
     with pytest.raises(ImageError, match="truncated or corrupt"):  # too little data: the decoder's call
-        decode_image(_png(64, 64, b"\0" * 100), "short.png")
+        decode_image(png_file(64, 64, b"\0" * 100), "short.png")
 
 
 @pytest.mark.parametrize("mode", ["RGB", "RGBA", "L", "LA", "P", "1", "I;16"])
@@ -168,5 +148,5 @@ def test_png_data_bytes_is_what_real_pngs_inflate_to(mode):
     img = rng.integers(0, 255, (37, 53, 3), np.uint8)
     raw = _adam7(img)
     assert len(raw) == png_data_bytes(53, 37, 8, 2, True)
-    decoded = decode_image(_png(53, 37, raw, interlace=1), "interlaced.png")
+    decoded = decode_image(png_file(53, 37, raw, interlace=1), "interlaced.png")
     assert np.array_equal(decoded, img[:, :, ::-1])  # OpenCV's BGR of the same pixels

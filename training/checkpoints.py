@@ -54,9 +54,9 @@ def load_optimizer(opt, path) -> None:
     try:
         opt.load_state_dict(torch.load(path, weights_only=True))
     except Exception as exc:  # noqa: BLE001 - torch's unpickler and load_state_dict raise their own types
+        why = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
         raise ConfigError(
-            f"{path}: not this run's optimiser state ({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}); "
-            "delete it to resume with a fresh optimiser"
+            f"{path}: not this run's optimiser state ({why}); delete it to resume with a fresh optimiser"
         ) from None
 
 

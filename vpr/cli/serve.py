@@ -61,7 +61,6 @@ def register(sub) -> None:
 def run(args) -> None:
     import uvicorn
 
-    from service.config import Settings
     from service.main import create_app
     from service.protocol import with_header_timeout
 
@@ -69,7 +68,7 @@ def run(args) -> None:
 
     accept_missing_mark(args)
     given = {name: getattr(args, name) for name in LIMITS if getattr(args, name) is not None}
-    settings = settings_or_error(Settings, index=str(args.index), **given)
+    settings = settings_or_error(index=str(args.index), **given)
     if not settings.api_token and args.host not in LOOPBACK:
         logger.warning(
             "additions and deletions are open to anyone who can reach %s; set VPR_API_TOKEN to require "
@@ -92,12 +91,14 @@ def run(args) -> None:
         )
 
 
-def settings_or_error(cls, **given):
+def settings_or_error(**given):
     """The service's settings (options and VPR_* variables), or a VprError of one line per bad value."""
     from pydantic import ValidationError
 
+    from service.config import Settings
+
     try:
-        return cls(**given)
+        return Settings(**given)
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg'].removeprefix('Value error, ')}"

@@ -49,6 +49,7 @@ class Index:
         lock: RWLock | None = None,
     ):
         self.root = index_dir
+        self._root = Path(index_dir).resolve()  # what the paths of the index's own files are relative to
         self.lock = lock or RWLock()
         self.base = base = Version(version_dir, manifest)
         # the version's parts, read where they are used (the version never changes once loaded)
@@ -233,9 +234,12 @@ class Index:
         """row with the path of a file the index keeps itself (an addition's uploaded bytes, stored
         relative to the index folder) made absolute for this folder, wherever it was moved."""
         path = row.get("path") or ""
-        if not path or (path.startswith("/") and self._owned(path) is None):
+        if not path:
             return row
-        return {**row, "path": str(Path(self.root).resolve() / (self._owned(path) or path))}
+        if not path.startswith("/"):
+            return {**row, "path": str(self._root / path)}
+        owned = self._owned(path)
+        return row if owned is None else {**row, "path": str(self._root / owned)}
 
     def _stored(self, row: dict) -> dict:
         """row as written to a version: an index-owned file's path relative to the index folder."""
@@ -245,11 +249,13 @@ class Index:
     def _owned(self, path: str) -> str | None:
         """live/images/NAME when path (absolute, as written before paths were relative) is an addition's
         stored bytes of this index, here or under the folder it was moved from; None otherwise."""
+        if not path.startswith("/") or "/live/images/" not in path:  # a dataset's photo: the common case
+            return None
         parts = Path(path).parts
-        if not path.startswith("/") or len(parts) < 3 or parts[-3:-1] != ("live", "images"):
+        if parts[-3:-1] != ("live", "images"):
             return None
         rel = f"live/images/{parts[-1]}"
-        here = Path(self.root).resolve() / rel
+        here = self._root / rel
         return rel if Path(path) == here or (not Path(path).is_file() and here.is_file()) else None
 
     def get(self, image_id: int) -> dict | None:
@@ -377,8 +383,7 @@ class Index:
             if self.replaced_by is not None:  # a caller that resolved this index before a compaction's swap
                 return self.replaced_by.add(row, features, image_bytes, ext)
             op = self.writer.add(row, features, self.kinds, image_bytes, ext)
-            self._apply(op)
-            self.backend.add(self.pos_of(op["id"]))
+            self._commit(op, features)
             return op["id"]
 
     def add_prepared(self, new, image_bytes: bytes | None = None) -> int:
@@ -393,8 +398,7 @@ class Index:
             op = self.writer.remove(int(image_id))
             if op is None:
                 return False
-            self._apply(op)
-            self.backend.remove(int(image_id))
+            self._commit(op)
             return True
 
     def catch_up(self) -> int:
@@ -403,9 +407,13 @@ class Index:
         write lock, so that nothing is written meanwhile."""
         ops = [op for op in self.log.replay() if int(op["seq"]) > self.live.seq]
         for op in ops:
-            self._apply(op)
-            if op["op"] == "add":
-                self.backend.add(self.pos_of(op["id"]))
-            else:
-                self.backend.remove(int(op["id"]))
+            self._commit(op)
         return len(ops)
+
+    def _commit(self, op: dict, features: ImageFeatures | None = None) -> None:
+        """A logged operation into every part and the search backend (under the write lock)."""
+        self._apply(op, features)
+        if op["op"] == "add":
+            self.backend.add(self.pos_of(op["id"]))
+        else:
+            self.backend.remove(int(op["id"]))

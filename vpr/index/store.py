@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.exif import is_index_folder as is_index  # noqa: F401 - one definition, layer 0
-from ..errors import StorageError, VprIndexError
+from ..errors import StorageError, VprIndexError, is_int
 from ..ragged import Ragged
 
 FORMAT = "vpr-index"
@@ -164,6 +164,9 @@ def row_latlon(rows: list[dict]) -> np.ndarray:
     return np.array(pos, float).reshape(-1, 2)
 
 
+MAX_ID = 2**63 - 1  # image ids and sequence numbers are SQLite integers (int64)
+
+
 def _next_version(index_dir: Path) -> str:
     nums = [int(p.name[1:]) for p in index_dir.glob("v[0-9][0-9][0-9][0-9]") if p.is_dir()]
     return f"v{max(nums, default=0) + 1:04d}"
@@ -257,9 +260,8 @@ def point_current(index_dir: Path, version: str) -> None:
 def unpublish(index_dir: Path, version_dir: Path, previous: str) -> None:
     """Undo a publish that its caller could not serve: CURRENT back to previous, the version folder
     gone (so a compaction that keeps failing never fills the disk with versions nobody serves)."""
-    point_current(index_dir, previous)
-    if _current_name(index_dir) == previous:
-        shutil.rmtree(version_dir, ignore_errors=True)
+    point_current(index_dir, previous)  # raises unless CURRENT names previous, durably
+    shutil.rmtree(version_dir, ignore_errors=True)
 
 
 def place_model(src: Path, dst: Path) -> None:
@@ -378,7 +380,7 @@ def _check_manifest(path: Path, manifest: dict) -> None:
         problems.append("config and config.bovw must be objects")
     for key in ("folded_seq", "next_id"):
         v = manifest.get(key, 0)
-        if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**63 - 1):
+        if not is_int(v, 0, MAX_ID):
             problems.append(f"{key} must be an integer from 0 to 2**63-1, got {json.dumps(v)[:40]}")
     for key in ("files", "counts"):
         if not isinstance(manifest.get(key, {}), dict):

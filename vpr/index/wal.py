@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import StorageError, VprIndexError
+from ..errors import StorageError, VprIndexError, is_int
 from ..log import logger
 from .record import ImageFeatures
-from .store import fsync_path
+from .store import MAX_ID, fsync_path
 
 
 def write_durable(path: Path, data: bytes) -> None:
@@ -53,7 +53,6 @@ def write_durable(path: Path, data: bytes) -> None:
 
 RESTORE = "restore INDEX/live/wal.log from a backup (or rebuild with --discard-changes to drop them)"
 ACCEPT_MISSING_MARK = "VPR_ACCEPT_MISSING_MARK"  # set (to 1) by `--accept-missing-mark`
-MAX_ID = 2**63 - 1  # ids and sequence numbers are SQLite integers (int64)
 
 
 def accepts_missing_mark() -> bool:
@@ -82,7 +81,7 @@ class LiveLog:
             return None
         try:
             mark = json.loads(self.mark_path.read_bytes())
-            if not all(_is_count(mark.get(k)) for k in ("seq", "next_id", "checked_from")):
+            if not all(is_int(mark.get(k), 0, MAX_ID) for k in ("seq", "next_id", "checked_from")):
                 raise ValueError(f"needs integer seq, next_id and checked_from from 0 to {MAX_ID}")
             if mark["checked_from"] > mark["seq"] + 1:
                 raise ValueError("checked_from beyond the last acknowledged sequence number")
@@ -388,7 +387,7 @@ def parse_record(line: bytes, where: str, require_crc: bool = False, crc_from: i
     if crc is not None and crc != zlib.crc32(body):
         raise VprIndexError(f"{where} fails its checksum; {recover}")
     seq, kind, image_id = op.get("seq"), op.get("op"), op.get("id")
-    if not (_is_count(seq) and seq >= 1 and _is_count(image_id)) or kind not in OPS:
+    if not (is_int(seq, 1, MAX_ID) and is_int(image_id, 0, MAX_ID)) or kind not in OPS:
         raise VprIndexError(
             f"{where} is corrupt (needs integer seq from 1 and id from 0, both to {MAX_ID}, op add or "
             f"remove); {recover}"
@@ -398,8 +397,3 @@ def parse_record(line: bytes, where: str, require_crc: bool = False, crc_from: i
     if kind == "add" and not isinstance(op.get("row"), dict):
         raise VprIndexError(f"{where} is corrupt (an add without its row); {recover}")
     return op
-
-
-def _is_count(v) -> bool:
-    """v is an integer (not a bool) from 0 to MAX_ID."""
-    return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_ID

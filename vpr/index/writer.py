@@ -13,7 +13,8 @@ from ..log import logger
 from .idmap import IdMap
 from .live import LiveSegment
 from .record import ImageFeatures
-from .wal import MAX_ID, LiveLog
+from .store import MAX_ID
+from .wal import LiveLog
 
 
 class Writer:
