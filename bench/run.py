@@ -233,6 +233,11 @@ def _add_real_set_parsers(sub) -> None:
         "loops", help="vpr loops on two-pass streams: single frames and sequences, both verifiers"
     )
     _data_arg(p)
+    p.add_argument(
+        "--holdout",
+        action="store_true",
+        help="the stream's gate chosen by leave-one-stream-out and scored on the stream left out",
+    )
     _results_arg(p)
     p = sub.add_parser("products", help="the product kernels on this CPU: exact or not, ms, the chosen one")
     p.add_argument("--reps", type=int, default=40, help="best of this many runs per product (default 40)")

@@ -17,6 +17,8 @@ from vpr.loops import (
     loops_conf,
     precision_recall,
     revisits,
+    stream_gate,
+    tail_gate,
     truth_kind,
     window_limits,
 )
@@ -135,7 +137,7 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
     features = [feats((pts, desc)), feats(other), feats(other), feats(moved)]
     learned = np.eye(4, dtype=np.float32)
     learned[3] = [0.6, 0.8, 0, 0]  # most similar to frame 1 (a false candidate), then frame 0
-    single = {"sequence": 1}
+    single = {"sequence": 1, "gate": "fixed"}  # the constants' gate (4 frames: too few for the stream's)
     assert (
         loops_conf({**single, "verifier": "rootsift"}).min_inliers == 40
         and loops_conf(single).min_inliers == 100
@@ -174,6 +176,7 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
             "verifier": "xfeat",
             "sequence": 2,
             "min_similarity": 0.0,
+            "gate": "fixed",
         }
     )
     last = detect(learned, features, conf, progress=False)[3]
@@ -201,3 +204,87 @@ def test_local_contrast_finds_the_first_pass_under_a_second_pass_that_resembles_
     assert found[0] < 20 and found[10] >= 100, found
     flat = local_contrast(np.full(50, 0.7), 5)
     assert np.abs(flat).max() < 1e-3  # a uniformly similar stretch is not a peak
+
+
+def test_the_tail_gate_is_the_exponential_quantile_an_a_contrario_test_needs():
+    """Against the closed form: for a null X = 10 + Exp(scale 4), P(X >= k) = exp(-(k - 10) / 4), so the
+    count where tests x P is the false alarms allowed is k = 10 + 4 ln(tests / false_alarms)."""
+    x = 10 + np.random.default_rng(0).exponential(4.0, 200_000)
+    for tests, fa in ((1_000, 1.0), (1_000, 0.1), (50_000, 1.0)):
+        k, u, b = tail_gate(x, tests, fa)
+        assert k == pytest.approx(10 + 4 * np.log(tests / fa), rel=0.01)
+        assert u == pytest.approx(10 + 4 * np.log(10), rel=0.01) and b == pytest.approx(4.0, rel=0.02)
+    assert tail_gate(x[:19], 1_000, 1.0)[0] == np.inf  # too few values to fit a tail: nothing passes
+    # a stricter false-alarm rate, or more tests, is a higher gate
+    assert tail_gate(x, 1_000, 0.1)[0] > tail_gate(x, 1_000, 1.0)[0] > tail_gate(x, 100, 1.0)[0]
+
+
+def _stream(aliasing: bool, places: int = 60):
+    """Two passes of `places` places (second pass: the first's points shifted, descriptors with noise)
+    whose learned descriptors find the right frame but whose sequences never stand out (the corridor:
+    every place looks alike). With aliasing, every frame also shows one repeated structure (the same 120
+    points at the same positions): unrelated frames then share 120 consistent matches."""
+    rng = np.random.default_rng(3)
+    common = (
+        rng.random((120, 2)).astype(np.float32) * 600,
+        rng.integers(-100, 100, (120, 64)).astype(np.int8),
+    )
+    scenes = [
+        (rng.random((200, 2)).astype(np.float32) * 600, rng.integers(-100, 100, (200, 64)).astype(np.int8))
+        for _ in range(places)
+    ]
+    frames = []
+    for second in (False, True):
+        for pts, desc in scenes:
+            if second:
+                noise = rng.integers(-3, 4, desc.shape)
+                pts, desc = pts + np.float32([7, 4]), np.clip(desc + noise, -127, 127).astype(np.int8)
+            if aliasing:
+                pts, desc = np.concatenate([pts, common[0]]), np.concatenate([desc, common[1]])
+            frames.append(
+                ImageFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8), {}, (pts, desc))
+            )
+    base = rng.standard_normal((places, 32))
+    learned = np.concatenate([base, base + 0.3 * rng.standard_normal((places, 32))]).astype(np.float32)
+    learned /= np.linalg.norm(learned, axis=1, keepdims=True)
+    truth = [{i + places} if i < places else {i - places} for i in range(2 * places)]
+    return learned, frames, truth
+
+
+@pytest.mark.parametrize("aliasing", [False, True], ids=["corridor", "aliasing"])
+def test_the_streams_gate_closes_the_loops_geometry_makes_certain_and_no_others(aliasing):
+    """A sequence similarity the corridor never reaches (min_similarity 50) leaves the fixed gate with no
+    loop; the stream's gate closes every revisit (200 matches against a background of a few, or of the
+    repeated structure's 120) and nothing else, whatever the background is. A single-frame fixed gate at
+    100 inliers closes every unrelated pair of the aliased stream instead."""
+    learned, frames, truth = _stream(aliasing)
+    base = {"window": 10, "min_similarity": 50.0}
+    limits = window_limits(len(learned), 10)
+    fixed = detect(learned, frames, loops_conf({**base, "gate": "fixed"}), limits, progress=False)
+    assert not any(c.loop for c in fixed)
+    conf = loops_conf(base)
+    cands = detect(learned, frames, conf, limits, progress=False)
+    right = [c for c in cands if c.loop and c.match in truth[c.query]]
+    assert len(right) >= 57 and all(c.route == "geometry" and c.inliers >= 190 for c in right)
+    assert sum(c.loop for c in cands) == len(right)  # precision 1: no false loop
+    from vpr.loops import collect
+
+    gate = stream_gate(collect(learned, frames, conf, limits, progress=False), conf)
+    assert (120 < gate.inliers < 190) if aliasing else (gate.inliers < 60), gate
+    assert "geometry alone closes a loop at >=" in gate.describe("xfeat")
+    pr = precision_recall(cands, truth, limits, conf.sequence)
+    here = at_threshold(pr["curve"], 1.0, "strength")
+    assert here["precision"] == 1.0 and here["recall"] >= 57 / 60
+    if aliasing:
+        single = detect(
+            learned,
+            frames,
+            loops_conf({"window": 10, "sequence": 1, "gate": "fixed"}),
+            limits,
+            progress=False,
+        )
+        wrong = [c for c in single if c.loop and c.match not in truth[c.query]]
+        assert len(wrong) >= 30  # the constant that held on the dev streams
+        alone = detect(learned, frames, loops_conf({"window": 10, "sequence": 1}), limits, progress=False)
+        assert {c.query for c in alone if c.loop} >= {c.query for c in right}
+        assert all(c.match in truth[c.query] for c in alone if c.loop)

@@ -31,6 +31,18 @@ XFeat matches across day/night and seasons where RootSIFT rarely does, but also 
 between unrelated places, hence the higher thresholds. `xfeat-ransac` counts a MAGSAC fundamental
 matrix's inliers at 2 px instead (the rule before), and `rootsift` is the re-ranking's verification
 (descriptor matches, a homography).
+
+The gate (`gate`): with `stream`, the default, a frame is also a loop when geometry alone makes it
+certain on this stream, whatever its sequence similarity (in a corridor whose places all look alike the
+sequence never stands out, while the revisits verify with 40 to 200 matches). "Certain" is a-contrario
+(Desolneux, Moisan and Morel): the stream's own evidence between frames that are not each other's place is
+the null, its upper tail fitted by an exponential over its 90th percentile (peaks over a threshold), and a
+frame's strongest shortlisted candidate is a loop when the expected number of false loops over the
+stream's tests (frames x shortlist) with as much evidence is below `false_alarms`. Two nulls, and the
+stricter gate of the two: `null_frames` frames drawn from the lower half of each frame's learned ranking
+(the stream's background), and each frame's shortlisted rivals, the candidates more than RIVAL_GAP frames
+from its strongest (the places it is confused with: perceptual aliasing raises them, and the gate with
+them). `fixed` is the rule before: the sequence route alone, at the constants below.
 """
 
 from __future__ import annotations
@@ -42,6 +54,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import geo
+from .calibrate import MIN_NULL, Tail
 from .config import DEFAULT
 from .errors import ConfigError, is_int
 from .options import default_conf as query_default
@@ -67,6 +80,12 @@ MIN_INLIERS_SEQUENCE = {"rootsift": 20, "xfeat": 20, "xfeat-ransac": 50}
 # where every stream measured kept precision 1.0 (bench.run loops: the city's route driven twice keeps
 # 0.90 of its revisits, nordland_dev's seasons 0.74 with a trained model at L = 10)
 MIN_SIMILARITY = 2.0
+GATES = ("stream", "fixed")
+# the expected number of false loops over a stream that geometry alone may close: chosen by
+# leave-one-stream-out over 3, 1, 0.3, 0.1 (`bench.run loops --holdout`, README "Loop closures")
+FALSE_ALARMS = 1.0
+# a shortlisted candidate this many frames or more from a frame's strongest one is a rival (another place)
+RIVAL_GAP = 5
 default_conf = {
     "window": 50,
     "shortlist": 5,
@@ -76,6 +95,9 @@ default_conf = {
     "sequence": 10,
     "min_similarity": None,
     "contrast": 25,
+    "gate": "stream",
+    "false_alarms": FALSE_ALARMS,
+    "null_frames": 3,
 }
 
 
@@ -84,17 +106,31 @@ def loops_conf(conf: dict | None = None) -> SimpleNamespace:
     c = merge_conf(default_conf, conf, "loops")
     if c.verifier not in VERIFIERS:
         raise ConfigError(f"unknown loop verifier {c.verifier!r}; valid: {{{','.join(VERIFIERS)}}}")
+    if c.gate not in GATES:
+        raise ConfigError(f"unknown loop gate {c.gate!r}; valid: {{{','.join(GATES)}}}")
     # the thresholds' defaults depend on the sequence length, so it is checked first
-    for key, low in (("window", 0), ("shortlist", 1), ("stride", 1), ("sequence", 1), ("contrast", 0)):
+    ints = (
+        ("window", 0),
+        ("shortlist", 1),
+        ("stride", 1),
+        ("sequence", 1),
+        ("contrast", 0),
+        ("null_frames", 0),
+    )
+    for key, low in ints:
         _check_int(c, key, low)
-    if c.min_inliers is None:
-        c.min_inliers = (MIN_INLIERS if c.sequence == 1 else MIN_INLIERS_SEQUENCE)[c.verifier]
+    if c.min_inliers is None:  # with the stream's gate, a floor: the gate itself is the stream's
+        single = c.sequence == 1 and c.gate == "fixed"
+        c.min_inliers = (MIN_INLIERS if single else MIN_INLIERS_SEQUENCE)[c.verifier]
     _check_int(c, "min_inliers", 1)
     if c.min_similarity is None and c.sequence > 1:
         c.min_similarity = MIN_SIMILARITY
     ms = c.min_similarity
     if ms is not None and not (isinstance(ms, (int, float)) and not isinstance(ms, bool) and abs(ms) < 1e6):
         raise ConfigError(f"loops min_similarity must be a number, got {ms!r}")
+    fa = c.false_alarms
+    if not (isinstance(fa, (int, float)) and not isinstance(fa, bool) and 0 < fa < 1e6):
+        raise ConfigError(f"loops false_alarms must be a number > 0, got {fa!r}")
     return c
 
 
@@ -112,28 +148,110 @@ class Candidate:
     match: int | None  # None: no earlier frame outside the window
     similarity: float  # learned similarity of the pair (with sequence > 1: of the two sequences)
     inliers: int
-    loop: bool  # inliers >= min_inliers (and similarity >= min_similarity)
+    loop: bool  # inliers >= min_inliers (and similarity >= min_similarity), or geometry's gate
+    inliers_ok: bool = True  # verified with >= min_inliers (the geometric check every loop needs)
+    # with the stream's gate: how far the frame's evidence is over its gate (a loop at >= 1: the larger
+    # of similarity / min_similarity for a verified sequence and inliers / the geometric gate), and which
+    # route closed it ("sequence" or "geometry"; "" when none did)
+    strength: float | None = None
+    route: str = ""
 
     def score(self, sequence: int) -> float:
-        """What the precision-recall curve thresholds: the inliers, or with sequences the similarity of a
-        loop that verified (-inf for one that did not: it is never reported)."""
+        """What the precision-recall curve thresholds: the strength with the stream's gate, else the
+        inliers, or with sequences the similarity of a loop that verified (-inf for one that did not:
+        it is never reported)."""
+        if self.strength is not None:
+            return self.strength
         return float(self.inliers) if sequence <= 1 else (self.similarity if self.inliers_ok else -np.inf)
 
-    inliers_ok: bool = True  # verified with >= min_inliers (the geometric check every loop needs)
+
+@dataclass
+class Evidence:
+    """One query frame's evidence, before any gate: its shortlist (best first by the learned or sequence
+    similarity), their similarities and inliers (-1: not verified), and the inliers of its null frames."""
+
+    query: int
+    top: np.ndarray
+    sims: np.ndarray
+    counts: np.ndarray
+    null: np.ndarray
 
 
-def detect(
+@dataclass
+class Gate:
+    """Geometry's gate on one stream: the inliers a frame's strongest candidate needs to be a loop on
+    its own, and the nulls it was fitted to."""
+
+    inliers: float  # inf: the nulls were too small to tell, geometry alone closes nothing
+    background: tuple[int, float, float]  # (values, 90th percentile, mean excess over it)
+    rivals: tuple[int, float, float]
+    tests: int
+    false_alarms: float
+
+    def describe(self, verifier: str) -> str:
+        if not np.isfinite(self.inliers):
+            return (
+                f"geometry alone closes no loop: the stream's nulls have {self.background[0]} and "
+                f"{self.rivals[0]} values, fewer than {MIN_NULL} to fit a tail"
+            )
+        (nb, ub, bb), (nr, ur, br) = self.background, self.rivals
+        rivals = (
+            f"{nr} rival candidates, {ur:.0f} + {br:.1f}"
+            if nr >= MIN_NULL
+            else f"{nr} rival candidates: too few"
+        )
+        return (
+            f"geometry alone closes a loop at >= {int(np.ceil(self.inliers))} {verifier} inliers, where fewer "
+            f"than {self.false_alarms:g} false loop(s) are expected over the stream's {self.tests} tests "
+            f"(its own nulls: {nb} pairs of frames ranked in each other's lower half, 90th percentile {ub:.0f}"
+            f" + an exponential tail of mean {bb:.1f}; {rivals})"
+        )
+
+
+def tail_gate(null: np.ndarray, tests: int, false_alarms: float) -> tuple[float, float, float]:
+    """(the smallest count k with tests x P(null >= k) <= false_alarms, the null's 90th percentile u, the
+    mean excess over it b): vpr.calibrate.Tail's exponential tail above u. inf for a null of fewer than
+    MIN_NULL values."""
+    tail = Tail.fit(null)
+    if tail is None:
+        return np.inf, np.nan, np.nan
+    return tail.gate(tests, false_alarms), tail.u, tail.b
+
+
+def stream_gate(evidence: list[Evidence], conf: SimpleNamespace) -> Gate:
+    """Geometry's gate fitted to a stream's own evidence (see the module's docstring)."""
+    background = np.concatenate([e.null for e in evidence]) if evidence else np.zeros(0)
+    rivals = []
+    for e in evidence:
+        c = e.counts
+        if len(c) and (c >= 0).all():
+            far = np.abs(e.top.astype(np.int64) - int(e.top[int(np.argmax(c))])) >= RIVAL_GAP
+            rivals.append(c[far])
+    rivals = np.concatenate(rivals) if rivals else np.zeros(0)
+    tests = sum(len(e.top) for e in evidence)
+    kb, ub, bb = tail_gate(background, tests, conf.false_alarms)
+    kr, ur, br = (
+        tail_gate(rivals, tests, conf.false_alarms) if len(rivals) >= MIN_NULL else (0.0, np.nan, 0.0)
+    )
+    k = max(kb, kr, float(conf.min_inliers))
+    return Gate(k, (len(background), ub, bb), (len(rivals), ur, br), tests, conf.false_alarms)
+
+
+def collect(
     learned: np.ndarray,
     features: list,
     conf: SimpleNamespace,
     limits: np.ndarray | None = None,
     stride: int | None = None,
     progress: bool = True,
-) -> list[Candidate]:
-    """One Candidate per query frame (every stride-th, conf.stride by default) of a traverse: learned
-    [N, D] unit descriptors and features [N] (ImageFeatures: kpts/desc for RootSIFT, xfeat for XFeat),
-    both in traverse order. limits[q]: how many frames from the start are frame q's candidates (default
-    q - conf.window: the window's frames just before it are not; see window_limits)."""
+) -> list[Evidence]:
+    """Each query frame's Evidence (every stride-th, conf.stride by default): learned [N, D] unit
+    descriptors and features [N] (ImageFeatures: kpts/desc for RootSIFT, xfeat for XFeat), both in
+    traverse order. limits[q]: how many frames from the start are frame q's candidates (default
+    q - conf.window: the window's frames just before it are not; see window_limits). With the stream's
+    gate every shortlisted candidate is verified, and conf.null_frames frames of the lower half of the
+    frame's ranking (drawn with the frame's number as the seed); with `fixed` and sequences, the
+    shortlist only until one verifies (the rest stay -1)."""
     learned = np.asarray(learned, np.float32)
     limits = window_limits(len(learned), conf.window) if limits is None else np.asarray(limits)
     if conf.verifier.startswith("xfeat") and any(f.xfeat is None for f in features):
@@ -148,33 +266,90 @@ def detect(
             return xfeat_inliers(a.xfeat, b.xfeat)
         return verify_pair(a.kpts, b.kpts, vconf, a.desc, b.desc).num_inliers  # uint8: the 8-bit products
 
-    out = []
+    out, every = [], conf.gate == "stream" or conf.sequence <= 1
     rows = SequenceRows(learned, conf.sequence, limits, conf.contrast)
     queries = range(0, len(learned), conf.stride if stride is None else stride)
     for q in tqdm(queries, desc="loops", unit="frame", disable=not progress):
         last = int(limits[q])  # candidates: frames 0 .. last - 1
         sims = rows.scores(q, last)
         if last <= 0:
-            out.append(Candidate(q, None, 0.0, 0, False, False))
+            out.append(Evidence(q, np.zeros(0, np.int64), sims, np.zeros(0, np.int64), np.zeros(0, np.int64)))
             continue
         k = min(conf.shortlist, last)
         top = np.argpartition(-sims, k - 1)[:k] if k < last else np.arange(last)
         top = top[np.lexsort((top, -sims[top]))]  # best first, ties by the earlier frame
-        if conf.sequence > 1:  # the sequence ranks; verification checks, in that order, and stops
-            best, counts = 0, []
-            for j, d in enumerate(top):
-                counts.append(inliers(q, int(d)))
-                if counts[-1] >= conf.min_inliers:
-                    best = j
-                    break
-        else:
-            counts = [inliers(q, int(d)) for d in top]
-            best = int(np.argmax(counts))  # the first of equal counts: the more similar one
-        d = int(top[best])
-        ok = counts[best] >= conf.min_inliers
-        similar = conf.min_similarity is None or bool(sims[d] >= conf.min_similarity)
-        out.append(Candidate(q, d, float(sims[d]), int(counts[best]), ok and similar, ok))
+        counts = np.full(len(top), -1, np.int64)
+        for j, d in enumerate(top):
+            counts[j] = inliers(q, int(d))
+            if not every and counts[j] >= conf.min_inliers:
+                break  # the sequence ranks; verification checks, in that order, and stops
+        null = np.zeros(0, np.int64)
+        if conf.gate == "stream" and conf.null_frames:
+            lower = np.argsort(-sims, kind="stable")[last // 2 :]
+            lower = lower[~np.isin(lower, top)]
+            drawn = np.random.default_rng(q).choice(lower, min(conf.null_frames, len(lower)), replace=False)
+            null = np.array([inliers(q, int(d)) for d in np.sort(drawn)], np.int64)
+        out.append(Evidence(q, top, sims[top], counts, null))
     return out
+
+
+def decide(evidence: list[Evidence], conf: SimpleNamespace, gate: Gate | None = None) -> list[Candidate]:
+    """One Candidate per frame of evidence, under conf's gate (gate: the stream's, fitted by stream_gate
+    when None). The sequence route: the first of the sequence's order that verifies, a loop at
+    min_similarity; with the stream's gate, else the strongest candidate when it passes geometry's gate
+    (with single frames that is the only route)."""
+    if conf.gate == "stream" and gate is None:
+        gate = stream_gate(evidence, conf)
+    ms = conf.min_similarity
+    out = []
+    for e in evidence:
+        c = e.counts
+        if not len(e.top):
+            out.append(Candidate(e.query, None, 0.0, 0, False, False, None if gate is None else -np.inf))
+            continue
+        passed = np.flatnonzero(c >= conf.min_inliers)
+        strongest = int(np.argmax(c))  # the first of equal counts: the more similar one
+        best = int(passed[0]) if conf.sequence > 1 and len(passed) else strongest
+        ok = bool(c[best] >= conf.min_inliers)
+        loop = ok and (ms is None or bool(e.sims[best] >= ms))
+        if gate is None:
+            out.append(Candidate(e.query, int(e.top[best]), float(e.sims[best]), int(c[best]), loop, ok))
+            continue
+        # each route's strength is 1 at its threshold
+        seq = -np.inf
+        if conf.sequence > 1 and ok:
+            seq = float(e.sims[best] / ms if ms > 0 else 1.0 + e.sims[best] - ms)
+        geo = float(c[strongest] / gate.inliers) if np.isfinite(gate.inliers) else 0.0
+        route = "sequence" if conf.sequence > 1 and loop else ""
+        if not route:
+            best, ok = strongest, bool(c[strongest] >= conf.min_inliers)
+            loop = geo >= 1.0
+            route = "geometry" if loop else ""
+        out.append(
+            Candidate(
+                e.query,
+                int(e.top[best]),
+                float(e.sims[best]),
+                int(c[best]),
+                loop,
+                ok,
+                float(max(seq, geo)),
+                route,
+            )
+        )
+    return out
+
+
+def detect(
+    learned: np.ndarray,
+    features: list,
+    conf: SimpleNamespace,
+    limits: np.ndarray | None = None,
+    stride: int | None = None,
+    progress: bool = True,
+) -> list[Candidate]:
+    """One Candidate per query frame of a traverse (collect's evidence, decided under conf's gate)."""
+    return decide(collect(learned, features, conf, limits, stride, progress), conf)
 
 
 class SequenceRows:
@@ -277,14 +452,16 @@ def truth_kind(images) -> str | None:
 def precision_recall(
     cands: list[Candidate], truth: list[set[int]], limits: np.ndarray, sequence: int = 1
 ) -> dict:
-    """The precision-recall curve of the loops over their score's threshold (the inliers; with sequence
+    """The precision-recall curve of the loops over their score's threshold (with the stream's gate, the
+    strength: 1 at the gate, and curve points name it `strength`; else the inliers; with sequence
     > 1 the sequence similarity of the verified loops: curve points name it `min_similarity`) and the
     recall at 100% precision. A query has a revisit when one of its candidate frames (before limits[q])
     shows its place; a loop is correct when its match does."""
     all_rows = [c for c in cands if c.match is not None]
     has = np.array([any(j < limits[c.query] for j in truth[c.query]) for c in all_rows], bool)
     positives = int(has.sum())
-    key = "min_inliers" if sequence <= 1 else "min_similarity"
+    graded = any(c.strength is not None for c in all_rows)  # the stream's gate: over the strength
+    key = "strength" if graded else "min_inliers" if sequence <= 1 else "min_similarity"
     rows = [c for c in all_rows if np.isfinite(c.score(sequence))]  # those that could be reported
     correct = np.array([c.match in truth[c.query] for c in rows], bool)
     score = np.array([c.score(sequence) for c in rows], float)
@@ -295,7 +472,7 @@ def precision_recall(
     recall = tp / max(positives, 1)
     # thresholds: only where the score changes (equal scores are reported together)
     last = np.r_[score[order][1:] != score[order][:-1], True] if len(order) else np.zeros(0, bool)
-    value = int if sequence <= 1 else (lambda x: round(float(x), 5))
+    value = int if key == "min_inliers" else (lambda x: round(float(x), 5))
     curve = [
         {key: value(score[order][i]), "precision": float(precision[i]), "recall": float(recall[i])}
         for i in np.flatnonzero(last)
@@ -307,6 +484,15 @@ def precision_recall(
         "curve": curve,
         "recall_at_100_precision": max(perfect) if perfect else 0.0,
     }
+
+
+def threshold(conf: SimpleNamespace) -> tuple[str, float]:
+    """The curve's key and the value conf's gate reports loops at (for at_threshold)."""
+    if conf.gate == "stream":
+        return "strength", 1.0
+    return (
+        ("min_inliers", conf.min_inliers) if conf.sequence <= 1 else ("min_similarity", conf.min_similarity)
+    )
 
 
 def at_threshold(curve: list[dict], threshold: float, key: str = "min_inliers") -> dict:

@@ -29,6 +29,9 @@ def test_a_route_driven_twice_closes_its_loops(city, tmp_path, capsys):
     assert len(second) >= 36 and all(int(r["inliers"]) >= 40 for r in second)
     assert all(r["loop"] == "False" for r in rows[:40])  # the first pass revisits nothing
     assert all(r["match_name"].startswith("database/") for r in second)
+    # the gate is the stream's, and the command says what it fitted
+    assert "geometry alone closes a loop at >=" in text and "false loop(s) are expected" in text
+    assert {r["route"] for r in rows if r["loop"] == "True"} <= {"sequence", "geometry"}
     assert (
         "judged by position" in text
         and (tmp_path / "pr.png").is_file()

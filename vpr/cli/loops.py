@@ -11,7 +11,7 @@ from .commands import summary
 
 
 def register(sub) -> None:
-    from ..loops import MIN_INLIERS, MIN_INLIERS_SEQUENCE, MIN_SIMILARITY, default_conf
+    from ..loops import GATES, MIN_INLIERS, MIN_INLIERS_SEQUENCE, MIN_SIMILARITY, default_conf
 
     p = sub.add_parser(
         "loops",
@@ -22,6 +22,10 @@ def register(sub) -> None:
         "a video form one traverse; each frame is matched against the frames before it, except the "
         "`--window` frames just before it, by the learned descriptor, and its --shortlist candidates are "
         "verified geometrically. A loop is reported only when verified with >= --min-inliers inliers. "
+        "With the stream's gate (--gate stream, the default) a frame whose strongest candidate stands out "
+        "against the stream's own background (pairs of frames that are not each other's place, and each "
+        "frame's rival candidates) so far that fewer than --false-alarms false loops are expected over the "
+        "stream is a loop too, however alike its places look; the command says which gate it fitted. "
         "Candidates are ranked by how well the L frames ending at each agree with the L frames ending at "
         "the query (--sequence L, temporal consistency; the first that verifies is the loop), and the "
         "precision-recall curve is over that sequence similarity (each frame's similarities "
@@ -89,6 +93,22 @@ def register(sub) -> None:
         "against all its candidates)",
     )
     p.add_argument(
+        "--gate",
+        choices=GATES,
+        default=default_conf["gate"],
+        help="stream (default): geometry alone also closes a loop when it is significant against this "
+        "stream's own evidence between unrelated frames (a-contrario); fixed: only the sequence (or, "
+        "with --sequence 1, --min-inliers) rule, at its constants (the rule before)",
+    )
+    p.add_argument(
+        "--false-alarms",
+        type=bounded(float, 0, 1e6, open_lo=True),
+        default=default_conf["false_alarms"],
+        help="with --gate stream: the false loops over the whole stream that geometry alone may be "
+        f"expected to close (default {default_conf['false_alarms']:g}, chosen by leave-one-stream-out; "
+        "smaller is stricter)",
+    )
+    p.add_argument(
         "--model",
         type=Path,
         default=None,
@@ -135,7 +155,7 @@ def register(sub) -> None:
 
 def run(args) -> None:
     from ..errors import ConfigError
-    from ..loops import detect, loops_conf
+    from ..loops import collect, decide, loops_conf, stream_gate
     from ..traverse import load_traverse
 
     if args.out.suffix.lower() not in (".csv", ".json"):
@@ -150,6 +170,8 @@ def run(args) -> None:
             "sequence": args.sequence,
             "min_similarity": args.min_similarity,
             "contrast": args.contrast,
+            "gate": args.gate,
+            "false_alarms": args.false_alarms,
         }
     )
     work = args.out.with_name(args.out.stem + ".work")
@@ -158,14 +180,22 @@ def run(args) -> None:
     limits = trav.window_limits(conf.window, args.window_s)
     # a video keeps only its every stride-th frame: those are all queries
     query_stride = 1 if trav.video else conf.stride
-    cands = detect(trav.learned, trav.features, conf, limits=limits, stride=query_stride)
+    evidence = collect(trav.learned, trav.features, conf, limits=limits, stride=query_stride)
+    gate = stream_gate(evidence, conf) if conf.gate == "stream" else None
+    cands = decide(evidence, conf, gate)
     write(args.out, trav, cands)
     found = sum(c.loop for c in cands)
     seq = f", sequences of {conf.sequence}" if conf.sequence > 1 else ""
-    print(
-        f"{len(trav)} frames ({trav.order}), {len(cands)} queried: {found} loops with >= {conf.min_inliers} "
-        f"{conf.verifier} inliers{seq} -> {args.out}"
-    )
+    rule = "" if gate is not None else f" with >= {conf.min_inliers} {conf.verifier} inliers"
+    print(f"{len(trav)} frames ({trav.order}), {len(cands)} queried: {found} loops{rule}{seq} -> {args.out}")
+    if conf.sequence > 1:
+        by = sum(c.route == "sequence" for c in cands)
+        print(
+            f"  sequence: {by} loop(s) at similarity >= {conf.min_similarity:g} and >= {conf.min_inliers} inliers"
+        )
+    if gate is not None:
+        by = sum(c.route == "geometry" for c in cands)
+        print(f"  {gate.describe(conf.verifier)}: {by} loop(s)")
     judge(args, trav, cands, conf, limits)
 
 
@@ -179,6 +209,7 @@ def write(path: Path, trav, cands) -> None:
             "similarity": round(c.similarity, 5),
             "inliers": c.inliers,
             "loop": c.loop,
+            "route": c.route,
         }
         for c in cands
     ]
@@ -194,7 +225,7 @@ def write(path: Path, trav, cands) -> None:
 
 def judge(args, trav, cands, conf, limits) -> None:
     """Precision / recall against the frames' place labels or positions, when they have them."""
-    from ..loops import at_threshold, precision_recall, revisits, truth_kind
+    from ..loops import at_threshold, precision_recall, revisits, threshold, truth_kind
 
     how = truth_kind(trav.images)
     if how is None:
@@ -202,11 +233,13 @@ def judge(args, trav, cands, conf, limits) -> None:
         return
     truth = revisits(trav.images, how, args.radius, args.tolerance)
     pr = precision_recall(cands, truth, limits, conf.sequence)
-    if conf.sequence > 1:  # loops_conf gives sequences a similarity floor
-        here = at_threshold(pr["curve"], conf.min_similarity, "min_similarity")
+    key, value = threshold(conf)
+    here = at_threshold(pr["curve"], value, key)
+    if conf.gate == "stream":
+        rule = "the stream's gate"
+    elif conf.sequence > 1:  # loops_conf gives sequences a similarity floor
         rule = f">= {conf.min_inliers} inliers, sequence similarity >= {conf.min_similarity:g}"
     else:
-        here = at_threshold(pr["curve"], conf.min_inliers)
         rule = f">= {conf.min_inliers} inliers"
     if pr["with_revisit"] == 0:  # nothing to find: precision and recall are undefined, not 1 and 0
         print(
