@@ -22,12 +22,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from vpr.features.evidence import RANSAC
 from vpr.features.xfeat import mutual_matches
 from vpr.images import read_image
 from vpr.index import Index
 from vpr.rerank import PairCache
 from vpr.retrieval import Retriever
-from vpr.tiebreak import RANSAC, head_similarities, near_ties, pick
+from vpr.tiebreak import head_similarities, near_ties, pick
 from vpr.verify import ransac
 
 from .sweep import cached_sets, truth

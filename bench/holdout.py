@@ -28,6 +28,9 @@ DECISIONS = {
     "decisive_ratio": (("decisive_ratio",), (1.25, 1.5, 2.0, 3.0)),
     "tiebreak.margin_sigma": (("tiebreak", "margin_sigma"), (0.5, 1.0, 2.0, 3.0, 5.0)),
     "tiebreak.window": (("tiebreak", "window"), (0.025, 0.05, 0.1)),
+    "significance.enabled": (("significance", "enabled"), (False, True)),
+    "significance.false_alarms": (("significance", "false_alarms"), (0.1, 1.0, 3.0, 10.0)),
+    "significance.tiebreak": (("significance", "tiebreak"), (False, True)),
 }
 
 

@@ -6,7 +6,7 @@ kept and the decision is made again under 5 seeds (the matches in the order each
 the product's own order), by three rules: RANSAC, one fit decides (`ransac: fits 1, ratio 1`, the rule
 of two versions ago); RANSAC, a promotion must hold in 3 fits, in each with more than 1.2 times the
 top-1's inliers (`ransac: fits 3, ratio 1.2`, the rule before); the product's, the matches that agree on
-one displacement, more than 1.2 times the top-1's (vpr.tiebreak.consistent_mask). A query flips when its
+one displacement, more than 1.2 times the top-1's (vpr.features.evidence.consistent_mask). A query flips when its
 5 decisions are not all the same. Per set and rule: flips, promotions, R@1 at seed 0 with its 95%
 interval, and R@1's range over the seeds."""
 
@@ -19,11 +19,12 @@ from types import SimpleNamespace
 import numpy as np
 from tqdm import tqdm
 
+from vpr.features.evidence import consistent_mask, seeded_inliers
 from vpr.images import read_image
 from vpr.index import Index
 from vpr.rerank import PairCache
 from vpr.retrieval import Retriever
-from vpr.tiebreak import confirmed, consistent_mask, pick, seeded_inliers
+from vpr.tiebreak import confirmed, pick
 
 from . import results
 from .estimators import near_tie_pairs

@@ -84,6 +84,10 @@ def cached_sets(args) -> Iterator[tuple[str, Index, object, float]]:
         if not (idx / "CURRENT").is_file():
             build.main(config.resolve("default"), ds, idx)
         with Index.load(idx) as index:
+            if index.calibration is None:  # an index built before calibration: measured now, as a build does
+                from vpr.calibrate import of_index
+
+                index.calibration = of_index(index)
             yield name, index, ds, radius
 
 

@@ -6,22 +6,13 @@ import numpy as np
 import pytest
 
 from vpr.datasets import load_dataset
+from vpr.features.evidence import consistent_mask, evidence_count, evidence_matches, xfeat_inliers
 from vpr.images import read_image
 from vpr.index import Index, additions
 from vpr.index.compact import main as compact
 from vpr.options import default_conf
 from vpr.retrieval import Retriever
-from vpr.tiebreak import (
-    break_ties,
-    confirmed,
-    consistent_mask,
-    evidence_count,
-    evidence_matches,
-    near_ties,
-    pick,
-    tie_break,
-    xfeat_inliers,
-)
+from vpr.tiebreak import break_ties, confirmed, near_ties, pick, tie_break
 
 
 def test_near_ties_are_within_the_margin_of_the_first():
@@ -185,9 +176,11 @@ def test_additions_carry_xfeat_features_through_compaction(index_copy, city):
         new = index.add_prepared(added)
         kpts, desc = index.xfeat_features(index.pos_of(new))
         assert len(kpts) > 100 and np.array_equal(desc, added.features.xfeat[1])
+        calibration = index.calibration
     compact(index_copy)
     with Index.load(index_copy) as index:
         assert index.num_added == 0
+        assert calibration is not None and index.calibration == calibration  # re-ranking's null travels too
         kpts2, desc2 = index.xfeat_features(index.pos_of(new))
         assert np.array_equal(kpts2, kpts) and np.array_equal(desc2, desc)
 

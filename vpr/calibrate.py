@@ -29,32 +29,50 @@ MIN_NULL = 20  # a null with fewer values cannot estimate a tail
 NULL_QUANTILE = 0.9  # the tail is fitted above this quantile
 
 
+QUANTILES = (0.5, 0.6, 0.7, 0.8)  # below the tail, the null's own quantiles
+
+
 @dataclass(frozen=True)
 class Tail:
-    """A null's upper tail: P(X >= k) = above * exp(-(k - u) / b) for k >= u."""
+    """A null: P(X >= k) = above * exp(-(k - u) / b) for k >= u (its tail), its quantiles below."""
 
     values: int
     u: float  # the NULL_QUANTILE quantile
     b: float  # the mean excess over u
     above: float  # the fraction of the null above u
+    quantiles: tuple[float, ...] = ()  # at QUANTILES
 
     @classmethod
     def fit(cls, values) -> Tail | None:
-        """The tail of values, or None for fewer than MIN_NULL."""
+        """The null of values, or None for fewer than MIN_NULL."""
         x = np.asarray(values, float)
         if len(x) < MIN_NULL:
             return None
         u = float(np.quantile(x, NULL_QUANTILE))
         excess = x[x > u] - u
-        return cls(len(x), u, float(excess.mean()) if len(excess) else 1.0, len(excess) / len(x))
+        below = tuple(float(np.quantile(x, q)) for q in QUANTILES)
+        return cls(len(x), u, float(excess.mean()) if len(excess) else 1.0, len(excess) / len(x), below)
 
     def gate(self, tests: int, false_alarms: float) -> float:
-        """The smallest evidence k with tests x P(X >= k) <= false_alarms (u at least)."""
-        return self.u + self.b * float(np.log(max(tests * self.above / false_alarms, 1.0)))
+        """The smallest evidence k with tests x P(X >= k) <= false_alarms: in the exponential tail when
+        each test may pass with less than the tail's share, else the null's quantile at 1 - false_alarms /
+        tests (interpolated; 0 when more than half the null may pass: the null then rules out nothing)."""
+        p = false_alarms / max(tests, 1)
+        if p < self.above or not self.quantiles:
+            return self.u + self.b * float(np.log(max(self.above / p, 1.0)))
+        if p > 1 - QUANTILES[0]:
+            return 0.0
+        return float(np.interp(1 - p, [*QUANTILES, NULL_QUANTILE], [*self.quantiles, self.u]))
+
+    def record(self) -> dict:
+        """As the manifest keeps it (JSON)."""
+        return {**asdict(self), "quantiles": list(self.quantiles)}
 
     @classmethod
     def of(cls, record: dict | None) -> Tail | None:
-        return None if not record else cls(**record)
+        if not record:
+            return None
+        return cls(**{**record, "quantiles": tuple(record.get("quantiles", ()))})
 
 
 def null_pairs(
@@ -96,8 +114,8 @@ def calibrate(
     tail = Tail.fit([xfeat(q, d) for q, d in pairs]) if xfeat is not None else None
     return {
         "pairs": len(pairs),
-        "verification": asdict(rootsift),
-        "xfeat": asdict(tail) if tail is not None else None,
+        "verification": rootsift.record(),
+        "xfeat": tail.record() if tail is not None else None,
     }
 
 
@@ -128,8 +146,8 @@ def measure(
     """An index's calibration from its images' features: local(i) -> (kpts, words, desc or None) as stored,
     xfeat(i) -> XFeat's (kpts, desc) (None without), with the default query options' verification and
     tie-break evidence (the displacement, vpr.tiebreak)."""
+    from .features.evidence import evidence_count
     from .options import default_conf
-    from .tiebreak import evidence_count
     from .verify import OnceWords, verify_conf, verify_pair
 
     pairs = null_pairs(n, latlon, places, learned)

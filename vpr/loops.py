@@ -26,7 +26,7 @@ from its neighbours in either pass. `contrast` 0 normalises over all of a frame'
 Features come from the indexer's own extraction (vpr.index.extract: one decode per frame, the local
 features, the learned descriptor and XFeat's), cached in the work folder so a rerun resumes. Verification
 is XFeat's by default, with the tie-break's evidence: of the mutual nearest neighbours, the most that
-agree on one image displacement (vpr.tiebreak.consistent_mask; no sampling, so no seed changes a loop).
+agree on one image displacement (vpr.features.evidence.consistent_mask; no sampling, so no seed changes a loop).
 XFeat matches across day/night and seasons where RootSIFT rarely does, but also matches tens of points
 between unrelated places, hence the higher thresholds. `xfeat-ransac` counts a MAGSAC fundamental
 matrix's inliers at 2 px instead (the rule before), and `rootsift` is the re-ranking's verification
@@ -57,9 +57,9 @@ from . import geo
 from .calibrate import MIN_NULL, Tail
 from .config import DEFAULT
 from .errors import ConfigError, is_int
+from .features.evidence import evidence_count, xfeat_inliers
 from .options import default_conf as query_default
 from .registry import merge_conf
-from .tiebreak import evidence_count, xfeat_inliers
 from .verify import verify_conf, verify_pair
 
 VERIFIERS = ("rootsift", "xfeat", "xfeat-ransac")

@@ -37,6 +37,8 @@ from .verify import resolve_mode, verify_conf
 STREAMS = ("bovw", *kinds.KINDS)
 ALIASES = dict(kinds.KINDS.aliases)
 
+TOP_K = 10  # matches answered by default
+SHORTLIST = 50  # candidates verified by default
 default_conf = {
     # measured reliability (README, "Quality"): on real photos the learned descriptor is far ahead, so the
     # local-feature streams only break its near-ties (a small k makes the top ranks dominate); without it
@@ -75,6 +77,11 @@ default_conf = {
         "ratio": 1.2,
         "overlap": True,
     },
+    # a verified candidate, or a near-tie, moves up only when its evidence is significant against the
+    # index's own null (vpr.calibrate, measured when it was built): fewer than false_alarms candidates of
+    # other places expected to reach it among the query's tests; an index without a calibration keeps
+    # the constants (verification.min_inliers, tiebreak.min_inliers), and so does enabled false
+    "significance": {"enabled": True, "false_alarms": 1.0, "tiebreak": False},
     "verification": dict(verify_default),
     # a pose query against a model-backed index (vpr.pose): PnP on the matches to the best candidates
     "pose": dict(pose_default),
@@ -98,6 +105,9 @@ RULES = {
     "tiebreak.window": number_rule(0, 1, open_lo=True, closed_hi=True),
     "tiebreak.fits": int_rule(1, 20),
     "tiebreak.ratio": number_rule(1, 100, closed_hi=True),
+    "significance.enabled": FLAG_RULE,
+    "significance.false_alarms": number_rule(0, 1e6, open_lo=True, closed_hi=True),
+    "significance.tiebreak": FLAG_RULE,
     "pose.candidates": int_rule(1, 50),
     "pose.threshold_px": number_rule(0, 100, open_lo=True, closed_hi=True),
     "pose.min_inliers": int_rule(4, 100_000),
@@ -136,6 +146,10 @@ class QueryOptions:
     @property
     def pose(self) -> dict:
         return self.conf["pose"]
+
+    @property
+    def significance(self) -> dict:
+        return self.conf["significance"]
 
     @property
     def decisive_ratio(self) -> float:

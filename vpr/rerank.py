@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import geo
+from .calibrate import Tail
 from .errors import ConfigError
 from .index import Index
 from .index.describe import QueryFeatures
@@ -222,6 +223,26 @@ def _match_small(desc_q, descs: dict[int, np.ndarray | None], vc) -> tuple[dict[
     return dict(zip(descs, found)), (time.perf_counter() - t0) * 1e3 / len(descs)
 
 
+def significant(index: Index, opts: QueryOptions, verified: int) -> tuple[int, dict]:
+    """(the inliers a verified candidate needs to move up, the tie-break's options): the constants, raised
+    to the index's calibrated gates (vpr.calibrate) at the query's tests (the candidates verified, the
+    tie-break's near-ties) when the index has a calibration and query.significance is enabled. The
+    XFeat gate holds only for the evidence it was measured with (the displacement, in its window)."""
+    cal = getattr(index, "calibration", None)
+    tiebreak = opts.tiebreak
+    if not cal or not opts.significance["enabled"]:
+        return opts.min_inliers, tiebreak
+    fa = float(opts.significance["false_alarms"])
+    gate = Tail.of(cal["verification"]).gate(max(verified, 1), fa)
+    min_inliers = max(opts.min_inliers, int(np.ceil(gate)))
+    xfeat = Tail.of(cal.get("xfeat"))
+    same = tiebreak["evidence"] == "displacement" and tiebreak["window"] == cal.get("xfeat_window")
+    if xfeat is not None and same and opts.significance["tiebreak"]:
+        need = int(np.ceil(xfeat.gate(tiebreak["candidates"], fa)))
+        tiebreak = {**tiebreak, "min_inliers": max(tiebreak["min_inliers"], need)}
+    return min_inliers, tiebreak
+
+
 def rerank(
     index: Index,
     qf: QueryFeatures,
@@ -239,9 +260,10 @@ def rerank(
     cache = cache if cache is not None else PairCache()
     matches = matches_of(index, shortlist.positions, shortlist.scores)
     ties = ties and index.xfeat is not None and opts.tiebreak["enabled"] and qf.learned is not None
+    min_inliers, tiebreak = significant(index, opts, min(verify, len(matches)))
     t0 = time.perf_counter()
-    if ties and opts.tiebreak["overlap"]:
-        start_query_xfeat(index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread)
+    if ties and tiebreak["overlap"]:
+        start_query_xfeat(index, qf, matches, tiebreak, cache, shortlist.learned_spread)
     ahead_ms = (time.perf_counter() - t0) * 1e3
     try:
         found, verify_ms = verify_candidates(
@@ -251,14 +273,14 @@ def rerank(
             m.verification, m.inliers = v, (None if v is None else v.num_inliers)
         latlon = np.array([[np.nan, np.nan] if m.lat is None else [m.lat, m.lon] for m in matches], float)
         inliers = [m.inliers or 0 for m in matches]
-        win = decisive_winner(inliers, opts.min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
+        win = decisive_winner(inliers, min_inliers, opts.decisive_ratio, latlon, opts.consistent_m)
         out = Reranked(matches, verify_ms)
         t0 = time.perf_counter()
         if win is not None:
             matches.insert(0, matches.pop(win))
         elif ties:
             left = max(0.0, min(budget_ms - verify_ms, remaining_ms()))
-            break_ties(index, qf, matches, opts.tiebreak, cache, shortlist.learned_spread, left)
+            break_ties(index, qf, matches, tiebreak, cache, shortlist.learned_spread, left)
     finally:
         finish_query_xfeat(cache)  # work started ahead ends with the query, needed or not (or failed)
     if ties:

@@ -20,7 +20,7 @@ from .errors import ConfigError
 from .images import DEFAULT_MAX_PIXELS, decode_image
 from .index import Index
 from .index.describe import QueryFeatures, describe
-from .options import QueryOptions, resolve
+from .options import SHORTLIST, TOP_K, QueryOptions, resolve
 from .pose import Pose, calibrated, intrinsics, localize
 from .rerank import (
     Estimate,
@@ -38,8 +38,6 @@ from .shortlist import Prior, Shortlist, method_name, why_empty
 from .shortlist import shortlist as shortlist_stage
 from .verify import Verification
 
-TOP_K = 10  # matches answered by default
-SHORTLIST = 50  # candidates verified by default
 __all__ = ["SHORTLIST", "TOP_K", "QueryResult", "Retriever"]
 
 

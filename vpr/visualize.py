@@ -99,7 +99,7 @@ def _row(
     index, m, rank: int, query, qkpts, rmax, query_latlon, min_inliers: int, query_xfeat, tiebreak: dict
 ) -> np.ndarray:
     """query | match with the evidence that ranked the match drawn as lines, and its label."""
-    from .tiebreak import evidence_matches
+    from .features.evidence import evidence_matches
 
     qtile, qf, qshape = query
     row = index.row(m.pos)

@@ -269,7 +269,10 @@ def _build(
         Path(xfeat["model"]) if xfeat else None,
         {k: xfeat[k] for k in ("long_side", "max_keypoints")} if xfeat else None,
     )
+    calibration = _calibrate([im for im, _ in kept], records, xfeat)
+    clock("calibration")
     provenance = {
+        "calibration": calibration,
         "dataset": {"name": dataset.name, "format": dataset.format, "root": str(dataset.root)},
         "vocabulary_from": str(vocabulary) if vocabulary else None,
         "learned_from": str(models["learned"][0]) if "learned" in models else None,
@@ -290,6 +293,33 @@ def _build(
         _sized_to_data(conf, books),
     )
     return version
+
+
+def _calibrate(images, records: list[ImageFeatures], xfeat: dict | None) -> dict | None:
+    """Re-ranking's null on the index's own images (vpr.calibrate), said once in the log."""
+    from ..calibrate import describe, measure
+    from ..options import SHORTLIST
+    from ..options import default_conf as query_default
+
+    latlon = np.array(
+        [[np.nan if im.lat is None else im.lat, np.nan if im.lon is None else im.lon] for im in images]
+    )
+    places = [im.place for im in images]
+    learned = [r.descriptors.get("learned") for r in records]
+    with_xfeat = xfeat is not None and all(r.xfeat is not None for r in records)
+    calibration = measure(
+        len(records),
+        latlon if np.isfinite(latlon).all(axis=1).any() else None,
+        places if any(p not in (None, "") for p in places) else None,
+        np.stack(learned).astype(np.float32) if learned and all(v is not None for v in learned) else None,
+        lambda i: (records[i].kpts, records[i].words, records[i].desc),
+        (lambda i: records[i].xfeat) if with_xfeat else None,
+        xfeat["long_side"] if with_xfeat else None,
+    )
+    sig = query_default["significance"]
+    tests = query_default["tiebreak"]["candidates"]
+    logger.info("%s", describe(calibration, SHORTLIST, tests, sig["false_alarms"]))
+    return calibration
 
 
 def _sized_to_data(conf: dict, books) -> str:

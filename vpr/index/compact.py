@@ -130,6 +130,7 @@ def _publish(index: Index, index_dir: Path, snap: Snapshot) -> Path:
             learned_from=m.get("learned_from", m.get("netvlad_from")),
             skipped=m.get("skipped", []),
             compacted_from=index.version,
+            calibration=m.get("calibration"),  # the null of the images it was built from
             folded_seq=snap.seq,
             next_id=snap.next_id,
             changes=_changes(index, rows, snap),

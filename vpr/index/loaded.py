@@ -54,6 +54,8 @@ class Index:
         self.base = base = Version(version_dir, manifest)
         # the version's parts, read where they are used (the version never changes once loaded)
         self.dir, self.manifest, self.conf, self.version = base.dir, manifest, base.conf, base.name
+        # re-ranking's null measured on the version's images when it was built (vpr.calibrate)
+        self.calibration: dict | None = manifest.get("calibration")
         self.images, self.books, self.ivf, self.local = base.images, base.books, base.ivf, base.local
         self.encoders, self.xfeat, self.scene, self.extractor = (
             base.encoders,
