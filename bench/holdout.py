@@ -28,10 +28,21 @@ DECISIONS = {
     "decisive_ratio": (("decisive_ratio",), (1.25, 1.5, 2.0, 3.0)),
     "tiebreak.margin_sigma": (("tiebreak", "margin_sigma"), (0.5, 1.0, 2.0, 3.0, 5.0)),
     "tiebreak.window": (("tiebreak", "window"), (0.025, 0.05, 0.1)),
+    "tiebreak.ratio": (("tiebreak", "ratio"), (1.0, 1.2, 1.5, 2.0)),
+    "tiebreak.evidence": (("tiebreak", "evidence"), ("displacement", "ransac")),
+    # the fusion's decisions change the shortlist itself: each variant fuses its own, then re-ranks it
+    "fusion.weights.bovw": (("fusion", "weights", "bovw"), (0.0, 0.05, 0.1, 0.2)),
+    "fusion.weights.vlad": (("fusion", "weights", "vlad"), (0.0, 0.05, 0.1, 0.2)),
+    "fusion.k": (("fusion", "k"), (5.0, 10.0, 20.0, 60.0)),
     "significance.enabled": (("significance", "enabled"), (False, True)),
     "significance.false_alarms": (("significance", "false_alarms"), (0.1, 1.0, 3.0, 10.0)),
     "significance.tiebreak": (("significance", "tiebreak"), (False, True)),
 }
+
+
+def shown(value) -> str:
+    """A candidate value as its variant's name spells it (1.5, 0.05, displacement)."""
+    return value if isinstance(value, str) else f"{value:g}"
 
 
 def _nest(path: tuple[str, ...], value) -> dict:
@@ -53,7 +64,7 @@ def variants_of(decisions: dict) -> dict[str, dict]:
     out = {}
     for name, (path, values) in decisions.items():
         for v in values:
-            out[f"{name}={v:g}"] = _nest(path, v)
+            out[f"{name}={shown(v)}"] = _nest(path, v)
     return out
 
 
@@ -61,7 +72,13 @@ def set_rows(index, ds, radius: float, limit: int | None, decisions: dict) -> di
     """bench.rules.replay of every candidate of every decision on one set."""
     retrievers = {name: Retriever(index, opts) for name, opts in variants_of(decisions).items()}
     plain = Retriever(index)
-    variants = {name: (lambda qf, found, r=r: r.rerank(qf, found, 50)) for name, r in retrievers.items()}
+
+    def variant(name: str, r: Retriever):
+        if name.startswith("fusion."):  # its own shortlist, re-ranked
+            return lambda qf, found: r.rerank(qf, r.shortlist(qf, "fused", 50), 50)
+        return lambda qf, found: r.rerank(qf, found, 50)
+
+    variants = {name: variant(name, r) for name, r in retrievers.items()}
     return replay(index, ds, radius, limit, plain, variants)
 
 
@@ -80,8 +97,8 @@ def choose(rows: list[dict], names: list[str], preference: dict) -> str:
 def held_out(rows: dict, decision: str, values, default, min_n: int = 10) -> dict:
     """Per set: the value chosen on the other sets (choose; NO_RERANK among the candidates), and its cell
     on the set left out; and under "all sets", the value chosen on every set (the default it argues for)."""
-    names = [NO_RERANK, *(f"{decision}={v:g}" for v in values)]
-    preference = {NO_RERANK: 1, f"{decision}={default:g}": 2}  # ties: the default, then abstaining
+    names = [NO_RERANK, *(f"{decision}={shown(v)}" for v in values)]
+    preference = {NO_RERANK: 1, f"{decision}={shown(default)}": 2}  # ties: the default, then abstaining
     out = {}
     for left, row in rows.items():
         others = [r for s, r in rows.items() if s != left]
@@ -96,9 +113,9 @@ def held_out(rows: dict, decision: str, values, default, min_n: int = 10) -> dic
             "fixed": fixed,
             "broke": broke,
             "fails": cell["n"] >= min_n and broke > fixed,
-            "default": row["cells"][f"{decision}={default:g}"],
-            "default_fixed": row["fixed"][f"{decision}={default:g}"],
-            "default_broke": row["broke"][f"{decision}={default:g}"],
+            "default": row["cells"][f"{decision}={shown(default)}"],
+            "default_fixed": row["fixed"][f"{decision}={shown(default)}"],
+            "default_broke": row["broke"][f"{decision}={shown(default)}"],
         }
     best = choose(list(rows.values()), names, preference)
     out["all sets"] = {"chosen": best.split("=", 1)[-1] if best != NO_RERANK else NO_RERANK}
@@ -107,7 +124,7 @@ def held_out(rows: dict, decision: str, values, default, min_n: int = 10) -> dic
 
 def table(decision: str, default, out: dict) -> str:
     lines = [
-        f"**{decision}** (default {default:g}):",
+        f"**{decision}** (default {shown(default)}):",
         "",
         "| set (held out) | n | no re-rank | the default, in-sample | chosen on the others | held out | fixed | broken |",
         "|---|---|---|---|---|---|---|---|",

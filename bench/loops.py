@@ -160,6 +160,8 @@ def merged(truth: list[set[int]], runs: np.ndarray) -> list[set[int]]:
 GRID = (3.0, 1.0, 0.3, 0.1)  # the false alarms a stream's geometric gate is tried at
 MIN_PRECISION = 0.95  # a gate is a candidate only where its loops on the streams it is chosen on keep this
 MIN_LOOPS = 10  # on every stream where it closes at least this many
+# the sequence route's thresholds, decided the same way, each with the others at their defaults
+SEQUENCE_GATES = {"min_similarity": (1.0, 1.5, 2.0, 3.0), "min_inliers": (10, 20, 40)}
 
 
 def _judge(cands, truth) -> tuple[int, int]:
@@ -168,12 +170,13 @@ def _judge(cands, truth) -> tuple[int, int]:
     return right, sum(c.loop for c in cands) - right
 
 
-def choose(scores: dict[str, dict], names: list[str]) -> float | None:
-    """The false alarms chosen on names' streams, each stream weighing the same: of GRID, the one with the
-    highest mean recall over them among those whose precision is at least MIN_PRECISION on every one of
-    them with >= MIN_LOOPS loops (fewer tell nothing); None when none is (the fixed gate)."""
+def choose(scores: dict[str, dict], names: list[str], grid=GRID) -> float | None:
+    """The value (of grid: the false alarms by default) chosen on names' streams, each stream weighing the
+    same: the one with the highest mean recall over them among those whose precision is at least
+    MIN_PRECISION on every one of them with >= MIN_LOOPS loops (fewer tell nothing); None when none is
+    (the fixed gate)."""
     best = None
-    for fa in GRID:
+    for fa in grid:
         cells = [scores[n][fa] for n in names]
         if any(r + w >= MIN_LOOPS and r / (r + w) < MIN_PRECISION for r, w, _ in cells):
             continue
@@ -191,6 +194,7 @@ def bench_loops_holdout(args) -> dict:
     work = Path(args.work) / "loops"
     found = streams(Path(args.data), work, trained=(work / "nordland_1st_half.onnx").is_file())
     runs, scores = {}, {}
+    others: dict[str, dict] = {key: {} for key in SEQUENCE_GATES}  # key -> stream -> value -> cell
     for name, (folder, window, tolerance, model) in found.items():
         cache = work / f"{folder.stem}{'_' + model.stem if model else ''}.work"
         trav = load_traverse(folder, cache, 1, True, model=model)
@@ -199,7 +203,8 @@ def bench_loops_holdout(args) -> dict:
         truth = merged(labels, still_runs(trav.images))
         conf = loops_conf({"window": window})
         evidence = collect(trav.learned, trav.features, conf, limits=limits, progress=False)
-        fixed = decide(evidence, loops_conf({"window": window, "gate": "fixed"}))
+        # the rule before (a730c2b): the sequence route alone, at 20 displacement matches
+        fixed = decide(evidence, loops_conf({"window": window, "gate": "fixed", "min_inliers": 20}))
         gated = {}
         for fa in GRID:
             c = loops_conf({"window": window, "false_alarms": fa})
@@ -207,6 +212,11 @@ def bench_loops_holdout(args) -> dict:
             gated[fa] = (decide(evidence, c, gate), gate)
         n = sum(any(j < limits[e.query] for j in truth[e.query]) for e in evidence)
         scores[name] = {fa: (*_judge(gated[fa][0], truth), n) for fa in GRID}
+        for key, values in SEQUENCE_GATES.items():
+            others[key][name] = {
+                v: (*_judge(decide(evidence, loops_conf({"window": window, key: v})), truth), n)
+                for v in values
+            }
         # how much of the revisits geometry could tell: a right frame in the shortlist with >= 40 matches
         strong = sum(
             any(int(d) in truth[e.query] and n >= 40 for d, n in zip(e.top, e.counts))
@@ -250,17 +260,38 @@ def bench_loops_holdout(args) -> dict:
         "(bench.loops.still_runs); `by the labels alone`: precision with every frame its own place; "
         "`>= 40 matches`: the revisits whose shortlist holds a right frame with >= 40 matches. ",
     }
+    gates = sequence_gates_table(others, list(runs))
     if getattr(args, "results", None):
         print(f"wrote {results.save(args.results, table)}")
-    print(
-        results.render(
-            {
-                **table,
-                "bench": "loops --holdout",
-                "commit": results.commit(),
-                "date": "-",
-                "machine": results.machine(),
-            }
-        )
-    )
+        print(f"wrote {results.save(args.results + '_gates', gates)}")
+    for t in (gates, table):
+        what = {
+            "bench": "loops --holdout",
+            "commit": results.commit(),
+            "date": "-",
+            "machine": results.machine(),
+        }
+        print(results.render({**t, **what}))
     return rows
+
+
+def sequence_gates_table(others: dict, names: list[str]) -> dict:
+    """Per stream and sequence threshold: the value the other streams chose, and its loops held out."""
+    rows = {}
+    for name in names:
+        row = {}
+        for key, values in SEQUENCE_GATES.items():
+            v = choose(others[key], [n for n in names if n != name], values)
+            if v is None:
+                row[key] = "none keeps the precision"
+                continue
+            r, w, n = others[key][name][v]
+            p = f"{r / (r + w):.3f}" if r + w else "-"
+            row[key] = f"{v:g}: {r + w} loops, precision {p}, recall {r / max(n, 1):.3f}"
+        rows[name] = row
+    return {
+        "columns": list(SEQUENCE_GATES),
+        "rows": rows,
+        "legend": "The sequence route's thresholds held out (defaults 2 and 10; the stream's gate on): each "
+        "stream's value chosen on the others by the same rule, and its loops there. ",
+    }

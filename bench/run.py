@@ -218,7 +218,7 @@ def _add_real_set_parsers(sub) -> None:
     )
     _replay_args(p)
     p.add_argument(
-        "--decisions", help="which (default all): decisive_ratio,tiebreak.margin_sigma,tiebreak.window"
+        "--decisions", help="which (default all): names of bench.holdout.DECISIONS, comma-separated"
     )
     p = sub.add_parser(
         "query-xfeat",

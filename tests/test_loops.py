@@ -149,7 +149,7 @@ def test_detect_verifies_the_shortlist_and_reports_only_verified_loops():
         and loops_conf().min_similarity == 2.0
     )
     assert loops_conf(single).min_similarity is None
-    assert loops_conf().min_inliers == 20 and loops_conf({"verifier": "rootsift"}).min_inliers == 20
+    assert loops_conf().min_inliers == 10 and loops_conf({"verifier": "rootsift"}).min_inliers == 20
     # XFeat with MAGSAC's inliers (the rule before) keeps its own thresholds
     assert loops_conf({"verifier": "xfeat-ransac"}).min_inliers == 50
     assert loops_conf({**single, "verifier": "xfeat-ransac"}).min_inliers == 100

@@ -74,8 +74,9 @@ MIN_INLIERS = {"rootsift": 40, "xfeat": 100, "xfeat-ransac": 100}
 # share a scene: on nordland_dev summer -> winter a right loop has a median of 77 MAGSAC XFeat inliers
 # (so 100 rejects most) and none of the sequence's best candidates above 50 was needed to keep precision;
 # with the displacement, 20 kept precision 1.0 on every stream and found 0.91 of the trained model's
-# Nordland revisits, against 0.74 with MAGSAC at 50 (bench.run loops)
-MIN_INLIERS_SEQUENCE = {"rootsift": 20, "xfeat": 20, "xfeat-ransac": 50}
+# Nordland revisits, against 0.74 with MAGSAC at 50 (bench.run loops); XFeat's 10 is chosen by
+# leave-one-stream-out over 10, 20, 40 (`bench.run loops --holdout`: 10 on every fold; 20 before)
+MIN_INLIERS_SEQUENCE = {"rootsift": 20, "xfeat": 10, "xfeat-ransac": 50}
 # the sequence similarity a loop needs by default (local-contrast z-scores averaged over the L frames):
 # where every stream measured kept precision 1.0 (bench.run loops: the city's route driven twice keeps
 # 0.90 of its revisits, nordland_dev's seasons 0.74 with a trained model at L = 10)
