@@ -23,6 +23,12 @@ from .rules import replay
 from .sweep import cached_sets
 
 NO_RERANK = "no re-rank"
+
+
+def _fusion(k: float, bovw: float, vlad: float) -> dict:
+    return {"k": k, "weights": {"bovw": bovw, "vlad": vlad}}
+
+
 # decision -> (the option's path, candidate values); the default is among them
 DECISIONS = {
     "decisive_ratio": (("decisive_ratio",), (1.25, 1.5, 2.0, 3.0)),
@@ -34,6 +40,14 @@ DECISIONS = {
     "fusion.weights.bovw": (("fusion", "weights", "bovw"), (0.0, 0.05, 0.1, 0.2)),
     "fusion.weights.vlad": (("fusion", "weights", "vlad"), (0.0, 0.05, 0.1, 0.2)),
     "fusion.k": (("fusion", "k"), (5.0, 10.0, 20.0, 60.0)),
+    # the fusion's knobs together: the default, what each chose alone, and beyond the grid's edge
+    "fusion": (
+        ("fusion",),
+        tuple(
+            _fusion(*v)
+            for v in ((10, 0.1, 0.1), (60, 0.2, 0.2), (10, 0.2, 0.2), (10, 0.3, 0.3), (60, 0.3, 0.3))
+        ),
+    ),
     "significance.enabled": (("significance", "enabled"), (False, True)),
     "significance.false_alarms": (("significance", "false_alarms"), (0.1, 1.0, 3.0, 10.0)),
     "significance.tiebreak": (("significance", "tiebreak"), (False, True)),
@@ -41,7 +55,11 @@ DECISIONS = {
 
 
 def shown(value) -> str:
-    """A candidate value as its variant's name spells it (1.5, 0.05, displacement)."""
+    """A candidate value as its variant's name spells it (1.5, 0.05, displacement; a fusion: its k and
+    local streams' weights, k10/bovw0.1/vlad0.1)."""
+    if isinstance(value, dict):
+        w = value["weights"]
+        return f"k{value['k']:g}/bovw{w['bovw']:g}/vlad{w['vlad']:g}"
     return value if isinstance(value, str) else f"{value:g}"
 
 
