@@ -91,3 +91,15 @@ def test_an_index_records_its_calibration(city_index):
         assert Tail.of(cal["xfeat"]) is not None and cal["xfeat_window"] == resolve({}).tiebreak["window"]
         # measured again on the loaded index, the same draw and the same counts
         assert calibrate.of_index(index) == cal
+
+
+def test_bad_significance_options_are_refused_by_name():
+    from vpr.errors import ConfigError
+
+    for bad, key in (
+        ({"false_alarms": 0}, "false_alarms"),
+        ({"enabled": "yes"}, "enabled"),
+        ({"tiebreak": 1}, "tiebreak"),
+    ):
+        with pytest.raises(ConfigError, match=f"query.significance.{key}"):
+            resolve({}, {"significance": bad})
