@@ -103,3 +103,16 @@ def test_bad_significance_options_are_refused_by_name():
     ):
         with pytest.raises(ConfigError, match=f"query.significance.{key}"):
             resolve({}, {"significance": bad})
+
+
+def test_what_vpr_index_says_of_a_calibration():
+    cal = {
+        "pairs": 256,
+        "verification": {"values": 256, "u": 10.0, "b": 5.0, "above": 0.1, "quantiles": [6.0, 7.0, 8.0, 9.0]},
+        "xfeat": {"values": 256, "u": 30.0, "b": 10.0, "above": 0.1, "quantiles": [20.0, 22.0, 24.0, 27.0]},
+    }
+    text = calibrate.describe(cal, 50, 5, 1.0, tiebreak=False)
+    assert "calibrated on 256 pairs" in text and "moves up with >= 18 inliers" in text  # 10 + 5 ln 5
+    assert "the near-ties' gate, off by default: 27 XFeat matches" in text
+    assert "a near-tie with >= 27 XFeat matches" in calibrate.describe(cal, 50, 5, 1.0, tiebreak=True)
+    assert "not calibrated" in calibrate.describe(None, 50, 5, 1.0, tiebreak=False)

@@ -119,19 +119,26 @@ def calibrate(
     }
 
 
-def describe(calibration: dict | None, tests: int, tiebreak_tests: int, false_alarms: float) -> str:
-    """What a calibration implies at these tests and false alarms, for `vpr index`'s log."""
+def describe(
+    calibration: dict | None, tests: int, tiebreak_tests: int, false_alarms: float, tiebreak: bool
+) -> str:
+    """What a calibration implies at these tests and false alarms, for `vpr index`'s log (tiebreak: whether
+    the near-ties' gate is on by default)."""
     if not calibration:
         return "re-ranking not calibrated (too few images for a null): its constants decide"
     v, x = Tail.of(calibration["verification"]), Tail.of(calibration.get("xfeat"))
     out = (
-        f"re-ranking calibrated on {calibration['pairs']} pairs of the index's images that are not the same "
-        f"place: a verified candidate moves up with >= {v.gate(tests, false_alarms):.0f} inliers "
-        f"(null's 90th percentile {v.u:.0f})"
+        f"re-ranking calibrated on {calibration['pairs']} pairs of the index's images that cannot be the same "
+        f"place (each other's lower half; farther than {NULL_M:g} m or another place label where known): a "
+        f"verified candidate moves up with >= {v.gate(tests, false_alarms):.0f} inliers (the null's 90th "
+        f"percentile {v.u:.0f}), fewer than {false_alarms:g} false promotion(s) expected a query"
     )
     if x is not None:
-        out += f", a near-tie with >= {x.gate(tiebreak_tests, false_alarms):.0f} XFeat matches ({x.u:.0f})"
-    return out + f", fewer than {false_alarms:g} false promotion(s) expected a query"
+        near = f"{x.gate(tiebreak_tests, false_alarms):.0f} XFeat matches"
+        out += (
+            f"; a near-tie with >= {near}" if tiebreak else f" (the near-ties' gate, off by default: {near})"
+        )
+    return out
 
 
 def measure(

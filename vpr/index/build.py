@@ -318,7 +318,7 @@ def _calibrate(images, records: list[ImageFeatures], xfeat: dict | None) -> dict
     )
     sig = query_default["significance"]
     tests = query_default["tiebreak"]["candidates"]
-    logger.info("%s", describe(calibration, SHORTLIST, tests, sig["false_alarms"]))
+    logger.info("%s", describe(calibration, SHORTLIST, tests, sig["false_alarms"], sig["tiebreak"]))
     return calibration
 
 
