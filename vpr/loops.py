@@ -341,16 +341,10 @@ def decide(evidence: list[Evidence], conf: SimpleNamespace, gate: Gate | None = 
     return out
 
 
-def detect(
-    learned: np.ndarray,
-    features: list,
-    conf: SimpleNamespace,
-    limits: np.ndarray | None = None,
-    stride: int | None = None,
-    progress: bool = True,
-) -> list[Candidate]:
-    """One Candidate per query frame of a traverse (collect's evidence, decided under conf's gate)."""
-    return decide(collect(learned, features, conf, limits, stride, progress), conf)
+def detect(learned: np.ndarray, features: list, conf: SimpleNamespace, *where, **options) -> list[Candidate]:
+    """One Candidate per query frame of a traverse: collect's evidence (where, options: its limits, stride
+    and progress), decided under conf's gate."""
+    return decide(collect(learned, features, conf, *where, **options), conf)
 
 
 class SequenceRows:
