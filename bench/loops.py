@@ -162,6 +162,8 @@ MIN_PRECISION = 0.95  # a gate is a candidate only where its loops on the stream
 MIN_LOOPS = 10  # on every stream where it closes at least this many
 # the sequence route's thresholds, decided the same way, each with the others at their defaults
 SEQUENCE_GATES = {"min_similarity": (1.0, 1.5, 2.0, 3.0), "min_inliers": (10, 20, 40)}
+# and those that change the shortlist itself (each value collects its own evidence)
+SHORTLIST_GATES = {"sequence": (5, 10, 20), "contrast": (10, 25, 50)}
 
 
 def _judge(cands, truth) -> tuple[int, int]:
@@ -194,7 +196,9 @@ def bench_loops_holdout(args) -> dict:
     work = Path(args.work) / "loops"
     found = streams(Path(args.data), work, trained=(work / "nordland_1st_half.onnx").is_file())
     runs, scores = {}, {}
-    others: dict[str, dict] = {key: {} for key in SEQUENCE_GATES}  # key -> stream -> value -> cell
+    others: dict[str, dict] = {
+        key: {} for key in (*SEQUENCE_GATES, *SHORTLIST_GATES)
+    }  # key -> stream -> value -> cell
     for name, (folder, window, tolerance, model) in found.items():
         cache = work / f"{folder.stem}{'_' + model.stem if model else ''}.work"
         trav = load_traverse(folder, cache, 1, True, model=model)
@@ -217,6 +221,14 @@ def bench_loops_holdout(args) -> dict:
                 v: (*_judge(decide(evidence, loops_conf({"window": window, key: v})), truth), n)
                 for v in values
             }
+        for key, values in SHORTLIST_GATES.items():
+            others[key][name] = {}
+            for v in values:
+                c = loops_conf({"window": window, key: v})
+                mine = evidence
+                if v != getattr(conf, key):
+                    mine = collect(trav.learned, trav.features, c, limits=limits, progress=False)
+                others[key][name][v] = (*_judge(decide(mine, c), truth), n)
         # how much of the revisits geometry could tell: a right frame in the shortlist with >= 40 matches
         strong = sum(
             any(int(d) in truth[e.query] and n >= 40 for d, n in zip(e.top, e.counts))
@@ -280,7 +292,7 @@ def sequence_gates_table(others: dict, names: list[str]) -> dict:
     rows = {}
     for name in names:
         row = {}
-        for key, values in SEQUENCE_GATES.items():
+        for key, values in {**SEQUENCE_GATES, **SHORTLIST_GATES}.items():
             v = choose(others[key], [n for n in names if n != name], values)
             if v is None:
                 row[key] = "none keeps the precision"
@@ -290,8 +302,9 @@ def sequence_gates_table(others: dict, names: list[str]) -> dict:
             row[key] = f"{v:g}: {r + w} loops, precision {p}, recall {r / max(n, 1):.3f}"
         rows[name] = row
     return {
-        "columns": list(SEQUENCE_GATES),
+        "columns": [*SEQUENCE_GATES, *SHORTLIST_GATES],
         "rows": rows,
-        "legend": "The sequence route's thresholds held out (defaults 2 and 10; the stream's gate on): each "
-        "stream's value chosen on the others by the same rule, and its loops there. ",
+        "legend": "The sequence route's thresholds and shape held out (defaults: similarity 2, 10 matches, "
+        "sequences of 10 frames, contrast over 25; the stream's gate on): each stream's value chosen on the "
+        "others by the same rule, and its loops there. ",
     }
