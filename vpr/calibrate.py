@@ -150,13 +150,18 @@ def measure(
     xfeat: Callable[[int], tuple] | None,
     xfeat_long_side: float | None,
 ) -> dict | None:
-    """An index's calibration from its images' features: local(i) -> (kpts, words, desc or None) as stored,
+    """An index's calibration from its images' features (latlon [n, 2] with NaN where unknown, places with
+    None where unlabelled: either may say nothing); local(i) -> (kpts, words, desc or None) as stored,
     xfeat(i) -> XFeat's (kpts, desc) (None without), with the default query options' verification and
     tie-break evidence (the displacement, vpr.tiebreak)."""
     from .features.evidence import evidence_count
     from .options import default_conf
     from .verify import OnceWords, verify_conf, verify_pair
 
+    if latlon is not None and not np.isfinite(latlon).all(axis=1).any():
+        latlon = None  # no image has a position
+    if places is not None and all(p in (None, "") for p in places):
+        places = None  # nor a place label
     pairs = null_pairs(n, latlon, places, learned)
     if not pairs:
         return None
@@ -184,15 +189,12 @@ def measure(
 def of_index(index) -> dict | None:
     """measure on a loaded index's base images (vpr.index.Index)."""
     n = index.num_base
-    latlon = np.asarray(index.latlon[:n], float) if index.has_positions else None
-    rows = index.rows(list(range(n)))
-    places = [r.get("place") for r in rows]
     learned = index.vectors("learned")[:n] if "learned" in index.kinds else None
     xf = index.xfeat
     return measure(
         n,
-        latlon,
-        places if any(p not in (None, "") for p in places) else None,
+        np.asarray(index.latlon[:n], float),
+        [r.get("place") for r in index.rows(list(range(n)))],
         None if learned is None else np.asarray(learned, np.float32),
         index.features,
         index.xfeat_features if xf is not None else None,

@@ -184,28 +184,25 @@ class Gate:
     its own, and the nulls it was fitted to."""
 
     inliers: float  # inf: the nulls were too small to tell, geometry alone closes nothing
-    background: tuple[int, float, float]  # (values, 90th percentile, mean excess over it)
-    rivals: tuple[int, float, float]
+    background: Tail | None  # None: fewer than MIN_NULL values
+    rivals: Tail | None
+    sizes: tuple[int, int]  # the two nulls' values
     tests: int
     false_alarms: float
 
     def describe(self, verifier: str) -> str:
+        (nb, nr), b, r = self.sizes, self.background, self.rivals
         if not np.isfinite(self.inliers):
             return (
-                f"geometry alone closes no loop: the stream's nulls have {self.background[0]} and "
-                f"{self.rivals[0]} values, fewer than {MIN_NULL} to fit a tail"
+                f"geometry alone closes no loop: the stream's nulls have {nb} and {nr} values, fewer than "
+                f"{MIN_NULL} to fit a tail"
             )
-        (nb, ub, bb), (nr, ur, br) = self.background, self.rivals
-        rivals = (
-            f"{nr} rival candidates, {ur:.0f} + {br:.1f}"
-            if nr >= MIN_NULL
-            else f"{nr} rival candidates: too few"
-        )
+        rivals = f"{nr} rival candidates, {r.u:.0f} + {r.b:.1f}" if r else f"{nr} rival candidates: too few"
         return (
             f"geometry alone closes a loop at >= {int(np.ceil(self.inliers))} {verifier} inliers, where fewer "
             f"than {self.false_alarms:g} false loop(s) are expected over the stream's {self.tests} tests "
-            f"(its own nulls: {nb} pairs of frames ranked in each other's lower half, 90th percentile {ub:.0f}"
-            f" + an exponential tail of mean {bb:.1f}; {rivals})"
+            f"(its own nulls: {nb} pairs of frames ranked in each other's lower half, 90th percentile {b.u:.0f}"
+            f" + an exponential tail of mean {b.b:.1f}; {rivals})"
         )
 
 
@@ -230,12 +227,11 @@ def stream_gate(evidence: list[Evidence], conf: SimpleNamespace) -> Gate:
             rivals.append(c[far])
     rivals = np.concatenate(rivals) if rivals else np.zeros(0)
     tests = sum(len(e.top) for e in evidence)
-    kb, ub, bb = tail_gate(background, tests, conf.false_alarms)
-    kr, ur, br = (
-        tail_gate(rivals, tests, conf.false_alarms) if len(rivals) >= MIN_NULL else (0.0, np.nan, 0.0)
-    )
+    b, r = Tail.fit(background), Tail.fit(rivals)
+    kb = b.gate(tests, conf.false_alarms) if b else np.inf  # without a background, nothing passes
+    kr = r.gate(tests, conf.false_alarms) if r else 0.0  # without rivals, the background decides
     k = max(kb, kr, float(conf.min_inliers))
-    return Gate(k, (len(background), ub, bb), (len(rivals), ur, br), tests, conf.false_alarms)
+    return Gate(k, b, r, (len(background), len(rivals)), tests, conf.false_alarms)
 
 
 def collect(

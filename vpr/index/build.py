@@ -304,13 +304,12 @@ def _calibrate(images, records: list[ImageFeatures], xfeat: dict | None) -> dict
     latlon = np.array(
         [[np.nan if im.lat is None else im.lat, np.nan if im.lon is None else im.lon] for im in images]
     )
-    places = [im.place for im in images]
     learned = [r.descriptors.get("learned") for r in records]
     with_xfeat = xfeat is not None and all(r.xfeat is not None for r in records)
     calibration = measure(
         len(records),
-        latlon if np.isfinite(latlon).all(axis=1).any() else None,
-        places if any(p not in (None, "") for p in places) else None,
+        latlon,
+        [im.place for im in images],
         np.stack(learned).astype(np.float32) if learned and all(v is not None for v in learned) else None,
         lambda i: (records[i].kpts, records[i].words, records[i].desc),
         (lambda i: records[i].xfeat) if with_xfeat else None,
